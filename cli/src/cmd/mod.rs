@@ -1,0 +1,3 @@
+//! One module per subcommand: its clap `Args` and a `run` that calls the library crates.
+pub mod info;
+pub mod ingest;

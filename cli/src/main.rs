@@ -1,0 +1,69 @@
+//! The `vpd` binary: argument parsing, progress bars, logging and exit codes. Every piece of domain
+//! logic lives in the library crates under `crates/`; a subcommand here only turns flags into a
+//! call and a result into output.
+//!
+//! Exit codes: 0 success; 1 error (bad input, I/O, a failed solve); 2 usage error (from clap);
+//! 3 a check failed (`vpd replay --against` drifted, `vpd ingest --strict` met a bad item).
+
+mod cmd;
+mod progress;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// vpd: offline log replay and data engineering for a vision-based driving stack (MTUNet, lane
+/// post-processing, VPC and CILQR), with MCAP at its core.
+#[derive(Parser)]
+#[command(name = "vpd", version, propagate_version = true, max_term_width = 100)]
+struct Cli {
+    /// More log output (-v info, -vv debug, -vvv trace). RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    /// No progress bars and no log output below errors.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Convert image folders, radar CSV and ROS 2 bags into a vpd MCAP log.
+    Ingest(cmd::ingest::Args),
+    /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
+    Info(cmd::info::Args),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.verbose, cli.quiet);
+    progress::set_quiet(cli.quiet);
+    let result = match cli.command {
+        Command::Ingest(a) => cmd::ingest::run(a),
+        Command::Info(a) => cmd::info::run(a),
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn init_logging(verbose: u8, quiet: bool) {
+    use tracing_subscriber::EnvFilter;
+    let level = match (quiet, verbose) {
+        (true, _) => "error",
+        (false, 0) => "warn",
+        (false, 1) => "info",
+        (false, 2) => "debug",
+        _ => "trace",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(level));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}

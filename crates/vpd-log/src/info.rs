@@ -1,0 +1,1 @@
+//! A summary of any MCAP file.

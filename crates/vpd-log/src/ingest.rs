@@ -1,0 +1,1 @@
+//! Ingest adapters (image folders, radar CSV, calibration, ROS 2 bags).

@@ -1,0 +1,29 @@
+//! vpd-log owns vpd's MCAP files: a typed writer ([`LogWriter`]) that produces indexed,
+//! zstd-chunked MCAP with a summary and writes atomically (temporary file beside the target,
+//! renamed on success); a typed reader ([`LogReader`]) that reads by topic and time range through
+//! the indexes with memory bounded by one chunk, and falls back to a linear scan on files without
+//! a summary; the ingest adapters that turn image folders, radar CSV and ROS 2 bags into vpd logs
+//! ([`ingest`]); and a summary of any MCAP file ([`info`]).
+//!
+//! Every message is protobuf with its schema stored as a `FileDescriptorSet`, so the official
+//! `mcap` readers and Foxglove decode vpd logs with no vpd code.
+
+mod atomic;
+mod error;
+pub mod info;
+pub mod ingest;
+mod reader;
+mod writer;
+
+pub use atomic::AtomicFile;
+pub use error::{Error, Result};
+pub use reader::{LogReader, Message, MessageRef, ReadFilter};
+pub use writer::{ChannelId, LogWriter, WriteStats, WriterOptions};
+
+/// The MCAP profile string vpd writes (empty: plain protobuf, no ROS profile).
+pub const PROFILE: &str = "";
+
+/// The library string in the MCAP header of every file vpd writes.
+pub fn library() -> String {
+    format!("vpd {}", env!("CARGO_PKG_VERSION"))
+}

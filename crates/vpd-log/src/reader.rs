@@ -1,0 +1,322 @@
+use crate::{Error, Result};
+use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
+use mcap::{Channel, Summary};
+use memmap2::Mmap;
+use std::collections::BTreeSet;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use vpd_msgs::Schema;
+
+/// Which messages to read: topics (all when empty) and a log-time range `[start, end)` in ns.
+#[derive(Debug, Clone, Default)]
+pub struct ReadFilter {
+    pub topics: Vec<String>,
+    pub start: Option<u64>,
+    pub end: Option<u64>,
+}
+
+impl ReadFilter {
+    pub fn topic(t: &str) -> Self {
+        ReadFilter { topics: vec![t.to_string()], ..Default::default() }
+    }
+    pub fn topics<I: IntoIterator<Item = S>, S: Into<String>>(ts: I) -> Self {
+        ReadFilter { topics: ts.into_iter().map(Into::into).collect(), ..Default::default() }
+    }
+    pub fn between(mut self, start: Option<u64>, end: Option<u64>) -> Self {
+        self.start = start;
+        self.end = end;
+        self
+    }
+    fn accepts(&self, topic: &str, log_time: u64) -> bool {
+        (self.topics.is_empty() || self.topics.iter().any(|t| t == topic))
+            && self.start.is_none_or(|s| log_time >= s)
+            && self.end.is_none_or(|e| log_time < e)
+    }
+}
+
+/// One message read from a log, with its channel.
+#[derive(Debug, Clone)]
+pub struct Message {
+    pub channel: Arc<Channel<'static>>,
+    pub sequence: u32,
+    pub log_time: u64,
+    pub publish_time: u64,
+    pub data: Vec<u8>,
+}
+
+impl Message {
+    pub fn topic(&self) -> &str {
+        &self.channel.topic
+    }
+    /// Name of the channel's schema (`""` when it has none).
+    pub fn schema_name(&self) -> &str {
+        self.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("")
+    }
+}
+
+/// Reads an MCAP file (any writer's) through its indexes: by topic and time range, in log-time
+/// order, decompressing one chunk at a time. Files without a summary are read by a linear scan,
+/// with a warning.
+pub struct LogReader {
+    path: PathBuf,
+    mmap: Mmap,
+    summary: Option<Summary>,
+}
+
+impl LogReader {
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref().to_path_buf();
+        let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
+        // SAFETY: the map is read-only; vpd never writes a log it is reading (outputs go to a
+        // temporary file and are renamed), so the mapping sees a stable file.
+        let mmap = unsafe { Mmap::map(&file) }.map_err(|e| Error::io(&path, e))?;
+        if mmap.len() < 8 || &mmap[..8] != mcap::MAGIC {
+            return Err(Error::invalid(&path, "not an MCAP file (bad magic at offset 0)"));
+        }
+        let summary = match Summary::read(&mmap) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!("{}: summary unreadable ({e}); reading linearly", path.display());
+                None
+            }
+        };
+        if summary.is_none() {
+            tracing::warn!("{}: no summary section; falling back to a linear scan", path.display());
+        }
+        Ok(LogReader { path, mmap, summary })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The raw bytes of the file.
+    pub fn bytes(&self) -> &[u8] {
+        &self.mmap
+    }
+
+    pub fn summary(&self) -> Option<&Summary> {
+        self.summary.as_ref()
+    }
+
+    /// Whether reads go through the chunk indexes (false: linear scan).
+    pub fn is_indexed(&self) -> bool {
+        self.summary.as_ref().is_some_and(|s| !s.chunk_indexes.is_empty() || s.channels.is_empty())
+    }
+
+    /// Topic names with their schema names, from the summary or a scan.
+    pub fn topics(&self) -> Result<Vec<(String, String)>> {
+        let set: BTreeSet<(String, String)> = match &self.summary {
+            Some(s) => s
+                .channels
+                .values()
+                .map(|c| (c.topic.clone(), c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default()))
+                .collect(),
+            None => {
+                let mut set = BTreeSet::new();
+                self.for_each(&ReadFilter::default(), |m| {
+                    set.insert((m.topic().to_string(), m.schema_name().to_string()));
+                    Ok(())
+                })?;
+                set
+            }
+        };
+        Ok(set.into_iter().collect())
+    }
+
+    /// Number of messages on `topic` (from the statistics when present).
+    pub fn count(&self, topic: &str) -> Result<u64> {
+        if let Some(s) = &self.summary {
+            if let Some(stats) = &s.stats {
+                return Ok(s
+                    .channels
+                    .values()
+                    .filter(|c| c.topic == topic)
+                    .map(|c| stats.channel_message_counts.get(&c.id).copied().unwrap_or(0))
+                    .sum());
+            }
+        }
+        let mut n = 0;
+        self.for_each(&ReadFilter::topic(topic), |_| {
+            n += 1;
+            Ok(())
+        })?;
+        Ok(n)
+    }
+
+    /// Calls `f` for every message matching `filter`, in log-time order for indexed files (file
+    /// order for linear scans). Stops at the first error, from the file or from `f`.
+    pub fn for_each<F>(&self, filter: &ReadFilter, mut f: F) -> Result<()>
+    where
+        F: FnMut(MessageRef<'_>) -> Result<()>,
+    {
+        match &self.summary {
+            Some(summary) if self.is_indexed() => {
+                let mut opts = IndexedReaderOptions::new();
+                if !filter.topics.is_empty() {
+                    opts = opts.include_topics(filter.topics.clone());
+                }
+                if let Some(s) = filter.start {
+                    opts = opts.starting_at(s);
+                }
+                if let Some(e) = filter.end {
+                    opts = opts.ending_before(e);
+                }
+                let mut reader = IndexedReader::new_with_options(summary, opts)
+                    .map_err(|e| Error::mcap(&self.path, e))?;
+                while let Some(ev) = reader.next_event() {
+                    match ev.map_err(|e| Error::mcap(&self.path, e))? {
+                        IndexedReadEvent::ReadChunkRequest { offset, length } => {
+                            let start = offset as usize;
+                            let end = start.checked_add(length).filter(|&e| e <= self.mmap.len()).ok_or_else(|| {
+                                Error::invalid(&self.path, format!("chunk at offset {offset} runs past the end of the file ({} bytes)", self.mmap.len()))
+                            })?;
+                            reader
+                                .insert_chunk_record_data(offset, &self.mmap[start..end])
+                                .map_err(|e| Error::mcap(&self.path, e))?;
+                        }
+                        IndexedReadEvent::Message { header, data } => {
+                            let channel = summary.channels.get(&header.channel_id).ok_or_else(|| {
+                                Error::invalid(&self.path, format!("message references unknown channel {}", header.channel_id))
+                            })?;
+                            f(MessageRef {
+                                channel,
+                                sequence: header.sequence,
+                                log_time: header.log_time,
+                                publish_time: header.publish_time,
+                                data,
+                            })?;
+                        }
+                    }
+                }
+                Ok(())
+            }
+            _ => {
+                let stream = mcap::MessageStream::new(&self.mmap).map_err(|e| Error::mcap(&self.path, e))?;
+                for m in stream {
+                    let m = m.map_err(|e| Error::mcap(&self.path, e))?;
+                    if !filter.accepts(&m.channel.topic, m.log_time) {
+                        continue;
+                    }
+                    let channel = to_static(&m.channel);
+                    f(MessageRef {
+                        channel: &channel,
+                        sequence: m.sequence,
+                        log_time: m.log_time,
+                        publish_time: m.publish_time,
+                        data: &m.data,
+                    })?;
+                }
+                Ok(())
+            }
+        }
+    }
+
+    /// Every message matching `filter`, copied out.
+    pub fn messages(&self, filter: &ReadFilter) -> Result<Vec<Message>> {
+        let mut out = Vec::new();
+        self.for_each(filter, |m| {
+            out.push(m.to_owned());
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// Every message of `topic`, decoded as `M`, with its log time. Fails, naming the topic and the
+    /// message index, when the channel's schema is not `M` or a message does not decode.
+    pub fn read<M: Schema>(&self, topic: &str, filter: &ReadFilter) -> Result<Vec<(u64, M)>> {
+        let mut f = filter.clone();
+        f.topics = vec![topic.to_string()];
+        let mut out = Vec::new();
+        self.for_each_decoded::<M, _>(&f, |t, m| {
+            out.push((t, m));
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// Calls `f` with each message of the filter's topics decoded as `M`.
+    pub fn for_each_decoded<M: Schema, F>(&self, filter: &ReadFilter, mut f: F) -> Result<()>
+    where
+        F: FnMut(u64, M) -> Result<()>,
+    {
+        let mut index = 0u64;
+        self.for_each(filter, |m| {
+            let name = m.schema_name();
+            if name != M::NAME {
+                return Err(Error::SchemaMismatch {
+                    path: self.path.clone(),
+                    topic: m.topic().to_string(),
+                    found: name.to_string(),
+                    expected: M::NAME.to_string(),
+                });
+            }
+            let msg = M::decode(m.data).map_err(|source| Error::Decode {
+                path: self.path.clone(),
+                topic: m.topic().to_string(),
+                schema: M::NAME.to_string(),
+                index,
+                log_time: m.log_time,
+                source,
+            })?;
+            index += 1;
+            f(m.log_time, msg)
+        })
+    }
+
+    /// Metadata records by name (all entries of records with that name, merged).
+    pub fn metadata(&self) -> Result<Vec<mcap::records::Metadata>> {
+        let Some(s) = &self.summary else {
+            return Ok(Vec::new());
+        };
+        s.metadata_indexes
+            .iter()
+            .map(|idx| mcap::read::metadata(&self.mmap, idx).map_err(|e| Error::mcap(&self.path, e)))
+            .collect()
+    }
+}
+
+/// A message borrowed from the reader's current chunk.
+pub struct MessageRef<'a> {
+    pub channel: &'a Arc<Channel<'static>>,
+    pub sequence: u32,
+    pub log_time: u64,
+    pub publish_time: u64,
+    pub data: &'a [u8],
+}
+
+impl MessageRef<'_> {
+    pub fn topic(&self) -> &str {
+        &self.channel.topic
+    }
+    pub fn schema_name(&self) -> &str {
+        self.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("")
+    }
+    pub fn to_owned(&self) -> Message {
+        Message {
+            channel: self.channel.clone(),
+            sequence: self.sequence,
+            log_time: self.log_time,
+            publish_time: self.publish_time,
+            data: self.data.to_vec(),
+        }
+    }
+}
+
+fn to_static(c: &Arc<Channel<'_>>) -> Arc<Channel<'static>> {
+    Arc::new(Channel {
+        id: c.id,
+        topic: c.topic.clone(),
+        schema: c.schema.as_ref().map(|s| {
+            Arc::new(mcap::Schema {
+                id: s.id,
+                name: s.name.clone(),
+                encoding: s.encoding.clone(),
+                data: std::borrow::Cow::Owned(s.data.to_vec()),
+            })
+        }),
+        message_encoding: c.message_encoding.clone(),
+        metadata: c.metadata.clone(),
+    })
+}
