@@ -1,0 +1,475 @@
+//! Lane post-processing, the paper's section II-C: threshold the lane mask, DBSCAN the lane pixels,
+//! map them to the bird's-eye view through the road-plane homography, pick the two lines bounding
+//! the ego lane, fit them by least squares as two parallel quadratics, and read off the curvature
+//! f''/(1+f'^2)^1.5 at the car and 10 m ahead, the offset from the lane centre and the heading; the
+//! published offset and curvatures are the average of the last 8 frames.
+use crate::camera::Camera;
+use crate::dbscan::{Dbscan, DbscanParams, NOISE};
+use crate::runtime::INPUT_SIZE;
+use nalgebra::{Matrix4, Vector4};
+use std::time::Instant;
+
+/// Tuning of the post-processing, with the reasons for each default.
+#[derive(Debug, Clone)]
+pub struct LaneParams {
+    pub dbscan: DbscanParams,
+    /// Clusters with fewer pixels are dropped (speckle the model leaves around shadows).
+    pub min_cluster_pixels: usize,
+    /// BEV range used, metres ahead of the camera's ground point: beyond 40 m a mask pixel of a
+    /// 228 x 228 image spans more than a metre of road and only adds noise to the fit.
+    pub x_min_m: f64,
+    pub x_max_m: f64,
+    /// Lateral range kept, metres (the ego lane and one lane either side).
+    pub y_max_m: f64,
+    /// Clusters that start within this distance seed the ego-lane lines.
+    pub near_m: f64,
+    /// Near clusters within this lateral distance (at x = 0) of a seed belong to its line: the
+    /// dashes of one dashed line.
+    pub join_m: f64,
+    /// Any other cluster joins a line when its median distance to the fitted line is below this.
+    pub attach_m: f64,
+    /// Frames averaged (the paper: 8).
+    pub average: usize,
+    /// Ridge on the linear and quadratic coefficients (keeps short fits from diverging).
+    pub ridge: f64,
+}
+
+impl Default for LaneParams {
+    fn default() -> Self {
+        LaneParams {
+            dbscan: DbscanParams::default(),
+            min_cluster_pixels: 12,
+            x_min_m: 0.5,
+            x_max_m: 40.0,
+            y_max_m: 10.0,
+            near_m: 15.0,
+            join_m: 0.8,
+            attach_m: 0.5,
+            average: 8,
+            ridge: 1e-3,
+        }
+    }
+}
+
+/// A fitted line y = c0 + c1 x + c2 x^2 in the BEV (x forward, y left, metres, from the camera's
+/// ground point).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Line {
+    pub c0: f64,
+    pub c1: f64,
+    pub c2: f64,
+    pub points: u32,
+    pub x_min: f64,
+    pub x_max: f64,
+}
+
+impl Line {
+    pub fn y(&self, x: f64) -> f64 {
+        self.c0 + self.c1 * x + self.c2 * x * x
+    }
+}
+
+/// Curvature of y = f(x) at x: f'' / (1 + f'^2)^1.5 (positive for a left turn).
+pub fn curvature(c1: f64, c2: f64, x: f64) -> f64 {
+    let d = c1 + 2.0 * c2 * x;
+    2.0 * c2 / (1.0 + d * d).powf(1.5)
+}
+
+/// The result of one frame, before averaging.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FrameLanes {
+    pub valid: bool,
+    pub left: Line,
+    pub right: Line,
+    pub clusters: u32,
+    /// Offset of the car from the lane centre, metres, positive left.
+    pub offset_m: f64,
+    pub curvature_0: f64,
+    pub curvature_10: f64,
+    /// Heading of the car relative to the lane lines, rad, positive counter-clockwise.
+    pub heading_lines_rad: f64,
+    pub lane_width_m: f64,
+    /// Stage timings, milliseconds.
+    pub cluster_ms: f64,
+    pub fit_ms: f64,
+}
+
+/// The fixed part of the post-processing for one camera: the BEV coordinates of every mask pixel.
+#[derive(Debug, Clone)]
+pub struct LaneGeometry {
+    pub camera: Camera,
+    pub params: LaneParams,
+    /// Per mask pixel, its BEV point, or NaN outside the used range.
+    bev: Vec<[f32; 2]>,
+    /// The car's reference point (base_link origin) in BEV coordinates.
+    pub car_x: f64,
+    pub car_y: f64,
+}
+
+impl LaneGeometry {
+    /// `camera` is the camera of the original frames; it is scaled to the 228 x 228 mask.
+    pub fn new(camera: &Camera, params: LaneParams) -> LaneGeometry {
+        let s = INPUT_SIZE as u32;
+        let cam = camera.scaled(s, s);
+        let mut bev = vec![[f32::NAN; 2]; INPUT_SIZE * INPUT_SIZE];
+        for v in 0..INPUT_SIZE {
+            for u in 0..INPUT_SIZE {
+                if let Some((x, y)) = cam.image_to_ground(u as f64, v as f64) {
+                    if x >= params.x_min_m && x <= params.x_max_m && y.abs() <= params.y_max_m {
+                        bev[v * INPUT_SIZE + u] = [x as f32, y as f32];
+                    }
+                }
+            }
+        }
+        let (car_x, car_y) = (-cam.t.x, -cam.t.y);
+        LaneGeometry { camera: cam, params, bev, car_x, car_y }
+    }
+
+    pub fn bev(&self, pixel: usize) -> Option<(f64, f64)> {
+        let [x, y] = self.bev[pixel];
+        (!x.is_nan()).then_some((x as f64, y as f64))
+    }
+}
+
+/// Per-cluster running sums of its BEV points.
+#[derive(Debug, Clone, Copy, Default)]
+struct ClusterStats {
+    n: usize,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    x_min: f64,
+    x_max: f64,
+    /// 0 unassigned, 1 left, 2 right.
+    side: u8,
+    /// Lateral position extrapolated to x = 0.
+    y0: f64,
+}
+
+/// Scratch buffers of the post-processing (one per worker thread; nothing is allocated per frame
+/// once they have grown to the largest mask seen).
+#[derive(Debug, Clone)]
+pub struct LaneScratch {
+    dbscan: Dbscan,
+    fg: Vec<u32>,
+    stats: Vec<ClusterStats>,
+    /// (cluster, x, y) of every clustered pixel in the BEV range.
+    pts: Vec<(u32, f64, f64)>,
+    resid: Vec<f64>,
+}
+
+impl LaneScratch {
+    pub fn new(params: &LaneParams) -> LaneScratch {
+        LaneScratch {
+            dbscan: Dbscan::new(INPUT_SIZE, INPUT_SIZE, params.dbscan),
+            fg: Vec::new(),
+            stats: Vec::new(),
+            pts: Vec::new(),
+            resid: Vec::new(),
+        }
+    }
+}
+
+/// Post-processes one frame's lane logits (228 x 228) thresholded at `threshold`.
+pub fn process_logits(geom: &LaneGeometry, s: &mut LaneScratch, logits: &[f32], threshold: f32) -> FrameLanes {
+    s.fg.clear();
+    s.fg.extend(logits.iter().enumerate().filter(|(_, &l)| l > threshold).map(|(i, _)| i as u32));
+    process_fg(geom, s)
+}
+
+/// Post-processes a binary mask (228 x 228, nonzero = lane).
+pub fn process_mask(geom: &LaneGeometry, s: &mut LaneScratch, mask: &[u8]) -> FrameLanes {
+    s.fg.clear();
+    s.fg.extend(mask.iter().enumerate().filter(|(_, &m)| m != 0).map(|(i, _)| i as u32));
+    process_fg(geom, s)
+}
+
+fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
+    let p = &geom.params;
+    let t0 = Instant::now();
+    let n_clusters = s.dbscan.run(&s.fg);
+    s.stats.clear();
+    s.stats.resize(n_clusters, ClusterStats { x_min: f64::INFINITY, x_max: f64::NEG_INFINITY, ..Default::default() });
+    s.pts.clear();
+    for &i in &s.fg {
+        let l = s.dbscan.label(i);
+        if l == NOISE {
+            continue;
+        }
+        if let Some((x, y)) = geom.bev(i as usize) {
+            let c = &mut s.stats[l as usize];
+            c.n += 1;
+            c.sx += x;
+            c.sy += y;
+            c.sxx += x * x;
+            c.sxy += x * y;
+            c.x_min = c.x_min.min(x);
+            c.x_max = c.x_max.max(x);
+            s.pts.push((l as u32, x, y));
+        }
+    }
+    s.dbscan.clear(&s.fg);
+    let mut out = FrameLanes { clusters: n_clusters as u32, ..Default::default() };
+    // Each cluster's lateral position extrapolated to x = 0 along its own straight-line fit.
+    for c in s.stats.iter_mut() {
+        if c.n < p.min_cluster_pixels {
+            c.n = 0;
+            continue;
+        }
+        let n = c.n as f64;
+        let (mx, my) = (c.sx / n, c.sy / n);
+        let var = c.sxx / n - mx * mx;
+        let slope = if c.x_max - c.x_min > 1.5 && var > 1e-9 { (c.sxy / n - mx * my) / var } else { 0.0 };
+        c.y0 = my - slope * mx;
+    }
+    // Seeds: the nearest line on either side among the clusters that start close to the car.
+    let mut left: Option<usize> = None;
+    let mut right: Option<usize> = None;
+    for (k, c) in s.stats.iter().enumerate() {
+        if c.n == 0 || c.x_min > p.near_m {
+            continue;
+        }
+        if c.y0 > 0.0 {
+            if left.is_none_or(|l| c.y0 < s.stats[l].y0) {
+                left = Some(k);
+            }
+        } else if right.is_none_or(|r| c.y0 > s.stats[r].y0) {
+            right = Some(k);
+        }
+    }
+    let (Some(l), Some(r)) = (left, right) else {
+        out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
+        return out;
+    };
+    let (yl, yr) = (s.stats[l].y0, s.stats[r].y0);
+    for c in s.stats.iter_mut() {
+        if c.n == 0 || c.x_min > p.near_m {
+            continue;
+        }
+        if (c.y0 - yl).abs() < p.join_m {
+            c.side = 1;
+        } else if (c.y0 - yr).abs() < p.join_m {
+            c.side = 2;
+        }
+    }
+    out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    let Some(mut fit) = fit_parallel(&s.pts, &s.stats, p.ridge) else {
+        out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
+        return out;
+    };
+    // Clusters not yet assigned (far dashes, the far part of a curve) join the line they follow.
+    let mut attached = false;
+    for k in 0..s.stats.len() {
+        if s.stats[k].n == 0 || s.stats[k].side != 0 {
+            continue;
+        }
+        for side in [1u8, 2] {
+            s.resid.clear();
+            s.resid.extend(s.pts.iter().filter(|q| q.0 as usize == k).map(|&(_, x, y)| (y - fit.y(side, x)).abs()));
+            let m = s.resid.len() / 2;
+            let med = *s.resid.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1;
+            if med < p.attach_m {
+                s.stats[k].side = side;
+                attached = true;
+                break;
+            }
+        }
+    }
+    if attached {
+        if let Some(f) = fit_parallel(&s.pts, &s.stats, p.ridge) {
+            fit = f;
+        }
+    }
+    out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
+    if fit.width <= 0.5 {
+        // The two "lines" crossed: not a lane.
+        return out;
+    }
+    let (xc, yc) = (geom.car_x, geom.car_y);
+    out.valid = true;
+    out.left = fit.line(1);
+    out.right = fit.line(2);
+    let centre = 0.5 * (fit.c0l + fit.c0r) + fit.c1 * xc + fit.c2 * xc * xc;
+    out.offset_m = yc - centre;
+    out.lane_width_m = fit.width;
+    out.heading_lines_rad = -(fit.c1 + 2.0 * fit.c2 * xc).atan();
+    out.curvature_0 = curvature(fit.c1, fit.c2, xc);
+    out.curvature_10 = curvature(fit.c1, fit.c2, xc + 10.0);
+    out
+}
+
+/// Two parallel quadratics: y_left = c0l + c1 x + c2 x^2, y_right = c0r + c1 x + c2 x^2.
+#[derive(Debug, Clone, Copy)]
+struct ParallelFit {
+    c0l: f64,
+    c0r: f64,
+    c1: f64,
+    c2: f64,
+    width: f64,
+    n: [u32; 2],
+    x_min: [f64; 2],
+    x_max: [f64; 2],
+}
+
+impl ParallelFit {
+    fn y(&self, side: u8, x: f64) -> f64 {
+        (if side == 1 { self.c0l } else { self.c0r }) + self.c1 * x + self.c2 * x * x
+    }
+    fn line(&self, side: u8) -> Line {
+        let i = (side - 1) as usize;
+        Line {
+            c0: if side == 1 { self.c0l } else { self.c0r },
+            c1: self.c1,
+            c2: self.c2,
+            points: self.n[i],
+            x_min: self.x_min[i],
+            x_max: self.x_max[i],
+        }
+    }
+}
+
+/// Least squares over the points of the clusters assigned to a side; normal equations of the four
+/// unknowns (c0l, c0r, c1, c2), accumulated without storing the design matrix.
+fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64) -> Option<ParallelFit> {
+    let mut a = Matrix4::<f64>::zeros();
+    let mut b = Vector4::<f64>::zeros();
+    let mut n = [0u32; 2];
+    let mut x_min = [f64::INFINITY; 2];
+    let mut x_max = [f64::NEG_INFINITY; 2];
+    for &(k, x, y) in pts {
+        let side = stats[k as usize].side;
+        if side == 0 || stats[k as usize].n == 0 {
+            continue;
+        }
+        let i = (side - 1) as usize;
+        let row = if side == 1 { Vector4::new(1.0, 0.0, x, x * x) } else { Vector4::new(0.0, 1.0, x, x * x) };
+        a += row * row.transpose();
+        b += row * y;
+        n[i] += 1;
+        x_min[i] = x_min[i].min(x);
+        x_max[i] = x_max[i].max(x);
+    }
+    if n[0] < 3 || n[1] < 3 {
+        return None;
+    }
+    // The ridge scales with the data so that it only matters when a coefficient is unobserved
+    // (all points at one distance); x^2 is scaled by 100 m^2 to be comparable with x.
+    let tot = (n[0] + n[1]) as f64;
+    a[(2, 2)] += ridge * tot;
+    a[(3, 3)] += ridge * tot * 100.0;
+    let c = a.cholesky()?.solve(&b);
+    Some(ParallelFit { c0l: c[0], c0r: c[1], c1: c[2], c2: c[3], width: c[0] - c[1], n, x_min, x_max })
+}
+
+/// The 8-frame average of offset and curvatures over the last valid frames, in frame order.
+#[derive(Debug, Clone)]
+pub struct LaneAverager {
+    len: usize,
+    ring: Vec<[f64; 3]>,
+    next: usize,
+}
+
+impl LaneAverager {
+    pub fn new(len: usize) -> LaneAverager {
+        LaneAverager { len: len.max(1), ring: Vec::with_capacity(len.max(1)), next: 0 }
+    }
+
+    /// Adds a frame (ignored when invalid) and returns the average [offset, curvature_0,
+    /// curvature_10] of the last `len` valid frames, or None before the first valid one.
+    pub fn push(&mut self, f: &FrameLanes) -> Option<[f64; 3]> {
+        if f.valid {
+            let v = [f.offset_m, f.curvature_0, f.curvature_10];
+            if self.ring.len() < self.len {
+                self.ring.push(v);
+            } else {
+                self.ring[self.next] = v;
+            }
+            self.next = (self.next + 1) % self.len;
+        }
+        if self.ring.is_empty() {
+            return None;
+        }
+        let n = self.ring.len() as f64;
+        let mut m = [0.0; 3];
+        for v in &self.ring {
+            for j in 0..3 {
+                m[j] += v[j] / n;
+            }
+        }
+        Some(m)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::render::{render_mask, Road};
+
+    fn run(road: &Road) -> FrameLanes {
+        let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+        let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
+        render_mask(&geom.camera, road, &mut mask);
+        let mut s = LaneScratch::new(&geom.params);
+        process_mask(&geom, &mut s, &mask)
+    }
+
+    #[test]
+    fn curvature_formula() {
+        // y = x^2 / (2R) has curvature 1/R at its vertex.
+        assert!((curvature(0.0, 1.0 / 200.0, 0.0) - 0.01).abs() < 1e-12);
+        assert!(curvature(1.0, 0.01, 0.0) < 0.02);
+    }
+
+    #[test]
+    fn straight_centred() {
+        let f = run(&Road::default());
+        assert!(f.valid, "{f:?}");
+        assert!(f.offset_m.abs() < 0.05, "{f:?}");
+        assert!(f.curvature_0.abs() < 0.002 && f.curvature_10.abs() < 0.002, "{f:?}");
+        assert!((f.lane_width_m - 4.0).abs() < 0.1, "{f:?}");
+        assert!(f.heading_lines_rad.abs() < 0.01, "{f:?}");
+    }
+
+    #[test]
+    fn recovers_offset_heading_curvature() {
+        for &(off, hd, k) in &[(0.5, 0.0, 0.0), (-0.7, 0.02, 0.01), (0.3, -0.03, -0.033), (0.0, 0.0, 0.05), (-0.4, 0.01, -0.05)] {
+            let road = Road { offset_m: off, heading_rad: hd, curvature: k, ..Default::default() };
+            let f = run(&road);
+            assert!(f.valid, "{road:?} {f:?}");
+            assert!((f.offset_m - off).abs() < 0.05, "offset {road:?} {f:?}");
+            assert!((f.curvature_0 - k).abs() < 0.002, "curvature {road:?} {f:?}");
+            assert!((f.curvature_10 - k).abs() < 0.002, "curvature_10 {road:?} {f:?}");
+            assert!((f.heading_lines_rad - hd).abs() < 0.01, "heading {road:?} {f:?}");
+        }
+    }
+
+    #[test]
+    fn one_line_is_invalid() {
+        let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+        let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
+        render_mask(&geom.camera, &Road::default(), &mut mask);
+        // Erase the right half of the image (the right line).
+        for row in mask.chunks_mut(INPUT_SIZE) {
+            row[114..].fill(0);
+        }
+        let mut s = LaneScratch::new(&geom.params);
+        assert!(!process_mask(&geom, &mut s, &mask).valid);
+        assert!(!process_mask(&geom, &mut s, &vec![0u8; INPUT_SIZE * INPUT_SIZE]).valid);
+    }
+
+    #[test]
+    fn average_of_last_eight_valid() {
+        let mut a = LaneAverager::new(8);
+        assert!(a.push(&FrameLanes::default()).is_none());
+        for i in 0..10 {
+            let f = FrameLanes { valid: true, offset_m: i as f64, ..Default::default() };
+            let m = a.push(&f).unwrap();
+            let lo = (i as f64 - 7.0).max(0.0);
+            assert!((m[0] - (lo + i as f64) / 2.0).abs() < 1e-12);
+        }
+        // Invalid frames leave the average unchanged.
+        assert!((a.push(&FrameLanes::default()).unwrap()[0] - 5.5).abs() < 1e-12);
+    }
+}
