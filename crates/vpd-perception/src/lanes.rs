@@ -6,7 +6,7 @@
 use crate::camera::Camera;
 use crate::dbscan::{Dbscan, DbscanParams, NOISE};
 use crate::runtime::INPUT_SIZE;
-use nalgebra::{Matrix4, Vector4};
+use nalgebra::{Matrix5, Vector5};
 use std::time::Instant;
 
 /// Tuning of the post-processing, with the reasons for each default.
@@ -259,94 +259,132 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
         out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
         return out;
     };
-    // Clusters not yet assigned (far dashes, the far part of a curve) join the line they follow.
-    let mut attached = false;
-    for k in 0..s.stats.len() {
-        if s.stats[k].n == 0 || s.stats[k].side != 0 {
-            continue;
-        }
-        for side in [1u8, 2] {
-            s.resid.clear();
-            s.resid.extend(s.pts.iter().filter(|q| q.0 as usize == k).map(|&(_, x, y)| (y - fit.y(side, x)).abs()));
-            let m = s.resid.len() / 2;
-            let med = *s.resid.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1;
-            if med < p.attach_m {
-                s.stats[k].side = side;
-                attached = true;
-                break;
+    // Clusters not yet assigned (far dashes, the far part of a curve) join the line they follow,
+    // nearest first, refitting after each: a fit extrapolated far beyond its points is poor, so the
+    // tolerance grows with the square of the extrapolation distance.
+    loop {
+        let mut best: Option<(usize, u8)> = None;
+        for k in 0..s.stats.len() {
+            let c = s.stats[k];
+            if c.n == 0 || c.side != 0 || best.is_some_and(|b| s.stats[b.0].x_min <= c.x_min) {
+                continue;
+            }
+            for side in [1u8, 2] {
+                s.resid.clear();
+                s.resid.extend(s.pts.iter().filter(|q| q.0 as usize == k).map(|&(_, x, y)| (y - fit.y(side, x)).abs()));
+                if s.resid.is_empty() {
+                    break;
+                }
+                let m = s.resid.len() / 2;
+                let med = *s.resid.select_nth_unstable_by(m, |a, b| a.total_cmp(b)).1;
+                let dx = (c.x_min - fit.x_max[(side - 1) as usize]).max(0.0);
+                if med < p.attach_m + 0.01 * dx * dx {
+                    best = Some((k, side));
+                    break;
+                }
             }
         }
-    }
-    if attached {
-        if let Some(f) = fit_parallel(&s.pts, &s.stats, p.ridge) {
-            fit = f;
+        let Some((k, side)) = best else { break };
+        s.stats[k].side = side;
+        match fit_parallel(&s.pts, &s.stats, p.ridge) {
+            Some(f) => fit = f,
+            None => break,
         }
     }
     out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
-    if fit.width <= 0.5 {
+    let (xc, yc) = (geom.car_x, geom.car_y);
+    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (fit.eval(1, xc), fit.eval(2, xc)) else { return out };
+    if yl - yr <= 0.5 {
         // The two "lines" crossed: not a lane.
         return out;
     }
-    let (xc, yc) = (geom.car_x, geom.car_y);
+    let (Some((_, _, kl10)), Some((_, _, kr10))) = (fit.eval(1, xc + 10.0), fit.eval(2, xc + 10.0)) else { return out };
     out.valid = true;
     out.left = fit.line(1);
     out.right = fit.line(2);
-    let centre = 0.5 * (fit.c0l + fit.c0r) + fit.c1 * xc + fit.c2 * xc * xc;
-    out.offset_m = yc - centre;
-    out.lane_width_m = fit.width;
-    out.heading_lines_rad = -(fit.c1 + 2.0 * fit.c2 * xc).atan();
-    out.curvature_0 = curvature(fit.c1, fit.c2, xc);
-    out.curvature_10 = curvature(fit.c1, fit.c2, xc + 10.0);
+    out.offset_m = yc - 0.5 * (yl + yr);
+    let slope = 0.5 * (dl + dr);
+    out.heading_lines_rad = -slope.atan();
+    out.lane_width_m = (yl - yr) * slope.atan().cos();
+    // The centreline's curvature is the mean of the inner and outer line's (to second order).
+    out.curvature_0 = 0.5 * (kl + kr);
+    out.curvature_10 = 0.5 * (kl10 + kr10);
     out
 }
 
-/// Two parallel quadratics: y_left = c0l + c1 x + c2 x^2, y_right = c0r + c1 x + c2 x^2.
+/// The two ego-lane lines, fitted jointly by least squares with the same shape ("parallel"):
+///
+///   y = F_side + D x + a (x^2 + y^2) + e x^3
+///
+/// With a = 0 this is the paper's quadratic plus a cubic term (curvature changing along the road,
+/// which the curvature 10 m ahead needs); the y^2 term makes the lines concentric circular arcs
+/// when e = 0. Without it, a quadratic in x fitted to 20 m of a 30 m-radius bend misses by
+/// 0.7 m at the far end, which moves the extrapolated offset at the car by half a metre. The model
+/// stays linear in its unknowns (y on the right-hand side is data), so it is one 5 x 5 solve.
 #[derive(Debug, Clone, Copy)]
 struct ParallelFit {
-    c0l: f64,
-    c0r: f64,
-    c1: f64,
-    c2: f64,
-    width: f64,
+    f: [f64; 2],
+    d: f64,
+    a: f64,
+    e: f64,
     n: [u32; 2],
     x_min: [f64; 2],
     x_max: [f64; 2],
 }
 
 impl ParallelFit {
-    fn y(&self, side: u8, x: f64) -> f64 {
-        (if side == 1 { self.c0l } else { self.c0r }) + self.c1 * x + self.c2 * x * x
+    /// Lateral position, slope and curvature of a line at x (None beyond the arc's extent).
+    fn eval(&self, side: u8, x: f64) -> Option<(f64, f64, f64)> {
+        let (a, d, e) = (self.a, self.d, self.e);
+        let c = self.f[(side - 1) as usize] + d * x + a * x * x + e * x * x * x;
+        // a y^2 - y + c = 0, the root near the car in the form that is stable as a -> 0.
+        let disc = 1.0 - 4.0 * a * c;
+        if disc < 0.0 {
+            return None;
+        }
+        let y = 2.0 * c / (1.0 + disc.sqrt());
+        // Implicit curve G = a(x^2+y^2) + D x + e x^3 - y + F = 0.
+        let gx = 2.0 * a * x + d + 3.0 * e * x * x;
+        let gy = 2.0 * a * y - 1.0;
+        let (gxx, gyy) = (2.0 * a + 6.0 * e * x, 2.0 * a);
+        let slope = -gx / gy;
+        let k = (gy * gy * gxx + gx * gx * gyy) / (gx * gx + gy * gy).powf(1.5);
+        Some((y, slope, k))
     }
+
+    /// The line as the quadratic of vpd.LanePolynomial: its Taylor expansion at x = 0.
     fn line(&self, side: u8) -> Line {
         let i = (side - 1) as usize;
+        let (y, s, k) = self.eval(side, 0.0).unwrap_or((self.f[i], self.d, 0.0));
         Line {
-            c0: if side == 1 { self.c0l } else { self.c0r },
-            c1: self.c1,
-            c2: self.c2,
+            c0: y,
+            c1: s,
+            c2: 0.5 * k * (1.0 + s * s).powf(1.5),
             points: self.n[i],
             x_min: self.x_min[i],
             x_max: self.x_max[i],
         }
     }
+
+    fn y(&self, side: u8, x: f64) -> f64 {
+        self.eval(side, x).map_or(f64::INFINITY, |v| v.0)
+    }
 }
 
-/// Least squares over the points of the clusters assigned to a side; normal equations of the four
-/// unknowns (c0l, c0r, c1, c2), accumulated without storing the design matrix.
+/// Least squares over the points of the clusters assigned to a side; normal equations of the five
+/// unknowns (F_left, F_right, D, a, e), accumulated without storing the design matrix.
 fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64) -> Option<ParallelFit> {
-    let mut a = Matrix4::<f64>::zeros();
-    let mut b = Vector4::<f64>::zeros();
+    let mut m = Matrix5::<f64>::zeros();
+    let mut b = Vector5::<f64>::zeros();
     let mut n = [0u32; 2];
     let mut x_min = [f64::INFINITY; 2];
     let mut x_max = [f64::NEG_INFINITY; 2];
-    for &(k, x, y) in pts {
+    for &(k, x, _) in pts {
         let side = stats[k as usize].side;
         if side == 0 || stats[k as usize].n == 0 {
             continue;
         }
         let i = (side - 1) as usize;
-        let row = if side == 1 { Vector4::new(1.0, 0.0, x, x * x) } else { Vector4::new(0.0, 1.0, x, x * x) };
-        a += row * row.transpose();
-        b += row * y;
         n[i] += 1;
         x_min[i] = x_min[i].min(x);
         x_max[i] = x_max[i].max(x);
@@ -354,13 +392,28 @@ fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64) -> 
     if n[0] < 3 || n[1] < 3 {
         return None;
     }
-    // The ridge scales with the data so that it only matters when a coefficient is unobserved
-    // (all points at one distance); x^2 is scaled by 100 m^2 to be comparable with x.
-    let tot = (n[0] + n[1]) as f64;
-    a[(2, 2)] += ridge * tot;
-    a[(3, 3)] += ridge * tot * 100.0;
-    let c = a.cholesky()?.solve(&b);
-    Some(ParallelFit { c0l: c[0], c0r: c[1], c1: c[2], c2: c[3], width: c[0] - c[1], n, x_min, x_max })
+    // Every pixel weighs the same (normalised so that the ridge below means the same for any
+    // count): the concentric-arc model gives the inner and the outer line their own curvature, so
+    // a line seen over a longer range may dominate the shape without biasing the centreline's.
+    let w = 1.0 / (n[0] + n[1]) as f64;
+    for &(k, x, y) in pts {
+        let side = stats[k as usize].side;
+        if side == 0 || stats[k as usize].n == 0 {
+            continue;
+        }
+        let (l, r) = if side == 1 { (1.0, 0.0) } else { (0.0, 1.0) };
+        let row = Vector5::new(l, r, x, x * x + y * y, x * x * x);
+        m += row * row.transpose() * w;
+        b += row * (y * w);
+    }
+    // A ridge, scaled to each column's typical size (x ~ 10 m), keeps the shape terms from
+    // diverging when the points span a short range; the cubic gets more (it is the least
+    // determined and the least needed).
+    m[(2, 2)] += ridge;
+    m[(3, 3)] += ridge * 1e2;
+    m[(4, 4)] += ridge * 1e9;
+    let c = m.cholesky()?.solve(&b);
+    Some(ParallelFit { f: [c[0], c[1]], d: c[2], a: c[3], e: c[4], n, x_min, x_max })
 }
 
 /// The 8-frame average of offset and curvatures over the last valid frames, in frame order.
@@ -437,6 +490,7 @@ mod tests {
         for &(off, hd, k) in &[(0.5, 0.0, 0.0), (-0.7, 0.02, 0.01), (0.3, -0.03, -0.033), (0.0, 0.0, 0.05), (-0.4, 0.01, -0.05)] {
             let road = Road { offset_m: off, heading_rad: hd, curvature: k, ..Default::default() };
             let f = run(&road);
+            eprintln!("{off} {hd} {k}: offset {:.3} k0 {:.4} k10 {:.4} heading {:.4} width {:.2}", f.offset_m, f.curvature_0, f.curvature_10, f.heading_lines_rad, f.lane_width_m);
             assert!(f.valid, "{road:?} {f:?}");
             assert!((f.offset_m - off).abs() < 0.05, "offset {road:?} {f:?}");
             assert!((f.curvature_0 - k).abs() < 0.002, "curvature {road:?} {f:?}");
