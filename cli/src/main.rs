@@ -32,6 +32,11 @@ enum Command {
     Ingest(cmd::ingest::Args),
     /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
     Info(cmd::info::Args),
+    /// Run the perception model and lane post-processing over a log's camera frames.
+    Infer(cmd::infer::Args),
+    /// Measure vpd's components on this machine.
+    #[command(subcommand)]
+    Bench(cmd::bench::Bench),
 }
 
 fn main() -> ExitCode {
@@ -41,6 +46,8 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Infer(a) => cmd::infer::run(a),
+        Command::Bench(b) => cmd::bench::run(b),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,1 @@
+//! `vpd bench perception` (filled in below).

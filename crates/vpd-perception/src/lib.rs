@@ -8,6 +8,7 @@ pub mod bench;
 pub mod camera;
 pub mod dbscan;
 pub mod detect;
+pub mod engine;
 mod error;
 pub mod lanes;
 pub mod pipeline;

@@ -1,0 +1,517 @@
+//! `vpd infer`: one pass over a log. Every input message is copied through unchanged; each camera
+//! frame gains /perception/lanes (vpd.LaneEstimate), /perception/lane_mask (PNG),
+//! /perception/boxes (vpd.Boxes2D) and /perception/overlay (foxglove.ImageAnnotations), and the
+//! model's sha256 goes into the output's metadata.
+//!
+//! Frames are taken in windows: decoded and post-processed in parallel (rayon), inferred in
+//! batches, then averaged over 8 frames and written strictly in frame order, so the output is the
+//! same for the same input whatever the thread count.
+use crate::camera::Camera;
+use crate::detect::{self, DetectParams};
+use crate::engine::{Engine, FrameOut};
+use crate::lanes::{LaneAverager, LaneGeometry, LaneParams, Line};
+use crate::runtime::{Model, SessionOptions, INPUT_SIZE};
+use crate::{Error, Result};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use vpd_log::{ChannelId, LogReader, LogWriter, ReadFilter};
+use vpd_msgs::foxglove::{
+    points_annotation, CameraCalibration, Color, CompressedImage, FrameTransforms, ImageAnnotations, Point2,
+    PointsAnnotation,
+};
+use vpd_msgs::topics;
+use vpd_msgs::vpd::{Box2D, BoxSource, Boxes2D, LaneEstimate, LanePolynomial, RadarScan};
+use vpd_msgs::{timestamp, Schema};
+
+#[derive(Debug, Clone)]
+pub struct InferOptions {
+    pub model: PathBuf,
+    pub session: SessionOptions,
+    /// Frames per inference call.
+    pub batch: usize,
+    /// Frames decoded and post-processed together.
+    pub window: usize,
+    pub lanes: LaneParams,
+    pub detect: DetectParams,
+    /// Write the model input and raw outputs of the first `usize` frames as .npy files here.
+    pub dump_raw: Option<(PathBuf, usize)>,
+}
+
+impl InferOptions {
+    pub fn new(model: impl Into<PathBuf>) -> InferOptions {
+        InferOptions {
+            model: model.into(),
+            session: SessionOptions::default(),
+            batch: 8,
+            window: 64,
+            lanes: LaneParams::default(),
+            detect: DetectParams::default(),
+            dump_raw: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SkippedFrame {
+    pub frame: usize,
+    pub log_time: u64,
+    pub error: String,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct InferReport {
+    pub frames: usize,
+    pub processed: usize,
+    pub skipped: Vec<SkippedFrame>,
+    /// Frames where two ego-lane lines were found.
+    pub lanes_valid: usize,
+    pub seconds: f64,
+    pub fps: f64,
+    /// Mean per-frame stage times, milliseconds.
+    pub decode_ms: f64,
+    pub inference_ms: f64,
+    pub postprocess_ms: f64,
+    pub model_sha256: String,
+    /// Where the camera model came from.
+    pub camera: String,
+    pub output: PathBuf,
+}
+
+/// The camera of a log: its first calibration and the base_link -> camera transform in /tf, or
+/// vpd-sim's default camera when the log has none (then the lane geometry is only as good as
+/// that guess).
+pub fn log_camera(r: &LogReader) -> Result<(Camera, String)> {
+    let names: Vec<String> = r.topics()?.into_iter().map(|(t, _)| t).collect();
+    let has = |t: &str| names.iter().any(|n| n == t);
+    if !has(topics::CAMERA_CALIBRATION) {
+        return Ok((Camera::default_front(), "default (no /camera/front/calibration in the log)".into()));
+    }
+    let calib = r.read::<CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default())?;
+    let Some((t_cal, calib)) = calib.into_iter().next() else {
+        return Ok((Camera::default_front(), "default (empty /camera/front/calibration)".into()));
+    };
+    let mut tf = None;
+    if has(topics::TF) {
+        for (_, m) in r.read::<FrameTransforms>(topics::TF, &ReadFilter::default())? {
+            for t in m.transforms {
+                let matches = if calib.frame_id.is_empty() {
+                    t.child_frame_id.contains("camera")
+                } else {
+                    t.child_frame_id == calib.frame_id
+                };
+                if matches && tf.is_none() {
+                    tf = Some(t);
+                }
+            }
+        }
+    }
+    let Some(tf) = tf else {
+        return Err(Error::Input {
+            path: r.path().to_path_buf(),
+            message: format!(
+                "/tf has no transform to the camera frame {:?} of /camera/front/calibration (log_time {t_cal}): expected base_link -> camera with height and pitch",
+                calib.frame_id
+            ),
+        });
+    };
+    let cam = Camera::from_msgs(&calib, &tf).map_err(|m| Error::Input {
+        path: r.path().to_path_buf(),
+        message: format!("camera calibration at log_time {t_cal}: {m}"),
+    })?;
+    let src = format!("{} + /tf {} -> {}", topics::CAMERA_CALIBRATION, tf.parent_frame_id, tf.child_frame_id);
+    Ok((cam, src))
+}
+
+/// Registers a channel for an input topic by its schema name (None: not a vpd schema).
+fn channel_like(w: &mut LogWriter, topic: &str, schema: &str) -> Result<Option<ChannelId>> {
+    use vpd_msgs::foxglove as f;
+    use vpd_msgs::vpd as v;
+    macro_rules! by_name {
+        ($($t:ty),*) => {
+            $(if schema == <$t as Schema>::NAME { return Ok(Some(w.channel::<$t>(topic)?)); })*
+        };
+    }
+    by_name!(
+        f::CompressedImage, f::RawImage, f::CameraCalibration, f::FrameTransforms, f::ImageAnnotations,
+        v::RadarScan, v::EgoState, v::GroundTruth, v::Boxes2D, v::LaneEstimate, v::ControlCommand, v::ControlPlan
+    );
+    Ok(None)
+}
+
+struct Pending {
+    log_time: u64,
+    ch: ChannelId,
+    publish_time: u64,
+    data: Vec<u8>,
+}
+
+struct Frame {
+    index: usize,
+    log_time: u64,
+    msg: CompressedImage,
+}
+
+struct State<'a> {
+    input: PathBuf,
+    engine: Engine,
+    writer: LogWriter,
+    ch_lanes: ChannelId,
+    ch_mask: ChannelId,
+    ch_boxes: ChannelId,
+    ch_overlay: ChannelId,
+    avg: LaneAverager,
+    last: LaneEstimate,
+    radar: Vec<(u64, RadarScan)>,
+    report: InferReport,
+    dump: Option<Dump>,
+    progress: &'a mut dyn FnMut(usize),
+}
+
+#[derive(Default)]
+struct Dump {
+    dir: PathBuf,
+    max: usize,
+    n: usize,
+    image: Vec<f32>,
+    lane_logits: Vec<f32>,
+    heading: Vec<f32>,
+    road_type: Vec<f32>,
+    detections: Vec<f32>,
+    log_time: Vec<u64>,
+}
+
+/// Runs the model over every camera frame of `input` and writes `output`.
+pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mut dyn FnMut(usize)) -> Result<InferReport> {
+    let t_start = Instant::now();
+    let model = Model::load(&opts.model, &opts.session)?;
+    let r = LogReader::open(input)?;
+    let topic_list = r.topics()?;
+    if !topic_list.iter().any(|(t, _)| t == topics::CAMERA_FRONT) {
+        return Err(Error::Input {
+            path: input.to_path_buf(),
+            message: format!("no {} topic: expected camera frames (foxglove.CompressedImage)", topics::CAMERA_FRONT),
+        });
+    }
+    let (camera, camera_src) = log_camera(&r)?;
+    let radar = if topic_list.iter().any(|(t, _)| t == topics::RADAR_FRONT) {
+        r.read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default())?
+    } else {
+        Vec::new()
+    };
+    let sha = model.sha256().to_string();
+    let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
+    let geom = LaneGeometry::new(&camera, opts.lanes.clone());
+    let mut engine = Engine::new(model, geom, opts.detect, opts.batch);
+    engine.keep_raw = opts.dump_raw.is_some();
+
+    let mut writer = LogWriter::create(output)?;
+    let mut channels: BTreeMap<String, Option<ChannelId>> = BTreeMap::new();
+    for (t, schema) in &topic_list {
+        let ch = channel_like(&mut writer, t, schema)?;
+        if ch.is_none() {
+            tracing::warn!("{}: topic {t} has schema {schema:?}, which vpd does not know; not copied", input.display());
+        }
+        channels.insert(t.clone(), ch);
+    }
+    for m in r.metadata()? {
+        writer.metadata(&m.name, m.metadata)?;
+    }
+    let mut meta = BTreeMap::new();
+    meta.insert("model_path".to_string(), opts.model.display().to_string());
+    meta.insert("model_sha256".to_string(), sha.clone());
+    meta.insert("model_conventions".to_string(), conventions);
+    meta.insert("camera".to_string(), camera_src.clone());
+    meta.insert("input".to_string(), input.display().to_string());
+    meta.insert("vpd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+    meta.insert("lane_params".to_string(), format!("{:?}", opts.lanes));
+    meta.insert("batch".to_string(), opts.batch.to_string());
+    writer.metadata("perception", meta)?;
+    let ch_lanes = writer.channel::<LaneEstimate>(topics::PERCEPTION_LANES)?;
+    let ch_mask = writer.channel::<CompressedImage>(topics::PERCEPTION_LANE_MASK)?;
+    let ch_boxes = writer.channel::<Boxes2D>(topics::PERCEPTION_BOXES)?;
+    let ch_overlay = writer.channel::<ImageAnnotations>(topics::PERCEPTION_OVERLAY)?;
+
+    let mut st = State {
+        input: input.to_path_buf(),
+        engine,
+        writer,
+        ch_lanes,
+        ch_mask,
+        ch_boxes,
+        ch_overlay,
+        avg: LaneAverager::new(opts.lanes.average),
+        last: LaneEstimate::default(),
+        radar,
+        report: InferReport {
+            frames: 0,
+            processed: 0,
+            skipped: Vec::new(),
+            lanes_valid: 0,
+            seconds: 0.0,
+            fps: 0.0,
+            decode_ms: 0.0,
+            inference_ms: 0.0,
+            postprocess_ms: 0.0,
+            model_sha256: sha,
+            camera: camera_src,
+            output: output.to_path_buf(),
+        },
+        dump: opts.dump_raw.as_ref().map(|(d, n)| Dump { dir: d.clone(), max: *n, ..Default::default() }),
+        progress,
+    };
+    let mut pending: Vec<Pending> = Vec::new();
+    let mut frames: Vec<Frame> = Vec::new();
+    let mut failure: Option<Error> = None;
+    let window = opts.window.max(1);
+    r.for_each(&ReadFilter::default(), |m| {
+        if let Some(Some(ch)) = channels.get(m.topic()) {
+            pending.push(Pending { log_time: m.log_time, ch: *ch, publish_time: m.publish_time, data: m.data.to_vec() });
+        }
+        if m.topic() == topics::CAMERA_FRONT {
+            let index = st.report.frames;
+            st.report.frames += 1;
+            match <CompressedImage as prost::Message>::decode(m.data) {
+                Ok(msg) => frames.push(Frame { index, log_time: m.log_time, msg }),
+                Err(e) => st.skip(index, m.log_time, format!("not a foxglove.CompressedImage: {e}")),
+            }
+            if frames.len() >= window {
+                if let Err(e) = st.flush(&mut pending, &mut frames) {
+                    failure = Some(e);
+                    return Err(vpd_log::Error::Invalid { path: st.input.clone(), message: "stopped".into() });
+                }
+            }
+        }
+        Ok(())
+    })
+    .map_err(|e| failure.take().unwrap_or(Error::Log(e)))?;
+    st.flush(&mut pending, &mut frames)?;
+    if let Some(d) = &st.dump {
+        d.write()?;
+    }
+    let State { writer, mut report, .. } = st;
+    writer.finish()?;
+    let p = report.processed.max(1) as f64;
+    report.decode_ms /= p;
+    report.inference_ms /= p;
+    report.postprocess_ms /= p;
+    report.seconds = t_start.elapsed().as_secs_f64();
+    report.fps = report.processed as f64 / report.seconds;
+    Ok(report)
+}
+
+impl State<'_> {
+    fn skip(&mut self, frame: usize, log_time: u64, error: String) {
+        tracing::warn!("{}: frame {frame} (log_time {log_time}): {error}; frame skipped", self.input.display());
+        self.report.skipped.push(SkippedFrame { frame, log_time, error });
+    }
+
+    fn flush(&mut self, pending: &mut Vec<Pending>, frames: &mut Vec<Frame>) -> Result<()> {
+        let data: Vec<&[u8]> = frames.iter().map(|f| f.msg.data.as_slice()).collect();
+        let results = if data.is_empty() { Vec::new() } else { self.engine.run(&data)? };
+        if let Some(d) = &mut self.dump {
+            let outs = self.engine.last_outputs();
+            let take = outs.n.min(d.max - d.n);
+            if take > 0 {
+                const F: usize = 3 * INPUT_SIZE * INPUT_SIZE;
+                const P: usize = INPUT_SIZE * INPUT_SIZE;
+                d.image.extend_from_slice(&self.engine.last_input()[..take * F]);
+                d.lane_logits.extend_from_slice(&outs.lane_logits[..take * P]);
+                d.heading.extend_from_slice(&outs.heading[..take]);
+                d.road_type.extend_from_slice(&outs.road_type[..take * 3]);
+                d.detections.extend_from_slice(&outs.detections[..take * 18 * 225]);
+                let ok: Vec<u64> =
+                    frames.iter().zip(&results).filter(|(_, r)| r.is_ok()).map(|(f, _)| f.log_time).take(take).collect();
+                d.log_time.extend(ok);
+                d.n += take;
+            }
+        }
+        for p in pending.drain(..) {
+            self.writer.write_raw(p.ch, p.log_time, p.publish_time, &p.data)?;
+        }
+        for (f, res) in frames.drain(..).zip(results) {
+            match res {
+                Ok(out) => self.write_frame(&f, &out)?,
+                Err(e) => self.skip(f.index, f.log_time, e),
+            }
+            (self.progress)(1);
+        }
+        Ok(())
+    }
+
+    fn write_frame(&mut self, f: &Frame, out: &FrameOut) -> Result<()> {
+        let t = f.log_time;
+        let ts = Some(timestamp(t));
+        let geom = self.engine.geometry();
+        let l = &out.lanes;
+        self.report.processed += 1;
+        self.report.decode_ms += out.decode_ms;
+        self.report.inference_ms += out.inference_ms;
+        self.report.postprocess_ms += out.postprocess_ms;
+        let avg = self.avg.push(l);
+        let poly = |p: &Line| LanePolynomial { c0: p.c0, c1: p.c1, c2: p.c2, points: p.points, x_min_m: p.x_min, x_max_m: p.x_max };
+        let mut est = if l.valid {
+            self.report.lanes_valid += 1;
+            LaneEstimate {
+                heading_lines_rad: l.heading_lines_rad,
+                left: Some(poly(&l.left)),
+                right: Some(poly(&l.right)),
+                lane_width_m: l.lane_width_m,
+                offset_raw_m: l.offset_m,
+                curvature_0_raw: l.curvature_0,
+                curvature_10_raw: l.curvature_10,
+                ..Default::default()
+            }
+        } else {
+            // The geometric fields hold the last valid values (LaneEstimate.proto).
+            self.last.clone()
+        };
+        if let Some([o, k0, k10]) = avg {
+            est.offset_m = o;
+            est.curvature_0 = k0;
+            est.curvature_10 = k10;
+        }
+        est.timestamp = ts;
+        est.valid = l.valid;
+        est.heading_rad = out.heading_rad;
+        est.road_type_probs = out.road_type.to_vec();
+        est.clusters = l.clusters;
+        est.decode_ms = out.decode_ms;
+        est.inference_ms = out.inference_ms;
+        est.postprocess_ms = out.postprocess_ms;
+        if l.valid {
+            self.last = est.clone();
+        }
+        self.writer.write_to(self.ch_lanes, t, &est)?;
+
+        let frame_id = f.msg.frame_id.clone();
+        self.writer.write_to(
+            self.ch_mask,
+            t,
+            &CompressedImage { timestamp: ts, frame_id: frame_id.clone(), data: out.mask_png.clone(), format: "png".into() },
+        )?;
+
+        // Boxes in the original frame's pixels.
+        let (w, h) = (out.info.width as f64, out.info.height as f64);
+        let (sx, sy) = (w / INPUT_SIZE as f64, h / INPUT_SIZE as f64);
+        let scan = nearest_scan(&self.radar, t, 100_000_000);
+        let assoc = match scan {
+            Some(s) => detect::associate(&out.boxes, &geom.camera, &s.targets, &DetectParams::default()),
+            None => vec![None; out.boxes.len()],
+        };
+        let conv = self.engine.model().conventions();
+        let boxes: Vec<Box2D> = out
+            .boxes
+            .iter()
+            .zip(&assoc)
+            .map(|(b, a)| {
+                let target = a.and_then(|i| scan.map(|s| &s.targets[i]));
+                Box2D {
+                    x: b.x * sx,
+                    y: b.y * sy,
+                    w: b.w * sx,
+                    h: b.h * sy,
+                    class_id: b.class_id,
+                    class_name: conv.class_names.get(b.class_id as usize).cloned().unwrap_or_default(),
+                    score: b.score,
+                    source: BoxSource::Model as i32,
+                    track_id: 0,
+                    radar_target_id: target.map_or(0, |t| t.id),
+                    radar_range_m: target.map_or(0.0, |t| t.range_m),
+                }
+            })
+            .collect();
+        let sha = self.report.model_sha256.clone();
+        let mut ann = ImageAnnotations::default();
+        let box_color = Color { r: 1.0, g: 0.3, b: 0.1, a: 1.0 };
+        for b in &boxes {
+            let pts = [(b.x, b.y), (b.x + b.w, b.y), (b.x + b.w, b.y + b.h), (b.x, b.y + b.h)];
+            ann.points.push(PointsAnnotation {
+                timestamp: ts,
+                r#type: points_annotation::Type::LineLoop as i32,
+                points: pts.iter().map(|&(x, y)| Point2 { x, y }).collect(),
+                outline_color: Some(box_color.clone()),
+                thickness: 2.0,
+                ..Default::default()
+            });
+        }
+        if l.valid {
+            let lane_color = Color { r: 0.1, g: 1.0, b: 0.3, a: 1.0 };
+            for line in [&l.left, &l.right] {
+                let mut pts = Vec::new();
+                let mut x = line.x_min.max(geom.params.x_min_m);
+                while x <= line.x_max {
+                    if let Some((u, v)) = geom.camera.ground_to_image(x, line.y(x)) {
+                        pts.push(Point2 { x: (u + 0.5) * sx - 0.5, y: (v + 0.5) * sy - 0.5 });
+                    }
+                    x += 0.5;
+                }
+                ann.points.push(PointsAnnotation {
+                    timestamp: ts,
+                    r#type: points_annotation::Type::LineStrip as i32,
+                    points: pts,
+                    outline_color: Some(lane_color.clone()),
+                    thickness: 2.0,
+                    ..Default::default()
+                });
+            }
+        }
+        self.writer.write_to(
+            self.ch_boxes,
+            t,
+            &Boxes2D { timestamp: ts, frame_id, image_width: w as u32, image_height: h as u32, boxes, model_sha256: sha },
+        )?;
+        self.writer.write_to(self.ch_overlay, t, &ann)?;
+        Ok(())
+    }
+}
+
+fn nearest_scan(scans: &[(u64, RadarScan)], t: u64, max_dt: u64) -> Option<&RadarScan> {
+    let i = scans.partition_point(|(st, _)| *st < t);
+    [i.checked_sub(1), Some(i)]
+        .into_iter()
+        .flatten()
+        .filter_map(|j| scans.get(j))
+        .filter(|(st, _)| st.abs_diff(t) <= max_dt)
+        .min_by_key(|(st, _)| st.abs_diff(t))
+        .map(|(_, s)| s)
+}
+
+impl Dump {
+    fn write(&self) -> Result<()> {
+        std::fs::create_dir_all(&self.dir).map_err(|source| Error::Io { path: self.dir.clone(), source })?;
+        let n = self.n;
+        let s = INPUT_SIZE;
+        write_npy(&self.dir.join("image.npy"), "<f4", &[n, 3, s, s], bytes_f32(&self.image))?;
+        write_npy(&self.dir.join("lane_logits.npy"), "<f4", &[n, 1, s, s], bytes_f32(&self.lane_logits))?;
+        write_npy(&self.dir.join("heading.npy"), "<f4", &[n, 1], bytes_f32(&self.heading))?;
+        write_npy(&self.dir.join("road_type.npy"), "<f4", &[n, 3], bytes_f32(&self.road_type))?;
+        write_npy(&self.dir.join("detections.npy"), "<f4", &[n, 18, 15, 15], bytes_f32(&self.detections))?;
+        let lt: Vec<u8> = self.log_time.iter().flat_map(|t| t.to_le_bytes()).collect();
+        write_npy(&self.dir.join("log_time.npy"), "<u8", &[n], lt)
+    }
+}
+
+fn bytes_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// A NumPy .npy file (format 1.0), written atomically.
+pub fn write_npy(path: &Path, descr: &str, shape: &[usize], data: Vec<u8>) -> Result<()> {
+    use std::io::Write;
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let shape_s = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let io = |source| Error::Io { path: path.to_path_buf(), source };
+    let (atomic, mut file) = vpd_log::AtomicFile::create(path)?;
+    file.write_all(b"\x93NUMPY\x01\x00").map_err(io)?;
+    file.write_all(&(header.len() as u16).to_le_bytes()).map_err(io)?;
+    file.write_all(header.as_bytes()).map_err(io)?;
+    file.write_all(&data).map_err(io)?;
+    atomic.commit(file)?;
+    Ok(())
+}

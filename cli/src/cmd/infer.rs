@@ -1,0 +1,90 @@
+use anyhow::Context;
+use clap::Args as ClapArgs;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use vpd_perception::pipeline::{infer_log, InferOptions};
+
+/// Run the perception model (MTUNet via ONNX Runtime) and the lane post-processing over every
+/// camera frame of a log; write the log again with /perception/{lanes,lane_mask,boxes,overlay}.
+#[derive(ClapArgs)]
+pub struct Args {
+    /// Input MCAP log (with /camera/front; calibration and /tf for the lane geometry).
+    pub input: PathBuf,
+    /// Output MCAP file (written beside, renamed when complete).
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// ONNX model following DESIGN.md's contract [default: $VPD_MODEL, else models/mtunet-compact.onnx].
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Frames per inference call.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    /// ONNX Runtime intra-op threads (0 = one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Frames decoded and post-processed together (rayon).
+    #[arg(long, default_value_t = 64)]
+    pub window: usize,
+    /// Write the model input and raw outputs of the first --dump-frames frames as .npy here.
+    #[arg(long)]
+    pub dump_raw: Option<PathBuf>,
+    #[arg(long, default_value_t = 20)]
+    pub dump_frames: usize,
+    /// Exit with 3 when a frame had to be skipped.
+    #[arg(long)]
+    pub strict: bool,
+    /// Print the run's report as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The model `vpd` uses when none is named.
+pub fn default_model() -> PathBuf {
+    if let Some(p) = std::env::var_os("VPD_MODEL") {
+        return PathBuf::from(p);
+    }
+    let rel = PathBuf::from("models/mtunet-compact.onnx");
+    if rel.exists() {
+        return rel;
+    }
+    // The repository the binary was built from.
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let model = a.model.unwrap_or_else(default_model);
+    let mut opts = InferOptions::new(&model);
+    opts.batch = a.batch.max(1);
+    opts.window = a.window.max(opts.batch);
+    opts.session.intra_threads = a.threads;
+    opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
+    let total = vpd_log::LogReader::open(&a.input)
+        .and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))
+        .with_context(|| format!("reading {}", a.input.display()))?;
+    let pb = crate::progress::bar(total, "infer");
+    let report = infer_log(&a.input, &a.output, &opts, &mut |n| pb.inc(n as u64))?;
+    pb.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    eprintln!(
+        "{} frames in {:.2} s: {:.1} FPS end to end (decode {:.2} ms, inference {:.2} ms, post-processing {:.3} ms per frame); \
+         lanes found in {}/{}, {} skipped; model {} ({}); camera: {}",
+        report.processed,
+        report.seconds,
+        report.fps,
+        report.decode_ms,
+        report.inference_ms,
+        report.postprocess_ms,
+        report.lanes_valid,
+        report.processed,
+        report.skipped.len(),
+        model.display(),
+        &report.model_sha256[..12],
+        report.camera
+    );
+    if a.strict && !report.skipped.is_empty() {
+        return Ok(ExitCode::from(3));
+    }
+    Ok(ExitCode::SUCCESS)
+}

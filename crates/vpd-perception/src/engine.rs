@@ -1,0 +1,210 @@
+//! The per-window work of `vpd infer` and `vpd bench perception`: decode a window of frames in
+//! parallel, run the model over them in batches, post-process them in parallel. Buffers are kept
+//! across windows, so the steady state allocates only what the decoders and the PNG encoder do.
+use crate::detect::{self, DetectParams, Detection};
+use crate::lanes::{self, FrameLanes, LaneGeometry, LaneScratch};
+use crate::preprocess::{self, FrameInfo};
+use crate::runtime::{Model, Outputs, INPUT_SIZE, ROAD_TYPES};
+use crate::Result;
+use rayon::prelude::*;
+use std::sync::Arc;
+use std::time::Instant;
+
+const FRAME: usize = 3 * INPUT_SIZE * INPUT_SIZE;
+const PIXELS: usize = INPUT_SIZE * INPUT_SIZE;
+
+/// One frame's perception, before the 8-frame average.
+#[derive(Debug, Clone)]
+pub struct FrameOut {
+    pub info: FrameInfo,
+    pub lanes: FrameLanes,
+    /// Heading from the pose head, rad, positive counter-clockwise.
+    pub heading_rad: f64,
+    /// Road-type probabilities: left, straight, right.
+    pub road_type: [f64; ROAD_TYPES],
+    /// Boxes in model-input pixels (228 x 228), best first.
+    pub boxes: Vec<Detection>,
+    /// The thresholded lane mask as PNG (when asked for).
+    pub mask_png: Vec<u8>,
+    pub decode_ms: f64,
+    pub inference_ms: f64,
+    pub postprocess_ms: f64,
+}
+
+pub struct Engine {
+    model: Model,
+    geom: Arc<LaneGeometry>,
+    detect: DetectParams,
+    batch: usize,
+    input: Vec<f32>,
+    batch_out: Outputs,
+    all: Outputs,
+    /// Keep each window's model input and raw outputs (for `--dump-raw` and the parity test).
+    pub keep_raw: bool,
+    /// Encode the lane mask as PNG.
+    pub encode_mask: bool,
+}
+
+impl Engine {
+    pub fn new(model: Model, geom: LaneGeometry, detect: DetectParams, batch: usize) -> Engine {
+        Engine {
+            model,
+            geom: Arc::new(geom),
+            detect,
+            batch: batch.max(1),
+            input: Vec::new(),
+            batch_out: Outputs::default(),
+            all: Outputs::default(),
+            keep_raw: false,
+            encode_mask: true,
+        }
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+    pub fn geometry(&self) -> &LaneGeometry {
+        &self.geom
+    }
+    /// The model input of the valid frames of the last window (n x 3 x 228 x 228).
+    pub fn last_input(&self) -> &[f32] {
+        &self.input[..self.all.n * FRAME]
+    }
+    /// The raw outputs of the valid frames of the last window.
+    pub fn last_outputs(&self) -> &Outputs {
+        &self.all
+    }
+
+    /// Processes a window of encoded frames (JPEG/PNG bytes). A frame that does not decode gives
+    /// its error (and is left out of the batches); the others are unaffected.
+    pub fn run(&mut self, frames: &[&[u8]]) -> Result<Vec<std::result::Result<FrameOut, String>>> {
+        let n = frames.len();
+        if self.input.len() < n * FRAME {
+            self.input.resize(n * FRAME, 0.0);
+        }
+        // 1. Decode, in parallel, each frame into its slot.
+        let decoded: Vec<std::result::Result<(FrameInfo, f64), String>> = self.input[..n * FRAME]
+            .par_chunks_mut(FRAME)
+            .zip(frames.par_iter())
+            .map(|(slot, data)| {
+                let t = Instant::now();
+                preprocess::decode_into(data, "", slot).map(|info| (info, t.elapsed().as_secs_f64() * 1e3))
+            })
+            .collect();
+        // 2. Close the gaps that failed frames leave, keeping frame order.
+        let mut valid = Vec::with_capacity(n);
+        for (i, d) in decoded.iter().enumerate() {
+            if d.is_ok() {
+                let j = valid.len();
+                if j != i {
+                    self.input.copy_within(i * FRAME..(i + 1) * FRAME, j * FRAME);
+                }
+                valid.push(i);
+            }
+        }
+        // 3. Inference in batches, outputs gathered in frame order.
+        let m = valid.len();
+        self.all.n = m;
+        self.all.lane_logits.clear();
+        self.all.heading.clear();
+        self.all.road_type.clear();
+        self.all.detections.clear();
+        let mut infer_ms = vec![0.0; m];
+        let mut j = 0;
+        while j < m {
+            let b = self.batch.min(m - j);
+            let t = Instant::now();
+            self.model.run(&self.input[j * FRAME..(j + b) * FRAME], b, &mut self.batch_out)?;
+            let per = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+            infer_ms[j..j + b].fill(per);
+            self.all.lane_logits.extend_from_slice(&self.batch_out.lane_logits);
+            self.all.heading.extend_from_slice(&self.batch_out.heading);
+            self.all.road_type.extend_from_slice(&self.batch_out.road_type);
+            self.all.detections.extend_from_slice(&self.batch_out.detections);
+            j += b;
+        }
+        // 4. Post-processing, in parallel (one scratch per rayon split, not per frame).
+        let conv = self.model.conventions().clone();
+        let geom = &self.geom;
+        let detect = self.detect;
+        let all = &self.all;
+        let encode = self.encode_mask;
+        let mut posts: Vec<FrameOut> = (0..m)
+            .into_par_iter()
+            .map_init(
+                || LaneScratch::new(&geom.params),
+                |scratch, k| {
+                    let t = Instant::now();
+                    let logits = all.lane(k);
+                    let lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
+                    let h = all.heading[k];
+                    let heading_rad = conv.heading_scale
+                        * match conv.heading_activation.as_str() {
+                            "tanh" => (h as f64).tanh(),
+                            "sigmoid" => 2.0 / (1.0 + (-(h as f64)).exp()) - 1.0,
+                            _ => h as f64,
+                        };
+                    let rt = &all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES];
+                    let mut road_type = [0.0; ROAD_TYPES];
+                    if conv.road_type_activation == "softmax" {
+                        let mx = rt.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+                        let z: f64 = rt.iter().map(|&v| (v as f64 - mx).exp()).sum();
+                        for (o, &v) in road_type.iter_mut().zip(rt) {
+                            *o = (v as f64 - mx).exp() / z;
+                        }
+                    } else {
+                        for (o, &v) in road_type.iter_mut().zip(rt) {
+                            *o = v as f64;
+                        }
+                    }
+                    let mut boxes = Vec::new();
+                    detect::decode(all.det(k), &conv, &detect, &mut boxes);
+                    let mask_png = if encode { mask_png(logits, conv.lane_threshold) } else { Vec::new() };
+                    FrameOut {
+                        info: FrameInfo { width: 0, height: 0 },
+                        lanes,
+                        heading_rad,
+                        road_type,
+                        boxes,
+                        mask_png,
+                        decode_ms: 0.0,
+                        inference_ms: 0.0,
+                        postprocess_ms: t.elapsed().as_secs_f64() * 1e3,
+                    }
+                },
+            )
+            .collect();
+        // 5. Back to one result per input frame.
+        let mut out = Vec::with_capacity(n);
+        let mut posts_iter = posts.drain(..).zip(infer_ms);
+        for d in decoded {
+            match d {
+                Ok((info, ms)) => {
+                    let (mut p, inf) = posts_iter.next().expect("one post-processing per decoded frame");
+                    p.info = info;
+                    p.decode_ms = ms;
+                    p.inference_ms = inf;
+                    out.push(Ok(p));
+                }
+                Err(e) => out.push(Err(e)),
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// The thresholded mask as an 8-bit grey PNG (0 / 255).
+fn mask_png(logits: &[f32], threshold: f32) -> Vec<u8> {
+    use image::ImageEncoder;
+    let mask: Vec<u8> = logits.iter().map(|&l| if l > threshold { 255 } else { 0 }).collect();
+    debug_assert_eq!(mask.len(), PIXELS);
+    let mut png = Vec::new();
+    let enc = image::codecs::png::PngEncoder::new_with_quality(
+        &mut png,
+        image::codecs::png::CompressionType::Fast,
+        image::codecs::png::FilterType::NoFilter,
+    );
+    enc.write_image(&mask, INPUT_SIZE as u32, INPUT_SIZE as u32, image::ExtendedColorType::L8)
+        .expect("encoding a PNG into memory does not fail");
+    png
+}
