@@ -32,6 +32,12 @@ enum Command {
     Ingest(cmd::ingest::Args),
     /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
     Info(cmd::info::Args),
+    /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
+    Synth(cmd::synth::Args),
+    /// Inspect tracks of the synthetic world.
+    Track(cmd::track::Args),
+    /// Measure speed (the renderer, ...).
+    Bench(cmd::bench::Args),
 }
 
 fn main() -> ExitCode {
@@ -41,6 +47,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Track(a) => cmd::track::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
     };
     match result {
         Ok(code) => code,

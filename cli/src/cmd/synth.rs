@@ -1,0 +1,111 @@
+use anyhow::Context;
+use clap::Args as ClapArgs;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use vpd_sim::synth::{ImageFormat, Scenario, SynthConfig};
+use vpd_sim::{Camera, Track};
+
+/// Drive the synthetic world and write a log of every synthetic topic (camera, calibration, /tf,
+/// radar, ego state, ground truth state, lane mask and boxes).
+#[derive(ClapArgs)]
+pub struct Args {
+    /// track-a, track-b, torcs:PATH (a TORCS track XML) or random:SEED.
+    #[arg(long, default_value = "track-a")]
+    pub track: String,
+    /// Length of a random track, m.
+    #[arg(long, default_value_t = 3000.0)]
+    pub length: f64,
+    /// Maximum curvature of a random track, 1/m.
+    #[arg(long, default_value_t = 0.04)]
+    pub max_curvature: f64,
+    /// Cruise speed, km/h.
+    #[arg(long, default_value_t = 76.0)]
+    pub speed: f64,
+    /// Duration, s.
+    #[arg(long, default_value_t = 60.0)]
+    pub duration: f64,
+    /// Seed of the driver, the lighting and the sensor noise.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// free (lane keeping) or car-following (the paper's Fig. 14: a lead car at 63-64 km/h).
+    #[arg(long, default_value = "free")]
+    pub scenario: String,
+    /// Start arc length, m (default 0; 1075 on track-b in car following).
+    #[arg(long)]
+    pub start: Option<f64>,
+    /// Peak weaving offset of the driver, m (default 1.5 free, 0 car following).
+    #[arg(long)]
+    pub weave: Option<f64>,
+    /// Lead car speed, km/h (car following).
+    #[arg(long, default_value_t = 63.5)]
+    pub lead_speed: f64,
+    /// Initial gap to the lead car, m (car following).
+    #[arg(long, default_value_t = 60.0)]
+    pub lead_gap: f64,
+    /// Frame size WxH.
+    #[arg(long, default_value = "228x228")]
+    pub size: String,
+    /// Camera frame rate, Hz.
+    #[arg(long, default_value_t = 20.0)]
+    pub rate: f64,
+    /// Radar scan rate, Hz.
+    #[arg(long, default_value_t = 20.0)]
+    pub radar_rate: f64,
+    /// Camera image format: jpeg or png.
+    #[arg(long, default_value = "jpeg")]
+    pub format: String,
+    /// JPEG quality, 1..100.
+    #[arg(long, default_value_t = 90)]
+    pub jpeg_quality: u8,
+    /// Output MCAP file.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
+    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("--size: expected WxH such as 228x228, got '{s}'"))?;
+    let w: u32 = w.trim().parse().with_context(|| format!("--size: bad width in '{s}'"))?;
+    let h: u32 = h.trim().parse().with_context(|| format!("--size: bad height in '{s}'"))?;
+    anyhow::ensure!((16..=4096).contains(&w) && (16..=4096).contains(&h), "--size: expected 16..4096 pixels a side, got '{s}'");
+    Ok((w, h))
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let track = Track::parse_with(&a.track, a.length, a.max_curvature)?;
+    let (w, h) = parse_size(&a.size)?;
+    let mut cfg = SynthConfig::new(Arc::new(track));
+    cfg.scenario = a.scenario.parse::<Scenario>()?;
+    cfg.speed_kmh = a.speed;
+    cfg.duration_s = a.duration;
+    cfg.seed = a.seed;
+    cfg.start_s = a.start;
+    cfg.weave = a.weave;
+    cfg.lead_speed_kmh = a.lead_speed;
+    cfg.lead_gap_m = a.lead_gap;
+    cfg.camera = Camera::with_size(w, h);
+    cfg.camera_rate_hz = a.rate;
+    cfg.radar_rate_hz = a.radar_rate;
+    cfg.format = match a.format.as_str() {
+        "jpeg" | "jpg" => ImageFormat::Jpeg,
+        "png" => ImageFormat::Png,
+        f => anyhow::bail!("--format: expected jpeg or png, got '{f}'"),
+    };
+    cfg.jpeg_quality = a.jpeg_quality;
+    cfg.command_line = std::env::args().collect::<Vec<_>>().join(" ");
+    let total = vpd_sim::synth::total_frames(&cfg);
+    let pb = crate::progress::bar(total, "synth");
+    let stats = vpd_sim::synth::run(&cfg, &a.output, &mut |n| pb.set_position(n))
+        .with_context(|| format!("writing {}", a.output.display()))?;
+    pb.finish_and_clear();
+    eprintln!(
+        "wrote {}: {} frames, {} radar scans, {:.1} MB{}{}",
+        a.output.display(),
+        stats.frames,
+        stats.radar_scans,
+        stats.bytes as f64 / 1e6,
+        stats.departed_at_s.map(|t| format!("; left the lane at {t:.2} s")).unwrap_or_default(),
+        stats.collided_at_s.map(|t| format!("; collided at {t:.2} s")).unwrap_or_default(),
+    );
+    Ok(ExitCode::SUCCESS)
+}

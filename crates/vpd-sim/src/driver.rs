@@ -1,0 +1,117 @@
+//! The data-generation driver: pure pursuit on ground truth along a seeded weaving path, with
+//! seeded speed changes, so that logs cover offsets of about +-1.5 m and a spread of headings;
+//! and in car following, a gap keeper (IDM) on the true gap.
+
+use crate::plant::{drive_force, resistance, ActuatorCommand};
+use crate::rng::Rng;
+use crate::world::World;
+use std::f64::consts::PI;
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct DriverParams {
+    /// Cruise speed, m/s.
+    pub speed: f64,
+    /// Peak weaving offset from the lane centre, m (0: follow the centre).
+    pub weave: f64,
+    /// Relative amplitude of the seeded speed changes (0.1 = +-10 %).
+    pub speed_variation: f64,
+    /// Follow the lead car with this time gap, s (car following).
+    pub time_gap: f64,
+    /// Standstill gap, m.
+    pub min_gap: f64,
+}
+
+impl Default for DriverParams {
+    fn default() -> Self {
+        DriverParams { speed: 20.0, weave: 1.5, speed_variation: 0.1, time_gap: 1.5, min_gap: 8.0 }
+    }
+}
+
+/// The driver's seeded plan: weaving and speed components.
+#[derive(Debug, Clone)]
+pub struct Driver {
+    pub params: DriverParams,
+    /// (amplitude fraction, wavelength m, phase) of the weaving terms.
+    weave: [(f64, f64, f64); 3],
+    speed_terms: [(f64, f64, f64); 2],
+    integ: f64,
+}
+
+impl Driver {
+    pub fn new(params: DriverParams, seed: u64) -> Self {
+        let mut r = Rng::new(seed ^ 0x4452_4956_4552);
+        let weave = [
+            (0.6, r.uniform(150.0, 300.0), r.uniform(0.0, 2.0 * PI)),
+            (0.3, r.uniform(60.0, 120.0), r.uniform(0.0, 2.0 * PI)),
+            (0.1, r.uniform(25.0, 45.0), r.uniform(0.0, 2.0 * PI)),
+        ];
+        let speed_terms = [(0.7, r.uniform(20.0, 40.0), r.uniform(0.0, 2.0 * PI)), (0.3, r.uniform(7.0, 13.0), r.uniform(0.0, 2.0 * PI))];
+        Driver { params, weave, speed_terms, integ: 0.0 }
+    }
+
+    /// Target lateral offset from the lane centre at arc length s, m.
+    pub fn weave_at(&self, s: f64) -> f64 {
+        let mut w = 0.0;
+        for &(a, l, ph) in &self.weave {
+            w += a * (2.0 * PI * s / l + ph).sin();
+        }
+        // Slow envelope: stretches of calm driving between weaves.
+        let env = 0.6 + 0.4 * (2.0 * PI * s / 900.0).sin();
+        self.params.weave * w * env
+    }
+
+    /// Target speed at time t, m/s.
+    pub fn speed_at(&self, t: f64) -> f64 {
+        let mut v = 0.0;
+        for &(a, p, ph) in &self.speed_terms {
+            v += a * (2.0 * PI * t / p + ph).sin();
+        }
+        self.params.speed * (1.0 + self.params.speed_variation * v)
+    }
+
+    /// The command for the world now, for a step of `dt`.
+    pub fn command(&mut self, world: &World, dt: f64) -> ActuatorCommand {
+        let p = world.plant.params;
+        let st = world.plant.state;
+        let s = world.s();
+        let v = st.vx.max(1.0);
+        // Pure pursuit towards a point on the weaving path ahead.
+        let ld = (0.8 * v).clamp(7.0, 30.0);
+        let lane = world.track.layout.lane_centre(world.lane_index);
+        // The goal point's arc length: the look-ahead measured from the rear axle.
+        let goal = world.track.pose_at(s + ld, lane + self.weave_at(s + ld));
+        let (sp, cp) = st.psi.sin_cos();
+        let (rx, ry) = (st.x - p.lr * cp, st.y - p.lr * sp);
+        let (dx, dy) = (goal.x - rx, goal.y - ry);
+        let gx = dx * cp + dy * sp;
+        let gy = -dx * sp + dy * cp;
+        let l = p.lf + p.lr;
+        let d2 = (gx * gx + gy * gy).max(1.0);
+        let delta = (2.0 * l * gy / d2).atan();
+        // Longitudinal: speed target, capped by the gap to the lead car (IDM) and by the curve.
+        let gt = world.ground_truth();
+        let mut v_target = self.speed_at(world.time());
+        let k = gt.curvature_0.abs().max(world.track.curvature(s + 30.0).abs());
+        if k > 1e-4 {
+            v_target = v_target.min((0.55 * p.mu * 9.81 / k).sqrt());
+        }
+        self.integ = (self.integ + (v_target - st.vx) * dt).clamp(-2.0, 2.0);
+        let mut a_des = 1.2 * (v_target - st.vx) + 0.2 * self.integ;
+        if gt.lead_present {
+            let dv = st.vx - gt.lead_speed;
+            let s_star = self.params.min_gap + st.vx * self.params.time_gap + st.vx * dv / (2.0 * (2.0f64 * 3.0).sqrt());
+            let gap = gt.lead_distance.max(0.5);
+            let a_idm = 2.0 * (1.0 - (st.vx / v_target.max(1.0)).powi(4) - (s_star / gap).powi(2));
+            if a_idm < a_des {
+                a_des = a_idm;
+                // Cruise integral must not wind up while the gap holds the car back.
+                self.integ *= 0.99;
+            }
+        }
+        let a_des = a_des.clamp(-6.0, 3.0);
+        // Invert the plant's longitudinal model.
+        let f = p.m * a_des + resistance(&p, st.vx);
+        let (accel_cmd, brake_cmd) = if f >= 0.0 { ((f / drive_force(&p, st.vx)).min(1.0), 0.0) } else { (0.0, (-f / p.max_brake_force).min(1.0)) };
+        ActuatorCommand { steer_cmd: delta / p.max_steer, accel_cmd, brake_cmd }
+    }
+}
