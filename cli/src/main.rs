@@ -34,9 +34,12 @@ enum Command {
     Info(cmd::info::Args),
     /// Run the perception model and lane post-processing over a log's camera frames.
     Infer(cmd::infer::Args),
-    /// Measure vpd's components on this machine.
-    #[command(subcommand)]
-    Bench(cmd::bench::Bench),
+    /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
+    Synth(cmd::synth::Args),
+    /// Inspect tracks of the synthetic world.
+    Track(cmd::track::Args),
+    /// Measure speed (the renderer, ...).
+    Bench(cmd::bench::Args),
 }
 
 fn main() -> ExitCode {
@@ -47,7 +50,9 @@ fn main() -> ExitCode {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Infer(a) => cmd::infer::run(a),
-        Command::Bench(b) => cmd::bench::run(b),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Track(a) => cmd::track::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
     };
     match result {
         Ok(code) => code,

@@ -3,3 +3,5 @@ pub mod bench;
 pub mod infer;
 pub mod info;
 pub mod ingest;
+pub mod synth;
+pub mod track;

@@ -2,7 +2,7 @@
 //! paper's section II-A), score threshold, non-maximum suppression, and the association of boxes
 //! with radar targets by azimuth.
 use crate::camera::Camera;
-use crate::runtime::{ModelConventions, ANCHORS, GRID, INPUT_SIZE};
+use crate::runtime::{ModelConventions, ANCHORS, GRID};
 use vpd_msgs::vpd::RadarTarget;
 
 /// A decoded box in model-input pixels (228 x 228), top-left corner and size.
@@ -18,7 +18,7 @@ pub struct Detection {
 
 #[derive(Debug, Clone, Copy)]
 pub struct DetectParams {
-    /// Minimum objectness x class probability.
+    /// Minimum objectness x class probability (training/README.md: 0.25, darknet's conf_thresh).
     pub score_threshold: f64,
     /// Boxes overlapping a better one by more IoU than this are suppressed.
     pub nms_iou: f64,
@@ -28,7 +28,7 @@ pub struct DetectParams {
 
 impl Default for DetectParams {
     fn default() -> Self {
-        DetectParams { score_threshold: 0.5, nms_iou: 0.45, azimuth_margin_rad: 1f64.to_radians() }
+        DetectParams { score_threshold: 0.25, nms_iou: 0.45, azimuth_margin_rad: 1f64.to_radians() }
     }
 }
 
@@ -44,7 +44,7 @@ fn sigmoid(x: f32) -> f64 {
 pub fn decode(det: &[f32], conv: &ModelConventions, p: &DetectParams, out: &mut Vec<Detection>) {
     out.clear();
     let g = GRID * GRID;
-    let stride = INPUT_SIZE as f64 / GRID as f64;
+    let stride = conv.cell_px;
     for a in 0..ANCHORS {
         let ch = |k: usize, cell: usize| det[(a * 6 + k) * g + cell];
         let [aw, ah] = conv.anchors[a];

@@ -138,12 +138,15 @@ impl Engine {
                     let logits = all.lane(k);
                     let lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
                     let h = all.heading[k];
-                    let heading_rad = conv.heading_scale
-                        * match conv.heading_activation.as_str() {
-                            "tanh" => (h as f64).tanh(),
-                            "sigmoid" => 2.0 / (1.0 + (-(h as f64)).exp()) - 1.0,
-                            _ => h as f64,
-                        };
+                    let heading_rad = match conv.heading_activation.as_str() {
+                        // h = sigmoid(heading / s): clamp away from 0 and 1 so a saturated output
+                        // gives a large finite angle rather than infinity.
+                        "logit" => {
+                            let h = (h as f64).clamp(1e-7, 1.0 - 1e-7);
+                            conv.heading_scale * (h / (1.0 - h)).ln()
+                        }
+                        _ => conv.heading_scale * h as f64,
+                    };
                     let rt = &all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES];
                     let mut road_type = [0.0; ROAD_TYPES];
                     if conv.road_type_activation == "softmax" {

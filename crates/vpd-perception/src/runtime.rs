@@ -98,32 +98,34 @@ impl Default for SessionOptions {
     }
 }
 
-/// Decoding conventions of a model, read from its ONNX metadata_props where the exporter wrote
-/// them (keys below), else the defaults documented here.
+/// Decoding conventions of a model (training/README.md, "Model contract"), read from its ONNX
+/// metadata_props where the exporter wrote them, else the contract's defaults.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ModelConventions {
-    /// `heading_scale`: radians per unit of the `heading` output (default 1: the output is radians).
+    /// `vpd.heading_scale_rad`: the `heading` output h is a sigmoid; heading_rad = s * ln(h/(1-h)).
     pub heading_scale: f64,
-    /// `heading_activation`: "none" (default) or "tanh"/"sigmoid" applied before the scale
-    /// ("sigmoid" maps to 2*sigmoid-1 so that 0 rad sits at 0.5).
+    /// "logit" (the contract: h is a sigmoid output) or "none" (h is radians / s).
     pub heading_activation: String,
-    /// `road_type_activation`: "softmax" (the output is logits, default) or "none" (probabilities).
+    /// `road_type` holds softmax probabilities (left, straight, right): "none"; "softmax" for logits.
     pub road_type_activation: String,
-    /// `anchors`: JSON [[w,h],[w,h],[w,h]] in input pixels (228 x 228).
+    /// `vpd.anchors_px`: JSON [[w,h],[w,h],[w,h]] in input pixels (228 x 228).
     pub anchors: [[f64; 2]; ANCHORS],
-    /// `lane_threshold`: threshold on the lane logit (default 0, probability 0.5).
+    /// `vpd.cell_px`: detection cell size, pixels (228 / 15).
+    pub cell_px: f64,
+    /// Threshold on the lane logit (0: probability 0.5, the contract).
     pub lane_threshold: f32,
-    /// `class_names`: JSON list of detection class names (default ["car"]).
+    /// `vpd.classes`: comma-separated detection class names.
     pub class_names: Vec<String>,
 }
 
 impl Default for ModelConventions {
     fn default() -> Self {
         ModelConventions {
-            heading_scale: 1.0,
-            heading_activation: "none".into(),
-            road_type_activation: "softmax".into(),
+            heading_scale: 0.1,
+            heading_activation: "logit".into(),
+            road_type_activation: "none".into(),
             anchors: [[20.0, 16.0], [45.0, 36.0], [90.0, 72.0]],
+            cell_px: INPUT_SIZE as f64 / GRID as f64,
             lane_threshold: 0.0,
             class_names: vec!["car".into()],
         }
@@ -213,6 +215,10 @@ impl Model {
     }
     pub fn conventions(&self) -> &ModelConventions {
         &self.conventions
+    }
+    /// One entry of the model's metadata_props.
+    pub fn metadata(&self, key: &str) -> Option<String> {
+        self.session.metadata().ok()?.custom(key)
     }
 
     /// Runs `n` images (`input` = n x 3 x 228 x 228, RGB in [0,1]) and copies the outputs into `out`.
@@ -309,31 +315,29 @@ fn read_conventions(session: &Session, path: &Path) -> Result<ModelConventions> 
         path: path.to_path_buf(),
         message: format!("metadata_props `{key}` = {v:?}: expected {want}"),
     };
-    if let Some(v) = meta.custom("heading_scale") {
-        c.heading_scale = v.trim().parse().map_err(|_| bad("heading_scale", &v, "a number"))?;
+    if let Some(v) = meta.custom("vpd.heading_scale_rad") {
+        c.heading_scale = v.trim().parse().map_err(|_| bad("vpd.heading_scale_rad", &v, "a number"))?;
     }
-    if let Some(v) = meta.custom("heading_activation") {
-        if !["none", "tanh", "sigmoid"].contains(&v.as_str()) {
-            return Err(bad("heading_activation", &v, "none, tanh or sigmoid"));
-        }
-        c.heading_activation = v;
-    }
-    if let Some(v) = meta.custom("road_type_activation") {
-        if !["none", "softmax"].contains(&v.as_str()) {
-            return Err(bad("road_type_activation", &v, "none or softmax"));
-        }
-        c.road_type_activation = v;
-    }
-    if let Some(v) = meta.custom("anchors") {
+    if let Some(v) = meta.custom("vpd.anchors_px") {
         let a: Vec<[f64; 2]> =
-            serde_json::from_str(&v).map_err(|_| bad("anchors", &v, "JSON [[w,h],[w,h],[w,h]] in pixels"))?;
-        c.anchors = a.try_into().map_err(|_| bad("anchors", &v, "exactly 3 anchors"))?;
+            serde_json::from_str(&v).map_err(|_| bad("vpd.anchors_px", &v, "JSON [[w,h],[w,h],[w,h]] in pixels"))?;
+        c.anchors = a.try_into().map_err(|_| bad("vpd.anchors_px", &v, "exactly 3 anchors"))?;
     }
-    if let Some(v) = meta.custom("lane_threshold") {
-        c.lane_threshold = v.trim().parse().map_err(|_| bad("lane_threshold", &v, "a number"))?;
+    if let Some(v) = meta.custom("vpd.cell_px") {
+        c.cell_px = v.trim().parse().map_err(|_| bad("vpd.cell_px", &v, "a number"))?;
     }
-    if let Some(v) = meta.custom("class_names") {
-        c.class_names = serde_json::from_str(&v).map_err(|_| bad("class_names", &v, "a JSON list of strings"))?;
+    if let Some(v) = meta.custom("vpd.grid") {
+        if v.trim() != GRID.to_string() {
+            return Err(bad("vpd.grid", &v, "15"));
+        }
+    }
+    if let Some(v) = meta.custom("vpd.road_type_order") {
+        if v.trim() != "left,straight,right" {
+            return Err(bad("vpd.road_type_order", &v, "left,straight,right"));
+        }
+    }
+    if let Some(v) = meta.custom("vpd.classes") {
+        c.class_names = v.split(',').map(|s| s.trim().to_string()).collect();
     }
     Ok(c)
 }
