@@ -28,6 +28,8 @@ pub struct LaneParams {
     pub join_m: f64,
     /// Any other cluster joins a line when its median distance to the fitted line is below this.
     pub attach_m: f64,
+    /// The state at the car is fitted on the points up to this distance ahead of the camera.
+    pub near_fit_m: f64,
     /// Frames averaged (the paper: 8).
     pub average: usize,
     /// Ridge on the linear and quadratic coefficients (keeps short fits from diverging).
@@ -45,6 +47,7 @@ impl Default for LaneParams {
             near_m: 15.0,
             join_m: 0.8,
             attach_m: 0.5,
+            near_fit_m: 12.0,
             average: 8,
             ridge: 1e-3,
         }
@@ -255,7 +258,7 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
     }
     out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    let Some(mut fit) = fit_parallel(&s.pts, &s.stats, p.ridge) else {
+    let Some(mut fit) = fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY) else {
         out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
         return out;
     };
@@ -286,14 +289,21 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
         }
         let Some((k, side)) = best else { break };
         s.stats[k].side = side;
-        match fit_parallel(&s.pts, &s.stats, p.ridge) {
+        match fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY) {
             Some(f) => fit = f,
             None => break,
         }
     }
     out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
     let (xc, yc) = (geom.car_x, geom.car_y);
-    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (fit.eval(1, xc), fit.eval(2, xc)) else { return out };
+    // Roads change curvature (TORCS tracks are straights and arcs), and one shape fitted to 30 m
+    // of road is a compromise across the change. The state at the car (offset, heading,
+    // curvature) is therefore read from a second fit of the near points only, when there are
+    // enough of them on both sides; the curvature 10 m ahead from the fit of all points.
+    let near = fit_parallel(&s.pts, &s.stats, p.ridge, p.near_fit_m)
+        .filter(|f| f.n[0] >= p.min_cluster_pixels as u32 && f.n[1] >= p.min_cluster_pixels as u32 && f.x_max[0].min(f.x_max[1]) - f.x_min[0].max(f.x_min[1]) > 3.0)
+        .unwrap_or(fit);
+    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (near.eval(1, xc), near.eval(2, xc)) else { return out };
     if yl - yr <= 0.5 {
         // The two "lines" crossed: not a lane.
         return out;
@@ -373,7 +383,7 @@ impl ParallelFit {
 
 /// Least squares over the points of the clusters assigned to a side; normal equations of the five
 /// unknowns (F_left, F_right, D, a, e), accumulated without storing the design matrix.
-fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64) -> Option<ParallelFit> {
+fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64, x_lim: f64) -> Option<ParallelFit> {
     let mut m = Matrix5::<f64>::zeros();
     let mut b = Vector5::<f64>::zeros();
     let mut n = [0u32; 2];
@@ -381,7 +391,7 @@ fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64) -> 
     let mut x_max = [f64::NEG_INFINITY; 2];
     for &(k, x, _) in pts {
         let side = stats[k as usize].side;
-        if side == 0 || stats[k as usize].n == 0 {
+        if side == 0 || stats[k as usize].n == 0 || x > x_lim {
             continue;
         }
         let i = (side - 1) as usize;
@@ -398,7 +408,7 @@ fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64) -> 
     let w = 1.0 / (n[0] + n[1]) as f64;
     for &(k, x, y) in pts {
         let side = stats[k as usize].side;
-        if side == 0 || stats[k as usize].n == 0 {
+        if side == 0 || stats[k as usize].n == 0 || x > x_lim {
             continue;
         }
         let (l, r) = if side == 1 { (1.0, 0.0) } else { (0.0, 1.0) };
