@@ -1,15 +1,112 @@
+use anyhow::Context;
 use clap::Args as ClapArgs;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use vpd_log::ingest::{self, ImageFolder, IngestReport, IngestSources};
 
-/// Ingest camera images, radar CSV, calibration or a ROS 2 bag into a vpd MCAP log.
+/// Convert camera and radar logs into a vpd MCAP log.
+///
+/// Either an image folder (with optional radar CSV and calibration JSON) or a ROS 2 bag in MCAP
+/// storage. Bad items (unreadable images, timestamps going backwards or repeated, NaN or negative
+/// radar ranges, unparsable rows) are skipped and listed at the end; --strict fails on the first.
+/// The output appears only when the ingest succeeds.
 #[derive(ClapArgs)]
+#[command(after_help = "Examples:\n  vpd ingest --images frames/ --fps 20 --calib calib.json --radar radar.csv -o log.mcap\n  vpd ingest --ros2 my_bag/ -o log.mcap --topic-map /cam/image_raw=/camera/front")]
 pub struct Args {
+    /// Folder of PNG or JPEG frames. Timestamps from DIR/index.csv (columns file,timestamp_ns) or
+    /// from numeric file names with --fps.
+    #[arg(long, value_name = "DIR", conflicts_with = "ros2")]
+    pub images: Option<PathBuf>,
+    /// Index CSV (file,timestamp_ns) when it is not DIR/index.csv.
+    #[arg(long, value_name = "CSV", requires = "images")]
+    pub index: Option<PathBuf>,
+    /// Frame rate for numerically named frames (frame N at N/fps s).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Time of frame 0 for numerically named frames, ns since the epoch.
+    #[arg(long, default_value_t = 0)]
+    pub start_ns: u64,
+    /// Radar CSV: timestamp_ns,target_id,range_m,range_rate_mps,azimuth_rad,strength.
+    #[arg(long, value_name = "CSV", conflicts_with = "ros2")]
+    pub radar: Option<PathBuf>,
+    /// Calibration JSON: width, height, fx, fy, cx, cy (or K), camera_height_m, pitch_rad.
+    #[arg(long, value_name = "JSON", conflicts_with = "ros2")]
+    pub calib: Option<PathBuf>,
+    /// A ROS 2 bag in MCAP storage: the .mcap file or its folder.
+    #[arg(long, value_name = "BAG")]
+    pub ros2: Option<PathBuf>,
+    /// Output topic for a bag topic, SRC=DST (repeatable).
+    #[arg(long, value_name = "SRC=DST", requires = "ros2")]
+    pub topic_map: Vec<String>,
+    /// Fail on the first bad item instead of skipping it.
+    #[arg(long)]
+    pub strict: bool,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
 }
 
-pub fn run(_a: Args) -> anyhow::Result<ExitCode> {
-    anyhow::bail!("vpd ingest is being built (issue 2)")
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let pb = crate::progress::bar(0, "ingest");
+    let progress = |done: u64, total: u64| {
+        pb.set_length(total);
+        pb.set_position(done);
+    };
+    let report = if let Some(bag) = &a.ros2 {
+        let mut map = BTreeMap::new();
+        for m in &a.topic_map {
+            let (s, d) = m.split_once('=').with_context(|| format!("--topic-map {m}: expected SRC=DST"))?;
+            map.insert(s.to_string(), d.to_string());
+        }
+        ingest::ingest_ros2(bag, &a.output, &map, a.strict, &progress)?
+    } else {
+        if a.images.is_none() && a.radar.is_none() {
+            anyhow::bail!("nothing to ingest: give --images DIR and/or --radar CSV, or --ros2 BAG");
+        }
+        let src = IngestSources {
+            images: a.images.as_ref().map(|d| ImageFolder { dir: d.clone(), index: a.index.clone(), fps: a.fps, start_ns: a.start_ns, frame_id: String::new() }),
+            radar: a.radar.clone(),
+            calib: a.calib.clone(),
+            strict: a.strict,
+        };
+        ingest::ingest_files(&src, &a.output, &progress)?
+    };
+    pb.finish_and_clear();
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_report(&report);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_report(r: &IngestReport) {
+    println!("wrote {} ({} bytes) in {:.2} s", r.output.display(), r.output_bytes, r.seconds);
+    if r.seconds > 0.0 && r.input_bytes > 0 {
+        println!("input {:.1} MB at {:.1} MB/s", r.input_bytes as f64 / 1e6, r.input_bytes as f64 / 1e6 / r.seconds);
+    }
+    for (src, dst) in &r.topic_map {
+        println!("  {src} -> {dst}");
+    }
+    for (t, n) in &r.messages {
+        println!("  {t:32} {n:>7} messages");
+    }
+    if r.skipped.is_empty() {
+        println!("skipped: none");
+    } else {
+        println!("skipped:");
+        for (reason, n) in &r.skipped_by_reason {
+            println!("  {reason}: {n}");
+        }
+        for s in r.skipped.iter().take(20) {
+            println!("    {} {}: {}", s.source.display(), s.position, s.detail);
+        }
+        if r.skipped.len() > 20 {
+            println!("    ... and {} more (--json lists all)", r.skipped.len() - 20);
+        }
+    }
 }

@@ -1,1 +1,0 @@
-//! Ingest adapters (image folders, radar CSV, calibration, ROS 2 bags).

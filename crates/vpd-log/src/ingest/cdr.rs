@@ -1,0 +1,216 @@
+//! A CDR (XCDR1, as ROS 2 writes) decoder driven by parsed message definitions: decodes any
+//! message into a [`Value`] tree, borrowing byte arrays from the input.
+
+use super::ros2msg::{Arity, Field, FieldType, MessageDefs, Primitive};
+
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value<'a> {
+    Bool(bool),
+    Int(i64),
+    UInt(u64),
+    Float(f64),
+    Str(String),
+    /// `uint8[]`, `byte[]` and `char[]`: borrowed from the message.
+    Bytes(&'a [u8]),
+    Array(Vec<Value<'a>>),
+    Struct(Vec<(String, Value<'a>)>),
+}
+
+impl<'a> Value<'a> {
+    pub fn get(&self, name: &str) -> Option<&Value<'a>> {
+        match self {
+            Value::Struct(fs) => fs.iter().find(|(n, _)| n == name).map(|(_, v)| v),
+            _ => None,
+        }
+    }
+    pub fn as_f64(&self) -> Option<f64> {
+        match *self {
+            Value::Float(f) => Some(f),
+            Value::Int(i) => Some(i as f64),
+            Value::UInt(u) => Some(u as f64),
+            _ => None,
+        }
+    }
+    pub fn as_u64(&self) -> Option<u64> {
+        match *self {
+            Value::UInt(u) => Some(u),
+            Value::Int(i) if i >= 0 => Some(i as u64),
+            _ => None,
+        }
+    }
+    pub fn as_str(&self) -> Option<&str> {
+        match self {
+            Value::Str(s) => Some(s),
+            _ => None,
+        }
+    }
+    pub fn as_bytes(&self) -> Option<&'a [u8]> {
+        match *self {
+            Value::Bytes(b) => Some(b),
+            _ => None,
+        }
+    }
+    pub fn as_array(&self) -> Option<&[Value<'a>]> {
+        match self {
+            Value::Array(a) => Some(a),
+            _ => None,
+        }
+    }
+    /// Path lookup: `header.stamp.sec`.
+    pub fn path(&self, path: &str) -> Option<&Value<'a>> {
+        path.split('.').try_fold(self, |v, p| v.get(p))
+    }
+}
+
+struct Cursor<'a> {
+    buf: &'a [u8],
+    pos: usize,
+    little: bool,
+}
+
+impl<'a> Cursor<'a> {
+    fn align(&mut self, n: usize) {
+        // Alignment is relative to the end of the 4-byte encapsulation header.
+        let rel = self.pos - 4;
+        let pad = (n - rel % n) % n;
+        self.pos += pad;
+    }
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        if self.pos + n > self.buf.len() {
+            return Err(format!("CDR data ends at byte {} but {} more were needed at byte {}", self.buf.len(), n, self.pos));
+        }
+        let s = &self.buf[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+    fn read<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        self.align(N);
+        let mut b: [u8; N] = self.take(N)?.try_into().unwrap();
+        if !self.little {
+            b.reverse();
+        }
+        Ok(b)
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.read::<4>()?))
+    }
+}
+
+/// Decodes one CDR message of the definitions' root type.
+pub fn decode<'a>(defs: &MessageDefs, data: &'a [u8]) -> Result<Value<'a>, String> {
+    if data.len() < 4 {
+        return Err(format!("CDR message of {} bytes is shorter than its 4-byte header", data.len()));
+    }
+    let little = match data[1] {
+        0x01 | 0x03 => true,
+        0x00 | 0x02 => false,
+        k => return Err(format!("unknown CDR encapsulation kind 0x{k:02x}")),
+    };
+    let mut c = Cursor { buf: data, pos: 4, little };
+    decode_struct(defs, &defs.root, &mut c, 0)
+}
+
+fn decode_struct<'a>(defs: &MessageDefs, ty: &str, c: &mut Cursor<'a>, depth: usize) -> Result<Value<'a>, String> {
+    if depth > 64 {
+        return Err(format!("type {ty} nests more than 64 levels deep"));
+    }
+    let fields: &Vec<Field> = defs.types.get(ty).ok_or_else(|| format!("no definition for {ty}"))?;
+    let mut out = Vec::with_capacity(fields.len());
+    for f in fields {
+        let v = match (&f.arity, &f.ty) {
+            (Arity::Single, t) => decode_one(defs, t, c, depth)?,
+            (arity, t) => {
+                let n = match arity {
+                    Arity::Fixed(n) => *n,
+                    _ => c.u32()? as usize,
+                };
+                if matches!(t, FieldType::Primitive(Primitive::U8 | Primitive::Byte | Primitive::Char)) {
+                    Value::Bytes(c.take(n).map_err(|e| format!("field {}: {e}", f.name))?)
+                } else {
+                    // Guard against absurd lengths before allocating.
+                    if n > c.buf.len() {
+                        return Err(format!("field {}: sequence length {n} exceeds the message size", f.name));
+                    }
+                    let mut items = Vec::with_capacity(n);
+                    for _ in 0..n {
+                        items.push(decode_one(defs, t, c, depth)?);
+                    }
+                    Value::Array(items)
+                }
+            }
+        };
+        out.push((f.name.clone(), v));
+    }
+    Ok(Value::Struct(out))
+}
+
+fn decode_one<'a>(defs: &MessageDefs, t: &FieldType, c: &mut Cursor<'a>, depth: usize) -> Result<Value<'a>, String> {
+    use Primitive::*;
+    Ok(match t {
+        FieldType::Message(m) => decode_struct(defs, m, c, depth + 1)?,
+        FieldType::Primitive(p) => match p {
+            Bool => Value::Bool(c.read::<1>()?[0] != 0),
+            Byte | U8 | Char => Value::UInt(c.read::<1>()?[0] as u64),
+            I8 => Value::Int(c.read::<1>()?[0] as i8 as i64),
+            I16 => Value::Int(i16::from_le_bytes(c.read()?) as i64),
+            U16 => Value::UInt(u16::from_le_bytes(c.read()?) as u64),
+            I32 => Value::Int(i32::from_le_bytes(c.read()?) as i64),
+            U32 => Value::UInt(u32::from_le_bytes(c.read()?) as u64),
+            I64 => Value::Int(i64::from_le_bytes(c.read()?)),
+            U64 => Value::UInt(u64::from_le_bytes(c.read()?)),
+            F32 => Value::Float(f32::from_le_bytes(c.read()?) as f64),
+            F64 => Value::Float(f64::from_le_bytes(c.read()?)),
+            String => {
+                let n = c.u32()? as usize;
+                let b = c.take(n)?;
+                let b = b.strip_suffix(&[0]).unwrap_or(b);
+                Value::Str(std::string::String::from_utf8_lossy(b).into_owned())
+            }
+            WString => {
+                // wstring: uint32 count of 4-byte characters (rare; kept for completeness).
+                let n = c.u32()? as usize;
+                let b = c.take(n.saturating_mul(4))?;
+                let s: std::string::String = b
+                    .chunks_exact(4)
+                    .filter_map(|ch| char::from_u32(u32::from_le_bytes(ch.try_into().unwrap())))
+                    .take_while(|&ch| ch != '\0')
+                    .collect();
+                Value::Str(s)
+            }
+        },
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::ros2msg;
+    use super::*;
+
+    #[test]
+    fn decodes_a_header_and_bytes_with_alignment() {
+        let defs = ros2msg::parse(
+            "test_msgs/msg/T",
+            "std_msgs/Header header\nuint8 a\nfloat64 b\nuint8[] data\nint32 K=3\n================\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n================\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n",
+        )
+        .unwrap();
+        let mut m = vec![0u8, 1, 0, 0];
+        m.extend(5i32.to_le_bytes());
+        m.extend(7u32.to_le_bytes());
+        m.extend(3u32.to_le_bytes());
+        m.extend(b"ab\0");
+        m.push(9); // a at rel 15
+        m.extend([0u8; 0]); // b aligns to 8: rel 16
+        m.extend(2.5f64.to_le_bytes());
+        m.extend(2u32.to_le_bytes());
+        m.extend([1u8, 2]);
+        let v = decode(&defs, &m).unwrap();
+        assert_eq!(v.path("header.stamp.sec").unwrap().as_f64(), Some(5.0));
+        assert_eq!(v.path("header.frame_id").unwrap().as_str(), Some("ab"));
+        assert_eq!(v.get("a").unwrap().as_u64(), Some(9));
+        assert_eq!(v.get("b").unwrap().as_f64(), Some(2.5));
+        assert_eq!(v.get("data").unwrap().as_bytes(), Some(&[1u8, 2][..]));
+        // Truncated input is an error, not a panic.
+        assert!(decode(&defs, &m[..m.len() - 1]).is_err());
+        assert!(decode(&defs, &m[..3]).is_err());
+    }
+}
