@@ -76,6 +76,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         ingest::ingest_files(&src, &a.output, &progress)?
     };
     pb.finish_and_clear();
+    if report.messages.values().all(|&n| n == 0) {
+        tracing::warn!("nothing was ingested: no camera, calibration or radar data found (see the skipped items)");
+    }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -62,6 +62,7 @@ pub struct LogReader {
     path: PathBuf,
     mmap: Mmap,
     summary: Option<Summary>,
+    indexed: bool,
 }
 
 impl LogReader {
@@ -81,10 +82,25 @@ impl LogReader {
                 None
             }
         };
-        if summary.is_none() {
-            tracing::warn!("{}: no summary section; falling back to a linear scan", path.display());
-        }
-        Ok(LogReader { path, mmap, summary })
+        // The indexes are usable when every channel they mention has its Channel record in the
+        // summary (some writers leave channels only inside the chunks).
+        let indexed = match &summary {
+            None => {
+                tracing::warn!("{}: no summary section; falling back to a linear scan", path.display());
+                false
+            }
+            Some(s) if s.chunk_indexes.is_empty() => false,
+            Some(s) => {
+                let in_chunks = s.chunk_indexes.iter().all(|ci| ci.message_index_offsets.keys().all(|id| s.channels.contains_key(id)));
+                let in_stats = s.stats.as_ref().is_none_or(|st| st.channel_message_counts.keys().all(|id| s.channels.contains_key(id)));
+                let complete = !s.channels.is_empty() && in_chunks && in_stats;
+                if !complete {
+                    tracing::warn!("{}: summary lacks Channel records for indexed messages; falling back to a linear scan", path.display());
+                }
+                complete
+            }
+        };
+        Ok(LogReader { path, mmap, summary, indexed })
     }
 
     pub fn path(&self) -> &Path {
@@ -102,7 +118,7 @@ impl LogReader {
 
     /// Whether reads go through the chunk indexes (false: linear scan).
     pub fn is_indexed(&self) -> bool {
-        self.summary.as_ref().is_some_and(|s| !s.chunk_indexes.is_empty() || s.channels.is_empty())
+        self.indexed
     }
 
     /// Topic names with their schema names, from the summary or a scan.

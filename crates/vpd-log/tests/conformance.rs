@@ -1,0 +1,43 @@
+//! The reader on the foxglove/mcap conformance corpus: every variant of TenMessages (chunked or
+//! not, with or without indexes, statistics and summary) yields the same ten messages, through the
+//! indexes when the file has them and by a linear scan when it does not.
+use std::path::Path;
+use vpd_log::{LogReader, ReadFilter};
+
+#[test]
+fn ten_messages_in_every_layout() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/external/mcap/conformance/TenMessages");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    files.sort();
+    assert!(files.len() > 100);
+    let (mut indexed, mut linear) = (0, 0);
+    let mut reference: Option<Vec<(u64, Vec<u8>)>> = None;
+    for f in &files {
+        let r = LogReader::open(f).unwrap_or_else(|e| panic!("{e}"));
+        if r.is_indexed() {
+            indexed += 1;
+        } else {
+            linear += 1;
+        }
+        let mut msgs: Vec<(u64, Vec<u8>)> = r.messages(&ReadFilter::default()).unwrap().into_iter().map(|m| (m.log_time, m.data)).collect();
+        if r.is_indexed() {
+            assert!(msgs.windows(2).all(|w| w[0].0 <= w[1].0), "indexed reads come in log-time order: {}", f.display());
+        }
+        // A linear scan yields file order, which these files do not keep sorted.
+        msgs.sort();
+        assert_eq!(msgs.len(), 10, "{}", f.display());
+        match &reference {
+            None => reference = Some(msgs),
+            Some(want) => assert_eq!(&msgs, want, "{}", f.display()),
+        }
+        // A time window through whichever path applies.
+        let first = reference.as_ref().unwrap()[0].0;
+        let some = r.messages(&ReadFilter::default().between(Some(first + 1), None)).unwrap();
+        assert!(some.len() < 10, "{}", f.display());
+    }
+    assert!(indexed > 0 && linear > 0, "both read paths exercised ({indexed} indexed, {linear} linear)");
+}
