@@ -1,0 +1,1051 @@
+//! The label store: one SQLite file (WAL) with images, boxes and the history of every change.
+//!
+//! Every edit is one `BEGIN IMMEDIATE` transaction that writes the new state and a history row
+//! with the state before and after, so two writers (two browser tabs, a server and a CLI import)
+//! serialise on SQLite's lock and no edit is lost, and a killed process loses nothing it reported
+//! as saved.
+//!
+//! Boxes that came from ground truth or the model are never edited in place: an edit forks them
+//! into a person's box and retires the original (`deleted`, `replaced_by`), so what the model said
+//! stays available for evaluation.
+
+use crate::{Error, Result};
+use rusqlite::{params, Connection, OptionalExtension, Row, TransactionBehavior};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Who produced a box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Source {
+    GroundTruth,
+    Model,
+    Person,
+}
+
+impl Source {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Source::GroundTruth => "ground-truth",
+            Source::Model => "model",
+            Source::Person => "person",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Source> {
+        match s {
+            "ground-truth" => Some(Source::GroundTruth),
+            "model" => Some(Source::Model),
+            "person" => Some(Source::Person),
+            _ => None,
+        }
+    }
+    pub fn to_msg(self) -> vpd_msgs::vpd::BoxSource {
+        use vpd_msgs::vpd::BoxSource as B;
+        match self {
+            Source::GroundTruth => B::GroundTruth,
+            Source::Model => B::Model,
+            Source::Person => B::Person,
+        }
+    }
+}
+
+/// An image: a frame of an MCAP log (`log`, `topic`, `log_time`) or, when `topic` is empty, an
+/// image file at `log` (from imported annotations).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Image {
+    pub id: i64,
+    pub log: String,
+    pub topic: String,
+    pub log_time: u64,
+    pub sha256: String,
+    pub width: u32,
+    pub height: u32,
+    /// Size of the encoded image, bytes.
+    pub bytes: u64,
+    /// `png` or `jpeg` (what the log or file holds).
+    pub format: String,
+    /// A person accepted the frame (all its boxes, or that it has none).
+    pub reviewed: bool,
+}
+
+/// A box in pixels, origin at the image's top-left corner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LabelBox {
+    pub id: i64,
+    pub image_id: i64,
+    pub x: f64,
+    pub y: f64,
+    pub w: f64,
+    pub h: f64,
+    pub class_id: u32,
+    pub class_name: String,
+    pub source: Source,
+    pub score: f64,
+    pub model_sha256: String,
+    pub track_id: u32,
+    pub reviewed: bool,
+    pub deleted: bool,
+    pub replaced_by: Option<i64>,
+    /// Topic or file the box was imported from ("" when drawn in the page).
+    pub origin: String,
+    pub created_at: String,
+    pub updated_at: String,
+}
+
+/// A box to add.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NewBox {
+    pub x: f64,
+    pub y: f64,
+    pub w: f64,
+    pub h: f64,
+    #[serde(default)]
+    pub class_id: Option<u32>,
+    pub class_name: String,
+    #[serde(default = "person")]
+    pub source: Source,
+    #[serde(default = "one")]
+    pub score: f64,
+    #[serde(default)]
+    pub model_sha256: String,
+    #[serde(default)]
+    pub track_id: u32,
+    #[serde(default)]
+    pub reviewed: bool,
+    #[serde(default)]
+    pub origin: String,
+}
+
+fn person() -> Source {
+    Source::Person
+}
+fn one() -> f64 {
+    1.0
+}
+
+/// A change of geometry or class; `None` keeps the field.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BoxPatch {
+    pub x: Option<f64>,
+    pub y: Option<f64>,
+    pub w: Option<f64>,
+    pub h: Option<f64>,
+    pub class_name: Option<String>,
+    pub class_id: Option<u32>,
+}
+
+/// One row of the history.
+#[derive(Debug, Clone, Serialize)]
+pub struct Change {
+    pub id: i64,
+    pub batch: i64,
+    pub entity: String,
+    pub entity_id: i64,
+    pub action: String,
+    pub before: Option<serde_json::Value>,
+    pub after: Option<serde_json::Value>,
+    pub actor: String,
+    pub at: String,
+    pub undone: bool,
+}
+
+/// Which images to list.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ImageFilter {
+    #[default]
+    All,
+    Unreviewed,
+    /// Has an active model box scoring below the threshold.
+    LowScore,
+    /// Ground truth and the model disagree (a box of one without a match of IoU >= 0.5 in the
+    /// other, same class).
+    Disagree,
+}
+
+impl ImageFilter {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "" | "all" => Some(Self::All),
+            "unreviewed" => Some(Self::Unreviewed),
+            "low-score" => Some(Self::LowScore),
+            "disagree" => Some(Self::Disagree),
+            _ => None,
+        }
+    }
+}
+
+/// Which boxes form a set (for export, evaluation, anchors, writeback).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BoxSet {
+    /// Active boxes a person reviewed: the labels.
+    Reviewed,
+    /// Every active box.
+    Active,
+    /// Everything a source produced, including boxes later deleted or replaced by a person
+    /// (the model's original predictions). For `person`: the active person boxes.
+    Source(Source),
+}
+
+impl BoxSet {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "reviewed" => Some(Self::Reviewed),
+            "active" | "all" => Some(Self::Active),
+            // A person's truth is what a person reviewed, whoever drew the box first.
+            other => Source::parse(other).map(Self::Source),
+        }
+    }
+    fn sql(self) -> &'static str {
+        match self {
+            BoxSet::Reviewed => "deleted = 0 AND reviewed = 1",
+            BoxSet::Active => "deleted = 0",
+            BoxSet::Source(Source::Person) => "deleted = 0 AND source = 'person'",
+            BoxSet::Source(Source::Model) => "source = 'model'",
+            BoxSet::Source(Source::GroundTruth) => "source = 'ground-truth'",
+        }
+    }
+}
+
+/// Progress of the review.
+#[derive(Debug, Clone, Serialize, Default, PartialEq)]
+pub struct Progress {
+    pub images: u64,
+    pub reviewed_images: u64,
+    pub active_boxes: u64,
+    pub reviewed_boxes: u64,
+}
+
+const SCHEMA: &str = r#"
+CREATE TABLE IF NOT EXISTS images (
+    id        INTEGER PRIMARY KEY,
+    log       TEXT NOT NULL,
+    topic     TEXT NOT NULL,
+    log_time  INTEGER NOT NULL,
+    sha256    TEXT NOT NULL,
+    width     INTEGER NOT NULL,
+    height    INTEGER NOT NULL,
+    bytes     INTEGER NOT NULL,
+    format    TEXT NOT NULL,
+    reviewed  INTEGER NOT NULL DEFAULT 0,
+    UNIQUE (log, topic, log_time)
+);
+CREATE INDEX IF NOT EXISTS images_sha256 ON images (sha256);
+CREATE TABLE IF NOT EXISTS boxes (
+    id           INTEGER PRIMARY KEY,
+    image_id     INTEGER NOT NULL REFERENCES images (id),
+    x            REAL NOT NULL,
+    y            REAL NOT NULL,
+    w            REAL NOT NULL,
+    h            REAL NOT NULL,
+    class_id     INTEGER NOT NULL,
+    class_name   TEXT NOT NULL,
+    source       TEXT NOT NULL CHECK (source IN ('ground-truth', 'model', 'person')),
+    score        REAL NOT NULL,
+    model_sha256 TEXT NOT NULL DEFAULT '',
+    track_id     INTEGER NOT NULL DEFAULT 0,
+    reviewed     INTEGER NOT NULL DEFAULT 0,
+    deleted      INTEGER NOT NULL DEFAULT 0,
+    replaced_by  INTEGER REFERENCES boxes (id),
+    origin       TEXT NOT NULL DEFAULT '',
+    created_at   TEXT NOT NULL,
+    updated_at   TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS boxes_image ON boxes (image_id);
+CREATE TABLE IF NOT EXISTS history (
+    id        INTEGER PRIMARY KEY,
+    batch     INTEGER NOT NULL,
+    entity    TEXT NOT NULL,
+    entity_id INTEGER NOT NULL,
+    image_id  INTEGER NOT NULL,
+    action    TEXT NOT NULL,
+    before    TEXT,
+    after     TEXT,
+    actor     TEXT NOT NULL,
+    at        TEXT NOT NULL,
+    undone    INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS history_image ON history (image_id, batch);
+"#;
+
+const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
+const BOX_COLS: &str = "id, image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
+     track_id, reviewed, deleted, replaced_by, origin, created_at, updated_at";
+const IMAGE_COLS: &str = "id, log, topic, log_time, sha256, width, height, bytes, format, reviewed";
+
+/// A connection to a label store.
+pub struct Store {
+    conn: Connection,
+    path: PathBuf,
+}
+
+impl Store {
+    /// Opens the store at `path`, creating it (and its tables) when `create` is set.
+    pub fn open(path: impl AsRef<Path>, create: bool) -> Result<Store> {
+        let path = path.as_ref().to_path_buf();
+        if !create && !path.exists() {
+            return Err(Error::NotFound(format!(
+                "label store {} does not exist (vpd label import creates one)",
+                path.display()
+            )));
+        }
+        let sql = |e| Error::Sql { path: path.clone(), source: e };
+        let conn = Connection::open(&path).map_err(sql)?;
+        // Concurrent writers wait for the lock instead of failing.
+        conn.busy_timeout(Duration::from_secs(30)).map_err(sql)?;
+        let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0)).map_err(sql)?;
+        if !mode.eq_ignore_ascii_case("wal") {
+            tracing::warn!("{}: journal mode is {mode}, not WAL", path.display());
+        }
+        // FULL: a committed edit survives power loss too, not only a killed process.
+        conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;").map_err(sql)?;
+        conn.execute_batch(SCHEMA).map_err(sql)?;
+        Ok(Store { conn, path })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn sql(&self, e: rusqlite::Error) -> Error {
+        Error::Sql { path: self.path.clone(), source: e }
+    }
+
+    /// Runs `f` in one immediate transaction, with a fresh history batch number.
+    fn edit<T>(&mut self, f: impl FnOnce(&Tx) -> Result<T>) -> Result<T> {
+        let path = self.path.clone();
+        let sql = |e| Error::Sql { path: path.clone(), source: e };
+        let tx = self.conn.transaction_with_behavior(TransactionBehavior::Immediate).map_err(sql)?;
+        let batch: i64 = tx
+            .query_row("SELECT COALESCE(MAX(batch), 0) + 1 FROM history", [], |r| r.get(0))
+            .map_err(sql)?;
+        let t = Tx { tx: &tx, batch, path: &path };
+        let out = f(&t)?;
+        tx.commit().map_err(sql)?;
+        Ok(out)
+    }
+
+    // ---- images ----
+
+    /// Adds an image, or returns the id of the one already stored for (log, topic, log_time).
+    pub fn add_image(&mut self, img: &Image) -> Result<(i64, bool)> {
+        self.edit(|t| t.add_image(img))
+    }
+
+    /// Runs several additions in one transaction (an import is one edit).
+    pub fn batch<T>(&mut self, f: impl FnOnce(&Tx) -> Result<T>) -> Result<T> {
+        self.edit(f)
+    }
+
+    pub fn image(&self, id: i64) -> Result<Image> {
+        self.conn
+            .query_row(&format!("SELECT {IMAGE_COLS} FROM images WHERE id = ?1"), [id], image_row)
+            .optional()
+            .map_err(|e| self.sql(e))?
+            .ok_or_else(|| Error::NotFound(format!("no image {id} in {}", self.path.display())))
+    }
+
+    pub fn images(&self) -> Result<Vec<Image>> {
+        let mut st = self
+            .conn
+            .prepare(&format!("SELECT {IMAGE_COLS} FROM images ORDER BY log, topic, log_time, id"))
+            .map_err(|e| self.sql(e))?;
+        let rows = st.query_map([], image_row).map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+
+    pub fn images_by_sha256(&self, sha: &str) -> Result<Vec<Image>> {
+        let mut st = self
+            .conn
+            .prepare(&format!("SELECT {IMAGE_COLS} FROM images WHERE sha256 = ?1 ORDER BY id"))
+            .map_err(|e| self.sql(e))?;
+        let rows = st.query_map([sha], image_row).map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+
+    /// Images passing `filter`, in review order. `low_score` is the threshold of
+    /// [`ImageFilter::LowScore`].
+    pub fn filtered_images(&self, filter: ImageFilter, low_score: f64) -> Result<Vec<Image>> {
+        let all = self.images()?;
+        Ok(match filter {
+            ImageFilter::All => all,
+            ImageFilter::Unreviewed => all.into_iter().filter(|i| !i.reviewed).collect(),
+            ImageFilter::LowScore => {
+                let mut keep = Vec::new();
+                for i in all {
+                    let n: i64 = self
+                        .conn
+                        .query_row(
+                            "SELECT COUNT(*) FROM boxes WHERE image_id = ?1 AND deleted = 0 \
+                             AND source = 'model' AND score < ?2",
+                            params![i.id, low_score],
+                            |r| r.get(0),
+                        )
+                        .map_err(|e| self.sql(e))?;
+                    if n > 0 {
+                        keep.push(i);
+                    }
+                }
+                keep
+            }
+            ImageFilter::Disagree => {
+                let mut keep = Vec::new();
+                for i in all {
+                    let b = self.boxes(i.id)?;
+                    let gt: Vec<&LabelBox> = b.iter().filter(|b| b.source == Source::GroundTruth).collect();
+                    let md: Vec<&LabelBox> = b.iter().filter(|b| b.source == Source::Model).collect();
+                    let unmatched = |a: &[&LabelBox], o: &[&LabelBox]| {
+                        a.iter().any(|x| !o.iter().any(|y| y.class_name == x.class_name && iou(x, y) >= 0.5))
+                    };
+                    if unmatched(&gt, &md) || unmatched(&md, &gt) {
+                        keep.push(i);
+                    }
+                }
+                keep
+            }
+        })
+    }
+
+    /// Marks the image reviewed and every active box on it accepted.
+    pub fn accept_image(&mut self, image_id: i64, actor: &str) -> Result<Image> {
+        self.image(image_id)?;
+        self.edit(|t| {
+            let before = t.image(image_id)?;
+            let boxes = t.boxes_where("image_id = ?1 AND deleted = 0 AND reviewed = 0", params![image_id])?;
+            for b in boxes {
+                let mut a = b.clone();
+                a.reviewed = true;
+                t.write_box(&a)?;
+                t.history("box", b.id, image_id, "accept", Some(&b), Some(&t.box_(b.id)?), actor)?;
+            }
+            t.exec("UPDATE images SET reviewed = 1 WHERE id = ?1", params![image_id])?;
+            let after = t.image(image_id)?;
+            t.history("image", image_id, image_id, "accept", Some(&before), Some(&after), actor)?;
+            Ok(after)
+        })
+    }
+
+    // ---- boxes ----
+
+    pub fn boxes(&self, image_id: i64) -> Result<Vec<LabelBox>> {
+        self.boxes_where("image_id = ?1 AND deleted = 0", params![image_id])
+    }
+
+    /// Every box of `set`, ordered by image then id.
+    pub fn box_set(&self, set: BoxSet) -> Result<Vec<LabelBox>> {
+        self.boxes_where(set.sql(), [])
+    }
+
+    /// Every box, deleted ones too.
+    pub fn all_boxes(&self) -> Result<Vec<LabelBox>> {
+        self.boxes_where("1", [])
+    }
+
+    fn boxes_where(&self, cond: &str, p: impl rusqlite::Params) -> Result<Vec<LabelBox>> {
+        let mut st = self
+            .conn
+            .prepare(&format!("SELECT {BOX_COLS} FROM boxes WHERE {cond} ORDER BY image_id, id"))
+            .map_err(|e| self.sql(e))?;
+        let rows = st.query_map(p, box_row).map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+
+    pub fn get_box(&self, id: i64) -> Result<LabelBox> {
+        self.conn
+            .query_row(&format!("SELECT {BOX_COLS} FROM boxes WHERE id = ?1"), [id], box_row)
+            .optional()
+            .map_err(|e| self.sql(e))?
+            .ok_or_else(|| Error::NotFound(format!("no box {id} in {}", self.path.display())))
+    }
+
+    /// Adds a box to an image.
+    pub fn add_box(&mut self, image_id: i64, b: &NewBox, actor: &str) -> Result<LabelBox> {
+        self.image(image_id)?;
+        self.edit(|t| t.add_box(image_id, b, actor))
+    }
+
+    /// Changes a box's geometry or class. A ground-truth or model box is forked into a reviewed
+    /// person box; a person's box is changed in place. Returns the box as it now is.
+    pub fn update_box(&mut self, id: i64, p: &BoxPatch, actor: &str) -> Result<LabelBox> {
+        self.get_box(id)?;
+        check_patch(p)?;
+        // Read inside the transaction: a concurrent edit of another field must not be undone.
+        self.edit(|t| {
+            let cur = t.box_(id)?;
+            if cur.deleted {
+                return Err(Error::NotFound(format!("box {id} was deleted")));
+            }
+            let class_id = match (&p.class_name, p.class_id) {
+                (_, Some(c)) => c,
+                (Some(n), None) if *n != cur.class_name => t.class_id_for(n)?,
+                _ => cur.class_id,
+            };
+            let mut n = cur.clone();
+            n.x = p.x.unwrap_or(cur.x);
+            n.y = p.y.unwrap_or(cur.y);
+            n.w = p.w.unwrap_or(cur.w);
+            n.h = p.h.unwrap_or(cur.h);
+            n.class_name = p.class_name.clone().unwrap_or(cur.class_name.clone());
+            n.class_id = class_id;
+            if cur.source == Source::Person {
+                n.reviewed = true;
+                t.write_box(&n)?;
+                t.history("box", id, cur.image_id, "update", Some(&cur), Some(&t.box_(id)?), actor)?;
+                t.box_(id)
+            } else {
+                let nb = NewBox {
+                    x: n.x,
+                    y: n.y,
+                    w: n.w,
+                    h: n.h,
+                    class_id: Some(n.class_id),
+                    class_name: n.class_name.clone(),
+                    source: Source::Person,
+                    score: 1.0,
+                    model_sha256: String::new(),
+                    track_id: cur.track_id,
+                    reviewed: true,
+                    origin: String::new(),
+                };
+                let created = t.add_box(cur.image_id, &nb, actor)?;
+                let mut old = cur.clone();
+                old.deleted = true;
+                old.replaced_by = Some(created.id);
+                t.write_box(&old)?;
+                t.history("box", id, cur.image_id, "replace", Some(&cur), Some(&t.box_(id)?), actor)?;
+                Ok(created)
+            }
+        })
+    }
+
+    pub fn delete_box(&mut self, id: i64, actor: &str) -> Result<()> {
+        self.get_box(id)?;
+        self.edit(|t| {
+            let cur = t.box_(id)?;
+            if cur.deleted {
+                return Ok(());
+            }
+            let mut d = cur.clone();
+            d.deleted = true;
+            t.write_box(&d)?;
+            t.history("box", id, cur.image_id, "delete", Some(&cur), Some(&t.box_(id)?), actor)
+        })
+    }
+
+    pub fn accept_box(&mut self, id: i64, actor: &str) -> Result<LabelBox> {
+        self.get_box(id)?;
+        self.edit(|t| {
+            let cur = t.box_(id)?;
+            let mut a = cur.clone();
+            a.reviewed = true;
+            t.write_box(&a)?;
+            let after = t.box_(id)?;
+            t.history("box", id, cur.image_id, "accept", Some(&cur), Some(&after), actor)?;
+            Ok(after)
+        })
+    }
+
+    /// Undoes the latest edit not yet undone (on `image_id` when given): restores every row of
+    /// its batch to its state before. Imports are not undone. Returns the image id it touched.
+    pub fn undo(&mut self, image_id: Option<i64>, actor: &str) -> Result<Option<i64>> {
+        self.edit(|t| {
+            let cond = if image_id.is_some() { "AND image_id = ?1" } else { "AND ?1 IS NULL" };
+            let batch: Option<i64> = t
+                .tx
+                .query_row(
+                    &format!(
+                        "SELECT MAX(batch) FROM history WHERE undone = 0 AND action NOT IN ('import', 'undo') {cond}"
+                    ),
+                    params![image_id],
+                    |r| r.get(0),
+                )
+                .map_err(|e| t.sql(e))?;
+            let Some(batch) = batch else { return Ok(None) };
+            let mut st = t
+                .tx
+                .prepare("SELECT id, entity, entity_id, image_id, before FROM history WHERE batch = ?1 ORDER BY id DESC")
+                .map_err(|e| t.sql(e))?;
+            let rows: Vec<(i64, String, i64, i64, Option<String>)> = st
+                .query_map([batch], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+                .map_err(|e| t.sql(e))?
+                .collect::<Result<_, _>>()
+                .map_err(|e| t.sql(e))?;
+            let mut touched = None;
+            for (hid, entity, eid, img, before) in rows {
+                touched = Some(img);
+                match (entity.as_str(), before) {
+                    ("box", Some(b)) => {
+                        let b: LabelBox = serde_json::from_str(&b).map_err(|e| {
+                            Error::invalid(t.path, format!("history row {hid}"), format!("bad box JSON: {e}"))
+                        })?;
+                        let now = t.box_(eid)?;
+                        t.write_box(&b)?;
+                        t.history("box", eid, img, "undo", Some(&now), Some(&t.box_(eid)?), actor)?;
+                    }
+                    ("box", None) => {
+                        // Undo of a creation: retire the box (rows stay, the history refers to them).
+                        let now = t.box_(eid)?;
+                        let mut d = now.clone();
+                        d.deleted = true;
+                        t.write_box(&d)?;
+                        t.history("box", eid, img, "undo", Some(&now), Some(&t.box_(eid)?), actor)?;
+                    }
+                    ("image", Some(b)) => {
+                        let b: Image = serde_json::from_str(&b).map_err(|e| {
+                            Error::invalid(t.path, format!("history row {hid}"), format!("bad image JSON: {e}"))
+                        })?;
+                        let now = t.image(eid)?;
+                        t.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![b.reviewed, eid])?;
+                        t.history("image", eid, img, "undo", Some(&now), Some(&t.image(eid)?), actor)?;
+                    }
+                    _ => {}
+                }
+            }
+            t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![batch])?;
+            Ok(touched)
+        })
+    }
+
+    pub fn history(&self, image_id: Option<i64>) -> Result<Vec<Change>> {
+        let mut st = self
+            .conn
+            .prepare(
+                "SELECT id, batch, entity, entity_id, action, before, after, actor, at, undone FROM history \
+                 WHERE ?1 IS NULL OR image_id = ?1 ORDER BY id",
+            )
+            .map_err(|e| self.sql(e))?;
+        let rows = st
+            .query_map(params![image_id], |r| {
+                let j = |s: Option<String>| s.and_then(|s| serde_json::from_str(&s).ok());
+                Ok(Change {
+                    id: r.get(0)?,
+                    batch: r.get(1)?,
+                    entity: r.get(2)?,
+                    entity_id: r.get(3)?,
+                    action: r.get(4)?,
+                    before: j(r.get(5)?),
+                    after: j(r.get(6)?),
+                    actor: r.get(7)?,
+                    at: r.get(8)?,
+                    undone: r.get(9)?,
+                })
+            })
+            .map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+
+    /// Class names by id, from every box in the store.
+    pub fn classes(&self) -> Result<Vec<(u32, String)>> {
+        let mut st = self
+            .conn
+            .prepare("SELECT DISTINCT class_id, class_name FROM boxes ORDER BY class_id, class_name")
+            .map_err(|e| self.sql(e))?;
+        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+
+    pub fn progress(&self) -> Result<Progress> {
+        let q = |s: &str| -> Result<u64> {
+            self.conn.query_row(s, [], |r| r.get::<_, i64>(0)).map(|v| v as u64).map_err(|e| self.sql(e))
+        };
+        Ok(Progress {
+            images: q("SELECT COUNT(*) FROM images")?,
+            reviewed_images: q("SELECT COUNT(*) FROM images WHERE reviewed = 1")?,
+            active_boxes: q("SELECT COUNT(*) FROM boxes WHERE deleted = 0")?,
+            reviewed_boxes: q("SELECT COUNT(*) FROM boxes WHERE deleted = 0 AND reviewed = 1")?,
+        })
+    }
+
+    /// The distinct logs the store's images come from (and image files, for file images).
+    pub fn sources(&self) -> Result<Vec<String>> {
+        let mut st = self.conn.prepare("SELECT DISTINCT log FROM images ORDER BY log").map_err(|e| self.sql(e))?;
+        let rows = st.query_map([], |r| r.get(0)).map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+}
+
+fn check_patch(p: &BoxPatch) -> Result<()> {
+    for (name, v) in [("x", p.x), ("y", p.y), ("w", p.w), ("h", p.h)] {
+        if let Some(v) = v {
+            if !v.is_finite() || (matches!(name, "w" | "h") && v <= 0.0) {
+                return Err(Error::Usage(format!("box {name} must be a finite number{}, got {v}",
+                    if matches!(name, "w" | "h") { " above 0" } else { "" })));
+            }
+        }
+    }
+    Ok(())
+}
+
+pub(crate) fn check_new(b: &NewBox) -> Result<()> {
+    check_patch(&BoxPatch { x: Some(b.x), y: Some(b.y), w: Some(b.w), h: Some(b.h), ..Default::default() })?;
+    if b.class_name.is_empty() {
+        return Err(Error::Usage("a box needs a class name".into()));
+    }
+    Ok(())
+}
+
+/// IoU of two boxes (continuous coordinates, as pycocotools).
+pub fn iou(a: &LabelBox, b: &LabelBox) -> f64 {
+    iou_xywh([a.x, a.y, a.w, a.h], [b.x, b.y, b.w, b.h])
+}
+
+pub fn iou_xywh(a: [f64; 4], b: [f64; 4]) -> f64 {
+    let iw = (a[0] + a[2]).min(b[0] + b[2]) - a[0].max(b[0]);
+    let ih = (a[1] + a[3]).min(b[1] + b[3]) - a[1].max(b[1]);
+    if iw <= 0.0 || ih <= 0.0 {
+        return 0.0;
+    }
+    let inter = iw * ih;
+    let union = a[2] * a[3] + b[2] * b[3] - inter;
+    if union <= 0.0 {
+        0.0
+    } else {
+        inter / union
+    }
+}
+
+fn image_row(r: &Row) -> rusqlite::Result<Image> {
+    Ok(Image {
+        id: r.get(0)?,
+        log: r.get(1)?,
+        topic: r.get(2)?,
+        log_time: r.get::<_, i64>(3)? as u64,
+        sha256: r.get(4)?,
+        width: r.get(5)?,
+        height: r.get(6)?,
+        bytes: r.get::<_, i64>(7)? as u64,
+        format: r.get(8)?,
+        reviewed: r.get(9)?,
+    })
+}
+
+fn box_row(r: &Row) -> rusqlite::Result<LabelBox> {
+    let s: String = r.get(8)?;
+    Ok(LabelBox {
+        id: r.get(0)?,
+        image_id: r.get(1)?,
+        x: r.get(2)?,
+        y: r.get(3)?,
+        w: r.get(4)?,
+        h: r.get(5)?,
+        class_id: r.get(6)?,
+        class_name: r.get(7)?,
+        source: Source::parse(&s).ok_or_else(|| {
+            rusqlite::Error::FromSqlConversionFailure(8, rusqlite::types::Type::Text, format!("bad source {s}").into())
+        })?,
+        score: r.get(9)?,
+        model_sha256: r.get(10)?,
+        track_id: r.get(11)?,
+        reviewed: r.get(12)?,
+        deleted: r.get(13)?,
+        replaced_by: r.get(14)?,
+        origin: r.get(15)?,
+        created_at: r.get(16)?,
+        updated_at: r.get(17)?,
+    })
+}
+
+/// An open edit: one transaction and its history batch.
+pub struct Tx<'a> {
+    tx: &'a rusqlite::Transaction<'a>,
+    batch: i64,
+    path: &'a Path,
+}
+
+impl Tx<'_> {
+    fn sql(&self, e: rusqlite::Error) -> Error {
+        Error::Sql { path: self.path.to_path_buf(), source: e }
+    }
+    fn exec(&self, s: &str, p: impl rusqlite::Params) -> Result<usize> {
+        self.tx.execute(s, p).map_err(|e| self.sql(e))
+    }
+
+    /// Adds an image unless (log, topic, log_time) is stored; returns its id and whether it is new.
+    pub fn add_image(&self, img: &Image) -> Result<(i64, bool)> {
+        let found: Option<i64> = self
+            .tx
+            .query_row(
+                "SELECT id FROM images WHERE log = ?1 AND topic = ?2 AND log_time = ?3",
+                params![img.log, img.topic, img.log_time as i64],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(|e| self.sql(e))?;
+        if let Some(id) = found {
+            return Ok((id, false));
+        }
+        self.exec(
+            "INSERT INTO images (log, topic, log_time, sha256, width, height, bytes, format, reviewed) \
+             VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9)",
+            params![
+                img.log,
+                img.topic,
+                img.log_time as i64,
+                img.sha256,
+                img.width,
+                img.height,
+                img.bytes as i64,
+                img.format,
+                img.reviewed
+            ],
+        )?;
+        Ok((self.tx.last_insert_rowid(), true))
+    }
+
+    pub fn image(&self, id: i64) -> Result<Image> {
+        self.tx
+            .query_row(&format!("SELECT {IMAGE_COLS} FROM images WHERE id = ?1"), [id], image_row)
+            .map_err(|e| self.sql(e))
+    }
+
+    pub fn set_image_reviewed(&self, id: i64, reviewed: bool) -> Result<()> {
+        self.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![reviewed, id]).map(|_| ())
+    }
+
+    fn box_(&self, id: i64) -> Result<LabelBox> {
+        self.tx
+            .query_row(&format!("SELECT {BOX_COLS} FROM boxes WHERE id = ?1"), [id], box_row)
+            .map_err(|e| self.sql(e))
+    }
+
+    fn boxes_where(&self, cond: &str, p: impl rusqlite::Params) -> Result<Vec<LabelBox>> {
+        let mut st = self
+            .tx
+            .prepare(&format!("SELECT {BOX_COLS} FROM boxes WHERE {cond} ORDER BY id"))
+            .map_err(|e| self.sql(e))?;
+        let rows = st.query_map(p, box_row).map_err(|e| self.sql(e))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
+    }
+
+    /// Whether the image already holds boxes imported from `origin` as `source`.
+    pub fn has_boxes_from(&self, image_id: i64, source: Source, origin: &str) -> Result<bool> {
+        self.tx
+            .query_row(
+                "SELECT EXISTS (SELECT 1 FROM boxes WHERE image_id = ?1 AND source = ?2 AND origin = ?3)",
+                params![image_id, source.as_str(), origin],
+                |r| r.get(0),
+            )
+            .map_err(|e| self.sql(e))
+    }
+
+    /// The id of a class name: the one in use, else the next free one.
+    pub fn class_id_for(&self, name: &str) -> Result<u32> {
+        let found: Option<u32> = self
+            .tx
+            .query_row("SELECT MIN(class_id) FROM boxes WHERE class_name = ?1", [name], |r| r.get(0))
+            .map_err(|e| self.sql(e))?;
+        match found {
+            Some(c) => Ok(c),
+            None => self
+                .tx
+                .query_row("SELECT COALESCE(MAX(class_id) + 1, 0) FROM boxes", [], |r| r.get(0))
+                .map_err(|e| self.sql(e)),
+        }
+    }
+
+    /// Adds a box (with a history row; action `import` when it has an origin).
+    pub fn add_box(&self, image_id: i64, b: &NewBox, actor: &str) -> Result<LabelBox> {
+        check_new(b)?;
+        let class_id = match b.class_id {
+            Some(c) => c,
+            None => self.class_id_for(&b.class_name)?,
+        };
+        self.exec(
+            &format!(
+                "INSERT INTO boxes (image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
+                 track_id, reviewed, origin, created_at, updated_at) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, {NOW}, {NOW})"
+            ),
+            params![
+                image_id,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                class_id,
+                b.class_name,
+                b.source.as_str(),
+                b.score,
+                b.model_sha256,
+                b.track_id,
+                b.reviewed,
+                b.origin
+            ],
+        )?;
+        let id = self.tx.last_insert_rowid();
+        let after = self.box_(id)?;
+        let action = if b.origin.is_empty() { "create" } else { "import" };
+        self.history("box", id, image_id, action, None::<&LabelBox>, Some(&after), actor)?;
+        Ok(after)
+    }
+
+    fn write_box(&self, b: &LabelBox) -> Result<()> {
+        self.exec(
+            &format!(
+                "UPDATE boxes SET x = ?2, y = ?3, w = ?4, h = ?5, class_id = ?6, class_name = ?7, reviewed = ?8, \
+                 deleted = ?9, replaced_by = ?10, updated_at = {NOW} WHERE id = ?1"
+            ),
+            params![b.id, b.x, b.y, b.w, b.h, b.class_id, b.class_name, b.reviewed, b.deleted, b.replaced_by],
+        )
+        .map(|_| ())
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn history<T: Serialize>(
+        &self,
+        entity: &str,
+        entity_id: i64,
+        image_id: i64,
+        action: &str,
+        before: Option<&T>,
+        after: Option<&T>,
+        actor: &str,
+    ) -> Result<()> {
+        let j = |v: Option<&T>| v.map(|v| serde_json::to_string(v).expect("plain structs serialise"));
+        self.exec(
+            &format!(
+                "INSERT INTO history (batch, entity, entity_id, image_id, action, before, after, actor, at) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, {NOW})"
+            ),
+            params![self.batch, entity, entity_id, image_id, action, j(before), j(after), actor],
+        )
+        .map(|_| ())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) fn img(log: &str, t: u64) -> Image {
+        Image {
+            id: 0,
+            log: log.into(),
+            topic: "/camera/front".into(),
+            log_time: t,
+            sha256: format!("{t:064x}"),
+            width: 100,
+            height: 80,
+            bytes: 10,
+            format: "png".into(),
+            reviewed: false,
+        }
+    }
+
+    fn nb(x: f64, source: Source) -> NewBox {
+        NewBox {
+            x,
+            y: 5.0,
+            w: 10.0,
+            h: 20.0,
+            class_id: None,
+            class_name: "car".into(),
+            source,
+            score: 0.9,
+            model_sha256: String::new(),
+            track_id: 0,
+            reviewed: false,
+            origin: String::new(),
+        }
+    }
+
+    #[test]
+    fn edits_history_and_undo() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (im, new) = s.add_image(&img("a.mcap", 1)).unwrap();
+        assert!(new);
+        assert_eq!(s.add_image(&img("a.mcap", 1)).unwrap(), (im, false));
+        let b = s.add_box(im, &nb(1.0, Source::Person), "t").unwrap();
+        assert_eq!(b.class_id, 0);
+        let moved = s.update_box(b.id, &BoxPatch { x: Some(7.0), ..Default::default() }, "t").unwrap();
+        assert_eq!((moved.id, moved.x), (b.id, 7.0));
+        assert_eq!(s.undo(Some(im), "t").unwrap(), Some(im));
+        assert_eq!(s.get_box(b.id).unwrap().x, 1.0);
+        s.delete_box(b.id, "t").unwrap();
+        assert!(s.boxes(im).unwrap().is_empty());
+        s.undo(None, "t").unwrap();
+        assert_eq!(s.boxes(im).unwrap().len(), 1);
+        // create, update, delete, their undos
+        let h = s.history(Some(im)).unwrap();
+        assert_eq!(h.iter().filter(|c| c.action == "undo").count(), 2);
+        assert!(h.iter().filter(|c| c.action != "undo").all(|c| c.undone || c.action == "create"));
+    }
+
+    #[test]
+    fn model_boxes_fork_on_edit_and_stay_for_evaluation() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let m = s.add_box(im, &nb(1.0, Source::Model), "t").unwrap();
+        let p = s.update_box(m.id, &BoxPatch { w: Some(30.0), class_name: Some("truck".into()), ..Default::default() }, "t").unwrap();
+        assert_ne!(p.id, m.id);
+        assert_eq!((p.source, p.reviewed, p.w, p.class_id), (Source::Person, true, 30.0, 1));
+        let old = s.get_box(m.id).unwrap();
+        assert!(old.deleted);
+        assert_eq!(old.replaced_by, Some(p.id));
+        assert_eq!(s.box_set(BoxSet::Source(Source::Model)).unwrap().len(), 1);
+        assert_eq!(s.box_set(BoxSet::Reviewed).unwrap(), vec![p.clone()]);
+        // One undo reverts the fork as a whole.
+        s.undo(Some(im), "t").unwrap();
+        let active = s.boxes(im).unwrap();
+        assert_eq!(active.len(), 1);
+        assert_eq!(active[0].id, m.id);
+        assert!(s.update_box(m.id, &BoxPatch { w: Some(-1.0), ..Default::default() }, "t").is_err());
+    }
+
+    #[test]
+    fn accept_image_and_progress() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (a, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let (_b, _) = s.add_image(&img("a.mcap", 2)).unwrap();
+        s.add_box(a, &nb(1.0, Source::GroundTruth), "t").unwrap();
+        s.add_box(a, &nb(50.0, Source::Model), "t").unwrap();
+        assert_eq!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().len(), 1);
+        s.accept_image(a, "t").unwrap();
+        let p = s.progress().unwrap();
+        assert_eq!(p, Progress { images: 2, reviewed_images: 1, active_boxes: 2, reviewed_boxes: 2 });
+        assert_eq!(s.filtered_images(ImageFilter::Unreviewed, 0.5).unwrap().len(), 1);
+        s.undo(Some(a), "t").unwrap();
+        assert_eq!(s.progress().unwrap().reviewed_boxes, 0);
+    }
+
+    #[test]
+    fn two_concurrent_writers_lose_no_edit() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("s.db");
+        let mut s = Store::open(&path, true).unwrap();
+        let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let shared = s.add_box(im, &nb(0.0, Source::Person), "t").unwrap();
+        let threads: Vec<_> = (0..2)
+            .map(|k| {
+                let path = path.clone();
+                std::thread::spawn(move || {
+                    let mut s = Store::open(&path, false).unwrap();
+                    for i in 0..100 {
+                        s.add_box(im, &nb(i as f64, Source::Person), &format!("w{k}")).unwrap();
+                        // Both writers edit the same box, each its own field.
+                        let p = if k == 0 {
+                            BoxPatch { x: Some(i as f64), ..Default::default() }
+                        } else {
+                            BoxPatch { y: Some(i as f64), ..Default::default() }
+                        };
+                        s.update_box(shared.id, &p, &format!("w{k}")).unwrap();
+                    }
+                })
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        let s = Store::open(&path, false).unwrap();
+        assert_eq!(s.boxes(im).unwrap().len(), 201);
+        let b = s.get_box(shared.id).unwrap();
+        assert_eq!((b.x, b.y), (99.0, 99.0));
+        let h = s.history(Some(im)).unwrap();
+        assert_eq!(h.len(), 1 + 400);
+        let batches: std::collections::BTreeSet<i64> = h.iter().map(|c| c.batch).collect();
+        assert_eq!(batches.len(), 401);
+    }
+}
