@@ -6,6 +6,7 @@
 //! of the model against the labels, computed as pycocotools does.
 
 mod error;
+pub mod formats;
 pub mod logs;
 pub mod store;
 
