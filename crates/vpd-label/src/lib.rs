@@ -5,7 +5,10 @@
 //! reviewed boxes back into a log; anchor boxes by k-means with IoU distance; and recall and AP@0.5
 //! of the model against the labels, computed as pycocotools does.
 
+pub mod anchors;
 mod error;
+pub mod eval;
+pub mod exchange;
 pub mod formats;
 pub mod logs;
 pub mod store;
@@ -13,3 +16,5 @@ pub mod store;
 pub use error::{Error, Result};
 pub use logs::{import_log, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport};
 pub use store::{BoxPatch, BoxSet, Image, ImageFilter, LabelBox, NewBox, Progress, Source, Store};
+pub use exchange::{export, import_annotations};
+pub use formats::Format;
