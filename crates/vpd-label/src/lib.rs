@@ -12,6 +12,7 @@ pub mod exchange;
 pub mod formats;
 pub mod logs;
 pub mod store;
+pub mod writeback;
 
 pub use error::{Error, Result};
 pub use logs::{import_log, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport};
