@@ -11,6 +11,7 @@ pub mod eval;
 pub mod exchange;
 pub mod formats;
 pub mod logs;
+pub mod serve;
 pub mod store;
 pub mod writeback;
 

@@ -1,0 +1,346 @@
+//! `vpd label serve`: the review page and its JSON API, on 127.0.0.1 unless told otherwise.
+//!
+//! One thread answers requests in turn with one store connection; every edit the page makes is
+//! one committed transaction before the reply, so a killed server loses nothing the page was told
+//! was saved. Images are read from the logs (or files) the store's images name and from nowhere
+//! else: a request for any other path is refused.
+
+use crate::logs::ImageSource;
+use crate::store::{BoxPatch, ImageFilter, NewBox, Store};
+use crate::{Error, Result};
+use serde_json::{json, Value};
+use std::collections::HashSet;
+use std::io::Read;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use tiny_http::{Header, Method, Request, Response};
+
+/// The page: one self-contained file, no build step, nothing fetched from the network.
+pub const PAGE: &str = include_str!("page.html");
+
+/// Largest request body accepted (a box is a few hundred bytes).
+const MAX_BODY: usize = 1 << 20;
+
+pub struct Server {
+    http: Arc<tiny_http::Server>,
+    store: Store,
+    images: ImageSource,
+    addr: SocketAddr,
+    /// Canonical paths of every log and image file the store's images come from.
+    allowed: HashSet<String>,
+}
+
+/// Stops a running [`Server`] from another thread.
+#[derive(Clone)]
+pub struct StopHandle(Arc<tiny_http::Server>);
+
+impl StopHandle {
+    pub fn stop(&self) {
+        self.0.unblock();
+    }
+}
+
+struct Reply {
+    status: u16,
+    body: Vec<u8>,
+    mime: &'static str,
+}
+
+fn json_reply(status: u16, v: Value) -> Reply {
+    Reply { status, body: serde_json::to_vec(&v).expect("json"), mime: "application/json" }
+}
+
+fn err_reply(status: u16, msg: impl Into<String>) -> Reply {
+    json_reply(status, json!({"error": msg.into()}))
+}
+
+/// Decodes %XX and + in a query component.
+fn pct_decode(s: &str) -> String {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        match b[i] {
+            b'+' => out.push(b' '),
+            b'%' if i + 2 < b.len() => {
+                match u8::from_str_radix(std::str::from_utf8(&b[i + 1..i + 3]).unwrap_or("zz"), 16) {
+                    Ok(v) => {
+                        out.push(v);
+                        i += 2;
+                    }
+                    Err(_) => out.push(b'%'),
+                }
+            }
+            c => out.push(c),
+        }
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn query(q: &str, key: &str) -> Option<String> {
+    q.split('&').filter_map(|kv| kv.split_once('=')).find(|(k, _)| pct_decode(k) == key).map(|(_, v)| pct_decode(v))
+}
+
+impl Server {
+    /// Binds `addr` (port 0 picks a free one) and opens the store.
+    pub fn bind(store_path: &Path, addr: &str) -> Result<Server> {
+        let store = Store::open(store_path, false)?;
+        let http = tiny_http::Server::http(addr).map_err(|e| Error::Usage(format!("cannot listen on {addr}: {e}")))?;
+        let addr = http.server_addr().to_ip().ok_or_else(|| Error::Usage(format!("{addr} is not an IP address")))?;
+        let mut allowed = HashSet::new();
+        for s in store.sources()? {
+            allowed.insert(std::fs::canonicalize(&s).map(|p| p.to_string_lossy().into_owned()).unwrap_or(s));
+        }
+        Ok(Server { http: Arc::new(http), store, images: ImageSource::new(), addr, allowed })
+    }
+
+    pub fn addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    pub fn stop_handle(&self) -> StopHandle {
+        StopHandle(self.http.clone())
+    }
+
+    /// Answers requests until stopped.
+    pub fn run(mut self) -> Result<()> {
+        let http = self.http.clone();
+        for mut req in http.incoming_requests() {
+            let reply = self.handle(&mut req);
+            let mut resp = Response::from_data(reply.body).with_status_code(reply.status);
+            resp.add_header(Header::from_bytes("Content-Type", reply.mime).expect("ascii header"));
+            resp.add_header(Header::from_bytes("Cache-Control", "no-store").expect("ascii header"));
+            resp.add_header(Header::from_bytes("X-Content-Type-Options", "nosniff").expect("ascii header"));
+            if let Err(e) = req.respond(resp) {
+                tracing::debug!("client went away: {e}");
+            }
+        }
+        Ok(())
+    }
+
+    fn handle(&mut self, req: &mut Request) -> Reply {
+        // A page from another site must not drive the API through the browser (DNS rebinding).
+        let host = req.headers().iter().find(|h| h.field.equiv("Host")).map(|h| h.value.as_str().to_string());
+        if let Some(h) = &host {
+            let port = self.addr.port();
+            let ok = [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}"), self.addr.to_string()];
+            if !ok.iter().any(|o| o == h) {
+                return err_reply(403, format!("host {h} refused"));
+            }
+        }
+        let url = req.url().to_string();
+        let (path, q) = url.split_once('?').unwrap_or((&url, ""));
+        let method = req.method().clone();
+        let body = if matches!(method, Method::Post | Method::Patch | Method::Put) {
+            let mut b = Vec::new();
+            if let Err(e) = req.as_reader().take(MAX_BODY as u64 + 1).read_to_end(&mut b) {
+                return err_reply(400, format!("reading the request: {e}"));
+            }
+            if b.len() > MAX_BODY {
+                return err_reply(413, "request body too large");
+            }
+            b
+        } else {
+            Vec::new()
+        };
+        let parts: Vec<&str> = path.trim_start_matches('/').split('/').collect();
+        let r = self.route(&method, &parts, q, &body);
+        match r {
+            Ok(reply) => reply,
+            Err(Error::NotFound(m)) => err_reply(404, m),
+            Err(Error::Usage(m)) => err_reply(400, m),
+            Err(Error::Invalid { position, message, .. }) => err_reply(400, format!("{position}: {message}")),
+            Err(e) => {
+                tracing::error!("{method} {path}: {e}");
+                err_reply(500, e.to_string())
+            }
+        }
+    }
+
+    fn parse<T: serde::de::DeserializeOwned>(body: &[u8]) -> Result<T> {
+        serde_json::from_slice(body).map_err(|e| Error::Usage(format!("request body: {e}")))
+    }
+
+    fn id(s: &str) -> Result<i64> {
+        s.parse().map_err(|_| Error::NotFound(format!("{s:?} is not an id")))
+    }
+
+    fn image_json(&self, id: i64) -> Result<Value> {
+        Ok(json!({"image": self.store.image(id)?, "boxes": self.store.boxes(id)?}))
+    }
+
+    fn route(&mut self, m: &Method, p: &[&str], q: &str, body: &[u8]) -> Result<Reply> {
+        let actor = "page";
+        Ok(match (m, p) {
+            (Method::Get, [""]) | (Method::Get, ["index.html"]) => Reply { status: 200, body: PAGE.as_bytes().to_vec(), mime: "text/html; charset=utf-8" },
+            (Method::Get, ["api", "stats"]) => {
+                let classes: Vec<Value> = self.store.classes()?.into_iter().map(|(i, n)| json!({"id": i, "name": n})).collect();
+                json_reply(200, json!({"progress": self.store.progress()?, "classes": classes, "store": self.store.path()}))
+            }
+            (Method::Get, ["api", "images"]) => {
+                let f = query(q, "filter").unwrap_or_default();
+                let filter = ImageFilter::parse(&f).ok_or_else(|| Error::Usage(format!("filter {f:?}: expected all, unreviewed, low-score or disagree")))?;
+                let low: f64 = query(q, "low").and_then(|v| v.parse().ok()).unwrap_or(0.5);
+                let list: Vec<Value> = self
+                    .store
+                    .filtered_images(filter, low)?
+                    .into_iter()
+                    .map(|i| json!({"id": i.id, "log_time": i.log_time, "reviewed": i.reviewed, "width": i.width, "height": i.height}))
+                    .collect();
+                json_reply(200, Value::Array(list))
+            }
+            (Method::Get, ["api", "images", id]) => json_reply(200, self.image_json(Self::id(id)?)?),
+            (Method::Get, ["api", "images", id, "data"]) => {
+                let img = self.store.image(Self::id(id)?)?;
+                let (data, mime) = self.images.bytes(&img)?;
+                Reply { status: 200, body: data, mime }
+            }
+            (Method::Get, ["api", "frame"]) => {
+                // Frames by log path and time, only from the logs this store's images come from.
+                let log = query(q, "log").unwrap_or_default();
+                let canon = std::fs::canonicalize(&log).map(|p| p.to_string_lossy().into_owned());
+                let canon = match canon {
+                    Ok(c) if self.allowed.contains(&c) => c,
+                    _ => return Ok(err_reply(403, format!("{log}: not a log this store serves"))),
+                };
+                let t: u64 = query(q, "t").and_then(|v| v.parse().ok()).ok_or_else(|| Error::Usage("t: expected a log time in ns".into()))?;
+                let img = self.store.images()?.into_iter().find(|i| {
+                    std::fs::canonicalize(&i.log).map(|p| p.to_string_lossy() == canon.as_str()).unwrap_or(false) && i.log_time == t
+                });
+                let img = img.ok_or_else(|| Error::NotFound(format!("no frame at log_time {t} in {log}")))?;
+                let (data, mime) = self.images.bytes(&img)?;
+                Reply { status: 200, body: data, mime }
+            }
+            (Method::Post, ["api", "images", id, "boxes"]) => {
+                let nb: NewBox = Self::parse(body)?;
+                let mut nb = nb;
+                // Boxes drawn in the page are a person's, reviewed by drawing them.
+                nb.source = crate::Source::Person;
+                nb.reviewed = true;
+                nb.origin = String::new();
+                nb.score = 1.0;
+                let b = self.store.add_box(Self::id(id)?, &nb, actor)?;
+                json_reply(201, json!(b))
+            }
+            (Method::Post, ["api", "images", id, "accept"]) => {
+                let id = Self::id(id)?;
+                self.store.accept_image(id, actor)?;
+                json_reply(200, self.image_json(id)?)
+            }
+            (Method::Patch | Method::Post, ["api", "boxes", id]) => {
+                let patch: BoxPatch = Self::parse(body)?;
+                json_reply(200, json!(self.store.update_box(Self::id(id)?, &patch, actor)?))
+            }
+            (Method::Delete, ["api", "boxes", id]) => {
+                self.store.delete_box(Self::id(id)?, actor)?;
+                json_reply(200, json!({"deleted": id}))
+            }
+            (Method::Post, ["api", "boxes", id, "accept"]) => json_reply(200, json!(self.store.accept_box(Self::id(id)?, actor)?)),
+            (Method::Post, ["api", "undo"]) => {
+                let v: Value = if body.is_empty() { json!({}) } else { Self::parse(body)? };
+                let image = v.get("image_id").and_then(Value::as_i64);
+                json_reply(200, json!({"undone": self.store.undo(image, actor)?}))
+            }
+            (Method::Get, ["api", "history"]) => {
+                let image = query(q, "image").and_then(|v| v.parse().ok());
+                json_reply(200, json!(self.store.history(image)?))
+            }
+            _ => err_reply(404, format!("{m} /{}: no such page", p.join("/"))),
+        })
+    }
+}
+
+/// Where a store's images come from, for messages.
+pub fn describe(store: &Path) -> Result<Vec<PathBuf>> {
+    Ok(Store::open(store, false)?.sources()?.into_iter().map(PathBuf::from).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::logs::{import_log, write_demo_log, DemoOptions, ImportFrom};
+    use std::io::Write;
+    use std::net::TcpStream;
+
+    /// A minimal HTTP/1.1 client: status and body.
+    pub(crate) fn http(addr: SocketAddr, method: &str, path: &str, body: Option<&str>) -> (u16, Vec<u8>) {
+        let mut s = TcpStream::connect(addr).unwrap();
+        let b = body.unwrap_or("");
+        write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{b}", b.len()).unwrap();
+        let mut out = Vec::new();
+        s.read_to_end(&mut out).unwrap();
+        let split = out.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+        let head = String::from_utf8_lossy(&out[..split]).to_string();
+        let status = head.split_whitespace().nth(1).unwrap().parse().unwrap();
+        (status, out[split + 4..].to_vec())
+    }
+
+    fn js(v: &[u8]) -> Value {
+        serde_json::from_slice(v).unwrap_or_else(|e| panic!("{e}: {}", String::from_utf8_lossy(v)))
+    }
+
+    #[test]
+    fn api_edits_are_stored_and_paths_outside_the_logs_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("demo.mcap");
+        write_demo_log(&log, &DemoOptions { frames: 3, ..Default::default() }).unwrap();
+        let db = dir.path().join("s.db");
+        let mut s = Store::open(&db, true).unwrap();
+        import_log(&mut s, &log, ImportFrom::GroundTruth, vpd_msgs::topics::CAMERA_FRONT).unwrap();
+        drop(s);
+        let server = Server::bind(&db, "127.0.0.1:0").unwrap();
+        let addr = server.addr();
+        assert!(addr.ip().is_loopback());
+        let stop = server.stop_handle();
+        let th = std::thread::spawn(move || server.run().unwrap());
+
+        let (st, page) = http(addr, "GET", "/", None);
+        assert_eq!(st, 200);
+        assert!(String::from_utf8_lossy(&page).contains("<canvas"));
+        let (_, list) = http(addr, "GET", "/api/images?filter=unreviewed", None);
+        let list = js(&list);
+        let id = list[0]["id"].as_i64().unwrap();
+        let (st, png) = http(addr, "GET", &format!("/api/images/{id}/data"), None);
+        assert_eq!(st, 200);
+        assert_eq!(&png[1..4], b"PNG");
+        let (st, b) = http(addr, "POST", &format!("/api/images/{id}/boxes"), Some(r#"{"x":5,"y":6,"w":20,"h":10,"class_name":"car"}"#));
+        assert_eq!(st, 201, "{}", String::from_utf8_lossy(&b));
+        let bid = js(&b)["id"].as_i64().unwrap();
+        let (st, _) = http(addr, "PATCH", &format!("/api/boxes/{bid}"), Some(r#"{"x":7.5}"#));
+        assert_eq!(st, 200);
+        let (st, e) = http(addr, "PATCH", &format!("/api/boxes/{bid}"), Some(r#"{"w":-3}"#));
+        assert_eq!(st, 400, "{}", String::from_utf8_lossy(&e));
+        let (st, _) = http(addr, "POST", &format!("/api/images/{id}/accept"), None);
+        assert_eq!(st, 200);
+
+        // Stored: another connection sees the edit while the server runs.
+        let s = Store::open(&db, false).unwrap();
+        let b = s.get_box(bid).unwrap();
+        assert_eq!((b.x, b.w, b.reviewed), (7.5, 20.0, true));
+        assert!(s.image(id).unwrap().reviewed);
+
+        let real = crate::logs::canonical(&log).unwrap();
+        let t = s.image(id).unwrap().log_time;
+        let enc = |p: &str| p.replace('/', "%2F");
+        let (st, _) = http(addr, "GET", &format!("/api/frame?log={}&t={t}", enc(&real)), None);
+        assert_eq!(st, 200);
+        for bad in ["/etc/passwd".to_string(), format!("{real}/../../../../etc/passwd"), db.display().to_string()] {
+            let (st, _) = http(addr, "GET", &format!("/api/frame?log={}&t=0", enc(&bad)), None);
+            assert_eq!(st, 403, "{bad}");
+        }
+        let (st, _) = http(addr, "GET", "/../../etc/passwd", None);
+        assert_eq!(st, 404);
+        let (st, _) = http(addr, "GET", "/api/images/1/../../../etc/passwd", None);
+        assert_eq!(st, 404);
+        stop.stop();
+        th.join().unwrap();
+    }
+
+    #[test]
+    fn percent_decoding() {
+        assert_eq!(pct_decode("a%2Fb+c%zz%4"), "a/b c%zz%4");
+        assert_eq!(query("filter=low-score&low=0.3", "low").as_deref(), Some("0.3"));
+    }
+}
