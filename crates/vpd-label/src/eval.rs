@@ -145,14 +145,18 @@ pub fn evaluate(images: &[i64], truth: &[EvalBox], pred: &[EvalBox], iou_thresho
         ap /= 101.0;
         out.push(ClassEval { class: class.to_string(), truth: npig, predictions: npred, recall, ap50: ap });
     }
+    // No class with truth boxes: nothing to average (pycocotools prints -1); 0 here, and the
+    // caller sees `classes` empty.
     let n = out.len().max(1) as f64;
+    let mean = |f: fn(&ClassEval) -> f64| if out.is_empty() { 0.0 } else { out.iter().map(f).sum::<f64>() / n };
+    let (recall, ap50) = (mean(|c| c.recall), mean(|c| c.ap50));
     EvalReport {
         iou_threshold,
         images: img_ids.len(),
         truth: truth.iter().filter(|b| img_ids.binary_search(&b.image).is_ok()).count(),
         predictions: out.iter().map(|c| c.predictions).sum(),
-        recall: out.iter().map(|c| c.recall).sum::<f64>() / n,
-        ap50: out.iter().map(|c| c.ap50).sum::<f64>() / n,
+        recall,
+        ap50,
         classes: out,
     }
 }

@@ -289,12 +289,17 @@ pub fn write_demo_log(path: &Path, o: &DemoOptions) -> Result<PathBuf> {
             };
             gt.push(b.clone());
             if next() < 0.85 {
-                let j = |s: f64, r: f64| s + (r - 0.5) * 0.2 * s.max(8.0);
+                // Jitter of up to ±8% of the box's size on each edge: most IoUs stay above 0.5.
+                let (r1, r2, r3, r4) = (next() - 0.5, next() - 0.5, next() - 0.5, next() - 0.5);
+                let x0 = (bx + r1 * 0.16 * bw).max(0.0);
+                let y0 = (by + r2 * 0.16 * bh).max(0.0);
+                let x1 = bx + bw + r3 * 0.16 * bw;
+                let y1 = by + bh + r4 * 0.16 * bh;
                 md.push(Box2D {
-                    x: j(bx, next()).max(0.0),
-                    y: j(by, next()).max(0.0),
-                    w: j(bw, next()),
-                    h: j(bh, next()),
+                    x: x0,
+                    y: y0,
+                    w: x1 - x0,
+                    h: y1 - y0,
                     score: 0.3 + 0.7 * next(),
                     source: BoxSource::Model as i32,
                     track_id: 0,

@@ -1,0 +1,256 @@
+use anyhow::{bail, Context};
+use clap::{Args as ClapArgs, Subcommand};
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use vpd_label::{anchors, eval, writeback, BoxSet, Format, ImportFrom, Source, Store};
+
+/// Label bounding boxes: fill a store from logs, review in the browser, export and import COCO,
+/// YOLO, VOC and CVAT, write labels back into logs, choose anchors, evaluate the model.
+#[derive(ClapArgs)]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: Cmd,
+}
+
+#[derive(Subcommand)]
+pub enum Cmd {
+    /// Fill the store (created when missing) with a log's frames and the boxes of one topic.
+    Import {
+        log: PathBuf,
+        #[arg(long)]
+        store: PathBuf,
+        /// ground-truth (/ground_truth/boxes), perception (/perception/boxes, the model's) or
+        /// labels (/labels/boxes, a person's, already reviewed).
+        #[arg(long, value_name = "ground-truth|perception|labels")]
+        from: String,
+        /// Camera topic the boxes belong to.
+        #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
+        camera: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Serve the review page on http://127.0.0.1:PORT/ until interrupted.
+    Serve {
+        store: PathBuf,
+        #[arg(long, default_value_t = 8765)]
+        port: u16,
+        /// Address to bind; anything but loopback exposes the store to the network.
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+    },
+    /// Write boxes and their images in an annotation format to a folder.
+    Export {
+        store: PathBuf,
+        #[arg(long, value_name = "coco|yolo|voc|cvat")]
+        format: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Which boxes: reviewed (the labels), active, ground-truth, model or person.
+        #[arg(long, default_value = "reviewed")]
+        boxes: String,
+        /// COCO only: also write predictions.json, a results file of this set (e.g. model).
+        #[arg(long)]
+        predictions: Option<String>,
+        /// Replace OUT if it exists and is not empty.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Read annotations in a format into the store; images matching a stored frame (sha256) are
+    /// that frame.
+    ImportAnnotations {
+        dir: PathBuf,
+        #[arg(long, value_name = "coco|yolo|voc|cvat")]
+        format: String,
+        #[arg(long)]
+        store: PathBuf,
+        /// Who made the boxes: person (reviewed), model or ground-truth.
+        #[arg(long, default_value = "person")]
+        source: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Copy a log with its reviewed boxes as /labels/boxes and /labels/overlay.
+    Writeback {
+        store: PathBuf,
+        log: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
+        camera: String,
+    },
+    /// Anchor boxes by k-means with 1 - IoU distance on box sizes.
+    Anchors {
+        store: PathBuf,
+        #[arg(long, default_value_t = 3)]
+        k: usize,
+        /// Which boxes: reviewed, active, ground-truth, model or person.
+        #[arg(long, default_value = "reviewed")]
+        boxes: String,
+        #[arg(long, default_value_t = 10)]
+        restarts: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Recall and AP at IoU 0.5 (pycocotools' 101-point interpolation) of one box set against
+    /// another.
+    Eval {
+        store: PathBuf,
+        #[arg(long, default_value = "model")]
+        pred: String,
+        /// ground-truth (the synthetic world's boxes) or person (the reviewed labels).
+        #[arg(long, default_value = "person")]
+        truth: String,
+        #[arg(long, default_value_t = 0.5)]
+        iou: f64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write a small demo log: frames with ground-truth and model boxes (for trying vpd label).
+    Demo {
+        output: PathBuf,
+        #[arg(long, default_value_t = 8)]
+        frames: u32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        jpeg: bool,
+    },
+}
+
+fn format(s: &str) -> anyhow::Result<Format> {
+    Format::parse(s).with_context(|| format!("--format {s:?}: expected coco, yolo, voc or cvat"))
+}
+
+fn box_set(flag: &str, s: &str) -> anyhow::Result<BoxSet> {
+    BoxSet::parse(s).with_context(|| format!("{flag} {s:?}: expected reviewed, active, ground-truth, model or person"))
+}
+
+fn print_json(v: &impl serde::Serialize) -> anyhow::Result<()> {
+    println!("{}", serde_json::to_string_pretty(v)?);
+    Ok(())
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    match a.command {
+        Cmd::Import { log, store, from, camera, json } => {
+            let f = ImportFrom::parse(&from).with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
+            let mut s = Store::open(&store, true)?;
+            let r = vpd_label::import_log(&mut s, &log, f, &camera)?;
+            if json {
+                print_json(&r)?;
+            } else {
+                println!(
+                    "{}: {} frames ({} new), {} boxes from {}{}{}",
+                    log.display(),
+                    r.frames,
+                    r.new_images,
+                    r.boxes,
+                    f.topic(),
+                    if r.already_imported > 0 { format!(", {} frames imported before", r.already_imported) } else { String::new() },
+                    if r.unmatched_messages > 0 { format!(", {} box messages matched no frame", r.unmatched_messages) } else { String::new() },
+                );
+            }
+        }
+        Cmd::Serve { store, port, host } => {
+            let addr = format!("{host}:{port}");
+            let server = vpd_label::serve::Server::bind(&store, &addr)?;
+            let ip = server.addr().ip();
+            if !ip.is_loopback() {
+                eprintln!("warning: serving on {ip}, reachable from other machines; the page has no authentication");
+            }
+            println!("serving {} on http://{}/", store.display(), server.addr());
+            std::io::stdout().flush()?;
+            server.run()?;
+        }
+        Cmd::Export { store, format: f, out, boxes, predictions, force } => {
+            let s = Store::open(&store, false)?;
+            let set = box_set("--boxes", &boxes)?;
+            let pred = predictions.as_deref().map(|p| box_set("--predictions", p)).transpose()?;
+            let r = vpd_label::export(&s, format(&f)?, &out, set, pred, force)?;
+            println!(
+                "{}: {} images, {} boxes{}",
+                r.dir.display(),
+                r.images,
+                r.boxes,
+                r.predictions.map(|n| format!(", {n} predictions")).unwrap_or_default()
+            );
+        }
+        Cmd::ImportAnnotations { dir, format: f, store, source, json } => {
+            let src = Source::parse(&source).with_context(|| format!("--source {source:?}: expected person, model or ground-truth"))?;
+            let mut s = Store::open(&store, true)?;
+            let r = vpd_label::import_annotations(&mut s, format(&f)?, &dir, src)?;
+            if json {
+                print_json(&r)?;
+            } else {
+                println!(
+                    "{}: {} images ({} matched stored frames, {} new, {} without an image file), {} boxes{}",
+                    dir.display(),
+                    r.images,
+                    r.matched_frames,
+                    r.new_images,
+                    r.missing_image_files,
+                    r.boxes,
+                    if r.already_imported > 0 { format!(", {} images imported before", r.already_imported) } else { String::new() }
+                );
+            }
+        }
+        Cmd::Writeback { store, log, output, camera } => {
+            let s = Store::open(&store, false)?;
+            let r = writeback::writeback(&s, &log, &output, &camera)?;
+            println!("{}: {} messages copied, {} labelled frames, {} boxes", output.display(), r.copied_messages, r.labelled_frames, r.boxes);
+            for t in &r.skipped_topics {
+                eprintln!("warning: {t} not copied");
+            }
+        }
+        Cmd::Anchors { store, k, boxes, restarts, seed, json } => {
+            let s = Store::open(&store, false)?;
+            let set = box_set("--boxes", &boxes)?;
+            let sizes: Vec<[f64; 2]> = s.box_set(set)?.iter().map(|b| [b.w, b.h]).collect();
+            let Some(a) = anchors::kmeans_iou(&sizes, k, restarts, seed) else {
+                bail!("{}: {} {boxes} boxes, fewer than k = {k}", store.display(), sizes.len());
+            };
+            if json {
+                print_json(&a)?;
+            } else {
+                println!("{k} anchors from {} {boxes} boxes (w x h, pixels):", a.boxes);
+                for (an, n) in a.anchors.iter().zip(&a.counts) {
+                    println!("  {:8.2} x {:8.2}   ({n} boxes)", an[0], an[1]);
+                }
+                println!("mean IoU {:.4}", a.mean_iou);
+            }
+        }
+        Cmd::Eval { store, pred, truth, iou, json } => {
+            let s = Store::open(&store, false)?;
+            let p = box_set("--pred", &pred)?;
+            let t = match truth.as_str() {
+                // A person's truth is what a person reviewed, whoever drew the box first.
+                "person" | "reviewed" => BoxSet::Reviewed,
+                other => box_set("--truth", other)?,
+            };
+            if !(0.0..=1.0).contains(&iou) {
+                bail!("--iou {iou}: expected a number in [0, 1]");
+            }
+            let r = eval::evaluate_store(&s, p, t, iou)?;
+            if r.classes.is_empty() {
+                bail!("{}: no {truth} boxes on {} images: nothing to evaluate against (review frames first)", store.display(), r.images);
+            }
+            if json {
+                print_json(&r)?;
+            } else {
+                println!("{} images, {} truth boxes ({truth}), {} predictions ({pred})", r.images, r.truth, r.predictions);
+                for c in &r.classes {
+                    println!("  {:<16} truth {:>5}  pred {:>5}  recall {:.4}  AP@{iou} {:.4}", c.class, c.truth, c.predictions, c.recall, c.ap50);
+                }
+                println!("recall {:.4}  ap50 {:.4}", r.recall, r.ap50);
+            }
+        }
+        Cmd::Demo { output, frames, seed, jpeg } => {
+            vpd_label::write_demo_log(&output, &vpd_label::DemoOptions { frames, seed, jpeg, ..Default::default() })?;
+            println!("{}: {frames} frames with /ground_truth/boxes and /perception/boxes", output.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
