@@ -2,6 +2,7 @@
 # clone on the same machine reuses the cargo target directory and the Python venv.
 VPD_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VPD_CACHE="${VPD_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/vpd}"
+export VPD_CACHE
 export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$VPD_CACHE/target}"
 # The venv is keyed by the requirements file, so a change of packages builds a new one.
 VPD_REQ_HASH="$(sha256sum "$VPD_ROOT/requirements.txt" | cut -c1-12)"

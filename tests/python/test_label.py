@@ -1,0 +1,220 @@
+"""vpd label, checked from outside: pycocotools reads the COCO export and agrees with `vpd label
+eval`; the review server keeps every saved box when killed, binds 127.0.0.1 and serves nothing
+but its logs; and the review page works in headless Chromium (Playwright from npm, Debian's
+browser)."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import sqlite3
+import subprocess
+import urllib.error
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+VPD = os.environ.get("VPD_BIN", "vpd")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def vpd(*args, check=True):
+    r = subprocess.run([VPD, *map(str, args)], capture_output=True, text=True)
+    if check and r.returncode != 0:
+        raise AssertionError(f"vpd {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
+    return r
+
+
+class Server:
+    """`vpd label serve STORE --port 0`, with its address read from its first line."""
+
+    def __init__(self, store, *extra):
+        self.p = subprocess.Popen([VPD, "label", "serve", str(store), "--port", "0", *extra],
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        line = self.p.stdout.readline()
+        m = re.search(r"http://([\d.]+):(\d+)/", line)
+        if not m:
+            self.p.kill()
+            raise AssertionError(f"no address in {line!r}: {self.p.stderr.read()}")
+        self.host, self.port = m.group(1), int(m.group(2))
+        self.url = f"http://{self.host}:{self.port}/"
+
+    def call(self, method, path, body=None):
+        data = json.dumps(body).encode() if body is not None else None
+        req = urllib.request.Request(self.url.rstrip("/") + path, data=data, method=method,
+                                     headers={"Content-Type": "application/json"})
+        try:
+            with urllib.request.urlopen(req, timeout=30) as r:
+                raw = r.read()
+                return r.status, (json.loads(raw) if r.headers.get("Content-Type", "").startswith("application/json") else raw)
+        except urllib.error.HTTPError as e:
+            return e.code, e.read()
+
+    def stop(self, sig=signal.SIGTERM):
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        self.p.wait(timeout=30)
+
+
+@pytest.fixture
+def store(tmp_path):
+    log = tmp_path / "demo.mcap"
+    db = tmp_path / "labels.db"
+    vpd("label", "demo", log, "--frames", "30", "--seed", "7")
+    vpd("label", "import", log, "--store", db, "--from", "ground-truth")
+    vpd("label", "import", log, "--store", db, "--from", "perception")
+    return log, db
+
+
+def review(db, frames=20):
+    """Reviews frames through the API as a person would: model boxes rejected, ground truth
+    accepted, one box per frame nudged (which makes it a person's box)."""
+    s = Server(db)
+    try:
+        _, images = s.call("GET", "/api/images?filter=unreviewed")
+        for im in images[:frames]:
+            _, cur = s.call("GET", f"/api/images/{im['id']}")
+            for b in cur["boxes"]:
+                if b["source"] == "model":
+                    st, _ = s.call("DELETE", f"/api/boxes/{b['id']}")
+                    assert st == 200
+            gt = [b for b in cur["boxes"] if b["source"] == "ground-truth"]
+            if gt and im["id"] % 3 == 0:
+                st, _ = s.call("PATCH", f"/api/boxes/{gt[0]['id']}", {"x": gt[0]["x"] + 1.5, "w": gt[0]["w"] - 0.5})
+                assert st == 200
+            st, _ = s.call("POST", f"/api/images/{im['id']}/accept")
+            assert st == 200
+    finally:
+        s.stop()
+
+
+def coco_ap50(ann, res):
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    gt = COCO(str(ann))
+    dt = gt.loadRes(str(res))
+    e = COCOeval(gt, dt, "bbox")
+    e.evaluate()
+    e.accumulate()
+    e.summarize()
+    rec = e.eval["recall"][0, :, 0, -1]  # IoU 0.5, every class, area all, 100 detections
+    return e.stats[1], float(rec[rec > -1].mean())
+
+
+@pytest.mark.parametrize("truth", ["person", "ground-truth"])
+def test_pycocotools_reads_the_coco_export_and_agrees_with_vpd_eval(store, tmp_path, truth):
+    log, db = store
+    review(db)
+    boxes = "reviewed" if truth == "person" else "ground-truth"
+    out = tmp_path / f"coco-{truth}"
+    vpd("label", "export", db, "--format", "coco", "--out", out, "--boxes", boxes, "--predictions", "model")
+    doc = json.loads((out / "annotations.json").read_text())
+    assert doc["annotations"] and doc["images"]
+    for im in doc["images"]:
+        assert (out / "images" / im["file_name"]).is_file()
+    ap, recall = coco_ap50(out / "annotations.json", out / "predictions.json")
+    ev = json.loads(vpd("label", "eval", db, "--pred", "model", "--truth", truth, "--json").stdout)
+    assert 0.2 < ap < 1.0, "the demo model is imperfect, not useless"
+    assert abs(ev["ap50"] - ap) < 1e-3, (ev["ap50"], ap)
+    assert abs(ev["recall"] - recall) < 1e-3, (ev["recall"], recall)
+
+
+def test_server_killed_mid_session_loses_no_saved_box(store):
+    _, db = store
+    s = Server(db)
+    _, images = s.call("GET", "/api/images")
+    saved = []
+    for i, im in enumerate(images[:10]):
+        st, b = s.call("POST", f"/api/images/{im['id']}/boxes", {"x": 1 + i, "y": 2, "w": 10, "h": 12, "class_name": "car"})
+        assert st == 201
+        saved.append(b["id"])
+    st, _ = s.call("PATCH", f"/api/boxes/{saved[0]}", {"x": 50.25})
+    assert st == 200
+    s.stop(signal.SIGKILL)
+    con = sqlite3.connect(db)
+    rows = dict(con.execute(f"SELECT id, x FROM boxes WHERE id IN ({','.join(map(str, saved))}) AND deleted = 0"))
+    assert sorted(rows) == sorted(saved)
+    assert rows[saved[0]] == 50.25
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    # Every edit has its history row.
+    n = con.execute(f"SELECT COUNT(*) FROM history WHERE entity = 'box' AND entity_id IN ({','.join(map(str, saved))})").fetchone()[0]
+    assert n == len(saved) + 1
+
+
+def test_server_binds_loopback_and_refuses_paths_outside_its_logs(store):
+    log, db = store
+    s = Server(db)
+    try:
+        assert s.host == "127.0.0.1"
+        t = json.loads(json.dumps(s.call("GET", "/api/images")[1]))[0]["log_time"]
+        real = str(log.resolve())
+        q = urllib.parse.quote
+        st, png = s.call("GET", f"/api/frame?log={q(real, safe='')}&t={t}")
+        assert st == 200 and png[1:4] == b"PNG"
+        for bad in ["/etc/passwd", real + "/../../../../../etc/passwd", str(db), str(ROOT / "Cargo.toml")]:
+            st, _ = s.call("GET", f"/api/frame?log={q(bad, safe='')}&t={t}")
+            assert st == 403, bad
+        for path in ["/../../etc/passwd", "/%2e%2e/%2e%2e/etc/passwd", "/api/images/1/../../../../etc/passwd"]:
+            st, _ = s.call("GET", path)
+            assert st == 404, path
+        # Not reachable on another interface of this machine, when it has one.
+        try:
+            probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            probe.connect(("10.255.255.255", 1))
+            other = probe.getsockname()[0]
+            probe.close()
+        except OSError:
+            other = None
+        if other and not other.startswith("127."):
+            with pytest.raises(OSError):
+                socket.create_connection((other, s.port), timeout=2).close()
+    finally:
+        s.stop()
+
+
+def node_modules():
+    cache = os.environ.get("VPD_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "vpd")
+    return Path(cache) / "node" / "node_modules"
+
+
+def test_review_page_in_headless_chromium(store, tmp_path):
+    chromium = os.environ.get("CHROMIUM") or shutil.which("chromium")
+    if not chromium:
+        pytest.skip("chromium is not installed (scripts/setup installs Debian's chromium)")
+    nm = node_modules()
+    assert shutil.which("node"), "node is missing: run scripts/setup"
+    assert (nm / "playwright-core").is_dir(), f"playwright-core is missing from {nm}: run scripts/setup"
+    _, db = store
+    s = Server(db)
+    try:
+        env = dict(os.environ, NODE_PATH=str(nm), CHROMIUM=chromium)
+        r = subprocess.run(["node", str(ROOT / "tests/browser/label_page.js"), s.url, str(tmp_path / "chromium-profile")],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr + r.stdout
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+    finally:
+        s.stop()
+    assert out["after_draw"] == out["before"] + 1
+    assert out["image_after_reload"] == out["image"]
+    assert out["found_after_reload"] == 1 and out["after_reload"] == out["after_draw"]
+    assert "pedestrian" in out["drawn_text"]
+    assert out["after_delete"] == out["after_draw"] - 1 and out["after_undo"] == out["after_draw"]
+    assert out["next_image"] != out["image"] and out["back_image"] == out["image"]
+    assert out["unreviewed_first"] != out["image"]
+    assert re.search(r"frames reviewed 1/30", out["progress"]), out["progress"]
+    assert out["errors"] == [] and out["foreign_requests"] == []
+    # What the page did is in the store.
+    con = sqlite3.connect(db)
+    x, y, w, h, cls, src, deleted, reviewed = con.execute(
+        "SELECT x, y, w, h, class_name, source, deleted, reviewed FROM boxes WHERE id = ?", (out["drawn_id"],)).fetchone()
+    fx, fy, bw, bh = out["drawn_at"]
+    assert (cls, src, deleted, reviewed) == ("pedestrian", "person", 0, 1)
+    assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - bw) <= 1 and abs(h - bh) <= 1, (x, y, w, h)
+    assert con.execute("SELECT reviewed FROM images WHERE id = ?", (out["image"],)).fetchone()[0] == 1
+    actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
+    assert actions[:4] == ["create", "update", "delete", "undo"], actions
