@@ -40,6 +40,8 @@ enum Command {
     Track(cmd::track::Args),
     /// Measure speed (the renderer, ...).
     Bench(cmd::bench::Args),
+    /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
+    Label(cmd::label::Args),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +55,7 @@ fn main() -> ExitCode {
         Command::Synth(a) => cmd::synth::run(a),
         Command::Track(a) => cmd::track::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Label(a) => cmd::label::run(a),
     };
     match result {
         Ok(code) => code,

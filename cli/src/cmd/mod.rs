@@ -5,3 +5,4 @@ pub mod info;
 pub mod ingest;
 pub mod synth;
 pub mod track;
+pub mod label;
