@@ -32,6 +32,8 @@ enum Command {
     Ingest(cmd::ingest::Args),
     /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
     Info(cmd::info::Args),
+    /// Training datasets: `vpd dataset export LOG... --out DIR`.
+    Dataset(cmd::dataset::Args),
 }
 
 fn main() -> ExitCode {
@@ -41,6 +43,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Dataset(a) => cmd::dataset::run(a),
     };
     match result {
         Ok(code) => code,

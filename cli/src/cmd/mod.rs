@@ -1,3 +1,4 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls the library crates.
+pub mod dataset;
 pub mod info;
 pub mod ingest;
