@@ -73,6 +73,8 @@ def contract_metadata(net: mtunet.MTUNet, extra: dict | None = None) -> dict:
         "vpd.cell_px": f"{mtunet.INPUT_SIZE / mtunet.GRID:.10g}",
         "vpd.anchors_px": json.dumps(anchors),
         "vpd.classes": "car",
+        "vpd.params": str(mtunet.count_params(net)),
+        "vpd.macs": str(mtunet.count_macs(net)),
     }
     props.update(extra or {})
     return props

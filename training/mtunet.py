@@ -179,14 +179,18 @@ class Backbone(nn.Module):
         self.channels = chans  # per encoder block
         self.out_channels = cin
 
-    def forward(self, x):
+    def forward(self, x, depth: int = 5, decode: bool = True):
+        """depth: encoder blocks to run (4 is enough for the pose subnet); decode: run Blocks 6-9."""
         skips = []
-        for i, blk in enumerate(self.enc):
+        for i, blk in enumerate(self.enc[:depth]):
             if i > 0:
                 x = F.max_pool2d(x, 2, ceil_mode=True)
             x = blk(x)
             skips.append(x)
-        block4, block5 = skips[3], skips[4]
+        block4 = skips[3]
+        block5 = skips[4] if depth >= 5 else None
+        if not decode or block5 is None:
+            return block4, block5, None
         for j, (up, path, blk) in enumerate(zip(self.ups, self.paths, self.dec)):
             skip = path(skips[3 - j])
             x = crop_to(up(x), skip)
@@ -259,15 +263,29 @@ class MTUNet(nn.Module):
         self.cfg.anchors = tuple(anchors)
         self.anchors.copy_(torch.tensor(anchors, dtype=torch.float32))
 
-    def forward(self, image: torch.Tensor) -> dict:
-        block4, block5, dec = self.backbone(image)
-        heading_logit, road_logits = self.pose(block4)
-        return {
-            "lane_logits": self.seg_head(dec),
-            "heading_logit": heading_logit,
-            "road_logits": road_logits,
-            "detections": self.det(block5),
-        }
+    def forward(self, image: torch.Tensor, heads: tuple = ("seg", "pose", "det")) -> dict:
+        """Raw heads; `heads` leaves out the parts a training stage does not need."""
+        need5 = "det" in heads or "seg" in heads
+        block4, block5, dec = self.backbone(image, depth=5 if need5 else 4, decode="seg" in heads)
+        out = {}
+        if "seg" in heads:
+            out["lane_logits"] = self.seg_head(dec)
+        if "pose" in heads:
+            out["heading_logit"], out["road_logits"] = self.pose(block4)
+        if "det" in heads:
+            out["detections"] = self.det(block5)
+        return out
+
+    def stage_modules(self, heads: tuple) -> list:
+        """The modules a stage trains: the encoder blocks its heads use, and those heads."""
+        mods = list(self.backbone.enc[:4]) + [self.pose]
+        if "det" in heads or "seg" in heads:
+            mods.append(self.backbone.enc[4])
+        if "det" in heads:
+            mods.append(self.det)
+        if "seg" in heads:
+            mods += [self.backbone.ups, self.backbone.paths, self.backbone.dec, self.seg_head]
+        return mods
 
 
 class ContractModel(nn.Module):

@@ -1,0 +1,110 @@
+"""Training smoke test: a few steps of each stage on a tiny dataset, ONNX export, onnxruntime check
+against PyTorch, evaluation. Skipped, saying so, when PyTorch is not installed."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+SKIP_MSG = "PyTorch not installed: training smoke test SKIPPED (scripts/setup --training installs Debian's python3-torch)"
+try:
+    import torch
+except ImportError:
+    import warnings
+
+    warnings.warn(SKIP_MSG)  # shown in pytest's warnings summary even under -q
+    pytest.skip(SKIP_MSG, allow_module_level=True)
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+sys.path.insert(0, os.path.join(ROOT, "training"))
+
+import anchors  # noqa: E402
+import dataset  # noqa: E402
+import export  # noqa: E402
+import losses  # noqa: E402
+import mtunet  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def test_train_export_evaluate(tmp_path):
+    data = dataset.write_fake_dataset(str(tmp_path / "data"), frames_per_track=4)
+    run = tmp_path / "run"
+    cmd = [sys.executable, os.path.join(ROOT, "training", "train.py"), "--data", data, "--out", str(run),
+           "--width", "0.0625", "--epochs", "1", "--bs", "2", "--max-steps", "2", "--fps-frames", "2"]
+    r = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "OMP_WAIT_POLICY": "PASSIVE"})
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Table V / VI" in r.stdout and "Heading MAE" in r.stdout
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["table_v"]["frames"] == 4 and ev["table_v"]["tracks"] == ["t-test"]
+    # The exported file matches the checkpoint (export re-checks at 1e-4), carries the contract.
+    net, _ = export.load_checkpoint(str(run / "model.pt"))
+    report = export.check_onnx(net, str(run / "model.onnx"), batch=3)
+    assert max(report.values()) <= 1e-4
+    import onnxruntime as ort
+
+    s = ort.InferenceSession(str(run / "model.onnx"), providers=["CPUExecutionProvider"])
+    assert [i.name for i in s.get_inputs()] == ["image"]
+    assert s.get_inputs()[0].shape == ["N", 3, 228, 228]
+    assert [o.name for o in s.get_outputs()] == ["lane_logits", "heading", "road_type", "detections"]
+    meta = s.get_modelmeta().custom_metadata_map
+    anc = json.loads(meta["vpd.anchors_px"])
+    assert len(anc) == 3 and meta["vpd.road_type_order"] == "left,straight,right"
+    assert json.loads(meta["vpd.training"])["train_tracks"] == ["t-train"]
+
+
+def test_shapes_and_table_vi_counts():
+    net = mtunet.build("unet1x", 1.0)
+    assert abs(mtunet.count_params(net.backbone) + mtunet.count_params(net.seg_head) - 7.77e6) < 0.05e6  # Table I: 7.77 M
+    small = mtunet.build("unet1x", 0.125).eval()
+    out = mtunet.ContractModel(small)(torch.rand(2, 3, 228, 228))
+    assert [tuple(o.shape) for o in out] == [(2, 1, 228, 228), (2, 1), (2, 3), (2, 18, 15, 15)]
+    assert torch.allclose(out[2].sum(1), torch.ones(2))
+    for kind in ("unet2x", "mresunet"):
+        o = mtunet.build(kind, 0.0625).eval()(torch.rand(1, 3, 228, 228))
+        assert o["detections"].shape == (1, 18, 15, 15) and o["lane_logits"].shape == (1, 1, 228, 228)
+
+
+def test_losses_behave():
+    # CIoU is 1 for identical boxes and drops as they separate.
+    b = torch.tensor([[50.0, 50.0, 20.0, 10.0]])
+    assert torch.allclose(losses.ciou(b, b), torch.ones(1), atol=1e-5)
+    assert losses.ciou(b + torch.tensor([[5.0, 0, 0, 0]]), b) < losses.ciou(b + torch.tensor([[1.0, 0, 0, 0]]), b)
+    # A detection map that encodes the ground truth scores a lower loss than a blank one.
+    anc = torch.tensor([[10.0, 8.0], [20.0, 15.0], [40.0, 30.0]])
+    gt = [torch.tensor([[100.0, 80.0, 20.0, 15.0]])]
+    good = torch.zeros(1, 18, 15, 15)
+    good[:, 4::6] = -8
+    cx, cy = 110.0, 87.5
+    j, i = int(cx // losses.CELL), int(cy // losses.CELL)
+    good[0, 6 + 4, i, j] = 8
+    good[0, 6 + 0, i, j] = torch.logit(torch.tensor(cx / losses.CELL - j))
+    good[0, 6 + 1, i, j] = torch.logit(torch.tensor(cy / losses.CELL - i))
+    blank = torch.zeros(1, 18, 15, 15)
+    assert losses.detection_loss(good, gt, anc)[0] < losses.detection_loss(blank, gt, anc)[0]
+    # Heading target is the sigmoid of heading / scale; the inverse recovers radians.
+    h = torch.tensor([-0.2, 0.0, 0.05])
+    assert torch.allclose(mtunet.heading_from_output(mtunet.heading_to_target(h)), h, atol=1e-6)
+
+
+def test_kmeans_anchors_sorted_and_fit():
+    rng = np.random.default_rng(0)
+    wh = np.concatenate([rng.normal(m, 1.0, (50, 2)) for m in (10, 30, 60)])
+    a = anchors.kmeans_anchors(wh, 3)
+    assert np.all(np.diff(a[:, 0] * a[:, 1]) > 0)
+    assert np.allclose(a, [[10, 10], [30, 30], [60, 60]], atol=2)
+    with pytest.raises(ValueError):
+        anchors.kmeans_anchors(wh[:2], 3)
+
+
+def test_dataset_flip_keeps_labels_consistent(tmp_path):
+    root = dataset.write_fake_dataset(str(tmp_path / "d"), frames_per_track=3)
+    ds = dataset.VpdDataset(root, "train")
+    s, f = ds.get(0), ds.get(0, flip=True)
+    assert np.array_equal(f.image, s.image[:, ::-1]) and np.array_equal(f.mask, s.mask[:, ::-1])
+    assert f.heading_rad == -s.heading_rad and {s.road_type, f.road_type} == {0, 2}
+    assert f.boxes[0, 0] == 228 - s.boxes[0, 0] - s.boxes[0, 2]
+    with pytest.raises(dataset.DatasetError, match="manifest.json: not found"):
+        dataset.VpdDataset(str(tmp_path), "train")
