@@ -121,10 +121,10 @@ class MultiResBlock(nn.Module):
 class ResPath(nn.Module):
     """MultiResUNet's skip path: `length` 3x3 convs each with a 1x1 shortcut."""
 
-    def __init__(self, c: int, length: int):
+    def __init__(self, cin: int, c: int, length: int):
         super().__init__()
-        self.convs = nn.ModuleList([conv_bn(c, c, 3, relu=False) for _ in range(length)])
-        self.shorts = nn.ModuleList([conv_bn(c, c, 1, relu=False) for _ in range(length)])
+        self.convs = nn.ModuleList([conv_bn(cin if i == 0 else c, c, 3, relu=False) for i in range(length)])
+        self.shorts = nn.ModuleList([conv_bn(cin if i == 0 else c, c, 1, relu=False) for i in range(length)])
 
     def forward(self, x):
         for conv, short in zip(self.convs, self.shorts):
@@ -164,10 +164,12 @@ class Backbone(nn.Module):
                 enc.append(blk)
                 cin = blk.out_channels
                 chans.append(cin)
+            # As MultiResUNet: up-convolutions and ResPaths of 32, 64, 128, 256 filters (x width).
+            f = [scaled(c, width) for c in UNET_FILTERS["unet1x"][:4]]
             for i, length in zip((3, 2, 1, 0), (1, 2, 3, 4)):
-                ups.append(nn.ConvTranspose2d(cin, chans[i], 2, stride=2))
-                paths.append(ResPath(chans[i], length))
-                blk = MultiResBlock(2 * chans[i], MRES_FILTERS[i], width)
+                ups.append(nn.ConvTranspose2d(cin, f[i], 2, stride=2))
+                paths.append(ResPath(chans[i], f[i], length))
+                blk = MultiResBlock(2 * f[i], MRES_FILTERS[i], width)
                 dec.append(blk)
                 cin = blk.out_channels
         else:

@@ -181,7 +181,7 @@ def calibrate_lane(net, ds, dev, n: int = 200, bs: int = 8) -> float:
     """The probability threshold with the best pixel F1 on up to n training frames; folds
     -logit(threshold) into the lane head's bias so that lane_logits > 0 applies it."""
     net.eval()
-    thr = np.linspace(0.05, 0.95, 19)
+    thr = np.concatenate([np.linspace(0.05, 0.95, 19), [0.97, 0.98, 0.99]])
     tp = np.zeros_like(thr)
     fp = np.zeros_like(thr)
     fn = np.zeros_like(thr)
