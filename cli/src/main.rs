@@ -34,6 +34,12 @@ enum Command {
     Info(cmd::info::Args),
     /// Training datasets: `vpd dataset export LOG... --out DIR`.
     Dataset(cmd::dataset::Args),
+    /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
+    Synth(cmd::synth::Args),
+    /// Inspect tracks of the synthetic world.
+    Track(cmd::track::Args),
+    /// Measure speed (the renderer, ...).
+    Bench(cmd::bench::Args),
 }
 
 fn main() -> ExitCode {
@@ -44,6 +50,9 @@ fn main() -> ExitCode {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Dataset(a) => cmd::dataset::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Track(a) => cmd::track::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
     };
     match result {
         Ok(code) => code,
