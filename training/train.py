@@ -83,6 +83,8 @@ def parse_args(argv=None):
     p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--max-steps", type=int, help="stop each stage after this many steps (smoke tests)")
+    p.add_argument("--max-minutes", type=float,
+                   help="safety net: end the last stage early once training has taken this long (the summary records the steps done)")
     p.add_argument("--no-calibrate-lane", action="store_true",
                    help="keep lane_logits as trained (default: shift the lane bias so logit 0 is the F1-best threshold on training frames)")
     p.add_argument("--no-eval", action="store_true")
@@ -110,7 +112,12 @@ class Logger:
               flush=True)
 
 
-def run_stage(stage: int, net, ds, a, dev, log, rng) -> dict:
+def save_checkpoint(net, path: str, summary: dict) -> None:
+    torch.save({"config": net.cfg.to_dict(), "state_dict": net.state_dict(), "summary": summary}, path + ".tmp")
+    os.replace(path + ".tmp", path)
+
+
+def run_stage(stage: int, net, ds, a, dev, log, rng, deadline: float | None = None) -> dict:
     heads = STAGE_HEADS[stage]
     idx = stage - 1
     epochs, bs, lr0, opt_name = a.epochs[idx], a.bs[idx], a.lr[idx], a.opt[idx]
@@ -132,11 +139,16 @@ def run_stage(stage: int, net, ds, a, dev, log, rng) -> dict:
         total = min(total, a.max_steps)
     step, t0, seen = 0, time.time(), 0
     last = {}
+    stopped_early = False
     net.train()
     for epoch in range(epochs):
         order = rng.permutation(len(ds))
         for k in range(steps_per_epoch):
             if step >= total:
+                break
+            if deadline is not None and time.time() > deadline:
+                stopped_early = True
+                log(event="time_budget", stage=stage, step=step, steps=total)
                 break
             frac = step / max(total, 1)
             for g in opt.param_groups:
@@ -172,8 +184,12 @@ def run_stage(stage: int, net, ds, a, dev, log, rng) -> dict:
                 last = dict(stage=stage, epoch=epoch + 1, step=step, steps=total, loss=float(loss),
                             lr=opt.param_groups[0]["lr"], img_per_s=seen / el, elapsed_s=round(el, 1), **parts)
                 log(**last)
+        if stopped_early:
+            break
+        save_checkpoint(net, os.path.join(a.out, "last.pt"), {"stage": stage, "epoch": epoch + 1, "step": step})
+        net.train()
     return {"stage": stage, "epochs": epochs, "batch": bs, "lr": lr0, "optimizer": opt_name, "steps": step,
-            "images": seen, "seconds": round(time.time() - t0, 1)}
+            "planned_steps": total, "images": seen, "seconds": round(time.time() - t0, 1)}
 
 
 @torch.no_grad()
@@ -233,7 +249,8 @@ def main(argv=None) -> int:
         params=mtunet.count_params(net), backbone=net.cfg.backbone, width=net.cfg.width, torch=torch.__version__)
 
     t_start = time.time()
-    stages = [run_stage(s, net, ds, a, dev, log, rng) for s in a.stages]
+    deadline = t_start + 60 * a.max_minutes if a.max_minutes else None
+    stages = [run_stage(s, net, ds, a, dev, log, rng, deadline if s == a.stages[-1] else None) for s in a.stages]
     lane_thr = None
     if not a.no_calibrate_lane and 3 in a.stages:
         lane_thr = calibrate_lane(net, ds, dev)
@@ -246,13 +263,11 @@ def main(argv=None) -> int:
         "device": str(dev), "threads": a.threads, "torch": torch.__version__,
         "command": " ".join(["python", "training/train.py"] + (argv if argv is not None else sys.argv[1:])),
     }
-    ck = os.path.join(a.out, "model.pt")
-    torch.save({"config": net.cfg.to_dict(), "state_dict": net.state_dict(), "summary": summary}, ck + ".tmp")
-    os.replace(ck + ".tmp", ck)
+    save_checkpoint(net, os.path.join(a.out, "model.pt"), summary)
     onnx_path = os.path.join(a.out, "model.onnx")
     brief = {k: summary[k] for k in ("train_frames", "train_tracks", "backbone", "width", "seed", "preset",
                                      "train_seconds", "lane_threshold", "device", "torch")}
-    brief["schedule"] = [{k: s[k] for k in ("stage", "epochs", "batch", "lr", "optimizer", "steps")} for s in stages]
+    brief["schedule"] = [{k: s[k] for k in ("stage", "epochs", "batch", "lr", "optimizer", "steps", "planned_steps")} for s in stages]
     report = export_mod.export(net, onnx_path, {"vpd.trained": "true", "vpd.training": json.dumps(brief)})
     log(event="export", path=onnx_path, max_abs_diff=max(report.values()), sha256=export_mod.sha256(onnx_path))
     if a.onnx:
