@@ -11,7 +11,8 @@ source scripts/env.sh
 PY="$VPD_VENV/bin/python"
 DATA="${DATA:-data}"
 RUN="${RUN:-runs/compact}"
-EPOCHS="${EPOCHS:-3,2,4}"
+EPOCHS="${EPOCHS:-2,1,4}"
+MAX_MINUTES="${MAX_MINUTES-80}"   # safety net on a busy machine (see train.py --max-minutes); empty: none
 WIDTH="${WIDTH:-0.125}"
 EVERY="${EVERY:-3}"
 cargo build --release -p vpd

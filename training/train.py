@@ -151,6 +151,10 @@ def run_stage(stage: int, net, ds, a, dev, log, rng, deadline: float | None = No
                 log(event="time_budget", stage=stage, step=step, steps=total)
                 break
             frac = step / max(total, 1)
+            if deadline is not None:
+                # Under a time budget the schedule follows whichever runs out first, steps or time,
+                # so the learning-rate drops still happen when the budget cuts the stage short.
+                frac = max(frac, (time.time() - t0) / max(deadline - t0, 1e-9))
             for g in opt.param_groups:
                 g["lr"] = lr0 * lr_factor(stage, a.preset, epoch, frac)
             flips = rng.random(bs) < (0.0 if a.no_flip else 0.5)
