@@ -95,3 +95,214 @@ fn post_processing_recovers_ground_truth_on_track_a_and_b() {
         assert!(e.curvature_0 <= 0.004, "{track}: curvature_0 MAE {}", e.curvature_0);
     }
 }
+
+fn small_log(dir: &Path) -> PathBuf {
+    synth(dir, "small.mcap", &["--track", "track-a", "--duration", "2", "--format", "png"])
+}
+
+fn infer(input: &Path, output: &Path, model: &Path, extra: &[&str]) -> std::process::Output {
+    vpd().arg("-q").arg("infer").arg(input).arg("-o").arg(output).arg("--model").arg(model).args(extra).output().unwrap()
+}
+
+/// Every message of one topic as (log_time, bytes).
+fn raw(path: &Path, topic: &str) -> Vec<(u64, Vec<u8>)> {
+    let r = LogReader::open(path).unwrap();
+    let mut v = Vec::new();
+    r.for_each(&ReadFilter::topic(topic), |m| {
+        v.push((m.log_time, m.data.to_vec()));
+        Ok(())
+    })
+    .unwrap();
+    v
+}
+
+#[test]
+fn infer_writes_perception_topics_and_copies_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_log(dir.path());
+    let out = dir.path().join("out.mcap");
+    let o = infer(&log, &out, &fixture("tiny.onnx"), &["--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["frames"], 40);
+    assert_eq!(report["processed"], 40);
+    let r_in = LogReader::open(&log).unwrap();
+    let r_out = LogReader::open(&out).unwrap();
+    for (t, _) in r_in.topics().unwrap() {
+        assert_eq!(raw(&log, &t), raw(&out, &t), "{t} copied unchanged");
+    }
+    for t in [topics::PERCEPTION_LANES, topics::PERCEPTION_LANE_MASK, topics::PERCEPTION_BOXES, topics::PERCEPTION_OVERLAY] {
+        assert_eq!(r_out.count(t).unwrap(), 40, "{t}");
+    }
+    let lanes = r_out.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    let cams = raw(&log, topics::CAMERA_FRONT);
+    assert!(lanes.iter().zip(&cams).all(|((t, _), (tc, _))| t == tc), "one estimate per frame at its log_time");
+    assert!(lanes.iter().all(|(_, l)| l.road_type_probs.len() == 3 && l.heading_rad.is_finite()));
+    // The mask is a PNG of the input size.
+    let masks = r_out.read::<vpd_msgs::foxglove::CompressedImage>(topics::PERCEPTION_LANE_MASK, &ReadFilter::default()).unwrap();
+    assert_eq!(masks[0].1.format, "png");
+    assert_eq!(image_size(&masks[0].1.data), (228, 228));
+    // The model's sha256 is in the metadata.
+    let sha = {
+        use sha2::Digest;
+        hex::encode(sha2::Sha256::digest(std::fs::read(fixture("tiny.onnx")).unwrap()))
+    };
+    let meta = r_out.metadata().unwrap();
+    let p = meta.iter().find(|m| m.name == "perception").expect("perception metadata");
+    assert_eq!(p.metadata["model_sha256"], sha);
+}
+
+fn image_size(png: &[u8]) -> (u32, u32) {
+    // PNG IHDR: width and height big-endian at bytes 16..24.
+    assert_eq!(&png[1..4], b"PNG");
+    (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()))
+}
+
+#[test]
+fn infer_is_deterministic_across_windows_and_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = synth(dir.path(), "det.mcap", &["--track", "track-b", "--duration", "3"]);
+    let mut runs = Vec::new();
+    for (i, extra) in [&["--window", "64"][..], &["--window", "8"], &["--window", "24", "--threads", "1"]].iter().enumerate() {
+        let out = dir.path().join(format!("det{i}.mcap"));
+        let o = infer(&log, &out, &fixture("tiny.onnx"), extra);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        // Timings differ from run to run; everything else must not.
+        let lanes: Vec<LaneEstimate> = LogReader::open(&out)
+            .unwrap()
+            .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
+            .unwrap()
+            .into_iter()
+            .map(|(_, mut l)| {
+                l.decode_ms = 0.0;
+                l.inference_ms = 0.0;
+                l.postprocess_ms = 0.0;
+                l
+            })
+            .collect();
+        runs.push((lanes, raw(&out, topics::PERCEPTION_BOXES), raw(&out, topics::PERCEPTION_LANE_MASK)));
+    }
+    for r in &runs[1..] {
+        assert!(r.0 == runs[0].0, "lane estimates differ");
+        assert!(r.1 == runs[0].1, "boxes differ");
+        assert!(r.2 == runs[0].2, "masks differ");
+    }
+}
+
+#[test]
+fn wrong_input_shape_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_log(dir.path());
+    let out = dir.path().join("out.mcap");
+    let o = infer(&log, &out, &fixture("wrong_input.onnx"), &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("wrong_input.onnx") && err.contains("model contract") && err.contains("[N, 3, 228, 228]"), "{err}");
+    assert!(!out.exists(), "no partial output");
+}
+
+#[test]
+fn missing_runtime_library_says_how_to_install_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_log(dir.path());
+    let out = dir.path().join("out.mcap");
+    let o = vpd()
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .args(["-q", "infer"])
+        .arg(&log)
+        .arg("-o")
+        .arg(&out)
+        .arg("--model")
+        .arg(fixture("tiny.onnx"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("ONNX Runtime library not found") && err.contains("ORT_DYLIB_PATH") && err.contains("pip install onnxruntime"), "{err}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn a_corrupt_frame_skips_that_frame_only() {
+    use vpd_msgs::foxglove::{CameraCalibration, CompressedImage, FrameTransforms};
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_log(dir.path());
+    let r = LogReader::open(&log).unwrap();
+    let bad = dir.path().join("bad.mcap");
+    let mut w = vpd_log::LogWriter::create(&bad).unwrap();
+    for (t, m) in r.read::<CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default()).unwrap() {
+        w.write(topics::CAMERA_CALIBRATION, t, &m).unwrap();
+    }
+    for (t, m) in r.read::<FrameTransforms>(topics::TF, &ReadFilter::default()).unwrap() {
+        w.write(topics::TF, t, &m).unwrap();
+    }
+    let frames = r.read::<CompressedImage>(topics::CAMERA_FRONT, &ReadFilter::default()).unwrap();
+    let mut bad_times = Vec::new();
+    for (i, (t, mut m)) in frames.into_iter().enumerate() {
+        if i == 5 {
+            m.data = b"definitely not an image".to_vec();
+            bad_times.push(t);
+        }
+        if i == 17 {
+            m.data.truncate(m.data.len() / 3);
+            bad_times.push(t);
+        }
+        w.write(topics::CAMERA_FRONT, t, &m).unwrap();
+    }
+    w.finish().unwrap();
+    let out = dir.path().join("out.mcap");
+    let o = infer(&bad, &out, &fixture("tiny.onnx"), &["--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["processed"], 38);
+    let skipped: Vec<u64> = report["skipped"].as_array().unwrap().iter().map(|s| s["log_time"].as_u64().unwrap()).collect();
+    assert_eq!(skipped, bad_times);
+    assert!(report["skipped"][0]["error"].as_str().unwrap().contains("not a JPEG or PNG"));
+    let lanes = LogReader::open(&out).unwrap().read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    assert_eq!(lanes.len(), 38);
+    assert!(lanes.iter().all(|(t, _)| !bad_times.contains(t)));
+    // --strict turns a skipped frame into exit code 3.
+    let o = infer(&bad, &dir.path().join("out2.mcap"), &fixture("tiny.onnx"), &["--strict"]);
+    assert_eq!(o.status.code(), Some(3));
+}
+
+#[test]
+fn shipped_model_end_to_end_on_a_synthetic_log() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+    let dir = tempfile::tempdir().unwrap();
+    // Track B is held out of the shipped model's training (training/make_compact.sh).
+    let log = synth(dir.path(), "e2e.mcap", &["--track", "track-b", "--duration", "15", "--seed", "5", "--weave", "1.0"]);
+    let out = dir.path().join("e2e.inf.mcap");
+    let o = infer(&log, &out, &model, &[]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = LogReader::open(&out).unwrap();
+    let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
+    let lanes = r.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    assert_eq!(gts.len(), lanes.len());
+    let (mut eo, mut ehl, mut n) = (0.0, 0.0, 0usize);
+    let mut eh_all = 0.0;
+    for ((_, g), (_, l)) in gts.iter().zip(&lanes) {
+        eh_all += (l.heading_rad - g.heading_rad).abs();
+        if l.valid {
+            eo += (l.offset_m - g.offset_m).abs();
+            ehl += (l.heading_lines_rad - g.heading_rad).abs();
+            n += 1;
+        }
+    }
+    let valid = n as f64 / lanes.len() as f64;
+    let nn = n.max(1) as f64;
+    let (eo, ehl) = (eo / nn, ehl / nn);
+    eprintln!(
+        "shipped model on track-b: lanes found in {:.1}% of frames; offset MAE {eo:.3} m, heading MAE {:.4} rad (pose head), {ehl:.4} rad (lines)",
+        valid * 100.0,
+        eh_all / lanes.len() as f64
+    );
+    let trained = vpd_perception::Model::load(&model, &Default::default()).unwrap().metadata("vpd.trained");
+    if trained.as_deref() != Some("true") {
+        eprintln!("models/mtunet-compact.onnx is not trained (vpd.trained = {trained:?}): accuracy bounds not checked");
+        return;
+    }
+    assert!(valid > 0.8, "lanes found in {valid}");
+    assert!(eo <= 0.15, "offset MAE {eo}");
+    assert!(eh_all / lanes.len() as f64 <= 0.05, "heading MAE {}", eh_all / lanes.len() as f64);
+}
