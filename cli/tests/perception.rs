@@ -306,3 +306,53 @@ fn shipped_model_end_to_end_on_a_synthetic_log() {
     assert!(eo <= 0.15, "offset MAE {eo}");
     assert!(eh_all / lanes.len() as f64 <= 0.05, "heading MAE {}", eh_all / lanes.len() as f64);
 }
+
+#[test]
+fn udacity_highway_frames_go_through_ingest_and_infer() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/external/images/udacity-lanelines/test_images");
+    let dir = tempfile::tempdir().unwrap();
+    let frames = dir.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let mut names: Vec<_> = std::fs::read_dir(&src).unwrap().map(|e| e.unwrap().file_name()).collect();
+    names.sort();
+    assert_eq!(names.len(), 6);
+    let mut index = String::from("file,timestamp_ns\n");
+    for (i, n) in names.iter().enumerate() {
+        std::fs::copy(src.join(n), frames.join(n)).unwrap();
+        index += &format!("{},{}\n", n.to_string_lossy(), i as u64 * 50_000_000);
+    }
+    std::fs::write(frames.join("index.csv"), index).unwrap();
+    // The frames come without calibration: a guess for a 960 x 540 dash camera (about 60 degrees
+    // horizontal field of view, 1.2 m high, level). The lane geometry is only as good as the guess.
+    let calib = dir.path().join("calib.json");
+    std::fs::write(&calib, r#"{"width": 960, "height": 540, "fx": 830, "fy": 830, "cx": 479.5, "cy": 300, "camera_height_m": 1.2, "pitch_rad": 0.03}"#).unwrap();
+    let log = dir.path().join("udacity.mcap");
+    let st = vpd().args(["-q", "ingest", "--images"]).arg(&frames).arg("--calib").arg(&calib).arg("-o").arg(&log).status().unwrap();
+    assert!(st.success());
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+    let out = dir.path().join("udacity.inf.mcap");
+    let o = infer(&log, &out, &model, &["--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["processed"], 6);
+    assert_eq!(report["skipped"].as_array().unwrap().len(), 0);
+    let r = LogReader::open(&out).unwrap();
+    let boxes = r.read::<vpd_msgs::vpd::Boxes2D>(topics::PERCEPTION_BOXES, &ReadFilter::default()).unwrap();
+    assert!(boxes.iter().all(|(_, b)| b.image_width == 960 && b.image_height == 540));
+    let lanes = r.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    assert_eq!(lanes.len(), 6);
+    for ((name, (_, l)), (_, b)) in names.iter().zip(&lanes).zip(&boxes) {
+        eprintln!(
+            "udacity {}: valid {} offset {:.2} m width {:.2} m curvature {:.4} heading {:.3} (pose) {:.3} (lines), {} clusters, {} boxes",
+            name.to_string_lossy(),
+            l.valid,
+            l.offset_m,
+            l.lane_width_m,
+            l.curvature_0,
+            l.heading_rad,
+            l.heading_lines_rad,
+            l.clusters,
+            b.boxes.len()
+        );
+    }
+}
