@@ -120,12 +120,12 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     println!("perception on {} cores, {} threads; fp32 matmul {:.1} GFLOP/s (ONNX Runtime, 1024^3)", r.cores, r.threads, r.matmul_gflops);
-    println!("{:<12} {:>8} {:>9} {:>9} {:>10} {:>10} {:>10} {:>13} {:>13}", "model", "GMACs", "FPS b1", "FPS b8", "infer b1", "infer b8", "roofline", "paper FPS", "paper GMACs");
+    println!("{:<12} {:>8} {:>9} {:>9} {:>10} {:>10} {:>11} {:>11} {:>10} {:>10} {:>11}", "model", "GMACs", "FPS b1", "FPS b8", "infer b1", "infer b8", "cpu ms b1", "cpu ms b8", "roofline", "paper FPS", "paper GMACs");
     for m in &r.models {
         let o = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |v| format!("{v:.p$}"));
         println!(
-            "{:<12} {:>8} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>10} {:>13} {:>13}",
-            m.name, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.inference_fps_b1, m.inference_fps_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
+            "{:<12} {:>8} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>11.1} {:>11.1} {:>10} {:>10} {:>11}",
+            m.name, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.inference_fps_b1, m.inference_fps_b8, m.cpu_ms_b1, m.cpu_ms_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
         );
     }
     println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing)");

@@ -28,6 +28,10 @@ pub struct ModelBench {
     /// Inference alone, frames/s.
     pub inference_fps_b1: f64,
     pub inference_fps_b8: f64,
+    /// CPU time per frame at batch 1 and 8 (all threads), ms: on a machine shared with other work
+    /// the wall-clock FPS understates what the cores deliver; frames / CPU-second does not.
+    pub cpu_ms_b1: f64,
+    pub cpu_ms_b8: f64,
     /// Mean per-frame stage times at batch 8, ms.
     pub decode_ms: f64,
     pub postprocess_ms: f64,
@@ -130,6 +134,7 @@ pub fn matmul_gflops(threads: usize) -> Result<f64> {
 }
 
 struct Measured {
+    cpu_ms: f64,
     fps: f64,
     inference_fps: f64,
     decode_ms: f64,
@@ -145,6 +150,7 @@ fn measure(model: Model, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Resu
     // Warm-up: the first run pays for ONNX Runtime's allocations and kernel selection.
     eng.run(&refs[..window.min(refs.len())])?;
     let t = Instant::now();
+    let cpu0 = cpu_seconds();
     let (mut n, mut inf, mut dec, mut post) = (0usize, 0.0, 0.0, 0.0);
     let mut k = 0;
     while n == 0 || t.elapsed().as_secs_f64() < seconds {
@@ -160,7 +166,8 @@ fn measure(model: Model, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Resu
         k += 1;
     }
     let el = t.elapsed().as_secs_f64();
-    Ok(Measured { fps: n as f64 / el, inference_fps: 1e3 * n as f64 / inf, decode_ms: dec / n as f64, post_ms: post / n as f64, frames: n })
+    let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / n as f64;
+    Ok(Measured { cpu_ms, fps: n as f64 / el, inference_fps: 1e3 * n as f64 / inf, decode_ms: dec / n as f64, post_ms: post / n as f64, frames: n })
 }
 
 pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport> {
@@ -214,6 +221,8 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
             fps_b8: m8.fps,
             inference_fps_b1: m1.inference_fps,
             inference_fps_b8: m8.inference_fps,
+            cpu_ms_b1: m1.cpu_ms,
+            cpu_ms_b8: m8.cpu_ms,
             decode_ms: m8.decode_ms,
             postprocess_ms: m8.post_ms,
             roofline_fps: macs_g.map(|g| gflops / (2.0 * g)),
@@ -242,4 +251,17 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
 fn macs_of(path: &std::path::Path) -> Option<f64> {
     let m = Model::load(path, &SessionOptions { intra_threads: 1, optimization: 0 }).ok()?;
     m.metadata("vpd.macs").and_then(|v| v.trim().parse().ok())
+}
+
+/// CPU time of this process (user + system, all threads), seconds; 0 where /proc is missing.
+fn cpu_seconds() -> f64 {
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    // Fields after the command name (which may hold spaces) start at ") ".
+    let Some(rest) = stat.rsplit_once(") ").map(|r| r.1) else { return 0.0 };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of stat(5), 12 and 13 after the name.
+    let ticks: f64 = f.get(11).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0)
+        + f.get(12).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    // USER_HZ is 100 on every Linux ABI vpd targets.
+    ticks / 100.0
 }
