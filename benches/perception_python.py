@@ -36,20 +36,27 @@ def preprocess(data):
 
 
 def measure(sess, jpegs, batch, seconds):
+    """Median and best rate over windows of 8 frames (as `vpd bench perception`)."""
+    window = max(batch, 8)
+
     def one(k):
-        t0 = time.perf_counter()
-        x = np.stack([preprocess(j) for j in jpegs[k : k + batch]])
-        t1 = time.perf_counter()
-        sess.run(None, {"image": x})
-        return len(x), time.perf_counter() - t1, time.perf_counter() - t0
+        inf, t0 = 0.0, time.perf_counter()
+        for j in range(k, k + window, batch):
+            x = np.stack([preprocess(f) for f in jpegs[j : j + batch]])
+            t1 = time.perf_counter()
+            sess.run(None, {"image": x})
+            inf += time.perf_counter() - t1
+        return window / (time.perf_counter() - t0), window / inf
 
     one(0)
-    n, inf, tot, k = 0, 0.0, 0.0, 0
+    rates, inf_rates, k = [], [], 0
     start = time.perf_counter()
-    while n == 0 or time.perf_counter() - start < seconds:
-        m, i, t = one(k % (len(jpegs) - batch + 1))
-        n, inf, tot, k = n + m, inf + i, tot + t, k + batch
-    return {"fps": n / tot, "inference_fps": n / inf, "frames": n}
+    while len(rates) < 3 or time.perf_counter() - start < seconds:
+        r, i = one(k % (len(jpegs) - window + 1))
+        rates.append(r)
+        inf_rates.append(i)
+        k += window
+    return {"fps": float(np.median(rates)), "fps_best": max(rates), "inference_fps": float(np.median(inf_rates))}
 
 
 def main():
@@ -69,6 +76,7 @@ def main():
     b1 = measure(sess, jpegs, 1, a.seconds)
     b8 = measure(sess, jpegs, 8, a.seconds)
     print(json.dumps({"model": a.model, "threads": a.threads, "fps_b1": b1["fps"], "fps_b8": b8["fps"],
+                      "fps_b1_best": b1["fps_best"], "fps_b8_best": b8["fps_best"],
                       "inference_fps_b1": b1["inference_fps"], "inference_fps_b8": b8["inference_fps"]}, indent=2))
 
 

@@ -35,6 +35,9 @@ pub struct PerceptionArgs {
     /// Threads (ONNX Runtime intra-op and rayon; 0 = one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Time on this log's camera frames instead of rendered ones.
+    #[arg(long)]
+    pub log: Option<std::path::PathBuf>,
     /// Skip the 1-vs-2-threads measurement.
     #[arg(long)]
     pub no_scaling: bool,
@@ -108,7 +111,7 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
             models.push((name.to_string(), path.into(), paper));
         }
     }
-    let opts = bench::BenchOptions { models, seconds: a.seconds, threads: a.threads, scaling: !a.no_scaling };
+    let opts = bench::BenchOptions { models, seconds: a.seconds, threads: a.threads, scaling: !a.no_scaling, log: a.log.clone() };
     let quiet = a.json;
     let r = bench::run(&opts, &mut |what| {
         if !quiet {
@@ -120,18 +123,19 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     println!("perception on {} cores, {} threads; fp32 matmul {:.1} GFLOP/s (ONNX Runtime, 1024^3)", r.cores, r.threads, r.matmul_gflops);
-    println!("{:<12} {:>8} {:>9} {:>9} {:>10} {:>10} {:>11} {:>11} {:>10} {:>10} {:>11}", "model", "GMACs", "FPS b1", "FPS b8", "infer b1", "infer b8", "cpu ms b1", "cpu ms b8", "roofline", "paper FPS", "paper GMACs");
+    println!("{:<12} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>10} {:>9} {:>10} {:>11}", "model", "GMACs", "FPS b1", "FPS b8", "best b1", "best b8", "infer b1", "infer b8", "cpu ms b1", "cpu ms b8", "roofline", "paper FPS", "paper GMACs");
     for m in &r.models {
         let o = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |v| format!("{v:.p$}"));
         println!(
-            "{:<12} {:>8} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>11.1} {:>11.1} {:>10} {:>10} {:>11}",
-            m.name, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.inference_fps_b1, m.inference_fps_b8, m.cpu_ms_b1, m.cpu_ms_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
+            "{:<12} {:>7} {:>8.2} {:>8.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>10.1} {:>10.1} {:>9} {:>10} {:>11}",
+            m.name, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.fps_b1_best, m.fps_b8_best, m.inference_fps_b1, m.inference_fps_b8, m.cpu_ms_b1, m.cpu_ms_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
         );
     }
-    println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing)");
+    println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing,");
+    println!(" median and best of windows of 8 frames; roofline = matmul rate / (2 x MACs))");
     println!("lane post-processing alone: {:.3} ms per frame", r.lane_postprocess_ms);
     if let Some(s) = &r.scaling {
-        println!("threads: {} {:.2} FPS on 1, {:.2} FPS on 2: {:.2}x", s.model, s.fps_1_thread, s.fps_2_threads, s.speedup);
+        println!("threads (batch 1, best window): {} {:.2} FPS on 1, {:.2} FPS on 2: {:.2}x", s.model, s.fps_1_thread, s.fps_2_threads, s.speedup);
     }
     for s in &r.skipped {
         println!("skipped: {s}");

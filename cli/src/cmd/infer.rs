@@ -16,8 +16,9 @@ pub struct Args {
     /// ONNX model following DESIGN.md's contract [default: $VPD_MODEL, else models/mtunet-compact.onnx].
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Frames per inference call.
-    #[arg(long, default_value_t = 8)]
+    /// Frames per inference call. 1 by default: on CPU these UNets run slower in batches of 8
+    /// (activations of 8 frames at 228 x 228 outgrow the caches; `vpd bench perception` shows it).
+    #[arg(long, default_value_t = 1)]
     pub batch: usize,
     /// ONNX Runtime intra-op threads (0 = one per core).
     #[arg(long, default_value_t = 0)]

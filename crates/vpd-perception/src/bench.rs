@@ -22,9 +22,12 @@ pub struct ModelBench {
     pub sha256: String,
     /// MACs per frame from the model's metadata (`vpd.macs`), when present.
     pub macs_g: Option<f64>,
-    /// End to end: decode + inference + post-processing, frames/s.
+    /// End to end: decode + inference + post-processing, frames/s (median over windows of 8
+    /// frames; `_best`: the fastest window).
     pub fps_b1: f64,
     pub fps_b8: f64,
+    pub fps_b1_best: f64,
+    pub fps_b8_best: f64,
     /// Inference alone, frames/s.
     pub inference_fps_b1: f64,
     pub inference_fps_b8: f64,
@@ -46,6 +49,7 @@ pub struct ModelBench {
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Scaling {
     pub model: String,
+    /// Best-window FPS (the least disturbed by other work on the machine).
     pub fps_1_thread: f64,
     pub fps_2_threads: f64,
     pub speedup: f64,
@@ -73,6 +77,27 @@ pub struct BenchOptions {
     pub threads: usize,
     /// Measure 1 vs 2 threads on the first model.
     pub scaling: bool,
+    /// Take the frames from this log's /camera/front instead of rendering them.
+    pub log: Option<PathBuf>,
+}
+
+/// Up to `n` encoded frames of a log's /camera/front.
+pub fn log_frames(path: &std::path::Path, n: usize) -> Result<Vec<Vec<u8>>> {
+    let r = vpd_log::LogReader::open(path)?;
+    let mut v = Vec::new();
+    r.for_each_decoded::<vpd_msgs::foxglove::CompressedImage, _>(
+        &vpd_log::ReadFilter::topic(vpd_msgs::topics::CAMERA_FRONT),
+        |_, m| {
+            if v.len() < n {
+                v.push(m.data);
+            }
+            Ok(())
+        },
+    )?;
+    if v.is_empty() {
+        return Err(Error::Input { path: path.to_path_buf(), message: "no /camera/front frames".into() });
+    }
+    Ok(v)
 }
 
 /// Synthetic 228 x 228 road frames (grey asphalt, white ego-lane lines, sky) as JPEG, deterministic.
@@ -135,7 +160,10 @@ pub fn matmul_gflops(threads: usize) -> Result<f64> {
 
 struct Measured {
     cpu_ms: f64,
+    /// Median and best of the per-window rates: on a machine shared with other work the mean
+    /// mostly measures the neighbours; the median is the typical rate, the best the machine's.
     fps: f64,
+    fps_best: f64,
     inference_fps: f64,
     decode_ms: f64,
     post_ms: f64,
@@ -151,23 +179,46 @@ fn measure(model: Model, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Resu
     eng.run(&refs[..window.min(refs.len())])?;
     let t = Instant::now();
     let cpu0 = cpu_seconds();
-    let (mut n, mut inf, mut dec, mut post) = (0usize, 0.0, 0.0, 0.0);
+    let (mut n, mut dec, mut post) = (0usize, 0.0, 0.0);
+    let mut rates = Vec::new();
+    let mut inf_rates = Vec::new();
     let mut k = 0;
-    while n == 0 || t.elapsed().as_secs_f64() < seconds {
+    while rates.len() < 3 || t.elapsed().as_secs_f64() < seconds {
         let start = (k * window) % refs.len();
         let end = (start + window).min(refs.len());
-        for r in eng.run(&refs[start..end])? {
-            let r = r.map_err(Error::Runtime)?;
+        let tw = Instant::now();
+        let mut inf = 0.0;
+        let res = eng.run(&refs[start..end])?;
+        let el = tw.elapsed().as_secs_f64();
+        for r in &res {
+            let r = r.as_ref().map_err(|e| Error::Runtime(e.clone()))?;
             inf += r.inference_ms;
             dec += r.decode_ms;
             post += r.postprocess_ms;
-            n += 1;
         }
+        n += res.len();
+        rates.push(res.len() as f64 / el);
+        inf_rates.push(1e3 * res.len() as f64 / inf);
         k += 1;
+        if t.elapsed().as_secs_f64() > 20.0 * seconds {
+            break;
+        }
     }
-    let el = t.elapsed().as_secs_f64();
     let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / n as f64;
-    Ok(Measured { cpu_ms, fps: n as f64 / el, inference_fps: 1e3 * n as f64 / inf, decode_ms: dec / n as f64, post_ms: post / n as f64, frames: n })
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let fps_best = rates.iter().cloned().fold(0.0, f64::max);
+    Ok(Measured {
+        cpu_ms,
+        fps: median(&mut rates),
+        fps_best,
+        inference_fps: median(&mut inf_rates),
+        decode_ms: dec / n as f64,
+        post_ms: post / n as f64,
+        frames: n,
+    })
 }
 
 pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport> {
@@ -176,7 +227,10 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
     let session = SessionOptions { intra_threads: threads, optimization: 3 };
     log("matmul roofline");
     let gflops = matmul_gflops(threads)?;
-    let frames = synthetic_frames(64);
+    let frames = match &opts.log {
+        Some(p) => log_frames(p, 64)?,
+        None => synthetic_frames(64),
+    };
     // Post-processing alone on ground-truth masks.
     let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
     let mut scratch = crate::lanes::LaneScratch::new(&geom.params);
@@ -219,6 +273,8 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
             macs_g,
             fps_b1: m1.fps,
             fps_b8: m8.fps,
+            fps_b1_best: m1.fps_best,
+            fps_b8_best: m8.fps_best,
             inference_fps_b1: m1.inference_fps,
             inference_fps_b8: m8.inference_fps,
             cpu_ms_b1: m1.cpu_ms,
@@ -238,7 +294,7 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
                 log(&format!("{name}: {t} thread(s)"));
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(Error::runtime)?;
                 let model = Model::load(path, &SessionOptions { intra_threads: t, optimization: 3 })?;
-                fps[i] = pool.install(|| measure(model, &frames, 8, opts.seconds))?.fps;
+                fps[i] = pool.install(|| measure(model, &frames, 1, opts.seconds))?.fps_best;
             }
             Some(Scaling { model: name.clone(), fps_1_thread: fps[0], fps_2_threads: fps[1], speedup: fps[1] / fps[0] })
         }

@@ -1,9 +1,20 @@
 //! vpd-perception owns the perception runtime: MTUNet (any model following DESIGN.md's model
-//! contract) through ONNX Runtime ([`runtime`], the `ort` crate with the library loaded at run
-//! time), pre-processing of camera frames ([`preprocess`]), the lane post-processing of the
-//! paper's section II-C ([`lanes`], on the camera model of [`camera`] and the grid DBSCAN of
-//! [`dbscan`]), detection decoding and radar association ([`detect`]), the batch pass over a log
-//! that `vpd infer` runs ([`pipeline`]) and the measurements of `vpd bench perception` ([`bench`]).
+//! contract, decoded as training/README.md documents) through ONNX Runtime ([`runtime`]: the `ort`
+//! crate, libonnxruntime.so loaded at run time), pre-processing of camera frames ([`preprocess`]),
+//! the lane post-processing of the paper's section II-C ([`lanes`], on the camera model of
+//! [`camera`] and the grid DBSCAN of [`dbscan`]), detection decoding and radar association
+//! ([`detect`]), the parallel batch pass over a log that `vpd infer` runs ([`engine`],
+//! [`pipeline`]) and the measurements of `vpd bench perception` ([`bench`]).
+//!
+//! Where it departs from the paper, and why:
+//! - The two ego-lane lines are fitted as concentric arcs plus a weak cubic
+//!   (y = F + D x + a (x² + y²) + e x³, still one linear least-squares solve) rather than plain
+//!   quadratics: over 20 m of a 30 m-radius bend a quadratic misses by 0.7 m, which moves the
+//!   offset at the car by half a metre. The published vpd.LanePolynomial is the quadratic Taylor
+//!   expansion of each line at the camera's ground point, so consumers see the paper's form.
+//! - The 8-frame average is of the per-frame estimates (offset, curvature at 0 and 10 m) over the
+//!   last 8 frames where both lines were found, in frame order, not of the mask images: the
+//!   masks of a moving car do not line up from frame to frame, the estimates do.
 pub mod bench;
 pub mod camera;
 pub mod dbscan;

@@ -43,7 +43,7 @@ impl InferOptions {
         InferOptions {
             model: model.into(),
             session: SessionOptions::default(),
-            batch: 8,
+            batch: 1,
             window: 64,
             lanes: LaneParams::default(),
             detect: DetectParams::default(),
@@ -514,4 +514,34 @@ pub fn write_npy(path: &Path, descr: &str, shape: &[usize], data: Vec<u8>) -> Re
     file.write_all(&data).map_err(io)?;
     atomic.commit(file)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_radar_scan_within_tolerance() {
+        let scans: Vec<(u64, RadarScan)> =
+            [100u64, 200, 300].iter().map(|&t| (t, RadarScan { frame_id: t.to_string(), ..Default::default() })).collect();
+        let id = |t, dt| nearest_scan(&scans, t, dt).map(|s| s.frame_id.clone());
+        assert_eq!(id(190, 50), Some("200".into()));
+        assert_eq!(id(260, 50), Some("300".into()));
+        assert_eq!(id(100, 0), Some("100".into()));
+        assert_eq!(id(500, 50), None);
+        assert_eq!(nearest_scan(&[], 5, 50).map(|_| ()), None);
+    }
+
+    #[test]
+    fn npy_header_is_aligned() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.npy");
+        write_npy(&p, "<f4", &[2, 3], bytes_f32(&[0.0, 1.0, 2.0, 3.0, 4.0, 5.0])).unwrap();
+        let b = std::fs::read(&p).unwrap();
+        assert_eq!(&b[..6], b"\x93NUMPY");
+        let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
+        assert_eq!((10 + hlen) % 64, 0);
+        assert!(std::str::from_utf8(&b[10..10 + hlen]).unwrap().contains("'shape': (2, 3)"));
+        assert_eq!(b.len(), 10 + hlen + 24);
+    }
 }
