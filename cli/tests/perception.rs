@@ -29,6 +29,8 @@ struct GtErrors {
     curvature_10: f64,
     /// curvature_0 MAE over frames whose road keeps one curvature from the car to 10 m ahead.
     curvature_0_steady: f64,
+    /// Heading from the fitted lines.
+    heading: f64,
     valid: f64,
 }
 
@@ -42,7 +44,7 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
     let masks = r.read::<RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default()).unwrap();
     assert_eq!(gts.len(), masks.len());
     let (mut eo, mut e0, mut e10, mut valid, mut worst) = (0.0, 0.0, 0.0, 0usize, 0.0f64);
-    let (mut es, mut ns) = (0.0, 0usize);
+    let (mut es, mut ns, mut eh) = (0.0, 0usize, 0.0);
     for ((t, gt), (tm, m)) in gts.iter().zip(&masks) {
         assert_eq!(t, tm);
         assert_eq!((m.width, m.height), (228, 228));
@@ -55,6 +57,7 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
         e0 += (f.curvature_0 - gt.curvature_0).abs();
         e10 += (f.curvature_10 - gt.curvature_10).abs();
         worst = worst.max((f.offset_m - gt.offset_m).abs());
+        eh += (f.heading_lines_rad - gt.heading_rad).abs();
         if (gt.curvature_0 - gt.curvature_10).abs() < 1e-4 {
             es += (f.curvature_0 - gt.curvature_0).abs();
             ns += 1;
@@ -70,6 +73,7 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
         curvature_0: e0 / n,
         curvature_10: e10 / n,
         curvature_0_steady: es / ns.max(1) as f64,
+        heading: eh / n,
         valid: valid as f64 / gts.len() as f64,
     }
 }
@@ -82,11 +86,12 @@ fn post_processing_recovers_ground_truth_on_track_a_and_b() {
         let log = synth(dir.path(), &format!("{track}.mcap"), &["--track", track, "--duration", "190", "--rate", "2", "--format", "png"]);
         let e = gt_mask_errors(&log);
         eprintln!(
-            "{track}: offset MAE {:.4} m (max {:.3}), curvature_0 MAE {:.5} 1/m ({:.5} where the curvature is steady over 10 m), curvature_10 MAE {:.5} 1/m, lanes found in {:.1}% of frames",
-            e.offset, e.offset_max, e.curvature_0, e.curvature_0_steady, e.curvature_10, e.valid * 100.0
+            "{track}: offset MAE {:.4} m (max {:.3}), curvature_0 MAE {:.5} 1/m ({:.5} where the curvature is steady over 10 m), curvature_10 MAE {:.5} 1/m, heading (lines) MAE {:.4} rad, lanes found in {:.1}% of frames",
+            e.offset, e.offset_max, e.curvature_0, e.curvature_0_steady, e.curvature_10, e.heading, e.valid * 100.0
         );
         assert!(e.valid > 0.95, "{track}: lanes found in {}", e.valid);
         assert!(e.offset <= 0.05, "{track}: offset MAE {}", e.offset);
+        assert!(e.heading <= 0.02, "{track}: heading MAE {}", e.heading);
         assert!(e.curvature_10 <= 0.002, "{track}: curvature_10 MAE {}", e.curvature_10);
         assert!(e.curvature_0_steady <= 0.002, "{track}: curvature_0 MAE {}", e.curvature_0_steady);
         // Where the curvature steps (TORCS tracks are straights and arcs) the road at the car is

@@ -67,8 +67,8 @@ impl Camera {
             return Err(format!("calibration K has {} values, expected 9 (3x3 row-major)", calib.k.len()));
         }
         let k = [calib.k[0], calib.k[4], calib.k[2], calib.k[5]];
-        let tr = tf.translation.clone().unwrap_or_default();
-        let q = tf.rotation.clone().ok_or("transform has no rotation")?;
+        let tr = tf.translation.unwrap_or_default();
+        let q = tf.rotation.ok_or("transform has no rotation")?;
         let uq = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
         let r = uq.to_rotation_matrix().into_inner();
         Camera::new(calib.width, calib.height, k, r, Vector3::new(tr.x, tr.y, tr.z))

@@ -430,7 +430,7 @@ impl State<'_> {
                 timestamp: ts,
                 r#type: points_annotation::Type::LineLoop as i32,
                 points: pts.iter().map(|&(x, y)| Point2 { x, y }).collect(),
-                outline_color: Some(box_color.clone()),
+                outline_color: Some(box_color),
                 thickness: 2.0,
                 ..Default::default()
             });
@@ -450,7 +450,7 @@ impl State<'_> {
                     timestamp: ts,
                     r#type: points_annotation::Type::LineStrip as i32,
                     points: pts,
-                    outline_color: Some(lane_color.clone()),
+                    outline_color: Some(lane_color),
                     thickness: 2.0,
                     ..Default::default()
                 });
