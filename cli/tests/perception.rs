@@ -271,45 +271,71 @@ fn a_corrupt_frame_skips_that_frame_only() {
     assert_eq!(o.status.code(), Some(3));
 }
 
-#[test]
-fn shipped_model_end_to_end_on_a_synthetic_log() {
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+struct E2e {
+    valid: f64,
+    offset: f64,
+    heading_pose: f64,
+    heading_lines: f64,
+}
+
+/// `vpd infer` with `model` on a held-out synthetic log; MAE against the ground truth.
+fn end_to_end(model: &Path) -> E2e {
     let dir = tempfile::tempdir().unwrap();
     // Track B is held out of the shipped model's training (training/make_compact.sh).
     let log = synth(dir.path(), "e2e.mcap", &["--track", "track-b", "--duration", "15", "--seed", "5", "--weave", "1.0"]);
     let out = dir.path().join("e2e.inf.mcap");
-    let o = infer(&log, &out, &model, &[]);
+    let o = infer(&log, &out, model, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = LogReader::open(&out).unwrap();
     let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
     let lanes = r.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
     assert_eq!(gts.len(), lanes.len());
-    let (mut eo, mut ehl, mut n) = (0.0, 0.0, 0usize);
-    let mut eh_all = 0.0;
-    for ((_, g), (_, l)) in gts.iter().zip(&lanes) {
-        eh_all += (l.heading_rad - g.heading_rad).abs();
+    let (mut eo, mut ehl, mut eh, mut n) = (0.0, 0.0, 0.0, 0usize);
+    for ((tg, g), (tl, l)) in gts.iter().zip(&lanes) {
+        assert_eq!(tg, tl);
+        eh += (l.heading_rad - g.heading_rad).abs();
         if l.valid {
             eo += (l.offset_m - g.offset_m).abs();
             ehl += (l.heading_lines_rad - g.heading_rad).abs();
             n += 1;
         }
     }
-    let valid = n as f64 / lanes.len() as f64;
     let nn = n.max(1) as f64;
-    let (eo, ehl) = (eo / nn, ehl / nn);
+    let e = E2e { valid: n as f64 / lanes.len() as f64, offset: eo / nn, heading_pose: eh / lanes.len() as f64, heading_lines: ehl / nn };
     eprintln!(
-        "shipped model on track-b: lanes found in {:.1}% of frames; offset MAE {eo:.3} m, heading MAE {:.4} rad (pose head), {ehl:.4} rad (lines)",
-        valid * 100.0,
-        eh_all / lanes.len() as f64
+        "{} on track-b: lanes found in {:.1}% of frames; offset MAE {:.3} m (8-frame average), heading MAE {:.4} rad (pose head), {:.4} rad (lines)",
+        model.file_name().unwrap().to_string_lossy(),
+        e.valid * 100.0,
+        e.offset,
+        e.heading_pose,
+        e.heading_lines
     );
+    e
+}
+
+#[test]
+fn shipped_model_end_to_end_on_a_synthetic_log() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+    let e = end_to_end(&model);
     let trained = vpd_perception::Model::load(&model, &Default::default()).unwrap().metadata("vpd.trained");
     if trained.as_deref() != Some("true") {
         eprintln!("models/mtunet-compact.onnx is not trained (vpd.trained = {trained:?}): accuracy bounds not checked");
         return;
     }
-    assert!(valid > 0.8, "lanes found in {valid}");
-    assert!(eo <= 0.15, "offset MAE {eo}");
-    assert!(eh_all / lanes.len() as f64 <= 0.05, "heading MAE {}", eh_all / lanes.len() as f64);
+    assert!(e.valid > 0.8, "lanes found in {}", e.valid);
+    assert!(e.offset <= 0.15, "offset MAE {}", e.offset);
+    assert!(e.heading_pose <= 0.05, "heading MAE {}", e.heading_pose);
+}
+
+/// The runtime's own error, end to end on rendered frames, with a segmentation that needs no
+/// training (classical.onnx: paint is the brightest thing on the road): pre-processing, BEV,
+/// ego-lane selection among all the painted lines, fit and 8-frame average.
+#[test]
+fn classical_segmentation_end_to_end() {
+    let e = end_to_end(&fixture("classical.onnx"));
+    assert!(e.valid > 0.7, "lanes found in {}", e.valid);
+    assert!(e.offset <= 0.15, "offset MAE {}", e.offset);
+    assert!(e.heading_lines <= 0.05, "heading MAE {}", e.heading_lines);
 }
 
 #[test]
