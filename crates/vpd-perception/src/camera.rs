@@ -63,6 +63,9 @@ impl Camera {
     /// From the log's messages. `tf` is the base_link -> camera transform (None: camera at base_link
     /// height 0 is rejected, so callers pass the one found in /tf).
     pub fn from_msgs(calib: &CameraCalibration, tf: &FrameTransform) -> Result<Camera, String> {
+        if calib.width == 0 || calib.height == 0 {
+            return Err(format!("calibration image size {}x{}: expected the camera frames' size", calib.width, calib.height));
+        }
         if calib.k.len() != 9 {
             return Err(format!("calibration K has {} values, expected 9 (3x3 row-major)", calib.k.len()));
         }

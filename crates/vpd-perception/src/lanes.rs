@@ -107,6 +107,8 @@ pub struct LaneGeometry {
     /// The car's reference point (base_link origin) in BEV coordinates.
     pub car_x: f64,
     pub car_y: f64,
+    /// Image size of the camera before scaling to the mask (the frames' expected size).
+    pub camera_source_size: (u32, u32),
 }
 
 impl LaneGeometry {
@@ -125,7 +127,7 @@ impl LaneGeometry {
             }
         }
         let (car_x, car_y) = (-cam.t.x, -cam.t.y);
-        LaneGeometry { camera: cam, params, bev, car_x, car_y }
+        LaneGeometry { camera: cam, params, bev, car_x, car_y, camera_source_size: (camera.width, camera.height) }
     }
 
     pub fn bev(&self, pixel: usize) -> Option<(f64, f64)> {

@@ -165,6 +165,7 @@ struct State<'a> {
     radar: Vec<(u64, RadarScan)>,
     report: InferReport,
     dump: Option<Dump>,
+    size_checked: bool,
     progress: &'a mut dyn FnMut(usize),
 }
 
@@ -258,6 +259,7 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
             output: output.to_path_buf(),
         },
         dump: opts.dump_raw.as_ref().map(|(d, n)| Dump { dir: d.clone(), max: *n, ..Default::default() }),
+        size_checked: false,
         progress,
     };
     let mut pending: Vec<Pending> = Vec::new();
@@ -341,6 +343,16 @@ impl State<'_> {
 
     fn write_frame(&mut self, f: &Frame, out: &FrameOut) -> Result<()> {
         let t = f.log_time;
+        let cam = &self.engine.geometry().camera_source_size;
+        if !self.size_checked {
+            self.size_checked = true;
+            if (out.info.width, out.info.height) != *cam {
+                tracing::warn!(
+                    "{}: frame {} (log_time {t}) is {}x{} but the calibration is for {}x{}: the lane geometry assumes the calibration describes the frames",
+                    self.input.display(), f.index, out.info.width, out.info.height, cam.0, cam.1
+                );
+            }
+        }
         let ts = Some(timestamp(t));
         let geom = self.engine.geometry();
         let l = &out.lanes;
