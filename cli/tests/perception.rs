@@ -387,3 +387,27 @@ fn udacity_highway_frames_go_through_ingest_and_infer() {
         );
     }
 }
+
+#[test]
+fn missing_camera_topic_or_model_file_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("nocam.mcap");
+    let mut w = vpd_log::LogWriter::create(&log).unwrap();
+    w.write(topics::GROUND_TRUTH_STATE, 0, &GroundTruth::default()).unwrap();
+    w.finish().unwrap();
+    let o = infer(&log, &dir.path().join("o.mcap"), &fixture("tiny.onnx"), &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("nocam.mcap") && err.contains("/camera/front"), "{err}");
+    let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &dir.path().join("none.onnx"), &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("none.onnx"), "{err}");
+    // Not an ONNX file at all.
+    let junk = dir.path().join("junk.onnx");
+    std::fs::write(&junk, b"not a model").unwrap();
+    let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &junk, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("junk.onnx") && err.contains("not a loadable ONNX model"), "{err}");
+}
