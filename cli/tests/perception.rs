@@ -411,3 +411,39 @@ fn missing_camera_topic_or_model_file_are_clear_errors() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("junk.onnx") && err.contains("not a loadable ONNX model"), "{err}");
 }
+
+/// The lead car's ground-truth box and the simulated radar agree through `detect::associate`: the
+/// azimuth conventions of camera and radar (positive left) line up.
+#[test]
+fn ground_truth_lead_box_associates_with_its_radar_target() {
+    use vpd_msgs::vpd::{Boxes2D, RadarScan};
+    use vpd_perception::detect::{associate, DetectParams, Detection};
+    let dir = tempfile::tempdir().unwrap();
+    let log = synth(dir.path(), "follow.mcap", &["--track", "track-b", "--scenario", "car-following", "--duration", "10"]);
+    let r = LogReader::open(&log).unwrap();
+    let (cam, _) = vpd_perception::pipeline::log_camera(&r).unwrap();
+    let geom = LaneGeometry::new(&cam, LaneParams::default());
+    let boxes = r.read::<Boxes2D>(topics::GROUND_TRUTH_BOXES, &ReadFilter::default()).unwrap();
+    let scans = r.read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default()).unwrap();
+    let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
+    let (mut with_box, mut matched, mut range_err) = (0usize, 0usize, 0.0);
+    for ((t, b), (_, gt)) in boxes.iter().zip(&gts) {
+        let Some(b0) = b.boxes.first() else { continue };
+        let Some((_, scan)) = scans.iter().find(|(ts, _)| ts == t) else { continue };
+        if scan.targets.is_empty() {
+            continue;
+        }
+        with_box += 1;
+        let s = 228.0 / b.image_width as f64;
+        let d = Detection { x: b0.x * s, y: b0.y * s, w: b0.w * s, h: b0.h * s, score: 1.0, class_id: 0 };
+        if let Some(i) = associate(&[d], &geom.camera, &scan.targets, &DetectParams::default())[0] {
+            matched += 1;
+            range_err += (scan.targets[i].range_m - gt.lead_distance_m).abs();
+        }
+    }
+    assert!(with_box > 50, "{with_box} frames with a box and a radar return");
+    let share = matched as f64 / with_box as f64;
+    eprintln!("lead box matched to a radar target in {:.1}% of {with_box} frames, range vs ground truth MAE {:.2} m", share * 100.0, range_err / matched.max(1) as f64);
+    assert!(share > 0.9, "matched {share}");
+    assert!(range_err / (matched.max(1) as f64) < 3.0);
+}
