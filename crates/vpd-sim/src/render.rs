@@ -11,6 +11,7 @@
 use crate::camera::Camera;
 use crate::rng::{mix, Rng};
 use crate::track::{Pose2, Track};
+use std::sync::Arc;
 
 /// Horizontal knot spacing, pixels.
 pub const KNOT_STEP: usize = 8;
@@ -107,6 +108,9 @@ pub struct Frame {
     pub lead_box: Option<[f64; 4]>,
     grid: Vec<Knot>,
     car_cov: Vec<f32>,
+    /// Per column: row of the treeline's top and its shade.
+    tree_top: Vec<f64>,
+    tree_shade: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -134,6 +138,8 @@ impl Frame {
         self.mask = vec![0; n];
         self.car_cov = vec![0.0; n];
         self.grid = vec![Knot::default(); knots(width as usize) * height as usize];
+        self.tree_top = vec![0.0; width as usize];
+        self.tree_shade = vec![0.0; width as usize];
     }
 }
 
@@ -159,7 +165,7 @@ fn cover(c: f64, w: f64, a: f64, b: f64) -> f64 {
 #[inline]
 fn cover_periodic(c: f64, w: f64, on: f64, period: f64) -> f64 {
     let f = |x: f64| {
-        let k = (x / period).floor();
+        let k = ffloor(x / period);
         k * on + (x - k * period).min(on)
     };
     ((f(c + 0.5 * w) - f(c - 0.5 * w)) / w).clamp(0.0, 1.0)
@@ -171,24 +177,70 @@ fn hash2(i: i64, j: i64, seed: u64) -> f32 {
     (h >> 40) as f32 * (2.0 / (1u64 << 24) as f32) - 1.0
 }
 
-/// Bilinear value noise in [-1, 1] with cells of `cell` metres.
-#[inline]
-fn noise(s: f64, n: f64, cell: f64, seed: u64) -> f32 {
-    let x = s / cell;
-    let y = n / cell;
-    let xi = x.floor();
-    let yi = y.floor();
-    let fx = (x - xi) as f32;
-    let fy = (y - yi) as f32;
-    let (i, j) = (xi as i64, yi as i64);
-    let a = hash2(i, j, seed);
-    let b = hash2(i + 1, j, seed);
-    let c = hash2(i, j + 1, seed);
-    let d = hash2(i + 1, j + 1, seed);
-    let top = a + (b - a) * fx;
-    let bot = c + (d - c) * fx;
-    top + (bot - top) * fy
+/// floor without a libm call (the release profile targets baseline x86-64, which has no
+/// rounding instruction).
+#[inline(always)]
+fn ffloor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
 }
+
+const TEX: usize = 256;
+
+/// A tileable table of value noise, looked up bilinearly: world-anchored texture without
+/// hashing per pixel.
+#[derive(Debug)]
+struct NoiseTex(Vec<f32>);
+
+impl NoiseTex {
+    fn new(seed: u64) -> Self {
+        let mut v = Vec::with_capacity(TEX * TEX);
+        for j in 0..TEX as i64 {
+            for i in 0..TEX as i64 {
+                v.push(hash2(i, j, seed));
+            }
+        }
+        NoiseTex(v)
+    }
+    /// Value noise in [-1, 1] at (s, n) with cells of `cell` metres; `layer` decorrelates uses.
+    #[inline(always)]
+    fn at(&self, s: f64, n: f64, cell: f64, layer: u32) -> f32 {
+        let x = s / cell + 61.7 * layer as f64;
+        let y = n / cell + 23.3 * layer as f64;
+        let xi = ffloor(x);
+        let yi = ffloor(y);
+        let fx = (x - xi) as f32;
+        let fy = (y - yi) as f32;
+        let i = (xi as i64 as usize) & (TEX - 1);
+        let j = (yi as i64 as usize) & (TEX - 1);
+        let i1 = (i + 1) & (TEX - 1);
+        let j1 = (j + 1) & (TEX - 1);
+        let t = &self.0;
+        let a = t[j * TEX + i];
+        let b = t[j * TEX + i1];
+        let c = t[j1 * TEX + i];
+        let d = t[j1 * TEX + i1];
+        let top = a + (b - a) * fx;
+        let bot = c + (d - c) * fx;
+        top + (bot - top) * fy
+    }
+}
+
+/// A shadow band across the road in one 40 m block (None: no shadow there).
+#[derive(Debug, Clone, Copy)]
+struct ShadowBand {
+    start: f64,
+    width: f64,
+    tilt: f64,
+    side: u8,
+    edge: f64,
+}
+
+const SHADOW_BLOCK: f64 = 40.0;
 
 #[inline]
 fn mixc(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
@@ -206,17 +258,37 @@ fn to_u8(c: f32) -> u8 {
     (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
 }
 
-/// The renderer: a track, a camera and a style.
+/// The renderer: a track, a camera, a style and the tables built from them. Cheap to clone.
 #[derive(Debug, Clone)]
-pub struct Renderer<'a> {
-    pub track: &'a Track,
+pub struct Renderer {
+    pub track: Arc<Track>,
     pub camera: Camera,
     pub style: Style,
+    tex: Arc<NoiseTex>,
+    shadows: Arc<Vec<Option<ShadowBand>>>,
 }
 
-impl<'a> Renderer<'a> {
-    pub fn new(track: &'a Track, camera: Camera, style: Style) -> Self {
-        Renderer { track, camera, style }
+impl Renderer {
+    pub fn new(track: Arc<Track>, camera: Camera, style: Style) -> Self {
+        let tex = Arc::new(NoiseTex::new(style.texture_seed));
+        let nb = ((track.length() / SHADOW_BLOCK).ceil() as usize).max(1);
+        let seed = style.texture_seed ^ 0x5348_4144;
+        let shadows = (0..nb as u64)
+            .map(|b| {
+                let h = mix(b ^ seed);
+                if ((h & 0xffff) as f32 / 65536.0) >= style.shadow_prob {
+                    return None;
+                }
+                Some(ShadowBand {
+                    start: ((h >> 16) & 0xff) as f64 / 255.0 * 25.0,
+                    width: 2.0 + ((h >> 24) & 0xff) as f64 / 255.0 * 10.0,
+                    tilt: ((h >> 32) & 0xff) as f64 / 255.0 - 0.5,
+                    side: ((h >> 40) & 3) as u8,
+                    edge: ((h >> 44) & 0xff) as f64 / 255.0 * 8.0 - 4.0,
+                })
+            })
+            .collect();
+        Renderer { track, camera, style, tex, shadows: Arc::new(shadows) }
     }
 
     /// Renders `scene` into `frame` (RGB, lane mask and the lead-car box).
@@ -261,7 +333,7 @@ impl<'a> Renderer<'a> {
         let mw = lay.marking_width;
         let hw = lay.half_width();
         let inner: Vec<f64> = (1..lay.lanes).map(|i| -hw + i as f64 * lay.lane_width).collect();
-        let tseed = st.texture_seed;
+        let tex = &*self.tex;
         let sun_k = st.light;
         let (l_line, r_line) = scene.ego_lines;
         let mask_half = 0.5 * mw + MASK_MARGIN;
@@ -270,6 +342,7 @@ impl<'a> Renderer<'a> {
             (s, n, 0.5 * c.length + 0.3, 0.5 * c.width + 0.2)
         });
 
+        self.treeline(scene, frame);
         for v in 0..h {
             let row = &mut frame.rgb[v * w * 3..(v + 1) * w * 3];
             let mrow = &mut frame.mask[v * w..(v + 1) * w];
@@ -282,7 +355,7 @@ impl<'a> Renderer<'a> {
             let sky = scale(mixc(st.sky_horizon, st.sky_top, tsky.sqrt()), sun_k.min(1.05));
             if ground_frac <= 0.0 || v < first_row {
                 for u in 0..w {
-                    let c = self.sky_pixel(scene, u, v, vh, sky, 0.0);
+                    let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, 0.0);
                     row[3 * u] = to_u8(c[0]);
                     row[3 * u + 1] = to_u8(c[1]);
                     row[3 * u + 2] = to_u8(c[2]);
@@ -313,13 +386,16 @@ impl<'a> Renderer<'a> {
                 let ws = (dsu.abs() + dsv.abs()).max(1e-3);
                 let wn = (dnu.abs() + dnv.abs()).max(1e-3);
                 let tex_att = (0.35 / ws.max(wn)).min(1.0) as f32;
+                let fine_att = (0.09 / ws.max(wn)).min(1.0) as f32;
+                // The car's shadow is a rectangle: filter it over the row's footprint only.
+                let wn_row = dnu.abs().max(1e-3);
                 let last = if k + 1 == nk - 1 { ub + 1 } else { ub };
                 for u in ua..last {
                     let f = (u - ua) as f64;
                     let s = a.s + dsu * f;
                     let n = a.n + dnu * f;
                     if a.x <= 0.0 || b.x <= 0.0 || a.n.abs() > 900.0 || b.n.abs() > 900.0 {
-                        let c = self.sky_pixel(scene, u, v, vh, sky, ground_frac);
+                        let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
                         let c = mixc(c, st.haze, ground_frac);
                         row[3 * u] = to_u8(c[0]);
                         row[3 * u + 1] = to_u8(c[1]);
@@ -327,42 +403,51 @@ impl<'a> Renderer<'a> {
                         continue;
                     }
                     let an = n.abs();
-                    // Surface bands across the road.
-                    let c_asph = cover(n, wn, -asphalt_edge, asphalt_edge) as f32;
-                    let c_sh = cover(n, wn, -shoulder_edge, shoulder_edge) as f32 - c_asph;
+                    // Surface bands across the road (the common cases skip the filters).
+                    let hf = 0.5 * wn;
+                    let (c_asph, c_sh) = if an + hf <= asphalt_edge {
+                        (1.0, 0.0)
+                    } else if an - hf >= shoulder_edge {
+                        (0.0, 0.0)
+                    } else {
+                        let a = cover(n, wn, -asphalt_edge, asphalt_edge) as f32;
+                        (a, cover(n, wn, -shoulder_edge, shoulder_edge) as f32 - a)
+                    };
                     let c_off = 1.0 - c_asph - c_sh;
                     let mut col = [0.0f32; 3];
                     if c_asph > 0.0 {
-                        let t = noise(s, n, 0.35, tseed) * 0.07 * tex_att + noise(s, n, 2.3, tseed ^ 1) * 0.05;
+                        let t = tex.at(s, n, 0.09, 0) * 0.06 * fine_att + tex.at(s, n, 0.35, 1) * 0.05 * tex_att + tex.at(s, n, 2.3, 2) * 0.05;
                         let mut asph = scale(st.asphalt, 1.0 + t);
                         // Painted lines.
-                        let mut paint = cover(n, wn, hw - 0.5 * mw, hw + 0.5 * mw) + cover(n, wn, -hw - 0.5 * mw, -hw + 0.5 * mw);
-                        if an < hw {
-                            for &m in &inner {
+                        let reach = 0.5 * mw + hf;
+                        let mut paint = 0.0;
+                        if (an - hw).abs() < reach {
+                            paint += cover(an, wn, hw - 0.5 * mw, hw + 0.5 * mw);
+                        }
+                        for &m in &inner {
+                            if (n - m).abs() < reach {
                                 let cn = cover(n, wn, m - 0.5 * mw, m + 0.5 * mw);
-                                if cn > 0.0 {
-                                    paint += cn * cover_periodic(s, ws, lay.dash_length, lay.dash_period);
-                                }
+                                paint += cn * cover_periodic(s, ws, lay.dash_length, lay.dash_period);
                             }
                         }
                         if paint > 0.0 {
-                            let wear = 1.0 + 0.06 * noise(s, n, 0.5, tseed ^ 2);
+                            let wear = 1.0 + 0.06 * tex.at(s, n, 0.5, 3);
                             asph = mixc(asph, scale(st.paint, wear), (paint as f32).min(1.0));
                         }
-                        col = mixc(col, asph, 1.0).map(|x| x * c_asph);
+                        col = scale(asph, c_asph);
                     }
                     if c_sh > 0.0 {
-                        let t = noise(s, n, 0.3, tseed ^ 3) * 0.1 * tex_att;
-                        let sh = scale(st.shoulder, 1.0 + t);
+                        let t = tex.at(s, n, 0.3, 4) * 0.1 * tex_att;
+                        let sh = scale(st.shoulder, (1.0 + t) * c_sh);
                         for i in 0..3 {
-                            col[i] += sh[i] * c_sh;
+                            col[i] += sh[i];
                         }
                     }
                     if c_off > 0.0 {
-                        let t = noise(s, n, 0.6, tseed ^ 4) * 0.12 * tex_att + noise(s, n, 5.0, tseed ^ 5) * 0.1;
-                        let off = scale(st.offroad, 1.0 + t);
+                        let t = tex.at(s, n, 0.6, 5) * 0.12 * tex_att + tex.at(s, n, 5.0, 6) * 0.1;
+                        let off = scale(st.offroad, (1.0 + t) * c_off);
                         for i in 0..3 {
-                            col[i] += off[i] * c_off;
+                            col[i] += off[i];
                         }
                     }
                     // Shadow bands across the road, world-anchored.
@@ -371,13 +456,15 @@ impl<'a> Renderer<'a> {
                     if let Some((ls, ln, hl, hwid)) = lead_shadow {
                         let cs = cover(s, ws, ls - hl, ls + hl);
                         if cs > 0.0 {
-                            light *= 1.0 - 0.55 * (cs * cover(n, wn, ln - hwid, ln + hwid)) as f32;
+                            light *= 1.0 - 0.55 * (cs * cover(n, wn_row, ln - hwid, ln + hwid)) as f32;
                         }
                     }
                     let mut c = scale(col, light);
-                    c = mixc(c, st.haze, haze);
+                    if haze > 0.004 {
+                        c = mixc(c, st.haze, haze);
+                    }
                     if ground_frac < 1.0 {
-                        let skyc = self.sky_pixel(scene, u, v, vh, sky, ground_frac);
+                        let skyc = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
                         c = mixc(skyc, c, ground_frac);
                     }
                     row[3 * u] = to_u8(c[0]);
@@ -395,57 +482,60 @@ impl<'a> Renderer<'a> {
         }
     }
 
+    /// The treeline per column for this frame (azimuth-anchored, so it turns with the car).
+    fn treeline(&self, scene: &Scene, frame: &mut Frame) {
+        let cam = &self.camera;
+        let p = &self.style.tree_phase;
+        for u in 0..cam.width as usize {
+            let a = (u as f64 - cam.cx) / cam.fx;
+            let az = scene.ego.heading - a.atan();
+            let e = 0.02
+                + 0.012 * (3.0 * az + p[0]).sin()
+                + 0.008 * (7.0 * az + p[1]).sin()
+                + 0.005 * (19.0 * az + p[2]).sin()
+                + 0.003 * (53.0 * az + p[3]).sin();
+            frame.tree_top[u] = cam.cy - cam.fy * (cam.pitch + e).tan();
+            frame.tree_shade[u] = 0.85 + 0.15 * (37.0 * az + p[1]).sin() as f32;
+        }
+    }
+
     /// Sky and treeline for pixel (u, v), with `ground` of the pixel below the horizon.
     #[inline]
-    fn sky_pixel(&self, scene: &Scene, u: usize, v: usize, vh: f64, sky: [f32; 3], ground: f32) -> [f32; 3] {
-        let cam = &self.camera;
+    fn sky_pixel(&self, tree_top: f64, shade: f32, v: usize, vh: f64, sky: [f32; 3], ground: f32) -> [f32; 3] {
         let st = &self.style;
-        let a = (u as f64 - cam.cx) / cam.fx;
-        let az = scene.ego.heading - a.atan();
-        let p = &st.tree_phase;
-        let e = 0.02
-            + 0.012 * (3.0 * az + p[0]).sin()
-            + 0.008 * (7.0 * az + p[1]).sin()
-            + 0.005 * (19.0 * az + p[2]).sin()
-            + 0.003 * (53.0 * az + p[3]).sin();
-        let vt = cam.cy - cam.fy * (cam.pitch + e).tan();
         let top = v as f64 - 0.5;
         let bottom = (v as f64 + 0.5).min(vh);
-        let ct = ((bottom - top.max(vt)).clamp(0.0, 1.0)) as f32;
+        let ct = ((bottom - top.max(tree_top)).clamp(0.0, 1.0)) as f32;
+        if ct <= 0.0 {
+            return sky;
+        }
         let ct = ct.min(1.0 - ground);
-        let shade = 0.85 + 0.15 * (37.0 * az + p[1]).sin() as f32;
         let trees = scale(st.trees, st.light * shade);
-        let mut c = mixc(sky, trees, ct / (1.0 - ground).max(1e-3));
-        c = mixc(c, st.haze, 0.25 * ct);
-        c
+        let c = mixc(sky, trees, ct / (1.0 - ground).max(1e-3));
+        mixc(c, st.haze, 0.25 * ct)
     }
 
     /// Shadow coverage in [0, 1] at (s, n) over a footprint (ws, wn).
     #[inline]
     fn shadow(&self, s: f64, n: f64, ws: f64, wn: f64) -> f32 {
-        const BLOCK: f64 = 40.0;
-        let seed = self.style.texture_seed ^ 0x5348_4144;
-        let blk = (s / BLOCK).floor() as i64;
+        let nb = self.shadows.len() as i64;
+        let blk = ffloor(s / SHADOW_BLOCK) as i64;
+        // Block index modulo the table without an integer division.
+        let base = blk - ffloor(blk as f64 / nb as f64) as i64 * nb;
         let mut total = 0.0f32;
-        for b in [blk - 1, blk, blk + 1] {
-            let h = mix((b as u64) ^ seed);
-            if ((h & 0xffff) as f32 / 65536.0) >= self.style.shadow_prob {
-                continue;
-            }
-            let start = b as f64 * BLOCK + ((h >> 16) & 0xff) as f64 / 255.0 * 25.0;
-            let width = 2.0 + ((h >> 24) & 0xff) as f64 / 255.0 * 10.0;
-            let tilt = ((h >> 32) & 0xff) as f64 / 255.0 - 0.5;
-            let sp = s + tilt * n;
-            let cs = cover(sp, ws, start, start + width);
+        for (b, i) in [(blk - 1, base - 1), (blk, base), (blk + 1, base + 1)] {
+            let i = if i < 0 { i + nb } else if i >= nb { i - nb } else { i };
+            let Some(band) = self.shadows[(i.clamp(0, nb - 1)) as usize] else { continue };
+            let start = b as f64 * SHADOW_BLOCK + band.start;
+            let sp = s + band.tilt * n;
+            let cs = cover(sp, ws, start, start + band.width);
             if cs <= 0.0 {
                 continue;
             }
             // Some shadows reach only part of the way across.
-            let side = (h >> 40) & 3;
-            let edge = ((h >> 44) & 0xff) as f64 / 255.0 * 8.0 - 4.0;
-            let cn = match side {
-                0 => cover(n, wn, edge, 1e4),
-                1 => cover(n, wn, -1e4, edge),
+            let cn = match band.side {
+                0 => cover(n, wn, band.edge, 1e4),
+                1 => cover(n, wn, -1e4, band.edge),
                 _ => 1.0,
             };
             total += (cs * cn) as f32;

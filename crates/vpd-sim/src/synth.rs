@@ -206,7 +206,7 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     let (mut next_cam, mut next_radar) = (0u64, 0u64);
     let mut stats = SynthStats::default();
     let mut pending: Vec<Snapshot> = Vec::with_capacity(BATCH);
-    let renderer = Renderer::new(&cfg.track, cfg.camera, world.style);
+    let renderer = world.renderer.clone();
     let cal = cfg.camera.calibration(0);
     let tf = cfg.camera.transform(0);
     let mut t: u64 = 0;
@@ -361,7 +361,7 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
     let track = Arc::new(Track::builtin("track-a")?);
     let cfg = WorldConfig { camera, lead: Some((25.0, SpeedProfile { base: 18.0, amplitude: 0.0, period: 0.0 })), ..Default::default() };
     let world = World::new(track.clone(), &cfg);
-    let renderer = Renderer::new(&track, camera, world.style);
+    let renderer = world.renderer.clone();
     let scenes: Vec<Scene> = (0..frames)
         .map(|i| {
             let s = (i as f64 * 7.3) % 1000.0;

@@ -144,15 +144,15 @@ pub struct World {
     pub track: Arc<Track>,
     pub plant: Plant,
     pub lead: Option<LeadCar>,
+    /// The camera (change it through [`World::set_camera`] so the renderer follows).
     pub camera: Camera,
     pub radar: RadarParams,
     pub style: Style,
+    pub renderer: Renderer,
     pub lane_index: u32,
     /// Unwrapped arc length of the ego car (laps add the track length).
     s: f64,
     time: f64,
-    /// Range at the previous radar scan, for range rate.
-    last_range: Option<(f64, f64)>,
 }
 
 impl World {
@@ -168,18 +168,24 @@ impl World {
             length: cfg.plant.length,
             width: cfg.plant.width,
         });
+        let style = Style::from_seed(cfg.style_seed);
         World {
+            renderer: Renderer::new(track.clone(), cfg.camera, style),
             plant: Plant::new(cfg.plant, state),
             lead,
             camera: cfg.camera,
             radar: cfg.radar,
-            style: Style::from_seed(cfg.style_seed),
+            style,
             lane_index: cfg.lane_index,
             s: cfg.start_s,
             time: 0.0,
-            last_range: None,
             track,
         }
+    }
+
+    pub fn set_camera(&mut self, camera: Camera) {
+        self.camera = camera;
+        self.renderer.camera = camera;
     }
 
     /// Seconds since the start.
@@ -232,7 +238,7 @@ impl World {
 
     /// Renders the camera frame, lane mask and lead box into `frame` (reused between calls).
     pub fn render(&self, frame: &mut Frame) {
-        Renderer::new(&self.track, self.camera, self.style).render(&self.scene(), frame);
+        self.renderer.render(&self.scene(), frame);
     }
 
     pub fn ground_truth(&self) -> GroundTruthState {
@@ -349,7 +355,6 @@ impl World {
                 strength: 20.0 - 20.0 * (range.max(1.0) / 10.0).log10() + 0.5 * noise.3,
             });
         }
-        self.last_range = Some((self.time, range));
         scan
     }
 }
