@@ -36,7 +36,7 @@ pub struct Style {
     pub car: [f32; 3],
     pub light: f32,
     pub shadow_darkness: f32,
-    /// Probability that a 40 m block of road has a shadow band.
+    /// Probability that a 25 m block of road has a shadow band.
     pub shadow_prob: f32,
     /// Direction towards the sun in world axes (unit).
     pub sun: [f64; 3],
@@ -68,7 +68,7 @@ impl Style {
             car: car_palette[ci],
             light,
             shadow_darkness: u(0.35, 0.6),
-            shadow_prob: u(0.2, 0.5),
+            shadow_prob: u(0.25, 0.6),
             sun: [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()],
             texture_seed: r.next_u64(),
             tree_phase: [r.uniform(0.0, 6.3), r.uniform(0.0, 6.3), r.uniform(0.0, 6.3), r.uniform(0.0, 6.3)],
@@ -230,7 +230,7 @@ impl NoiseTex {
     }
 }
 
-/// A shadow band across the road in one 40 m block (None: no shadow there).
+/// A shadow band across the road in one 25 m block (None: no shadow there).
 #[derive(Debug, Clone, Copy)]
 struct ShadowBand {
     start: f64,
@@ -240,7 +240,7 @@ struct ShadowBand {
     edge: f64,
 }
 
-const SHADOW_BLOCK: f64 = 40.0;
+const SHADOW_BLOCK: f64 = 25.0;
 
 #[inline]
 fn mixc(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
@@ -280,8 +280,8 @@ impl Renderer {
                     return None;
                 }
                 Some(ShadowBand {
-                    start: ((h >> 16) & 0xff) as f64 / 255.0 * 25.0,
-                    width: 2.0 + ((h >> 24) & 0xff) as f64 / 255.0 * 10.0,
+                    start: ((h >> 16) & 0xff) as f64 / 255.0 * 14.0,
+                    width: 1.5 + ((h >> 24) & 0xff) as f64 / 255.0 * 7.5,
                     tilt: ((h >> 32) & 0xff) as f64 / 255.0 - 0.5,
                     side: ((h >> 40) & 3) as u8,
                     edge: ((h >> 44) & 0xff) as f64 / 255.0 * 8.0 - 4.0,
@@ -729,3 +729,30 @@ fn fill_quad(frame: &mut Frame, w: usize, h: usize, p: &[(f64, f64); 4], col: [f
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shadows_fall_on_the_road() {
+        let t = Arc::new(Track::builtin("track-a").unwrap());
+        let r = Renderer::new(t, Camera::default(), Style::from_seed(1));
+        let active = r.shadows.iter().filter(|b| b.is_some()).count();
+        assert!(active > 5, "{active} of {}", r.shadows.len());
+        let shaded = (0..2000).filter(|i| r.shadow(*i as f64, 0.0, 0.1, 0.1) > 0.5).count();
+        assert!(shaded > 100, "{shaded}");
+    }
+
+    #[test]
+    fn coverage_filters() {
+        assert_eq!(cover(0.0, 1.0, -1.0, 1.0), 1.0);
+        assert!((cover(1.0, 1.0, -1.0, 1.0) - 0.5).abs() < 1e-12);
+        assert!((cover_periodic(0.0, 90.0, 3.0, 9.0) - 1.0 / 3.0).abs() < 1e-9);
+        assert!((cover_periodic(1.5, 0.1, 3.0, 9.0) - 1.0).abs() < 1e-12);
+        assert_eq!(cover_periodic(5.0, 0.1, 3.0, 9.0), 0.0);
+        assert_eq!(ffloor(-0.5), -1.0);
+        assert_eq!(ffloor(2.0), 2.0);
+    }
+}
+
