@@ -23,7 +23,7 @@ pub struct DriverParams {
 
 impl Default for DriverParams {
     fn default() -> Self {
-        DriverParams { speed: 20.0, weave: 1.5, speed_variation: 0.1, time_gap: 1.5, min_gap: 8.0 }
+        DriverParams { speed: 20.0, weave: 1.5, speed_variation: 0.1, time_gap: 1.0, min_gap: 5.0 }
     }
 }
 
@@ -55,8 +55,9 @@ impl Driver {
         for &(a, l, ph) in &self.weave {
             w += a * (2.0 * PI * s / l + ph).sin();
         }
-        // Slow envelope: stretches of calm driving between weaves.
-        let env = 0.6 + 0.4 * (2.0 * PI * s / 900.0).sin();
+        // Soft-clipped so the path spends time out near the peak, and a slow envelope.
+        let w = (1.8 * w).tanh() / 1.8f64.tanh();
+        let env = 0.8 + 0.2 * (2.0 * PI * s / 900.0).sin();
         self.params.weave * w * env
     }
 
@@ -79,7 +80,10 @@ impl Driver {
         let ld = (0.8 * v).clamp(7.0, 30.0);
         let lane = world.track.layout.lane_centre(world.lane_index);
         // The goal point's arc length: the look-ahead measured from the rear axle.
-        let goal = world.track.pose_at(s + ld, lane + self.weave_at(s + ld));
+        // Weave less in tight bends, where pure pursuit cuts the corner anyway.
+        let k_near = world.track.curvature(s).abs().max(world.track.curvature(s + ld).abs());
+        let weave = self.weave_at(s + ld) / (1.0 + 25.0 * k_near);
+        let goal = world.track.pose_at(s + ld, lane + weave);
         let (sp, cp) = st.psi.sin_cos();
         let (rx, ry) = (st.x - p.lr * cp, st.y - p.lr * sp);
         let (dx, dy) = (goal.x - rx, goal.y - ry);
@@ -98,12 +102,11 @@ impl Driver {
         self.integ = (self.integ + (v_target - st.vx) * dt).clamp(-2.0, 2.0);
         let mut a_des = 1.2 * (v_target - st.vx) + 0.2 * self.integ;
         if gt.lead_present {
-            let dv = st.vx - gt.lead_speed;
-            let s_star = self.params.min_gap + st.vx * self.params.time_gap + st.vx * dv / (2.0 * (2.0f64 * 3.0).sqrt());
-            let gap = gt.lead_distance.max(0.5);
-            let a_idm = 2.0 * (1.0 - (st.vx / v_target.max(1.0)).powi(4) - (s_star / gap).powi(2));
-            if a_idm < a_des {
-                a_des = a_idm;
+            // Constant time-gap policy on the true gap and relative speed.
+            let g_des = self.params.min_gap + st.vx * self.params.time_gap;
+            let a_gap = 0.25 * (gt.lead_distance - g_des) + 0.8 * (gt.lead_speed - st.vx);
+            if a_gap < a_des {
+                a_des = a_gap;
                 // Cruise integral must not wind up while the gap holds the car back.
                 self.integ *= 0.99;
             }
@@ -113,5 +116,69 @@ impl Driver {
         let f = p.m * a_des + resistance(&p, st.vx);
         let (accel_cmd, brake_cmd) = if f >= 0.0 { ((f / drive_force(&p, st.vx)).min(1.0), 0.0) } else { (0.0, (-f / p.max_brake_force).min(1.0)) };
         ActuatorCommand { steer_cmd: delta / p.max_steer, accel_cmd, brake_cmd }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synth::{Scenario, SynthConfig};
+    use crate::Track;
+    use std::sync::Arc;
+
+    fn run(cfg: &SynthConfig, secs: f64, mut each: impl FnMut(&World)) -> World {
+        let mut world = World::new(cfg.track.clone(), &cfg.world_config());
+        let mut d = cfg.driver();
+        let dt = 0.01;
+        for _ in 0..(secs / dt) as usize {
+            let c = d.command(&world, dt);
+            world.step(dt, &c);
+            each(&world);
+        }
+        world
+    }
+
+    /// Training logs need offsets out to about +-1.5 m and a spread of headings, without
+    /// leaving the lane.
+    #[test]
+    fn weaving_covers_offsets_and_headings() {
+        for (track, seed) in [("track-a", 1), ("track-b", 2), ("track-a", 3)] {
+            let mut cfg = SynthConfig::new(Arc::new(Track::builtin(track).unwrap()));
+            cfg.seed = seed;
+            cfg.speed_kmh = if track == "track-a" { 76.0 } else { 50.0 };
+            let (mut lo, mut hi, mut hmax, mut hsum2, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0, 0.0);
+            let world = run(&cfg, 120.0, |w| {
+                let g = w.ground_truth();
+                assert!(g.offset.abs() < 2.0, "{track}: left the lane at s {} (offset {})", g.s, g.offset);
+                lo = lo.min(g.offset);
+                hi = hi.max(g.offset);
+                hmax = hmax.max(g.heading.abs());
+                hsum2 += g.heading * g.heading;
+                n += 1.0;
+            });
+            let hstd = (hsum2 / n).sqrt();
+            eprintln!("{track} seed {seed}: offset {lo:.2}..{hi:.2}, heading rms {hstd:.3} max {hmax:.3}, s {:.0}", world.s());
+            assert!(lo < -1.25 && hi > 1.25, "{track}: offsets {lo}..{hi}");
+            assert!(hstd > 0.01 && hmax < 0.25, "{track}: heading rms {hstd}, max {hmax}");
+            assert!(world.s() > 1000.0, "{track}: the car made progress");
+        }
+    }
+
+    /// The paper's Fig. 14: the ego car at 76 km/h closes on a lead car at 63-64 km/h and
+    /// settles behind it without a collision.
+    #[test]
+    fn car_following_settles_behind_the_lead() {
+        let mut cfg = SynthConfig::new(Arc::new(Track::builtin("track-b").unwrap()));
+        cfg.scenario = Scenario::CarFollowing;
+        let mut min_gap = f64::INFINITY;
+        let world = run(&cfg, 40.0, |w| {
+            assert!(!w.collided());
+            min_gap = min_gap.min(w.ground_truth().lead_distance);
+        });
+        let g = world.ground_truth();
+        eprintln!("gap {:.1} m (min {min_gap:.1}), ego {:.1} km/h, lead {:.1} km/h", g.lead_distance, g.speed * 3.6, g.lead_speed * 3.6);
+        assert!(min_gap > 10.0);
+        assert!((g.speed - g.lead_speed).abs() < 1.0, "speed {} lead {}", g.speed, g.lead_speed);
+        assert!(g.lead_distance > 15.0 && g.lead_distance < 50.0, "{}", g.lead_distance);
     }
 }
