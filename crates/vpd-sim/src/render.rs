@@ -67,7 +67,7 @@ impl Style {
             paint: [0.92, 0.92, 0.9],
             car: car_palette[ci],
             light,
-            shadow_darkness: u(0.35, 0.6),
+            shadow_darkness: u(0.3, 0.5),
             shadow_prob: u(0.25, 0.6),
             sun: [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()],
             texture_seed: r.next_u64(),
@@ -161,6 +161,14 @@ fn cover(c: f64, w: f64, a: f64, b: f64) -> f64 {
     ((hi - lo) / w).clamp(0.0, 1.0)
 }
 
+/// [`cover`] with the reciprocal of `w` given (the inner loop's filters share one width).
+#[inline(always)]
+fn cover_i(c: f64, w: f64, inv_w: f64, a: f64, b: f64) -> f64 {
+    let lo = (c - 0.5 * w).max(a);
+    let hi = (c + 0.5 * w).min(b);
+    ((hi - lo) * inv_w).clamp(0.0, 1.0)
+}
+
 /// Fraction of [c - w/2, c + w/2] inside the periodic on-intervals [kP, kP + on).
 #[inline]
 fn cover_periodic(c: f64, w: f64, on: f64, period: f64) -> f64 {
@@ -208,9 +216,9 @@ impl NoiseTex {
     }
     /// Value noise in [-1, 1] at (s, n) with cells of `cell` metres; `layer` decorrelates uses.
     #[inline(always)]
-    fn at(&self, s: f64, n: f64, cell: f64, layer: u32) -> f32 {
-        let x = s / cell + 61.7 * layer as f64;
-        let y = n / cell + 23.3 * layer as f64;
+    fn at(&self, s: f64, n: f64, inv_cell: f64, layer: u32) -> f32 {
+        let x = s * inv_cell + 61.7 * layer as f64;
+        let y = n * inv_cell + 23.3 * layer as f64;
         let xi = ffloor(x);
         let yi = ffloor(y);
         let fx = (x - xi) as f32;
@@ -266,6 +274,7 @@ pub struct Renderer {
     pub style: Style,
     tex: Arc<NoiseTex>,
     shadows: Arc<Vec<Option<ShadowBand>>>,
+    inv_blocks: f64,
 }
 
 impl Renderer {
@@ -288,7 +297,7 @@ impl Renderer {
                 })
             })
             .collect();
-        Renderer { track, camera, style, tex, shadows: Arc::new(shadows) }
+        Renderer { track, camera, style, tex, shadows: Arc::new(shadows), inv_blocks: 1.0 / nb as f64 }
     }
 
     /// Renders `scene` into `frame` (RGB, lane mask and the lead-car box).
@@ -343,6 +352,7 @@ impl Renderer {
         });
 
         self.treeline(scene, frame);
+        let tree_min = frame.tree_top.iter().copied().fold(f64::INFINITY, f64::min);
         for v in 0..h {
             let row = &mut frame.rgb[v * w * 3..(v + 1) * w * 3];
             let mrow = &mut frame.mask[v * w..(v + 1) * w];
@@ -354,6 +364,14 @@ impl Renderer {
             let tsky = ((el / 0.6).min(1.0)) as f32;
             let sky = scale(mixc(st.sky_horizon, st.sky_top, tsky.sqrt()), sun_k.min(1.05));
             if ground_frac <= 0.0 || v < first_row {
+                if (v as f64 + 0.5) <= tree_min {
+                    // Clear sky across the whole row: one colour.
+                    let px = [to_u8(sky[0]), to_u8(sky[1]), to_u8(sky[2])];
+                    for p in row.chunks_exact_mut(3) {
+                        p.copy_from_slice(&px);
+                    }
+                    continue;
+                }
                 for u in 0..w {
                     let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, 0.0);
                     row[3 * u] = to_u8(c[0]);
@@ -389,6 +407,15 @@ impl Renderer {
                 let fine_att = (0.09 / ws.max(wn)).min(1.0) as f32;
                 // The car's shadow is a rectangle: filter it over the row's footprint only.
                 let wn_row = dnu.abs().max(1e-3);
+                let inv_wn = 1.0 / wn;
+                let inv_wsp = 1.0 / (ws + 0.6);
+                // Shadow edges move with n by the band's tilt (|tilt| <= 0.5) and soften by 0.3 m.
+                let reach = 0.5 * a.n.abs().max(b.n.abs()) + ws + 1.0;
+                let shadow_here = a.x > 0.0
+                    && b.x > 0.0
+                    && a.n.abs() < 900.0
+                    && b.n.abs() < 900.0
+                    && self.shadow_near(a.s.min(b.s) - reach, a.s.max(b.s) + reach);
                 let last = if k + 1 == nk - 1 { ub + 1 } else { ub };
                 for u in ua..last {
                     let f = (u - ua) as f64;
@@ -410,48 +437,48 @@ impl Renderer {
                     } else if an - hf >= shoulder_edge {
                         (0.0, 0.0)
                     } else {
-                        let a = cover(n, wn, -asphalt_edge, asphalt_edge) as f32;
-                        (a, cover(n, wn, -shoulder_edge, shoulder_edge) as f32 - a)
+                        let a = cover_i(n, wn, inv_wn, -asphalt_edge, asphalt_edge) as f32;
+                        (a, cover_i(n, wn, inv_wn, -shoulder_edge, shoulder_edge) as f32 - a)
                     };
                     let c_off = 1.0 - c_asph - c_sh;
                     let mut col = [0.0f32; 3];
                     if c_asph > 0.0 {
-                        let t = tex.at(s, n, 0.09, 0) * 0.06 * fine_att + tex.at(s, n, 0.35, 1) * 0.05 * tex_att + tex.at(s, n, 2.3, 2) * 0.05;
+                        let t = tex.at(s, n, 1.0 / 0.09, 0) * 0.06 * fine_att + tex.at(s, n, 1.0 / 0.35, 1) * 0.05 * tex_att + tex.at(s, n, 1.0 / 2.3, 2) * 0.05;
                         let mut asph = scale(st.asphalt, 1.0 + t);
                         // Painted lines.
                         let reach = 0.5 * mw + hf;
                         let mut paint = 0.0;
                         if (an - hw).abs() < reach {
-                            paint += cover(an, wn, hw - 0.5 * mw, hw + 0.5 * mw);
+                            paint += cover_i(an, wn, inv_wn, hw - 0.5 * mw, hw + 0.5 * mw);
                         }
                         for &m in &inner {
                             if (n - m).abs() < reach {
-                                let cn = cover(n, wn, m - 0.5 * mw, m + 0.5 * mw);
+                                let cn = cover_i(n, wn, inv_wn, m - 0.5 * mw, m + 0.5 * mw);
                                 paint += cn * cover_periodic(s, ws, lay.dash_length, lay.dash_period);
                             }
                         }
                         if paint > 0.0 {
-                            let wear = 1.0 + 0.06 * tex.at(s, n, 0.5, 3);
+                            let wear = 1.0 + 0.06 * tex.at(s, n, 1.0 / 0.5, 3);
                             asph = mixc(asph, scale(st.paint, wear), (paint as f32).min(1.0));
                         }
                         col = scale(asph, c_asph);
                     }
                     if c_sh > 0.0 {
-                        let t = tex.at(s, n, 0.3, 4) * 0.1 * tex_att;
+                        let t = tex.at(s, n, 1.0 / 0.3, 4) * 0.1 * tex_att;
                         let sh = scale(st.shoulder, (1.0 + t) * c_sh);
                         for i in 0..3 {
                             col[i] += sh[i];
                         }
                     }
                     if c_off > 0.0 {
-                        let t = tex.at(s, n, 0.6, 5) * 0.12 * tex_att + tex.at(s, n, 5.0, 6) * 0.1;
+                        let t = tex.at(s, n, 1.0 / 0.6, 5) * 0.12 * tex_att + tex.at(s, n, 1.0 / 5.0, 6) * 0.1;
                         let off = scale(st.offroad, (1.0 + t) * c_off);
                         for i in 0..3 {
                             col[i] += off[i];
                         }
                     }
                     // Shadow bands across the road, world-anchored.
-                    let sh = self.shadow(s, n, ws, wn);
+                    let sh = if shadow_here { self.shadow(s, n, ws, wn, inv_wsp, inv_wn) } else { 0.0 };
                     let mut light = sun_k * (1.0 - st.shadow_darkness * sh);
                     if let Some((ls, ln, hl, hwid)) = lead_shadow {
                         let cs = cover(s, ws, ls - hl, ls + hl);
@@ -517,30 +544,50 @@ impl Renderer {
 
     /// Shadow coverage in [0, 1] at (s, n) over a footprint (ws, wn).
     #[inline]
-    fn shadow(&self, s: f64, n: f64, ws: f64, wn: f64) -> f32 {
+    fn shadow(&self, s: f64, n: f64, ws: f64, wn: f64, inv_wsp: f64, inv_wn: f64) -> f32 {
         let nb = self.shadows.len() as i64;
-        let blk = ffloor(s / SHADOW_BLOCK) as i64;
+        let blk = ffloor(s * (1.0 / SHADOW_BLOCK)) as i64;
         // Block index modulo the table without an integer division.
-        let base = blk - ffloor(blk as f64 / nb as f64) as i64 * nb;
+        let base = blk - ffloor(blk as f64 * self.inv_blocks) as i64 * nb;
         let mut total = 0.0f32;
         for (b, i) in [(blk - 1, base - 1), (blk, base), (blk + 1, base + 1)] {
             let i = if i < 0 { i + nb } else if i >= nb { i - nb } else { i };
             let Some(band) = self.shadows[(i.clamp(0, nb - 1)) as usize] else { continue };
             let start = b as f64 * SHADOW_BLOCK + band.start;
             let sp = s + band.tilt * n;
-            let cs = cover(sp, ws, start, start + band.width);
+            // Soft edges: a penumbra of about half a metre.
+            let cs = cover_i(sp, ws + 0.6, inv_wsp, start, start + band.width);
             if cs <= 0.0 {
                 continue;
             }
             // Some shadows reach only part of the way across.
             let cn = match band.side {
-                0 => cover(n, wn, band.edge, 1e4),
-                1 => cover(n, wn, -1e4, band.edge),
+                0 => cover_i(n, wn, inv_wn, band.edge, 1e4),
+                1 => cover_i(n, wn, inv_wn, -1e4, band.edge),
                 _ => 1.0,
             };
             total += (cs * cn) as f32;
         }
         total.min(1.0)
+    }
+
+    /// Whether any shadow band can touch arc lengths [s0, s1].
+    fn shadow_near(&self, s0: f64, s1: f64) -> bool {
+        if s1 - s0 > 4.0 * SHADOW_BLOCK {
+            return true;
+        }
+        let nb = self.shadows.len() as i64;
+        let b0 = ffloor(s0 * (1.0 / SHADOW_BLOCK)) as i64 - 1;
+        let b1 = ffloor(s1 * (1.0 / SHADOW_BLOCK)) as i64 + 1;
+        for b in b0..=b1 {
+            if let Some(band) = self.shadows[b.rem_euclid(nb) as usize] {
+                let start = b as f64 * SHADOW_BLOCK + band.start;
+                if start <= s1 && start + band.width >= s0 {
+                    return true;
+                }
+            }
+        }
+        false
     }
 
     fn draw_car(&self, scene: &Scene, car: &CarPose, frame: &mut Frame) {
@@ -740,7 +787,7 @@ mod tests {
         let r = Renderer::new(t, Camera::default(), Style::from_seed(1));
         let active = r.shadows.iter().filter(|b| b.is_some()).count();
         assert!(active > 5, "{active} of {}", r.shadows.len());
-        let shaded = (0..2000).filter(|i| r.shadow(*i as f64, 0.0, 0.1, 0.1) > 0.5).count();
+        let shaded = (0..2000).filter(|i| r.shadow(*i as f64, 0.0, 0.1, 0.1, 1.0 / 0.7, 10.0) > 0.5).count();
         assert!(shaded > 100, "{shaded}");
     }
 

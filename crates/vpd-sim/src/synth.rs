@@ -350,9 +350,20 @@ pub struct RenderBench {
     pub height: u32,
     pub frames: u64,
     pub threads: usize,
+    /// Frames per second of CPU time on one thread (the single-thread pass's own CPU time, so
+    /// a busy machine does not skew it).
     pub frames_per_s_per_core: f64,
+    /// Frames per wall-clock second of the single-thread pass.
+    pub frames_per_s_single_wall: f64,
+    /// Frames per wall-clock second with all of rayon's threads.
     pub frames_per_s: f64,
     pub with_lead_car: bool,
+}
+
+/// CPU time of the calling thread, ns (Linux: /proc/thread-self/schedstat), if known.
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
 }
 
 /// Renders `frames` frames along track-a's first kilometre, once on this thread and once in
@@ -378,10 +389,15 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
     let mut frame = Frame::new(camera.width, camera.height);
     renderer.render(&scenes[0], &mut frame);
     let t0 = std::time::Instant::now();
+    let c0 = thread_cpu_ns();
     for sc in &scenes {
         renderer.render(sc, &mut frame);
     }
     let single = t0.elapsed().as_secs_f64();
+    let cpu = match (c0, thread_cpu_ns()) {
+        (Some(a), Some(b)) if b > a => (b - a) as f64 * 1e-9,
+        _ => single,
+    };
     let t1 = std::time::Instant::now();
     scenes.par_iter().for_each_init(|| Frame::new(camera.width, camera.height), |f, sc| renderer.render(sc, f));
     let par = t1.elapsed().as_secs_f64();
@@ -390,7 +406,8 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
         height: camera.height,
         frames,
         threads: rayon::current_num_threads(),
-        frames_per_s_per_core: frames as f64 / single,
+        frames_per_s_per_core: frames as f64 / cpu,
+        frames_per_s_single_wall: frames as f64 / single,
         frames_per_s: frames as f64 / par,
         with_lead_car: true,
     })

@@ -325,7 +325,15 @@ impl Track {
     #[inline]
     pub fn wrap_s(&self, s: f64) -> f64 {
         if self.closed {
-            s.rem_euclid(self.length)
+            if (0.0..self.length).contains(&s) {
+                s
+            } else {
+                // rem_euclid without libm's fmod: this sits in the renderer's inner loop.
+                let q = s / self.length;
+                let t = q as i64 as f64;
+                let f = if t > q { t - 1.0 } else { t };
+                (s - f * self.length).clamp(0.0, self.length * (1.0 - f64::EPSILON))
+            }
         } else {
             s.clamp(0.0, self.length)
         }
