@@ -358,3 +358,86 @@ impl World {
         scan
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn world(track: &str, cfg: WorldConfig) -> World {
+        World::new(Arc::new(Track::builtin(track).unwrap()), &cfg)
+    }
+
+    /// Sign conventions of GroundTruth.proto: offset + left, heading + CCW, curvature + left.
+    #[test]
+    fn ground_truth_signs() {
+        let w = world("track-a", WorldConfig { start_s: 20.0, start_offset: 0.5, start_heading: 0.02, ..Default::default() });
+        let g = w.ground_truth();
+        assert!((g.offset - 0.5).abs() < 1e-6 && (g.heading - 0.02).abs() < 1e-9, "{g:?}");
+        assert_eq!(g.road_type, RoadType::Straight);
+        assert_eq!(g.lane_index, 1);
+        // track-a's second segment turns right (R 40 m), its fifth left (R 40 m).
+        let w = world("track-a", WorldConfig { start_s: 60.0, ..Default::default() });
+        let g = w.ground_truth();
+        assert!((g.curvature_0 + 1.0 / 40.0).abs() < 1e-9 && g.road_type == RoadType::Right, "{g:?}");
+        let w = world("track-a", WorldConfig { start_s: 250.0, ..Default::default() });
+        assert_eq!(w.ground_truth().road_type, RoadType::Left);
+        // Curvature 10 m ahead sees the bend before the car is in it.
+        let w = world("track-a", WorldConfig { start_s: 35.0, ..Default::default() });
+        let g = w.ground_truth();
+        assert_eq!(g.curvature_0, 0.0);
+        assert!(g.curvature_10 < 0.0);
+        // Steering left turns the car left of the lane centre.
+        let mut w = world("track-b", WorldConfig { start_s: 1100.0, ..Default::default() });
+        for _ in 0..100 {
+            w.step(0.01, &ActuatorCommand { steer_cmd: 0.02, accel_cmd: 0.3, brake_cmd: 0.0 });
+        }
+        let g = w.ground_truth();
+        assert!(g.offset > 0.05 && g.heading > 0.0, "{g:?}");
+    }
+
+    #[test]
+    fn departure_and_collision() {
+        let mut w = world("track-b", WorldConfig { start_s: 1100.0, start_offset: 1.9, ..Default::default() });
+        assert!(!w.departed());
+        for _ in 0..200 {
+            w.step(0.01, &ActuatorCommand { steer_cmd: 0.05, ..Default::default() });
+        }
+        assert!(w.departed());
+        let lead = Some((10.0, SpeedProfile { base: 5.0, amplitude: 0.0, period: 0.0 }));
+        let mut w = world("track-b", WorldConfig { start_s: 1100.0, start_speed: 20.0, lead, ..Default::default() });
+        assert!(!w.collided());
+        let mut t = 0.0;
+        while !w.collided() && t < 5.0 {
+            w.step(0.01, &ActuatorCommand::default());
+            t += 0.01;
+        }
+        assert!(w.collided(), "a 15 m/s closing speed closes 5.5 m in well under 5 s");
+        assert!(t > 0.2 && t < 1.0, "{t}");
+    }
+
+    #[test]
+    fn radar_noise_dropouts_range_and_rate() {
+        let lead = Some((40.0, SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
+        let mut w = world("track-b", WorldConfig { start_s: 1100.0, start_speed: 20.0, lead, ..Default::default() });
+        let mut rng = Rng::new(9);
+        let (mut hits, mut sum, mut rate) = (0, 0.0, 0.0);
+        for _ in 0..2000 {
+            let s = w.radar_scan(&mut rng, 0);
+            assert_eq!(s.max_range_m, 150.0);
+            if let Some(t) = s.targets.first() {
+                hits += 1;
+                sum += t.range_m - (40.0 - 4.5 + 0.0);
+                rate += t.range_rate_mps;
+            }
+        }
+        let drop = 1.0 - hits as f64 / 2000.0;
+        assert!(drop > 0.03 && drop < 0.08, "dropout {drop}");
+        // The radar sits at the front bumper: range is the bumper-to-bumper gap.
+        assert!((sum / hits as f64).abs() < 0.02, "range bias {}", sum / hits as f64);
+        assert!((rate / hits as f64 + 5.0).abs() < 0.02, "closing at 5 m/s: {}", rate / hits as f64);
+        // Out of range: nothing.
+        let lead = Some((200.0, SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
+        let mut w = world("track-b", WorldConfig { start_s: 1100.0, lead, ..Default::default() });
+        assert!((0..50).all(|_| w.radar_scan(&mut rng, 0).targets.is_empty()));
+    }
+}
