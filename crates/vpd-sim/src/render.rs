@@ -341,7 +341,13 @@ impl Renderer {
         let shoulder_edge = asphalt_edge + lay.shoulder_width;
         let mw = lay.marking_width;
         let hw = lay.half_width();
-        let inner: Vec<f64> = (1..lay.lanes).map(|i| -hw + i as f64 * lay.lane_width).collect();
+        // Inner (dashed) markings, without allocating: at most 8 lanes.
+        let mut inner_buf = [0.0f64; 7];
+        let n_inner = (lay.lanes.clamp(1, 8) - 1) as usize;
+        for (i, m) in inner_buf.iter_mut().enumerate().take(n_inner) {
+            *m = -hw + (i + 1) as f64 * lay.lane_width;
+        }
+        let inner = &inner_buf[..n_inner];
         let tex = &*self.tex;
         let sun_k = st.light;
         let (l_line, r_line) = scene.ego_lines;
@@ -451,7 +457,7 @@ impl Renderer {
                         if (an - hw).abs() < reach {
                             paint += cover_i(an, wn, inv_wn, hw - 0.5 * mw, hw + 0.5 * mw);
                         }
-                        for &m in &inner {
+                        for &m in inner {
                             if (n - m).abs() < reach {
                                 let cn = cover_i(n, wn, inv_wn, m - 0.5 * mw, m + 0.5 * mw);
                                 paint += cn * cover_periodic(s, ws, lay.dash_length, lay.dash_period);

@@ -152,6 +152,7 @@ pub struct World {
     pub lane_index: u32,
     /// Unwrapped arc length of the ego car (laps add the track length).
     s: f64,
+    start_s: f64,
     time: f64,
 }
 
@@ -178,6 +179,7 @@ impl World {
             style,
             lane_index: cfg.lane_index,
             s: cfg.start_s,
+            start_s: cfg.start_s,
             time: 0.0,
             track,
         }
@@ -196,6 +198,20 @@ impl World {
     /// Unwrapped arc length travelled along the track by the ego car's projection.
     pub fn s(&self) -> f64 {
         self.s
+    }
+
+    /// Distance driven along the track since the start, m (a lap is `track.length()`).
+    pub fn progress(&self) -> f64 {
+        self.s - self.start_s
+    }
+
+    /// True once the car has driven one full lap (or reached the end of an open track).
+    pub fn finished(&self) -> bool {
+        if self.track.is_closed() {
+            self.progress() >= self.track.length()
+        } else {
+            self.s >= self.track.length() - 1.0
+        }
     }
 
     /// Advances the world by `dt` seconds with `cmd` held (the plant integrates at its own rate).
