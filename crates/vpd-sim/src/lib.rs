@@ -1,6 +1,6 @@
 //! vpd-sim owns vpd's synthetic TORCS-style world: tracks (a curvature profile along arc length
-//! integrated to x, y and heading; built-in `track-a` = TORCS g-track-3 and `track-b`; any TORCS
-//! track XML; seeded random tracks), the ego vehicle plant (nonlinear dynamic bicycle with the
+//! integrated to x, y and heading; built-in `track-a` = TORCS g-track-3 and `track-b` = TORCS
+//! Brondehach, the paper's Tracks A and B; any TORCS track XML; seeded random tracks), the ego vehicle plant (nonlinear dynamic bicycle with the
 //! paper's parameters), a lead car, the front camera and its scanline renderer, the front radar,
 //! per-frame ground truth, the data-generation driver and `vpd synth`'s log writer.
 //!

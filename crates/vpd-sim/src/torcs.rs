@@ -3,18 +3,17 @@
 //!
 //! Each segment is a `<section>` with `<attstr name="type" val="str|lft|rgt"/>` and `<attnum>`s
 //! `lg` (straight length), `radius`, `end radius` and `arc` (unit `deg` or `rad`; lengths `m`,
-//! `ft`, `km`, `cm`, `mm`, `in`). A turn whose end radius differs from its radius is split, as
-//! TORCS does, into steps of equal arc with the radius varying linearly; its length is
-//! arc * (radius + end radius) / 2. The DOCTYPE's external entities (`&default-surfaces;` ...)
-//! are not fetched: they only hold surfaces and objects.
+//! `ft`, `km`, `cm`, `mm`, `in`). A turn whose end radius differs from its radius is built as
+//! TORCS's track loader builds it, so that lengths and closure match TORCS: `profil steps`
+//! (or, when that is 1, length / `profil steps length` + 1, the segment's or the main track's)
+//! sub-arcs of equal length whose radii step linearly from radius to end radius, the length
+//! scaled so that the arcs add up to `arc`; with a single step TORCS keeps one arc of the start
+//! radius and length arc * (radius + end radius) / 2, and so does vpd. The DOCTYPE's external
+//! entities (`&default-surfaces;` ...) are not fetched: they only hold surfaces and objects.
 
 use crate::track::Segment;
 use crate::{Error, Result};
 use std::path::Path;
-
-/// Steps a variable-radius turn is split into (TORCS uses about one per 10 m; the length does
-/// not depend on it).
-const VARIABLE_RADIUS_STEPS: usize = 16;
 
 pub fn parse_file(path: &Path) -> Result<Vec<Segment>> {
     let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
@@ -43,6 +42,13 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
         .children()
         .find(|n| is_section(n, "Track Segments") || is_section(n, "segments"))
         .ok_or_else(|| err(line_of(main), "expected a <section name=\"Track Segments\"> in \"Main Track\"".into()))?;
+    // The main track's default step length (0: none).
+    let global_step = main
+        .children()
+        .find(|n| n.is_element() && n.has_tag_name("attnum") && n.attribute("name") == Some("profil steps length"))
+        .and_then(|n| n.attribute("val"))
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .unwrap_or(0.0);
     let mut out = Vec::new();
     for seg in segs.children().filter(|n| n.is_element() && n.has_tag_name("section")) {
         let line = line_of(seg);
@@ -88,11 +94,23 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
                 if (r1 - r0).abs() < 1e-9 {
                     out.push(Segment::arc(r0 * arc, sign / r0));
                 } else {
-                    let da = arc / VARIABLE_RADIUS_STEPS as f64;
-                    for i in 0..VARIABLE_RADIUS_STEPS {
-                        let r = r0 + (r1 - r0) * (i as f64 + 0.5) / VARIABLE_RADIUS_STEPS as f64;
-                        out.push(Segment::arc(r * da, sign / r));
+                    let length = 0.5 * (r0 + r1) * arc;
+                    let profil = attr("attstr", "profil").and_then(|n| n.attribute("val")).unwrap_or("spline");
+                    let mut steps = if profil == "spline" {
+                        num("profil steps", Unit::Count)?.map(|v| v as i64).unwrap_or(1)
+                    } else {
+                        1
+                    };
+                    if steps == 1 && profil == "spline" {
+                        let lg = num("profil steps length", Unit::Length)?.unwrap_or(global_step);
+                        if lg > 0.0 {
+                            steps = (length / lg) as i64 + 1;
+                        }
                     }
+                    if !(1..=100_000).contains(&steps) {
+                        return Err(e(format!("expected 1 to 100000 profil steps, got {steps}")));
+                    }
+                    out.extend(turn(sign, r0, r1, arc, steps as usize));
                 }
             }
             other => return Err(e(format!("expected type str, lft or rgt, got \"{other}\""))),
@@ -104,24 +122,40 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
     Ok(out)
 }
 
-/// A built-in table of (type, lg or arc in degrees, radius, end radius) as segments.
-pub(crate) fn segments_of(table: &[(&str, f64, f64, f64)]) -> Vec<Segment> {
-    table
-        .iter()
-        .map(|&(ty, a, r0, _r1)| match ty {
-            "str" => Segment::straight(a),
-            t => {
-                let sign = if t == "lft" { 1.0 } else { -1.0 };
-                Segment::arc(r0 * a.to_radians(), sign / r0)
-            }
-        })
-        .collect()
+/// A turn as TORCS builds it: `steps` sub-arcs of equal length with radii stepping linearly from
+/// `r0` to `r1`, scaled to turn by `arc` (one step: one arc of radius r0 and the mean length).
+fn turn(sign: f64, r0: f64, r1: f64, arc: f64, steps: usize) -> Vec<Segment> {
+    if (r1 - r0).abs() < 1e-9 {
+        return vec![Segment::arc(r0 * arc, sign / r0)];
+    }
+    let length = 0.5 * (r0 + r1) * arc;
+    if steps <= 1 {
+        return vec![Segment::arc(length, sign / r0)];
+    }
+    let dr = (r1 - r0) / (steps - 1) as f64;
+    let mut step_len = length / steps as f64;
+    let turned: f64 = (0..steps).map(|i| step_len / (r0 + i as f64 * dr)).sum();
+    step_len *= arc / turned;
+    (0..steps).map(|i| Segment::arc(step_len, sign / (r0 + i as f64 * dr))).collect()
+}
+
+/// A built-in table of (type, lg or arc in degrees, radius, end radius, steps) as segments.
+pub(crate) fn segments_of(table: &[(&str, f64, f64, f64, usize)]) -> Vec<Segment> {
+    let mut out = Vec::new();
+    for &(ty, a, r0, r1, steps) in table {
+        match ty {
+            "str" => out.push(Segment::straight(a)),
+            t => out.extend(turn(if t == "lft" { 1.0 } else { -1.0 }, r0, r1, a.to_radians(), steps)),
+        }
+    }
+    out
 }
 
 #[derive(Clone, Copy)]
 enum Unit {
     Length,
     Angle,
+    Count,
 }
 
 fn convert(unit: &str, kind: Unit) -> Option<f64> {
@@ -134,6 +168,10 @@ fn convert(unit: &str, kind: Unit) -> Option<f64> {
             "cm" => Some(0.01),
             "mm" => Some(0.001),
             "in" | "inch" => Some(0.0254),
+            _ => None,
+        },
+        Unit::Count => match u.as_str() {
+            "" => Some(1.0),
             _ => None,
         },
         // TORCS's default angle unit is the radian.
@@ -205,13 +243,18 @@ mod tests {
     #[test]
     fn fixture_geometry() {
         let t = Track::parse(&format!("torcs:{FIXTURE}")).unwrap();
-        // Per half: 2 x 100 m straight, S-bend of 2 x 30 deg at 25 m, 180 deg at a radius of
-        // 50 -> 70 -> 50 m (mean 60 m).
+        // Per half: 2 x 100 m straight, S-bend of 2 x 30 deg at 25 m, 180 deg as two 90 deg
+        // turns of 8 steps with radii 50 -> 70 and 70 -> 50 m (TORCS's stepping).
         let s = t.summary();
-        let half = 200.0 + 2.0 * 25.0 * std::f64::consts::PI / 6.0 + std::f64::consts::PI * 60.0;
-        assert!((s.length_m - 2.0 * half).abs() < 1e-3, "{s:?}");
+        let pi = std::f64::consts::PI;
+        let radii: Vec<f64> = (0..8).map(|i| 50.0 + i as f64 * 20.0 / 7.0).collect();
+        let base = 60.0 * pi / 2.0 / 8.0;
+        let turned: f64 = radii.iter().map(|r| base / r).sum();
+        let steps_len = 8.0 * base * (pi / 2.0) / turned;
+        let half = 200.0 + 2.0 * 25.0 * pi / 6.0 + 2.0 * steps_len;
+        assert!((s.length_m - 2.0 * half).abs() < 1e-3, "{s:?} vs {}", 2.0 * half);
         assert!((s.max_curvature - 1.0 / 25.0).abs() < 1e-9, "{s:?}");
-        assert_eq!(s.segments, 8 + 4 * super::VARIABLE_RADIUS_STEPS);
+        assert_eq!(s.segments, 8 + 4 * 8);
         assert!(s.closure_error_m < 1.0, "{s:?}");
         assert!((s.winding - 1.0).abs() < 1e-9);
     }
@@ -259,6 +302,17 @@ mod tests {
                 let a = Track::builtin("track-a").unwrap();
                 assert!((a.length() - t.length()).abs() < 1e-6);
             }
+            if name == "brondehach" {
+                let b = Track::builtin("track-b").unwrap();
+                assert!((b.length() - t.length()).abs() < 1e-6);
+                assert_eq!(b.segments().len(), t.segments().len());
+                let same = b.segments().iter().zip(t.segments()).all(|(x, y)| {
+                    (x.length - y.length).abs() < 1e-9 && (x.k0 - y.k0).abs() < 1e-12 && (x.k1 - y.k1).abs() < 1e-12
+                });
+                assert!(same, "track-b's table is Brondehach's geometry");
+            }
+            // TORCS closes every road track; so must the parser's geometry.
+            assert!(t.summary().closure_error_m < 1.0, "{name}: {:?}", t.summary());
         }
         assert!(n > 0);
     }

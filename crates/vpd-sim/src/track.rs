@@ -197,11 +197,13 @@ impl Track {
         Ok(Track { name, segments, samples, length, closed, closure_error, layout: Layout::default() })
     }
 
-    /// A built-in track (`track-a`, `track-b`).
+    /// A built-in track: `track-a` (TORCS g-track-3, the paper's Track A: 2843 m, max curvature
+    /// 1/30 1/m, counter-clockwise) or `track-b` (TORCS Brondehach, the paper's Track B: 3919 m,
+    /// max curvature 0.05 1/m, clockwise as in TORCS).
     pub fn builtin(name: &str) -> Result<Self> {
         match name {
             "track-a" => Self::from_segments("track-a", torcs::segments_of(TRACK_A)),
-            "track-b" => Self::from_segments("track-b", mirror_half(&track_b_half(), 3919.0)?),
+            "track-b" => Self::from_segments("track-b", torcs::segments_of(TRACK_B)),
             _ => Err(Error::Track(format!("unknown built-in track '{name}' (expected track-a or track-b)"))),
         }
     }
@@ -492,42 +494,117 @@ fn mirror_half(half: &[Segment], length: f64) -> Result<Vec<Segment>> {
     Ok(full)
 }
 
-/// track-b: 3919 m, max curvature 0.05 1/m (a 20 m hairpin), counter-clockwise, with clothoid
-/// transitions. The section from about 940 m to 1500 m is straight: the car-following scenario of
-/// the paper's Fig. 14 starts at 1075 m at 76 km/h.
-fn track_b_half() -> Vec<Segment> {
-    let mut v = vec![Segment::straight(150.0)];
-    v.extend(curve(0.02, 40.0, 100.0)); // +2.8
-    v.push(Segment::straight(120.0));
-    v.extend(curve(-0.03, 30.0, 40.0)); // -2.1
-    v.push(Segment::straight(80.0));
-    v.extend(curve(0.05, 25.0, 30.0)); // +2.75 hairpin
-    v.push(Segment::straight(60.0));
-    v.extend(curve(-0.04, 25.0, 20.0)); // -1.8
-    v.push(Segment::straight(660.0));
-    // The remaining turning to pi, at 0.025 1/m.
-    let turned: f64 = v.iter().map(|s| s.turning()).sum();
-    let k = 0.025;
-    let la = (PI - turned) / k - 40.0;
-    v.extend(curve(k, 40.0, la));
-    v.push(Segment::straight(1.0)); // stretched by mirror_half to the length
-    v
-}
-
 /// TORCS g-track-3 (the paper's Track A), as its segment table: (type, lg or arc in degrees,
 /// radius, end radius). From tracks/road/g-track-3/g-track-3.xml of TORCS 1.3.7 (the geometry
 /// only: lengths and radii).
-pub(crate) const TRACK_A: &[(&str, f64, f64, f64)] = &[
-    ("str", 40.0, 0.0, 0.0), ("rgt", 40.0, 40.0, 40.0), ("str", 70.0, 0.0, 0.0), ("str", 80.0, 0.0, 0.0),
-    ("lft", 110.0, 40.0, 40.0), ("str", 20.0, 0.0, 0.0), ("lft", 80.0, 90.0, 90.0), ("rgt", 60.0, 50.0, 50.0),
-    ("str", 143.1376, 0.0, 0.0), ("lft", 90.0, 50.0, 50.0), ("str", 38.0, 0.0, 0.0), ("str", 20.0, 0.0, 0.0),
-    ("str", 20.0, 0.0, 0.0), ("rgt", 140.0, 50.0, 50.0), ("str", 60.0, 0.0, 0.0), ("str", 100.0, 0.0, 0.0),
-    ("lft", 20.0, 250.0, 250.0), ("lft", 20.0, 250.0, 250.0), ("lft", 90.0, 90.0, 90.0), ("lft", 45.0, 150.0, 150.0),
-    ("lft", 45.0, 150.0, 150.0), ("rgt", 70.0, 90.0, 90.0), ("str", 50.0, 0.0, 0.0), ("lft", 80.0, 90.0, 90.0),
-    ("rgt", 60.0, 30.0, 30.0), ("str", 30.0, 0.0, 0.0), ("str", 40.0, 0.0, 0.0), ("str", 40.0, 0.0, 0.0),
-    ("str", 40.0, 0.0, 0.0), ("lft", 50.0, 150.0, 150.0), ("lft", 30.0, 100.0, 100.0), ("rgt", 30.0, 100.0, 100.0),
-    ("str", 27.9, 0.0, 0.0), ("lft", 50.0, 90.0, 90.0), ("lft", 10.0, 30.0, 30.0), ("lft", 40.0, 60.0, 60.0),
-    ("str", 50.667, 0.0, 0.0), ("str", 50.0, 0.0, 0.0), ("str", 260.09, 0.0, 0.0),
+pub(crate) const TRACK_A: &[(&str, f64, f64, f64, usize)] = &[
+    ("str", 40.0, 0.0, 0.0, 1), ("rgt", 40.0, 40.0, 40.0, 1), ("str", 70.0, 0.0, 0.0, 1), ("str", 80.0, 0.0, 0.0, 1),
+    ("lft", 110.0, 40.0, 40.0, 1), ("str", 20.0, 0.0, 0.0, 1), ("lft", 80.0, 90.0, 90.0, 1), ("rgt", 60.0, 50.0, 50.0, 1),
+    ("str", 143.1376, 0.0, 0.0, 1), ("lft", 90.0, 50.0, 50.0, 1), ("str", 38.0, 0.0, 0.0, 1), ("str", 20.0, 0.0, 0.0, 1),
+    ("str", 20.0, 0.0, 0.0, 1), ("rgt", 140.0, 50.0, 50.0, 1), ("str", 60.0, 0.0, 0.0, 1), ("str", 100.0, 0.0, 0.0, 1),
+    ("lft", 20.0, 250.0, 250.0, 1), ("lft", 20.0, 250.0, 250.0, 1), ("lft", 90.0, 90.0, 90.0, 1), ("lft", 45.0, 150.0, 150.0, 1),
+    ("lft", 45.0, 150.0, 150.0, 1), ("rgt", 70.0, 90.0, 90.0, 1), ("str", 50.0, 0.0, 0.0, 1), ("lft", 80.0, 90.0, 90.0, 1),
+    ("rgt", 60.0, 30.0, 30.0, 1), ("str", 30.0, 0.0, 0.0, 1), ("str", 40.0, 0.0, 0.0, 1), ("str", 40.0, 0.0, 0.0, 1),
+    ("str", 40.0, 0.0, 0.0, 1), ("lft", 50.0, 150.0, 150.0, 1), ("lft", 30.0, 100.0, 100.0, 1), ("rgt", 30.0, 100.0, 100.0, 1),
+    ("str", 27.9, 0.0, 0.0, 1), ("lft", 50.0, 90.0, 90.0, 1), ("lft", 10.0, 30.0, 30.0, 1), ("lft", 40.0, 60.0, 60.0, 1),
+    ("str", 50.667, 0.0, 0.0, 1), ("str", 50.0, 0.0, 0.0, 1), ("str", 260.09, 0.0, 0.0, 1),
+];
+
+/// TORCS Brondehach, the paper's Track B (3919 m, max curvature 0.05 1/m), as its segment table
+/// with TORCS's step counts resolved: (type, lg or arc in degrees, radius, end radius, steps).
+/// From tracks/road/brondehach/brondehach.xml of TORCS 1.3.7 (the geometry only).
+pub(crate) const TRACK_B: &[(&str, f64, f64, f64, usize)] = &[
+    ("str", 2.0, 0.0, 0.0, 1),
+    ("str", 84.0, 0.0, 0.0, 1),
+    ("rgt", 8.0, 306.0, 517.0, 15),
+    ("rgt", 8.0, 248.0, 108.0, 7),
+    ("str", 23.0, 0.0, 0.0, 1),
+    ("rgt", 12.000000000000002, 147.0, 144.0, 8),
+    ("rgt", 24.000000000000004, 111.0, 108.0, 12),
+    ("rgt", 38.0, 40.0, 92.0, 11),
+    ("rgt", 7.0, 222.0, 179.0, 7),
+    ("rgt", 13.0, 199.0, 82.0, 8),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 26.0, 0.0, 0.0, 1),
+    ("rgt", 7.499999999999999, 134.0, 238.0, 7),
+    ("str", 13.0, 0.0, 0.0, 1),
+    ("str", 37.0, 0.0, 0.0, 1),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("rgt", 35.0, 56.0, 27.0, 7),
+    ("rgt", 40.0, 33.0, 33.0, 1),
+    ("rgt", 50.0, 33.0, 33.0, 1),
+    ("rgt", 50.0, 33.0, 43.0, 9),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 45.0, 0.0, 0.0, 1),
+    ("lft", 21.999999999999996, 105.0, 63.0, 9),
+    ("str", 49.0, 0.0, 0.0, 1),
+    ("lft", 18.0, 46.0, 43.0, 4),
+    ("lft", 62.0, 27.0, 40.0, 10),
+    ("str", 10.0, 0.0, 0.0, 1),
+    ("str", 65.0, 0.0, 0.0, 1),
+    ("str", 19.0, 0.0, 0.0, 1),
+    ("lft", 12.5, 322.0, 199.0, 15),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 23.0, 0.0, 0.0, 1),
+    ("lft", 29.999999999999996, 413.0, 46.0, 31),
+    ("lft", 23.0, 137.0, 56.0, 10),
+    ("lft", 40.0, 53.0, 56.0, 10),
+    ("lft", 47.0, 56.0, 50.0, 11),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 81.0, 0.0, 0.0, 1),
+    ("str", 45.0, 0.0, 0.0, 1),
+    ("rgt", 12.8, 202.0, 192.0, 12),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 91.0, 0.0, 0.0, 1),
+    ("str", 36.0, 0.0, 0.0, 1),
+    ("str", 32.0, 0.0, 0.0, 1),
+    ("str", 75.0, 0.0, 0.0, 1),
+    ("str", 65.0, 0.0, 0.0, 1),
+    ("str", 68.0, 0.0, 0.0, 1),
+    ("rgt", 29.999999999999996, 166.0, 111.0, 19),
+    ("rgt", 29.999999999999996, 105.0, 79.0, 13),
+    ("rgt", 24.299999999999997, 134.0, 92.0, 12),
+    ("str", 42.0, 0.0, 0.0, 1),
+    ("str", 110.0, 0.0, 0.0, 1),
+    ("rgt", 4.0, 770.0, 744.0, 14),
+    ("rgt", 14.999999999999998, 105.0, 53.0, 6),
+    ("rgt", 20.0, 37.0, 50.0, 4),
+    ("rgt", 18.0, 43.0, 30.0, 3),
+    ("str", 29.0, 0.0, 0.0, 1),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("rgt", 33.2, 95.0, 37.0, 10),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 62.0, 0.0, 0.0, 1),
+    ("rgt", 26.300000000000004, 153.0, 124.0, 16),
+    ("str", 39.0, 0.0, 0.0, 1),
+    ("str", 42.0, 0.0, 0.0, 1),
+    ("rgt", 53.0, 20.0, 20.0, 1),
+    ("lft", 16.0, 66.0, 43.0, 4),
+    ("lft", 16.0, 37.0, 20.0, 2),
+    ("str", 19.0, 0.0, 0.0, 1),
+    ("rgt", 46.0, 63.0, 95.0, 16),
+    ("str", 45.0, 0.0, 0.0, 1),
+    ("str", 16.0, 0.0, 0.0, 1),
+    ("str", 32.0, 0.0, 0.0, 1),
+    ("lft", 40.0, 82.0, 37.0, 11),
+    ("lft", 54.0, 43.0, 37.0, 10),
+    ("str", 42.0, 0.0, 0.0, 1),
+    ("str", 23.0, 0.0, 0.0, 1),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 62.0, 0.0, 0.0, 1),
+    ("str", 62.0, 0.0, 0.0, 1),
+    ("str", 39.0, 0.0, 0.0, 1),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 55.0, 0.0, 0.0, 1),
+    ("rgt", 29.999999999999996, 50.0, 72.0, 8),
+    ("rgt", 20.0, 53.0, 153.0, 9),
+    ("rgt", 20.0, 86.2, 127.0, 10),
+    ("rgt", 20.0, 127.0, 371.0, 22),
+    ("rgt", 10.0, 248.0, 244.0, 11),
+    ("rgt", 35.4, 142.1, 176.0, 25),
+    ("str", 3.8, 0.0, 0.0, 1),
+    ("str", 100.0, 0.0, 0.0, 1),
+    ("str", 80.0, 0.0, 0.0, 1),
 ];
 
 #[cfg(test)]
@@ -546,15 +623,15 @@ mod tests {
 
     #[test]
     fn track_b_geometry() {
+        // TORCS Brondehach: the paper's Track B (3919 m, max curvature 0.05 1/m), clockwise.
         let t = Track::builtin("track-b").unwrap();
-        assert!((t.length() - 3919.0).abs() < 1e-6, "length {}", t.length());
+        assert!((t.length() - 3919.0).abs() < 1.0, "length {}", t.length());
         assert!((t.max_curvature() - 0.05).abs() < 1e-9);
         assert!(t.summary().closure_error_m < 1.0, "{:?}", t.summary());
         assert!(t.is_closed());
-        // Fig. 14's section is straight.
-        for s in [1075.0, 1200.0, 1400.0] {
-            assert_eq!(t.curvature(s), 0.0, "s {s}");
-        }
+        assert!((t.summary().winding + 1.0).abs() < 1e-6, "clockwise");
+        // Fig. 14's car following starts on a straight at 1075 m.
+        assert_eq!(t.curvature(1075.0), 0.0);
     }
 
     #[test]

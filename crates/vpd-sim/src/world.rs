@@ -403,7 +403,7 @@ mod tests {
         assert_eq!(g.curvature_0, 0.0);
         assert!(g.curvature_10 < 0.0);
         // Steering left turns the car left of the lane centre.
-        let mut w = world("track-b", WorldConfig { start_s: 1100.0, ..Default::default() });
+        let mut w = world("track-b", WorldConfig { start_s: 1640.0, ..Default::default() });
         for _ in 0..100 {
             w.step(0.01, &ActuatorCommand { steer_cmd: 0.02, accel_cmd: 0.3, brake_cmd: 0.0 });
         }
@@ -413,14 +413,14 @@ mod tests {
 
     #[test]
     fn departure_and_collision() {
-        let mut w = world("track-b", WorldConfig { start_s: 1100.0, start_offset: 1.9, ..Default::default() });
+        let mut w = world("track-b", WorldConfig { start_s: 1640.0, start_offset: 1.9, ..Default::default() });
         assert!(!w.departed());
         for _ in 0..200 {
             w.step(0.01, &ActuatorCommand { steer_cmd: 0.05, ..Default::default() });
         }
         assert!(w.departed());
         let lead = Some((10.0, SpeedProfile { base: 5.0, amplitude: 0.0, period: 0.0 }));
-        let mut w = world("track-b", WorldConfig { start_s: 1100.0, start_speed: 20.0, lead, ..Default::default() });
+        let mut w = world("track-b", WorldConfig { start_s: 1640.0, start_speed: 20.0, lead, ..Default::default() });
         assert!(!w.collided());
         let mut t = 0.0;
         while !w.collided() && t < 5.0 {
@@ -434,7 +434,7 @@ mod tests {
     #[test]
     fn radar_noise_dropouts_range_and_rate() {
         let lead = Some((40.0, SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
-        let mut w = world("track-b", WorldConfig { start_s: 1100.0, start_speed: 20.0, lead, ..Default::default() });
+        let mut w = world("track-b", WorldConfig { start_s: 1640.0, start_speed: 20.0, lead, ..Default::default() });
         let mut rng = Rng::new(9);
         let (mut hits, mut sum, mut rate) = (0, 0.0, 0.0);
         for _ in 0..2000 {
@@ -453,7 +453,7 @@ mod tests {
         assert!((rate / hits as f64 + 5.0).abs() < 0.02, "closing at 5 m/s: {}", rate / hits as f64);
         // Out of range: nothing.
         let lead = Some((200.0, SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
-        let mut w = world("track-b", WorldConfig { start_s: 1100.0, lead, ..Default::default() });
+        let mut w = world("track-b", WorldConfig { start_s: 1640.0, lead, ..Default::default() });
         assert!((0..50).all(|_| w.radar_scan(&mut rng, 0).targets.is_empty()));
     }
 }

@@ -21,8 +21,8 @@ fn lane_mask_back_projects_onto_the_marking_lines() {
         ("track-a", 10.0, 0.0, 0.0),
         ("track-a", 1240.0, 0.8, 0.03),  // the 30 m bend
         ("track-a", 300.0, -1.2, -0.05),
-        ("track-b", 1000.0, 0.3, 0.02),  // the 20 m hairpin ahead
-        ("track-b", 700.0, 0.0, 0.0),
+        ("track-b", 1230.0, 0.3, 0.02),  // a 50 m bend
+        ("track-b", 2650.0, 0.0, 0.0),
     ] {
         let t = Arc::new(Track::builtin(track).unwrap());
         let cfg = WorldConfig { start_s: s, start_offset: offset, start_heading: heading, ..Default::default() };
