@@ -286,12 +286,8 @@ mod tests {
     /// At small steering the plant agrees with eq. 19 within 2 % over 2 s at 20 m/s.
     #[test]
     fn plant_matches_eq19_at_small_steering() {
-        let mut p = PlantParams::default();
         // eq. 19 holds speed constant and has no actuator: so does the plant here.
-        p.drag = 0.0;
-        p.rolling = 0.0;
-        p.steer_delay = 0.0;
-        p.max_steer_rate = 100.0;
+        let p = PlantParams { drag: 0.0, rolling: 0.0, steer_delay: 0.0, max_steer_rate: 100.0, ..Default::default() };
         let v = 20.0;
         let mut plant = Plant::new(p, PlantState { vx: v, ..Default::default() });
         let mut lin = [0.0; 4];
@@ -316,6 +312,7 @@ mod tests {
             err_off = err_off.max((plant.state.y - lin[0]).abs());
             err_head = err_head.max((plant.state.psi - lin[2]).abs());
         }
+        eprintln!("eq. 19 vs plant over 2 s at 20 m/s: offset {:.3} % of {max_off:.3} m, heading {:.3} % of {max_head:.4} rad", 100.0 * err_off / max_off, 100.0 * err_head / max_head);
         assert!(max_off > 0.1 && max_head > 0.01, "the manoeuvre must move the car: {max_off} {max_head}");
         assert!(err_off / max_off < 0.02, "offset {err_off} of {max_off}");
         assert!(err_head / max_head < 0.02, "heading {err_head} of {max_head}");

@@ -46,7 +46,7 @@ pub struct Style {
 
 impl Style {
     pub fn from_seed(seed: u64) -> Self {
-        let mut r = Rng::new(seed ^ 0x5354_594c_45);
+        let mut r = Rng::new(seed ^ 0x0053_5459_4c45);
         let mut u = |a: f64, b: f64| r.uniform(a, b) as f32;
         let light = u(0.8, 1.15);
         let sand = u(0.0, 1.0) < 0.3;
@@ -54,7 +54,7 @@ impl Style {
         let g = u(0.33, 0.45);
         let car_palette = [[0.75, 0.1, 0.08], [0.1, 0.25, 0.7], [0.85, 0.75, 0.1], [0.85, 0.85, 0.85], [0.1, 0.5, 0.2]];
         let ci = (u(0.0, 4.999)) as usize;
-        let az = u(0.0, 6.283) as f64;
+        let az = u(0.0, std::f64::consts::TAU) as f64;
         let el = u(0.35, 1.1) as f64;
         Style {
             sky_top: [u(0.25, 0.35), u(0.42, 0.55), u(0.75, 0.9)],
@@ -71,10 +71,13 @@ impl Style {
             shadow_prob: u(0.25, 0.6),
             sun: [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()],
             texture_seed: r.next_u64(),
-            tree_phase: [r.uniform(0.0, 6.3), r.uniform(0.0, 6.3), r.uniform(0.0, 6.3), r.uniform(0.0, 6.3)],
+            tree_phase: std::array::from_fn(|_| r.uniform(0.0, std::f64::consts::TAU)),
         }
     }
 }
+
+/// One box of the car model: x range, half width, z range, colour, glass.
+type CarBox = (f64, f64, f64, f64, f64, [f32; 3], bool);
 
 /// A car body drawn in the scene: position on the ground and heading.
 #[derive(Debug, Clone, Copy)]
@@ -612,7 +615,7 @@ impl Renderer {
         // Boxes (x0, x1, half width, z0, z1, colour, is glass), in the car's frame.
         let dark = [0.05f32, 0.05, 0.06];
         let glass = [0.12f32, 0.16, 0.2];
-        let boxes: [(f64, f64, f64, f64, f64, [f32; 3], bool); 3] = [
+        let boxes: [CarBox; 3] = [
             (-l2 + 0.25, l2 - 0.25, w2 - 0.08, 0.0, 0.35, dark, false),
             (-l2, l2, w2, 0.3, 0.95, st.car, false),
             (-l2 * 0.45 - 0.3, l2 * 0.45 - 0.3, w2 - 0.15, 0.95, 1.42, glass, true),
@@ -671,7 +674,7 @@ impl Renderer {
                     continue;
                 }
                 let lam = (nrm[0] * sun_c[0] + nrm[1] * sun_c[1] + nrm[2] * sun_c[2]).max(0.0) as f32;
-                let k = st.light * (0.45 + 0.55 * lam) * if glassy && nrm[2] < 0.5 { 1.0 } else { 1.0 };
+                let k = st.light * (0.45 + 0.55 * lam);
                 let face_col = if glassy && nrm[2] > 0.5 { st.car } else { colour };
                 let pts: [(f64, f64); 4] = std::array::from_fn(|i| {
                     let (u, v, _) = to_cam(q[i][0], q[i][1], q[i][2]);

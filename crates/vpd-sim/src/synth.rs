@@ -178,7 +178,7 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     cfg.validate()?;
     let mut world = World::new(cfg.track.clone(), &cfg.world_config());
     let mut driver = cfg.driver();
-    let mut radar_rng = Rng::new(cfg.seed ^ 0x5241_4441_52);
+    let mut radar_rng = Rng::new(cfg.seed ^ 0x0052_4144_4152);
     let mut w = LogWriter::with_options(out, WriterOptions { chunk_size: 4 << 20, ..Default::default() })?;
     let mut meta = BTreeMap::new();
     meta.insert("track".to_string(), cfg.track.name().to_string());
