@@ -282,7 +282,12 @@ impl Track {
             segs.extend(fill);
             segs.push(Segment::straight(straight));
             let full = mirror_half(&segs, length)?;
-            return Self::from_segments(name, full);
+            let t = Self::from_segments(name.clone(), full)?;
+            // A road must not run over itself: retry until no two distant parts come near.
+            if t.min_separation(80.0) < 2.0 * (t.layout.half_width() + t.layout.shoulder_width) + 10.0 {
+                continue;
+            }
+            return Ok(t);
         }
         Err(Error::Track(format!("{name}: no track of {length} m fits max curvature {max_curvature}")))
     }
@@ -411,6 +416,27 @@ impl Track {
         }
         let (s, n) = self.project_near(x, y, best.1);
         (self.wrap_s(s), n)
+    }
+
+    /// Smallest distance between centreline points more than `min_gap` metres apart along the
+    /// track (cyclically on a closed track): how close the road comes to itself.
+    pub fn min_separation(&self, min_gap: f64) -> f64 {
+        let stride = (5.0 / DS) as usize;
+        let pts: Vec<(f64, f64, f64)> =
+            self.samples.iter().enumerate().step_by(stride).map(|(i, p)| (i as f64 * DS, p.x, p.y)).collect();
+        let mut best = f64::INFINITY;
+        for (i, a) in pts.iter().enumerate() {
+            for b in &pts[i + 1..] {
+                let mut gap = b.0 - a.0;
+                if self.closed {
+                    gap = gap.min(self.length - gap);
+                }
+                if gap > min_gap {
+                    best = best.min(((a.1 - b.1).powi(2) + (a.2 - b.2).powi(2)).sqrt());
+                }
+            }
+        }
+        best
     }
 
     /// Bounding box of the road (centreline +- `margin`): (xmin, ymin, xmax, ymax).
@@ -641,6 +667,7 @@ mod tests {
             assert!((t.length() - 2500.0).abs() < 1e-6);
             assert!(t.max_curvature() <= 0.04 + 1e-12);
             assert!(t.summary().closure_error_m < 1.0, "seed {seed}: {:?}", t.summary());
+            assert!(t.min_separation(80.0) > 25.0, "seed {seed}: the road crosses itself");
         }
         let a = Track::random(3, 2000.0, 0.05).unwrap();
         let b = Track::random(3, 2000.0, 0.05).unwrap();

@@ -17,16 +17,18 @@ fn qrot(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
 
 #[test]
 fn lane_mask_back_projects_onto_the_marking_lines() {
-    for (track, s, offset, heading) in [
-        ("track-a", 10.0, 0.0, 0.0),
-        ("track-a", 1240.0, 0.8, 0.03),  // the 30 m bend
-        ("track-a", 300.0, -1.2, -0.05),
-        ("track-b", 1230.0, 0.3, 0.02),  // a 50 m bend
-        ("track-b", 2650.0, 0.0, 0.0),
+    for (track, s, offset, heading, size) in [
+        ("track-a", 10.0, 0.0, 0.0, (228, 228)),
+        ("track-a", 10.0, 0.4, -0.02, (320, 180)),
+        ("track-a", 1240.0, 0.8, 0.03, (228, 228)),  // the 30 m bend
+        ("track-a", 300.0, -1.2, -0.05, (228, 228)),
+        ("track-b", 1230.0, 0.3, 0.02, (228, 228)),  // a 50 m bend
+        ("track-b", 2650.0, 0.0, 0.0, (228, 228)),
     ] {
         let t = Arc::new(Track::builtin(track).unwrap());
         let cfg = WorldConfig { start_s: s, start_offset: offset, start_heading: heading, ..Default::default() };
-        let world = World::new(t.clone(), &cfg);
+        let mut world = World::new(t.clone(), &cfg);
+        world.set_camera(vpd_sim::Camera::with_size(size.0, size.1));
         let mut frame = Frame::new(world.camera.width, world.camera.height);
         world.render(&mut frame);
         // The calibration and transform as the log carries them.
@@ -82,4 +84,34 @@ fn rendering_is_deterministic_and_seeded() {
     let b = World::new(t, &WorldConfig { style_seed: 4, start_s: 500.0, ..Default::default() });
     b.render(&mut f2);
     assert_ne!(f1.rgb, f2.rgb, "another seed, another look");
+}
+
+/// The ground-truth box frames the lead car: it contains the projection of the car's rear and
+/// its height matches the car's at that distance.
+#[test]
+fn lead_box_frames_the_lead_car() {
+    let t = Arc::new(Track::builtin("track-b").unwrap());
+    for gap in [12.0, 25.0, 50.0] {
+        let lead = Some((gap, vpd_sim::SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
+        let w = World::new(t.clone(), &WorldConfig { start_s: 1640.0, lead, ..Default::default() });
+        let mut f = Frame::new(228, 228);
+        w.render(&mut f);
+        let [x, y, bw, bh] = f.lead_box.expect("lead in view");
+        let cam = w.camera;
+        // Rear face centre at mid height, gap - half a car ahead of base_link.
+        let d = gap - 0.5 * 4.5;
+        let (u, v, _) = cam.project(d, 0.0, 0.7);
+        assert!(u + 0.5 > x && u + 0.5 < x + bw && v + 0.5 > y && v + 0.5 < y + bh, "gap {gap}: ({u}, {v}) outside {:?}", f.lead_box);
+        let expect_h = cam.fy * 1.42 / d;
+        assert!(bh > 0.9 * expect_h && bh < 1.4 * expect_h, "gap {gap}: height {bh} vs {expect_h}");
+        let expect_w = cam.fx * 1.8 / d;
+        assert!(bw > 0.95 * expect_w && bw < 1.3 * expect_w, "gap {gap}: width {bw} vs {expect_w}");
+        // The car is drawn where the box is: its pixels differ from the empty road's.
+        let empty = World::new(t.clone(), &WorldConfig { start_s: 1640.0, ..Default::default() });
+        let mut g = Frame::new(228, 228);
+        empty.render(&mut g);
+        let (cu, cv) = ((x + 0.5 * bw) as usize, (y + 0.5 * bh) as usize);
+        let i = 3 * (cv * 228 + cu);
+        assert_ne!(f.rgb[i..i + 3], g.rgb[i..i + 3]);
+    }
 }
