@@ -92,7 +92,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         f => anyhow::bail!("--format: expected jpeg or png, got '{f}'"),
     };
     cfg.jpeg_quality = a.jpeg_quality;
-    cfg.command_line = std::env::args().collect::<Vec<_>>().join(" ");
+    // "vpd" whatever the binary's path, so that the same command gives the same bytes anywhere.
+    cfg.command_line = std::iter::once("vpd".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
     let total = vpd_sim::synth::total_frames(&cfg);
     let pb = crate::progress::bar(total, "synth");
     let stats = vpd_sim::synth::run(&cfg, &a.output, &mut |n| pb.set_position(n))
