@@ -18,6 +18,27 @@
 //! - Camera: see [`camera`] for the optical frame and pixel conventions.
 //!
 //! Randomness comes from vpd-sim's own generator, so a seed gives the same bytes everywhere.
+//!
+//! # Closed loop
+//! ```
+//! use std::sync::Arc;
+//! use vpd_sim::{ActuatorCommand, Frame, Track, World, WorldConfig};
+//! let track = Arc::new(Track::builtin("track-a")?);
+//! let mut world = World::new(track, &WorldConfig { start_speed: 20.0, ..Default::default() });
+//! let mut frame = Frame::new(world.camera.width, world.camera.height);
+//! let mut rng = vpd_sim::rng::Rng::new(1);
+//! for i in 0..40u64 {
+//!     world.render(&mut frame); // RGB in frame.rgb, ego-lane mask in frame.mask
+//!     let _scan = world.radar_scan(&mut rng, i * 50_000_000);
+//!     let gt = world.ground_truth(); // what perfect perception would report
+//!     let delta = -0.1 * gt.offset - 0.5 * gt.heading + 2.64 * gt.curvature_10;
+//!     let cmd = ActuatorCommand { steer_cmd: delta / world.plant.params.max_steer, accel_cmd: 0.15, brake_cmd: 0.0 };
+//!     world.step(0.05, &cmd); // the plant integrates at 1 kHz inside
+//!     assert!(!world.departed() && !world.collided());
+//! }
+//! assert!(world.progress() > 30.0);
+//! # Ok::<(), vpd_sim::Error>(())
+//! ```
 
 pub mod camera;
 pub mod driver;
@@ -32,6 +53,7 @@ pub mod track;
 pub mod world;
 
 pub use camera::Camera;
+pub use driver::{Driver, DriverParams};
 pub use error::{Error, Result};
 pub use plant::{ActuatorCommand, Plant, PlantParams, PlantState};
 pub use render::{Frame, Renderer, Scene, Style};
