@@ -119,3 +119,24 @@ fn bench_render_reports_rates() {
     assert!(j["frames_per_s"].as_f64().unwrap() > 0.0);
     assert_eq!(j["width"], 228);
 }
+
+#[test]
+fn synth_png_any_size_random_track() {
+    let d = tempfile::tempdir().unwrap();
+    let o = vpd(d.path(), &["-q", "synth", "--track", "random:3", "--length", "1500", "--max-curvature", "0.05", "--format", "png", "--size", "96x64", "--duration", "0.5", "--rate", "10", "-o", "r.mcap"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = LogReader::open(d.path().join("r.mcap")).unwrap();
+    let imgs = r.read::<vpd_msgs::foxglove::CompressedImage>(topics::CAMERA_FRONT, &ReadFilter::default()).unwrap();
+    assert_eq!(imgs.len(), 5);
+    assert_eq!(imgs[0].1.format, "png");
+    assert!(imgs[0].1.data.starts_with(b"\x89PNG"));
+    let cal = r.read::<vpd_msgs::foxglove::CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default()).unwrap();
+    assert_eq!((cal[0].1.width, cal[0].1.height), (96, 64));
+    let masks = r.read::<vpd_msgs::foxglove::RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default()).unwrap();
+    assert_eq!(masks[0].1.data.len(), 96 * 64);
+    let gt = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
+    assert_eq!(gt[0].1.track, "random:3");
+    let o = vpd(d.path(), &["synth", "--size", "12x9000", "-o", "x.mcap"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--size"));
+}
