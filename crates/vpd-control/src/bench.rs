@@ -1,0 +1,220 @@
+//! Solve-time measurement behind `vpd bench control` and the criterion benches: percentiles per
+//! solve, cold (every solve from zero controls) and warm (a closed loop on the linear model, each
+//! solve warm-started from the previous one), beside the paper's Table IX.
+
+use crate::lateral::{LatState, LateralCilqr};
+use crate::longitudinal::{LongitudinalCilqr, LonState, LongitudinalSqp};
+use crate::params::ControlParams;
+use crate::sqp::LateralSqp;
+use crate::vpc::Vpc;
+use serde::{Deserialize, Serialize};
+use std::time::Instant;
+
+/// A small deterministic generator (SplitMix64), so the library needs no `rand`.
+#[derive(Debug, Clone)]
+pub struct SplitMix(pub u64);
+
+impl SplitMix {
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [lo, hi).
+    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * ((self.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
+    }
+}
+
+/// A random lateral state [offset, offset rate, heading, heading rate] and speed of a car in its lane.
+pub fn random_lateral(rng: &mut SplitMix) -> (LatState, f64) {
+    (LatState::new(rng.uniform(-1.8, 1.8), rng.uniform(-1.0, 1.0), rng.uniform(-0.15, 0.15), rng.uniform(-0.3, 0.3)), rng.uniform(8.0, 35.0))
+}
+
+/// A random car-following state [gap, speed, acceleration] and lead speed: a lead at 5-30 m/s,
+/// the ego car between 3 m/s slower and 6 m/s faster, 8-60 m behind.
+pub fn random_longitudinal(rng: &mut SplitMix) -> (LonState, f64) {
+    let vl = rng.uniform(5.0, 30.0);
+    (LonState::new(rng.uniform(8.0, 60.0), (vl + rng.uniform(-3.0, 6.0)).max(0.0), rng.uniform(-2.0, 2.0)), vl)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct Percentiles {
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub mean_us: f64,
+    pub samples: usize,
+}
+
+impl Percentiles {
+    pub fn of(times_us: &mut [f64]) -> Self {
+        if times_us.is_empty() {
+            return Self::default();
+        }
+        times_us.sort_by(f64::total_cmp);
+        let at = |q: f64| times_us[((times_us.len() - 1) as f64 * q).round() as usize];
+        Self { p50_us: at(0.5), p99_us: at(0.99), mean_us: times_us.iter().sum::<f64>() / times_us.len() as f64, samples: times_us.len() }
+    }
+}
+
+/// One solver's timings. `p50_us` / `p99_us` are the warm-started (operating) figures.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct BenchEntry {
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub cold: Percentiles,
+    pub warm: Percentiles,
+    /// The paper's Table IX average, ms (i9-9900K; SQP there is ACADO).
+    pub paper_ms: Option<f64>,
+    /// Mean iterations per solve, warm.
+    pub mean_iterations: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct BenchReport {
+    pub lateral_cilqr: BenchEntry,
+    pub longitudinal_cilqr: BenchEntry,
+    pub lateral_sqp: BenchEntry,
+    pub longitudinal_sqp: BenchEntry,
+    /// VPC's own computation (eqs. 32-34). The paper's 15.56 ms includes the lane post-processing
+    /// that produces the curvature, which is not part of this crate.
+    pub vpc: BenchEntry,
+    pub samples: usize,
+    pub seed: u64,
+}
+
+fn entry(mut cold: Vec<f64>, mut warm: Vec<f64>, iters: f64, paper_ms: Option<f64>) -> BenchEntry {
+    let warm_p = Percentiles::of(&mut warm);
+    BenchEntry { p50_us: warm_p.p50_us, p99_us: warm_p.p99_us, cold: Percentiles::of(&mut cold), warm: warm_p, paper_ms, mean_iterations: iters }
+}
+
+fn time_us(f: impl FnOnce()) -> f64 {
+    let t = Instant::now();
+    f();
+    t.elapsed().as_secs_f64() * 1e6
+}
+
+/// Episodes of this many warm-started ticks, each from a fresh random state.
+const EPISODE: usize = 50;
+
+/// Times `samples` solves of each kind, cold and warm. Deterministic states for a seed.
+pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
+    let mut rng = SplitMix(seed);
+    let samples = samples.max(1);
+
+    // Lateral CILQR.
+    let mut lat = LateralCilqr::new(params, false);
+    let cold: Vec<f64> = (0..samples)
+        .map(|_| {
+            let (x0, v) = random_lateral(&mut rng);
+            lat.solver_reset();
+            time_us(|| {
+                lat.solve(x0, v, false);
+            })
+        })
+        .collect();
+    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
+    let (mut x, mut v) = random_lateral(&mut rng);
+    for i in 0..samples {
+        if i % EPISODE == 0 {
+            (x, v) = random_lateral(&mut rng);
+            lat.solver_reset();
+        }
+        let mut r = None;
+        warm.push(time_us(|| r = Some(lat.solve(x, v, true))));
+        iters += r.map_or(0, |r| r.iterations as u64);
+        x = lat.solver().states()[1];
+    }
+    let lateral_cilqr = entry(cold, warm, iters as f64 / samples as f64, Some(0.58));
+
+    // Lateral SQP (Clarabel has no warm start: "warm" is the same closed loop, for comparison).
+    let mut sqp = LateralSqp::new(params, false);
+    let cold: Vec<f64> = (0..samples)
+        .map(|_| {
+            let (x0, v) = random_lateral(&mut rng);
+            time_us(|| {
+                sqp.solve(x0, v);
+            })
+        })
+        .collect();
+    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
+    for i in 0..samples {
+        if i % EPISODE == 0 {
+            (x, v) = random_lateral(&mut rng);
+        }
+        let mut r = None;
+        warm.push(time_us(|| r = Some(sqp.solve(x, v))));
+        iters += r.map_or(0, |r| r.iterations as u64);
+        x = sqp.planner.states()[1];
+    }
+    let lateral_sqp = entry(cold, warm, iters as f64 / samples as f64, Some(9.70));
+
+    // Longitudinal CILQR.
+    let mut lon = LongitudinalCilqr::new(params);
+    let cold: Vec<f64> = (0..samples)
+        .map(|_| {
+            let (x0, vl) = random_longitudinal(&mut rng);
+            lon.solver_reset();
+            time_us(|| {
+                lon.solve(x0, vl, 0.0, false);
+            })
+        })
+        .collect();
+    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
+    let (mut y, mut vl) = random_longitudinal(&mut rng);
+    for i in 0..samples {
+        if i % EPISODE == 0 {
+            (y, vl) = random_longitudinal(&mut rng);
+            lon.solver_reset();
+        }
+        let mut r = None;
+        warm.push(time_us(|| r = Some(lon.solve(y, vl, 0.0, true))));
+        iters += r.map_or(0, |r| r.iterations as u64);
+        y = lon.solver().states()[1];
+    }
+    let longitudinal_cilqr = entry(cold, warm, iters as f64 / samples as f64, Some(0.65));
+
+    // Longitudinal SQP.
+    let mut lsqp = LongitudinalSqp::new(params);
+    let cold: Vec<f64> = (0..samples)
+        .map(|_| {
+            let (x0, vl) = random_longitudinal(&mut rng);
+            time_us(|| {
+                lsqp.solve(x0, vl, 0.0);
+            })
+        })
+        .collect();
+    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
+    for i in 0..samples {
+        if i % EPISODE == 0 {
+            (y, vl) = random_longitudinal(&mut rng);
+        }
+        let mut r = None;
+        warm.push(time_us(|| r = Some(lsqp.solve(y, vl, 0.0))));
+        iters += r.map_or(0, |r| r.iterations as u64);
+        y = lsqp.planner.states()[1];
+    }
+    let longitudinal_sqp = entry(cold, warm, iters as f64 / samples as f64, Some(14.01));
+
+    // VPC: too fast for one call per timing; time batches of 1000 and divide.
+    let vpc = Vpc::new(params.vpc);
+    let inputs: Vec<(f64, f64, f64)> = (0..1000).map(|_| (rng.uniform(-1.0, 1.0), rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05))).collect();
+    let batches: Vec<f64> = (0..samples.div_ceil(100).max(10))
+        .map(|_| {
+            let mut acc = 0.0;
+            let t = time_us(|| {
+                for &(s, k0, k1) in &inputs {
+                    acc += std::hint::black_box(vpc.apply(std::hint::black_box(s), k0, k1)).0;
+                }
+            });
+            std::hint::black_box(acc);
+            t / inputs.len() as f64
+        })
+        .collect();
+    let vpc = entry(batches.clone(), batches, 0.0, Some(15.56));
+
+    BenchReport { lateral_cilqr, longitudinal_cilqr, lateral_sqp, longitudinal_sqp, vpc, samples, seed }
+}

@@ -1,0 +1,293 @@
+//! Every controller parameter in one place. `Default` is the paper (Table VII and section II);
+//! where the paper leaves a value open, the default is our choice and its doc says so.
+
+use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+/// The vehicle of eq. 19 (section II-B): the paper's values by default.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct VehicleParams {
+    /// Mass, kg.
+    pub mass_kg: f64,
+    /// Yaw moment of inertia, kg m².
+    pub iz_kgm2: f64,
+    /// Centre of gravity to front axle, m.
+    pub lf_m: f64,
+    /// Centre of gravity to rear axle, m.
+    pub lr_m: f64,
+    /// Front cornering stiffness (per tyre, as eq. 19 doubles it), N/rad.
+    pub cf_npr: f64,
+    /// Rear cornering stiffness (per tyre), N/rad.
+    pub cr_npr: f64,
+}
+
+impl Default for VehicleParams {
+    fn default() -> Self {
+        Self { mass_kg: 1150.0, iz_kgm2: 2000.0, lf_m: 1.27, lr_m: 1.37, cf_npr: 80_000.0, cr_npr: 80_000.0 }
+    }
+}
+
+impl VehicleParams {
+    /// Wheelbase lf + lr, m.
+    pub fn wheelbase_m(&self) -> f64 {
+        self.lf_m + self.lr_m
+    }
+}
+
+/// Which heading-rate row of eq. 19 to use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LateralModelForm {
+    /// The lane-keeping error model of Rajamani (eq. 2.45), which eq. 19 transcribes: α42 =
+    /// -2(Cf lf - Cr lr) dt/(Iz v) and α44 = 1 - 2(Cf lf² + Cr lr²) dt/(Iz v). Our default.
+    Rajamani,
+    /// Eq. 19 exactly as printed: α42 = +2(Cf lf - Cr lr) dt/(Iz v) and α44 = 1 - 2(Cf lf² - Cr lr²)
+    /// dt/(Iz v). With the paper's vehicle the printed α44 exceeds 1 (an unstable yaw mode with no
+    /// physical cause), which we read as two sign typos; kept so the difference can be measured.
+    AsPrinted,
+}
+
+/// The constants of the log barrier schedule and of the iteration (eqs. 15, 18).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CilqrSettings {
+    /// Barrier parameter t of the first outer iteration of a cold solve (our choice).
+    pub t_initial: f64,
+    /// Factor by which t grows between outer iterations (our choice).
+    pub t_growth: f64,
+    /// t of the last outer iteration; the solution is optimal for the objective at this t (our choice).
+    pub t_final: f64,
+    /// A warm-started solve starts at t_final: the shifted previous plan is already near the
+    /// final-t optimum, and returning to t_initial would throw that away.
+    pub warm_starts_at_final_t: bool,
+    /// Inner (iLQR) iterations allowed per outer iteration.
+    pub max_iterations: u32,
+    /// Converged at the final t when the expected decrease of the cost is below
+    /// `tolerance * (1 + |J|)`.
+    pub tolerance: f64,
+    /// The same test for the intermediate values of t.
+    pub intermediate_tolerance: f64,
+    /// Regularisation added to Q_uu after a failed factorisation or line search.
+    pub reg_initial: f64,
+    pub reg_factor: f64,
+    pub reg_max: f64,
+    /// Backtracking line search: steps 1, 1/2, 1/4, ... this many.
+    pub line_search_steps: u32,
+    /// Armijo fraction of the expected decrease a step must achieve.
+    pub armijo: f64,
+}
+
+impl Default for CilqrSettings {
+    fn default() -> Self {
+        Self {
+            t_initial: 10.0,
+            t_growth: 10.0,
+            t_final: 1000.0,
+            warm_starts_at_final_t: true,
+            max_iterations: 50,
+            tolerance: 1e-10,
+            intermediate_tolerance: 1e-4,
+            reg_initial: 1e-6,
+            reg_factor: 10.0,
+            reg_max: 1e8,
+            line_search_steps: 20,
+            armijo: 1e-4,
+        }
+    }
+}
+
+/// Lateral CILQR (eqs. 19-22, Table VII).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LateralParams {
+    /// Sampling time dt, s (Table VII).
+    pub dt_s: f64,
+    /// Prediction horizon N (Table VII).
+    pub horizon: usize,
+    /// Q = diag(20, 1, 20, 1) on [offset, offset rate, heading, heading rate] (Table VII).
+    pub q_diag: [f64; 4],
+    /// R = [1] (Table VII).
+    pub r: f64,
+    /// Steer bound δ_max = -δ_min, rad (π/6, eq. 21a).
+    pub steer_max_rad: f64,
+    /// The offset barrier q1 exp(q2 s (Δ_i - Δ_{i-1})) of eq. 21b, written in eq. 17's form. The
+    /// paper's eq. 21b is q1 = q2 = 1, our default.
+    pub offset_q1: f64,
+    pub offset_q2: f64,
+    /// Speeds below this are taken as this in eq. 19 (whose terms divide by v), m/s (our choice).
+    pub min_model_speed_mps: f64,
+    pub model: LateralModelForm,
+    pub solver: CilqrSettings,
+}
+
+impl Default for LateralParams {
+    fn default() -> Self {
+        Self {
+            dt_s: 0.05,
+            horizon: 30,
+            q_diag: [20.0, 1.0, 20.0, 1.0],
+            r: 1.0,
+            steer_max_rad: PI / 6.0,
+            offset_q1: 1.0,
+            offset_q2: 1.0,
+            min_model_speed_mps: 1.0,
+            model: LateralModelForm::Rajamani,
+            solver: CilqrSettings::default(),
+        }
+    }
+}
+
+/// How the acceleration bound of the longitudinal problem enters the cost.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", tag = "form")]
+pub enum AccelBarrier {
+    /// Eq. 27c exactly: q1 (exp(q2 (a_min - a)) + exp(q2 (a - a_max))). A soft penalty: a plan that
+    /// wants to close a large gap fast goes well past a_max.
+    Exponential { q1: f64, q2: f64 },
+    /// Our default: the log barrier of eq. 18, -(1/t)(ln(a - a_min) + ln(a_max - a)), relaxed to
+    /// its quadratic extension within `delta` of a bound (so the cost stays finite when the
+    /// measured acceleration already lies outside). It keeps a within its bounds, which 27c cannot.
+    RelaxedLog { delta: f64 },
+}
+
+/// Longitudinal CILQR (eqs. 25-28, Table VII), the PI cruise controller (eqs. 23-24) and the brake.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct LongitudinalParams {
+    /// Sampling time dt, s (Table VII).
+    pub dt_s: f64,
+    /// Prediction horizon N (Table VII).
+    pub horizon: usize,
+    /// Reference distance D_r, m (Table VII).
+    pub ref_gap_m: f64,
+    /// Q' = diag(20, 20, 1) on [gap, speed, acceleration] (Table VII).
+    pub q_diag: [f64; 3],
+    /// R' = [1] (Table VII).
+    pub r: f64,
+    /// Jerk bounds, m/s³ (section II-B).
+    pub jerk_min: f64,
+    pub jerk_max: f64,
+    /// Acceleration bounds, m/s² (section II-B).
+    pub accel_min: f64,
+    pub accel_max: f64,
+    /// Distance barrier q1 exp(q2 (D_r - D)) of eq. 27b; the paper's is q1 = q2 = 1.
+    pub gap_q1: f64,
+    pub gap_q2: f64,
+    pub accel_barrier: AccelBarrier,
+    /// The safe gap: the SQP baseline's hard bound D >= this, and the gap that the CILQR report's
+    /// `max_constraint` measures against, m (our choice: D_r / 2).
+    pub min_gap_m: f64,
+    pub solver: CilqrSettings,
+}
+
+impl Default for LongitudinalParams {
+    fn default() -> Self {
+        Self {
+            dt_s: 0.1,
+            horizon: 30,
+            ref_gap_m: 11.0,
+            q_diag: [20.0, 20.0, 1.0],
+            r: 1.0,
+            jerk_min: -1.0,
+            jerk_max: 1.0,
+            accel_min: -5.0,
+            accel_max: 5.0,
+            gap_q1: 1.0,
+            gap_q2: 1.0,
+            accel_barrier: AccelBarrier::RelaxedLog { delta: 1e-7 },
+            min_gap_m: 5.5,
+            // The gap barrier's gradient reaches 1e5 on a closing course, which at t = 10 would leave
+            // the jerk 1e-6 from its bound after ~50 Newton steps per t; starting at t = 1e-3 follows
+            // the central path instead (our choice, measured: no failures over 2000 random states).
+            solver: CilqrSettings { t_initial: 1e-3, ..CilqrSettings::default() },
+        }
+    }
+}
+
+/// The PI speed controller of eq. 23 and AccelCmd = tanh(PI) of eq. 24. The paper gives no gains.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PiParams {
+    /// Proportional gain on e = v_r - v, 1/(m/s) (our choice). The paper writes e = v - v_r; with
+    /// that sign both gains would have to be negative, so we flip e and keep positive gains.
+    pub kp: f64,
+    /// Integral gain on ∫e dt, 1/m (our choice; the paper's Σe is per tick, ours is per second so
+    /// the gain does not depend on the control rate).
+    pub ki: f64,
+    /// Anti-windup: |ki ∫e dt| is held below this (our choice).
+    pub integral_limit: f64,
+}
+
+impl Default for PiParams {
+    fn default() -> Self {
+        Self { kp: 0.3, ki: 0.05, integral_limit: 0.5 }
+    }
+}
+
+/// When the longitudinal CILQR takes part, and the brake ramp. None of these are in the paper.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct FollowParams {
+    /// A lead nearer than this and slower than the cruise speed is followed, m (our choice).
+    pub follow_range_m: f64,
+    /// BrakeCmd is 0 at this gap and grows linearly as the gap shrinks, m (our choice: about half D_r).
+    pub brake_gap_m: f64,
+    /// ... reaching 1 at this gap, m (our choice).
+    pub full_brake_gap_m: f64,
+}
+
+impl Default for FollowParams {
+    fn default() -> Self {
+        Self { follow_range_m: 60.0, brake_gap_m: 6.0, full_brake_gap_m: 2.0 }
+    }
+}
+
+/// VPC (eqs. 31-34).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct VpcParams {
+    /// c of eq. 32, m. The paper calls it adjustable and gives no value; our default is the
+    /// wheelbase, so that atan(c κ) is the kinematic steering angle for curvature κ.
+    pub c_m: f64,
+    /// Look-ahead distance of κ1, m (section II-C: 10 m). Informational: the perception estimate
+    /// supplies the curvature at this distance.
+    pub look_ahead_m: f64,
+}
+
+impl Default for VpcParams {
+    fn default() -> Self {
+        Self { c_m: VehicleParams::default().wheelbase_m(), look_ahead_m: 10.0 }
+    }
+}
+
+/// The Stanley lateral baseline (Hoffmann et al. 2007). Our choices throughout.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct StanleyParams {
+    /// Cross-track gain k, 1/s.
+    pub gain: f64,
+    /// Softening speed added to v in atan(k e / (v + soft)), m/s.
+    pub soft_speed_mps: f64,
+    /// Steer bound, rad (the same π/6 as the CILQR problems).
+    pub steer_max_rad: f64,
+}
+
+impl Default for StanleyParams {
+    fn default() -> Self {
+        Self { gain: 1.0, soft_speed_mps: 1.0, steer_max_rad: PI / 6.0 }
+    }
+}
+
+/// Everything a controller pair is built from.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ControlParams {
+    pub vehicle: VehicleParams,
+    pub lateral: LateralParams,
+    pub longitudinal: LongitudinalParams,
+    pub pi: PiParams,
+    pub follow: FollowParams,
+    pub vpc: VpcParams,
+    pub stanley: StanleyParams,
+}
