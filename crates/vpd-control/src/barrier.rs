@@ -14,9 +14,12 @@ pub fn log_box(z: f64, lo: f64, hi: f64, t: f64) -> (f64, f64, f64) {
 
 /// -ln(s) for s >= delta, continued below delta by the quadratic that matches its value, slope and
 /// curvature at delta (the relaxed barrier of Hauser and Saccon, k = 2): finite everywhere, convex.
+/// With delta = 0 it is -ln(s), +inf for s <= 0.
 #[inline]
 pub fn relaxed_neg_log(s: f64, delta: f64) -> (f64, f64, f64) {
-    if s >= delta {
+    if delta <= 0.0 && s <= 0.0 {
+        (f64::INFINITY, 0.0, 0.0)
+    } else if s >= delta {
         (-s.ln(), -1.0 / s, 1.0 / (s * s))
     } else {
         let r = (s - 2.0 * delta) / delta;

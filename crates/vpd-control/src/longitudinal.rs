@@ -33,15 +33,24 @@ pub struct LongitudinalProblem {
     pub b: SVector<f64, 3>,
     pub c: SVector<f64, 3>,
     pub x0: LonState,
-    /// x'_r = [D_r, v_l, a_l].
+    /// x'_r = [D_r, v_l, a_l], D_r moved out by the gap beyond `gap_window_m` (see there).
     pub x_ref: LonState,
     pub params: LongitudinalParams,
+    /// The relaxation of the acceleration log barrier: 0 (exact) when x0's acceleration lies
+    /// strictly within the bounds, the parameter's delta otherwise.
+    pub accel_delta: f64,
 }
 
 impl LongitudinalProblem {
     pub fn new(params: &LongitudinalParams, x0: LonState, lead_speed: f64, lead_accel: f64) -> Self {
         let (a, b, c) = longitudinal_model(params.dt_s, lead_speed, lead_accel);
-        Self { a, b, c, x0, x_ref: LonState::new(params.ref_gap_m, lead_speed, lead_accel), params: *params }
+        let window_excess = (x0[0] - params.ref_gap_m - params.gap_window_m).max(0.0);
+        let ref_gap = params.ref_gap_m + window_excess;
+        let accel_delta = match params.accel_barrier {
+            AccelBarrier::RelaxedLog { delta } if !(x0[2] > params.accel_min && x0[2] < params.accel_max) => delta,
+            _ => 0.0,
+        };
+        Self { a, b, c, x0, x_ref: LonState::new(ref_gap, lead_speed, lead_accel), params: *params, accel_delta }
     }
 
     #[inline]
@@ -56,14 +65,14 @@ impl LongitudinalProblem {
     #[inline]
     fn state_barriers(&self, x: &LonState, t: f64) -> (f64, f64, f64, f64, f64) {
         let p = &self.params;
-        let (vg, dg, hg) = exp_barrier(p.ref_gap_m - x[0], p.gap_q1, p.gap_q2);
+        let (vg, dg, hg) = exp_barrier(self.x_ref[0] - x[0], p.gap_q1, p.gap_q2);
         let (va, da, ha) = match p.accel_barrier {
             AccelBarrier::Exponential { q1, q2 } => {
                 let (v1, d1, h1) = exp_barrier(p.accel_min - x[2], q1, q2);
                 let (v2, d2, h2) = exp_barrier(x[2] - p.accel_max, q1, q2);
                 (v1 + v2, d2 - d1, h1 + h2)
             }
-            AccelBarrier::RelaxedLog { delta } => relaxed_log_box(x[2], p.accel_min, p.accel_max, t, delta),
+            AccelBarrier::RelaxedLog { .. } => relaxed_log_box(x[2], p.accel_min, p.accel_max, t, self.accel_delta),
         };
         (vg + va, -dg, hg, da, ha)
     }
@@ -96,12 +105,12 @@ impl LongitudinalProblem {
                 "k = 0..N",
                 &[("q1", q1), ("q2", q2), ("lo", p.accel_min), ("hi", p.accel_max), ("cap", EXP_CAP)],
             ),
-            AccelBarrier::RelaxedLog { delta } => TermSpec::new(
+            AccelBarrier::RelaxedLog { .. } => TermSpec::new(
                 "accel_relaxed_log_barrier",
                 "cost",
-                "(1/t) (psi(x_k[2] - lo) + psi(hi - x_k[2])), psi(s) = -ln s for s >= delta, else 0.5 (((s - 2 delta)/delta)^2 - 1) - ln delta",
+                "(1/t) (psi(x_k[2] - lo) + psi(hi - x_k[2])), psi(s) = -ln s for s >= delta, else 0.5 (((s - 2 delta)/delta)^2 - 1) - ln delta; delta = 0: the exact log barrier",
                 "k = 0..N",
-                &[("lo", p.accel_min), ("hi", p.accel_max), ("delta", delta)],
+                &[("lo", p.accel_min), ("hi", p.accel_max), ("delta", self.accel_delta)],
             ),
         };
         ObjectiveSpec {
@@ -120,10 +129,16 @@ impl LongitudinalProblem {
             q_diag: p.q_diag.to_vec(),
             r: p.r,
             terms: vec![
-                TermSpec::new("tracking", "cost", "(x_k - x_ref)^T diag(q_diag) (x_k - x_ref)", "k = 0..N", &[]),
+                TermSpec::new(
+                    "tracking",
+                    "cost",
+                    "(x_k - x_ref)^T diag(q_diag) (x_k - x_ref); x_ref[0] = D_r + max(0, x_0[0] - D_r - window)",
+                    "k = 0..N",
+                    &[("D_r", p.ref_gap_m), ("window", p.gap_window_m)],
+                ),
                 TermSpec::new("effort", "cost", "r u_k^2", "k = 0..N-1", &[]),
                 TermSpec::new("jerk_log_barrier", "cost", "-(1/t) (ln(u_k - lo) + ln(hi - u_k)) (eq. 27a)", "k = 0..N-1", &[("lo", p.jerk_min), ("hi", p.jerk_max)]),
-                TermSpec::new("gap_exp_barrier", "cost", "q1 exp(q2 (D_r - x_k[0])) (eq. 27b); the exponential continues as e^cap (1 + y + y^2/2), y = z - cap, beyond its exponent z = cap", "k = 0..N", &[("q1", p.gap_q1), ("q2", p.gap_q2), ("D_r", p.ref_gap_m), ("cap", EXP_CAP)]),
+                TermSpec::new("gap_exp_barrier", "cost", "q1 exp(q2 (D_r - x_k[0])) (eq. 27b; D_r here is x_ref[0]); the exponential continues as e^cap (1 + y + y^2/2), y = z - cap, beyond its exponent z = cap", "k = 0..N", &[("q1", p.gap_q1), ("q2", p.gap_q2), ("D_r", self.x_ref[0]), ("cap", EXP_CAP)]),
                 accel,
             ],
             t: Some(t),

@@ -115,7 +115,10 @@ pub struct LateralParams {
     /// paper's eq. 21b is q1 = q2 = 1, our default.
     pub offset_q1: f64,
     pub offset_q2: f64,
-    /// Speeds below this are taken as this in eq. 19 (whose terms divide by v), m/s (our choice).
+    /// Speeds below this are taken as this in eq. 19, m/s (our choice). Eq. 19 is the explicit
+    /// Euler step of the continuous model, which at dt = 0.05 s is unstable below about 7 m/s
+    /// (|α22| and |α44| exceed 1 although the continuous modes are stable): the plan would grow by
+    /// orders of magnitude per step and the solve would fail, where the car is merely slow.
     pub min_model_speed_mps: f64,
     pub model: LateralModelForm,
     pub solver: CilqrSettings,
@@ -131,7 +134,7 @@ impl Default for LateralParams {
             steer_max_rad: PI / 6.0,
             offset_q1: 1.0,
             offset_q2: 1.0,
-            min_model_speed_mps: 1.0,
+            min_model_speed_mps: 8.0,
             model: LateralModelForm::Rajamani,
             solver: CilqrSettings::default(),
         }
@@ -145,9 +148,10 @@ pub enum AccelBarrier {
     /// Eq. 27c exactly: q1 (exp(q2 (a_min - a)) + exp(q2 (a - a_max))). A soft penalty: a plan that
     /// wants to close a large gap fast goes well past a_max.
     Exponential { q1: f64, q2: f64 },
-    /// Our default: the log barrier of eq. 18, -(1/t)(ln(a - a_min) + ln(a_max - a)), relaxed to
-    /// its quadratic extension within `delta` of a bound (so the cost stays finite when the
-    /// measured acceleration already lies outside). It keeps a within its bounds, which 27c cannot.
+    /// Our default: the log barrier of eq. 18, -(1/t)(ln(a - a_min) + ln(a_max - a)), which keeps a
+    /// within its bounds (27c cannot). When the measured acceleration already lies outside them,
+    /// no plan is strictly feasible, and the barrier is relaxed to its quadratic extension within
+    /// `delta` of a bound so the cost stays finite; otherwise `delta` is 0 (the exact barrier).
     RelaxedLog { delta: f64 },
 }
 
@@ -175,6 +179,12 @@ pub struct LongitudinalParams {
     pub gap_q1: f64,
     pub gap_q2: f64,
     pub accel_barrier: AccelBarrier,
+    /// The planners see a gap beyond D_r + this window as D_r + this window: the reference
+    /// distance and the gap barrier of eqs. 26-27 move out with the lead by the excess, m (our
+    /// choice). Without it the 3 s horizon closes a large gap with acceleration that the jerk bound
+    /// cannot take back in time: closing from 40 m at 3.5 m/s (the paper's car-following case),
+    /// the loop on eq. 25 runs into the lead. With it, the car matches speed first and then closes.
+    pub gap_window_m: f64,
     /// The safe gap: the SQP baseline's hard bound D >= this, and the gap that the CILQR report's
     /// `max_constraint` measures against, m (our choice: D_r / 2).
     pub min_gap_m: f64,
@@ -197,6 +207,7 @@ impl Default for LongitudinalParams {
             gap_q2: 1.0,
             accel_barrier: AccelBarrier::RelaxedLog { delta: 1e-7 },
             min_gap_m: 5.5,
+            gap_window_m: 10.0,
             // The gap barrier's gradient reaches 1e5 on a closing course, which at t = 10 would leave
             // the jerk 1e-6 from its bound after ~50 Newton steps per t; starting at t = 1e-3 follows
             // the central path instead (our choice, measured: no failures over 2000 random states).

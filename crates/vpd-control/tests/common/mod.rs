@@ -78,7 +78,9 @@ fn capped_exp(z: f64, q1: f64, cap: f64) -> (f64, f64, f64) {
 }
 
 fn relaxed(s: f64, d: f64) -> (f64, f64, f64) {
-    if s >= d {
+    if d == 0.0 && s <= 0.0 {
+        (f64::INFINITY, 0.0, 0.0)
+    } else if s >= d {
         (-s.ln(), -1.0 / s, 1.0 / (s * s))
     } else {
         (0.5 * (((s - 2.0 * d) / d).powi(2) - 1.0) - d.ln(), (s - 2.0 * d) / (d * d), 1.0 / (d * d))
