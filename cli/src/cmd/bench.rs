@@ -12,6 +12,35 @@ pub struct Args {
 pub enum BenchCommand {
     /// Frames per second of the synthetic camera renderer, on one core and on all.
     Render(RenderArgs),
+    /// Perception FPS end to end (decode + inference + post-processing) at batch 1 and 8, per model,
+    /// beside the paper's Table VI and this machine's fp32 matmul roofline.
+    Perception(PerceptionArgs),
+}
+
+#[derive(ClapArgs)]
+pub struct PerceptionArgs {
+    /// Models to time as NAME=PATH (repeatable) [default: the shipped model and the full-size
+    /// MTUNet_1x, MTUNet_2x and MTMResUNet graphs in --models-dir].
+    #[arg(long = "model")]
+    pub models: Vec<String>,
+    /// Where the full-size graphs (random weights) are kept [default: ~/.cache/vpd/bench-models].
+    #[arg(long)]
+    pub models_dir: Option<std::path::PathBuf>,
+    /// Export missing full-size graphs with training/export.py --untrained (PyTorch needed).
+    #[arg(long)]
+    pub export: bool,
+    /// Seconds per measurement.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Threads (ONNX Runtime intra-op and rayon; 0 = one per core).
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
+    /// Skip the 1-vs-2-threads measurement.
+    #[arg(long)]
+    pub no_scaling: bool,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
 }
 
 #[derive(ClapArgs)]
@@ -30,6 +59,7 @@ pub struct RenderArgs {
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     match a.command {
         BenchCommand::Render(a) => render(a),
+        BenchCommand::Perception(a) => perception(a),
     }
 }
 
@@ -46,4 +76,82 @@ fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Full-size graphs of the paper's Table VI: file stem, training/export.py backbone, paper row.
+const FULL_SIZE: [(&str, &str, &str); 3] =
+    [("mtunet_1x", "unet1x", "MTUNet_1x"), ("mtunet_2x", "unet2x", "MTUNet_2x"), ("mtmresunet", "mresunet", "MTMResUNet")];
+
+fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
+    use vpd_perception::bench;
+    let mut models: Vec<(String, std::path::PathBuf, Option<String>)> = Vec::new();
+    if a.models.is_empty() {
+        models.push(("shipped".into(), crate::cmd::infer::default_model(), None));
+        let dir = a.models_dir.clone().unwrap_or_else(|| {
+            let cache = std::env::var_os("XDG_CACHE_HOME")
+                .map(std::path::PathBuf::from)
+                .or_else(|| std::env::var_os("HOME").map(|h| std::path::PathBuf::from(h).join(".cache")))
+                .unwrap_or_else(|| ".".into());
+            cache.join("vpd/bench-models")
+        });
+        for (stem, backbone, paper) in FULL_SIZE {
+            let path = dir.join(format!("{stem}.onnx"));
+            if !path.exists() && a.export {
+                export_full_size(backbone, &path)?;
+            }
+            models.push((paper.to_string(), path, Some(paper.to_string())));
+        }
+    } else {
+        for m in &a.models {
+            let (name, path) = m.split_once('=').ok_or_else(|| anyhow::anyhow!("--model {m:?}: expected NAME=PATH"))?;
+            let paper = bench::PAPER_TABLE_VI.iter().find(|r| r.0 == name).map(|r| r.0.to_string());
+            models.push((name.to_string(), path.into(), paper));
+        }
+    }
+    let opts = bench::BenchOptions { models, seconds: a.seconds, threads: a.threads, scaling: !a.no_scaling };
+    let quiet = a.json;
+    let r = bench::run(&opts, &mut |what| {
+        if !quiet {
+            eprintln!("bench perception: {what}");
+        }
+    })?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!("perception on {} cores, {} threads; fp32 matmul {:.1} GFLOP/s (ONNX Runtime, 1024^3)", r.cores, r.threads, r.matmul_gflops);
+    println!("{:<12} {:>8} {:>9} {:>9} {:>10} {:>10} {:>11} {:>11} {:>10} {:>10} {:>11}", "model", "GMACs", "FPS b1", "FPS b8", "infer b1", "infer b8", "cpu ms b1", "cpu ms b8", "roofline", "paper FPS", "paper GMACs");
+    for m in &r.models {
+        let o = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |v| format!("{v:.p$}"));
+        println!(
+            "{:<12} {:>8} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>11.1} {:>11.1} {:>10} {:>10} {:>11}",
+            m.name, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.inference_fps_b1, m.inference_fps_b8, m.cpu_ms_b1, m.cpu_ms_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
+        );
+    }
+    println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing)");
+    println!("lane post-processing alone: {:.3} ms per frame", r.lane_postprocess_ms);
+    if let Some(s) = &r.scaling {
+        println!("threads: {} {:.2} FPS on 1, {:.2} FPS on 2: {:.2}x", s.model, s.fps_1_thread, s.fps_2_threads, s.speedup);
+    }
+    for s in &r.skipped {
+        println!("skipped: {s}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()> {
+    let py = std::env::var_os("VPD_VENV")
+        .map(|v| std::path::PathBuf::from(v).join("bin/python"))
+        .unwrap_or_else(|| "python3".into());
+    let script = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../training/export.py");
+    anyhow::ensure!(script.exists(), "{} not found: the full-size graphs are exported by the training code", script.display());
+    eprintln!("exporting {backbone} (width 1, random weights) to {}", out.display());
+    let st = std::process::Command::new(&py)
+        .arg(&script)
+        .args(["--untrained", "--backbone", backbone, "--width", "1", "--out"])
+        .arg(out)
+        .status()
+        .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
+    anyhow::ensure!(st.success(), "training/export.py --backbone {backbone} failed ({st})");
+    Ok(())
 }
