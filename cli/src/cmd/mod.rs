@@ -1,6 +1,9 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls the library crates.
+pub mod dataset;
 pub mod bench;
+pub mod infer;
 pub mod info;
 pub mod ingest;
 pub mod synth;
 pub mod track;
+pub mod label;
