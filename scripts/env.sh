@@ -3,7 +3,21 @@
 VPD_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VPD_CACHE="${VPD_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/vpd}"
 export VPD_CACHE
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$VPD_CACHE/target}"
+if [ -z "${CARGO_TARGET_DIR:-}" ]; then
+  CARGO_TARGET_DIR="$VPD_CACHE/target"
+  # A linked git worktree gets its own target directory, seeded with hard links from the main one:
+  # the uplifted `vpd` binary would otherwise be one file shared by every checkout.
+  _gd="$(git -C "$VPD_ROOT" rev-parse --absolute-git-dir 2>/dev/null || true)"
+  _cd="$(cd "$VPD_ROOT" && realpath "$(git rev-parse --git-common-dir 2>/dev/null || echo .git)" 2>/dev/null || true)"
+  if [ -n "$_gd" ] && [ "$_gd" != "$_cd" ]; then
+    CARGO_TARGET_DIR="$VPD_CACHE/target-$(basename "$VPD_ROOT")"
+    if [ ! -d "$CARGO_TARGET_DIR" ] && [ -d "$VPD_CACHE/target/release" ]; then
+      cp -al "$VPD_CACHE/target" "$CARGO_TARGET_DIR" && find "$CARGO_TARGET_DIR" -name .cargo-lock -delete
+    fi
+  fi
+  unset _gd _cd
+fi
+export CARGO_TARGET_DIR
 # The venv is keyed by the requirements file, so a change of packages builds a new one.
 VPD_REQ_HASH="$(sha256sum "$VPD_ROOT/requirements.txt" | cut -c1-12)"
 export VPD_VENV="${VPD_VENV:-$VPD_CACHE/venv-$VPD_REQ_HASH}"

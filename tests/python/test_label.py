@@ -146,6 +146,49 @@ def test_server_killed_mid_session_loses_no_saved_box(store):
     assert n == len(saved) + 1
 
 
+def test_two_writers_on_one_store_lose_no_edit(store):
+    """Two servers (say two reviewers) on one store, editing at once, the same box included."""
+    import threading
+
+    _, db = store
+    a, b = Server(db), Server(db)
+    try:
+        _, images = a.call("GET", "/api/images")
+        _, shared = a.call("POST", f"/api/images/{images[0]['id']}/boxes", {"x": 1, "y": 1, "w": 5, "h": 5, "class_name": "car"})
+        made = {0: [], 1: []}
+        fails = []
+
+        def work(k, srv):
+            for i in range(40):
+                st, box = srv.call("POST", f"/api/images/{images[i % len(images)]['id']}/boxes",
+                                   {"x": 2 + i, "y": 3, "w": 8, "h": 9, "class_name": f"w{k}"})
+                if st != 201:
+                    fails.append((k, st, box))
+                    continue
+                made[k].append(box["id"])
+                field = "x" if k == 0 else "y"
+                st, _ = srv.call("PATCH", f"/api/boxes/{shared['id']}", {field: float(i)})
+                if st != 200:
+                    fails.append((k, st))
+
+        ts = [threading.Thread(target=work, args=(k, srv)) for k, srv in ((0, a), (1, b))]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+    finally:
+        a.stop()
+        b.stop()
+    assert fails == []
+    con = sqlite3.connect(db)
+    for k in (0, 1):
+        n = con.execute("SELECT COUNT(*) FROM boxes WHERE class_name = ? AND deleted = 0", (f"w{k}",)).fetchone()[0]
+        assert n == 40 == len(made[k])
+    assert con.execute("SELECT x, y FROM boxes WHERE id = ?", (shared["id"],)).fetchone() == (39.0, 39.0)
+    updates = con.execute("SELECT COUNT(*) FROM history WHERE entity_id = ? AND action = 'update'", (shared["id"],)).fetchone()[0]
+    assert updates == 80
+
+
 def test_server_binds_loopback_and_refuses_paths_outside_its_logs(store):
     log, db = store
     s = Server(db)

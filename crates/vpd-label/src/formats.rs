@@ -760,6 +760,34 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 24, ..Default::default() })]
+        /// Any box inside any image size survives every format within half a pixel.
+        #[test]
+        fn any_box_round_trips(iw in 8u32..4000, ih in 8u32..3000, fx in 0.0f64..0.9, fy in 0.0f64..0.9, fw in 0.01f64..0.1, fh in 0.01f64..0.1) {
+            let (x, y) = (fx * iw as f64, fy * ih as f64);
+            let (w, h) = ((fw * iw as f64).max(0.5), (fh * ih as f64).max(0.5));
+            let ds = Dataset {
+                labels: vec!["car".into()],
+                images: vec![DsImage { id: 1, file: "a.png".into(), width: iw, height: ih,
+                    boxes: vec![DsBox { id: 1, x, y, w, h, label: "car".into(), score: None }], ..Default::default() }],
+            };
+            for f in [Format::Coco, Format::Yolo, Format::Voc, Format::Cvat] {
+                let dir = tempfile::tempdir().unwrap();
+                let mut png = Vec::new();
+                image::RgbImage::new(iw, ih).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+                let mut d2 = ds.clone();
+                d2.images[0].data = Some(png);
+                write(f, &d2, dir.path(), None).unwrap();
+                let back = read(f, dir.path()).unwrap().dataset;
+                let b = &back.images[0].boxes[0];
+                for (p, q) in [(x, b.x), (y, b.y), (w, b.w), (h, b.h)] {
+                    proptest::prop_assert!((p - q).abs() <= 0.5, "{:?}: {} vs {}", f, p, q);
+                }
+            }
+        }
+    }
+
     #[test]
     fn each_format_has_its_own_convention() {
         let dir = tempfile::tempdir().unwrap();

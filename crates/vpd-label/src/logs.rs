@@ -161,7 +161,8 @@ pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic:
                     class_id: Some(b.class_id),
                     class_name,
                     source,
-                    score: if from == ImportFrom::Perception { b.score } else if b.score > 0.0 { b.score } else { 1.0 },
+                    // Ground truth and people without a score are certain.
+                    score: if from == ImportFrom::Perception || b.score > 0.0 { b.score } else { 1.0 },
                     model_sha256: msg.model_sha256.clone(),
                     track_id: b.track_id,
                     reviewed,
