@@ -69,6 +69,44 @@ fn to_dataset(store: &Store, images: &[Image], boxes: &[LabelBox], labels: &[Str
     Ok(ds)
 }
 
+/// Writes each image's encoded bytes to `folder`/[`export_name`], reading every log once.
+fn write_image_files(images: &[Image], folder: &Path) -> Result<()> {
+    std::fs::create_dir_all(folder).map_err(|e| Error::io(folder, e))?;
+    let mut by_log: BTreeMap<(&str, &str), HashMap<u64, String>> = BTreeMap::new();
+    for im in images {
+        if im.topic.is_empty() {
+            let target = folder.join(export_name(im));
+            std::fs::copy(&im.log, &target).map_err(|e| Error::io(&im.log, e))?;
+        } else {
+            by_log.entry((im.log.as_str(), im.topic.as_str())).or_default().insert(im.log_time, export_name(im));
+        }
+    }
+    for ((log, topic), want) in by_log {
+        let r = vpd_log::LogReader::open(log)?;
+        let mut err: Option<Error> = None;
+        let mut found = 0usize;
+        r.for_each_decoded::<vpd_msgs::foxglove::CompressedImage, _>(&vpd_log::ReadFilter::topic(topic), |t, m| {
+            if err.is_none() {
+                if let Some(name) = want.get(&t) {
+                    let p = folder.join(name);
+                    match std::fs::write(&p, &m.data) {
+                        Ok(()) => found += 1,
+                        Err(e) => err = Some(Error::io(p, e)),
+                    }
+                }
+            }
+            Ok(())
+        })?;
+        if let Some(e) = err {
+            return Err(e);
+        }
+        if found < want.len() {
+            return Err(Error::NotFound(format!("{log}: {} frames of {topic} the store names are not in the log", want.len() - found)));
+        }
+    }
+    Ok(())
+}
+
 /// What an export wrote.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ExportReport {
@@ -95,7 +133,8 @@ pub fn export(store: &Store, format: Format, out: &Path, set: BoxSet, prediction
     let keep: HashSet<i64> = images.iter().map(|i| i.id).collect();
     let boxes: Vec<LabelBox> = store.box_set(set)?.into_iter().filter(|b| keep.contains(&b.image_id)).collect();
     let labels = labels(store)?;
-    let ds = to_dataset(store, &images, &boxes, &labels, true, false)?;
+    // Images are written after the labels, one pass per log, not kept in memory.
+    let ds = to_dataset(store, &images, &boxes, &labels, false, false)?;
     let pred = match predictions {
         Some(p) => {
             let pb: Vec<LabelBox> = store.box_set(p)?.into_iter().filter(|b| keep.contains(&b.image_id)).collect();
@@ -111,7 +150,8 @@ pub fn export(store: &Store, format: Format, out: &Path, set: BoxSet, prediction
     let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let written = formats::write(format, &ds, &tmp, pred.as_ref().map(|p| &p.1));
+    let written = formats::write(format, &ds, &tmp, pred.as_ref().map(|p| &p.1))
+        .and_then(|_| write_image_files(&images, &tmp.join(format.image_folder())));
     if let Err(e) = written {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);

@@ -33,6 +33,14 @@ impl Format {
             _ => None,
         }
     }
+    /// The folder, inside an export, that holds the images.
+    pub fn image_folder(self) -> &'static str {
+        match self {
+            Format::Coco | Format::Cvat => "images",
+            Format::Yolo => "obj_train_data",
+            Format::Voc => "JPEGImages",
+        }
+    }
     pub fn name(self) -> &'static str {
         match self {
             Format::Coco => "coco",
@@ -216,7 +224,7 @@ fn coco_write(ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result
             .collect();
         write_file(&dir.join("predictions.json"), serde_json::to_string_pretty(&res).expect("json").as_bytes())?;
     }
-    write_images(ds, dir, "images")
+    write_images(ds, dir, Format::Coco.image_folder())
 }
 
 fn coco_read(path: &Path) -> Result<Imported> {
@@ -348,7 +356,7 @@ fn yolo_write(ds: &Dataset, dir: &Path) -> Result<()> {
         let _ = writeln!(list, "data/obj_train_data/{}", im.file);
     }
     write_file(&dir.join("train.txt"), list.as_bytes())?;
-    write_images(ds, dir, "obj_train_data")
+    write_images(ds, dir, Format::Yolo.image_folder())
 }
 
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
@@ -492,7 +500,7 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
         let _ = writeln!(lm, "{l}:::");
     }
     write_file(&dir.join("labelmap.txt"), lm.as_bytes())?;
-    write_images(ds, dir, "JPEGImages")
+    write_images(ds, dir, Format::Voc.image_folder())
 }
 
 fn child<'a>(n: roxmltree::Node<'a, 'a>, name: &str) -> Option<roxmltree::Node<'a, 'a>> {
@@ -596,7 +604,7 @@ fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
     }
     x.push_str("</annotations>\n");
     write_file(&dir.join("annotations.xml"), x.as_bytes())?;
-    write_images(ds, dir, "images")
+    write_images(ds, dir, Format::Cvat.image_folder())
 }
 
 fn attr_f64(f: &Path, doc: &roxmltree::Document, n: roxmltree::Node, k: &str, pos: &str) -> Result<f64> {
