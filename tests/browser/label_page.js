@@ -80,6 +80,25 @@ async function main() {
     await idle();
     out.after_undo = await page.locator("#boxlist li").count();
 
+    // Resize: drag the selected box's bottom-right corner 6 px further out.
+    await page.locator(`#boxlist li[data-id='${out.drawn_id}']`).click();
+    const mine = (await page.evaluate(async (id) => (await fetch(`/api/images/${id}`)).json(), out.image)).boxes.find((b) => b.id === out.drawn_id);
+    const r3 = await page.locator("#cv").boundingBox();
+    const at3 = (x, y) => [r3.x + x * scale, r3.y + y * scale];
+    await page.mouse.move(...at3(mine.x + mine.w, mine.y + mine.h));
+    await page.mouse.down();
+    await page.mouse.move(...at3(mine.x + mine.w + 6, mine.y + mine.h + 6), { steps: 5 });
+    await page.mouse.up();
+    await page.waitForFunction(() => /box \d+ saved/.test(document.getElementById("status").textContent));
+    await idle();
+    // Change class: type it, leave the field (Escape), press c.
+    await page.fill("#cls", "cyclist");
+    await page.locator("#cls").press("Escape");
+    await page.keyboard.press("c");
+    await page.waitForFunction(() => /is now cyclist/.test(document.getElementById("status").textContent));
+    await idle();
+    out.final_text = await page.locator(`#boxlist li[data-id='${out.drawn_id}']`).innerText();
+
     // Accept the frame with a, then n goes to the next frame and p comes back.
     await page.keyboard.press("a");
     await page.waitForFunction(() => /frame \d+ accepted/.test(document.getElementById("status").textContent));

@@ -256,8 +256,11 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     x, y, w, h, cls, src, deleted, reviewed = con.execute(
         "SELECT x, y, w, h, class_name, source, deleted, reviewed FROM boxes WHERE id = ?", (out["drawn_id"],)).fetchone()
     fx, fy, bw, bh = out["drawn_at"]
-    assert (cls, src, deleted, reviewed) == ("pedestrian", "person", 0, 1)
-    assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - bw) <= 1 and abs(h - bh) <= 1, (x, y, w, h)
+    assert (cls, src, deleted, reviewed) == ("cyclist", "person", 0, 1)
+    assert "cyclist" in out["final_text"]
+    # Drawn at (fx, fy, bw, bh), moved 10 px right, resized 6 px at its bottom-right corner.
+    assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - (bw + 6)) <= 1 and abs(h - (bh + 6)) <= 1, (x, y, w, h)
     assert con.execute("SELECT reviewed FROM images WHERE id = ?", (out["image"],)).fetchone()[0] == 1
     actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
-    assert actions[:4] == ["create", "update", "delete", "undo"], actions
+    # The frame accept adds nothing here: a box a person drew is reviewed already.
+    assert actions == ["create", "update", "delete", "undo", "update", "update"], actions
