@@ -12,7 +12,7 @@ use serde_json::{json, Value};
 use std::collections::HashSet;
 use std::io::Read;
 use std::net::SocketAddr;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 use tiny_http::{Header, Method, Request, Response};
 
@@ -250,11 +250,6 @@ impl Server {
             _ => err_reply(404, format!("{m} /{}: no such page", p.join("/"))),
         })
     }
-}
-
-/// Where a store's images come from, for messages.
-pub fn describe(store: &Path) -> Result<Vec<PathBuf>> {
-    Ok(Store::open(store, false)?.sources()?.into_iter().map(PathBuf::from).collect())
 }
 
 #[cfg(test)]

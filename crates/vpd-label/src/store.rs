@@ -268,6 +268,8 @@ CREATE TABLE IF NOT EXISTS history (
 CREATE INDEX IF NOT EXISTS history_image ON history (image_id, batch);
 "#;
 
+/// Version of the tables below, kept in SQLite's user_version.
+const SCHEMA_VERSION: i64 = 1;
 const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
 const BOX_COLS: &str = "id, image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
      track_id, reviewed, deleted, replaced_by, origin, created_at, updated_at";
@@ -299,7 +301,15 @@ impl Store {
         }
         // FULL: a committed edit survives power loss too, not only a killed process.
         conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;").map_err(sql)?;
+        let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0)).map_err(sql)?;
+        if version > SCHEMA_VERSION {
+            return Err(Error::Usage(format!(
+                "label store {}: schema version {version}, newer than this vpd's {SCHEMA_VERSION}",
+                path.display()
+            )));
+        }
         conn.execute_batch(SCHEMA).map_err(sql)?;
+        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}")).map_err(sql)?;
         Ok(Store { conn, path })
     }
 
