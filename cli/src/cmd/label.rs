@@ -17,7 +17,9 @@ pub struct Args {
 pub enum Cmd {
     /// Fill the store (created when missing) with a log's frames and the boxes of one topic.
     Import {
+        /// The MCAP log.
         log: PathBuf,
+        /// The label store (SQLite file).
         #[arg(long)]
         store: PathBuf,
         /// ground-truth (/ground_truth/boxes), perception (/perception/boxes, the model's) or
@@ -27,12 +29,15 @@ pub enum Cmd {
         /// Camera topic the boxes belong to.
         #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
         camera: String,
+        /// Print the report as JSON.
         #[arg(long)]
         json: bool,
     },
     /// Serve the review page on http://127.0.0.1:PORT/ until interrupted.
     Serve {
+        /// The label store.
         store: PathBuf,
+        /// Port (0 picks a free one; the address is printed on the first line).
         #[arg(long, default_value_t = 8765)]
         port: u16,
         /// Address to bind; anything but loopback exposes the store to the network.
@@ -41,9 +46,13 @@ pub enum Cmd {
     },
     /// Write boxes and their images in an annotation format to a folder.
     Export {
+        /// The label store.
         store: PathBuf,
+        /// coco (annotations.json, images/), yolo (obj.names, obj_train_data/), voc
+        /// (Annotations/, JPEGImages/) or cvat (annotations.xml, images/).
         #[arg(long, value_name = "coco|yolo|voc|cvat")]
         format: String,
+        /// Output folder, created (built beside it and renamed into place).
         #[arg(long)]
         out: PathBuf,
         /// Which boxes: reviewed (the labels), active, ground-truth, model or person.
@@ -59,21 +68,27 @@ pub enum Cmd {
     /// Read annotations in a format into the store; images matching a stored frame (sha256) are
     /// that frame.
     ImportAnnotations {
+        /// The annotations: a folder in the format's layout, or its annotation file.
         dir: PathBuf,
         #[arg(long, value_name = "coco|yolo|voc|cvat")]
         format: String,
+        /// The label store (created when missing).
         #[arg(long)]
         store: PathBuf,
         /// Who made the boxes: person (reviewed), model or ground-truth.
         #[arg(long, default_value = "person")]
         source: String,
+        /// Print the report as JSON.
         #[arg(long)]
         json: bool,
     },
     /// Copy a log with its reviewed boxes as /labels/boxes and /labels/overlay.
     Writeback {
+        /// The label store.
         store: PathBuf,
+        /// The log the frames came from.
         log: PathBuf,
+        /// The new log (never the input).
         #[arg(short, long)]
         output: PathBuf,
         #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
@@ -81,35 +96,45 @@ pub enum Cmd {
     },
     /// Anchor boxes by k-means with 1 - IoU distance on box sizes.
     Anchors {
+        /// The label store.
         store: PathBuf,
+        /// Number of anchors (the paper's M = 3).
         #[arg(long, default_value_t = 3)]
         k: usize,
         /// Which boxes: reviewed, active, ground-truth, model or person.
         #[arg(long, default_value = "reviewed")]
         boxes: String,
+        /// k-means runs from different seeds; the best mean IoU is kept.
         #[arg(long, default_value_t = 10)]
         restarts: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Print JSON.
         #[arg(long)]
         json: bool,
     },
     /// Recall and AP at IoU 0.5 (pycocotools' 101-point interpolation) of one box set against
     /// another.
     Eval {
+        /// The label store.
         store: PathBuf,
+        /// The predictions: model (everything the model gave, also boxes a person later
+        /// deleted or corrected), or any box set.
         #[arg(long, default_value = "model")]
         pred: String,
         /// ground-truth (the synthetic world's boxes) or person (the reviewed labels).
         #[arg(long, default_value = "person")]
         truth: String,
+        /// IoU a prediction needs to match a truth box.
         #[arg(long, default_value_t = 0.5)]
         iou: f64,
+        /// Print JSON (keys recall, ap50, classes...).
         #[arg(long)]
         json: bool,
     },
     /// Write a small demo log: frames with ground-truth and model boxes (for trying vpd label).
     Demo {
+        /// The log to write.
         output: PathBuf,
         #[arg(long, default_value_t = 8)]
         frames: u32,

@@ -4,6 +4,21 @@
 //! JSON, YOLO txt, Pascal VOC XML and CVAT XML, each with its own coordinate convention; writing
 //! reviewed boxes back into a log; anchor boxes by k-means with IoU distance; and recall and AP@0.5
 //! of the model against the labels, computed as pycocotools does.
+//!
+//! The flow, as `vpd label` runs it:
+//! ```text
+//! vpd label import LOG --store S --from ground-truth|perception|labels   frames + boxes -> store
+//! vpd label serve S                                                      review on 127.0.0.1
+//! vpd label export S --format coco|yolo|voc|cvat --out DIR               labels + images out
+//! vpd label import-annotations DIR --format F --store S                  and back in
+//! vpd label writeback S LOG -o OUT                                       /labels/boxes, /labels/overlay
+//! vpd label anchors S --k 3                                              anchor sizes, mean IoU
+//! vpd label eval S --pred model --truth person                           recall, ap50
+//! ```
+//!
+//! Box sets ([`BoxSet`]): the labels are the active boxes a person reviewed (accepted, drew or
+//! corrected); a source's set is everything it produced, so a model box a person deleted or
+//! corrected still counts as a prediction in evaluation.
 
 pub mod anchors;
 mod error;

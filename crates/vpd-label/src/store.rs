@@ -1013,6 +1013,13 @@ mod tests {
         s.add_box(a, &nb(1.0, Source::GroundTruth), "t").unwrap();
         s.add_box(a, &nb(50.0, Source::Model), "t").unwrap();
         assert_eq!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().len(), 1);
+        assert_eq!(s.filtered_images(ImageFilter::LowScore, 0.5).unwrap().len(), 0, "the model box scores 0.9");
+        assert_eq!(s.filtered_images(ImageFilter::LowScore, 0.95).unwrap()[0].id, a);
+        // Once the model box sits on the ground truth, they agree.
+        let m = s.boxes(a).unwrap().into_iter().find(|b| b.source == Source::Model).unwrap();
+        s.delete_box(m.id, "t").unwrap();
+        s.add_box(a, &nb(1.5, Source::Model), "t").unwrap();
+        assert!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().is_empty());
         s.accept_image(a, "t").unwrap();
         let p = s.progress().unwrap();
         assert_eq!(p, Progress { images: 2, reviewed_images: 1, active_boxes: 2, reviewed_boxes: 2 });
