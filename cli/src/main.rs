@@ -32,6 +32,12 @@ enum Command {
     Ingest(cmd::ingest::Args),
     /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
     Info(cmd::info::Args),
+    /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
+    Synth(cmd::synth::Args),
+    /// Inspect tracks of the synthetic world.
+    Track(cmd::track::Args),
+    /// Measure speed (the renderer, ...).
+    Bench(cmd::bench::Args),
     /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
     Label(cmd::label::Args),
 }
@@ -43,6 +49,9 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Track(a) => cmd::track::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
         Command::Label(a) => cmd::label::run(a),
     };
     match result {
