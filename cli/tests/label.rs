@@ -17,7 +17,7 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-const EXT: &str = "/work/shared/external/annotations/datumaro/tests/assets";
+const EXT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/external/annotations/datumaro/tests/assets");
 
 #[test]
 fn import_export_round_trip_through_every_format() {
@@ -52,10 +52,7 @@ fn import_export_round_trip_through_every_format() {
 
 #[test]
 fn datumaro_fixtures_import_through_the_cli() {
-    if !Path::new(EXT).exists() {
-        eprintln!("skipped: {EXT} absent");
-        return;
-    }
+        assert!(Path::new(EXT).is_dir(), "{EXT}: the datumaro fixtures are missing");
     let d = tempfile::tempdir().unwrap();
     for (f, dir, boxes) in [
         ("coco", "coco_dataset/coco_instances", 3),

@@ -716,7 +716,8 @@ fn cvat_read(path: &Path) -> Result<Imported> {
 mod tests {
     use super::*;
 
-    const EXT: &str = "/work/shared/external/annotations/datumaro/tests/assets";
+    // The clone's sibling shared/ folder holds other projects' test material.
+    const EXT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/external/annotations/datumaro/tests/assets");
 
     fn sample() -> Dataset {
         let mut png = Vec::new();
@@ -818,10 +819,7 @@ mod tests {
 
     #[test]
     fn datumaro_fixtures_import() {
-        if !Path::new(EXT).exists() {
-            eprintln!("skipped: {EXT} absent");
-            return;
-        }
+        assert!(Path::new(EXT).is_dir(), "{EXT}: the datumaro fixtures are missing");
         let coco = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco_instances")).unwrap().dataset;
         assert_eq!(coco.images.len(), 2);
         let a = coco.images.iter().find(|i| i.file == "a.jpg").unwrap();
