@@ -264,3 +264,34 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
     # The frame accept adds nothing here: a box a person drew is reviewed already.
     assert actions == ["create", "update", "delete", "undo", "update", "update"], actions
+
+
+def test_synth_ground_truth_to_labels_that_the_mcap_library_decodes(tmp_path):
+    """The synthetic world's boxes, reviewed by import, written back, read by Python's mcap."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    log, db, gt, out = tmp_path / "s.mcap", tmp_path / "l.db", tmp_path / "gt", tmp_path / "w.mcap"
+    vpd("synth", "--scenario", "car-following", "--duration", "2", "-o", log)
+    vpd("label", "import", log, "--store", db, "--from", "ground-truth")
+    vpd("label", "export", db, "--format", "voc", "--out", gt, "--boxes", "ground-truth")
+    rep = json.loads(vpd("label", "import-annotations", gt, "--format", "voc", "--store", db, "--json").stdout)
+    assert rep["matched_frames"] == rep["images"] > 0
+    vpd("label", "writeback", db, log, "-o", out)
+    con = sqlite3.connect(db)
+    want = {t: n for t, n in con.execute(
+        "SELECT i.log_time, COUNT(b.id) FROM images i LEFT JOIN boxes b ON b.image_id = i.id AND b.source = 'person' GROUP BY i.id")}
+    got, overlay, topics = {}, {}, set()
+    with open(out, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, ch, msg, dec in r.iter_decoded_messages():
+            topics.add(ch.topic)
+            if ch.topic == "/labels/boxes":
+                assert schema.name == "vpd.Boxes2D"
+                got[msg.log_time] = len(dec.boxes)
+            elif ch.topic == "/labels/overlay":
+                assert schema.name == "foxglove.ImageAnnotations"
+                overlay[msg.log_time] = len(dec.points)
+                assert all(p.type == 2 and len(p.points) == 4 for p in dec.points)  # LINE_LOOP
+    assert got == want and overlay == want
+    assert {"/camera/front", "/ground_truth/boxes", "/ego/state", "/radar/front"} <= topics

@@ -164,6 +164,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             let f = ImportFrom::parse(&from).with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
             let mut s = Store::open(&store, true)?;
             let r = vpd_label::import_log(&mut s, &log, f, &camera)?;
+            if !r.topic_present {
+                eprintln!("warning: {} has no {} topic: frames imported, no boxes", log.display(), f.topic());
+            }
             if json {
                 print_json(&r)?;
             } else {

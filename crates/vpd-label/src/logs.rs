@@ -48,6 +48,8 @@ pub struct ImportReport {
     pub unmatched_messages: u64,
     /// Frames whose boxes from this topic were imported before (left as they are).
     pub already_imported: u64,
+    /// Whether the log has the box topic at all.
+    pub topic_present: bool,
 }
 
 pub fn sha256_hex(data: &[u8]) -> String {
@@ -120,7 +122,8 @@ pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic:
     if frames.is_empty() {
         return Err(Error::Usage(format!("{}: no frames on {camera_topic}", log.display())));
     }
-    let mut report = ImportReport { frames: frames.len() as u64, ..Default::default() };
+    let topic_present = present.iter().any(|(t, _)| t == topic);
+    let mut report = ImportReport { frames: frames.len() as u64, topic_present, ..Default::default() };
     store.batch(|tx| {
         let mut ids = HashMap::new();
         for f in &frames {
