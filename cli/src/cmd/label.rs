@@ -198,6 +198,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             let set = box_set("--boxes", &boxes)?;
             let pred = predictions.as_deref().map(|p| box_set("--predictions", p)).transpose()?;
             let r = vpd_label::export(&s, format(&f)?, &out, set, pred, force)?;
+            if r.images == 0 {
+                eprintln!("warning: no images for --boxes {boxes} (nothing reviewed yet?)");
+            }
             println!(
                 "{}: {} images, {} boxes{}",
                 r.dir.display(),

@@ -130,6 +130,15 @@ impl Server {
                 return err_reply(403, format!("host {h} refused"));
             }
         }
+        // Another site's page may POST here (a simple cross-origin request needs no preflight):
+        // browsers name the page's origin, and only the page's own is let through.
+        if let Some(o) = req.headers().iter().find(|h| h.field.equiv("Origin")).map(|h| h.value.as_str().to_string()) {
+            let port = self.addr.port();
+            let ok = [format!("http://127.0.0.1:{port}"), format!("http://localhost:{port}"), format!("http://[::1]:{port}"), format!("http://{}", self.addr)];
+            if !ok.iter().any(|x| *x == o) {
+                return err_reply(403, format!("origin {o} refused"));
+            }
+        }
         let url = req.url().to_string();
         let (path, q) = url.split_once('?').unwrap_or((&url, ""));
         let method = req.method().clone();
@@ -261,9 +270,13 @@ mod tests {
 
     /// A minimal HTTP/1.1 client: status and body.
     pub(crate) fn http(addr: SocketAddr, method: &str, path: &str, body: Option<&str>) -> (u16, Vec<u8>) {
+        http_with(addr, method, path, body, "")
+    }
+
+    fn http_with(addr: SocketAddr, method: &str, path: &str, body: Option<&str>, extra: &str) -> (u16, Vec<u8>) {
         let mut s = TcpStream::connect(addr).unwrap();
         let b = body.unwrap_or("");
-        write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{b}", b.len()).unwrap();
+        write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n{extra}Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{b}", b.len()).unwrap();
         let mut out = Vec::new();
         s.read_to_end(&mut out).unwrap();
         let split = out.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
@@ -325,6 +338,16 @@ mod tests {
             let (st, _) = http(addr, "GET", &format!("/api/frame?log={}&t=0", enc(&bad)), None);
             assert_eq!(st, 403, "{bad}");
         }
+        // Another site's page, or a rebound DNS name, gets nothing.
+        let (st, _) = http_with(addr, "POST", &format!("/api/images/{id}/accept"), None, "Origin: http://evil.example\r\n");
+        assert_eq!(st, 403);
+        let (st, _) = http_with(addr, "POST", &format!("/api/images/{id}/accept"), None, &format!("Origin: http://{addr}\r\n"));
+        assert_eq!(st, 200);
+        let mut raw = TcpStream::connect(addr).unwrap();
+        write!(raw, "GET /api/stats HTTP/1.1\r\nHost: evil.example:{}\r\nConnection: close\r\n\r\n", addr.port()).unwrap();
+        let mut out = String::new();
+        raw.read_to_string(&mut out).unwrap();
+        assert!(out.starts_with("HTTP/1.1 403"), "{out}");
         let (st, _) = http(addr, "GET", "/../../etc/passwd", None);
         assert_eq!(st, 404);
         let (st, _) = http(addr, "GET", "/api/images/1/../../../etc/passwd", None);
