@@ -33,6 +33,14 @@ impl Format {
             _ => None,
         }
     }
+    /// The folder, inside an export, that holds the images.
+    pub fn image_folder(self) -> &'static str {
+        match self {
+            Format::Coco | Format::Cvat => "images",
+            Format::Yolo => "obj_train_data",
+            Format::Voc => "JPEGImages",
+        }
+    }
     pub fn name(self) -> &'static str {
         match self {
             Format::Coco => "coco",
@@ -216,7 +224,7 @@ fn coco_write(ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result
             .collect();
         write_file(&dir.join("predictions.json"), serde_json::to_string_pretty(&res).expect("json").as_bytes())?;
     }
-    write_images(ds, dir, "images")
+    write_images(ds, dir, Format::Coco.image_folder())
 }
 
 fn coco_read(path: &Path) -> Result<Imported> {
@@ -348,7 +356,7 @@ fn yolo_write(ds: &Dataset, dir: &Path) -> Result<()> {
         let _ = writeln!(list, "data/obj_train_data/{}", im.file);
     }
     write_file(&dir.join("train.txt"), list.as_bytes())?;
-    write_images(ds, dir, "obj_train_data")
+    write_images(ds, dir, Format::Yolo.image_folder())
 }
 
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
@@ -492,7 +500,7 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
         let _ = writeln!(lm, "{l}:::");
     }
     write_file(&dir.join("labelmap.txt"), lm.as_bytes())?;
-    write_images(ds, dir, "JPEGImages")
+    write_images(ds, dir, Format::Voc.image_folder())
 }
 
 fn child<'a>(n: roxmltree::Node<'a, 'a>, name: &str) -> Option<roxmltree::Node<'a, 'a>> {
@@ -596,7 +604,7 @@ fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
     }
     x.push_str("</annotations>\n");
     write_file(&dir.join("annotations.xml"), x.as_bytes())?;
-    write_images(ds, dir, "images")
+    write_images(ds, dir, Format::Cvat.image_folder())
 }
 
 fn attr_f64(f: &Path, doc: &roxmltree::Document, n: roxmltree::Node, k: &str, pos: &str) -> Result<f64> {
@@ -708,7 +716,8 @@ fn cvat_read(path: &Path) -> Result<Imported> {
 mod tests {
     use super::*;
 
-    const EXT: &str = "/work/shared/external/annotations/datumaro/tests/assets";
+    // The clone's sibling shared/ folder holds other projects' test material.
+    const EXT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/external/annotations/datumaro/tests/assets");
 
     fn sample() -> Dataset {
         let mut png = Vec::new();
@@ -760,6 +769,34 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig { cases: 24, ..Default::default() })]
+        /// Any box inside any image size survives every format within half a pixel.
+        #[test]
+        fn any_box_round_trips(iw in 8u32..4000, ih in 8u32..3000, fx in 0.0f64..0.9, fy in 0.0f64..0.9, fw in 0.01f64..0.1, fh in 0.01f64..0.1) {
+            let (x, y) = (fx * iw as f64, fy * ih as f64);
+            let (w, h) = ((fw * iw as f64).max(0.5), (fh * ih as f64).max(0.5));
+            let ds = Dataset {
+                labels: vec!["car".into()],
+                images: vec![DsImage { id: 1, file: "a.png".into(), width: iw, height: ih,
+                    boxes: vec![DsBox { id: 1, x, y, w, h, label: "car".into(), score: None }], ..Default::default() }],
+            };
+            for f in [Format::Coco, Format::Yolo, Format::Voc, Format::Cvat] {
+                let dir = tempfile::tempdir().unwrap();
+                let mut png = Vec::new();
+                image::RgbImage::new(iw, ih).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+                let mut d2 = ds.clone();
+                d2.images[0].data = Some(png);
+                write(f, &d2, dir.path(), None).unwrap();
+                let back = read(f, dir.path()).unwrap().dataset;
+                let b = &back.images[0].boxes[0];
+                for (p, q) in [(x, b.x), (y, b.y), (w, b.w), (h, b.h)] {
+                    proptest::prop_assert!((p - q).abs() <= 0.5, "{:?}: {} vs {}", f, p, q);
+                }
+            }
+        }
+    }
+
     #[test]
     fn each_format_has_its_own_convention() {
         let dir = tempfile::tempdir().unwrap();
@@ -782,10 +819,7 @@ mod tests {
 
     #[test]
     fn datumaro_fixtures_import() {
-        if !Path::new(EXT).exists() {
-            eprintln!("skipped: {EXT} absent");
-            return;
-        }
+        assert!(Path::new(EXT).is_dir(), "{EXT}: the datumaro fixtures are missing");
         let coco = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco_instances")).unwrap().dataset;
         assert_eq!(coco.images.len(), 2);
         let a = coco.images.iter().find(|i| i.file == "a.jpg").unwrap();
