@@ -2,8 +2,9 @@
 //! bound; jerk, acceleration and safe-gap bounds), solved by Clarabel's interior-point QP solver.
 //!
 //! The objective left is the quadratic tracking and effort cost of eqs. 20b/20d and 26b/26d and
-//! the dynamics are linear, so SQP's first QP is already the exact problem: one SQP step, whose
-//! QP is condensed onto the N controls (states eliminated through the dynamics).
+//! the dynamics are linear, so SQP's first QP is already the exact problem: one SQP step. The QP
+//! keeps the states as variables with the dynamics as equality constraints (sparse, banded: its
+//! factorisation is linear in N, where condensing onto the controls makes it dense).
 
 use crate::cilqr::SolveReport;
 use crate::controller::{ControlInput, LateralCommand, LateralController};
@@ -13,20 +14,26 @@ use crate::objective::{ObjectiveSpec, PlanSpec, TermSpec};
 use crate::params::{ControlParams, LateralParams, VehicleParams};
 use crate::vpc::Vpc;
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus};
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
 use nalgebra::{SMatrix, SVector, Vector1};
 use std::time::Instant;
 
-/// A condensed QP: min ½ Uᵀ P U + qᵀ U subject to A U <= b. Dense, row-major.
+/// A QP in Clarabel's form: min ½ zᵀ P z + qᵀ z subject to A z + s = b, s = 0 in the first
+/// `m_eq` rows and s >= 0 in the rest. P (upper triangle) and A are compressed sparse columns.
+///
+/// z interleaves controls and states: [u_0, x_1, u_1, x_2, ..., u_{N-1}, x_N].
 #[derive(Debug, Clone, Default, PartialEq)]
-pub struct DenseQp {
+pub struct SparseQp {
     pub n: usize,
+    pub m_eq: usize,
     pub m: usize,
-    /// n x n, symmetric.
-    pub p: Vec<f64>,
+    pub p_colptr: Vec<usize>,
+    pub p_rowval: Vec<usize>,
+    pub p_nzval: Vec<f64>,
     pub q: Vec<f64>,
-    /// m x n.
-    pub a: Vec<f64>,
+    pub a_colptr: Vec<usize>,
+    pub a_rowval: Vec<usize>,
+    pub a_nzval: Vec<f64>,
     pub b: Vec<f64>,
 }
 
@@ -34,27 +41,26 @@ pub struct DenseQp {
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct QpSolution {
     pub x: Vec<f64>,
-    /// Multipliers of A U <= b, >= 0.
+    /// Multipliers of the rows of A: free on equalities, >= 0 on inequalities.
     pub z: Vec<f64>,
     pub status: String,
     pub iterations: u32,
 }
 
-/// Condensing and QP workspace for state dimension NX and one control.
+/// A bound on one state component at steps 1..N: sign * x[index] <= bound.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StateBound {
+    pub index: usize,
+    pub sign: f64,
+    pub bound: f64,
+}
+
+/// QP workspace for state dimension NX and one control.
 pub struct SqpPlanner<const NX: usize> {
-    pub qp: DenseQp,
+    pub qp: SparseQp,
     pub solution: QpSolution,
-    /// Free response (zero controls) x̄_k and impulse responses G_m = A^m B.
-    xbar: Vec<SVector<f64, NX>>,
-    g: Vec<SVector<f64, NX>>,
-    cum: Vec<f64>,
     u: Vec<Vector1<f64>>,
     x: Vec<SVector<f64, NX>>,
-    /// Which entries of `qp.a` are structurally nonzero (the CSC pattern must not change between
-    /// solves, so that a cached Clarabel solver can take new values).
-    a_mask: Vec<bool>,
-    p_nz: Vec<f64>,
-    a_nz: Vec<f64>,
     /// Clarabel solvers by constraint count, reused through its data-update interface: setting
     /// one up (ordering, symbolic factorisation) costs more than the solve.
     solvers: Vec<(usize, QpSolver)>,
@@ -73,21 +79,24 @@ impl<const NX: usize> Default for SqpPlanner<NX> {
     }
 }
 
+/// The QP's data for one problem: linear dynamics, diagonal weights, bounds.
+struct QpProblem<'a, const NX: usize> {
+    a: &'a SMatrix<f64, NX, NX>,
+    b: &'a SVector<f64, NX>,
+    c: &'a SVector<f64, NX>,
+    x0: &'a SVector<f64, NX>,
+    n: usize,
+    q: &'a SVector<f64, NX>,
+    r: f64,
+    x_ref: &'a SVector<f64, NX>,
+    u_lo: f64,
+    u_hi: f64,
+    state_bounds: &'a [StateBound],
+}
+
 impl<const NX: usize> SqpPlanner<NX> {
     pub fn new() -> Self {
-        Self {
-            qp: DenseQp::default(),
-            solution: QpSolution::default(),
-            xbar: Vec::new(),
-            g: Vec::new(),
-            cum: Vec::new(),
-            u: Vec::new(),
-            x: Vec::new(),
-            a_mask: Vec::new(),
-            p_nz: Vec::new(),
-            a_nz: Vec::new(),
-            solvers: Vec::new(),
-        }
+        Self { qp: SparseQp::default(), solution: QpSolution::default(), u: Vec::new(), x: Vec::new(), solvers: Vec::new() }
     }
 
     pub fn controls(&self) -> &[Vector1<f64>] {
@@ -98,118 +107,104 @@ impl<const NX: usize> SqpPlanner<NX> {
         &self.x
     }
 
-    /// Builds P and q of Σ_{k=1..N} (x_k - r)ᵀQ(x_k - r) + Σ_k r_u u_k² with x_k = x̄_k + Σ_{j<k} G_{k-1-j} u_j.
-    #[allow(clippy::too_many_arguments)]
-    fn condense(&mut self, a: &SMatrix<f64, NX, NX>, b: &SVector<f64, NX>, c: &SVector<f64, NX>, x0: &SVector<f64, NX>, n: usize, q: &SVector<f64, NX>, r: f64, x_ref: &SVector<f64, NX>) {
-        self.xbar.clear();
-        self.xbar.push(*x0);
-        for k in 0..n {
-            let next = a * self.xbar[k] + c;
-            self.xbar.push(next);
-        }
-        self.g.clear();
-        self.g.push(*b);
-        for m in 1..n {
-            let next = a * self.g[m - 1];
-            self.g.push(next);
-        }
+    /// Fills `self.qp` (reusing its buffers). Column of u_k: -B in dynamics block k, then its two
+    /// bound rows. Column of x_{k+1}[i]: 1 in block k, -A[:, i] in block k+1, then its bound rows.
+    fn build(&mut self, pb: &QpProblem<'_, NX>) {
+        let (n, nb) = (pb.n, pb.state_bounds.len());
         let qp = &mut self.qp;
-        qp.n = n;
-        qp.p.clear();
-        qp.p.resize(n * n, 0.0);
-        // H_{i,i+d} = 2 Σ_{s=0}^{N-1-(i+d)} G_{s+d}ᵀ Q G_s: one running sum per diagonal d.
-        self.cum.resize(n, 0.0);
-        for d in 0..n {
-            let mut acc = 0.0;
-            for s in 0..n - d {
-                acc += self.g[s + d].component_mul(q).dot(&self.g[s]);
-                self.cum[s] = acc;
+        let m_eq = n * NX;
+        let m = m_eq + 2 * n + nb * n;
+        qp.n = n * (NX + 1);
+        qp.m_eq = m_eq;
+        qp.m = m;
+        for v in [&mut qp.p_colptr, &mut qp.p_rowval, &mut qp.a_colptr, &mut qp.a_rowval] {
+            v.clear();
+        }
+        for v in [&mut qp.p_nzval, &mut qp.q, &mut qp.a_nzval, &mut qp.b] {
+            v.clear();
+        }
+        qp.p_colptr.push(0);
+        qp.a_colptr.push(0);
+        for k in 0..n {
+            // u_k
+            let col = k * (NX + 1);
+            qp.p_rowval.push(col);
+            qp.p_nzval.push(2.0 * pb.r);
+            qp.p_colptr.push(qp.p_rowval.len());
+            qp.q.push(0.0);
+            for i in 0..NX {
+                qp.a_rowval.push(k * NX + i);
+                qp.a_nzval.push(-pb.b[i]);
             }
-            for i in 0..n - d {
-                let j = i + d;
-                let h = 2.0 * self.cum[n - 1 - j] + if d == 0 { 2.0 * r } else { 0.0 };
-                qp.p[i * n + j] = h;
-                qp.p[j * n + i] = h;
+            qp.a_rowval.extend([m_eq + 2 * k, m_eq + 2 * k + 1]);
+            qp.a_nzval.extend([1.0, -1.0]);
+            qp.a_colptr.push(qp.a_rowval.len());
+            // x_{k+1}
+            for i in 0..NX {
+                qp.p_rowval.push(col + 1 + i);
+                qp.p_nzval.push(2.0 * pb.q[i]);
+                qp.p_colptr.push(qp.p_rowval.len());
+                qp.q.push(-2.0 * pb.q[i] * pb.x_ref[i]);
+                qp.a_rowval.push(k * NX + i);
+                qp.a_nzval.push(1.0);
+                if k + 1 < n {
+                    for r in 0..NX {
+                        qp.a_rowval.push((k + 1) * NX + r);
+                        qp.a_nzval.push(-pb.a[(r, i)]);
+                    }
+                }
+                for (c, sb) in pb.state_bounds.iter().enumerate() {
+                    if sb.index == i {
+                        qp.a_rowval.push(m_eq + 2 * n + c * n + k);
+                        qp.a_nzval.push(sb.sign);
+                    }
+                }
+                qp.a_colptr.push(qp.a_rowval.len());
             }
         }
-        qp.q.clear();
-        for j in 0..n {
-            let mut gj = 0.0;
-            for k in j + 1..=n {
-                gj += self.g[k - 1 - j].component_mul(q).dot(&(self.xbar[k] - x_ref));
-            }
-            qp.q.push(2.0 * gj);
+        // b: the dynamics' constant parts (A x0 enters block 0), the bounds.
+        let first = pb.a * pb.x0 + pb.c;
+        qp.b.extend(first.iter());
+        for _ in 1..n {
+            qp.b.extend(pb.c.iter());
         }
-        qp.m = 0;
-        qp.a.clear();
-        qp.b.clear();
-        self.a_mask.clear();
+        for _ in 0..n {
+            qp.b.extend([pb.u_hi, -pb.u_lo]);
+        }
+        for sb in pb.state_bounds {
+            qp.b.extend(std::iter::repeat_n(sb.bound, n));
+        }
     }
 
-    /// lo <= u_j <= hi for every j.
-    fn control_bounds(&mut self, lo: f64, hi: f64) {
-        let n = self.qp.n;
-        for j in 0..n {
-            for (sign, bound) in [(1.0, hi), (-1.0, -lo)] {
-                self.qp.a.extend((0..n).map(|i| if i == j { sign } else { 0.0 }));
-                self.a_mask.extend((0..n).map(|i| i == j));
-                self.qp.b.push(bound);
-                self.qp.m += 1;
-            }
-        }
-    }
-
-    /// sᵀ x_k <= beta for k = 1..N.
-    fn state_bound(&mut self, s: &SVector<f64, NX>, beta: f64) {
-        let n = self.qp.n;
-        for k in 1..=n {
-            self.qp.a.extend((0..n).map(|j| if j < k { s.dot(&self.g[k - 1 - j]) } else { 0.0 }));
-            self.a_mask.extend((0..n).map(|j| j < k));
-            self.qp.b.push(beta - s.dot(&self.xbar[k]));
-            self.qp.m += 1;
-        }
-    }
-
-    /// Solves the QP held in `self.qp` with Clarabel into `self.solution`.
+    /// Solves `self.qp` with Clarabel into `self.solution`.
     fn solve_qp(&mut self) -> Result<(), String> {
         let qp = &self.qp;
-        let (n, m) = (qp.n, qp.m);
-        // Values in CSC order: P's whole upper triangle, A's structural entries.
-        self.p_nz.clear();
-        for j in 0..n {
-            self.p_nz.extend((0..=j).map(|i| qp.p[i * n + j]));
-        }
-        self.a_nz.clear();
-        for j in 0..n {
-            self.a_nz.extend((0..m).filter(|&i| self.a_mask[i * n + j]).map(|i| qp.a[i * n + j]));
-        }
-        let slot = match self.solvers.iter().position(|(mm, _)| *mm == m) {
+        let slot = match self.solvers.iter().position(|(m, _)| *m == qp.m) {
             Some(i) => {
                 let s = &mut self.solvers[i].1 .0;
-                s.update_P(&self.p_nz).map_err(|e| e.to_string())?;
+                s.update_P(&qp.p_nzval).map_err(|e| e.to_string())?;
                 s.update_q(&qp.q).map_err(|e| e.to_string())?;
-                s.update_A(&self.a_nz).map_err(|e| e.to_string())?;
+                s.update_A(&qp.a_nzval).map_err(|e| e.to_string())?;
                 s.update_b(&qp.b).map_err(|e| e.to_string())?;
                 i
             }
             None => {
-                let mut colptr = vec![0];
-                let mut rowval = Vec::new();
-                for j in 0..n {
-                    rowval.extend(0..=j);
-                    colptr.push(rowval.len());
-                }
-                let p = CscMatrix::new(n, n, colptr, rowval, self.p_nz.clone());
-                let mut colptr = vec![0];
-                let mut rowval = Vec::new();
-                for j in 0..n {
-                    rowval.extend((0..m).filter(|&i| self.a_mask[i * n + j]));
-                    colptr.push(rowval.len());
-                }
-                let a = CscMatrix::new(m, n, colptr, rowval, self.a_nz.clone());
-                let settings = DefaultSettings::<f64> { verbose: false, presolve_enable: false, ..DefaultSettings::default() };
-                let s = DefaultSolver::new(&p, &qp.q, &a, &qp.b, &[NonnegativeConeT(m)], settings).map_err(|e| e.to_string())?;
-                self.solvers.push((m, QpSolver(s)));
+                let p = CscMatrix::new(qp.n, qp.n, qp.p_colptr.clone(), qp.p_rowval.clone(), qp.p_nzval.clone());
+                let a = CscMatrix::new(qp.m, qp.n, qp.a_colptr.clone(), qp.a_rowval.clone(), qp.a_nzval.clone());
+                // Iterative refinement off: it doubles the solve time. The gap tolerance is tightened
+                // from 1e-8 so each complementarity product is small beside the KKT terms, not only
+                // beside the objective (tests/optimality.rs checks the KKT conditions to 1e-6).
+                let settings = DefaultSettings::<f64> {
+                    verbose: false,
+                    presolve_enable: false,
+                    iterative_refinement_enable: false,
+                    tol_gap_abs: 1e-10,
+                    tol_gap_rel: 1e-10,
+                    ..DefaultSettings::default()
+                };
+                let cones = [ZeroConeT(qp.m_eq), NonnegativeConeT(qp.m - qp.m_eq)];
+                let s = DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings).map_err(|e| e.to_string())?;
+                self.solvers.push((qp.m, QpSolver(s)));
                 self.solvers.len() - 1
             }
         };
@@ -228,17 +223,17 @@ impl<const NX: usize> SqpPlanner<NX> {
         }
     }
 
-    /// Rolls the QP's controls out through the dynamics into the plan.
-    fn store_plan(&mut self, a: &SMatrix<f64, NX, NX>, b: &SVector<f64, NX>, c: &SVector<f64, NX>, x0: &SVector<f64, NX>, ok: bool) {
-        let n = self.qp.n;
+    /// The QP's controls, held within [lo, hi] (which they meet to the QP's tolerance), rolled out
+    /// through the dynamics into the plan; zero controls when the QP failed.
+    fn store_plan(&mut self, pb: &QpProblem<'_, NX>, ok: bool) {
         self.u.clear();
         self.x.clear();
-        self.x.push(*x0);
-        for k in 0..n {
-            let uk = if ok { self.solution.x[k] } else { 0.0 };
-            let uk = if uk.is_finite() { uk } else { 0.0 };
+        self.x.push(*pb.x0);
+        for k in 0..pb.n {
+            let uk = if ok { self.solution.x[k * (NX + 1)] } else { 0.0 };
+            let uk = if uk.is_finite() { uk.clamp(pb.u_lo, pb.u_hi) } else { 0.0 };
             self.u.push(Vector1::new(uk));
-            let next = a * self.x[k] + b * uk + c;
+            let next = pb.a * self.x[k] + pb.b * uk + pb.c;
             self.x.push(next);
         }
     }
@@ -256,14 +251,10 @@ impl SqpPlanner<4> {
         let p = &pb.params;
         let q = SVector::<f64, 4>::from(p.q_diag);
         let zero = SVector::<f64, 4>::zeros();
-        self.condense(&pb.a, &pb.b, &zero, &pb.x0, p.horizon, &q, p.r, &zero);
-        self.control_bounds(-p.steer_max_rad, p.steer_max_rad);
+        let qp = QpProblem { a: &pb.a, b: &pb.b, c: &zero, x0: &pb.x0, n: p.horizon, q: &q, r: p.r, x_ref: &zero, u_lo: -p.steer_max_rad, u_hi: p.steer_max_rad, state_bounds: &[] };
+        self.build(&qp);
         let ok = self.solve_qp().is_ok();
-        self.store_plan(&pb.a, &pb.b, &zero, &pb.x0, ok);
-        // The QP's bounds are met to its tolerance; the plan is held exactly within them.
-        for u in self.u.iter_mut() {
-            u[0] = u[0].clamp(-p.steer_max_rad, p.steer_max_rad);
-        }
+        self.store_plan(&qp, ok);
         let max_constraint = self.u.iter().map(|u| u[0].abs() - p.steer_max_rad).fold(f64::NEG_INFINITY, f64::max);
         SolveReport {
             iterations: self.solution.iterations,
@@ -285,33 +276,23 @@ impl SqpPlanner<3> {
         let started = Instant::now();
         let p = &pb.params;
         let q = SVector::<f64, 3>::from(p.q_diag);
-        self.condense(&pb.a, &pb.b, &pb.c, &pb.x0, p.horizon, &q, p.r, &pb.x_ref);
-        self.control_bounds(p.jerk_min, p.jerk_max);
-        let jerk_rows = (self.qp.m, self.qp.a.len());
-        self.state_bound(&SVector::<f64, 3>::new(0.0, 0.0, 1.0), p.accel_max);
-        self.state_bound(&SVector::<f64, 3>::new(0.0, 0.0, -1.0), -p.accel_min);
-        self.state_bound(&SVector::<f64, 3>::new(-1.0, 0.0, 0.0), -p.min_gap_m);
-        let mut iterations = 0;
+        let bounds = [
+            StateBound { index: 2, sign: 1.0, bound: p.accel_max },
+            StateBound { index: 2, sign: -1.0, bound: -p.accel_min },
+            StateBound { index: 0, sign: -1.0, bound: -p.min_gap_m },
+        ];
+        let mut qp = QpProblem { a: &pb.a, b: &pb.b, c: &pb.c, x0: &pb.x0, n: p.horizon, q: &q, r: p.r, x_ref: &pb.x_ref, u_lo: p.jerk_min, u_hi: p.jerk_max, state_bounds: &bounds };
+        self.build(&qp);
         let mut ok = self.solve_qp().is_ok();
-        iterations += self.solution.iterations;
-        let mut converged = ok;
+        let mut iterations = self.solution.iterations;
+        let converged = ok;
         if !ok {
-            self.qp.m = jerk_rows.0;
-            self.qp.a.truncate(jerk_rows.1);
-            self.qp.b.truncate(jerk_rows.0);
-            self.a_mask.truncate(jerk_rows.1);
+            qp.state_bounds = &[];
+            self.build(&qp);
             ok = self.solve_qp().is_ok();
             iterations += self.solution.iterations;
-            converged = false;
         }
-        self.store_plan(&pb.a, &pb.b, &pb.c, &pb.x0, ok);
-        for u in self.u.iter_mut() {
-            u[0] = u[0].clamp(p.jerk_min, p.jerk_max);
-        }
-        // Re-roll after the clamp so the states match the controls exactly.
-        for k in 0..self.u.len() {
-            self.x[k + 1] = pb.a * self.x[k] + pb.b * self.u[k][0] + pb.c;
-        }
+        self.store_plan(&qp, ok);
         let mut max_constraint = f64::NEG_INFINITY;
         for (k, x) in self.x.iter().enumerate() {
             let mut g = (x[2] - p.accel_max).max(p.accel_min - x[2]).max(p.min_gap_m - x[0]);

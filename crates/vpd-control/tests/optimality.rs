@@ -6,7 +6,7 @@ mod common;
 
 use common::{lateral_state, longitudinal_state, newton_optimum, rng, Objective};
 use nalgebra::DVector;
-use vpd_control::sqp::{lateral_sqp_objective, DenseQp, QpSolution};
+use vpd_control::sqp::{QpSolution, SparseQp};
 use vpd_control::{ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp};
 
 fn rel_gap(a: f64, b: f64) -> f64 {
@@ -60,30 +60,44 @@ fn longitudinal_cilqr_matches_newton_on_1000_random_states() {
     eprintln!("longitudinal: worst relative gap to Newton {worst:e}");
 }
 
-/// Stationarity, primal and dual feasibility and complementarity of min ½UᵀPU + qᵀU s.t. AU <= b,
-/// each relative to the size of the terms it balances.
-fn assert_kkt(qp: &DenseQp, sol: &QpSolution, what: &str) {
+/// Stationarity, primal and dual feasibility and complementarity of min ½zᵀPz + qᵀz subject to
+/// Az + s = b (s = 0 on the equality rows, s >= 0 on the rest), each relative to the size of the
+/// terms it balances.
+fn assert_kkt(qp: &SparseQp, sol: &QpSolution, what: &str) {
     let (n, m) = (qp.n, qp.m);
     assert_eq!(sol.x.len(), n, "{what}: {}", sol.status);
-    let mut scale = 1.0f64;
-    for i in 0..n {
-        let pu: f64 = (0..n).map(|j| qp.p[i * n + j] * sol.x[j]).sum();
-        let atz: f64 = (0..m).map(|r| qp.a[r * n + i] * sol.z[r]).sum();
-        scale = scale.max(pu.abs()).max(qp.q[i].abs()).max(atz.abs());
+    let (x, y) = (&sol.x, &sol.z);
+    // P z from the upper triangle; Aᵀy and A z column by column.
+    let (mut pz, mut aty, mut az) = (vec![0.0; n], vec![0.0; n], vec![0.0; m]);
+    for j in 0..n {
+        for e in qp.p_colptr[j]..qp.p_colptr[j + 1] {
+            let (i, v) = (qp.p_rowval[e], qp.p_nzval[e]);
+            pz[i] += v * x[j];
+            if i != j {
+                pz[j] += v * x[i];
+            }
+        }
+        for e in qp.a_colptr[j]..qp.a_colptr[j + 1] {
+            let (r, v) = (qp.a_rowval[e], qp.a_nzval[e]);
+            aty[j] += v * y[r];
+            az[r] += v * x[j];
+        }
     }
+    let scale = (0..n).map(|i| pz[i].abs().max(qp.q[i].abs()).max(aty[i].abs())).fold(1.0, f64::max);
     for i in 0..n {
-        let pu: f64 = (0..n).map(|j| qp.p[i * n + j] * sol.x[j]).sum();
-        let atz: f64 = (0..m).map(|r| qp.a[r * n + i] * sol.z[r]).sum();
-        let res = pu + qp.q[i] + atz;
+        let res = pz[i] + qp.q[i] + aty[i];
         assert!(res.abs() <= 1e-6 * scale, "{what}: stationarity {res} (scale {scale}) at {i}");
     }
     for r in 0..m {
-        let au: f64 = (0..n).map(|j| qp.a[r * n + j] * sol.x[j]).sum();
-        let slack = qp.b[r] - au;
+        let slack = qp.b[r] - az[r];
         let bscale = 1.0 + qp.b[r].abs();
-        assert!(slack >= -1e-6 * bscale, "{what}: row {r} violated by {slack}");
-        assert!(sol.z[r] >= -1e-6, "{what}: multiplier {r} = {}", sol.z[r]);
-        assert!((sol.z[r] * slack).abs() <= 1e-6 * scale, "{what}: complementarity {} at row {r}", sol.z[r] * slack);
+        if r < qp.m_eq {
+            assert!(slack.abs() <= 1e-6 * bscale, "{what}: dynamics row {r} off by {slack}");
+        } else {
+            assert!(slack >= -1e-6 * bscale, "{what}: row {r} violated by {slack}");
+            assert!(y[r] >= -1e-6, "{what}: multiplier {r} = {}", y[r]);
+            assert!((y[r] * slack).abs() <= 1e-6 * scale, "{what}: complementarity {} at row {r}", y[r] * slack);
+        }
     }
 }
 
@@ -99,12 +113,12 @@ fn sqp_solutions_satisfy_kkt() {
         let rep = lat.solve(nalgebra::Vector4::from(x), v);
         assert!(rep.converged, "lateral {i}: {rep:?} {}", lat.planner.solution.status);
         assert_kkt(&lat.planner.qp, &lat.planner.solution, &format!("lateral {i} {x:?} {v}"));
-        active += lat.planner.solution.z.iter().any(|z| *z > 1e-3) as usize;
+        let m_eq = lat.planner.qp.m_eq;
+        active += lat.planner.solution.z[m_eq..].iter().any(|z| *z > 1e-3) as usize;
         let (y, vl) = longitudinal_state(&mut r);
         let rep = lon.solve(nalgebra::Vector3::from(y), vl, 0.0);
         assert_kkt(&lon.planner.qp, &lon.planner.solution, &format!("longitudinal {i} {y:?} {vl} ({rep:?})"));
     }
     // The steer bound is active in some of these problems, so the multipliers were exercised.
     assert!(active > 10, "only {active} lateral problems touched the steer bound");
-    let _ = lateral_sqp_objective;
 }
