@@ -6,7 +6,7 @@ use serde_json::json;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use vpd_control::sqp::{lateral_sqp_objective, longitudinal_sqp_objective};
-use vpd_control::{ControlInput, ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalProblem, LongitudinalSqp, SolveReport, Vpc};
+use vpd_control::{ControlInput, ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp, SolveReport, Vpc};
 
 #[derive(ClapArgs)]
 pub struct Args {
@@ -142,12 +142,7 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         let (report, plan, objective): (SolveReport, _, _) = if sqp {
             let mut c = LongitudinalSqp::new(&params);
             let r = c.solve(x0, vl, al);
-            let plan = vpd_control::PlanSpec {
-                dt_s: params.longitudinal.dt_s,
-                controls: c.planner.controls().iter().map(|u| u[0]).collect(),
-                states: c.planner.states().iter().map(|x| x.iter().copied().collect()).collect(),
-            };
-            (r, plan, longitudinal_sqp_objective(&LongitudinalProblem::new(&params.longitudinal, x0, vl, al)))
+            (r, c.plan_spec(), longitudinal_sqp_objective(&c.problem(x0, vl, al)))
         } else {
             let mut c = LongitudinalCilqr::new(&params);
             let r = c.solve(x0, vl, al, false);

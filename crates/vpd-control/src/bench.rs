@@ -110,7 +110,6 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
     let cold: Vec<f64> = (0..samples)
         .map(|_| {
             let (x0, v) = random_lateral(&mut rng);
-            lat.solver_reset();
             time_us(|| {
                 lat.solve(x0, v, false);
             })
@@ -157,7 +156,6 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
     let cold: Vec<f64> = (0..samples)
         .map(|_| {
             let (x0, vl) = random_longitudinal(&mut rng);
-            lon.solver_reset();
             time_us(|| {
                 lon.solve(x0, vl, 0.0, false);
             })

@@ -115,7 +115,8 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
     }
 
     /// Solves from x0. With `warm` and a previous solution, the previous controls shifted by one
-    /// step are the initial guess; otherwise zero controls (made interior) are.
+    /// step are the initial guess; otherwise zero controls (made interior) are. The shift assumes
+    /// one solve per dt; called more often (replay's 150 Hz) it is still only an initial guess.
     /// A warm start that does not converge (a plan far from the new optimum, begun at the final t)
     /// is retried cold; the report counts both.
     pub fn solve<P: CilqrProblem<NX, NU>>(&mut self, problem: &P, x0: &SVector<f64, NX>, warm: bool) -> SolveReport {

@@ -4,7 +4,7 @@
 use crate::barrier::{exp_barrier, log_box, EXP_CAP};
 use crate::cilqr::{Cilqr, CilqrProblem, SolveReport, StageExpansion};
 use crate::controller::{ControlInput, LateralCommand, LateralController};
-use crate::objective::{ObjectiveSpec, PlanSpec, TermSpec};
+use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec};
 use crate::params::{ControlParams, LateralModelForm, LateralParams, VehicleParams};
 use crate::vpc::Vpc;
 use nalgebra::{SMatrix, SVector, Vector1, Vector4};
@@ -162,20 +162,6 @@ impl CilqrProblem<4, 1> for LateralProblem {
         let m = self.params.steer_max_rad * (1.0 - 1e-6);
         Vector1::new(u[0].clamp(-m, m))
     }
-}
-
-/// Copies a solved horizon into flat row-major buffers (the vpd.ControlPlan layout).
-pub(crate) fn write_plan<const NX: usize>(controls: &[Vector1<f64>], states: &[SVector<f64, NX>], u_out: &mut Vec<f64>, x_out: &mut Vec<f64>) {
-    u_out.clear();
-    u_out.extend(controls.iter().map(|u| u[0]));
-    x_out.clear();
-    for x in states {
-        x_out.extend(x.iter());
-    }
-}
-
-pub(crate) fn plan_spec<const NX: usize>(dt_s: f64, controls: &[Vector1<f64>], states: &[SVector<f64, NX>]) -> PlanSpec {
-    PlanSpec { dt_s, controls: controls.iter().map(|u| u[0]).collect(), states: states.iter().map(|x| x.iter().copied().collect()).collect() }
 }
 
 /// The lateral CILQR controller, with or without VPC (eq. 34).

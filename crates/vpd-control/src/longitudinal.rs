@@ -4,8 +4,7 @@
 use crate::barrier::{exp_barrier, log_box, relaxed_log_box, EXP_CAP};
 use crate::cilqr::{Cilqr, CilqrProblem, SolveReport, StageExpansion};
 use crate::controller::{ControlInput, LeadObservation, LongitudinalCommand, LongitudinalController};
-use crate::lateral::{plan_spec, write_plan};
-use crate::objective::{ObjectiveSpec, PlanSpec, TermSpec};
+use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec};
 use crate::params::{AccelBarrier, ControlParams, FollowParams, LongitudinalParams, PiParams};
 use crate::sqp::SqpPlanner;
 use nalgebra::{SMatrix, SVector, Vector1, Vector3};
@@ -396,11 +395,19 @@ impl LongitudinalSqp {
         Self { params: params.longitudinal, logic: CruiseLogic::new(params), planner: SqpPlanner::new(), planned: false }
     }
 
+    pub fn problem(&self, x0: LonState, lead_speed: f64, lead_accel: f64) -> LongitudinalProblem {
+        LongitudinalProblem::new(&self.params, x0, lead_speed, lead_accel)
+    }
+
     pub fn solve(&mut self, x0: LonState, lead_speed: f64, lead_accel: f64) -> SolveReport {
-        let problem = LongitudinalProblem::new(&self.params, x0, lead_speed, lead_accel);
+        let problem = self.problem(x0, lead_speed, lead_accel);
         let r = self.planner.solve_longitudinal(&problem);
         self.planned = true;
         r
+    }
+
+    pub fn plan_spec(&self) -> PlanSpec {
+        plan_spec(self.params.dt_s, self.planner.controls(), self.planner.states())
     }
 }
 

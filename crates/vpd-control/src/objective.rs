@@ -1,6 +1,7 @@
 //! A complete, solver-independent statement of an optimisation problem as solved, so that anyone
 //! can re-solve it with another method and compare (`vpd control solve --json`).
 
+use nalgebra::{SVector, Vector1};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -58,4 +59,18 @@ pub struct PlanSpec {
     pub dt_s: f64,
     pub controls: Vec<f64>,
     pub states: Vec<Vec<f64>>,
+}
+
+/// Copies a solved horizon into flat row-major buffers (the vpd.ControlPlan layout).
+pub(crate) fn write_plan<const NX: usize>(controls: &[Vector1<f64>], states: &[SVector<f64, NX>], u_out: &mut Vec<f64>, x_out: &mut Vec<f64>) {
+    u_out.clear();
+    u_out.extend(controls.iter().map(|u| u[0]));
+    x_out.clear();
+    for x in states {
+        x_out.extend(x.iter());
+    }
+}
+
+pub(crate) fn plan_spec<const NX: usize>(dt_s: f64, controls: &[Vector1<f64>], states: &[SVector<f64, NX>]) -> PlanSpec {
+    PlanSpec { dt_s, controls: controls.iter().map(|u| u[0]).collect(), states: states.iter().map(|x| x.iter().copied().collect()).collect() }
 }

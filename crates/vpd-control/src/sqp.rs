@@ -8,9 +8,9 @@
 
 use crate::cilqr::SolveReport;
 use crate::controller::{ControlInput, LateralCommand, LateralController};
-use crate::lateral::{plan_spec, steer_command, write_plan, LatState, LateralProblem};
+use crate::lateral::{steer_command, LatState, LateralProblem};
 use crate::longitudinal::LongitudinalProblem;
-use crate::objective::{ObjectiveSpec, PlanSpec, TermSpec};
+use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec};
 use crate::params::{ControlParams, LateralParams, VehicleParams};
 use crate::vpc::Vpc;
 use clarabel::algebra::CscMatrix;
