@@ -140,22 +140,22 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
     fn run<P: CilqrProblem<NX, NU>>(&mut self, problem: &P, x0: &SVector<f64, NX>, warm: bool) -> SolveReport {
         let n = self.u.len();
         let st = self.settings;
-        if warm {
-            self.u.copy_within(1.., 0);
-        } else {
-            self.u.fill(SVector::zeros());
-        }
-        for u in self.u.iter_mut() {
-            *u = problem.interior_control(u);
-        }
+        let guess = |u: &mut Vec<SVector<f64, NU>>, shift: bool| {
+            if shift {
+                u.copy_within(1.., 0);
+            } else {
+                u.fill(SVector::zeros());
+            }
+            for v in u.iter_mut() {
+                *v = problem.interior_control(v);
+            }
+        };
+        guess(&mut self.u, warm);
         let mut t = if warm && st.warm_starts_at_final_t { st.t_final } else { st.t_initial };
         let mut cost = self.rollout(problem, x0, t);
         if !cost.is_finite() {
             // Only a shifted plan can leave a barrier's domain from the new x0: start cold.
-            self.u.fill(SVector::zeros());
-            for u in self.u.iter_mut() {
-                *u = problem.interior_control(u);
-            }
+            guess(&mut self.u, false);
             t = st.t_initial;
             cost = self.rollout(problem, x0, t);
         }
