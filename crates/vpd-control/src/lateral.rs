@@ -253,3 +253,32 @@ pub(crate) fn steer_command(steer_cmd: f64, steer_max_rad: f64, vpc: Option<&Vpc
     };
     LateralCommand { steer_cmd: cmd, steer_rad: cmd * steer_max_rad, vpc_correction: corr, report }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eq_19_at_20_mps() {
+        let p = LateralParams::default();
+        let veh = VehicleParams::default();
+        let (a, b) = lateral_model(&p, &veh, 20.0);
+        // By hand from eq. 19 with m 1150, Iz 2000, lf 1.27, lr 1.37, C 80 000, dt 0.05.
+        let close = |x: f64, y: f64| (x - y).abs() < 1e-12 * (1.0 + y.abs());
+        assert!(close(a[(0, 0)], 1.0) && close(a[(0, 1)], 0.05) && close(a[(2, 3)], 0.05) && close(a[(2, 2)], 1.0));
+        assert!(close(a[(1, 1)], 1.0 - 16_000.0 / 23_000.0));
+        assert!(close(a[(1, 2)], 16_000.0 / 1150.0));
+        assert!(close(a[(1, 3)], 800.0 / 23_000.0));
+        assert!(close(a[(3, 1)], 800.0 / 40_000.0));
+        assert!(close(a[(3, 2)], -800.0 / 2000.0));
+        assert!(close(a[(3, 3)], 1.0 - 2.0 * (80_000.0 * 1.27 * 1.27 + 80_000.0 * 1.37 * 1.37) * 0.05 / 40_000.0));
+        assert!(close(b[1], 8000.0 / 1150.0) && close(b[3], 8000.0 * 1.27 / 2000.0) && b[0] == 0.0 && b[2] == 0.0);
+        // As printed, the yaw row differs in two signs, and its heading-rate mode exceeds 1.
+        let (ap, bp) = lateral_model(&LateralParams { model: LateralModelForm::AsPrinted, ..p }, &veh, 20.0);
+        assert!(close(ap[(3, 1)], -a[(3, 1)]));
+        assert!(ap[(3, 3)] > 1.0);
+        assert_eq!(bp, b);
+        // Below the model speed floor the model is the floor's.
+        assert_eq!(lateral_model(&p, &veh, 2.0), lateral_model(&p, &veh, p.min_model_speed_mps));
+    }
+}

@@ -440,3 +440,45 @@ impl LongitudinalController for LongitudinalSqp {
         self.planned = false;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eq_25_propagates_gap_speed_and_acceleration() {
+        let (a, b, c) = longitudinal_model(0.1, 20.0, 0.0);
+        // 10 m behind at 22 m/s, accelerating 1 m/s², jerk 0.5, lead at 20 m/s.
+        let x = a * LonState::new(10.0, 22.0, 1.0) + b * 0.5 + c;
+        assert!((x[0] - (10.0 - 2.2 - 0.005 + 2.0)).abs() < 1e-12);
+        assert!((x[1] - 22.1).abs() < 1e-12);
+        assert!((x[2] - 1.05).abs() < 1e-12);
+    }
+
+    #[test]
+    fn gap_window_moves_the_reference_out_with_a_distant_lead() {
+        let p = LongitudinalParams::default();
+        let near = LongitudinalProblem::new(&p, LonState::new(15.0, 20.0, 0.0), 18.0, 0.0);
+        assert_eq!(near.x_ref, LonState::new(11.0, 18.0, 0.0));
+        let far = LongitudinalProblem::new(&p, LonState::new(50.0, 20.0, 0.0), 18.0, 0.0);
+        assert_eq!(far.x_ref[0], 50.0 - 10.0);
+        // The acceleration barrier is exact unless the measured acceleration is already outside.
+        assert_eq!(near.accel_delta, 0.0);
+        assert!(LongitudinalProblem::new(&p, LonState::new(15.0, 20.0, -5.5), 18.0, 0.0).accel_delta > 0.0);
+    }
+
+    #[test]
+    fn pi_is_tanh_of_proportional_plus_integral() {
+        let mut pi = PiController::new(PiParams { kp: 0.3, ki: 0.05, integral_limit: 0.5 });
+        let a = pi.update(18.0, 20.0, 0.1);
+        assert!((a - (0.3f64 * 2.0 + 0.05 * 0.2).tanh()).abs() < 1e-15);
+        // The integral is held at integral_limit / ki.
+        for _ in 0..10_000 {
+            pi.update(0.0, 20.0, 0.1);
+        }
+        assert!((pi.update(20.0, 20.0, 0.0) - 0.5f64.tanh()).abs() < 1e-12);
+        pi.reset();
+        assert_eq!(pi.update(20.0, 20.0, 0.1), 0.0);
+        assert_eq!(pi.update(f64::NAN, 20.0, 0.1), 0.0);
+    }
+}
