@@ -49,7 +49,7 @@ fn control(a: ControlArgs) -> anyhow::Result<ExitCode> {
     println!("{:<20} {:>10} {:>10} {:>10} {:>10} {:>8} {:>10}", "solver", "warm p50", "warm p99", "cold p50", "cold p99", "iters", "paper");
     let row = |name: &str, e: &BenchEntry| {
         let paper = e.paper_ms.map_or("-".to_string(), |ms| format!("{ms:.2} ms"));
-        println!("{:<20} {:>8.1}us {:>8.1}us {:>8.1}us {:>8.1}us {:>8.1} {:>10}", name, e.warm.p50_us, e.warm.p99_us, e.cold.p50_us, e.cold.p99_us, e.mean_iterations, paper);
+        println!("{:<20} {:>8.2}us {:>8.2}us {:>8.2}us {:>8.2}us {:>8.1} {:>10}", name, e.warm.p50_us, e.warm.p99_us, e.cold.p50_us, e.cold.p99_us, e.mean_iterations, paper);
     };
     row("lateral_cilqr", &report.lateral_cilqr);
     row("longitudinal_cilqr", &report.longitudinal_cilqr);

@@ -100,102 +100,46 @@ fn time_us(f: impl FnOnce()) -> f64 {
 /// Episodes of this many warm-started ticks, each from a fresh random state.
 const EPISODE: usize = 50;
 
+/// Times `samples` cold solves from random states, then `samples` warm ones along closed loops on
+/// the model (episodes of EPISODE ticks, each tick from the state the previous plan predicted;
+/// an episode's first tick is cold). `solve(state, warm)` returns its iterations and next state.
+fn measure<S: Copy>(samples: usize, rng: &mut SplitMix, draw: fn(&mut SplitMix) -> S, mut solve: impl FnMut(S, bool) -> (u32, S), paper_ms: f64) -> BenchEntry {
+    let cold: Vec<f64> = (0..samples)
+        .map(|_| {
+            let s = draw(rng);
+            time_us(|| {
+                solve(s, false);
+            })
+        })
+        .collect();
+    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
+    let mut s = draw(rng);
+    for i in 0..samples {
+        if i % EPISODE == 0 {
+            s = draw(rng);
+        }
+        let mut out = (0, s);
+        warm.push(time_us(|| out = solve(s, i % EPISODE != 0)));
+        iters += out.0 as u64;
+        s = out.1;
+    }
+    entry(cold, warm, iters as f64 / samples as f64, Some(paper_ms))
+}
+
 /// Times `samples` solves of each kind, cold and warm. Deterministic states for a seed.
 pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
     let mut rng = SplitMix(seed);
     let samples = samples.max(1);
 
-    // Lateral CILQR.
     let mut lat = LateralCilqr::new(params, false);
-    let cold: Vec<f64> = (0..samples)
-        .map(|_| {
-            let (x0, v) = random_lateral(&mut rng);
-            time_us(|| {
-                lat.solve(x0, v, false);
-            })
-        })
-        .collect();
-    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
-    let (mut x, mut v) = random_lateral(&mut rng);
-    for i in 0..samples {
-        if i % EPISODE == 0 {
-            (x, v) = random_lateral(&mut rng);
-            lat.solver_reset();
-        }
-        let mut r = None;
-        warm.push(time_us(|| r = Some(lat.solve(x, v, true))));
-        iters += r.map_or(0, |r| r.iterations as u64);
-        x = lat.solver().states()[1];
-    }
-    let lateral_cilqr = entry(cold, warm, iters as f64 / samples as f64, Some(0.58));
-
-    // Lateral SQP (Clarabel has no warm start: "warm" is the same closed loop, for comparison).
+    let lateral_cilqr = measure(samples, &mut rng, random_lateral, |(x, v), warm| (lat.solve(x, v, warm).iterations, (lat.solver().states()[1], v)), 0.58);
+    // Clarabel has no warm start: its "warm" figures are the same closed loop, for comparison.
     let mut sqp = LateralSqp::new(params, false);
-    let cold: Vec<f64> = (0..samples)
-        .map(|_| {
-            let (x0, v) = random_lateral(&mut rng);
-            time_us(|| {
-                sqp.solve(x0, v);
-            })
-        })
-        .collect();
-    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
-    for i in 0..samples {
-        if i % EPISODE == 0 {
-            (x, v) = random_lateral(&mut rng);
-        }
-        let mut r = None;
-        warm.push(time_us(|| r = Some(sqp.solve(x, v))));
-        iters += r.map_or(0, |r| r.iterations as u64);
-        x = sqp.planner.states()[1];
-    }
-    let lateral_sqp = entry(cold, warm, iters as f64 / samples as f64, Some(9.70));
-
-    // Longitudinal CILQR.
+    let lateral_sqp = measure(samples, &mut rng, random_lateral, |(x, v), _| (sqp.solve(x, v).iterations, (sqp.planner.states()[1], v)), 9.70);
     let mut lon = LongitudinalCilqr::new(params);
-    let cold: Vec<f64> = (0..samples)
-        .map(|_| {
-            let (x0, vl) = random_longitudinal(&mut rng);
-            time_us(|| {
-                lon.solve(x0, vl, 0.0, false);
-            })
-        })
-        .collect();
-    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
-    let (mut y, mut vl) = random_longitudinal(&mut rng);
-    for i in 0..samples {
-        if i % EPISODE == 0 {
-            (y, vl) = random_longitudinal(&mut rng);
-            lon.solver_reset();
-        }
-        let mut r = None;
-        warm.push(time_us(|| r = Some(lon.solve(y, vl, 0.0, true))));
-        iters += r.map_or(0, |r| r.iterations as u64);
-        y = lon.solver().states()[1];
-    }
-    let longitudinal_cilqr = entry(cold, warm, iters as f64 / samples as f64, Some(0.65));
-
-    // Longitudinal SQP.
+    let longitudinal_cilqr = measure(samples, &mut rng, random_longitudinal, |(y, vl), warm| (lon.solve(y, vl, 0.0, warm).iterations, (lon.solver().states()[1], vl)), 0.65);
     let mut lsqp = LongitudinalSqp::new(params);
-    let cold: Vec<f64> = (0..samples)
-        .map(|_| {
-            let (x0, vl) = random_longitudinal(&mut rng);
-            time_us(|| {
-                lsqp.solve(x0, vl, 0.0);
-            })
-        })
-        .collect();
-    let (mut warm, mut iters) = (Vec::with_capacity(samples), 0u64);
-    for i in 0..samples {
-        if i % EPISODE == 0 {
-            (y, vl) = random_longitudinal(&mut rng);
-        }
-        let mut r = None;
-        warm.push(time_us(|| r = Some(lsqp.solve(y, vl, 0.0))));
-        iters += r.map_or(0, |r| r.iterations as u64);
-        y = lsqp.planner.states()[1];
-    }
-    let longitudinal_sqp = entry(cold, warm, iters as f64 / samples as f64, Some(14.01));
+    let longitudinal_sqp = measure(samples, &mut rng, random_longitudinal, |(y, vl), _| (lsqp.solve(y, vl, 0.0).iterations, (lsqp.planner.states()[1], vl)), 14.01);
 
     // VPC: too fast for one call per timing; time batches of 1000 and divide.
     let vpc = Vpc::new(params.vpc);
