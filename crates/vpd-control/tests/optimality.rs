@@ -7,55 +7,51 @@ mod common;
 use common::{lateral_state, longitudinal_state, newton_optimum, rng, Objective};
 use nalgebra::DVector;
 use vpd_control::sqp::{QpSolution, SparseQp};
-use vpd_control::{ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp};
+use vpd_control::{ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp, ObjectiveSpec, SolveReport};
 
 fn rel_gap(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs().max(1e-9)
 }
 
+/// Checks one converged CILQR solve against Newton's optimum of the same objective: the reported
+/// cost is the objective at the plan, and within 1e-6 (relative) of the optimum. Returns the gap.
+fn check_optimal(what: &str, report: &SolveReport, spec: &ObjectiveSpec, controls: impl Iterator<Item = f64>) -> f64 {
+    assert!(report.converged, "{what}: {report:?}");
+    let u = DVector::from_iterator(spec.horizon, controls);
+    let at_plan = Objective::new(spec).value(&u);
+    assert!(rel_gap(report.cost, at_plan) < 1e-9, "{what}: reported {} vs {at_plan}", report.cost);
+    let jn = newton_optimum(spec);
+    let gap = rel_gap(report.cost, jn);
+    assert!(gap < 1e-6, "{what}: CILQR {} vs Newton {jn}", report.cost);
+    gap
+}
+
 #[test]
 fn lateral_cilqr_matches_newton_on_1000_random_states() {
-    let params = ControlParams::default();
-    let mut c = LateralCilqr::new(&params, false);
+    let mut c = LateralCilqr::new(&ControlParams::default(), false);
     let mut r = rng(1);
     let mut worst = 0.0f64;
     for i in 0..1000 {
         let (x, v) = lateral_state(&mut r);
         let x0 = nalgebra::Vector4::from(x);
         let report = c.solve(x0, v, i % 2 == 1);
-        assert!(report.converged, "state {i}: {x:?} at {v} m/s: {report:?}");
         let spec = c.problem(x0, v).objective(report.final_t);
-        let obj = Objective::new(&spec);
-        let u = DVector::from_iterator(30, c.solver().controls().iter().map(|u| u[0]));
-        // The report's cost is the spec's objective at the returned plan.
-        assert!(rel_gap(report.cost, obj.value(&u)) < 1e-9, "state {i}: reported {} vs {}", report.cost, obj.value(&u));
-        let jn = newton_optimum(&spec);
-        let gap = rel_gap(report.cost, jn);
-        worst = worst.max(gap);
-        assert!(gap < 1e-6, "state {i}: {x:?} at {v} m/s: CILQR {} vs Newton {jn}", report.cost);
+        worst = worst.max(check_optimal(&format!("state {i}: {x:?} at {v} m/s"), &report, &spec, c.solver().controls().iter().map(|u| u[0])));
     }
     eprintln!("lateral: worst relative gap to Newton {worst:e}");
 }
 
 #[test]
 fn longitudinal_cilqr_matches_newton_on_1000_random_states() {
-    let params = ControlParams::default();
-    let mut c = LongitudinalCilqr::new(&params);
+    let mut c = LongitudinalCilqr::new(&ControlParams::default());
     let mut r = rng(2);
     let mut worst = 0.0f64;
     for i in 0..1000 {
         let (x, vl) = longitudinal_state(&mut r);
         let x0 = nalgebra::Vector3::from(x);
         let report = c.solve(x0, vl, 0.0, i % 2 == 1);
-        assert!(report.converged, "state {i}: {x:?} lead {vl}: {report:?}");
         let spec = c.problem(x0, vl, 0.0).objective(report.final_t);
-        let obj = Objective::new(&spec);
-        let u = DVector::from_iterator(30, c.solver().controls().iter().map(|u| u[0]));
-        assert!(rel_gap(report.cost, obj.value(&u)) < 1e-9, "state {i}: reported {} vs {}", report.cost, obj.value(&u));
-        let jn = newton_optimum(&spec);
-        let gap = rel_gap(report.cost, jn);
-        worst = worst.max(gap);
-        assert!(gap < 1e-6, "state {i}: {x:?} lead {vl}: CILQR {} vs Newton {jn}", report.cost);
+        worst = worst.max(check_optimal(&format!("state {i}: {x:?} lead {vl}"), &report, &spec, c.solver().controls().iter().map(|u| u[0])));
     }
     eprintln!("longitudinal: worst relative gap to Newton {worst:e}");
 }
