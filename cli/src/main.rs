@@ -34,8 +34,18 @@ enum Command {
     Info(cmd::info::Args),
     /// Solve one lateral or longitudinal control problem (CILQR or SQP) and state it exactly.
     Control(cmd::control::Args),
-    /// Measure solve times on this machine.
+    /// Run the perception model and lane post-processing over a log's camera frames.
+    Infer(cmd::infer::Args),
+    /// Training datasets: `vpd dataset export LOG... --out DIR`.
+    Dataset(cmd::dataset::Args),
+    /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
+    Synth(cmd::synth::Args),
+    /// Inspect tracks of the synthetic world.
+    Track(cmd::track::Args),
+    /// Measure speed: the renderer, perception, the controllers.
     Bench(cmd::bench::Args),
+    /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
+    Label(cmd::label::Args),
 }
 
 fn main() -> ExitCode {
@@ -46,7 +56,12 @@ fn main() -> ExitCode {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
         Command::Control(a) => cmd::control::run(a),
+        Command::Infer(a) => cmd::infer::run(a),
+        Command::Dataset(a) => cmd::dataset::run(a),
+        Command::Synth(a) => cmd::synth::run(a),
+        Command::Track(a) => cmd::track::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Label(a) => cmd::label::run(a),
     };
     match result {
         Ok(code) => code,
