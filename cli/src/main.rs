@@ -32,6 +32,8 @@ enum Command {
     Ingest(cmd::ingest::Args),
     /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
     Info(cmd::info::Args),
+    /// Solve one lateral or longitudinal control problem (CILQR or SQP) and state it exactly.
+    Control(cmd::control::Args),
     /// Run the perception model and lane post-processing over a log's camera frames.
     Infer(cmd::infer::Args),
     /// Training datasets: `vpd dataset export LOG... --out DIR`.
@@ -40,7 +42,7 @@ enum Command {
     Synth(cmd::synth::Args),
     /// Inspect tracks of the synthetic world.
     Track(cmd::track::Args),
-    /// Measure speed (the renderer, ...).
+    /// Measure speed: the renderer, perception, the controllers.
     Bench(cmd::bench::Args),
     /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
     Label(cmd::label::Args),
@@ -53,6 +55,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Control(a) => cmd::control::run(a),
         Command::Infer(a) => cmd::infer::run(a),
         Command::Dataset(a) => cmd::dataset::run(a),
         Command::Synth(a) => cmd::synth::run(a),
