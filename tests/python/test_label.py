@@ -146,6 +146,49 @@ def test_server_killed_mid_session_loses_no_saved_box(store):
     assert n == len(saved) + 1
 
 
+def test_two_writers_on_one_store_lose_no_edit(store):
+    """Two servers (say two reviewers) on one store, editing at once, the same box included."""
+    import threading
+
+    _, db = store
+    a, b = Server(db), Server(db)
+    try:
+        _, images = a.call("GET", "/api/images")
+        _, shared = a.call("POST", f"/api/images/{images[0]['id']}/boxes", {"x": 1, "y": 1, "w": 5, "h": 5, "class_name": "car"})
+        made = {0: [], 1: []}
+        fails = []
+
+        def work(k, srv):
+            for i in range(40):
+                st, box = srv.call("POST", f"/api/images/{images[i % len(images)]['id']}/boxes",
+                                   {"x": 2 + i, "y": 3, "w": 8, "h": 9, "class_name": f"w{k}"})
+                if st != 201:
+                    fails.append((k, st, box))
+                    continue
+                made[k].append(box["id"])
+                field = "x" if k == 0 else "y"
+                st, _ = srv.call("PATCH", f"/api/boxes/{shared['id']}", {field: float(i)})
+                if st != 200:
+                    fails.append((k, st))
+
+        ts = [threading.Thread(target=work, args=(k, srv)) for k, srv in ((0, a), (1, b))]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join()
+    finally:
+        a.stop()
+        b.stop()
+    assert fails == []
+    con = sqlite3.connect(db)
+    for k in (0, 1):
+        n = con.execute("SELECT COUNT(*) FROM boxes WHERE class_name = ? AND deleted = 0", (f"w{k}",)).fetchone()[0]
+        assert n == 40 == len(made[k])
+    assert con.execute("SELECT x, y FROM boxes WHERE id = ?", (shared["id"],)).fetchone() == (39.0, 39.0)
+    updates = con.execute("SELECT COUNT(*) FROM history WHERE entity_id = ? AND action = 'update'", (shared["id"],)).fetchone()[0]
+    assert updates == 80
+
+
 def test_server_binds_loopback_and_refuses_paths_outside_its_logs(store):
     log, db = store
     s = Server(db)
@@ -213,8 +256,42 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     x, y, w, h, cls, src, deleted, reviewed = con.execute(
         "SELECT x, y, w, h, class_name, source, deleted, reviewed FROM boxes WHERE id = ?", (out["drawn_id"],)).fetchone()
     fx, fy, bw, bh = out["drawn_at"]
-    assert (cls, src, deleted, reviewed) == ("pedestrian", "person", 0, 1)
-    assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - bw) <= 1 and abs(h - bh) <= 1, (x, y, w, h)
+    assert (cls, src, deleted, reviewed) == ("cyclist", "person", 0, 1)
+    assert "cyclist" in out["final_text"]
+    # Drawn at (fx, fy, bw, bh), moved 10 px right, resized 6 px at its bottom-right corner.
+    assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - (bw + 6)) <= 1 and abs(h - (bh + 6)) <= 1, (x, y, w, h)
     assert con.execute("SELECT reviewed FROM images WHERE id = ?", (out["image"],)).fetchone()[0] == 1
     actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
-    assert actions[:4] == ["create", "update", "delete", "undo"], actions
+    # The frame accept adds nothing here: a box a person drew is reviewed already.
+    assert actions == ["create", "update", "delete", "undo", "update", "update"], actions
+
+
+def test_synth_ground_truth_to_labels_that_the_mcap_library_decodes(tmp_path):
+    """The synthetic world's boxes, reviewed by import, written back, read by Python's mcap."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    log, db, gt, out = tmp_path / "s.mcap", tmp_path / "l.db", tmp_path / "gt", tmp_path / "w.mcap"
+    vpd("synth", "--scenario", "car-following", "--duration", "2", "-o", log)
+    vpd("label", "import", log, "--store", db, "--from", "ground-truth")
+    vpd("label", "export", db, "--format", "voc", "--out", gt, "--boxes", "ground-truth")
+    rep = json.loads(vpd("label", "import-annotations", gt, "--format", "voc", "--store", db, "--json").stdout)
+    assert rep["matched_frames"] == rep["images"] > 0
+    vpd("label", "writeback", db, log, "-o", out)
+    con = sqlite3.connect(db)
+    want = {t: n for t, n in con.execute(
+        "SELECT i.log_time, COUNT(b.id) FROM images i LEFT JOIN boxes b ON b.image_id = i.id AND b.source = 'person' GROUP BY i.id")}
+    got, overlay, topics = {}, {}, set()
+    with open(out, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, ch, msg, dec in r.iter_decoded_messages():
+            topics.add(ch.topic)
+            if ch.topic == "/labels/boxes":
+                assert schema.name == "vpd.Boxes2D"
+                got[msg.log_time] = len(dec.boxes)
+            elif ch.topic == "/labels/overlay":
+                assert schema.name == "foxglove.ImageAnnotations"
+                overlay[msg.log_time] = len(dec.points)
+                assert all(p.type == 2 and len(p.points) == 4 for p in dec.points)  # LINE_LOOP
+    assert got == want and overlay == want
+    assert {"/camera/front", "/ground_truth/boxes", "/ego/state", "/radar/front"} <= topics

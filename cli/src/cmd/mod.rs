@@ -1,4 +1,5 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls the library crates.
+pub mod control;
 pub mod dataset;
 pub mod bench;
 pub mod infer;

@@ -11,6 +11,7 @@
 use crate::camera::Camera;
 use crate::rng::{mix, Rng};
 use crate::track::{Pose2, Track};
+use std::sync::Arc;
 
 /// Horizontal knot spacing, pixels.
 pub const KNOT_STEP: usize = 8;
@@ -35,7 +36,7 @@ pub struct Style {
     pub car: [f32; 3],
     pub light: f32,
     pub shadow_darkness: f32,
-    /// Probability that a 40 m block of road has a shadow band.
+    /// Probability that a 25 m block of road has a shadow band.
     pub shadow_prob: f32,
     /// Direction towards the sun in world axes (unit).
     pub sun: [f64; 3],
@@ -45,7 +46,7 @@ pub struct Style {
 
 impl Style {
     pub fn from_seed(seed: u64) -> Self {
-        let mut r = Rng::new(seed ^ 0x5354_594c_45);
+        let mut r = Rng::new(seed ^ 0x0053_5459_4c45);
         let mut u = |a: f64, b: f64| r.uniform(a, b) as f32;
         let light = u(0.8, 1.15);
         let sand = u(0.0, 1.0) < 0.3;
@@ -53,7 +54,7 @@ impl Style {
         let g = u(0.33, 0.45);
         let car_palette = [[0.75, 0.1, 0.08], [0.1, 0.25, 0.7], [0.85, 0.75, 0.1], [0.85, 0.85, 0.85], [0.1, 0.5, 0.2]];
         let ci = (u(0.0, 4.999)) as usize;
-        let az = u(0.0, 6.283) as f64;
+        let az = u(0.0, std::f64::consts::TAU) as f64;
         let el = u(0.35, 1.1) as f64;
         Style {
             sky_top: [u(0.25, 0.35), u(0.42, 0.55), u(0.75, 0.9)],
@@ -66,14 +67,17 @@ impl Style {
             paint: [0.92, 0.92, 0.9],
             car: car_palette[ci],
             light,
-            shadow_darkness: u(0.35, 0.6),
-            shadow_prob: u(0.2, 0.5),
+            shadow_darkness: u(0.3, 0.5),
+            shadow_prob: u(0.25, 0.6),
             sun: [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()],
             texture_seed: r.next_u64(),
-            tree_phase: [r.uniform(0.0, 6.3), r.uniform(0.0, 6.3), r.uniform(0.0, 6.3), r.uniform(0.0, 6.3)],
+            tree_phase: std::array::from_fn(|_| r.uniform(0.0, std::f64::consts::TAU)),
         }
     }
 }
+
+/// One box of the car model: x range, half width, z range, colour, glass.
+type CarBox = (f64, f64, f64, f64, f64, [f32; 3], bool);
 
 /// A car body drawn in the scene: position on the ground and heading.
 #[derive(Debug, Clone, Copy)]
@@ -107,6 +111,9 @@ pub struct Frame {
     pub lead_box: Option<[f64; 4]>,
     grid: Vec<Knot>,
     car_cov: Vec<f32>,
+    /// Per column: row of the treeline's top and its shade.
+    tree_top: Vec<f64>,
+    tree_shade: Vec<f32>,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
@@ -134,6 +141,8 @@ impl Frame {
         self.mask = vec![0; n];
         self.car_cov = vec![0.0; n];
         self.grid = vec![Knot::default(); knots(width as usize) * height as usize];
+        self.tree_top = vec![0.0; width as usize];
+        self.tree_shade = vec![0.0; width as usize];
     }
 }
 
@@ -155,11 +164,19 @@ fn cover(c: f64, w: f64, a: f64, b: f64) -> f64 {
     ((hi - lo) / w).clamp(0.0, 1.0)
 }
 
+/// [`cover`] with the reciprocal of `w` given (the inner loop's filters share one width).
+#[inline(always)]
+fn cover_i(c: f64, w: f64, inv_w: f64, a: f64, b: f64) -> f64 {
+    let lo = (c - 0.5 * w).max(a);
+    let hi = (c + 0.5 * w).min(b);
+    ((hi - lo) * inv_w).clamp(0.0, 1.0)
+}
+
 /// Fraction of [c - w/2, c + w/2] inside the periodic on-intervals [kP, kP + on).
 #[inline]
 fn cover_periodic(c: f64, w: f64, on: f64, period: f64) -> f64 {
     let f = |x: f64| {
-        let k = (x / period).floor();
+        let k = ffloor(x / period);
         k * on + (x - k * period).min(on)
     };
     ((f(c + 0.5 * w) - f(c - 0.5 * w)) / w).clamp(0.0, 1.0)
@@ -171,24 +188,70 @@ fn hash2(i: i64, j: i64, seed: u64) -> f32 {
     (h >> 40) as f32 * (2.0 / (1u64 << 24) as f32) - 1.0
 }
 
-/// Bilinear value noise in [-1, 1] with cells of `cell` metres.
-#[inline]
-fn noise(s: f64, n: f64, cell: f64, seed: u64) -> f32 {
-    let x = s / cell;
-    let y = n / cell;
-    let xi = x.floor();
-    let yi = y.floor();
-    let fx = (x - xi) as f32;
-    let fy = (y - yi) as f32;
-    let (i, j) = (xi as i64, yi as i64);
-    let a = hash2(i, j, seed);
-    let b = hash2(i + 1, j, seed);
-    let c = hash2(i, j + 1, seed);
-    let d = hash2(i + 1, j + 1, seed);
-    let top = a + (b - a) * fx;
-    let bot = c + (d - c) * fx;
-    top + (bot - top) * fy
+/// floor without a libm call (the release profile targets baseline x86-64, which has no
+/// rounding instruction).
+#[inline(always)]
+fn ffloor(x: f64) -> f64 {
+    let t = x as i64 as f64;
+    if t > x {
+        t - 1.0
+    } else {
+        t
+    }
 }
+
+const TEX: usize = 256;
+
+/// A tileable table of value noise, looked up bilinearly: world-anchored texture without
+/// hashing per pixel.
+#[derive(Debug)]
+struct NoiseTex(Vec<f32>);
+
+impl NoiseTex {
+    fn new(seed: u64) -> Self {
+        let mut v = Vec::with_capacity(TEX * TEX);
+        for j in 0..TEX as i64 {
+            for i in 0..TEX as i64 {
+                v.push(hash2(i, j, seed));
+            }
+        }
+        NoiseTex(v)
+    }
+    /// Value noise in [-1, 1] at (s, n) with cells of `cell` metres; `layer` decorrelates uses.
+    #[inline(always)]
+    fn at(&self, s: f64, n: f64, inv_cell: f64, layer: u32) -> f32 {
+        let x = s * inv_cell + 61.7 * layer as f64;
+        let y = n * inv_cell + 23.3 * layer as f64;
+        let xi = ffloor(x);
+        let yi = ffloor(y);
+        let fx = (x - xi) as f32;
+        let fy = (y - yi) as f32;
+        let i = (xi as i64 as usize) & (TEX - 1);
+        let j = (yi as i64 as usize) & (TEX - 1);
+        let i1 = (i + 1) & (TEX - 1);
+        let j1 = (j + 1) & (TEX - 1);
+        let t = &self.0;
+        let a = t[j * TEX + i];
+        let b = t[j * TEX + i1];
+        let c = t[j1 * TEX + i];
+        let d = t[j1 * TEX + i1];
+        let top = a + (b - a) * fx;
+        let bot = c + (d - c) * fx;
+        top + (bot - top) * fy
+    }
+}
+
+/// A shadow band across the road in one 25 m block (None: no shadow there).
+#[derive(Debug, Clone, Copy)]
+struct ShadowBand {
+    start: f64,
+    width: f64,
+    tilt: f64,
+    side: u8,
+    edge: f64,
+}
+
+const SHADOW_BLOCK: f64 = 25.0;
 
 #[inline]
 fn mixc(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
@@ -206,17 +269,38 @@ fn to_u8(c: f32) -> u8 {
     (c.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
 }
 
-/// The renderer: a track, a camera and a style.
+/// The renderer: a track, a camera, a style and the tables built from them. Cheap to clone.
 #[derive(Debug, Clone)]
-pub struct Renderer<'a> {
-    pub track: &'a Track,
+pub struct Renderer {
+    pub track: Arc<Track>,
     pub camera: Camera,
     pub style: Style,
+    tex: Arc<NoiseTex>,
+    shadows: Arc<Vec<Option<ShadowBand>>>,
+    inv_blocks: f64,
 }
 
-impl<'a> Renderer<'a> {
-    pub fn new(track: &'a Track, camera: Camera, style: Style) -> Self {
-        Renderer { track, camera, style }
+impl Renderer {
+    pub fn new(track: Arc<Track>, camera: Camera, style: Style) -> Self {
+        let tex = Arc::new(NoiseTex::new(style.texture_seed));
+        let nb = ((track.length() / SHADOW_BLOCK).ceil() as usize).max(1);
+        let seed = style.texture_seed ^ 0x5348_4144;
+        let shadows = (0..nb as u64)
+            .map(|b| {
+                let h = mix(b ^ seed);
+                if ((h & 0xffff) as f32 / 65536.0) >= style.shadow_prob {
+                    return None;
+                }
+                Some(ShadowBand {
+                    start: ((h >> 16) & 0xff) as f64 / 255.0 * 14.0,
+                    width: 1.5 + ((h >> 24) & 0xff) as f64 / 255.0 * 7.5,
+                    tilt: ((h >> 32) & 0xff) as f64 / 255.0 - 0.5,
+                    side: ((h >> 40) & 3) as u8,
+                    edge: ((h >> 44) & 0xff) as f64 / 255.0 * 8.0 - 4.0,
+                })
+            })
+            .collect();
+        Renderer { track, camera, style, tex, shadows: Arc::new(shadows), inv_blocks: 1.0 / nb as f64 }
     }
 
     /// Renders `scene` into `frame` (RGB, lane mask and the lead-car box).
@@ -260,8 +344,14 @@ impl<'a> Renderer<'a> {
         let shoulder_edge = asphalt_edge + lay.shoulder_width;
         let mw = lay.marking_width;
         let hw = lay.half_width();
-        let inner: Vec<f64> = (1..lay.lanes).map(|i| -hw + i as f64 * lay.lane_width).collect();
-        let tseed = st.texture_seed;
+        // Inner (dashed) markings, without allocating: at most 8 lanes.
+        let mut inner_buf = [0.0f64; 7];
+        let n_inner = (lay.lanes.clamp(1, 8) - 1) as usize;
+        for (i, m) in inner_buf.iter_mut().enumerate().take(n_inner) {
+            *m = -hw + (i + 1) as f64 * lay.lane_width;
+        }
+        let inner = &inner_buf[..n_inner];
+        let tex = &*self.tex;
         let sun_k = st.light;
         let (l_line, r_line) = scene.ego_lines;
         let mask_half = 0.5 * mw + MASK_MARGIN;
@@ -270,6 +360,8 @@ impl<'a> Renderer<'a> {
             (s, n, 0.5 * c.length + 0.3, 0.5 * c.width + 0.2)
         });
 
+        self.treeline(scene, frame);
+        let tree_min = frame.tree_top.iter().copied().fold(f64::INFINITY, f64::min);
         for v in 0..h {
             let row = &mut frame.rgb[v * w * 3..(v + 1) * w * 3];
             let mrow = &mut frame.mask[v * w..(v + 1) * w];
@@ -281,8 +373,16 @@ impl<'a> Renderer<'a> {
             let tsky = ((el / 0.6).min(1.0)) as f32;
             let sky = scale(mixc(st.sky_horizon, st.sky_top, tsky.sqrt()), sun_k.min(1.05));
             if ground_frac <= 0.0 || v < first_row {
+                if (v as f64 + 0.5) <= tree_min {
+                    // Clear sky across the whole row: one colour.
+                    let px = [to_u8(sky[0]), to_u8(sky[1]), to_u8(sky[2])];
+                    for p in row.chunks_exact_mut(3) {
+                        p.copy_from_slice(&px);
+                    }
+                    continue;
+                }
                 for u in 0..w {
-                    let c = self.sky_pixel(scene, u, v, vh, sky, 0.0);
+                    let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, 0.0);
                     row[3 * u] = to_u8(c[0]);
                     row[3 * u + 1] = to_u8(c[1]);
                     row[3 * u + 2] = to_u8(c[2]);
@@ -313,13 +413,25 @@ impl<'a> Renderer<'a> {
                 let ws = (dsu.abs() + dsv.abs()).max(1e-3);
                 let wn = (dnu.abs() + dnv.abs()).max(1e-3);
                 let tex_att = (0.35 / ws.max(wn)).min(1.0) as f32;
+                let fine_att = (0.09 / ws.max(wn)).min(1.0) as f32;
+                // The car's shadow is a rectangle: filter it over the row's footprint only.
+                let wn_row = dnu.abs().max(1e-3);
+                let inv_wn = 1.0 / wn;
+                let inv_wsp = 1.0 / (ws + 0.6);
+                // Shadow edges move with n by the band's tilt (|tilt| <= 0.5) and soften by 0.3 m.
+                let reach = 0.5 * a.n.abs().max(b.n.abs()) + ws + 1.0;
+                let shadow_here = a.x > 0.0
+                    && b.x > 0.0
+                    && a.n.abs() < 900.0
+                    && b.n.abs() < 900.0
+                    && self.shadow_near(a.s.min(b.s) - reach, a.s.max(b.s) + reach);
                 let last = if k + 1 == nk - 1 { ub + 1 } else { ub };
                 for u in ua..last {
                     let f = (u - ua) as f64;
                     let s = a.s + dsu * f;
                     let n = a.n + dnu * f;
                     if a.x <= 0.0 || b.x <= 0.0 || a.n.abs() > 900.0 || b.n.abs() > 900.0 {
-                        let c = self.sky_pixel(scene, u, v, vh, sky, ground_frac);
+                        let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
                         let c = mixc(c, st.haze, ground_frac);
                         row[3 * u] = to_u8(c[0]);
                         row[3 * u + 1] = to_u8(c[1]);
@@ -327,57 +439,68 @@ impl<'a> Renderer<'a> {
                         continue;
                     }
                     let an = n.abs();
-                    // Surface bands across the road.
-                    let c_asph = cover(n, wn, -asphalt_edge, asphalt_edge) as f32;
-                    let c_sh = cover(n, wn, -shoulder_edge, shoulder_edge) as f32 - c_asph;
+                    // Surface bands across the road (the common cases skip the filters).
+                    let hf = 0.5 * wn;
+                    let (c_asph, c_sh) = if an + hf <= asphalt_edge {
+                        (1.0, 0.0)
+                    } else if an - hf >= shoulder_edge {
+                        (0.0, 0.0)
+                    } else {
+                        let a = cover_i(n, wn, inv_wn, -asphalt_edge, asphalt_edge) as f32;
+                        (a, cover_i(n, wn, inv_wn, -shoulder_edge, shoulder_edge) as f32 - a)
+                    };
                     let c_off = 1.0 - c_asph - c_sh;
                     let mut col = [0.0f32; 3];
                     if c_asph > 0.0 {
-                        let t = noise(s, n, 0.35, tseed) * 0.07 * tex_att + noise(s, n, 2.3, tseed ^ 1) * 0.05;
+                        let t = tex.at(s, n, 1.0 / 0.09, 0) * 0.06 * fine_att + tex.at(s, n, 1.0 / 0.35, 1) * 0.05 * tex_att + tex.at(s, n, 1.0 / 2.3, 2) * 0.05;
                         let mut asph = scale(st.asphalt, 1.0 + t);
                         // Painted lines.
-                        let mut paint = cover(n, wn, hw - 0.5 * mw, hw + 0.5 * mw) + cover(n, wn, -hw - 0.5 * mw, -hw + 0.5 * mw);
-                        if an < hw {
-                            for &m in &inner {
-                                let cn = cover(n, wn, m - 0.5 * mw, m + 0.5 * mw);
-                                if cn > 0.0 {
-                                    paint += cn * cover_periodic(s, ws, lay.dash_length, lay.dash_period);
-                                }
+                        let reach = 0.5 * mw + hf;
+                        let mut paint = 0.0;
+                        if (an - hw).abs() < reach {
+                            paint += cover_i(an, wn, inv_wn, hw - 0.5 * mw, hw + 0.5 * mw);
+                        }
+                        for &m in inner {
+                            if (n - m).abs() < reach {
+                                let cn = cover_i(n, wn, inv_wn, m - 0.5 * mw, m + 0.5 * mw);
+                                paint += cn * cover_periodic(s, ws, lay.dash_length, lay.dash_period);
                             }
                         }
                         if paint > 0.0 {
-                            let wear = 1.0 + 0.06 * noise(s, n, 0.5, tseed ^ 2);
+                            let wear = 1.0 + 0.06 * tex.at(s, n, 1.0 / 0.5, 3);
                             asph = mixc(asph, scale(st.paint, wear), (paint as f32).min(1.0));
                         }
-                        col = mixc(col, asph, 1.0).map(|x| x * c_asph);
+                        col = scale(asph, c_asph);
                     }
                     if c_sh > 0.0 {
-                        let t = noise(s, n, 0.3, tseed ^ 3) * 0.1 * tex_att;
-                        let sh = scale(st.shoulder, 1.0 + t);
+                        let t = tex.at(s, n, 1.0 / 0.3, 4) * 0.1 * tex_att;
+                        let sh = scale(st.shoulder, (1.0 + t) * c_sh);
                         for i in 0..3 {
-                            col[i] += sh[i] * c_sh;
+                            col[i] += sh[i];
                         }
                     }
                     if c_off > 0.0 {
-                        let t = noise(s, n, 0.6, tseed ^ 4) * 0.12 * tex_att + noise(s, n, 5.0, tseed ^ 5) * 0.1;
-                        let off = scale(st.offroad, 1.0 + t);
+                        let t = tex.at(s, n, 1.0 / 0.6, 5) * 0.12 * tex_att + tex.at(s, n, 1.0 / 5.0, 6) * 0.1;
+                        let off = scale(st.offroad, (1.0 + t) * c_off);
                         for i in 0..3 {
-                            col[i] += off[i] * c_off;
+                            col[i] += off[i];
                         }
                     }
                     // Shadow bands across the road, world-anchored.
-                    let sh = self.shadow(s, n, ws, wn);
+                    let sh = if shadow_here { self.shadow(s, n, ws, wn, inv_wsp, inv_wn) } else { 0.0 };
                     let mut light = sun_k * (1.0 - st.shadow_darkness * sh);
                     if let Some((ls, ln, hl, hwid)) = lead_shadow {
                         let cs = cover(s, ws, ls - hl, ls + hl);
                         if cs > 0.0 {
-                            light *= 1.0 - 0.55 * (cs * cover(n, wn, ln - hwid, ln + hwid)) as f32;
+                            light *= 1.0 - 0.55 * (cs * cover(n, wn_row, ln - hwid, ln + hwid)) as f32;
                         }
                     }
                     let mut c = scale(col, light);
-                    c = mixc(c, st.haze, haze);
+                    if haze > 0.004 {
+                        c = mixc(c, st.haze, haze);
+                    }
                     if ground_frac < 1.0 {
-                        let skyc = self.sky_pixel(scene, u, v, vh, sky, ground_frac);
+                        let skyc = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
                         c = mixc(skyc, c, ground_frac);
                     }
                     row[3 * u] = to_u8(c[0]);
@@ -395,62 +518,85 @@ impl<'a> Renderer<'a> {
         }
     }
 
+    /// The treeline per column for this frame (azimuth-anchored, so it turns with the car).
+    fn treeline(&self, scene: &Scene, frame: &mut Frame) {
+        let cam = &self.camera;
+        let p = &self.style.tree_phase;
+        for u in 0..cam.width as usize {
+            let a = (u as f64 - cam.cx) / cam.fx;
+            let az = scene.ego.heading - a.atan();
+            let e = 0.02
+                + 0.012 * (3.0 * az + p[0]).sin()
+                + 0.008 * (7.0 * az + p[1]).sin()
+                + 0.005 * (19.0 * az + p[2]).sin()
+                + 0.003 * (53.0 * az + p[3]).sin();
+            frame.tree_top[u] = cam.cy - cam.fy * (cam.pitch + e).tan();
+            frame.tree_shade[u] = 0.85 + 0.15 * (37.0 * az + p[1]).sin() as f32;
+        }
+    }
+
     /// Sky and treeline for pixel (u, v), with `ground` of the pixel below the horizon.
     #[inline]
-    fn sky_pixel(&self, scene: &Scene, u: usize, v: usize, vh: f64, sky: [f32; 3], ground: f32) -> [f32; 3] {
-        let cam = &self.camera;
+    fn sky_pixel(&self, tree_top: f64, shade: f32, v: usize, vh: f64, sky: [f32; 3], ground: f32) -> [f32; 3] {
         let st = &self.style;
-        let a = (u as f64 - cam.cx) / cam.fx;
-        let az = scene.ego.heading - a.atan();
-        let p = &st.tree_phase;
-        let e = 0.02
-            + 0.012 * (3.0 * az + p[0]).sin()
-            + 0.008 * (7.0 * az + p[1]).sin()
-            + 0.005 * (19.0 * az + p[2]).sin()
-            + 0.003 * (53.0 * az + p[3]).sin();
-        let vt = cam.cy - cam.fy * (cam.pitch + e).tan();
         let top = v as f64 - 0.5;
         let bottom = (v as f64 + 0.5).min(vh);
-        let ct = ((bottom - top.max(vt)).clamp(0.0, 1.0)) as f32;
+        let ct = ((bottom - top.max(tree_top)).clamp(0.0, 1.0)) as f32;
+        if ct <= 0.0 {
+            return sky;
+        }
         let ct = ct.min(1.0 - ground);
-        let shade = 0.85 + 0.15 * (37.0 * az + p[1]).sin() as f32;
         let trees = scale(st.trees, st.light * shade);
-        let mut c = mixc(sky, trees, ct / (1.0 - ground).max(1e-3));
-        c = mixc(c, st.haze, 0.25 * ct);
-        c
+        let c = mixc(sky, trees, ct / (1.0 - ground).max(1e-3));
+        mixc(c, st.haze, 0.25 * ct)
     }
 
     /// Shadow coverage in [0, 1] at (s, n) over a footprint (ws, wn).
     #[inline]
-    fn shadow(&self, s: f64, n: f64, ws: f64, wn: f64) -> f32 {
-        const BLOCK: f64 = 40.0;
-        let seed = self.style.texture_seed ^ 0x5348_4144;
-        let blk = (s / BLOCK).floor() as i64;
+    fn shadow(&self, s: f64, n: f64, ws: f64, wn: f64, inv_wsp: f64, inv_wn: f64) -> f32 {
+        let nb = self.shadows.len() as i64;
+        let blk = ffloor(s * (1.0 / SHADOW_BLOCK)) as i64;
+        // Block index modulo the table without an integer division.
+        let base = blk - ffloor(blk as f64 * self.inv_blocks) as i64 * nb;
         let mut total = 0.0f32;
-        for b in [blk - 1, blk, blk + 1] {
-            let h = mix((b as u64) ^ seed);
-            if ((h & 0xffff) as f32 / 65536.0) >= self.style.shadow_prob {
-                continue;
-            }
-            let start = b as f64 * BLOCK + ((h >> 16) & 0xff) as f64 / 255.0 * 25.0;
-            let width = 2.0 + ((h >> 24) & 0xff) as f64 / 255.0 * 10.0;
-            let tilt = ((h >> 32) & 0xff) as f64 / 255.0 - 0.5;
-            let sp = s + tilt * n;
-            let cs = cover(sp, ws, start, start + width);
+        for (b, i) in [(blk - 1, base - 1), (blk, base), (blk + 1, base + 1)] {
+            let i = if i < 0 { i + nb } else if i >= nb { i - nb } else { i };
+            let Some(band) = self.shadows[(i.clamp(0, nb - 1)) as usize] else { continue };
+            let start = b as f64 * SHADOW_BLOCK + band.start;
+            let sp = s + band.tilt * n;
+            // Soft edges: a penumbra of about half a metre.
+            let cs = cover_i(sp, ws + 0.6, inv_wsp, start, start + band.width);
             if cs <= 0.0 {
                 continue;
             }
             // Some shadows reach only part of the way across.
-            let side = (h >> 40) & 3;
-            let edge = ((h >> 44) & 0xff) as f64 / 255.0 * 8.0 - 4.0;
-            let cn = match side {
-                0 => cover(n, wn, edge, 1e4),
-                1 => cover(n, wn, -1e4, edge),
+            let cn = match band.side {
+                0 => cover_i(n, wn, inv_wn, band.edge, 1e4),
+                1 => cover_i(n, wn, inv_wn, -1e4, band.edge),
                 _ => 1.0,
             };
             total += (cs * cn) as f32;
         }
         total.min(1.0)
+    }
+
+    /// Whether any shadow band can touch arc lengths [s0, s1].
+    fn shadow_near(&self, s0: f64, s1: f64) -> bool {
+        if s1 - s0 > 4.0 * SHADOW_BLOCK {
+            return true;
+        }
+        let nb = self.shadows.len() as i64;
+        let b0 = ffloor(s0 * (1.0 / SHADOW_BLOCK)) as i64 - 1;
+        let b1 = ffloor(s1 * (1.0 / SHADOW_BLOCK)) as i64 + 1;
+        for b in b0..=b1 {
+            if let Some(band) = self.shadows[b.rem_euclid(nb) as usize] {
+                let start = b as f64 * SHADOW_BLOCK + band.start;
+                if start <= s1 && start + band.width >= s0 {
+                    return true;
+                }
+            }
+        }
+        false
     }
 
     fn draw_car(&self, scene: &Scene, car: &CarPose, frame: &mut Frame) {
@@ -469,7 +615,7 @@ impl<'a> Renderer<'a> {
         // Boxes (x0, x1, half width, z0, z1, colour, is glass), in the car's frame.
         let dark = [0.05f32, 0.05, 0.06];
         let glass = [0.12f32, 0.16, 0.2];
-        let boxes: [(f64, f64, f64, f64, f64, [f32; 3], bool); 3] = [
+        let boxes: [CarBox; 3] = [
             (-l2 + 0.25, l2 - 0.25, w2 - 0.08, 0.0, 0.35, dark, false),
             (-l2, l2, w2, 0.3, 0.95, st.car, false),
             (-l2 * 0.45 - 0.3, l2 * 0.45 - 0.3, w2 - 0.15, 0.95, 1.42, glass, true),
@@ -528,7 +674,7 @@ impl<'a> Renderer<'a> {
                     continue;
                 }
                 let lam = (nrm[0] * sun_c[0] + nrm[1] * sun_c[1] + nrm[2] * sun_c[2]).max(0.0) as f32;
-                let k = st.light * (0.45 + 0.55 * lam) * if glassy && nrm[2] < 0.5 { 1.0 } else { 1.0 };
+                let k = st.light * (0.45 + 0.55 * lam);
                 let face_col = if glassy && nrm[2] > 0.5 { st.car } else { colour };
                 let pts: [(f64, f64); 4] = std::array::from_fn(|i| {
                     let (u, v, _) = to_cam(q[i][0], q[i][1], q[i][2]);
@@ -639,3 +785,30 @@ fn fill_quad(frame: &mut Frame, w: usize, h: usize, p: &[(f64, f64); 4], col: [f
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shadows_fall_on_the_road() {
+        let t = Arc::new(Track::builtin("track-a").unwrap());
+        let r = Renderer::new(t, Camera::default(), Style::from_seed(1));
+        let active = r.shadows.iter().filter(|b| b.is_some()).count();
+        assert!(active > 5, "{active} of {}", r.shadows.len());
+        let shaded = (0..2000).filter(|i| r.shadow(*i as f64, 0.0, 0.1, 0.1, 1.0 / 0.7, 10.0) > 0.5).count();
+        assert!(shaded > 100, "{shaded}");
+    }
+
+    #[test]
+    fn coverage_filters() {
+        assert_eq!(cover(0.0, 1.0, -1.0, 1.0), 1.0);
+        assert!((cover(1.0, 1.0, -1.0, 1.0) - 0.5).abs() < 1e-12);
+        assert!((cover_periodic(0.0, 90.0, 3.0, 9.0) - 1.0 / 3.0).abs() < 1e-9);
+        assert!((cover_periodic(1.5, 0.1, 3.0, 9.0) - 1.0).abs() < 1e-12);
+        assert_eq!(cover_periodic(5.0, 0.1, 3.0, 9.0), 0.0);
+        assert_eq!(ffloor(-0.5), -1.0);
+        assert_eq!(ffloor(2.0), 2.0);
+    }
+}
+
