@@ -1,0 +1,136 @@
+//! vpd-replay owns replay and its results: the open-loop engine (a recorded log drives the
+//! controllers frame by frame), the closed-loop engine (the synthetic world drives the car, with a
+//! latency model between the controllers and the actuator), the per-frame metrics table written
+//! as zstd Parquet as a run goes, the comparison of a run with a reference (`--against`), sweeps
+//! over grids of runs in Hive-partitioned folders, and the paper-style report (Tables VIII and IX,
+//! figures of heading and offset against distance).
+
+mod error;
+pub mod compare;
+pub mod latency;
+pub mod metrics;
+pub mod plot;
+pub mod report;
+pub mod runs;
+pub mod sweep;
+
+pub use error::{Error, Result};
+pub use latency::{LatencyModel, LatencyProfile};
+pub use metrics::{FrameRow, MetricsFile, MetricsWriter, COLUMNS};
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// The git commit this build came from ("unknown" outside a clone).
+pub const GIT_SHA: &str = env!("VPD_GIT_SHA");
+
+/// Open or closed loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    Open,
+    Closed,
+}
+
+/// Everything that defines a run; stored as JSON in the metrics file's metadata.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct RunConfig {
+    pub mode: Mode,
+    pub controller: String,
+    /// Track spec (`track-a`, `track-b`, `torcs:PATH`, `random:SEED`); open loop: from the log.
+    pub track: String,
+    /// Cruise speed, km/h.
+    pub speed_kmh: f64,
+    /// `free` or `car-following`.
+    pub scenario: String,
+    /// `oracle`, `model` or (open loop) `log`.
+    pub perception: String,
+    pub latency: LatencyProfile,
+    pub seed: u64,
+    /// Open loop: the log replayed.
+    pub log: Option<String>,
+    /// The ONNX model (perception `model`).
+    pub model: Option<String>,
+    pub control_hz: f64,
+    pub camera_hz: f64,
+    /// Steering held at 0 (a test of departure detection).
+    pub steering_disabled: bool,
+    /// Oracle noise: standard deviations of heading (rad), offset (m) and curvature (1/m).
+    pub noise_heading_rad: f64,
+    pub noise_offset_m: f64,
+    pub noise_curvature: f64,
+    /// Laps to drive (closed loop).
+    pub laps: u32,
+    /// Stop after this many metres (0: the whole lap).
+    pub max_distance_m: f64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            mode: Mode::Closed,
+            controller: "vpc-cilqr".into(),
+            track: "track-a".into(),
+            speed_kmh: 76.0,
+            scenario: "free".into(),
+            perception: "oracle".into(),
+            latency: LatencyProfile::Paper,
+            seed: 0,
+            log: None,
+            model: None,
+            control_hz: 150.0,
+            camera_hz: 30.0,
+            steering_disabled: false,
+            // About the paper's MTUNet heading MAE (0.004-0.005 rad, Table V) and a few cm of
+            // offset error from the lane fit.
+            noise_heading_rad: 0.005,
+            noise_offset_m: 0.03,
+            noise_curvature: 0.0005,
+            laps: 1,
+            max_distance_m: 0.0,
+        }
+    }
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EndReason {
+    Finish,
+    Departure,
+    Collision,
+    EndOfLog,
+    DistanceLimit,
+}
+
+/// The end of a run; stored as JSON in the metadata when the file is finished.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Outcome {
+    pub end: EndReason,
+    pub frames: u64,
+    pub t_s: f64,
+    /// Distance driven when the run ended, m.
+    pub s_m: f64,
+    /// Offset at the end (at a departure: where the car left the lane), m.
+    pub offset_m: f64,
+}
+
+/// The metadata a run writes before its first row.
+pub fn run_metadata(config: &RunConfig, model_sha256: Option<&str>) -> BTreeMap<String, String> {
+    use metrics::meta;
+    let mut m = BTreeMap::new();
+    m.insert(meta::CONFIG.into(), serde_json::to_string(config).expect("config serialises"));
+    m.insert(meta::VERSION.into(), env!("CARGO_PKG_VERSION").into());
+    m.insert(meta::GIT_SHA.into(), GIT_SHA.into());
+    m.insert(meta::MODEL_SHA256.into(), model_sha256.unwrap_or("").into());
+    m.insert(meta::SEED.into(), config.seed.to_string());
+    m
+}
+
+/// The trailer a finished run appends.
+pub fn outcome_metadata(outcome: &Outcome) -> BTreeMap<String, String> {
+    let mut m = BTreeMap::new();
+    m.insert(metrics::meta::OUTCOME.into(), serde_json::to_string(outcome).expect("outcome serialises"));
+    m
+}
