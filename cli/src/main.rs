@@ -38,6 +38,12 @@ enum Command {
     Track(cmd::track::Args),
     /// Measure speed (the renderer, ...).
     Bench(cmd::bench::Args),
+    /// Replay a log through the controllers (open loop) or drive the synthetic world (closed loop).
+    Replay(cmd::replay::Args),
+    /// Run a grid of closed-loop runs in parallel into Hive-partitioned Parquet.
+    Sweep(cmd::sweep::Args),
+    /// Paper-style tables (VIII, IX) and figures of a run or a sweep.
+    Report(cmd::report::Args),
 }
 
 fn main() -> ExitCode {
@@ -50,6 +56,9 @@ fn main() -> ExitCode {
         Command::Synth(a) => cmd::synth::run(a),
         Command::Track(a) => cmd::track::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
+        Command::Sweep(a) => cmd::sweep::run(a),
+        Command::Report(a) => cmd::report::run(a),
     };
     match result {
         Ok(code) => code,

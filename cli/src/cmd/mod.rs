@@ -2,5 +2,8 @@
 pub mod bench;
 pub mod info;
 pub mod ingest;
+pub mod replay;
+pub mod report;
+pub mod sweep;
 pub mod synth;
 pub mod track;

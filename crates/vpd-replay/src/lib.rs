@@ -6,9 +6,11 @@
 //! figures of heading and offset against distance).
 
 mod error;
+pub mod closed;
 pub mod compare;
 pub mod latency;
 pub mod metrics;
+pub mod open;
 pub mod plot;
 pub mod report;
 pub mod runs;
@@ -64,6 +66,9 @@ pub struct RunConfig {
     pub laps: u32,
     /// Stop after this many metres (0: the whole lap).
     pub max_distance_m: f64,
+    /// Plant overrides: steering rate limit (rad/s) and actuator delay (ms); None: vpd-sim's.
+    pub steer_rate_radps: Option<f64>,
+    pub steer_delay_ms: Option<f64>,
 }
 
 impl Default for RunConfig {
@@ -89,6 +94,8 @@ impl Default for RunConfig {
             noise_curvature: 0.0005,
             laps: 1,
             max_distance_m: 0.0,
+            steer_rate_radps: None,
+            steer_delay_ms: None,
         }
     }
 }

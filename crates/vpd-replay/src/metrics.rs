@@ -274,7 +274,7 @@ impl MetricsWriter {
         kv.push(KeyValue::new(meta::SCHEMA_VERSION.to_string(), SCHEMA_VERSION.to_string()));
         let props = WriterProperties::builder()
             .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
-            .set_max_row_group_row_count(Some(ROW_GROUP_ROWS))
+            .set_max_row_group_size(ROW_GROUP_ROWS)
             .set_key_value_metadata(Some(kv))
             .set_created_by(format!("vpd {}", env!("CARGO_PKG_VERSION")))
             .build();

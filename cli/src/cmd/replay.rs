@@ -1,0 +1,206 @@
+use anyhow::Context;
+use clap::Args as ClapArgs;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use vpd_replay::compare::{compare, Tolerances};
+use vpd_replay::{LatencyProfile, Mode, RunConfig};
+
+/// Settings of a closed-loop run, shared by `vpd replay --mode closed` and `vpd sweep`.
+#[derive(ClapArgs, Clone)]
+pub struct ClosedArgs {
+    /// free (lane keeping) or car-following (the paper's Fig. 14: from 1075 m on track-b behind a
+    /// lead car at 63-64 km/h).
+    #[arg(long, default_value = "free")]
+    pub scenario: String,
+    /// ONNX model for --perception model.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
+    /// Seed of the perception noise (oracle), the radar noise and the scene style.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Control rate, Hz (the paper's 150 Hz = 6.66 ms).
+    #[arg(long, default_value_t = 150.0)]
+    pub control_hz: f64,
+    /// Camera (perception) rate, Hz.
+    #[arg(long, default_value_t = 30.0)]
+    pub camera_hz: f64,
+    /// Laps to drive.
+    #[arg(long, default_value_t = 1)]
+    pub laps: u32,
+    /// Stop after this many metres (default: the laps; 600 m in car following).
+    #[arg(long)]
+    pub distance: Option<f64>,
+    /// Oracle noise: standard deviation of the heading, rad.
+    #[arg(long, default_value_t = 0.005)]
+    pub noise_heading: f64,
+    /// Oracle noise: standard deviation of the offset, m.
+    #[arg(long, default_value_t = 0.03)]
+    pub noise_offset: f64,
+    /// Oracle noise: standard deviation of the curvatures, 1/m.
+    #[arg(long, default_value_t = 0.0005)]
+    pub noise_curvature: f64,
+    /// Plant override: steering rate limit of the actuator, rad/s (default vpd-sim's).
+    #[arg(long)]
+    pub steer_rate: Option<f64>,
+    /// Plant override: steering actuator delay, ms (default vpd-sim's 6.66 ms).
+    #[arg(long)]
+    pub steer_delay: Option<f64>,
+    /// Hold the steering at 0 (checks lane-departure detection).
+    #[arg(long, hide = true)]
+    pub disable_steering: bool,
+}
+
+impl ClosedArgs {
+    pub fn base_config(&self) -> RunConfig {
+        let distance = self.distance.unwrap_or(if self.scenario == "car-following" { 600.0 } else { 0.0 });
+        RunConfig {
+            mode: Mode::Closed,
+            scenario: self.scenario.clone(),
+            seed: self.seed,
+            model: self.model.as_ref().map(|p| p.display().to_string()),
+            control_hz: self.control_hz,
+            camera_hz: self.camera_hz,
+            laps: self.laps,
+            max_distance_m: distance,
+            noise_heading_rad: self.noise_heading,
+            noise_offset_m: self.noise_offset,
+            noise_curvature: self.noise_curvature,
+            steering_disabled: self.disable_steering,
+            steer_rate_radps: self.steer_rate,
+            steer_delay_ms: self.steer_delay,
+            ..Default::default()
+        }
+    }
+}
+
+/// Replay a log through the controllers (open loop) or drive the synthetic world with them
+/// (closed loop), writing one Parquet row per frame (schema: crates/vpd-replay/SCHEMA.md).
+#[derive(ClapArgs)]
+pub struct Args {
+    /// The log to replay (open loop).
+    pub log: Option<PathBuf>,
+    /// open: the recorded stream drives the controllers; closed: the synthetic world does.
+    #[arg(long, default_value = "open", value_parser = ["open", "closed"])]
+    pub mode: String,
+    /// vpc-cilqr, cilqr, vpc-sqp, sqp or stanley.
+    #[arg(long, default_value = "vpc-cilqr")]
+    pub controller: String,
+    /// Track (closed loop): track-a, track-b, torcs:PATH or random:SEED.
+    #[arg(long, default_value = "track-a")]
+    pub track: String,
+    /// Cruise speed, km/h (open loop: default the log's first ego speed).
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Perception (closed loop): model (render, MTUNet, lane fit) or oracle (ground truth plus
+    /// seeded noise; nothing rendered).
+    #[arg(long, default_value = "oracle", value_parser = ["model", "oracle"])]
+    pub perception: String,
+    /// Delay from camera frame to actuator: measured, paper (Table IX) or fixed:MS.
+    #[arg(long, default_value = "paper")]
+    pub latency: String,
+    #[command(flatten)]
+    pub closed: ClosedArgs,
+    /// Write the run as MCAP (camera, perception, commands, ground truth, radar) for Foxglove.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Compare with a reference run frame by frame; exit 3 when a column drifts.
+    #[arg(long)]
+    pub against: Option<PathBuf>,
+    /// Tolerance of one column for --against, COLUMN=ABS (repeatable).
+    #[arg(long = "tol", value_name = "COLUMN=ABS")]
+    pub tolerances: Vec<String>,
+    /// Default absolute tolerance for --against.
+    #[arg(long, default_value_t = 1e-6)]
+    pub tol_default: f64,
+    /// Print the run's summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+    /// Output metrics file (Parquet).
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let latency: LatencyProfile = a.latency.parse()?;
+    let mut tol = Tolerances { default_abs: a.tol_default, ..Default::default() };
+    for t in &a.tolerances {
+        tol.set(t).map_err(anyhow::Error::msg)?;
+    }
+    let pb = crate::progress::bar(1000, "replay");
+    let summary = if a.mode == "open" {
+        let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
+        anyhow::ensure!(a.record.is_none(), "--record is for closed loop (an open-loop run replays a log that exists)");
+        let cfg = RunConfig {
+            mode: Mode::Open,
+            controller: a.controller.clone(),
+            track: String::new(),
+            speed_kmh: a.speed.unwrap_or(0.0),
+            perception: "log".into(),
+            latency,
+            log: Some(log.display().to_string()),
+            seed: a.closed.seed,
+            ..Default::default()
+        };
+        let st = vpd_replay::open::run(&cfg, &a.output, |f| pb.set_position((f * 1000.0) as u64))?;
+        pb.finish_and_clear();
+        if !a.json {
+            eprintln!(
+                "replayed {} frames of {} ({} perception) through {}: {}{}",
+                st.outcome.frames,
+                log.display(),
+                st.perception_source,
+                a.controller,
+                a.output.display(),
+                st.steer_diff_mae.map(|d| format!("; steer MAE vs recorded {d:.4}")).unwrap_or_default()
+            );
+        }
+        serde_json::to_value(&st)?
+    } else {
+        anyhow::ensure!(a.log.is_none(), "--mode closed drives the synthetic world: give --track, not a log");
+        let mut cfg = a.closed.base_config();
+        cfg.controller = a.controller.clone();
+        cfg.track = a.track.clone();
+        cfg.speed_kmh = a.speed.unwrap_or(76.0);
+        cfg.perception = a.perception.clone();
+        cfg.latency = latency;
+        let model = crate::cmd::replay::model_perception(&cfg)?;
+        let record = match &a.record {
+            Some(p) => Some(vpd_replay::closed::Recorder::create(p)?),
+            None => None,
+        };
+        let st = vpd_replay::closed::run(&cfg, &a.output, model, record, |f| pb.set_position((f * 1000.0) as u64))?;
+        pb.finish_and_clear();
+        if !a.json {
+            let o = &st.outcome;
+            eprintln!(
+                "{} on {} at {} km/h: {:?} at {:.0} m after {:.1} s ({} ticks, {:.0}x real time): {}",
+                cfg.controller, cfg.track, cfg.speed_kmh, o.end, o.s_m, o.t_s, o.frames, st.real_time_factor, a.output.display()
+            );
+        }
+        serde_json::to_value(&st)?
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    if let Some(reference) = &a.against {
+        let run = vpd_replay::metrics::read_metrics(&a.output)?;
+        let refr = vpd_replay::metrics::read_metrics(reference)?;
+        if latency == LatencyProfile::Measured {
+            eprintln!("warning: --latency measured is not deterministic; expect drift against any reference");
+        }
+        let c = compare(&run.rows, &refr.rows, &tol);
+        eprint!("{}", c.to_text());
+        if !c.passed() {
+            return Ok(ExitCode::from(3));
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The model perception of a configuration (None for oracle).
+pub fn model_perception(cfg: &RunConfig) -> anyhow::Result<Option<Box<dyn vpd_replay::closed::FramePerception>>> {
+    if cfg.perception != "model" {
+        return Ok(None);
+    }
+    anyhow::bail!("--perception model: vpd-perception is not wired into the closed loop yet; use --perception oracle")
+}

@@ -1,0 +1,82 @@
+use crate::cmd::replay::ClosedArgs;
+use clap::Args as ClapArgs;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use vpd_replay::sweep::{run_cells, Grid};
+use vpd_replay::LatencyProfile;
+
+/// Run a grid of closed-loop runs (controllers x tracks x speeds x latency profiles x perception)
+/// in parallel into Hive-partitioned Parquet that Polars reads as one table
+/// (OUT/controller=…/track=…/speed=…/latency=…/perception=…/part-0.parquet). Finished cells are
+/// not run again.
+#[derive(ClapArgs)]
+pub struct Args {
+    /// Controllers, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "vpc-cilqr,cilqr,vpc-sqp,sqp")]
+    pub controllers: Vec<String>,
+    /// Tracks, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "track-a")]
+    pub tracks: Vec<String>,
+    /// Speeds, km/h, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "76")]
+    pub speeds: Vec<f64>,
+    /// Latency profiles, comma separated (measured, paper, fixed:MS).
+    #[arg(long, value_delimiter = ',', default_value = "paper")]
+    pub latency: Vec<String>,
+    /// Perception sources, comma separated (oracle, model).
+    #[arg(long, value_delimiter = ',', default_value = "oracle")]
+    pub perception: Vec<String>,
+    #[command(flatten)]
+    pub closed: ClosedArgs,
+    /// Cells run at once (default: the cores).
+    #[arg(short = 'j', long)]
+    pub jobs: Option<usize>,
+    /// Output folder.
+    #[arg(short, long)]
+    pub output: PathBuf,
+}
+
+pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let latencies = a.latency.iter().map(|l| l.parse::<LatencyProfile>()).collect::<Result<Vec<_>, _>>()?;
+    let grid = Grid {
+        controllers: a.controllers.clone(),
+        tracks: a.tracks.clone(),
+        speeds_kmh: a.speeds.clone(),
+        latencies,
+        perceptions: a.perception.clone(),
+        base: a.closed.base_config(),
+    };
+    std::fs::create_dir_all(&a.output).map_err(|e| anyhow::anyhow!("{}: {e}", a.output.display()))?;
+    let cells = grid.cells(&a.output)?;
+    let jobs = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let pb = crate::progress::bar(cells.len() as u64, "sweep");
+    pb.set_position(cells.iter().filter(|c| c.path.exists()).count() as u64);
+    let s = run_cells(
+        &cells,
+        jobs,
+        |cell| {
+            let model = crate::cmd::replay::model_perception(&cell.config).map_err(|e| vpd_replay::Error::Config(e.to_string()))?;
+            vpd_replay::closed::run(&cell.config, &cell.path, model, None, |_| {}).map(|st| st.outcome)
+        },
+        |cell, r| {
+            pb.inc(1);
+            match r {
+                Ok(o) => pb.println(format!("{}: {:?} at {:.0} m", cell.path.display(), o.end, o.s_m)),
+                Err(e) => pb.println(format!("{}: FAILED: {e}", cell.path.display())),
+            }
+        },
+    )?;
+    pb.finish_and_clear();
+    eprintln!(
+        "sweep: {} cells, {} already finished, {} run, {} failed: {}",
+        s.cells,
+        s.skipped,
+        s.ran.len(),
+        s.failed.len(),
+        a.output.display()
+    );
+    for (p, e) in &s.failed {
+        eprintln!("failed: {}: {e}", p.display());
+    }
+    Ok(if s.failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+}

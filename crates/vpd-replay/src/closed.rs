@@ -1,0 +1,500 @@
+//! The closed-loop engine: the synthetic world drives the car.
+//!
+//! Each control tick (150 Hz, the paper's 6.66 ms) the controllers see the latest perception
+//! estimate, the ego state and the latest radar target; their commands enter the latency model's
+//! delay queues and reach the actuator when due (the plant adds its own steering delay and rate
+//! limit). At each camera frame the estimate is renewed: from the model on a frame rendered from
+//! the car's true pose, or (oracle) from the ground truth plus seeded Gaussian noise, in which case
+//! nothing is rendered unless the run is recorded. The run ends at the finish line, at a lane
+//! departure (|offset| > 2 m, the row says where) or at a collision with the lead car.
+//!
+//! Everything is seeded: the same configuration gives the same rows, timing columns aside (and
+//! with `--latency measured`, whose delays are this machine's compute times).
+
+use crate::latency::{ms_to_ns, DelayQueue, LatencyModel, LatencyProfile, StepTimes};
+use crate::metrics::MetricsWriter;
+use crate::{outcome_metadata, run_metadata, EndReason, Error, FrameRow, Outcome, Result, RunConfig};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+use vpd_control::controller::{ControlInput, LeadObservation};
+use vpd_control::params::ControlParams;
+use vpd_sim::render::Frame;
+use vpd_sim::rng::Rng;
+use vpd_sim::synth::{Scenario, SynthConfig};
+use vpd_sim::{ActuatorCommand, Track, World};
+
+/// One perception estimate of the ego lane.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Estimate {
+    pub valid: bool,
+    pub heading_rad: f64,
+    pub offset_m: f64,
+    pub curvature_0: f64,
+    pub curvature_10: f64,
+    pub inference_ms: f64,
+    pub postprocess_ms: f64,
+}
+
+/// Perception from camera frames (the model). Oracle perception needs no frame and is built in.
+pub trait FramePerception: Send {
+    /// The estimate of one rendered frame taken at `t_ns`.
+    fn perceive(&mut self, frame: &Frame, t_ns: u64) -> std::result::Result<Estimate, String>;
+    /// sha256 of the model, for the metadata.
+    fn model_sha256(&self) -> Option<String>;
+}
+
+/// Ground truth plus seeded white Gaussian noise, one draw per camera frame.
+#[derive(Debug, Clone)]
+pub struct Oracle {
+    rng: Rng,
+    sigma_heading: f64,
+    sigma_offset: f64,
+    sigma_curvature: f64,
+}
+
+impl Oracle {
+    pub fn new(cfg: &RunConfig) -> Self {
+        // A stream of its own, so the radar's draws do not shift the perception noise.
+        Oracle {
+            rng: Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x0AC1_E000)),
+            sigma_heading: cfg.noise_heading_rad,
+            sigma_offset: cfg.noise_offset_m,
+            sigma_curvature: cfg.noise_curvature,
+        }
+    }
+
+    pub fn estimate(&mut self, gt: &vpd_sim::GroundTruthState) -> Estimate {
+        Estimate {
+            valid: true,
+            heading_rad: gt.heading + self.sigma_heading * self.rng.normal(),
+            offset_m: gt.offset + self.sigma_offset * self.rng.normal(),
+            curvature_0: gt.curvature_0 + self.sigma_curvature * self.rng.normal(),
+            curvature_10: gt.curvature_10 + self.sigma_curvature * self.rng.normal(),
+            inference_ms: 0.0,
+            postprocess_ms: 0.0,
+        }
+    }
+}
+
+/// Where the wall time of a run went, seconds.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct TimeSplit {
+    pub render_s: f64,
+    pub inference_s: f64,
+    pub postprocess_s: f64,
+    /// Oracle perception (ground truth and noise).
+    pub oracle_s: f64,
+    pub control_s: f64,
+    /// Plant integration, ground truth and radar.
+    pub world_s: f64,
+    pub metrics_s: f64,
+    pub record_s: f64,
+    pub total_s: f64,
+}
+
+/// What a closed-loop run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ClosedLoopStats {
+    pub outcome: Outcome,
+    pub frames_rendered: u64,
+    pub camera_frames: u64,
+    pub split: TimeSplit,
+    /// Simulated seconds per wall-clock second.
+    pub real_time_factor: f64,
+    pub output: PathBuf,
+}
+
+/// The world a configuration starts from (the synth scenarios: car following starts at 1075 m
+/// on track B with a lead car at 63.5 km/h, as the paper's Fig. 14).
+pub fn world_for(cfg: &RunConfig) -> Result<World> {
+    let track = Track::parse(&cfg.track).map_err(|e| Error::Config(format!("--track {}: {e}", cfg.track)))?;
+    let mut sc = SynthConfig::new(Arc::new(track));
+    sc.scenario = cfg.scenario.parse::<Scenario>().map_err(|e| Error::Config(format!("--scenario: {e}")))?;
+    sc.speed_kmh = cfg.speed_kmh;
+    sc.seed = cfg.seed;
+    let mut wc = sc.world_config();
+    if let Some(r) = cfg.steer_rate_radps {
+        wc.plant.max_steer_rate = r;
+    }
+    if let Some(d) = cfg.steer_delay_ms {
+        wc.plant.steer_delay = d * 1e-3;
+    }
+    Ok(World::new(sc.track.clone(), &wc))
+}
+
+fn check(cfg: &RunConfig) -> Result<()> {
+    if !(cfg.speed_kmh > 0.0 && cfg.speed_kmh <= 250.0) {
+        return Err(Error::Config(format!("--speed: expected 0 < km/h <= 250, got {}", cfg.speed_kmh)));
+    }
+    if !(cfg.control_hz >= 10.0 && cfg.control_hz <= 2000.0) {
+        return Err(Error::Config(format!("--control-hz: expected 10..2000, got {}", cfg.control_hz)));
+    }
+    if !(cfg.camera_hz >= 1.0 && cfg.camera_hz <= cfg.control_hz) {
+        return Err(Error::Config(format!("--camera-hz: expected 1..control rate ({}), got {}", cfg.control_hz, cfg.camera_hz)));
+    }
+    if cfg.steer_rate_radps.is_some_and(|r| !(r > 0.0)) || cfg.steer_delay_ms.is_some_and(|d| !(d >= 0.0)) {
+        return Err(Error::Config("--steer-rate must be > 0 rad/s and --steer-delay >= 0 ms".into()));
+    }
+    if cfg.laps == 0 {
+        return Err(Error::Config("--laps: expected at least 1".into()));
+    }
+    Ok(())
+}
+
+/// Optional MCAP recording of the run.
+pub struct Recorder {
+    pub writer: vpd_log::LogWriter,
+    jpeg: Vec<u8>,
+}
+
+impl Recorder {
+    pub fn create(path: &Path) -> Result<Self> {
+        Ok(Recorder { writer: vpd_log::LogWriter::create(path)?, jpeg: Vec::new() })
+    }
+}
+
+/// Runs one closed-loop run and writes its metrics to `out`.
+pub fn run(
+    cfg: &RunConfig,
+    out: &Path,
+    mut model: Option<Box<dyn FramePerception>>,
+    mut record: Option<Recorder>,
+    mut progress: impl FnMut(f64),
+) -> Result<ClosedLoopStats> {
+    check(cfg)?;
+    if cfg.perception == "model" && model.is_none() {
+        return Err(Error::Config("--perception model needs --model MODEL.onnx".into()));
+    }
+    let wall0 = Instant::now();
+    let mut world = world_for(cfg)?;
+    let track_len = world.track.length();
+    let start_s = world.s();
+    let goal_m = if cfg.max_distance_m > 0.0 { cfg.max_distance_m } else { track_len * cfg.laps as f64 };
+    let params = ControlParams::default();
+    let (mut lat, mut lon) =
+        vpd_control::controller::controller_by_name(&cfg.controller, &params).map_err(|e| Error::Config(e.to_string()))?;
+    let latency = LatencyModel::new(cfg.latency, &cfg.controller);
+    let model_sha = model.as_ref().and_then(|m| m.model_sha256());
+    let mut writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
+
+    let dt_ns = (1e9 / cfg.control_hz).round() as u64;
+    let dt = dt_ns as f64 * 1e-9;
+    let cam_ns = (1e9 / cfg.camera_hz).round() as u64;
+    let radar_ns = (1e9 / world.radar.rate_hz.max(1.0)).round() as u64;
+    // Room for a second of commands in flight: far more than any latency profile asks.
+    let cap = (cfg.control_hz as usize).max(16);
+    let mut lat_q = DelayQueue::<f64>::with_capacity(cap);
+    let mut lon_q = DelayQueue::<(f64, f64)>::with_capacity(cap);
+    let mut oracle = Oracle::new(cfg);
+    let mut radar_rng = Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x00AD_A000));
+    let render_needed = model.is_some() || record.is_some();
+    let mut frame = if render_needed { Frame::new(world.camera.width, world.camera.height) } else { Frame::default() };
+    let target = cfg.speed_kmh / 3.6;
+
+    let mut est = Estimate::default();
+    let mut est_valid_once = false;
+    let mut lead: Option<LeadObservation> = None;
+    let mut lead_seen_ns = 0u64;
+    let mut act = ActuatorCommand::default();
+    let mut applied = (0.0, 0.0, 0.0);
+    let mut split = TimeSplit::default();
+    let mut camera_frames = 0u64;
+    let mut rendered = 0u64;
+    let mut last_times = StepTimes::default();
+    let end;
+    let mut k: u64 = 0;
+    let mut next_cam_ns = 0u64;
+    let mut next_radar_ns = 0u64;
+    let mut last;
+    loop {
+        let t_ns = k * dt_ns;
+        let t0 = Instant::now();
+        let gt = world.ground_truth();
+        let travelled = world.s() - start_s;
+        let mut row = FrameRow { frame: k, t_s: t_ns as f64 * 1e-9, log_time_ns: t_ns, s_m: world.s(), ..Default::default() };
+
+        // Perception at camera frames.
+        if t_ns >= next_cam_ns {
+            next_cam_ns += cam_ns;
+            camera_frames += 1;
+            row.new_frame = true;
+            if render_needed {
+                let tr = Instant::now();
+                world.render(&mut frame);
+                rendered += 1;
+                row.render_time_ms = tr.elapsed().as_secs_f64() * 1e3;
+                split.render_s += row.render_time_ms * 1e-3;
+            }
+            let tp = Instant::now();
+            let new = match model.as_mut() {
+                Some(m) => m.perceive(&frame, t_ns).map_err(|e| Error::Config(format!("perception at frame {camera_frames} (t = {:.3} s): {e}", row.t_s)))?,
+                None => oracle.estimate(&gt),
+            };
+            let p_ms = tp.elapsed().as_secs_f64() * 1e3;
+            if model.is_some() {
+                split.inference_s += new.inference_ms * 1e-3;
+                split.postprocess_s += new.postprocess_ms * 1e-3;
+            } else {
+                split.oracle_s += p_ms * 1e-3;
+            }
+            row.inference_ms = new.inference_ms;
+            row.postprocess_ms = new.postprocess_ms;
+            row.perception_time_ms = p_ms;
+            last_times.perception_ms = if model.is_some() { new.inference_ms } else { p_ms };
+            last_times.vpc_ms = new.postprocess_ms;
+            // An invalid estimate keeps the last valid geometry (as LaneEstimate documents).
+            if new.valid || !est_valid_once {
+                est = new;
+                est_valid_once |= new.valid;
+            } else {
+                est.valid = false;
+            }
+            if let Some(r) = record.as_mut() {
+                let trc = Instant::now();
+                record_frame(r, &world, &frame, &est, t_ns)?;
+                split.record_s += trc.elapsed().as_secs_f64();
+            }
+        }
+        // Radar at its own rate; a target unseen for half a second is gone.
+        if t_ns >= next_radar_ns {
+            next_radar_ns += radar_ns;
+            let scan = world.radar_scan(&mut radar_rng, t_ns);
+            if let Some(tgt) = scan.targets.iter().min_by(|a, b| a.range_m.total_cmp(&b.range_m)) {
+                lead = Some(LeadObservation { gap_m: tgt.range_m, speed_mps: gt.speed + tgt.range_rate_mps, accel_mps2: 0.0 });
+                lead_seen_ns = t_ns;
+            } else if t_ns.saturating_sub(lead_seen_ns) > 500_000_000 {
+                lead = None;
+            }
+            if let Some(r) = record.as_mut() {
+                r.writer.write(vpd_msgs::topics::RADAR_FRONT, t_ns, &scan)?;
+            }
+        }
+        let t1 = Instant::now();
+        split.world_s += (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
+
+        // Control.
+        let input = ControlInput {
+            offset_m: est.offset_m,
+            heading_rad: est.heading_rad,
+            curvature_0: est.curvature_0,
+            curvature_10: est.curvature_10,
+            speed_mps: gt.speed,
+            accel_mps2: world.plant.accel,
+            target_speed_mps: target,
+            lead,
+            dt_s: dt,
+            ..Default::default()
+        };
+        let tc = Instant::now();
+        let lc = if cfg.steering_disabled { Default::default() } else { lat.step(&input) };
+        let gc = lon.step(&input);
+        let control_us = tc.elapsed().as_secs_f64() * 1e6;
+        split.control_s += control_us * 1e-6;
+        let lat_us = lc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
+        let lon_us = gc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
+        last_times.lateral_ms = lat_us * 1e-3;
+        last_times.longitudinal_ms = lon_us * 1e-3;
+        let (lat_ms, lon_ms) = latency.delays_ms(&last_times);
+        lat_q.push(t_ns + ms_to_ns(lat_ms), lc.steer_cmd);
+        lon_q.push(t_ns + ms_to_ns(lon_ms), (gc.accel_cmd, gc.brake_cmd));
+        if let Some(s) = lat_q.pop_due(t_ns) {
+            applied.0 = s;
+        }
+        if let Some((a, b)) = lon_q.pop_due(t_ns) {
+            applied.1 = a;
+            applied.2 = b;
+        }
+        // The plant has throttle and brake; a negative acceleration command brakes in proportion
+        // (the controllers ask for deceleration that way, eq. 28).
+        act.steer_cmd = applied.0;
+        act.accel_cmd = applied.1.max(0.0);
+        act.brake_cmd = applied.2.max((-applied.1).max(0.0)).min(1.0);
+
+        // The row: what this tick saw and did.
+        row.camera_frame = camera_frames.saturating_sub(1);
+        row.perception_valid = est.valid;
+        row.true_heading_rad = Some(gt.heading);
+        row.true_offset_m = Some(gt.offset);
+        row.true_curvature_0 = Some(gt.curvature_0);
+        row.true_curvature_10 = Some(gt.curvature_10);
+        row.est_heading_rad = est.heading_rad;
+        row.est_offset_m = est.offset_m;
+        row.est_curvature_0 = est.curvature_0;
+        row.est_curvature_10 = est.curvature_10;
+        row.speed_mps = gt.speed;
+        row.accel_mps2 = world.plant.accel;
+        row.target_speed_mps = target;
+        row.lead_present = gt.lead_present;
+        row.lead_gap_m = gt.lead_present.then_some(gt.lead_distance);
+        row.lead_speed_mps = gt.lead_present.then_some(gt.lead_speed);
+        row.radar_gap_m = lead.map(|l| l.gap_m);
+        row.radar_lead_speed_mps = lead.map(|l| l.speed_mps);
+        row.steer_cmd = lc.steer_cmd;
+        row.steer_rad = lc.steer_rad;
+        row.vpc_correction = lc.vpc_correction;
+        row.accel_cmd = gc.accel_cmd;
+        row.brake_cmd = gc.brake_cmd;
+        row.jerk_mps3 = gc.jerk_mps3;
+        row.following = gc.following;
+        row.applied_steer_cmd = Some(act.steer_cmd);
+        row.applied_accel_cmd = Some(act.accel_cmd);
+        row.applied_brake_cmd = Some(act.brake_cmd);
+        row.wheel_angle_rad = Some(world.plant.steer);
+        if let Some(r) = lc.report {
+            row.lat_iterations = r.iterations;
+            row.lat_outer_iterations = r.outer_iterations;
+            row.lat_cost = Some(r.cost);
+            row.lat_converged = r.converged;
+        } else {
+            row.lat_converged = true;
+        }
+        row.lat_solve_time_us = lat_us;
+        if let Some(r) = gc.report {
+            row.lon_iterations = r.iterations;
+            row.lon_cost = Some(r.cost);
+        }
+        row.lon_solve_time_us = lon_us;
+        row.control_time_us = control_us;
+        row.lat_latency_ms = lat_ms;
+        row.lon_latency_ms = lon_ms;
+        row.departed = gt.offset.abs() > vpd_sim::world::DEPARTURE_OFFSET;
+        row.collided = world.collided();
+
+        if let Some(r) = record.as_mut() {
+            let trc = Instant::now();
+            record_tick(r, &world, &lc, &gc, &cfg.controller, t_ns)?;
+            split.record_s += trc.elapsed().as_secs_f64();
+        }
+        let tm = Instant::now();
+        writer.push(&row)?;
+        split.metrics_s += tm.elapsed().as_secs_f64();
+        last = row;
+        if row.departed {
+            end = EndReason::Departure;
+            break;
+        }
+        if row.collided {
+            end = EndReason::Collision;
+            break;
+        }
+        if travelled >= goal_m {
+            end = if cfg.max_distance_m > 0.0 { EndReason::DistanceLimit } else { EndReason::Finish };
+            break;
+        }
+        // A car that stopped will never finish: 10 minutes of simulated time past the expected
+        // lap time end the run where it stands.
+        if row.t_s > goal_m / target.max(1.0) * 3.0 + 600.0 {
+            end = EndReason::DistanceLimit;
+            break;
+        }
+        let tw = Instant::now();
+        world.step(dt, &act);
+        split.world_s += tw.elapsed().as_secs_f64();
+        k += 1;
+        if k % 1500 == 0 {
+            progress((travelled / goal_m).clamp(0.0, 1.0));
+        }
+    }
+    progress(1.0);
+    let outcome = Outcome { end, frames: k + 1, t_s: last.t_s, s_m: last.s_m, offset_m: last.true_offset_m.unwrap_or(0.0) };
+    let tm = Instant::now();
+    writer.finish(&outcome_metadata(&outcome))?;
+    split.metrics_s += tm.elapsed().as_secs_f64();
+    if let Some(r) = record {
+        let tr = Instant::now();
+        let mut w = r.writer;
+        w.metadata("vpd.replay", run_metadata(cfg, model_sha.as_deref()))?;
+        w.finish()?;
+        split.record_s += tr.elapsed().as_secs_f64();
+    }
+    split.total_s = wall0.elapsed().as_secs_f64();
+    Ok(ClosedLoopStats {
+        outcome,
+        frames_rendered: rendered,
+        camera_frames,
+        split,
+        real_time_factor: outcome.t_s / split.total_s.max(1e-9),
+        output: out.to_path_buf(),
+    })
+}
+
+fn record_frame(r: &mut Recorder, world: &World, frame: &Frame, est: &Estimate, t_ns: u64) -> Result<()> {
+    use vpd_msgs::topics;
+    r.jpeg.clear();
+    let fmt = vpd_sim::synth::encode_image(frame, vpd_sim::synth::ImageFormat::Jpeg, 90, &mut r.jpeg)
+        .map_err(|e| Error::Config(format!("--record: {e}")))?;
+    let ts = Some(vpd_msgs::timestamp(t_ns));
+    r.writer.write(
+        topics::CAMERA_FRONT,
+        t_ns,
+        &vpd_msgs::foxglove::CompressedImage { timestamp: ts, frame_id: "camera_front".into(), data: r.jpeg.clone(), format: fmt.into() },
+    )?;
+    r.writer.write(topics::GROUND_TRUTH_STATE, t_ns, &world.ground_truth_msg(t_ns))?;
+    r.writer.write(
+        topics::PERCEPTION_LANES,
+        t_ns,
+        &vpd_msgs::vpd::LaneEstimate {
+            timestamp: ts,
+            valid: est.valid,
+            heading_rad: est.heading_rad,
+            heading_lines_rad: est.heading_rad,
+            offset_m: est.offset_m,
+            curvature_0: est.curvature_0,
+            curvature_10: est.curvature_10,
+            offset_raw_m: est.offset_m,
+            curvature_0_raw: est.curvature_0,
+            curvature_10_raw: est.curvature_10,
+            inference_ms: est.inference_ms,
+            postprocess_ms: est.postprocess_ms,
+            ..Default::default()
+        },
+    )?;
+    Ok(())
+}
+
+fn record_tick(
+    r: &mut Recorder,
+    world: &World,
+    lc: &vpd_control::controller::LateralCommand,
+    gc: &vpd_control::controller::LongitudinalCommand,
+    controller: &str,
+    t_ns: u64,
+) -> Result<()> {
+    use vpd_msgs::topics;
+    use vpd_msgs::vpd::{ControlCommand, SolverReport};
+    let rep = |r: Option<vpd_control::cilqr::SolveReport>| {
+        r.map(|r| SolverReport {
+            iterations: r.iterations,
+            cost: r.cost,
+            converged: r.converged,
+            max_constraint: r.max_constraint,
+            solve_time_us: r.solve_time_us,
+            outer_iterations: r.outer_iterations,
+        })
+    };
+    r.writer.write(
+        topics::CONTROL_COMMAND,
+        t_ns,
+        &ControlCommand {
+            timestamp: Some(vpd_msgs::timestamp(t_ns)),
+            controller: controller.to_string(),
+            steer_cmd: lc.steer_cmd,
+            steer_rad: lc.steer_rad,
+            accel_cmd: gc.accel_cmd,
+            brake_cmd: gc.brake_cmd,
+            vpc_correction: lc.vpc_correction,
+            lateral: rep(lc.report),
+            longitudinal: rep(gc.report),
+            jerk_mps3: gc.jerk_mps3,
+            following: gc.following,
+        },
+    )?;
+    r.writer.write(topics::EGO_STATE, t_ns, &world.ego_state(t_ns))?;
+    Ok(())
+}
+
+/// The latency profile of a configuration is deterministic unless measured.
+pub fn deterministic(cfg: &RunConfig) -> bool {
+    cfg.latency != LatencyProfile::Measured
+}

@@ -1,0 +1,220 @@
+//! The open-loop engine: a recorded log drives the controllers frame by frame.
+//!
+//! The frames are the log's /perception/lanes messages (or, for a log that has not been through
+//! `vpd infer`, its /ground_truth/state messages standing in for perception, which the metadata
+//! records as `perception = ground_truth`). At each frame the controllers get that estimate, the
+//! latest /ego/state and /radar/front at or before it, and their commands are compared with the
+//! /control/command recorded nearest in time, where the log has one. Every solve is timed.
+
+use crate::metrics::MetricsWriter;
+use crate::{outcome_metadata, run_metadata, EndReason, Error, FrameRow, Outcome, Result, RunConfig};
+use std::path::Path;
+use std::time::Instant;
+use vpd_control::controller::{ControlInput, LeadObservation};
+use vpd_control::params::ControlParams;
+use vpd_log::{LogReader, ReadFilter};
+use vpd_msgs::topics;
+use vpd_msgs::vpd::{ControlCommand, EgoState, GroundTruth, LaneEstimate, RadarScan};
+
+/// What an open-loop run did.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct OpenLoopStats {
+    pub outcome: Outcome,
+    /// `log` (perception topics) or `ground_truth` (ground truth standing in).
+    pub perception_source: String,
+    pub recorded_commands: usize,
+    /// Mean |steer_cmd - recorded| over frames with a recorded command.
+    pub steer_diff_mae: Option<f64>,
+    pub wall_s: f64,
+}
+
+/// Index of the last element with time <= t in a time-sorted list.
+fn at_or_before<T>(v: &[(u64, T)], t: u64) -> Option<usize> {
+    let i = v.partition_point(|(ti, _)| *ti <= t);
+    i.checked_sub(1)
+}
+
+/// Index of the element nearest in time.
+fn nearest<T>(v: &[(u64, T)], t: u64) -> Option<usize> {
+    if v.is_empty() {
+        return None;
+    }
+    let i = v.partition_point(|(ti, _)| *ti < t);
+    match (i.checked_sub(1), (i < v.len()).then_some(i)) {
+        (Some(a), Some(b)) => Some(if t - v[a].0 <= v[b].0 - t { a } else { b }),
+        (Some(a), None) => Some(a),
+        (None, b) => b,
+    }
+}
+
+/// Replays `cfg.log` into `out`.
+pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result<OpenLoopStats> {
+    let wall0 = Instant::now();
+    let log = cfg.log.as_deref().ok_or_else(|| Error::Config("open loop needs a LOG.mcap".into()))?;
+    let reader = LogReader::open(log)?;
+    let all = ReadFilter::default();
+    let has = |t: &str| reader.count(t).map(|n| n > 0);
+    let lanes: Vec<(u64, LaneEstimate)> = if has(topics::PERCEPTION_LANES)? { reader.read(topics::PERCEPTION_LANES, &all)? } else { Vec::new() };
+    let gts: Vec<(u64, GroundTruth)> = if has(topics::GROUND_TRUTH_STATE)? { reader.read(topics::GROUND_TRUTH_STATE, &all)? } else { Vec::new() };
+    let egos: Vec<(u64, EgoState)> = if has(topics::EGO_STATE)? { reader.read(topics::EGO_STATE, &all)? } else { Vec::new() };
+    let radars: Vec<(u64, RadarScan)> = if has(topics::RADAR_FRONT)? { reader.read(topics::RADAR_FRONT, &all)? } else { Vec::new() };
+    let cmds: Vec<(u64, ControlCommand)> = if has(topics::CONTROL_COMMAND)? { reader.read(topics::CONTROL_COMMAND, &all)? } else { Vec::new() };
+    let (source, frame_times): (&str, Vec<u64>) = if !lanes.is_empty() {
+        ("log", lanes.iter().map(|(t, _)| *t).collect())
+    } else if !gts.is_empty() {
+        ("ground_truth", gts.iter().map(|(t, _)| *t).collect())
+    } else {
+        return Err(Error::invalid(
+            log,
+            format!("no {} or {} messages to drive the controllers (run `vpd infer` on it first)", topics::PERCEPTION_LANES, topics::GROUND_TRUTH_STATE),
+        ));
+    };
+    let mut cfg = cfg.clone();
+    cfg.perception = source.to_string();
+    if let Some((_, g)) = gts.first() {
+        if !g.track.is_empty() {
+            cfg.track = g.track.clone();
+        }
+    }
+    let params = ControlParams::default();
+    let (mut lat, mut lon) =
+        vpd_control::controller::controller_by_name(&cfg.controller, &params).map_err(|e| Error::Config(e.to_string()))?;
+    let model_sha = reader
+        .metadata()?
+        .iter()
+        .find_map(|m| m.metadata.get("model_sha256").cloned());
+    let mut writer = MetricsWriter::create(out, &run_metadata(&cfg, model_sha.as_deref()))?;
+    let target = if cfg.speed_kmh > 0.0 { cfg.speed_kmh / 3.6 } else { egos.first().map(|e| e.1.speed_mps).unwrap_or(0.0) };
+    let t_first = frame_times[0];
+    let n = frame_times.len();
+    let (mut diff_sum, mut diff_n) = (0.0, 0usize);
+    let mut last = FrameRow::default();
+    for (k, &t) in frame_times.iter().enumerate() {
+        let gt = nearest(&gts, t).filter(|&i| gts[i].0.abs_diff(t) <= 50_000_000).map(|i| &gts[i].1);
+        let (est, valid, p_ms) = match source {
+            "log" => {
+                let l = &lanes[k].1;
+                ((l.heading_rad, l.offset_m, l.curvature_0, l.curvature_10), l.valid, (l.inference_ms, l.postprocess_ms, l.decode_ms))
+            }
+            _ => {
+                let g = &gts[k].1;
+                ((g.heading_rad, g.offset_m, g.curvature_0, g.curvature_10), true, (0.0, 0.0, 0.0))
+            }
+        };
+        let ego = at_or_before(&egos, t).map(|i| &egos[i].1);
+        let speed = ego.map(|e| e.speed_mps).or(gt.map(|g| g.speed_mps)).unwrap_or(0.0);
+        let lead = at_or_before(&radars, t)
+            .and_then(|i| radars[i].1.targets.iter().min_by(|a, b| a.range_m.total_cmp(&b.range_m)))
+            .map(|tg| LeadObservation { gap_m: tg.range_m, speed_mps: speed + tg.range_rate_mps, accel_mps2: 0.0 });
+        let dt = if k > 0 { (t - frame_times[k - 1]) as f64 * 1e-9 } else { 0.0 };
+        let input = ControlInput {
+            offset_m: est.1,
+            heading_rad: est.0,
+            curvature_0: est.2,
+            curvature_10: est.3,
+            speed_mps: speed,
+            accel_mps2: ego.map(|e| e.accel_mps2).unwrap_or(0.0),
+            target_speed_mps: target,
+            lead,
+            dt_s: dt,
+            ..Default::default()
+        };
+        let tc = Instant::now();
+        let lc = lat.step(&input);
+        let gc = lon.step(&input);
+        let control_us = tc.elapsed().as_secs_f64() * 1e6;
+        let rec = nearest(&cmds, t).map(|i| &cmds[i].1);
+        let mut row = FrameRow {
+            frame: k as u64,
+            t_s: (t - t_first) as f64 * 1e-9,
+            log_time_ns: t,
+            s_m: gt.map(|g| g.s_m).or(ego.map(|e| e.odometer_m)).unwrap_or(0.0),
+            camera_frame: k as u64,
+            new_frame: true,
+            perception_valid: valid,
+            true_heading_rad: gt.map(|g| g.heading_rad),
+            true_offset_m: gt.map(|g| g.offset_m),
+            true_curvature_0: gt.map(|g| g.curvature_0),
+            true_curvature_10: gt.map(|g| g.curvature_10),
+            est_heading_rad: est.0,
+            est_offset_m: est.1,
+            est_curvature_0: est.2,
+            est_curvature_10: est.3,
+            speed_mps: speed,
+            accel_mps2: input.accel_mps2,
+            target_speed_mps: target,
+            lead_present: gt.map(|g| g.lead_present).unwrap_or(lead.is_some()),
+            lead_gap_m: gt.filter(|g| g.lead_present).map(|g| g.lead_distance_m),
+            lead_speed_mps: gt.filter(|g| g.lead_present).map(|g| g.lead_speed_mps),
+            radar_gap_m: lead.map(|l| l.gap_m),
+            radar_lead_speed_mps: lead.map(|l| l.speed_mps),
+            steer_cmd: lc.steer_cmd,
+            steer_rad: lc.steer_rad,
+            vpc_correction: lc.vpc_correction,
+            accel_cmd: gc.accel_cmd,
+            brake_cmd: gc.brake_cmd,
+            jerk_mps3: gc.jerk_mps3,
+            following: gc.following,
+            lat_converged: lc.report.map(|r| r.converged).unwrap_or(true),
+            lat_solve_time_us: lc.report.map(|r| r.solve_time_us).unwrap_or(0.0),
+            lon_solve_time_us: gc.report.map(|r| r.solve_time_us).unwrap_or(0.0),
+            control_time_us: control_us,
+            inference_ms: p_ms.0,
+            postprocess_ms: p_ms.1,
+            perception_time_ms: p_ms.0 + p_ms.1 + p_ms.2,
+            rec_steer_cmd: rec.map(|c| c.steer_cmd),
+            rec_accel_cmd: rec.map(|c| c.accel_cmd),
+            rec_brake_cmd: rec.map(|c| c.brake_cmd),
+            steer_diff: rec.map(|c| lc.steer_cmd - c.steer_cmd),
+            accel_diff: rec.map(|c| gc.accel_cmd - c.accel_cmd),
+            departed: gt.map(|g| g.offset_m.abs() > vpd_sim::world::DEPARTURE_OFFSET).unwrap_or(false),
+            ..Default::default()
+        };
+        if let Some(r) = lc.report {
+            row.lat_iterations = r.iterations;
+            row.lat_outer_iterations = r.outer_iterations;
+            row.lat_cost = Some(r.cost);
+        }
+        if let Some(r) = gc.report {
+            row.lon_iterations = r.iterations;
+            row.lon_cost = Some(r.cost);
+        }
+        if let Some(d) = row.steer_diff {
+            diff_sum += d.abs();
+            diff_n += 1;
+        }
+        writer.push(&row)?;
+        last = row;
+        if k % 256 == 0 {
+            progress(k as f64 / n as f64);
+        }
+    }
+    progress(1.0);
+    let outcome = Outcome { end: EndReason::EndOfLog, frames: n as u64, t_s: last.t_s, s_m: last.s_m, offset_m: last.true_offset_m.unwrap_or(last.est_offset_m) };
+    writer.finish(&outcome_metadata(&outcome))?;
+    Ok(OpenLoopStats {
+        outcome,
+        perception_source: source.into(),
+        recorded_commands: cmds.len(),
+        steer_diff_mae: (diff_n > 0).then(|| diff_sum / diff_n as f64),
+        wall_s: wall0.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn time_lookups() {
+        let v: Vec<(u64, ())> = vec![(10, ()), (20, ()), (30, ())];
+        assert_eq!(at_or_before(&v, 5), None);
+        assert_eq!(at_or_before(&v, 20), Some(1));
+        assert_eq!(at_or_before(&v, 29), Some(1));
+        assert_eq!(nearest(&v, 5), Some(0));
+        assert_eq!(nearest(&v, 24), Some(1));
+        assert_eq!(nearest(&v, 26), Some(2));
+        assert_eq!(nearest(&v, 99), Some(2));
+        assert_eq!(nearest::<()>(&[], 1), None);
+    }
+}
