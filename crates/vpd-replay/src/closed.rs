@@ -188,7 +188,7 @@ pub fn run(
     let mut lon_q = DelayQueue::<(f64, f64)>::with_capacity(cap);
     let mut oracle = Oracle::new(cfg);
     let mut radar_rng = Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x00AD_A000));
-    let render_needed = model.is_some() || record.is_some();
+    let render_needed = model.is_some() || record.is_some() || cfg.render;
     let mut frame = if render_needed { Frame::new(world.camera.width, world.camera.height) } else { Frame::default() };
     let target = cfg.speed_kmh / 3.6;
 

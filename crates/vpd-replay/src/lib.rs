@@ -69,6 +69,9 @@ pub struct RunConfig {
     /// Plant overrides: steering rate limit (rad/s) and actuator delay (ms); None: vpd-sim's.
     pub steer_rate_radps: Option<f64>,
     pub steer_delay_ms: Option<f64>,
+    /// Render camera frames even when nothing needs them (oracle perception, no recording): for
+    /// measuring the renderer's share of a run.
+    pub render: bool,
 }
 
 impl Default for RunConfig {
@@ -96,6 +99,7 @@ impl Default for RunConfig {
             max_distance_m: 0.0,
             steer_rate_radps: None,
             steer_delay_ms: None,
+            render: false,
         }
     }
 }

@@ -273,10 +273,13 @@ impl MetricsWriter {
         let mut kv: Vec<KeyValue> = metadata.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect();
         kv.push(KeyValue::new(meta::SCHEMA_VERSION.to_string(), SCHEMA_VERSION.to_string()));
         let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(3).expect("valid zstd level")))
+            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid zstd level")))
             .set_max_row_group_size(ROW_GROUP_ROWS)
             .set_key_value_metadata(Some(kv))
             .set_created_by(format!("vpd {}", env!("CARGO_PKG_VERSION")))
+            // Min/max per column chunk is what row-group skipping needs; page statistics cost
+            // write time for no use on tables this size.
+            .set_statistics_enabled(parquet::file::properties::EnabledStatistics::Chunk)
             .build();
         let schema = schema();
         let writer = ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| Error::parquet(&path, e))?;
