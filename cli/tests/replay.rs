@@ -193,3 +193,38 @@ fn bad_flags_are_named() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("no-such-track"));
     assert!(!out.exists());
 }
+
+#[test]
+fn recorded_closed_loop_replays_open_loop_to_the_same_steering() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("rec.mcap");
+    let run = dir.path().join("closed.parquet");
+    ok(vpd()
+        .args(["-q", "replay", "--mode", "closed", "--track", "track-b", "--speed", "50", "--controller", "cilqr"])
+        .args(["--distance", "30", "--record"])
+        .arg(&rec)
+        .arg("-o")
+        .arg(&run)
+        .output()
+        .unwrap());
+    let r = vpd_log::LogReader::open(&rec).unwrap();
+    for t in [
+        vpd_msgs::topics::CAMERA_FRONT,
+        vpd_msgs::topics::PERCEPTION_LANES,
+        vpd_msgs::topics::CONTROL_COMMAND,
+        vpd_msgs::topics::GROUND_TRUTH_STATE,
+        vpd_msgs::topics::EGO_STATE,
+        vpd_msgs::topics::RADAR_FRONT,
+    ] {
+        assert!(r.count(t).unwrap() > 0, "{t} recorded");
+    }
+    let open = dir.path().join("open.parquet");
+    ok(vpd().args(["-q", "replay"]).arg(&rec).args(["--controller", "cilqr", "-o"]).arg(&open).output().unwrap());
+    let m = read_metrics(&open).unwrap();
+    assert!(m.rows.len() > 50);
+    // The same estimate and speed give the same optimum, whatever the warm start.
+    for row in &m.rows {
+        let d = row.steer_diff.expect("a recorded command at every frame");
+        assert!(d.abs() < 1e-6, "frame {}: steer differs by {d}", row.frame);
+    }
+}
