@@ -87,15 +87,17 @@ pub fn run_figure(run: &Run, path: &Path) -> Result<()> {
             Panel {
                 y_desc: "heading θ (rad)",
                 series: vec![
-                    ("ground truth", TRUE, series(rows, |r| r.true_heading_rad)),
+                    // The estimate first, so the truth stays visible on top of its noise.
                     ("estimate", EST, series(rows, |r| Some(r.est_heading_rad))),
+                    ("ground truth", TRUE, series(rows, |r| r.true_heading_rad)),
                 ],
             },
             Panel {
                 y_desc: "offset Δ (m)",
                 series: vec![
-                    ("ground truth", TRUE, series(rows, |r| r.true_offset_m)),
+                    // The estimate first, so the truth stays visible on top of its noise.
                     ("estimate", EST, series(rows, |r| Some(r.est_offset_m))),
+                    ("ground truth", TRUE, series(rows, |r| r.true_offset_m)),
                 ],
             },
         ]

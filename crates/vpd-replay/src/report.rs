@@ -90,6 +90,9 @@ pub struct TimingRow {
     pub runs: usize,
     pub lateral_ms: Option<f64>,
     pub lateral_p99_ms: Option<f64>,
+    /// Medians: robust to the preemptions of a shared machine, which the means are not.
+    pub lateral_median_ms: Option<f64>,
+    pub longitudinal_median_ms: Option<f64>,
     pub longitudinal_ms: Option<f64>,
     pub longitudinal_p99_ms: Option<f64>,
     /// Lane post-processing (the lane fit VPC needs), per camera frame.
@@ -119,13 +122,13 @@ fn mean(it: impl Iterator<Item = f64>) -> Option<f64> {
     (n > 0).then(|| s / n as f64)
 }
 
-fn p99(mut v: Vec<f64>) -> Option<f64> {
-    v.retain(|x| x.is_finite());
+fn quantile(v: &[f64], q: f64) -> Option<f64> {
+    let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
     if v.is_empty() {
         return None;
     }
     v.sort_by(|a, b| a.total_cmp(b));
-    Some(v[((v.len() as f64 * 0.99) as usize).min(v.len() - 1)])
+    Some(v[((v.len() as f64 * q) as usize).min(v.len() - 1)])
 }
 
 /// The Table VIII row of one run.
@@ -214,9 +217,11 @@ pub fn timing_rows(runs: &[Run]) -> Vec<TimingRow> {
                 controller: name.clone(),
                 runs: mine.len(),
                 lateral_ms: mean(lat.iter().copied()),
-                lateral_p99_ms: p99(lat),
+                lateral_p99_ms: quantile(&lat, 0.99),
+                lateral_median_ms: quantile(&lat, 0.5),
                 longitudinal_ms: mean(lon.iter().copied()),
-                longitudinal_p99_ms: p99(lon),
+                longitudinal_p99_ms: quantile(&lon, 0.99),
+                longitudinal_median_ms: quantile(&lon, 0.5),
                 postprocess_ms: mean(frames().map(|r| r.postprocess_ms)),
                 inference_ms: mean(frames().map(|r| r.inference_ms)),
                 render_ms: mean(frames().map(|r| r.render_time_ms)),
@@ -244,6 +249,10 @@ pub fn build(runs: &[Run]) -> Report {
 
 fn f4(v: Option<f64>) -> String {
     v.map(|v| format!("{v:.4}")).unwrap_or_else(|| "-".into())
+}
+
+fn f3(v: Option<f64>) -> String {
+    v.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())
 }
 
 fn f2(v: Option<f64>) -> String {
@@ -298,7 +307,8 @@ impl Report {
             ));
         }
         s.push_str("\n## Table IX: average computation time, ms (ours on this machine; the paper's in brackets)\n\n");
-        s.push_str("| controller | runs | lateral solve | lateral p99 | longitudinal solve | longitudinal p99 | lane post-processing (VPC) | inference | render | perception |\n");
+        s.push_str("Means with the paper's in brackets, then median / p99 (the means of a shared machine carry its preemptions).\n\n");
+        s.push_str("| controller | runs | lateral solve | lateral median / p99 | longitudinal solve | longitudinal median / p99 | lane post-processing (VPC) | inference | render | perception |\n");
         s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
         for t in &self.timing {
             let with = |ours: Option<f64>, p: Option<f64>| match p {
@@ -310,9 +320,9 @@ impl Report {
                 t.controller,
                 t.runs,
                 with(t.lateral_ms, t.paper_lateral_ms),
-                t.lateral_p99_ms.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
+                format!("{} / {}", f3(t.lateral_median_ms), f3(t.lateral_p99_ms)),
                 with(t.longitudinal_ms, t.paper_longitudinal_ms),
-                t.longitudinal_p99_ms.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
+                format!("{} / {}", f3(t.longitudinal_median_ms), f3(t.longitudinal_p99_ms)),
                 with(t.postprocess_ms, t.paper_vpc_ms),
                 with(t.inference_ms, Some(table_ix::MTUNET_MS)),
                 t.render_ms.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
