@@ -32,6 +32,10 @@ enum Command {
     Ingest(cmd::ingest::Args),
     /// Summarise any MCAP file: profile, time range, topics, rates, gaps, chunks.
     Info(cmd::info::Args),
+    /// Run the perception model and lane post-processing over a log's camera frames.
+    Infer(cmd::infer::Args),
+    /// Training datasets: `vpd dataset export LOG... --out DIR`.
+    Dataset(cmd::dataset::Args),
     /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
     Synth(cmd::synth::Args),
     /// Inspect tracks of the synthetic world.
@@ -44,6 +48,8 @@ enum Command {
     Sweep(cmd::sweep::Args),
     /// Paper-style tables (VIII, IX) and figures of a run or a sweep.
     Report(cmd::report::Args),
+    /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
+    Label(cmd::label::Args),
 }
 
 fn main() -> ExitCode {
@@ -53,12 +59,15 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Ingest(a) => cmd::ingest::run(a),
         Command::Info(a) => cmd::info::run(a),
+        Command::Infer(a) => cmd::infer::run(a),
+        Command::Dataset(a) => cmd::dataset::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::Track(a) => cmd::track::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Replay(a) => cmd::replay::run(a),
         Command::Sweep(a) => cmd::sweep::run(a),
         Command::Report(a) => cmd::report::run(a),
+        Command::Label(a) => cmd::label::run(a),
     };
     match result {
         Ok(code) => code,

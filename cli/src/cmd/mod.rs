@@ -1,5 +1,7 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls the library crates.
+pub mod dataset;
 pub mod bench;
+pub mod infer;
 pub mod info;
 pub mod ingest;
 pub mod replay;
@@ -7,3 +9,4 @@ pub mod report;
 pub mod sweep;
 pub mod synth;
 pub mod track;
+pub mod label;
