@@ -228,3 +228,22 @@ fn recorded_closed_loop_replays_open_loop_to_the_same_steering() {
         assert!(d.abs() < 1e-6, "frame {}: steer differs by {d}", row.frame);
     }
 }
+
+#[test]
+fn open_loop_on_the_bundled_sample() {
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample_logs/sample.mcap");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sample.parquet");
+    ok(vpd().args(["-q", "replay"]).arg(&sample).args(["--controller", "cilqr", "-o"]).arg(&out).output().unwrap());
+    let m = read_metrics(&out).unwrap();
+    assert_eq!(m.rows.len(), 400, "20 s at 20 Hz");
+    let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
+    assert_eq!(cfg["scenario"], "car-following");
+    assert_eq!(cfg["perception"], "ground_truth");
+    // The radar sees the lead car and the longitudinal controller follows it.
+    assert!(m.rows.iter().filter(|r| r.radar_gap_m.is_some()).count() > 150, "the radar loses the lead on the bends (10 degree field of view)");
+    assert!(m.rows.iter().any(|r| r.following && r.lon_iterations > 0));
+    let o = ok(vpd().args(["-q", "report", "--json"]).arg(&out).output().unwrap());
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["accuracy"][0]["maneuver"], "car-following");
+}

@@ -79,10 +79,12 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
     let params = ControlParams::default();
     let (mut lat, mut lon) =
         vpd_control::controller::controller_by_name(&cfg.controller, &params).map_err(|e| Error::Config(e.to_string()))?;
-    let model_sha = reader
-        .metadata()?
-        .iter()
-        .find_map(|m| m.metadata.get("model_sha256").cloned());
+    let metas = reader.metadata()?;
+    let model_sha = metas.iter().find_map(|m| m.metadata.get("model_sha256").cloned());
+    // vpd synth records its scenario (`Free`, `CarFollowing`); the report needs it.
+    if let Some(sc) = metas.iter().find_map(|m| m.metadata.get("scenario")) {
+        cfg.scenario = if sc.to_ascii_lowercase().replace(['-', '_'], "") == "carfollowing" { "car-following".into() } else { "free".into() };
+    }
     let mut writer = MetricsWriter::create(out, &run_metadata(&cfg, model_sha.as_deref()))?;
     let target = if cfg.speed_kmh > 0.0 { cfg.speed_kmh / 3.6 } else { egos.first().map(|e| e.1.speed_mps).unwrap_or(0.0) };
     let t_first = frame_times[0];
