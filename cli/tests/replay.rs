@@ -247,3 +247,27 @@ fn open_loop_on_the_bundled_sample() {
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["accuracy"][0]["maneuver"], "car-following");
 }
+
+#[test]
+fn closed_loop_with_the_shipped_model() {
+    // The shipped compact model is untrained: this checks the wiring (render, inference, lane
+    // fit, metadata), not the driving.
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("model.parquet");
+    ok(vpd()
+        .args(["-q", "replay", "--mode", "closed", "--track", "track-b", "--speed", "50", "--controller", "cilqr"])
+        .args(["--perception", "model", "--distance", "20", "--model"])
+        .arg(&model)
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap());
+    let m = read_metrics(&out).unwrap();
+    assert_eq!(m.metadata[meta::MODEL_SHA256].len(), 64);
+    let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
+    assert!(!frames.is_empty());
+    assert!(frames.iter().all(|r| r.inference_ms > 0.0 && r.render_time_ms > 0.0));
+    let o = closed(&dir.path().join("x.parquet"), "cilqr", &["--perception", "model"]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--model"));
+}

@@ -202,5 +202,7 @@ pub fn model_perception(cfg: &RunConfig) -> anyhow::Result<Option<Box<dyn vpd_re
     if cfg.perception != "model" {
         return Ok(None);
     }
-    anyhow::bail!("--perception model: vpd-perception is not wired into the closed loop yet; use --perception oracle")
+    let path = cfg.model.as_ref().ok_or_else(|| anyhow::anyhow!("--perception model needs --model MODEL.onnx"))?;
+    let camera = vpd_replay::closed::world_for(cfg)?.camera;
+    Ok(Some(Box::new(vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera)?)))
 }

@@ -10,6 +10,7 @@ pub mod closed;
 pub mod compare;
 pub mod latency;
 pub mod metrics;
+pub mod model;
 pub mod open;
 pub mod plot;
 pub mod report;
