@@ -268,6 +268,7 @@ fn closed_loop_with_the_shipped_model() {
     let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
     assert!(!frames.is_empty());
     assert!(frames.iter().all(|r| r.inference_ms > 0.0 && r.render_time_ms > 0.0));
-    let o = closed(&dir.path().join("x.parquet"), "cilqr", &["--perception", "model"]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--model"));
+    let o = vpd().args(["-q", "replay", "--mode", "closed", "--perception", "model", "-o"]).arg(dir.path().join("x.parquet")).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("needs --model"), "{}", String::from_utf8_lossy(&o.stderr));
 }
