@@ -133,7 +133,7 @@ fn check(cfg: &RunConfig) -> Result<()> {
     if !(cfg.camera_hz >= 1.0 && cfg.camera_hz <= cfg.control_hz) {
         return Err(Error::Config(format!("--camera-hz: expected 1..control rate ({}), got {}", cfg.control_hz, cfg.camera_hz)));
     }
-    if cfg.steer_rate_radps.is_some_and(|r| !(r > 0.0)) || cfg.steer_delay_ms.is_some_and(|d| !(d >= 0.0)) {
+    if cfg.steer_rate_radps.is_some_and(|r| r.is_nan() || r <= 0.0) || cfg.steer_delay_ms.is_some_and(|d| d.is_nan() || d < 0.0) {
         return Err(Error::Config("--steer-rate must be > 0 rad/s and --steer-delay >= 0 ms".into()));
     }
     if cfg.laps == 0 {

@@ -22,9 +22,12 @@ fn register_font() {
 pub const WIDTH: u32 = 1100;
 pub const HEIGHT: u32 = 760;
 
+/// A named line: label, colour, (distance, value) points.
+type Series<'a> = (&'a str, RGBColor, Vec<(f64, f64)>);
+
 struct Panel<'a> {
     y_desc: &'a str,
-    series: Vec<(&'a str, RGBColor, Vec<(f64, f64)>)>,
+    series: Vec<Series<'a>>,
 }
 
 fn range(panel: &Panel) -> (f64, f64) {
