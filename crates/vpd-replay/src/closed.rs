@@ -8,6 +8,11 @@
 //! nothing is rendered unless the run is recorded. The run ends at the finish line, at a lane
 //! departure (|offset| > 2 m, the row says where) or at a collision with the lead car.
 //!
+//! The tick allocates nothing of its own: the delay queues, the frame and the metrics buffer are
+//! allocated once (a row group is built every 4096 ticks). What allocates is outside the loop's
+//! control: a radar scan (20 Hz, vpd-sim's message), the SQP baselines' QP workspace, and
+//! `--record`'s messages.
+//!
 //! Everything is seeded: the same configuration gives the same rows, timing columns aside (and
 //! with `--latency measured`, whose delays are this machine's compute times).
 
