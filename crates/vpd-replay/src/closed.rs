@@ -8,6 +8,11 @@
 //! nothing is rendered unless the run is recorded. The run ends at the finish line, at a lane
 //! departure (|offset| > 2 m, the row says where) or at a collision with the lead car.
 //!
+//! The tick allocates nothing of its own: the delay queues, the frame and the metrics buffer are
+//! allocated once (a row group is built every 4096 ticks). What allocates is outside the loop's
+//! control: a radar scan (20 Hz, vpd-sim's message), the SQP baselines' QP workspace, and
+//! `--record`'s messages.
+//!
 //! Everything is seeded: the same configuration gives the same rows, timing columns aside (and
 //! with `--latency measured`, whose delays are this machine's compute times).
 
@@ -133,7 +138,7 @@ fn check(cfg: &RunConfig) -> Result<()> {
     if !(cfg.camera_hz >= 1.0 && cfg.camera_hz <= cfg.control_hz) {
         return Err(Error::Config(format!("--camera-hz: expected 1..control rate ({}), got {}", cfg.control_hz, cfg.camera_hz)));
     }
-    if cfg.steer_rate_radps.is_some_and(|r| !(r > 0.0)) || cfg.steer_delay_ms.is_some_and(|d| !(d >= 0.0)) {
+    if cfg.steer_rate_radps.is_some_and(|r| r.is_nan() || r <= 0.0) || cfg.steer_delay_ms.is_some_and(|d| d.is_nan() || d < 0.0) {
         return Err(Error::Config("--steer-rate must be > 0 rad/s and --steer-delay >= 0 ms".into()));
     }
     if cfg.laps == 0 {
