@@ -1,0 +1,245 @@
+//! `vpd bench perception`: frames per second end to end (decode + inference + post-processing)
+//! at batch 1 and 8, per model, beside the paper's Table VI and this machine's roofline (its
+//! measured fp32 matrix-multiply rate through the same ONNX Runtime).
+use crate::camera::Camera;
+use crate::detect::DetectParams;
+use crate::engine::Engine;
+use crate::lanes::{LaneGeometry, LaneParams};
+use crate::render::{render_mask, Road};
+use crate::runtime::{open_session, Model, SessionOptions, INPUT_SIZE};
+use crate::{Error, Result};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// The paper's Table VI (Det + Seg + Pose, RTX 2080 Ti): name, parameters (M), MACs (G), FPS.
+pub const PAPER_TABLE_VI: [(&str, f64, f64, f64); 3] =
+    [("MTUNet_2x", 83.31, 50.55, 23.28), ("MTUNet_1x", 25.50, 13.69, 40.77), ("MTMResUNet", 26.56, 16.95, 27.30)];
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ModelBench {
+    pub name: String,
+    pub path: PathBuf,
+    pub sha256: String,
+    /// MACs per frame from the model's metadata (`vpd.macs`), when present.
+    pub macs_g: Option<f64>,
+    /// End to end: decode + inference + post-processing, frames/s.
+    pub fps_b1: f64,
+    pub fps_b8: f64,
+    /// Inference alone, frames/s.
+    pub inference_fps_b1: f64,
+    pub inference_fps_b8: f64,
+    /// Mean per-frame stage times at batch 8, ms.
+    pub decode_ms: f64,
+    pub postprocess_ms: f64,
+    /// The roofline bound: matmul rate / (2 x MACs).
+    pub roofline_fps: Option<f64>,
+    /// The paper's Table VI for the same architecture (GPU), when it is one of the three.
+    pub paper_fps: Option<f64>,
+    pub paper_macs_g: Option<f64>,
+    pub frames: usize,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Scaling {
+    pub model: String,
+    pub fps_1_thread: f64,
+    pub fps_2_threads: f64,
+    pub speedup: f64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct BenchReport {
+    pub cores: usize,
+    pub threads: usize,
+    /// fp32 matrix multiply (1024 x 1024 x 1024) through ONNX Runtime, GFLOP/s.
+    pub matmul_gflops: f64,
+    pub models: Vec<ModelBench>,
+    /// Post-processing alone on rendered ground-truth masks (DBSCAN, BEV, fit), ms per frame.
+    pub lane_postprocess_ms: f64,
+    pub scaling: Option<Scaling>,
+    pub skipped: Vec<String>,
+}
+
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// (name, ONNX file, paper row name if any).
+    pub models: Vec<(String, PathBuf, Option<String>)>,
+    /// Seconds spent per measurement (at least one window is always run).
+    pub seconds: f64,
+    pub threads: usize,
+    /// Measure 1 vs 2 threads on the first model.
+    pub scaling: bool,
+}
+
+/// Synthetic 228 x 228 road frames (grey asphalt, white ego-lane lines, sky) as JPEG, deterministic.
+pub fn synthetic_frames(n: usize) -> Vec<Vec<u8>> {
+    let cam = Camera::default_front();
+    let s = INPUT_SIZE;
+    let mut mask = vec![0u8; s * s];
+    (0..n)
+        .map(|i| {
+            let road = Road {
+                offset_m: 0.4 * ((i as f64) * 0.3).sin(),
+                heading_rad: 0.02 * ((i as f64) * 0.2).cos(),
+                curvature: 0.02 * ((i as f64) * 0.1).sin(),
+                ..Default::default()
+            };
+            render_mask(&cam, &road, &mut mask);
+            let img = image::RgbImage::from_fn(s as u32, s as u32, |x, y| {
+                let m = mask[y as usize * s + x as usize];
+                let horizon = cam.image_to_ground(x as f64, y as f64).is_none();
+                let noise = ((x * 7 + y * 13 + i as u32 * 3) % 17) as u8;
+                if m > 0 {
+                    image::Rgb([235, 235, 225])
+                } else if horizon {
+                    image::Rgb([140, 170, 210])
+                } else {
+                    image::Rgb([85 + noise, 85 + noise, 90 + noise])
+                }
+            });
+            let mut v = Vec::new();
+            image::codecs::jpeg::JpegEncoder::new_with_quality(&mut v, 90)
+                .encode_image(&img)
+                .expect("JPEG encoding into memory does not fail");
+            v
+        })
+        .collect()
+}
+
+/// fp32 GFLOP/s of a 1024^3 matrix multiply through ONNX Runtime.
+pub fn matmul_gflops(threads: usize) -> Result<f64> {
+    let bytes = include_bytes!("../tests/fixtures/matmul.onnx");
+    let mut s = open_session(bytes, &SessionOptions { intra_threads: threads, optimization: 3 })?;
+    let n = 1024usize;
+    let a: Vec<f32> = (0..n * n).map(|i| ((i % 97) as f32) * 0.01).collect();
+    let run = |s: &mut ort::session::Session| -> Result<f64> {
+        let ta = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice())).map_err(Error::runtime)?;
+        let tb = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice())).map_err(Error::runtime)?;
+        let t = Instant::now();
+        let out = s.run(ort::inputs!["a" => ta, "b" => tb]).map_err(Error::runtime)?;
+        let el = t.elapsed().as_secs_f64();
+        drop(out);
+        Ok(el)
+    };
+    run(&mut s)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..5 {
+        best = best.min(run(&mut s)?);
+    }
+    Ok(2.0 * (n * n * n) as f64 / best / 1e9)
+}
+
+struct Measured {
+    fps: f64,
+    inference_fps: f64,
+    decode_ms: f64,
+    post_ms: f64,
+    frames: usize,
+}
+
+fn measure(model: Model, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Result<Measured> {
+    let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+    let mut eng = Engine::new(model, geom, DetectParams::default(), batch);
+    let window = batch.max(8);
+    let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
+    // Warm-up: the first run pays for ONNX Runtime's allocations and kernel selection.
+    eng.run(&refs[..window.min(refs.len())])?;
+    let t = Instant::now();
+    let (mut n, mut inf, mut dec, mut post) = (0usize, 0.0, 0.0, 0.0);
+    let mut k = 0;
+    while n == 0 || t.elapsed().as_secs_f64() < seconds {
+        let start = (k * window) % refs.len();
+        let end = (start + window).min(refs.len());
+        for r in eng.run(&refs[start..end])? {
+            let r = r.map_err(Error::Runtime)?;
+            inf += r.inference_ms;
+            dec += r.decode_ms;
+            post += r.postprocess_ms;
+            n += 1;
+        }
+        k += 1;
+    }
+    let el = t.elapsed().as_secs_f64();
+    Ok(Measured { fps: n as f64 / el, inference_fps: 1e3 * n as f64 / inf, decode_ms: dec / n as f64, post_ms: post / n as f64, frames: n })
+}
+
+pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport> {
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = if opts.threads == 0 { cores } else { opts.threads };
+    let session = SessionOptions { intra_threads: threads, optimization: 3 };
+    log("matmul roofline");
+    let gflops = matmul_gflops(threads)?;
+    let frames = synthetic_frames(64);
+    // Post-processing alone on ground-truth masks.
+    let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+    let mut scratch = crate::lanes::LaneScratch::new(&geom.params);
+    let masks: Vec<Vec<u8>> = (0..64)
+        .map(|i| {
+            let mut m = vec![0u8; INPUT_SIZE * INPUT_SIZE];
+            let road = Road { offset_m: 0.3 * (i as f64 * 0.4).sin(), curvature: 0.03 * (i as f64 * 0.1).sin(), ..Default::default() };
+            render_mask(&geom.camera, &road, &mut m);
+            m
+        })
+        .collect();
+    let t = Instant::now();
+    let reps = 20;
+    for _ in 0..reps {
+        for m in &masks {
+            std::hint::black_box(crate::lanes::process_mask(&geom, &mut scratch, m));
+        }
+    }
+    let lane_postprocess_ms = t.elapsed().as_secs_f64() * 1e3 / (reps * masks.len()) as f64;
+
+    let mut models = Vec::new();
+    let mut skipped = Vec::new();
+    for (name, path, paper) in &opts.models {
+        if !path.exists() {
+            skipped.push(format!("{name}: {} not found", path.display()));
+            continue;
+        }
+        log(&format!("{name}: batch 1"));
+        let m1 = measure(Model::load(path, &session)?, &frames, 1, opts.seconds)?;
+        log(&format!("{name}: batch 8"));
+        let model = Model::load(path, &session)?;
+        let sha = model.sha256().to_string();
+        let macs_g = macs_of(path).map(|m| m / 1e9);
+        let m8 = measure(model, &frames, 8, opts.seconds)?;
+        let row = paper.as_deref().and_then(|p| PAPER_TABLE_VI.iter().find(|r| r.0 == p));
+        models.push(ModelBench {
+            name: name.clone(),
+            path: path.clone(),
+            sha256: sha,
+            macs_g,
+            fps_b1: m1.fps,
+            fps_b8: m8.fps,
+            inference_fps_b1: m1.inference_fps,
+            inference_fps_b8: m8.inference_fps,
+            decode_ms: m8.decode_ms,
+            postprocess_ms: m8.post_ms,
+            roofline_fps: macs_g.map(|g| gflops / (2.0 * g)),
+            paper_fps: row.map(|r| r.3),
+            paper_macs_g: row.map(|r| r.2),
+            frames: m1.frames + m8.frames,
+        });
+    }
+    let scaling = match (opts.scaling, opts.models.iter().find(|m| m.1.exists())) {
+        (true, Some((name, path, _))) => {
+            let mut fps = [0.0; 2];
+            for (i, t) in [1usize, 2].into_iter().enumerate() {
+                log(&format!("{name}: {t} thread(s)"));
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(Error::runtime)?;
+                let model = Model::load(path, &SessionOptions { intra_threads: t, optimization: 3 })?;
+                fps[i] = pool.install(|| measure(model, &frames, 8, opts.seconds))?.fps;
+            }
+            Some(Scaling { model: name.clone(), fps_1_thread: fps[0], fps_2_threads: fps[1], speedup: fps[1] / fps[0] })
+        }
+        _ => None,
+    };
+    Ok(BenchReport { cores, threads, matmul_gflops: gflops, models, lane_postprocess_ms, scaling, skipped })
+}
+
+/// `vpd.macs` from the model's metadata (written by training/export.py).
+fn macs_of(path: &std::path::Path) -> Option<f64> {
+    let m = Model::load(path, &SessionOptions { intra_threads: 1, optimization: 0 }).ok()?;
+    m.metadata("vpd.macs").and_then(|v| v.trim().parse().ok())
+}
