@@ -1,0 +1,394 @@
+"""Writes the notebooks of this folder from the cells below, with no outputs.
+
+    python notebooks/make_notebooks.py          # rewrite notebooks/*.ipynb
+    python notebooks/make_notebooks.py --check  # exit 1 when a committed notebook differs
+
+Edit the cells here, not the .ipynb files: the test (tests/python/test_notebooks.py) checks that the
+committed notebooks are exactly what this script writes, carry no outputs, and run.
+"""
+from __future__ import annotations
+
+import pathlib
+import sys
+import textwrap
+
+import nbformat
+
+HERE = pathlib.Path(__file__).resolve().parent
+
+
+def md(text: str):
+    return ("markdown", text)
+
+
+def code(text: str):
+    return ("code", text)
+
+
+# Shared by every notebook: where the data is. Each notebook stays self-contained (a user can copy
+# one out), so this is pasted into each rather than imported.
+SETUP = '''
+import json
+import os
+import pathlib
+
+import matplotlib.pyplot as plt
+import polars as pl
+
+pl.Config.set_tbl_rows(40)
+pl.Config.set_tbl_cols(20)
+pl.Config.set_fmt_str_lengths(80)
+pl.Config.set_tbl_width_chars(200)
+
+
+def repo_root() -> pathlib.Path:
+    """The vpd checkout this notebook lives in (for the defaults below)."""
+    here = pathlib.Path.cwd().resolve()
+    for p in [here, *here.parents]:
+        if (p / "Cargo.toml").exists() and (p / "notebooks").is_dir():
+            return p
+    return here
+
+
+ROOT = repo_root()
+'''
+
+SWEEP_SETUP = '''
+# The sweep to read: VPD_SWEEP_DIR, else out/sweep of the checkout (made by docs/polars.md's demo).
+SWEEP = pathlib.Path(os.environ.get("VPD_SWEEP_DIR", ROOT / "out" / "sweep"))
+# The Hive partitions `vpd sweep` writes; giving their types keeps `speed=76` and `speed=80.5`
+# one Float64 column and `latency=fixed-20` a string.
+HIVE = {"controller": pl.String, "track": pl.String, "speed": pl.Float64, "latency": pl.String, "perception": pl.String}
+KEYS = list(HIVE)
+CONTROLLER_ORDER = ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp", "stanley"]
+assert SWEEP.is_dir(), f"no sweep at {SWEEP}: set VPD_SWEEP_DIR or run the demo in docs/polars.md"
+
+frames = pl.scan_parquet(str(SWEEP / "**" / "*.parquet"), hive_partitioning=True, hive_schema=HIVE)
+
+
+def run_table(root: pathlib.Path) -> pl.DataFrame:
+    """One row per run: its partition, configuration and outcome, from each file's footer."""
+    rows = []
+    for path in sorted(root.glob("**/*.parquet")):
+        meta = pl.read_parquet_metadata(path)
+        part = dict(p.split("=", 1) for p in path.relative_to(root).parent.parts if "=" in p)
+        config = json.loads(meta.get("vpd.config", "{}"))
+        outcome = json.loads(meta.get("vpd.outcome", "null")) or {}
+        rows.append({
+            **{k: part.get(k) for k in KEYS},
+            "scenario": config.get("scenario", "free"),
+            "seed": config.get("seed"),
+            "end": outcome.get("end"),
+            "end_s_m": outcome.get("s_m"),
+            "end_offset_m": outcome.get("offset_m"),
+            "vpd_version": meta.get("vpd.version"),
+            "standin": "vpd.standin" in meta,
+            "path": str(path.relative_to(root)),
+        })
+    return pl.DataFrame(rows).with_columns(pl.col("speed").cast(pl.Float64))
+
+
+runs = run_table(SWEEP)
+if runs["standin"].any():
+    print("NOTE: this sweep is the test's STAND-IN data (toy dynamics), not vpd results.")
+runs
+'''
+
+
+CONTROLLERS = [
+    md("""
+# Controllers: a sweep read with Polars
+
+This notebook reads a `vpd sweep` folder, compares the controllers as the paper's Table VIII does,
+draws heading and offset against distance, and looks at where and why the car left the lane.
+
+A sweep is a Hive-partitioned folder, `controller=…/track=…/speed=…/latency=…/perception=…/part-0.parquet`,
+one file per closed-loop run with one row per control tick (150 Hz). The columns and their units are in
+[crates/vpd-replay/SCHEMA.md](../crates/vpd-replay/SCHEMA.md). Point the notebook at your own sweep with
+`VPD_SWEEP_DIR=/path/to/sweep`.
+"""),
+    code(SETUP + SWEEP_SETUP),
+    md("""
+## The table, lazily
+
+`scan_parquet` reads nothing yet: it plans. The partition values become columns, so one query covers every run.
+Only the columns a query names are read from disk.
+"""),
+    code('''
+print(frames.collect_schema().len(), "columns")
+frames.group_by(KEYS).agg(ticks=pl.len(), distance_m=pl.col("s_m").max(), t_s=pl.col("t_s").max()).sort(KEYS).collect()
+'''),
+    md("""
+## Table VIII: lane keeping
+
+The paper's MAE is the error of the true trajectory from its reference: |heading| and |offset| from the lane
+centre, over the whole run (the truth comes from the synthetic world's ground truth; where a run has none, the
+estimate stands in, as `vpd report` does). A run that left the lane is marked, as the paper's "-".
+"""),
+    code('''
+# The paper's Table VIII, lane keeping: heading MAE (rad), offset MAE (m); null where the car left the lane.
+paper = pl.DataFrame(
+    [
+        ("track-a", 76.0, "vpc-cilqr", 0.0086, 0.0980), ("track-a", 76.0, "cilqr", 0.0083, 0.1058),
+        ("track-a", 76.0, "vpc-sqp", 0.0122, 0.1071), ("track-a", 76.0, "sqp", 0.0118, 0.1187),
+        ("track-a", 80.0, "vpc-cilqr", 0.0099, 0.1091), ("track-a", 80.0, "cilqr", 0.0098, 0.1097),
+        ("track-a", 80.0, "vpc-sqp", None, None), ("track-a", 80.0, "sqp", None, None),
+        ("track-b", 50.0, "vpc-cilqr", 0.0079, 0.0748), ("track-b", 50.0, "cilqr", 0.0074, 0.0775),
+        ("track-b", 50.0, "vpc-sqp", 0.0099, 0.1286), ("track-b", 50.0, "sqp", 0.0121, 0.1470),
+        ("track-b", 60.0, "vpc-cilqr", 0.0078, 0.0779), ("track-b", 60.0, "cilqr", 0.0079, 0.0783),
+        ("track-b", 60.0, "vpc-sqp", 0.0099, 0.1083), ("track-b", 60.0, "sqp", 0.0112, 0.1147),
+    ],
+    schema={"track": pl.String, "speed": pl.Float64, "controller": pl.String, "paper_heading_mae": pl.Float64, "paper_offset_mae": pl.Float64},
+    orient="row",
+)
+
+lane_keeping = (
+    frames.join(runs.lazy().select(*KEYS, "scenario", "end", "end_s_m"), on=KEYS)
+    .filter(pl.col("scenario") == "free")
+    .group_by(KEYS)
+    .agg(
+        heading_mae=pl.coalesce("true_heading_rad", "est_heading_rad").abs().mean(),
+        offset_mae=pl.coalesce("true_offset_m", "est_offset_m").abs().mean(),
+        max_abs_offset=pl.coalesce("true_offset_m", "est_offset_m").abs().max(),
+        ground_truth=pl.col("true_offset_m").is_not_null().all(),
+        end=pl.col("end").first(),
+        end_s_m=pl.col("end_s_m").first(),
+    )
+    .join(paper.lazy(), on=["track", "speed", "controller"], how="left")
+    .with_columns(order=pl.col("controller").replace_strict(CONTROLLER_ORDER, list(range(len(CONTROLLER_ORDER))), default=99))
+    .sort("latency", "perception", "track", "speed", "order")
+    .drop("order")
+    .collect()
+)
+lane_keeping
+'''),
+    md("""
+The same numbers laid out as the paper prints them: one row per track and speed, a column per controller,
+`heading / offset`, and `-` where the car left the lane.
+"""),
+    code('''
+def cell(heading, offset, end):
+    return "-" if end == "departure" else f"{heading:.4f} / {offset:.4f}"
+
+
+table_viii = (
+    lane_keeping.with_columns(
+        value=pl.struct("heading_mae", "offset_mae", "end").map_elements(
+            lambda r: cell(r["heading_mae"], r["offset_mae"], r["end"]), return_dtype=pl.String
+        )
+    )
+    .pivot(on="controller", index=["latency", "perception", "track", "speed"], values="value")
+    .sort("latency", "perception", "track", "speed")
+)
+present = [c for c in CONTROLLER_ORDER if c in table_viii.columns]
+table_viii.select("latency", "perception", "track", "speed", *present, *[c for c in table_viii.columns if c not in present and c not in ("latency", "perception", "track", "speed")])
+'''),
+    md("""
+### Car following
+
+For car-following runs (`--scenario car-following`) the paper reports the MAE of speed against the lead car's
+and of the gap against the reference gap D_r = 11 m (Table VII), over 1150-1550 m of track B (Table VIII, note a).
+"""),
+    code('''
+REF_GAP_M, WINDOW = 11.0, (1150.0, 1550.0)
+car_following = (
+    frames.join(runs.lazy().select(*KEYS, "scenario"), on=KEYS)
+    .filter((pl.col("scenario") == "car-following") & pl.col("s_m").is_between(*WINDOW))
+    .group_by(KEYS)
+    .agg(
+        speed_mae=(pl.col("speed_mps") - pl.coalesce("lead_speed_mps", "radar_lead_speed_mps")).abs().mean(),
+        gap_mae=(pl.coalesce("lead_gap_m", "radar_gap_m") - REF_GAP_M).abs().mean(),
+        ticks=pl.len(),
+    )
+    .sort(KEYS)
+    .collect()
+)
+paper_cf = {"cilqr": (0.1971, 0.4201), "sqp": (0.2629, 0.4930)}
+if car_following.is_empty():
+    print("no car-following runs in this sweep (vpd sweep --scenario car-following --tracks track-b makes them)")
+else:
+    print("paper, track B: longitudinal CILQR v MAE 0.1971 m/s, D MAE 0.4201 m; SQP 0.2629, 0.4930")
+car_following
+'''),
+    md("""
+## Heading and offset against distance
+
+One figure per track, speed and latency profile, a line per controller, as the paper's Figs. 10-13. The table
+has 150 rows a second; the camera-frame rows (`new_frame`, 30 Hz) are plenty for a plot. A cross marks where a
+run left the lane.
+"""),
+    code('''
+trace = (
+    frames.filter(pl.col("new_frame") | pl.col("departed"))
+    .select(*KEYS, "s_m", heading=pl.coalesce("true_heading_rad", "est_heading_rad"), offset=pl.coalesce("true_offset_m", "est_offset_m"), departed="departed")
+    .sort(*KEYS, "s_m")
+    .collect()
+)
+groups = trace.select("track", "speed", "latency", "perception").unique().sort("track", "speed", "latency", "perception")
+for track, speed, latency, perception in groups.iter_rows():
+    g = trace.filter((pl.col("track") == track) & (pl.col("speed") == speed) & (pl.col("latency") == latency) & (pl.col("perception") == perception))
+    fig, (ax_h, ax_o) = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+    for ctl in [c for c in CONTROLLER_ORDER if c in g["controller"].unique()] + sorted(set(g["controller"]) - set(CONTROLLER_ORDER)):
+        r = g.filter(pl.col("controller") == ctl)
+        line, = ax_h.plot(r["s_m"], r["heading"], lw=0.8, label=ctl)
+        ax_o.plot(r["s_m"], r["offset"], lw=0.8, color=line.get_color())
+        d = r.filter(pl.col("departed"))
+        ax_o.plot(d["s_m"], d["offset"], "x", color=line.get_color(), ms=10)
+    ax_h.set_ylabel("heading (rad)")
+    ax_o.set_ylabel("offset (m)")
+    ax_o.set_xlabel("distance (m)")
+    ax_o.axhline(2.0, color="grey", ls=":", lw=0.8)
+    ax_o.axhline(-2.0, color="grey", ls=":", lw=0.8)
+    ax_h.legend(ncol=5, fontsize=8)
+    ax_h.set_title(f"{track}, {speed:g} km/h, latency {latency}, perception {perception}")
+    fig.tight_layout()
+    plt.show()
+'''),
+    md("""
+## Where and why the car left the lane
+
+A run ends at the first tick with |true offset| > 2 m (`departed`); its footer's `vpd.outcome` says where. For
+each departure we look at the seconds before it and ask the usual questions:
+
+- **Curve or straight?** The road curvature at the car, and the lateral acceleration the curve asks for, v²κ.
+- **Ran wide?** Offset to the outside of the curve (offset positive left, curvature positive for a left turn:
+  outside means their signs differ), the sign of too little steering.
+- **Steering saturated?** The share of ticks with |steer_cmd| at its limit of 1.
+- **Oscillating?** Sign changes of the offset: the loop's delay or gains, not the curve.
+- **Perception?** The error of the offset the controllers were given against the truth.
+- **Latency:** the delay from camera frame to actuator the run used.
+"""),
+    code('''
+LOOKBACK_S = 3.0
+departures = runs.filter(pl.col("end") == "departure").select(*KEYS, "end_s_m")
+if departures.is_empty():
+    print("no run left the lane in this sweep")
+
+before = (
+    frames.join(departures.lazy(), on=KEYS)
+    .with_columns(t_end=pl.col("t_s").max().over(KEYS))
+    .filter(pl.col("t_s") >= pl.col("t_end") - LOOKBACK_S)
+    .collect()
+)
+why = (
+    before.group_by(KEYS)
+    .agg(
+        at_s_m=pl.col("s_m").max(),
+        offset_m=pl.col("true_offset_m").last(),
+        curvature=pl.col("true_curvature_0").last(),
+        lat_accel_demand=(pl.col("speed_mps") ** 2 * pl.col("true_curvature_0")).abs().last(),
+        outside=(pl.col("true_offset_m").last().sign() != pl.col("true_curvature_0").last().sign())
+        & (pl.col("true_curvature_0").last().abs() > 1e-3),
+        saturated_share=(pl.col("steer_cmd").abs() >= 0.999).mean(),
+        offset_sign_changes=(pl.col("true_offset_m").sign().diff().fill_null(0) != 0).sum(),
+        perception_offset_err=(pl.col("est_offset_m") - pl.col("true_offset_m")).abs().mean(),
+        lat_latency_ms=pl.col("lat_latency_ms").mean(),
+    )
+    .sort(KEYS)
+)
+
+
+def diagnose(r) -> str:
+    reasons = []
+    if r["outside"]:
+        reasons.append(f"ran wide in a curve (kappa {r['curvature']:.4f} 1/m, v^2 kappa {r['lat_accel_demand']:.1f} m/s^2)")
+    if r["saturated_share"] > 0.2:
+        reasons.append(f"steering saturated {100 * r['saturated_share']:.0f}% of the last {LOOKBACK_S:g} s")
+    if r["offset_sign_changes"] >= 4:
+        reasons.append(f"oscillating ({r['offset_sign_changes']} sign changes)")
+    if r["perception_offset_err"] > 0.3:
+        reasons.append(f"perception offset error {r['perception_offset_err']:.2f} m")
+    return "; ".join(reasons) or "drifted out (none of the checks above)"
+
+
+why = why.with_columns(why=pl.struct(why.columns).map_elements(diagnose, return_dtype=pl.String)) if not why.is_empty() else why
+why
+'''),
+    md("""
+Where on the track: the curvature profile (from the runs' ground truth) with the departures marked, and the last
+seconds of each departed run: offset true and as given to the controllers, and steering asked and applied.
+"""),
+    code('''
+if not departures.is_empty():
+    profile = (
+        frames.filter(pl.col("new_frame"))
+        .group_by("track", (pl.col("s_m") / 5).floor().alias("bin"))
+        .agg(s_m=pl.col("s_m").mean(), curvature=pl.col("true_curvature_0").mean())
+        .sort("track", "s_m")
+        .collect()
+    )
+    for track in why["track"].unique().sort():
+        fig, ax = plt.subplots(figsize=(10, 2.5))
+        p = profile.filter(pl.col("track") == track)
+        ax.plot(p["s_m"], p["curvature"], color="k", lw=0.8)
+        for r in why.filter(pl.col("track") == track).iter_rows(named=True):
+            ax.axvline(r["at_s_m"], color="r", lw=0.8)
+            ax.annotate(f"{r['controller']} {r['speed']:g} km/h {r['latency']}", (r["at_s_m"], 0), rotation=90, fontsize=7, va="bottom")
+        ax.set_xlabel("distance (m)")
+        ax.set_ylabel("curvature (1/m)")
+        ax.set_title(f"{track}: departures")
+        fig.tight_layout()
+        plt.show()
+
+    for key, g in before.sort("t_s").group_by(KEYS, maintain_order=True):
+        fig, (ax_o, ax_s) = plt.subplots(1, 2, figsize=(11, 3))
+        ax_o.plot(g["s_m"], g["true_offset_m"], label="true offset")
+        ax_o.plot(g["s_m"], g["est_offset_m"], lw=0.7, label="given to the controllers")
+        ax_o.set_xlabel("distance (m)")
+        ax_o.set_ylabel("offset (m)")
+        ax_o.legend(fontsize=8)
+        ax_s.plot(g["s_m"], g["steer_cmd"], label="steer_cmd")
+        ax_s.plot(g["s_m"], g["applied_steer_cmd"], label="applied (after latency)")
+        ax_s.plot(g["s_m"], g["vpc_correction"], lw=0.7, label="VPC correction")
+        ax_s.set_xlabel("distance (m)")
+        ax_s.set_ylabel("normalised steering")
+        ax_s.legend(fontsize=8)
+        fig.suptitle(" / ".join(f"{k}={v}" for k, v in zip(KEYS, key)))
+        fig.tight_layout()
+        plt.show()
+'''),
+]
+
+
+NOTEBOOKS = {"controllers.ipynb": CONTROLLERS}
+
+
+def build(cells) -> nbformat.NotebookNode:
+    nb = nbformat.v4.new_notebook()
+    nb.metadata = {
+        "kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
+        "language_info": {"name": "python"},
+    }
+    out = []
+    for i, (kind, text) in enumerate(cells):
+        src = textwrap.dedent(text).strip("\n")
+        c = nbformat.v4.new_markdown_cell(src) if kind == "markdown" else nbformat.v4.new_code_cell(src)
+        c.id = f"cell-{i:02d}"  # stable ids: regenerating changes nothing
+        out.append(c)
+    nb.cells = out
+    return nb
+
+
+def render(cells) -> str:
+    return nbformat.writes(build(cells)) + "\n"
+
+
+def main(argv) -> int:
+    check = "--check" in argv
+    bad = []
+    for name, cells in NOTEBOOKS.items():
+        path = HERE / name
+        text = render(cells)
+        if check:
+            if not path.exists() or path.read_text() != text:
+                bad.append(name)
+        else:
+            path.write_text(text)
+    if bad:
+        print("out of date (run python notebooks/make_notebooks.py):", ", ".join(bad))
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
