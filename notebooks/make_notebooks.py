@@ -350,7 +350,253 @@ if not departures.is_empty():
 ]
 
 
-NOTEBOOKS = {"controllers.ipynb": CONTROLLERS}
+PERCEPTION = [
+    md("""
+# Perception against ground truth
+
+This notebook reads MCAP logs that carry both the model's estimates (`/perception/lanes`, `vpd.LaneEstimate`) and
+the synthetic world's truth (`/ground_truth/state`, `vpd.GroundTruth`), such as `vpd synth` followed by
+`vpd infer`, or a closed-loop `vpd replay --record` run. It decodes them with the official Python `mcap` reader
+and `mcap-protobuf-support` (the schemas travel inside the file: no vpd code is needed), joins them on
+`log_time` with Polars, and breaks the error down by track, road curvature and speed. Last, the worst frames are
+shown with their camera images, read back from the log.
+
+Set `VPD_LOG` to one log, or several separated by `:` (`os.pathsep`); the default is `out/perception.mcap`
+of the checkout.
+"""),
+    code(SETUP + """
+import io
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from PIL import Image
+
+LOGS = [pathlib.Path(p) for p in os.environ.get("VPD_LOG", str(ROOT / "out" / "perception.mcap")).split(os.pathsep) if p]
+for log in LOGS:
+    assert log.is_file(), f"no log at {log}: set VPD_LOG or run the demo in docs/polars.md"
+LOGS
+"""),
+    md("""
+## Decoding the logs
+
+One pass over each log, reading only the three topics we need. `log_time` (ns) is the camera frame's capture
+time: the estimate of a frame and the truth of that frame carry the same one.
+"""),
+    code('''
+GT, LANES, EGO, CAMERA, MASK = "/ground_truth/state", "/perception/lanes", "/ego/state", "/camera/front", "/perception/lane_mask"
+ROAD_TYPES = {0: "unknown", 1: "left", 2: "straight", 3: "right"}
+
+
+def read_log(path: pathlib.Path):
+    gt, lanes, ego = [], [], []
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _schema, channel, message, m in reader.iter_decoded_messages(topics=[GT, LANES, EGO]):
+            t = message.log_time
+            if channel.topic == GT:
+                gt.append({"log_time": t, "track": m.track, "s_m": m.s_m, "true_heading_rad": m.heading_rad,
+                           "true_offset_m": m.offset_m, "true_curvature_0": m.curvature_0,
+                           "true_curvature_10": m.curvature_10, "true_road_type": ROAD_TYPES.get(m.road_type, "unknown"),
+                           "true_speed_mps": m.speed_mps})
+            elif channel.topic == LANES:
+                probs = list(m.road_type_probs)
+                lanes.append({"log_time": t, "valid": m.valid, "est_heading_rad": m.heading_rad,
+                              "est_offset_m": m.offset_m, "est_curvature_0": m.curvature_0,
+                              "est_curvature_10": m.curvature_10,
+                              "est_road_type": ["left", "straight", "right"][int(np.argmax(probs))] if len(probs) == 3 else "unknown",
+                              "inference_ms": m.inference_ms, "postprocess_ms": m.postprocess_ms})
+            else:
+                ego.append({"log_time": t, "speed_mps": m.speed_mps})
+    assert gt, f"{path}: no {GT} (a log from vpd synth or vpd replay --record has it)"
+    assert lanes, f"{path}: no {LANES} (run vpd infer on it first)"
+    return pl.DataFrame(gt), pl.DataFrame(lanes), pl.DataFrame(ego) if ego else None
+
+
+parts = []
+for log in LOGS:
+    gt, lanes, ego = read_log(log)
+    # Every estimate with the truth of its frame: an exact join on log_time.
+    j = lanes.join(gt, on="log_time", how="inner")
+    if ego is not None:
+        j = j.join(ego, on="log_time", how="left")
+    parts.append(j.with_columns(log=pl.lit(log.name)))
+    print(f"{log.name}: {len(lanes)} estimates, {len(gt)} ground-truth states, {len(j)} joined")
+df = pl.concat(parts, how="diagonal_relaxed").sort("log", "log_time")
+df.head()
+'''),
+    md("""
+## Errors
+
+Estimate minus truth, in the topics' conventions (offsets positive left, headings and curvatures positive
+counter-clockwise). The heading comes from the model's pose head on every frame; offset and curvature come from
+the lane fit and mean something only where the estimate is `valid` (two ego-lane lines found); elsewhere the
+fields hold the last valid values, so they are left out of those errors.
+"""),
+    code('''
+df = df.with_columns(
+    speed_kmh=pl.coalesce(*[c for c in ("speed_mps", "true_speed_mps") if c in df.columns]) * 3.6,
+    heading_err=pl.col("est_heading_rad") - pl.col("true_heading_rad"),
+    offset_err=pl.when("valid").then(pl.col("est_offset_m") - pl.col("true_offset_m")),
+    curvature_0_err=pl.when("valid").then(pl.col("est_curvature_0") - pl.col("true_curvature_0")),
+    curvature_10_err=pl.when("valid").then(pl.col("est_curvature_10") - pl.col("true_curvature_10")),
+    road_type_ok=pl.col("est_road_type") == pl.col("true_road_type"),
+)
+
+
+def error_summary(by):
+    return (
+        df.group_by(by)
+        .agg(
+            frames=pl.len(),
+            valid_share=pl.col("valid").mean(),
+            heading_mae=pl.col("heading_err").abs().mean(),
+            heading_bias=pl.col("heading_err").mean(),
+            offset_mae=pl.col("offset_err").abs().mean(),
+            curvature_0_mae=pl.col("curvature_0_err").abs().mean(),
+            curvature_10_mae=pl.col("curvature_10_err").abs().mean(),
+            road_type_accuracy=pl.col("road_type_ok").mean(),
+        )
+        .sort(by)
+    )
+
+
+print("valid estimates:", df["valid"].sum(), "of", len(df))
+error_summary("track")
+'''),
+    md("""
+### By road curvature
+
+Curvature at the car, signed (left turns positive), in bins. Bends are where the lane fit and the heading head
+are tested: a straight road is the easy case.
+"""),
+    code('''
+CURVATURE_BINS = [-0.03, -0.015, -0.005, 0.005, 0.015, 0.03]
+df = df.with_columns(curvature_bin=pl.col("true_curvature_0").cut(CURVATURE_BINS))
+error_summary("curvature_bin")
+'''),
+    md("""
+### By speed
+
+Speed in 10 km/h bins (from /ego/state, else the truth). Faster driving means the 8-frame average of offset and
+curvature spans more road, and so lags the truth more.
+"""),
+    code('''
+df = df.with_columns(speed_bin=((pl.col("speed_kmh") / 10).floor() * 10).cast(pl.Int32))
+error_summary(["track", "speed_bin"])
+'''),
+    code('''
+fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
+for (log,), g in df.group_by("log", maintain_order=True):
+    axes[0].scatter(g["true_curvature_0"], g["heading_err"], s=6, label=log)
+    v = g.filter(pl.col("valid"))
+    axes[1].scatter(v["true_curvature_0"], v["offset_err"], s=6)
+    line, = axes[2].plot(g["s_m"], g["true_heading_rad"], lw=1)
+    axes[2].plot(g["s_m"], g["est_heading_rad"], lw=0.7, ls="--", color=line.get_color())
+axes[0].set(xlabel="true curvature (1/m)", ylabel="heading error (rad)")
+axes[1].set(xlabel="true curvature (1/m)", ylabel="offset error (m), valid frames")
+axes[2].set(xlabel="distance (m)", ylabel="heading (rad): true -, estimate --")
+axes[0].legend(fontsize=7)
+fig.tight_layout()
+plt.show()
+'''),
+    md("""
+## The worst frames
+
+The frames with the largest heading error, and the valid frames with the largest offset error, shown with the
+camera image and the model's lane mask. A second pass over each log decodes only those frames' images, with the
+decoder `mcap-protobuf-support` builds from the schema stored in the file.
+"""),
+    code('''
+WORST = 4
+
+
+def worst_by(frame: pl.DataFrame, err: str) -> pl.DataFrame:
+    """The WORST frames by |err|, at most one per second of each log (neighbours look alike)."""
+    return (
+        frame.with_columns(second=pl.col("log_time") // 1_000_000_000)
+        .sort(pl.col(err).abs(), descending=True)
+        .unique(subset=["log", "second"], keep="first", maintain_order=True)
+        .head(WORST)
+        .with_columns(why=pl.lit(err))
+    )
+
+
+worst = pl.concat([worst_by(df, "heading_err"), worst_by(df.filter(pl.col("valid")), "offset_err")]).unique(
+    subset=["log", "log_time"], keep="first", maintain_order=True
+)
+worst.select("why", "log", "log_time", "track", "s_m", "speed_kmh", "valid", "heading_err", "offset_err", "true_curvature_0")
+'''),
+    code('''
+def read_images(path: pathlib.Path, times: set) -> dict:
+    """(topic, log_time) -> image, for the camera frames and lane masks at `times`, decoding only those."""
+    out, decoders = {}, {}
+    factory = DecoderFactory()
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages(topics=[CAMERA, MASK]):
+            if message.log_time not in times:
+                continue
+            if channel.id not in decoders:
+                decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+            img = decoders[channel.id](message.data)
+            out[(channel.topic, message.log_time)] = Image.open(io.BytesIO(img.data))
+    return out
+
+
+by_log = {log.name: log for log in LOGS}
+rows = list(worst.iter_rows(named=True))
+if rows:
+    images = {name: read_images(by_log[name], {r["log_time"] for r in rows if r["log"] == name}) for name in {r["log"] for r in rows}}
+    fig, axes = plt.subplots(len(rows), 2, figsize=(6, 3 * len(rows)), squeeze=False)
+    for (ax_img, ax_mask), r in zip(axes, rows):
+        im = images[r["log"]]
+        cam, mask = im.get((CAMERA, r["log_time"])), im.get((MASK, r["log_time"]))
+        if cam is not None:
+            ax_img.imshow(cam)
+        if mask is not None:
+            ax_mask.imshow(mask, cmap="gray")
+        off = "-" if r["offset_err"] is None else f"{r['offset_err']:+.2f} m"
+        ax_img.set_title(f"{r['log']} t={r['log_time'] / 1e9:.2f} s, s={r['s_m']:.0f} m\\nheading err {r['heading_err']:+.4f} rad, offset err {off}", fontsize=8)
+        ax_mask.set_title("model lane mask" if mask is not None else "(no /perception/lane_mask)", fontsize=8)
+        for a in (ax_img, ax_mask):
+            a.axis("off")
+    fig.tight_layout()
+    plt.show()
+'''),
+    md("""
+## Perception inside closed-loop runs
+
+A closed-loop sweep records, for every tick, what the controllers were given (`est_*`) beside the truth
+(`true_*`). Where `VPD_SWEEP_DIR` (default `out/sweep`) names a sweep, the same breakdown comes from its
+camera-frame rows (`new_frame`), per perception source (`oracle` is the noise model, `model` is MTUNet).
+"""),
+    code('''
+SWEEP = pathlib.Path(os.environ.get("VPD_SWEEP_DIR", ROOT / "out" / "sweep"))
+HIVE = {"controller": pl.String, "track": pl.String, "speed": pl.Float64, "latency": pl.String, "perception": pl.String}
+closed = None
+if any(SWEEP.glob("**/*.parquet")):
+    closed = (
+        pl.scan_parquet(str(SWEEP / "**" / "*.parquet"), hive_partitioning=True, hive_schema=HIVE)
+        .filter(pl.col("new_frame") & pl.col("true_offset_m").is_not_null())
+        .group_by("perception", "track", "speed")
+        .agg(
+            frames=pl.len(),
+            valid_share=pl.col("perception_valid").mean(),
+            heading_mae=(pl.col("est_heading_rad") - pl.col("true_heading_rad")).abs().mean(),
+            offset_mae=(pl.col("est_offset_m") - pl.col("true_offset_m")).abs().mean(),
+            curvature_10_mae=(pl.col("est_curvature_10") - pl.col("true_curvature_10")).abs().mean(),
+        )
+        .sort("perception", "track", "speed")
+        .collect()
+    )
+else:
+    print(f"no sweep at {SWEEP}")
+closed
+'''),
+]
+
+
+NOTEBOOKS = {"controllers.ipynb": CONTROLLERS, "perception.ipynb": PERCEPTION}
 
 
 def build(cells) -> nbformat.NotebookNode:
