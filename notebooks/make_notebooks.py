@@ -33,6 +33,7 @@ import os
 import pathlib
 
 import matplotlib.pyplot as plt
+import numpy as np
 import polars as pl
 
 pl.Config.set_tbl_rows(40)
@@ -367,7 +368,6 @@ of the checkout.
     code(SETUP + """
 import io
 
-import numpy as np
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from PIL import Image
@@ -596,7 +596,167 @@ closed
 ]
 
 
-NOTEBOOKS = {"controllers.ipynb": CONTROLLERS, "perception.ipynb": PERCEPTION}
+LATENCY = [
+    md("""
+# Latency: solve times and what the delay costs
+
+Two questions about a sweep: how long do the controllers take to solve (the paper's Table IX), and how does the
+delay from camera frame to actuator relate to how well the car keeps its lane.
+
+The `*_time_us` and `*_ms` timing columns are wall-clock times of this machine
+([SCHEMA.md](../crates/vpd-replay/SCHEMA.md) marks them *timing*): they vary from run to run and with the load
+on the machine, so compare distributions, not single numbers. `lat_latency_ms`, the delay the run applied to the
+steering, is not a measurement unless the sweep used `--latency measured`: under `paper` it is Table IX's sum
+(MTUNet 24.52 ms + VPC 15.56 ms + the solver), under `fixed:MS` it is MS.
+"""),
+    code(SETUP + SWEEP_SETUP),
+    md("""
+## Solve-time distributions per controller
+
+Lateral solves run every control tick (Stanley has no solver and shows its closed-form time); longitudinal
+solves only while following a lead car. Percentiles beside the paper's averages (Table IX).
+"""),
+    code('''
+TABLE_IX_MS = pl.DataFrame(
+    {
+        "controller": ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp"],
+        "paper_lateral_ms": [0.58, 0.58, 9.70, 9.70],
+        "paper_longitudinal_ms": [0.65, 0.65, 14.01, 14.01],
+        "paper_vpc_ms": [15.56, None, 15.56, None],
+    }
+)
+lateral = frames.filter((pl.col("lat_iterations") > 0) | (pl.col("lat_solve_time_us") > 0)).select(
+    "controller", "track", "speed", "latency", ms=pl.col("lat_solve_time_us") / 1e3, iterations="lat_iterations"
+)
+
+
+def percentiles(lf: pl.LazyFrame, by="controller") -> pl.DataFrame:
+    return (
+        lf.group_by(by)
+        .agg(
+            solves=pl.len(),
+            mean_ms=pl.col("ms").mean(),
+            p50_ms=pl.col("ms").quantile(0.50),
+            p90_ms=pl.col("ms").quantile(0.90),
+            p99_ms=pl.col("ms").quantile(0.99),
+            max_ms=pl.col("ms").max(),
+            mean_iterations=pl.col("iterations").mean(),
+        )
+        .sort(by)
+        .collect()
+    )
+
+
+lateral_table = percentiles(lateral).join(TABLE_IX_MS.select("controller", "paper_lateral_ms", "paper_vpc_ms"), on="controller", how="left")
+lateral_table
+'''),
+    code('''
+longitudinal = frames.filter(pl.col("following")).select(
+    "controller", "track", "speed", "latency", ms=pl.col("lon_solve_time_us") / 1e3, iterations="lon_iterations"
+)
+longitudinal_table = percentiles(longitudinal)
+if longitudinal_table.is_empty():
+    print("no car-following ticks in this sweep: the longitudinal planner did not run")
+else:
+    longitudinal_table = longitudinal_table.join(TABLE_IX_MS.select("controller", "paper_longitudinal_ms"), on="controller", how="left")
+longitudinal_table
+'''),
+    md("""
+Histograms on a log scale (CILQR and SQP differ by an order of magnitude) and the empirical CDF, which shows
+the tail a real-time budget has to cover.
+"""),
+    code('''
+lat = lateral.collect()
+controllers = [c for c in CONTROLLER_ORDER if c in lat["controller"].unique()] + sorted(set(lat["controller"]) - set(CONTROLLER_ORDER))
+fig, (ax_h, ax_c) = plt.subplots(1, 2, figsize=(12, 3.5))
+positive = lat.filter(pl.col("ms") > 0)
+if not positive.is_empty():
+    bins = np.logspace(np.log10(positive["ms"].min()), np.log10(positive["ms"].max()) + 1e-9, 60)
+    for ctl in controllers:
+        ms = positive.filter(pl.col("controller") == ctl)["ms"].to_numpy()
+        ax_h.hist(ms, bins=bins, histtype="step", label=ctl)
+        x = np.sort(ms)
+        ax_c.plot(x, np.arange(1, len(x) + 1) / len(x), label=ctl)
+ax_h.set(xscale="log", xlabel="lateral solve time (ms)", ylabel="solves")
+ax_c.set(xscale="log", xlabel="lateral solve time (ms)", ylabel="share of solves at or below")
+ax_c.axhline(0.99, color="grey", ls=":", lw=0.8)
+ax_h.legend(fontsize=8)
+fig.tight_layout()
+plt.show()
+'''),
+    md("""
+### Per camera frame: perception and rendering
+
+Perception times are per camera frame, so they come from the rows where a new frame arrived (`new_frame`).
+Oracle perception has no inference (its time is the noise model's); `model` runs MTUNet.
+"""),
+    code('''
+frames.filter(pl.col("new_frame")).group_by("perception", "controller").agg(
+    frames=pl.len(),
+    inference_ms=pl.col("inference_ms").mean(),
+    postprocess_ms=pl.col("postprocess_ms").mean(),
+    perception_ms=pl.col("perception_time_ms").mean(),
+    render_ms=pl.col("render_time_ms").mean(),
+    control_step_ms=(pl.col("control_time_us") / 1e3).mean(),
+).sort("perception", "controller").collect()
+'''),
+    md("""
+## Latency profile against tracking error
+
+One point per run: the mean delay from camera frame to steering actuator (`lat_latency_ms`) against the offset
+and heading MAE. Runs that left the lane are drawn hollow: their MAE covers only the distance they drove.
+A sweep over `--latency paper,fixed:20,fixed:60,...` draws each controller's line.
+"""),
+    code('''
+per_run = (
+    frames.group_by(KEYS)
+    .agg(
+        lat_latency_ms=pl.col("lat_latency_ms").mean(),
+        lat_solve_p99_ms=(pl.col("lat_solve_time_us") / 1e3).quantile(0.99),
+        offset_mae=pl.coalesce("true_offset_m", "est_offset_m").abs().mean(),
+        heading_mae=pl.coalesce("true_heading_rad", "est_heading_rad").abs().mean(),
+        distance_m=pl.col("s_m").max(),
+    )
+    .join(runs.lazy().select(*KEYS, "end"), on=KEYS)
+    .sort("controller", "track", "speed", "lat_latency_ms")
+    .collect()
+)
+per_run
+'''),
+    code('''
+fig, (ax_o, ax_h) = plt.subplots(1, 2, figsize=(12, 3.8))
+for ctl in controllers:
+    r = per_run.filter(pl.col("controller") == ctl)
+    if r.is_empty():
+        continue
+    for (track, speed), g in r.group_by("track", "speed", maintain_order=True):
+        g = g.sort("lat_latency_ms")
+        line, = ax_o.plot(g["lat_latency_ms"], g["offset_mae"], "-", lw=0.8, label=f"{ctl} {track} {speed:g} km/h")
+        ax_h.plot(g["lat_latency_ms"], g["heading_mae"], "-", lw=0.8, color=line.get_color())
+        for ax, col in ((ax_o, "offset_mae"), (ax_h, "heading_mae")):
+            done = g.filter(pl.col("end") != "departure")
+            gone = g.filter(pl.col("end") == "departure")
+            ax.plot(done["lat_latency_ms"], done[col], "o", color=line.get_color())
+            ax.plot(gone["lat_latency_ms"], gone[col], "o", mfc="none", color=line.get_color())
+ax_o.set(xlabel="camera-to-steering latency (ms)", ylabel="offset MAE (m)")
+ax_h.set(xlabel="camera-to-steering latency (ms)", ylabel="heading MAE (rad)")
+ax_o.legend(fontsize=7)
+fig.tight_layout()
+plt.show()
+'''),
+    md("""
+Within a run, the same question tick by tick: the offset error in bins of the delay the tick's command met
+(interesting under `--latency measured`, where the delay varies with the compute time of each frame).
+"""),
+    code('''
+frames.with_columns(latency_bin=(pl.col("lat_latency_ms") / 5).floor() * 5).group_by("controller", "latency_bin").agg(
+    ticks=pl.len(), abs_offset_m=pl.coalesce("true_offset_m", "est_offset_m").abs().mean()
+).sort("controller", "latency_bin").collect()
+'''),
+]
+
+
+NOTEBOOKS = {"controllers.ipynb": CONTROLLERS, "perception.ipynb": PERCEPTION, "latency.ipynb": LATENCY}
 
 
 def build(cells) -> nbformat.NotebookNode:
