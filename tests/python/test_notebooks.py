@@ -135,3 +135,18 @@ def test_perception_notebook_runs(perception_logs, sweep_dir):
         m = re.search(rf"{re.escape(log.name)}: (\d+) estimates, (\d+) ground-truth states, (\d+) joined", text)
         assert m and int(m.group(3)) > 0 and m.group(1) == m.group(3), text
     assert len(outputs(nb, "image/png")) >= 2, "perception.ipynb drew no worst frames"
+
+
+def test_docs_polars_snippets_run(sweep_dir, perception_logs, tmp_path):
+    """docs/polars.md's Python snippets, pasted in order, run against out/sweep and out/perception.mcap."""
+    text = (ROOT / "docs" / "polars.md").read_text()
+    snippets = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+    assert len(snippets) >= 5
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "sweep").symlink_to(sweep_dir)
+    (tmp_path / "out" / "perception.mcap").symlink_to(perception_logs[0])
+    script = tmp_path / "snippets.py"
+    script.write_text("\n\n".join(snippets))
+    p = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True)
+    assert p.returncode == 0, f"docs/polars.md snippets failed:\n{p.stderr}"
+    assert "ticks" in p.stdout and "heading_mae" in p.stdout, p.stdout
