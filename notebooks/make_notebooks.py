@@ -348,6 +348,21 @@ if not departures.is_empty():
         fig.tight_layout()
         plt.show()
 '''),
+    md("""
+## Saving the tables
+
+When `VPD_NOTEBOOK_OUT` names a folder, the tables above are written there as Parquet, for other tools (the
+test compares them with `vpd report`).
+"""),
+    code('''
+SAVE = os.environ.get("VPD_NOTEBOOK_OUT")
+if SAVE:
+    pathlib.Path(SAVE).mkdir(parents=True, exist_ok=True)
+    lane_keeping.write_parquet(pathlib.Path(SAVE) / "controllers_lane_keeping.parquet")
+    car_following.write_parquet(pathlib.Path(SAVE) / "controllers_car_following.parquet")
+    why.write_parquet(pathlib.Path(SAVE) / "controllers_departures.parquet")
+    print("wrote", sorted(p.name for p in pathlib.Path(SAVE).glob("controllers_*")))
+'''),
 ]
 
 
@@ -593,6 +608,21 @@ else:
     print(f"no sweep at {SWEEP}")
 closed
 '''),
+    md("""
+## Saving the tables
+
+When `VPD_NOTEBOOK_OUT` names a folder, the tables above are written there as Parquet, for other tools (the
+test compares them with `vpd report`).
+"""),
+    code('''
+SAVE = os.environ.get("VPD_NOTEBOOK_OUT")
+if SAVE:
+    pathlib.Path(SAVE).mkdir(parents=True, exist_ok=True)
+    for by in ["track", "curvature_bin", ["track", "speed_bin"]]:
+        name = by if isinstance(by, str) else "_".join(by)
+        error_summary(by).with_columns(pl.selectors.categorical().cast(pl.String)).write_parquet(pathlib.Path(SAVE) / f"perception_by_{name}.parquet")
+    print("wrote", sorted(p.name for p in pathlib.Path(SAVE).glob("perception_*")))
+'''),
 ]
 
 
@@ -752,6 +782,20 @@ Within a run, the same question tick by tick: the offset error in bins of the de
 frames.with_columns(latency_bin=(pl.col("lat_latency_ms") / 5).floor() * 5).group_by("controller", "latency_bin").agg(
     ticks=pl.len(), abs_offset_m=pl.coalesce("true_offset_m", "est_offset_m").abs().mean()
 ).sort("controller", "latency_bin").collect()
+'''),
+    md("""
+## Saving the tables
+
+When `VPD_NOTEBOOK_OUT` names a folder, the tables above are written there as Parquet, for other tools (the
+test compares them with `vpd report`).
+"""),
+    code('''
+SAVE = os.environ.get("VPD_NOTEBOOK_OUT")
+if SAVE:
+    pathlib.Path(SAVE).mkdir(parents=True, exist_ok=True)
+    lateral_table.write_parquet(pathlib.Path(SAVE) / "latency_lateral.parquet")
+    per_run.write_parquet(pathlib.Path(SAVE) / "latency_per_run.parquet")
+    print("wrote", sorted(p.name for p in pathlib.Path(SAVE).glob("latency_*")))
 '''),
 ]
 

@@ -115,12 +115,54 @@ def outputs(nb, kind):
     return [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == kind or kind in o.get("data", {})]
 
 
-def test_controllers_notebook_runs(sweep_dir):
-    nb = execute("controllers.ipynb", {"VPD_SWEEP_DIR": sweep_dir, "MPLBACKEND": INLINE})
+def partition(path, root):
+    return dict(p.split("=", 1) for p in path.relative_to(root).parent.parts)
+
+
+def test_controllers_notebook_runs(sweep_dir, tmp_path):
+    nb = execute("controllers.ipynb", {"VPD_SWEEP_DIR": sweep_dir, "MPLBACKEND": INLINE, "VPD_NOTEBOOK_OUT": tmp_path})
     assert outputs(nb, "image/png"), "controllers.ipynb drew no figure"
     text = "\n".join(o["data"].get("text/plain", "") for o in outputs(nb, "execute_result"))
     for ctl in {p.name.split("=", 1)[1] for p in sweep_dir.glob("controller=*")}:
         assert ctl in text, f"{ctl} missing from the notebook's tables"
+
+    # The notebook's Table VIII against the same numbers computed here, file by file, without Polars.
+    import numpy as np
+    import polars as pl
+    import pyarrow.parquet as pq
+
+    table = pl.read_parquet(tmp_path / "controllers_lane_keeping.parquet")
+    files = sorted(sweep_dir.glob("**/part-0.parquet"))
+    assert len(table) == len(files)
+    for f in files:
+        part = partition(f, sweep_dir)
+        t = pq.read_table(f, columns=["true_heading_rad", "true_offset_m"])
+        row = table.filter(
+            (pl.col("controller") == part["controller"]) & (pl.col("track") == part["track"])
+            & (pl.col("speed") == float(part["speed"])) & (pl.col("latency") == part["latency"])
+            & (pl.col("perception") == part["perception"])
+        )
+        assert len(row) == 1, part
+        assert np.isclose(row["offset_mae"][0], np.nanmean(np.abs(t["true_offset_m"].to_numpy(zero_copy_only=False))), rtol=1e-9), part
+        assert np.isclose(row["heading_mae"][0], np.nanmean(np.abs(t["true_heading_rad"].to_numpy(zero_copy_only=False))), rtol=1e-9), part
+        end = json.loads(pq.read_schema(f).metadata[b"vpd.outcome"])["end"]
+        assert row["end"][0] == end, part
+
+    # And against vpd's own summary, where the binary has `vpd report`.
+    if has_subcommand("report"):
+        p = subprocess.run([vpd_bin(), "-q", "report", str(sweep_dir), "--json"], capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+        report = json.loads(p.stdout)
+        lk = [r for r in report["accuracy"] if r["maneuver"] == "lane-keeping"]
+        assert len(lk) == len(table)
+        for r in lk:
+            mine = table.filter(
+                (pl.col("controller") == r["controller"]) & (pl.col("track") == r["track"])
+                & (pl.col("speed") == r["speed_kmh"]) & (pl.col("perception") == r["perception"])
+                & (pl.col("latency") == r["latency"].replace(":", "-"))
+            )
+            assert len(mine) == 1, r
+            assert np.isclose(mine["heading_mae"][0], r["mae_a"]) and np.isclose(mine["offset_mae"][0], r["mae_b"]), r
 
 
 def test_latency_notebook_runs(sweep_dir):
