@@ -400,6 +400,7 @@ time: the estimate of a frame and the truth of that frame carry the same one.
 """),
     code('''
 GT, LANES, EGO, CAMERA, MASK = "/ground_truth/state", "/perception/lanes", "/ego/state", "/camera/front", "/perception/lane_mask"
+GT_MASK = "/ground_truth/lane_mask"
 ROAD_TYPES = {0: "unknown", 1: "left", 2: "straight", 3: "right"}
 
 
@@ -519,7 +520,8 @@ plt.show()
 ## The worst frames
 
 The frames with the largest heading error, and the valid frames with the largest offset error, shown with the
-camera image and the model's lane mask. A second pass over each log decodes only those frames' images, with the
+camera image, the model's lane mask (`/perception/lane_mask`, PNG) and the true one (`/ground_truth/lane_mask`,
+a raw mono8 image). A second pass over each log decodes only those frames' images, with the
 decoder `mcap-protobuf-support` builds from the schema stored in the file.
 """),
     code('''
@@ -544,17 +546,21 @@ worst.select("why", "log", "log_time", "track", "s_m", "speed_kmh", "valid", "he
 '''),
     code('''
 def read_images(path: pathlib.Path, times: set) -> dict:
-    """(topic, log_time) -> image, for the camera frames and lane masks at `times`, decoding only those."""
+    """(topic, log_time) -> image array, for the camera frames and lane masks at `times`, decoding only those."""
     out, decoders = {}, {}
     factory = DecoderFactory()
     with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages(topics=[CAMERA, MASK]):
+        for schema, channel, message in make_reader(f).iter_messages(topics=[CAMERA, MASK, GT_MASK]):
             if message.log_time not in times:
                 continue
             if channel.id not in decoders:
                 decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
             img = decoders[channel.id](message.data)
-            out[(channel.topic, message.log_time)] = Image.open(io.BytesIO(img.data))
+            if schema.name == "foxglove.RawImage":  # mono8 rows of `step` bytes
+                pixels = np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.step)[:, : img.width]
+            else:  # foxglove.CompressedImage: JPEG or PNG
+                pixels = np.asarray(Image.open(io.BytesIO(img.data)))
+            out[(channel.topic, message.log_time)] = pixels
     return out
 
 
@@ -562,18 +568,21 @@ by_log = {log.name: log for log in LOGS}
 rows = list(worst.iter_rows(named=True))
 if rows:
     images = {name: read_images(by_log[name], {r["log_time"] for r in rows if r["log"] == name}) for name in {r["log"] for r in rows}}
-    fig, axes = plt.subplots(len(rows), 2, figsize=(6, 3 * len(rows)), squeeze=False)
-    for (ax_img, ax_mask), r in zip(axes, rows):
+    fig, axes = plt.subplots(len(rows), 3, figsize=(9, 3 * len(rows)), squeeze=False)
+    for (ax_img, ax_mask, ax_true), r in zip(axes, rows):
         im = images[r["log"]]
-        cam, mask = im.get((CAMERA, r["log_time"])), im.get((MASK, r["log_time"]))
+        cam, mask, true = (im.get((t, r["log_time"])) for t in (CAMERA, MASK, GT_MASK))
         if cam is not None:
             ax_img.imshow(cam)
         if mask is not None:
             ax_mask.imshow(mask, cmap="gray")
+        if true is not None:
+            ax_true.imshow(true, cmap="gray")
         off = "-" if r["offset_err"] is None else f"{r['offset_err']:+.2f} m"
         ax_img.set_title(f"{r['log']} t={r['log_time'] / 1e9:.2f} s, s={r['s_m']:.0f} m\\nheading err {r['heading_err']:+.4f} rad, offset err {off}", fontsize=8)
         ax_mask.set_title("model lane mask" if mask is not None else "(no /perception/lane_mask)", fontsize=8)
-        for a in (ax_img, ax_mask):
+        ax_true.set_title("true lane mask" if true is not None else "(no /ground_truth/lane_mask)", fontsize=8)
+        for a in (ax_img, ax_mask, ax_true):
             a.axis("off")
     fig.tight_layout()
     plt.show()
