@@ -54,13 +54,15 @@ def repo_root() -> pathlib.Path:
 ROOT = repo_root()
 '''
 
-SWEEP_SETUP = '''
+SWEEP_VARS = '''
 # The sweep to read: VPD_SWEEP_DIR, else out/sweep of the checkout (made by docs/polars.md's demo).
 SWEEP = pathlib.Path(os.environ.get("VPD_SWEEP_DIR", ROOT / "out" / "sweep"))
 # The Hive partitions `vpd sweep` writes; giving their types keeps `speed=76` and `speed=80.5`
 # one Float64 column and `latency=fixed-20` a string.
 HIVE = {"controller": pl.String, "track": pl.String, "speed": pl.Float64, "latency": pl.String, "perception": pl.String}
-KEYS = list(HIVE)
+'''
+
+SWEEP_SETUP = SWEEP_VARS + '''KEYS = list(HIVE)
 CONTROLLER_ORDER = ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp", "stanley"]
 assert SWEEP.is_dir(), f"no sweep at {SWEEP}: set VPD_SWEEP_DIR or run the demo in docs/polars.md"
 
@@ -594,10 +596,7 @@ A closed-loop sweep records, for every tick, what the controllers were given (`e
 (`true_*`). Where `VPD_SWEEP_DIR` (default `out/sweep`) names a sweep, the same breakdown comes from its
 camera-frame rows (`new_frame`), per perception source (`oracle` is the noise model, `model` is MTUNet).
 """),
-    code('''
-SWEEP = pathlib.Path(os.environ.get("VPD_SWEEP_DIR", ROOT / "out" / "sweep"))
-HIVE = {"controller": pl.String, "track": pl.String, "speed": pl.Float64, "latency": pl.String, "perception": pl.String}
-closed = None
+    code(SWEEP_VARS + '''closed = None
 if any(SWEEP.glob("**/*.parquet")):
     closed = (
         pl.scan_parquet(str(SWEEP / "**" / "*.parquet"), hive_partitioning=True, hive_schema=HIVE)
