@@ -47,13 +47,13 @@ def sweep_dir(tmp_path_factory, vpd):
 
 @pytest.fixture(scope="session")
 def perception_logs(tmp_path_factory, vpd):
-    """Two short synthetic logs with the model's estimates: track A into its first bend at 76 km/h,
+    """Two short synthetic logs with the model's estimates, each driving into a bend: track A at 76 km/h,
     track B at 50 km/h."""
     if not has_subcommand("infer"):
         pytest.fail("vpd has no `infer` (perception branch): perception.ipynb needs /perception/lanes")
     d = tmp_path_factory.mktemp("logs")
     logs = []
-    for name, track, speed, start in [("a", "track-a", 76, 200), ("b", "track-b", 50, 300)]:
+    for name, track, speed, start in [("a", "track-a", 76, 230), ("b", "track-b", 50, 470)]:
         raw, out = d / f"{name}-synth.mcap", d / f"{name}.mcap"
         vpd("-q", "synth", "--track", track, "--speed", speed, "--start", start, "--duration", 2, "-o", raw)
         vpd("-q", "infer", raw, "-o", out, "--threads", 1)
