@@ -44,6 +44,12 @@ enum Command {
     Bench(cmd::bench::Args),
     /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
     Label(cmd::label::Args),
+    /// Replay a log through the controllers (open loop) or drive the synthetic world (closed loop).
+    Replay(cmd::replay::Args),
+    /// Run a grid of closed-loop runs in parallel into Hive-partitioned Parquet.
+    Sweep(cmd::sweep::Args),
+    /// Paper-style tables (VIII, IX) and figures of a run or a sweep.
+    Report(cmd::report::Args),
 }
 
 fn main() -> ExitCode {
@@ -59,6 +65,9 @@ fn main() -> ExitCode {
         Command::Track(a) => cmd::track::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Label(a) => cmd::label::run(a),
+        Command::Replay(a) => cmd::replay::run(a),
+        Command::Sweep(a) => cmd::sweep::run(a),
+        Command::Report(a) => cmd::report::run(a),
     };
     match result {
         Ok(code) => code,
