@@ -85,15 +85,13 @@ def run_table(root: pathlib.Path) -> pl.DataFrame:
             "end_s_m": outcome.get("s_m"),
             "end_offset_m": outcome.get("offset_m"),
             "vpd_version": meta.get("vpd.version"),
-            "standin": "vpd.standin" in meta,
+            "git_sha": meta.get("vpd.git_sha"),
             "path": str(path.relative_to(root)),
         })
     return pl.DataFrame(rows).with_columns(pl.col("speed").cast(pl.Float64))
 
 
 runs = run_table(SWEEP)
-if runs["standin"].any():
-    print("NOTE: this sweep is the test's STAND-IN data (toy dynamics), not vpd results.")
 runs
 '''
 
