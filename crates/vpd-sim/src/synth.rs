@@ -178,7 +178,7 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     cfg.validate()?;
     let mut world = World::new(cfg.track.clone(), &cfg.world_config());
     let mut driver = cfg.driver();
-    let mut radar_rng = Rng::new(cfg.seed ^ 0x5241_4441_52);
+    let mut radar_rng = Rng::new(cfg.seed ^ 0x0052_4144_4152);
     let mut w = LogWriter::with_options(out, WriterOptions { chunk_size: 4 << 20, ..Default::default() })?;
     let mut meta = BTreeMap::new();
     meta.insert("track".to_string(), cfg.track.name().to_string());
@@ -206,7 +206,7 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     let (mut next_cam, mut next_radar) = (0u64, 0u64);
     let mut stats = SynthStats::default();
     let mut pending: Vec<Snapshot> = Vec::with_capacity(BATCH);
-    let renderer = Renderer::new(&cfg.track, cfg.camera, world.style);
+    let renderer = world.renderer.clone();
     let cal = cfg.camera.calibration(0);
     let tf = cfg.camera.transform(0);
     let mut t: u64 = 0;
@@ -350,9 +350,20 @@ pub struct RenderBench {
     pub height: u32,
     pub frames: u64,
     pub threads: usize,
+    /// Frames per second of CPU time on one thread (the single-thread pass's own CPU time, so
+    /// a busy machine does not skew it).
     pub frames_per_s_per_core: f64,
+    /// Frames per wall-clock second of the single-thread pass.
+    pub frames_per_s_single_wall: f64,
+    /// Frames per wall-clock second with all of rayon's threads.
     pub frames_per_s: f64,
     pub with_lead_car: bool,
+}
+
+/// CPU time of the calling thread, ns (Linux: /proc/thread-self/schedstat), if known.
+fn thread_cpu_ns() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    s.split_whitespace().next()?.parse().ok()
 }
 
 /// Renders `frames` frames along track-a's first kilometre, once on this thread and once in
@@ -361,7 +372,7 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
     let track = Arc::new(Track::builtin("track-a")?);
     let cfg = WorldConfig { camera, lead: Some((25.0, SpeedProfile { base: 18.0, amplitude: 0.0, period: 0.0 })), ..Default::default() };
     let world = World::new(track.clone(), &cfg);
-    let renderer = Renderer::new(&track, camera, world.style);
+    let renderer = world.renderer.clone();
     let scenes: Vec<Scene> = (0..frames)
         .map(|i| {
             let s = (i as f64 * 7.3) % 1000.0;
@@ -378,10 +389,15 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
     let mut frame = Frame::new(camera.width, camera.height);
     renderer.render(&scenes[0], &mut frame);
     let t0 = std::time::Instant::now();
+    let c0 = thread_cpu_ns();
     for sc in &scenes {
         renderer.render(sc, &mut frame);
     }
     let single = t0.elapsed().as_secs_f64();
+    let cpu = match (c0, thread_cpu_ns()) {
+        (Some(a), Some(b)) if b > a => (b - a) as f64 * 1e-9,
+        _ => single,
+    };
     let t1 = std::time::Instant::now();
     scenes.par_iter().for_each_init(|| Frame::new(camera.width, camera.height), |f, sc| renderer.render(sc, f));
     let par = t1.elapsed().as_secs_f64();
@@ -390,7 +406,8 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
         height: camera.height,
         frames,
         threads: rayon::current_num_threads(),
-        frames_per_s_per_core: frames as f64 / single,
+        frames_per_s_per_core: frames as f64 / cpu,
+        frames_per_s_single_wall: frames as f64 / single,
         frames_per_s: frames as f64 / par,
         with_lead_car: true,
     })
