@@ -29,6 +29,8 @@ struct GtErrors {
     curvature_10: f64,
     /// curvature_0 MAE over frames whose road keeps one curvature from the car to 10 m ahead.
     curvature_0_steady: f64,
+    /// Heading from the fitted lines.
+    heading: f64,
     valid: f64,
 }
 
@@ -42,7 +44,7 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
     let masks = r.read::<RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default()).unwrap();
     assert_eq!(gts.len(), masks.len());
     let (mut eo, mut e0, mut e10, mut valid, mut worst) = (0.0, 0.0, 0.0, 0usize, 0.0f64);
-    let (mut es, mut ns) = (0.0, 0usize);
+    let (mut es, mut ns, mut eh) = (0.0, 0usize, 0.0);
     for ((t, gt), (tm, m)) in gts.iter().zip(&masks) {
         assert_eq!(t, tm);
         assert_eq!((m.width, m.height), (228, 228));
@@ -55,6 +57,7 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
         e0 += (f.curvature_0 - gt.curvature_0).abs();
         e10 += (f.curvature_10 - gt.curvature_10).abs();
         worst = worst.max((f.offset_m - gt.offset_m).abs());
+        eh += (f.heading_lines_rad - gt.heading_rad).abs();
         if (gt.curvature_0 - gt.curvature_10).abs() < 1e-4 {
             es += (f.curvature_0 - gt.curvature_0).abs();
             ns += 1;
@@ -70,6 +73,7 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
         curvature_0: e0 / n,
         curvature_10: e10 / n,
         curvature_0_steady: es / ns.max(1) as f64,
+        heading: eh / n,
         valid: valid as f64 / gts.len() as f64,
     }
 }
@@ -82,11 +86,12 @@ fn post_processing_recovers_ground_truth_on_track_a_and_b() {
         let log = synth(dir.path(), &format!("{track}.mcap"), &["--track", track, "--duration", "190", "--rate", "2", "--format", "png"]);
         let e = gt_mask_errors(&log);
         eprintln!(
-            "{track}: offset MAE {:.4} m (max {:.3}), curvature_0 MAE {:.5} 1/m ({:.5} where the curvature is steady over 10 m), curvature_10 MAE {:.5} 1/m, lanes found in {:.1}% of frames",
-            e.offset, e.offset_max, e.curvature_0, e.curvature_0_steady, e.curvature_10, e.valid * 100.0
+            "{track}: offset MAE {:.4} m (max {:.3}), curvature_0 MAE {:.5} 1/m ({:.5} where the curvature is steady over 10 m), curvature_10 MAE {:.5} 1/m, heading (lines) MAE {:.4} rad, lanes found in {:.1}% of frames",
+            e.offset, e.offset_max, e.curvature_0, e.curvature_0_steady, e.curvature_10, e.heading, e.valid * 100.0
         );
         assert!(e.valid > 0.95, "{track}: lanes found in {}", e.valid);
         assert!(e.offset <= 0.05, "{track}: offset MAE {}", e.offset);
+        assert!(e.heading <= 0.02, "{track}: heading MAE {}", e.heading);
         assert!(e.curvature_10 <= 0.002, "{track}: curvature_10 MAE {}", e.curvature_10);
         assert!(e.curvature_0_steady <= 0.002, "{track}: curvature_0 MAE {}", e.curvature_0_steady);
         // Where the curvature steps (TORCS tracks are straights and arcs) the road at the car is
@@ -266,45 +271,71 @@ fn a_corrupt_frame_skips_that_frame_only() {
     assert_eq!(o.status.code(), Some(3));
 }
 
-#[test]
-fn shipped_model_end_to_end_on_a_synthetic_log() {
-    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+struct E2e {
+    valid: f64,
+    offset: f64,
+    heading_pose: f64,
+    heading_lines: f64,
+}
+
+/// `vpd infer` with `model` on a held-out synthetic log; MAE against the ground truth.
+fn end_to_end(model: &Path) -> E2e {
     let dir = tempfile::tempdir().unwrap();
     // Track B is held out of the shipped model's training (training/make_compact.sh).
     let log = synth(dir.path(), "e2e.mcap", &["--track", "track-b", "--duration", "15", "--seed", "5", "--weave", "1.0"]);
     let out = dir.path().join("e2e.inf.mcap");
-    let o = infer(&log, &out, &model, &[]);
+    let o = infer(&log, &out, model, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = LogReader::open(&out).unwrap();
     let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
     let lanes = r.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
     assert_eq!(gts.len(), lanes.len());
-    let (mut eo, mut ehl, mut n) = (0.0, 0.0, 0usize);
-    let mut eh_all = 0.0;
-    for ((_, g), (_, l)) in gts.iter().zip(&lanes) {
-        eh_all += (l.heading_rad - g.heading_rad).abs();
+    let (mut eo, mut ehl, mut eh, mut n) = (0.0, 0.0, 0.0, 0usize);
+    for ((tg, g), (tl, l)) in gts.iter().zip(&lanes) {
+        assert_eq!(tg, tl);
+        eh += (l.heading_rad - g.heading_rad).abs();
         if l.valid {
             eo += (l.offset_m - g.offset_m).abs();
             ehl += (l.heading_lines_rad - g.heading_rad).abs();
             n += 1;
         }
     }
-    let valid = n as f64 / lanes.len() as f64;
     let nn = n.max(1) as f64;
-    let (eo, ehl) = (eo / nn, ehl / nn);
+    let e = E2e { valid: n as f64 / lanes.len() as f64, offset: eo / nn, heading_pose: eh / lanes.len() as f64, heading_lines: ehl / nn };
     eprintln!(
-        "shipped model on track-b: lanes found in {:.1}% of frames; offset MAE {eo:.3} m, heading MAE {:.4} rad (pose head), {ehl:.4} rad (lines)",
-        valid * 100.0,
-        eh_all / lanes.len() as f64
+        "{} on track-b: lanes found in {:.1}% of frames; offset MAE {:.3} m (8-frame average), heading MAE {:.4} rad (pose head), {:.4} rad (lines)",
+        model.file_name().unwrap().to_string_lossy(),
+        e.valid * 100.0,
+        e.offset,
+        e.heading_pose,
+        e.heading_lines
     );
+    e
+}
+
+#[test]
+fn shipped_model_end_to_end_on_a_synthetic_log() {
+    let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
+    let e = end_to_end(&model);
     let trained = vpd_perception::Model::load(&model, &Default::default()).unwrap().metadata("vpd.trained");
     if trained.as_deref() != Some("true") {
         eprintln!("models/mtunet-compact.onnx is not trained (vpd.trained = {trained:?}): accuracy bounds not checked");
         return;
     }
-    assert!(valid > 0.8, "lanes found in {valid}");
-    assert!(eo <= 0.15, "offset MAE {eo}");
-    assert!(eh_all / lanes.len() as f64 <= 0.05, "heading MAE {}", eh_all / lanes.len() as f64);
+    assert!(e.valid > 0.8, "lanes found in {}", e.valid);
+    assert!(e.offset <= 0.15, "offset MAE {}", e.offset);
+    assert!(e.heading_pose <= 0.05, "heading MAE {}", e.heading_pose);
+}
+
+/// The runtime's own error, end to end on rendered frames, with a segmentation that needs no
+/// training (classical.onnx: paint is the brightest thing on the road): pre-processing, BEV,
+/// ego-lane selection among all the painted lines, fit and 8-frame average.
+#[test]
+fn classical_segmentation_end_to_end() {
+    let e = end_to_end(&fixture("classical.onnx"));
+    assert!(e.valid > 0.7, "lanes found in {}", e.valid);
+    assert!(e.offset <= 0.15, "offset MAE {}", e.offset);
+    assert!(e.heading_lines <= 0.05, "heading MAE {}", e.heading_lines);
 }
 
 #[test]
@@ -355,4 +386,28 @@ fn udacity_highway_frames_go_through_ingest_and_infer() {
             b.boxes.len()
         );
     }
+}
+
+#[test]
+fn missing_camera_topic_or_model_file_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("nocam.mcap");
+    let mut w = vpd_log::LogWriter::create(&log).unwrap();
+    w.write(topics::GROUND_TRUTH_STATE, 0, &GroundTruth::default()).unwrap();
+    w.finish().unwrap();
+    let o = infer(&log, &dir.path().join("o.mcap"), &fixture("tiny.onnx"), &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("nocam.mcap") && err.contains("/camera/front"), "{err}");
+    let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &dir.path().join("none.onnx"), &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("none.onnx"), "{err}");
+    // Not an ONNX file at all.
+    let junk = dir.path().join("junk.onnx");
+    std::fs::write(&junk, b"not a model").unwrap();
+    let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &junk, &[]);
+    assert_eq!(o.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("junk.onnx") && err.contains("not a loadable ONNX model"), "{err}");
 }

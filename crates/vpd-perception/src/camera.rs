@@ -63,12 +63,15 @@ impl Camera {
     /// From the log's messages. `tf` is the base_link -> camera transform (None: camera at base_link
     /// height 0 is rejected, so callers pass the one found in /tf).
     pub fn from_msgs(calib: &CameraCalibration, tf: &FrameTransform) -> Result<Camera, String> {
+        if calib.width == 0 || calib.height == 0 {
+            return Err(format!("calibration image size {}x{}: expected the camera frames' size", calib.width, calib.height));
+        }
         if calib.k.len() != 9 {
             return Err(format!("calibration K has {} values, expected 9 (3x3 row-major)", calib.k.len()));
         }
         let k = [calib.k[0], calib.k[4], calib.k[2], calib.k[5]];
-        let tr = tf.translation.clone().unwrap_or_default();
-        let q = tf.rotation.clone().ok_or("transform has no rotation")?;
+        let tr = tf.translation.unwrap_or_default();
+        let q = tf.rotation.ok_or("transform has no rotation")?;
         let uq = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
         let r = uq.to_rotation_matrix().into_inner();
         Camera::new(calib.width, calib.height, k, r, Vector3::new(tr.x, tr.y, tr.z))
