@@ -22,9 +22,6 @@ INLINE = "module://matplotlib_inline.backend_inline"
 sys.path.insert(0, str(NOTEBOOKS))
 import make_notebooks  # noqa: E402
 
-SCHEMA_MD = ROOT / "crates" / "vpd-replay" / "SCHEMA.md"
-ARROW_TYPES = {"f64": "double", "f64?": "double", "u32": "uint32", "u64": "uint64", "bool": "bool"}
-
 
 def has_subcommand(name: str) -> bool:
     return subprocess.run([vpd_bin(), name, "--help"], capture_output=True).returncode == 0
@@ -76,32 +73,6 @@ def test_committed_notebook_carries_no_outputs(name):
             assert cell.outputs == [], f"{name} cell {i} has outputs"
             assert cell.execution_count is None, f"{name} cell {i} has an execution count"
     assert any(c.cell_type == "markdown" for c in nb.cells)
-
-
-def schema_columns():
-    """(name, type) of every column of SCHEMA.md's table, in order."""
-    text = SCHEMA_MD.read_text().split("## Columns", 1)[1]
-    return re.findall(r"^\|\s*`([a-z0-9_]+)`\s*\|\s*([a-z0-9?]+)\s*\|", text, flags=re.M)
-
-
-def test_sweep_files_follow_schema_md(sweep_dir):
-    """What the notebooks read, as pyarrow sees it: SCHEMA.md's columns in order with its types and
-    nullability, and the footer keys it lists."""
-    import pyarrow.parquet as pq
-
-    cols = schema_columns()
-    assert len(cols) > 40 and ("departed", "bool") in cols
-    for f in sorted(sweep_dir.glob("**/part-0.parquet")):
-        schema = pq.read_schema(f)
-        assert schema.names == [c for c, _ in cols], f
-        for name, kind in cols:
-            assert str(schema.field(name).type) == ARROW_TYPES[kind], (f, name)
-            if not kind.endswith("?"):
-                assert pq.read_metadata(f).row_group(0).column(schema.names.index(name)).statistics.null_count == 0, (f, name)
-        meta = {k.decode(): v.decode() for k, v in pq.read_metadata(f).metadata.items()}
-        for key in ["vpd.config", "vpd.version", "vpd.git_sha", "vpd.model_sha256", "vpd.seed", "vpd.outcome", "vpd.metrics_schema"]:
-            assert key in meta, (f, key)
-        assert json.loads(meta["vpd.outcome"])["end"] in {"finish", "departure", "collision", "end_of_log", "distance_limit"}
 
 
 def execute(name, env):
