@@ -12,7 +12,7 @@ import pytest
 from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
 
-from conftest import ROOT, vpd_bin
+from conftest import ROOT
 
 NOTEBOOKS = ROOT / "notebooks"
 NAMES = ["controllers.ipynb", "perception.ipynb", "latency.ipynb"]
@@ -21,10 +21,6 @@ INLINE = "module://matplotlib_inline.backend_inline"
 
 sys.path.insert(0, str(NOTEBOOKS))
 import make_notebooks  # noqa: E402
-
-
-def has_subcommand(name: str) -> bool:
-    return subprocess.run([vpd_bin(), name, "--help"], capture_output=True).returncode == 0
 
 
 @pytest.fixture(scope="session")
@@ -39,10 +35,9 @@ def sweep_dir(tmp_path_factory, vpd):
 
 @pytest.fixture(scope="session")
 def perception_logs(tmp_path_factory, vpd):
-    """Two short synthetic logs with the model's estimates, each driving into a bend: track A at 76 km/h,
-    track B at 50 km/h."""
-    if not has_subcommand("infer"):
-        pytest.fail("vpd has no `infer` (perception branch): perception.ipynb needs /perception/lanes")
+    """Two short synthetic logs with the model's estimates, each driving into a bend (track A at 76 km/h,
+    track B at 50 km/h), and a closed-loop run's recording (oracle perception): the two sources the
+    notebook reads."""
     d = tmp_path_factory.mktemp("logs")
     logs = []
     for name, track, speed, start in [("a", "track-a", 76, 230), ("b", "track-b", 50, 470)]:
@@ -50,12 +45,10 @@ def perception_logs(tmp_path_factory, vpd):
         vpd("-q", "synth", "--track", track, "--speed", speed, "--start", start, "--duration", 2, "-o", raw)
         vpd("-q", "infer", raw, "-o", out, "--threads", 1)
         logs.append(out)
-    if has_subcommand("replay"):
-        # The other source the notebook reads: a closed-loop run's recording (oracle perception).
-        rec = d / "closed.mcap"
-        vpd("-q", "replay", "--mode", "closed", "--controller", "vpc-cilqr", "--track", "track-b", "--speed", 60,
-            "--distance", 100, "--record", rec, "-o", d / "closed.parquet")
-        logs.append(rec)
+    rec = d / "closed.mcap"
+    vpd("-q", "replay", "--mode", "closed", "--controller", "vpc-cilqr", "--track", "track-b", "--speed", 60,
+        "--distance", 100, "--record", rec, "-o", d / "closed.parquet")
+    logs.append(rec)
     return logs
 
 
@@ -100,7 +93,7 @@ def partition(path, root):
     return dict(p.split("=", 1) for p in path.relative_to(root).parent.parts)
 
 
-def test_controllers_notebook_runs(sweep_dir, tmp_path):
+def test_controllers_notebook_runs(sweep_dir, tmp_path, vpd):
     nb = execute("controllers.ipynb", {"VPD_SWEEP_DIR": sweep_dir, "MPLBACKEND": INLINE, "VPD_NOTEBOOK_OUT": tmp_path})
     assert outputs(nb, "image/png"), "controllers.ipynb drew no figure"
     text = "\n".join(o["data"].get("text/plain", "") for o in outputs(nb, "execute_result"))
@@ -129,21 +122,18 @@ def test_controllers_notebook_runs(sweep_dir, tmp_path):
         end = json.loads(pq.read_metadata(f).metadata[b"vpd.outcome"])["end"]
         assert row["end"][0] == end, part
 
-    # And against vpd's own summary, where the binary has `vpd report`.
-    if has_subcommand("report"):
-        p = subprocess.run([vpd_bin(), "-q", "report", str(sweep_dir), "--json"], capture_output=True, text=True)
-        assert p.returncode == 0, p.stderr
-        report = json.loads(p.stdout)
-        lk = [r for r in report["accuracy"] if r["maneuver"] == "lane-keeping"]
-        assert len(lk) == len(table)
-        for r in lk:
-            mine = table.filter(
-                (pl.col("controller") == r["controller"]) & (pl.col("track") == r["track"])
-                & (pl.col("speed") == r["speed_kmh"]) & (pl.col("perception") == r["perception"])
-                & (pl.col("latency") == r["latency"].replace(":", "-"))
-            )
-            assert len(mine) == 1, r
-            assert np.isclose(mine["heading_mae"][0], r["mae_a"]) and np.isclose(mine["offset_mae"][0], r["mae_b"]), r
+    # And against vpd's own summary.
+    report = json.loads(vpd("-q", "report", sweep_dir, "--json").stdout)
+    lk = [r for r in report["accuracy"] if r["maneuver"] == "lane-keeping"]
+    assert len(lk) == len(table)
+    for r in lk:
+        mine = table.filter(
+            (pl.col("controller") == r["controller"]) & (pl.col("track") == r["track"])
+            & (pl.col("speed") == r["speed_kmh"]) & (pl.col("perception") == r["perception"])
+            & (pl.col("latency") == r["latency"].replace(":", "-"))
+        )
+        assert len(mine) == 1, r
+        assert np.isclose(mine["heading_mae"][0], r["mae_a"]) and np.isclose(mine["offset_mae"][0], r["mae_b"]), r
 
 
 def test_latency_notebook_runs(sweep_dir):
