@@ -26,9 +26,13 @@ import make_notebooks  # noqa: E402
 @pytest.fixture(scope="session")
 def sweep_dir(tmp_path_factory, vpd):
     out = tmp_path_factory.mktemp("sweep")
-    # Five controllers, two speeds, two latency profiles, the first 700 m of track A (its first bends).
+    # Five controllers, two speeds, two latency profiles, oracle perception, the first 700 m of track A
+    # (its first bends).
     vpd("-q", "sweep", "--controllers", "vpc-cilqr,cilqr,vpc-sqp,sqp,stanley", "--tracks", "track-a", "--speeds", "76,80",
         "--latency", "paper,fixed:60", "--distance", "700", "-j", "2", "-o", out)
+    # One cell with the model in the loop (rendered frames, MTUNet, lane fit), added to the same sweep.
+    vpd("-q", "sweep", "--controllers", "vpc-cilqr", "--tracks", "track-b", "--speeds", "60", "--perception", "model",
+        "--model", ROOT / "models" / "mtunet-compact.onnx", "--distance", "100", "-j", "1", "-o", out)
     assert list(out.glob("controller=*/track=*/speed=*/latency=*/perception=*/part-0.parquet")), "the sweep wrote no cells"
     return out
 
