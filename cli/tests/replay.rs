@@ -55,6 +55,22 @@ fn closed_loop_completes_track_a_with_vpc_cilqr_and_oracle() {
 }
 
 #[test]
+fn measured_rates_keep_cilqr_on_track_a_under_the_paper_latency() {
+    // With the paper's zero-rate assumption the Table IX delay chain drives CILQR off Track A;
+    // measured offset and heading rates (v sin(heading), yaw rate - v curvature) keep it on.
+    let dir = tempfile::tempdir().unwrap();
+    let zero = dir.path().join("zero.parquet");
+    let measured = dir.path().join("measured.parquet");
+    ok(closed(&zero, "cilqr", &["--latency", "paper", "--steer-rate", "100"]));
+    ok(closed(&measured, "cilqr", &["--latency", "paper", "--steer-rate", "100", "--measured-rates"]));
+    assert_eq!(outcome(&zero).end, EndReason::Departure, "{:?}", outcome(&zero));
+    let o = outcome(&measured);
+    assert_eq!(o.end, EndReason::Finish, "{o:?}");
+    let cfg: serde_json::Value = serde_json::from_str(&read_metrics(&measured).unwrap().metadata[meta::CONFIG]).unwrap();
+    assert_eq!(cfg["measured_rates"], true, "the option is recorded with the run");
+}
+
+#[test]
 fn same_seed_same_rows_and_against_passes_on_itself() {
     let dir = tempfile::tempdir().unwrap();
     let a = dir.path().join("a.parquet");

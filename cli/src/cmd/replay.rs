@@ -48,6 +48,10 @@ pub struct ClosedArgs {
     /// Hold the steering at 0 (checks lane-departure detection).
     #[arg(long, hide = true)]
     pub disable_steering: bool,
+    /// Give the lateral controller measured offset and heading rates (v sin(heading) and the
+    /// IMU's yaw rate minus v*curvature) instead of the paper's zero-rate assumption.
+    #[arg(long)]
+    pub measured_rates: bool,
 }
 
 impl ClosedArgs {
@@ -66,6 +70,7 @@ impl ClosedArgs {
             noise_offset_m: self.noise_offset,
             noise_curvature: self.noise_curvature,
             steering_disabled: self.disable_steering,
+            measured_rates: self.measured_rates,
             steer_rate_radps: self.steer_rate,
             steer_delay_ms: self.steer_delay,
             ..Default::default()

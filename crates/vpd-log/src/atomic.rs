@@ -45,6 +45,13 @@ impl AtomicFile {
 
     /// Renames the temporary file onto the target. `file` must be flushed by the caller.
     pub fn commit(self, file: File) -> Result<()> {
+        // tempfile creates 0600; an output is an ordinary file, readable by others as any file
+        // the user writes (0644, as with the default umask).
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            file.set_permissions(std::fs::Permissions::from_mode(0o644)).map_err(|e| Error::io(self.temp.to_path_buf(), e))?;
+        }
         file.sync_all().map_err(|e| Error::io(self.temp.to_path_buf(), e))?;
         drop(file);
         let target = self.target;

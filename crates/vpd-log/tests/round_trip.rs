@@ -48,6 +48,11 @@ fn every_message_type_round_trips() {
     }
     let stats = w.finish().unwrap();
     assert_eq!(stats.messages[topics::CAMERA_FRONT], n);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        assert_eq!(std::fs::metadata(&path).unwrap().permissions().mode() & 0o777, 0o644, "outputs are ordinary files, not 0600 temporaries");
+    }
 
     let r = LogReader::open(&path).unwrap();
     assert!(r.is_indexed());

@@ -279,9 +279,16 @@ pub fn run(
         split.world_s += (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
 
         // Control.
+        let (offset_rate_mps, heading_rate_radps) = if cfg.measured_rates {
+            (gt.speed * est.heading_rad.sin(), world.plant.state.r - gt.speed * est.curvature_0)
+        } else {
+            (0.0, 0.0)
+        };
         let input = ControlInput {
             offset_m: est.offset_m,
             heading_rad: est.heading_rad,
+            offset_rate_mps,
+            heading_rate_radps,
             curvature_0: est.curvature_0,
             curvature_10: est.curvature_10,
             speed_mps: gt.speed,

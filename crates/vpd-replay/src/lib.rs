@@ -59,6 +59,9 @@ pub struct RunConfig {
     pub camera_hz: f64,
     /// Steering held at 0 (a test of departure detection).
     pub steering_disabled: bool,
+    /// Feed the lateral controller measured offset and heading rates (v sin θ from perception,
+    /// yaw rate minus v κ0 from the IMU) instead of the paper's zero-rate assumption (II-B).
+    pub measured_rates: bool,
     /// Oracle noise: standard deviations of heading (rad), offset (m) and curvature (1/m).
     pub noise_heading_rad: f64,
     pub noise_offset_m: f64,
@@ -91,6 +94,7 @@ impl Default for RunConfig {
             control_hz: 150.0,
             camera_hz: 30.0,
             steering_disabled: false,
+            measured_rates: false,
             // About the paper's MTUNet heading MAE (0.004-0.005 rad, Table V) and a few cm of
             // offset error from the lane fit.
             noise_heading_rad: 0.005,

@@ -61,8 +61,12 @@ pub struct RadarParams {
     /// Mounting ahead of base_link, m (the front bumper).
     pub mount_x: f64,
     pub max_range: f64,
-    /// Half field of view, rad.
+    /// Half field of view of the far-range beam, rad.
     pub half_fov: f64,
+    /// The near-range beam: automotive radars (e.g. Continental's ARS408: +-9 deg far, +-45 deg
+    /// to 70 m) see wide up close, which keeps a lead car in view on a bend.
+    pub near_range: f64,
+    pub near_half_fov: f64,
     pub range_sigma: f64,
     pub range_rate_sigma: f64,
     pub azimuth_sigma: f64,
@@ -77,6 +81,8 @@ impl Default for RadarParams {
             mount_x: 2.25,
             max_range: 150.0,
             half_fov: 10f64.to_radians(),
+            near_range: 70.0,
+            near_half_fov: 45f64.to_radians(),
             range_sigma: 0.1,
             range_rate_sigma: 0.1,
             azimuth_sigma: 0.003,
@@ -362,7 +368,8 @@ impl World {
         let rate = ((lvx - vxw) * dx + (lvy - vyw) * dy) / range.max(1e-6);
         let dropped = rng.f64() < rp.dropout;
         let noise = (rng.normal(), rng.normal(), rng.normal(), rng.normal());
-        if range <= rp.max_range && az.abs() <= rp.half_fov && !dropped && range > 0.0 {
+        let in_beam = (range <= rp.max_range && az.abs() <= rp.half_fov) || (range <= rp.near_range && az.abs() <= rp.near_half_fov);
+        if in_beam && !dropped && range > 0.0 {
             scan.targets.push(RadarTarget {
                 id: 1,
                 range_m: (range + rp.range_sigma * noise.0).max(0.0),
