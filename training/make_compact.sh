@@ -12,7 +12,7 @@ PY="$VPD_VENV/bin/python"
 DATA="${DATA:-data}"
 RUN="${RUN:-runs/compact}"
 EPOCHS="${EPOCHS:-2,1,4}"
-MAX_MINUTES="${MAX_MINUTES-80}"   # safety net on a busy machine (see train.py --max-minutes); empty: none
+MAX_MINUTES="${MAX_MINUTES-70}"   # safety net on a busy machine (see train.py --max-minutes); empty: none
 WIDTH="${WIDTH:-0.125}"
 EVERY="${EVERY:-3}"
 cargo build --release -p vpd

@@ -84,7 +84,10 @@ def parse_args(argv=None):
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--max-steps", type=int, help="stop each stage after this many steps (smoke tests)")
     p.add_argument("--max-minutes", type=float,
-                   help="safety net: end the last stage early once training has taken this long (the summary records the steps done)")
+                   help="time budget of the whole training on a busy machine: each stage ends early at its share of it "
+                        "(its learning-rate schedule follows elapsed time too); the summary records the steps done")
+    p.add_argument("--stage-share", default="0.1,0.2,0.7",
+                   help="shares of --max-minutes per stage (cumulative deadlines: time a stage leaves is the next one's)")
     p.add_argument("--no-calibrate-lane", action="store_true",
                    help="keep lane_logits as trained (default: shift the lane bias so logit 0 is the F1-best threshold on training frames)")
     p.add_argument("--no-eval", action="store_true")
@@ -253,8 +256,17 @@ def main(argv=None) -> int:
         params=mtunet.count_params(net), backbone=net.cfg.backbone, width=net.cfg.width, torch=torch.__version__)
 
     t_start = time.time()
-    deadline = t_start + 60 * a.max_minutes if a.max_minutes else None
-    stages = [run_stage(s, net, ds, a, dev, log, rng, deadline if s == a.stages[-1] else None) for s in a.stages]
+    stages = []
+    if a.max_minutes:
+        share = dict(zip((1, 2, 3), triple(a.stage_share, float)))
+        total_share = sum(share[s] for s in a.stages)
+    cum = 0.0
+    for s in a.stages:
+        deadline = None
+        if a.max_minutes:
+            cum += share[s] / total_share
+            deadline = t_start + 60 * a.max_minutes * cum
+        stages.append(run_stage(s, net, ds, a, dev, log, rng, deadline))
     lane_thr = None
     if not a.no_calibrate_lane and 3 in a.stages:
         lane_thr = calibrate_lane(net, ds, dev)
