@@ -15,8 +15,11 @@ pub struct LaneParams {
     pub dbscan: DbscanParams,
     /// Clusters with fewer pixels are dropped (speckle the model leaves around shadows).
     pub min_cluster_pixels: usize,
-    /// BEV range used, metres ahead of the camera's ground point: beyond 40 m a mask pixel of a
-    /// 228 x 228 image spans more than a metre of road and only adds noise to the fit.
+    /// BEV range used, metres ahead of the camera's ground point. Beyond 25 m a mask pixel of a
+    /// 228 x 228 image spans most of a metre of road, and the two lines, converging towards the
+    /// horizon, come within a few pixels of each other: a model's blobby mask joins them there
+    /// into one cluster (measured on a partly trained MTUNet: offset MAE 0.83 m at 40 m, 0.47 m at
+    /// 25 m; the ground-truth masks lose nothing).
     pub x_min_m: f64,
     pub x_max_m: f64,
     /// Lateral range kept, metres (the ego lane and one lane either side).
@@ -42,7 +45,7 @@ impl Default for LaneParams {
             dbscan: DbscanParams::default(),
             min_cluster_pixels: 12,
             x_min_m: 0.5,
-            x_max_m: 40.0,
+            x_max_m: 25.0,
             y_max_m: 10.0,
             near_m: 15.0,
             join_m: 0.8,
@@ -130,6 +133,11 @@ impl LaneGeometry {
         LaneGeometry { camera: cam, params, bev, car_x, car_y, camera_source_size: (camera.width, camera.height) }
     }
 
+    /// Whether a mask pixel sees the road within the used BEV range.
+    pub fn in_range(&self, pixel: usize) -> bool {
+        !self.bev[pixel][0].is_nan()
+    }
+
     pub fn bev(&self, pixel: usize) -> Option<(f64, f64)> {
         let [x, y] = self.bev[pixel];
         (!x.is_nan()).then_some((x as f64, y as f64))
@@ -179,14 +187,16 @@ impl LaneScratch {
 /// Post-processes one frame's lane logits (228 x 228) thresholded at `threshold`.
 pub fn process_logits(geom: &LaneGeometry, s: &mut LaneScratch, logits: &[f32], threshold: f32) -> FrameLanes {
     s.fg.clear();
-    s.fg.extend(logits.iter().enumerate().filter(|(_, &l)| l > threshold).map(|(i, _)| i as u32));
+    // Only pixels inside the BEV range are clustered: near the horizon the two lines converge,
+    // and a blobby mask there joins them into one cluster.
+    s.fg.extend(logits.iter().enumerate().filter(|(i, &l)| l > threshold && geom.in_range(*i)).map(|(i, _)| i as u32));
     process_fg(geom, s)
 }
 
 /// Post-processes a binary mask (228 x 228, nonzero = lane).
 pub fn process_mask(geom: &LaneGeometry, s: &mut LaneScratch, mask: &[u8]) -> FrameLanes {
     s.fg.clear();
-    s.fg.extend(mask.iter().enumerate().filter(|(_, &m)| m != 0).map(|(i, _)| i as u32));
+    s.fg.extend(mask.iter().enumerate().filter(|(i, &m)| m != 0 && geom.in_range(*i)).map(|(i, _)| i as u32));
     process_fg(geom, s)
 }
 
