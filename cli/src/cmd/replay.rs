@@ -52,6 +52,10 @@ pub struct ClosedArgs {
     /// IMU's yaw rate minus v*curvature) instead of the paper's zero-rate assumption.
     #[arg(long)]
     pub measured_rates: bool,
+    /// Model perception: give the controllers the heading of the fitted lane lines (when two were
+    /// found) instead of the pose head's.
+    #[arg(long)]
+    pub line_heading: bool,
 }
 
 impl ClosedArgs {
@@ -71,6 +75,7 @@ impl ClosedArgs {
             noise_curvature: self.noise_curvature,
             steering_disabled: self.disable_steering,
             measured_rates: self.measured_rates,
+            line_heading: self.line_heading,
             steer_rate_radps: self.steer_rate,
             steer_delay_ms: self.steer_delay,
             ..Default::default()
@@ -209,5 +214,7 @@ pub fn model_perception(cfg: &RunConfig) -> anyhow::Result<Option<Box<dyn vpd_re
     }
     let path = cfg.model.as_ref().ok_or_else(|| anyhow::anyhow!("--perception model needs --model MODEL.onnx"))?;
     let camera = vpd_replay::closed::world_for(cfg)?.camera;
-    Ok(Some(Box::new(vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera)?)))
+    let mut m = vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera)?;
+    m.line_heading = cfg.line_heading;
+    Ok(Some(Box::new(m)))
 }

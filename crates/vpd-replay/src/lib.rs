@@ -62,6 +62,8 @@ pub struct RunConfig {
     /// Feed the lateral controller measured offset and heading rates (v sin θ from perception,
     /// yaw rate minus v κ0 from the IMU) instead of the paper's zero-rate assumption (II-B).
     pub measured_rates: bool,
+    /// Model perception: heading from the fitted lane lines when valid, not the pose head.
+    pub line_heading: bool,
     /// Oracle noise: standard deviations of heading (rad), offset (m) and curvature (1/m).
     pub noise_heading_rad: f64,
     pub noise_offset_m: f64,
@@ -95,6 +97,7 @@ impl Default for RunConfig {
             camera_hz: 30.0,
             steering_disabled: false,
             measured_rates: false,
+            line_heading: false,
             // About the paper's MTUNet heading MAE (0.004-0.005 rad, Table V) and a few cm of
             // offset error from the lane fit.
             noise_heading_rad: 0.005,

@@ -18,6 +18,9 @@ pub struct ModelPerception {
     input: Vec<f32>,
     out: Outputs,
     last: Estimate,
+    /// Give the controllers the heading of the fitted lane lines (when two lines were found)
+    /// instead of the pose head's: for models whose pose head is weak.
+    pub line_heading: bool,
 }
 
 impl ModelPerception {
@@ -44,6 +47,7 @@ impl ModelPerception {
             input: vec![0.0; 3 * INPUT_SIZE * INPUT_SIZE],
             out: Outputs::default(),
             last: Estimate::default(),
+            line_heading: false,
         })
     }
 }
@@ -65,6 +69,7 @@ impl FramePerception for ModelPerception {
             }
             _ => conv.heading_scale * h as f64,
         };
+        let heading = if self.line_heading && l.valid { l.heading_lines_rad } else { heading };
         let avg = self.avg.push(&l);
         let postprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
         // Without two lane lines the geometry keeps its last valid values (LaneEstimate's rule).
