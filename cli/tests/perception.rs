@@ -168,7 +168,7 @@ fn infer_is_deterministic_across_windows_and_threads() {
     let dir = tempfile::tempdir().unwrap();
     let log = synth(dir.path(), "det.mcap", &["--track", "track-b", "--duration", "3"]);
     let mut runs = Vec::new();
-    for (i, extra) in [&["--window", "64"][..], &["--window", "8"], &["--window", "24", "--threads", "1"]].iter().enumerate() {
+    for (i, extra) in [&["--window", "64"][..], &["--window", "8"], &["--window", "24", "--threads", "1"], &["--window", "16", "--sessions", "2", "--threads", "1"]].iter().enumerate() {
         let out = dir.path().join(format!("det{i}.mcap"));
         let o = infer(&log, &out, &fixture("tiny.onnx"), extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));

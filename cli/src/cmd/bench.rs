@@ -152,7 +152,10 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
     println!(" median and best of windows of 8 frames; roofline = matmul rate / (2 x MACs))");
     println!("lane post-processing alone: {:.3} ms per frame", r.lane_postprocess_ms);
     if let Some(s) = &r.scaling {
-        println!("threads (batch 1, best window): {} {:.2} FPS on 1, {:.2} FPS on 2: {:.2}x", s.model, s.fps_1_thread, s.fps_2_threads, s.speedup);
+        println!(
+            "threads (batch 1, best window): {} {:.2} FPS on 1; on 2: {:.2} FPS as one session ({:.2}x), {:.2} FPS as two sessions of one thread ({:.2}x)",
+            s.model, s.fps_1_thread, s.fps_2_threads, s.speedup, s.fps_2_sessions, s.speedup_sessions
+        );
     }
     for s in &r.skipped {
         println!("skipped: {s}");

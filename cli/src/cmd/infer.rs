@@ -23,6 +23,10 @@ pub struct Args {
     /// ONNX Runtime intra-op threads (0 = one per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Model sessions inferring parts of each window concurrently. A small model gains more from
+    /// 2 sessions of 1 thread (--sessions 2 --threads 1) than from one session of 2 threads.
+    #[arg(long, default_value_t = 1)]
+    pub sessions: usize,
     /// Frames decoded and post-processed together (rayon).
     #[arg(long, default_value_t = 64)]
     pub window: usize,
@@ -58,6 +62,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     opts.batch = a.batch.max(1);
     opts.window = a.window.max(opts.batch);
     opts.session.intra_threads = a.threads;
+    opts.sessions = a.sessions.max(1);
     opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
     let total = vpd_log::LogReader::open(&a.input)
         .and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))

@@ -51,8 +51,12 @@ pub struct Scaling {
     pub model: String,
     /// Best-window FPS (the least disturbed by other work on the machine).
     pub fps_1_thread: f64,
+    /// One session with 2 intra-op threads.
     pub fps_2_threads: f64,
     pub speedup: f64,
+    /// Two sessions of 1 thread each, frames split between them.
+    pub fps_2_sessions: f64,
+    pub speedup_sessions: f64,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -171,8 +175,12 @@ struct Measured {
 }
 
 fn measure(model: Model, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Result<Measured> {
+    measure_sessions(model, Vec::new(), frames, batch, seconds)
+}
+
+fn measure_sessions(model: Model, extra: Vec<Model>, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Result<Measured> {
     let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
-    let mut eng = Engine::new(model, geom, DetectParams::default(), batch);
+    let mut eng = Engine::new(model, geom, DetectParams::default(), batch).with_sessions(extra);
     let window = batch.max(8);
     let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
     // Warm-up: the first run pays for ONNX Runtime's allocations and kernel selection.
@@ -289,14 +297,26 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
     }
     let scaling = match (opts.scaling, opts.models.iter().find(|m| m.1.exists())) {
         (true, Some((name, path, _))) => {
-            let mut fps = [0.0; 2];
+            let mut fps = [0.0; 3];
+            let one = SessionOptions { intra_threads: 1, optimization: 3 };
             for (i, t) in [1usize, 2].into_iter().enumerate() {
                 log(&format!("{name}: {t} thread(s)"));
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(Error::runtime)?;
                 let model = Model::load(path, &SessionOptions { intra_threads: t, optimization: 3 })?;
                 fps[i] = pool.install(|| measure(model, &frames, 1, opts.seconds))?.fps_best;
             }
-            Some(Scaling { model: name.clone(), fps_1_thread: fps[0], fps_2_threads: fps[1], speedup: fps[1] / fps[0] })
+            log(&format!("{name}: 2 sessions of 1 thread"));
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().map_err(Error::runtime)?;
+            let (a, b) = (Model::load(path, &one)?, Model::load(path, &one)?);
+            fps[2] = pool.install(|| measure_sessions(a, vec![b], &frames, 1, opts.seconds))?.fps_best;
+            Some(Scaling {
+                model: name.clone(),
+                fps_1_thread: fps[0],
+                fps_2_threads: fps[1],
+                speedup: fps[1] / fps[0],
+                fps_2_sessions: fps[2],
+                speedup_sessions: fps[2] / fps[0],
+            })
         }
         _ => None,
     };

@@ -33,6 +33,10 @@ pub struct FrameOut {
 
 pub struct Engine {
     model: Model,
+    /// Further sessions of the same model: with them a window's frames are split into contiguous
+    /// parts inferred concurrently (one thread each), which scales a small model that one
+    /// session's intra-op threads cannot.
+    extra: Vec<Model>,
     geom: Arc<LaneGeometry>,
     detect: DetectParams,
     batch: usize,
@@ -49,6 +53,7 @@ impl Engine {
     pub fn new(model: Model, geom: LaneGeometry, detect: DetectParams, batch: usize) -> Engine {
         Engine {
             model,
+            extra: Vec::new(),
             geom: Arc::new(geom),
             detect,
             batch: batch.max(1),
@@ -58,6 +63,12 @@ impl Engine {
             keep_raw: false,
             encode_mask: true,
         }
+    }
+
+    /// Adds sessions for frame-parallel inference (see `extra`).
+    pub fn with_sessions(mut self, extra: Vec<Model>) -> Engine {
+        self.extra = extra;
+        self
     }
 
     pub fn model(&self) -> &Model {
@@ -110,18 +121,52 @@ impl Engine {
         self.all.road_type.clear();
         self.all.detections.clear();
         let mut infer_ms = vec![0.0; m];
-        let mut j = 0;
-        while j < m {
-            let b = self.batch.min(m - j);
-            let t = Instant::now();
-            self.model.run(&self.input[j * FRAME..(j + b) * FRAME], b, &mut self.batch_out)?;
-            let per = t.elapsed().as_secs_f64() * 1e3 / b as f64;
-            infer_ms[j..j + b].fill(per);
-            self.all.lane_logits.extend_from_slice(&self.batch_out.lane_logits);
-            self.all.heading.extend_from_slice(&self.batch_out.heading);
-            self.all.road_type.extend_from_slice(&self.batch_out.road_type);
-            self.all.detections.extend_from_slice(&self.batch_out.detections);
-            j += b;
+        if self.extra.is_empty() {
+            let mut j = 0;
+            while j < m {
+                let b = self.batch.min(m - j);
+                let t = Instant::now();
+                self.model.run(&self.input[j * FRAME..(j + b) * FRAME], b, &mut self.batch_out)?;
+                let per = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+                infer_ms[j..j + b].fill(per);
+                append(&mut self.all, &self.batch_out);
+                j += b;
+            }
+        } else {
+            // Contiguous parts, one per session, gathered back in frame order.
+            let k = self.extra.len() + 1;
+            let part = m.div_ceil(k).max(1);
+            let batch = self.batch;
+            let input = &self.input[..m * FRAME];
+            let mut sessions: Vec<&mut Model> = std::iter::once(&mut self.model).chain(self.extra.iter_mut()).collect();
+            let parts: Vec<Result<(Outputs, Vec<f64>)>> = sessions
+                .par_iter_mut()
+                .enumerate()
+                .map(|(p, model)| {
+                    let (lo, hi) = ((p * part).min(m), ((p + 1) * part).min(m));
+                    let mut acc = Outputs::default();
+                    let mut out = Outputs::default();
+                    let mut ms = Vec::with_capacity(hi - lo);
+                    let mut j = lo;
+                    while j < hi {
+                        let b = batch.min(hi - j);
+                        let t = Instant::now();
+                        model.run(&input[j * FRAME..(j + b) * FRAME], b, &mut out)?;
+                        let per = t.elapsed().as_secs_f64() * 1e3 / b as f64;
+                        ms.extend(std::iter::repeat_n(per, b));
+                        append(&mut acc, &out);
+                        j += b;
+                    }
+                    Ok((acc, ms))
+                })
+                .collect();
+            let mut j = 0;
+            for r in parts {
+                let (o, ms) = r?;
+                append(&mut self.all, &o);
+                infer_ms[j..j + ms.len()].copy_from_slice(&ms);
+                j += ms.len();
+            }
         }
         // 4. Post-processing, in parallel (one scratch per rayon split, not per frame).
         let conv = self.model.conventions().clone();
@@ -194,6 +239,13 @@ impl Engine {
         }
         Ok(out)
     }
+}
+
+fn append(all: &mut Outputs, b: &Outputs) {
+    all.lane_logits.extend_from_slice(&b.lane_logits);
+    all.heading.extend_from_slice(&b.heading);
+    all.road_type.extend_from_slice(&b.road_type);
+    all.detections.extend_from_slice(&b.detections);
 }
 
 /// The thresholded mask as an 8-bit grey PNG (0 / 255).

@@ -32,6 +32,9 @@ pub struct InferOptions {
     pub batch: usize,
     /// Frames decoded and post-processed together.
     pub window: usize,
+    /// Sessions of the model inferring parts of a window concurrently (each with
+    /// `session.intra_threads` threads).
+    pub sessions: usize,
     pub lanes: LaneParams,
     pub detect: DetectParams,
     /// Write the model input and raw outputs of the first `usize` frames as .npy files here.
@@ -45,6 +48,7 @@ impl InferOptions {
             session: SessionOptions::default(),
             batch: 1,
             window: 64,
+            sessions: 1,
             lanes: LaneParams::default(),
             detect: DetectParams::default(),
             dump_raw: None,
@@ -203,7 +207,8 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     let sha = model.sha256().to_string();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
     let geom = LaneGeometry::new(&camera, opts.lanes.clone());
-    let mut engine = Engine::new(model, geom, opts.detect, opts.batch);
+    let extra = (1..opts.sessions.max(1)).map(|_| Model::load(&opts.model, &opts.session)).collect::<Result<Vec<_>>>()?;
+    let mut engine = Engine::new(model, geom, opts.detect, opts.batch).with_sessions(extra);
     engine.keep_raw = opts.dump_raw.is_some();
 
     let mut writer = LogWriter::create(output)?;
