@@ -3,7 +3,8 @@
 //! call and a result into output.
 //!
 //! Exit codes: 0 success; 1 error (bad input, I/O, a failed solve); 2 usage error (from clap);
-//! 3 a check failed (`vpd replay --against` drifted, `vpd ingest --strict` met a bad item).
+//! 3 a check failed (`vpd replay --against` drifted, `vpd infer --strict` skipped a frame).
+//! `vpd ingest --strict` fails (1) on the first bad item and writes nothing.
 
 mod cmd;
 mod progress;
