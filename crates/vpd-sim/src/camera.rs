@@ -9,7 +9,7 @@
 //! in base_link, for a pitch `theta` (positive looking down), has the columns
 //! x_c = (0, -1, 0), y_c = (-sin theta, 0, -cos theta), z_c = (cos theta, 0, -sin theta).
 
-use vpd_msgs::foxglove::{CameraCalibration, FrameTransform, FrameTransforms, Quaternion, Vector3};
+use vpd_msgs::foxglove::{CameraCalibration, FrameTransforms};
 
 pub const CAMERA_FRAME: &str = "camera_front";
 pub const BASE_FRAME: &str = "base_link";
@@ -94,60 +94,19 @@ impl Camera {
     }
 
     pub fn calibration(&self, t_ns: u64) -> CameraCalibration {
-        let k = self.k();
-        CameraCalibration {
-            timestamp: Some(vpd_msgs::timestamp(t_ns)),
-            frame_id: CAMERA_FRAME.into(),
-            width: self.width,
-            height: self.height,
-            distortion_model: "plumb_bob".into(),
-            d: vec![0.0; 5],
-            k: k.to_vec(),
-            r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-            p: vec![k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0],
-        }
+        vpd_log::ingest::camera_calibration(t_ns, CAMERA_FRAME, self.width, self.height, self.k(), &[0.0; 5], "plumb_bob")
     }
 
     /// Rotation of camera_front in base_link as a quaternion (x, y, z, w).
     pub fn rotation_quaternion(&self) -> [f64; 4] {
-        let (s, c) = self.pitch.sin_cos();
-        // Columns x_c, y_c, z_c (see the module docs).
-        let m = [[0.0, -s, c], [-1.0, 0.0, 0.0], [0.0, -c, -s]];
-        quat_from_matrix(m)
+        let q = self.transform(0).transforms[0].rotation.clone().unwrap_or_default();
+        [q.x, q.y, q.z, q.w]
     }
 
+    /// base_link -> camera_front: the same mounting transform `vpd ingest --calib` writes.
     pub fn transform(&self, t_ns: u64) -> FrameTransforms {
-        let q = self.rotation_quaternion();
-        FrameTransforms {
-            transforms: vec![FrameTransform {
-                timestamp: Some(vpd_msgs::timestamp(t_ns)),
-                parent_frame_id: BASE_FRAME.into(),
-                child_frame_id: CAMERA_FRAME.into(),
-                translation: Some(Vector3 { x: self.mount_x, y: 0.0, z: self.mount_height }),
-                rotation: Some(Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] }),
-            }],
-        }
+        vpd_log::ingest::camera_mount(t_ns, CAMERA_FRAME, self.mount_x, self.mount_height, self.pitch)
     }
-}
-
-/// Quaternion (x, y, z, w) of a rotation matrix m[row][col].
-fn quat_from_matrix(m: [[f64; 3]; 3]) -> [f64; 4] {
-    let tr = m[0][0] + m[1][1] + m[2][2];
-    let q = if tr > 0.0 {
-        let s = (tr + 1.0).sqrt() * 2.0;
-        [(m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, 0.25 * s]
-    } else if m[0][0] > m[1][1] && m[0][0] > m[2][2] {
-        let s = (1.0 + m[0][0] - m[1][1] - m[2][2]).sqrt() * 2.0;
-        [0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s]
-    } else if m[1][1] > m[2][2] {
-        let s = (1.0 + m[1][1] - m[0][0] - m[2][2]).sqrt() * 2.0;
-        [(m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s]
-    } else {
-        let s = (1.0 + m[2][2] - m[0][0] - m[1][1]).sqrt() * 2.0;
-        [(m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s, (m[1][0] - m[0][1]) / s]
-    };
-    let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
-    [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
 }
 
 #[cfg(test)]

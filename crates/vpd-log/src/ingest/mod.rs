@@ -10,7 +10,7 @@ mod files;
 mod ros2;
 pub mod ros2msg;
 
-pub use files::{CalibrationFile, ImageFolder, RadarCsv};
+pub use files::{camera_calibration, camera_mount, CalibrationFile, ImageFolder, RadarCsv};
 pub use ros2::ingest_ros2;
 
 use crate::{Error, LogWriter, Result};
