@@ -3,7 +3,10 @@
 use std::path::PathBuf;
 
 fn main() {
-    let schemas = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../schemas");
+    // Read at run time, not compiled in: the build script's binary is reused when the workspace
+    // moves (cargo hashes workspace paths relatively), and a baked-in path would point at the old place.
+    let manifest_dir = std::env::var("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR");
+    let schemas = PathBuf::from(manifest_dir).join("../../schemas");
     let mut files = Vec::new();
     for pkg in ["foxglove", "vpd"] {
         let dir = schemas.join(pkg);

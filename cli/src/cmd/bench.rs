@@ -73,7 +73,7 @@ pub struct PerceptionArgs {
     /// Seconds per measurement.
     #[arg(long, default_value_t = 3.0)]
     pub seconds: f64,
-    /// Threads (ONNX Runtime intra-op and rayon; 0 = one per core).
+    /// ONNX Runtime intra-op threads per session (0 = as `vpd infer`: one single-threaded session per core).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
     /// Time on this log's camera frames instead of rendered ones.
@@ -204,8 +204,26 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&r)?);
         return Ok(ExitCode::SUCCESS);
     }
-    println!("perception on {} cores, {} threads; fp32 matmul {:.1} GFLOP/s (ONNX Runtime, 1024^3)", r.cores, r.threads, r.matmul_gflops);
-    println!("{:<12} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>10} {:>9} {:>10} {:>11}", "model", "GMACs", "FPS b1", "FPS b8", "best b1", "best b8", "infer b1", "infer b8", "cpu ms b1", "cpu ms b8", "roofline", "paper FPS", "paper GMACs");
+    println!(
+        "perception on {} cores: {} session(s) x {} thread(s) (as vpd infer); fp32 matmul {:.1} GFLOP/s (ONNX Runtime, 1024^3, {} threads)",
+        r.cores, r.parallelism.sessions, r.parallelism.threads_per_session, r.matmul_gflops, r.threads
+    );
+    println!(
+        "{:<12} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>10} {:>9} {:>10} {:>11}",
+        "model",
+        "GMACs",
+        "FPS b1",
+        "FPS b8",
+        "best b1",
+        "best b8",
+        "infer b1",
+        "infer b8",
+        "cpu ms b1",
+        "cpu ms b8",
+        "roofline",
+        "paper FPS",
+        "paper GMACs"
+    );
     for m in &r.models {
         let o = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |v| format!("{v:.p$}"));
         println!(
@@ -214,8 +232,13 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         );
     }
     println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing,");
-    println!(" median and best of windows of 8 frames; roofline = matmul rate / (2 x MACs))");
-    println!("lane post-processing alone: {:.3} ms per frame", r.lane_postprocess_ms);
+    println!(
+        " median and best of windows of 8 frames per session; roofline = matmul rate / (2 x MACs))"
+    );
+    println!(
+        "lane post-processing alone: {:.3} ms per frame",
+        r.lane_postprocess_ms
+    );
     if let Some(s) = &r.scaling {
         println!(
             "threads (batch 1, best window): {} {:.2} FPS on 1; on 2: {:.2} FPS as one session ({:.2}x), {:.2} FPS as two sessions of one thread ({:.2}x)",
@@ -263,7 +286,14 @@ fn control(a: ControlArgs) -> anyhow::Result<ExitCode> {
     row("longitudinal_cilqr", &report.longitudinal_cilqr);
     row("lateral_sqp", &report.lateral_sqp);
     row("longitudinal_sqp", &report.longitudinal_sqp);
+    row("  clarabel only", &report.lateral_sqp_clarabel);
+    row("  clarabel only", &report.longitudinal_sqp_clarabel);
     row("vpc", &report.vpc);
+    println!(
+        "(SQP: the active-set iteration settled {:.0}% of the warm lateral and {:.0}% of the warm longitudinal solves; \"clarabel only\": every solve through the QP solver, lateral then longitudinal)",
+        100.0 * report.lateral_sqp_guess_share,
+        100.0 * report.longitudinal_sqp_guess_share
+    );
     println!("({} solves each, seed {}; paper: Table IX averages on an i9-9900K, SQP there is ACADO; its VPC time includes lane post-processing)", report.samples, report.seed);
     Ok(ExitCode::SUCCESS)
 }

@@ -20,12 +20,13 @@ pub struct Args {
     /// (activations of 8 frames at 228 x 228 outgrow the caches; `vpd bench perception` shows it).
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
-    /// ONNX Runtime intra-op threads (0 = one per core).
+    /// ONNX Runtime intra-op threads per session (0 = cores / sessions).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
-    /// Model sessions inferring parts of each window concurrently. A small model gains more from
-    /// 2 sessions of 1 thread (--sessions 2 --threads 1) than from one session of 2 threads.
-    #[arg(long, default_value_t = 1)]
+    /// Model sessions inferring parts of each window concurrently (0 = cores / threads, so by
+    /// default one single-threaded session per core: on 2 cores that runs 1.8-2x one core, one
+    /// session of 2 threads 1.3x).
+    #[arg(long, default_value_t = 0)]
     pub sessions: usize,
     /// Frames decoded and post-processed together (rayon).
     #[arg(long, default_value_t = 64)]
@@ -62,7 +63,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     opts.batch = a.batch.max(1);
     opts.window = a.window.max(opts.batch);
     opts.session.intra_threads = a.threads;
-    opts.sessions = a.sessions.max(1);
+    opts.sessions = a.sessions;
     opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
     let total = vpd_log::LogReader::open(&a.input)
         .and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))
@@ -75,7 +76,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     }
     eprintln!(
         "{} frames in {:.2} s: {:.1} FPS end to end (decode {:.2} ms, inference {:.2} ms, post-processing {:.3} ms per frame); \
-         lanes found in {}/{}, {} skipped; model {} ({}); camera: {}",
+         lanes found in {}/{}, {} skipped; {} session(s) x {} thread(s); model {} ({}); camera: {}",
         report.processed,
         report.seconds,
         report.fps,
@@ -85,6 +86,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         report.lanes_valid,
         report.processed,
         report.skipped.len(),
+        report.parallelism.sessions,
+        report.parallelism.threads_per_session,
         model.display(),
         &report.model_sha256[..12],
         report.camera

@@ -79,6 +79,13 @@ pub struct BenchReport {
     pub longitudinal_cilqr: BenchEntry,
     pub lateral_sqp: BenchEntry,
     pub longitudinal_sqp: BenchEntry,
+    /// The SQP baselines with every solve through Clarabel (no active-set iteration):
+    /// the QP solver's own speed on the same states.
+    pub lateral_sqp_clarabel: BenchEntry,
+    pub longitudinal_sqp_clarabel: BenchEntry,
+    /// Share of the warm SQP solves that the active-set iteration settled (no Clarabel call).
+    pub lateral_sqp_guess_share: f64,
+    pub longitudinal_sqp_guess_share: f64,
     /// VPC's own computation (eqs. 32-34). The paper's 15.56 ms includes the lane post-processing
     /// that produces the curvature, which is not part of this crate.
     pub vpc: BenchEntry,
@@ -134,12 +141,74 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
     let mut lat = LateralCilqr::new(params, false);
     let lateral_cilqr = measure(samples, &mut rng, random_lateral, |(x, v), warm| (lat.solve(x, v, warm).iterations, (lat.solver().states()[1], v)), 0.58);
     // Clarabel has no warm start: its "warm" figures are the same closed loop, for comparison.
-    let mut sqp = LateralSqp::new(params, false);
-    let lateral_sqp = measure(samples, &mut rng, random_lateral, |(x, v), _| (sqp.solve(x, v).iterations, (sqp.planner.states()[1], v)), 9.70);
+    // Each SQP is measured twice on the same states (the generator restarted at the same point):
+    // as it runs (the active-set iteration first) and with every solve through Clarabel.
+    let (mut lateral_sqp, mut lateral_sqp_clarabel) =
+        (BenchEntry::default(), BenchEntry::default());
+    let mut lateral_sqp_guess_share = 0.0;
+    let at = rng.clone();
+    for (clarabel_only, out) in [(false, &mut lateral_sqp), (true, &mut lateral_sqp_clarabel)] {
+        rng = at.clone();
+        let mut sqp = LateralSqp::new(params, false);
+        sqp.planner.active_set_first = !clarabel_only;
+        let (mut shortcut, mut ticks) = (0usize, 0usize);
+        *out = measure(
+            samples,
+            &mut rng,
+            random_lateral,
+            |(x, v), warm| {
+                let it = sqp.solve(x, v).iterations;
+                shortcut += (warm && it == 0) as usize;
+                ticks += warm as usize;
+                (it, (sqp.planner.states()[1], v))
+            },
+            9.70,
+        );
+        if !clarabel_only {
+            lateral_sqp_guess_share = shortcut as f64 / ticks.max(1) as f64;
+        }
+    }
     let mut lon = LongitudinalCilqr::new(params);
-    let longitudinal_cilqr = measure(samples, &mut rng, random_longitudinal, |(y, vl), warm| (lon.solve(y, vl, 0.0, warm).iterations, (lon.solver().states()[1], vl)), 0.65);
-    let mut lsqp = LongitudinalSqp::new(params);
-    let longitudinal_sqp = measure(samples, &mut rng, random_longitudinal, |(y, vl), _| (lsqp.solve(y, vl, 0.0).iterations, (lsqp.planner.states()[1], vl)), 14.01);
+    let longitudinal_cilqr = measure(
+        samples,
+        &mut rng,
+        random_longitudinal,
+        |(y, vl), warm| {
+            (
+                lon.solve(y, vl, 0.0, warm).iterations,
+                (lon.solver().states()[1], vl),
+            )
+        },
+        0.65,
+    );
+    let (mut longitudinal_sqp, mut longitudinal_sqp_clarabel) =
+        (BenchEntry::default(), BenchEntry::default());
+    let mut longitudinal_sqp_guess_share = 0.0;
+    let at = rng.clone();
+    for (clarabel_only, out) in [
+        (false, &mut longitudinal_sqp),
+        (true, &mut longitudinal_sqp_clarabel),
+    ] {
+        rng = at.clone();
+        let mut lsqp = LongitudinalSqp::new(params);
+        lsqp.planner.active_set_first = !clarabel_only;
+        let (mut shortcut, mut ticks) = (0usize, 0usize);
+        *out = measure(
+            samples,
+            &mut rng,
+            random_longitudinal,
+            |(y, vl), warm| {
+                let it = lsqp.solve(y, vl, 0.0).iterations;
+                shortcut += (warm && it == 0) as usize;
+                ticks += warm as usize;
+                (it, (lsqp.planner.states()[1], vl))
+            },
+            14.01,
+        );
+        if !clarabel_only {
+            longitudinal_sqp_guess_share = shortcut as f64 / ticks.max(1) as f64;
+        }
+    }
 
     // VPC: too fast for one call per timing; time batches of 1000 and divide.
     let vpc = Vpc::new(params.vpc);
@@ -158,5 +227,17 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
         .collect();
     let vpc = entry(batches.clone(), batches, 0.0, Some(15.56));
 
-    BenchReport { lateral_cilqr, longitudinal_cilqr, lateral_sqp, longitudinal_sqp, vpc, samples, seed }
+    BenchReport {
+        lateral_cilqr,
+        longitudinal_cilqr,
+        lateral_sqp,
+        longitudinal_sqp,
+        lateral_sqp_clarabel,
+        longitudinal_sqp_clarabel,
+        lateral_sqp_guess_share,
+        longitudinal_sqp_guess_share,
+        vpc,
+        samples,
+        seed,
+    }
 }

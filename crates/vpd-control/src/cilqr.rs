@@ -40,6 +40,13 @@ pub trait CilqrProblem<const NX: usize, const NU: usize> {
     fn final_constraint(&self, x: &SVector<f64, NX>) -> f64;
     /// The nearest control strictly inside the log-barrier bounds (for initial guesses).
     fn interior_control(&self, u: &SVector<f64, NU>) -> SVector<f64, NU>;
+    /// Whether (x, u) lies inside every log barrier's domain (where `stage_cost` is finite). The
+    /// line search rolls a trial step out and checks this before it evaluates any cost: most
+    /// rejected trials leave a domain, and the check is far cheaper than the barriers' logarithms.
+    /// The default, true, leaves the test to `stage_cost`.
+    fn in_domain(&self, _k: usize, _x: &SVector<f64, NX>, _u: &SVector<f64, NU>) -> bool {
+        true
+    }
 }
 
 /// What one solve did.
@@ -289,15 +296,24 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
         let mut alpha = 1.0;
         for _ in 0..self.settings.line_search_steps {
             self.xn[0] = *x0;
-            let mut c = 0.0;
+            let mut inside = true;
             for k in 0..n {
                 let un = self.u[k] + self.kff[k] * alpha + self.kfb[k] * (self.xn[k] - self.x[k]);
                 self.un[k] = un;
-                c += problem.stage_cost(k, &self.xn[k], &un, t);
-                if !c.is_finite() {
+                if !problem.in_domain(k, &self.xn[k], &un) {
+                    inside = false;
                     break;
                 }
                 self.xn[k + 1] = problem.dynamics(&self.xn[k], &un);
+            }
+            let mut c = if inside { 0.0 } else { f64::INFINITY };
+            if inside {
+                for k in 0..n {
+                    c += problem.stage_cost(k, &self.xn[k], &self.un[k], t);
+                    if !c.is_finite() {
+                        break;
+                    }
+                }
             }
             if c.is_finite() {
                 c += problem.final_cost(&self.xn[n], t);

@@ -158,6 +158,11 @@ impl CilqrProblem<4, 1> for LateralProblem {
     }
 
     #[inline]
+    fn in_domain(&self, _k: usize, _x: &LatState, u: &LatControl) -> bool {
+        u[0].abs() < self.params.steer_max_rad
+    }
+
+    #[inline]
     fn interior_control(&self, u: &LatControl) -> LatControl {
         let m = self.params.steer_max_rad * (1.0 - 1e-6);
         Vector1::new(u[0].clamp(-m, m))

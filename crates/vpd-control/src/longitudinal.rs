@@ -76,6 +76,39 @@ impl LongitudinalProblem {
         (vg + va, -dg, hg, da, ha)
     }
 
+    /// The barrier terms' value alone, the jerk's (when given) included: the value the line search
+    /// evaluates for every stage of every trial step. The jerk and acceleration log barriers share
+    /// one logarithm, -(1/t) ln(Π s_i) = -(1/t) Σ ln s_i, which halves the solve's logarithms
+    /// (they were a quarter of its time).
+    #[inline]
+    fn barrier_cost(&self, x: &LonState, jerk: Option<f64>, t: f64) -> f64 {
+        let p = &self.params;
+        let mut prod = 1.0;
+        if let Some(u) = jerk {
+            let (a, b) = (u - p.jerk_min, p.jerk_max - u);
+            if !(a > 0.0 && b > 0.0) {
+                return f64::INFINITY;
+            }
+            prod = a * b;
+        }
+        let mut rest = exp_barrier(self.x_ref[0] - x[0], p.gap_q1, p.gap_q2).0;
+        match p.accel_barrier {
+            AccelBarrier::Exponential { q1, q2 } => {
+                rest += exp_barrier(p.accel_min - x[2], q1, q2).0
+                    + exp_barrier(x[2] - p.accel_max, q1, q2).0;
+            }
+            AccelBarrier::RelaxedLog { .. } => {
+                let (sa, sb, d) = (x[2] - p.accel_min, p.accel_max - x[2], self.accel_delta);
+                if sa > 0.0 && sb > 0.0 && sa >= d && sb >= d {
+                    prod *= sa * sb;
+                } else {
+                    rest += relaxed_log_box(x[2], p.accel_min, p.accel_max, t, d).0;
+                }
+            }
+        }
+        rest - prod.ln() / t
+    }
+
     fn state_expansion(&self, x: &LonState, t: f64) -> (LonState, SMatrix<f64, 3, 3>) {
         let q = SVector::<f64, 3>::from(self.params.q_diag);
         let (_, dd, hd, da, ha) = self.state_barriers(x, t);
@@ -163,11 +196,7 @@ impl CilqrProblem<3, 1> for LongitudinalProblem {
     #[inline]
     fn stage_cost(&self, _k: usize, x: &LonState, u: &LonControl, t: f64) -> f64 {
         let p = &self.params;
-        let (bj, _, _) = log_box(u[0], p.jerk_min, p.jerk_max, t);
-        if bj.is_infinite() {
-            return f64::INFINITY;
-        }
-        self.quad(x) + p.r * u[0] * u[0] + bj + self.state_barriers(x, t).0
+        self.quad(x) + p.r * u[0] * u[0] + self.barrier_cost(x, Some(u[0]), t)
     }
 
     #[inline]
@@ -186,7 +215,7 @@ impl CilqrProblem<3, 1> for LongitudinalProblem {
 
     #[inline]
     fn final_cost(&self, x: &LonState, t: f64) -> f64 {
-        self.quad(x) + self.state_barriers(x, t).0
+        self.quad(x) + self.barrier_cost(x, None, t)
     }
 
     #[inline]
@@ -201,6 +230,20 @@ impl CilqrProblem<3, 1> for LongitudinalProblem {
 
     fn final_constraint(&self, x: &LonState) -> f64 {
         self.state_constraint(x)
+    }
+
+    #[inline]
+    fn in_domain(&self, _k: usize, x: &LonState, u: &LonControl) -> bool {
+        let p = &self.params;
+        let jerk = u[0] > p.jerk_min && u[0] < p.jerk_max;
+        // The acceleration barrier is finite everywhere once relaxed (or in its exponential form).
+        let accel = match p.accel_barrier {
+            AccelBarrier::RelaxedLog { .. } if self.accel_delta <= 0.0 => {
+                x[2] > p.accel_min && x[2] < p.accel_max
+            }
+            _ => true,
+        };
+        jerk && accel
     }
 
     #[inline]

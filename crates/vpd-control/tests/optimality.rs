@@ -118,3 +118,147 @@ fn sqp_solutions_satisfy_kkt() {
     // The steer bound is active in some of these problems, so the multipliers were exercised.
     assert!(active > 10, "only {active} lateral problems touched the steer bound");
 }
+
+/// The SQP's two shortcuts leave its answer unchanged: the active-set iteration's result is taken
+/// only where it meets the KKT conditions, and state bounds left out of the QP are checked on its
+/// plan. Every converged plan keeps all bounds, and the plans equal Clarabel's on every solve.
+#[test]
+fn sqp_shortcuts_agree_with_clarabel_on_every_solve() {
+    use rand::Rng;
+    let params = ControlParams::default();
+    let (mut lat, mut lat_qp) = (
+        LateralSqp::new(&params, false),
+        LateralSqp::new(&params, false),
+    );
+    lat_qp.planner.active_set_first = false;
+    let (mut lon, mut lon_qp) = (LongitudinalSqp::new(&params), LongitudinalSqp::new(&params));
+    lon_qp.planner.active_set_first = false;
+    let mut r = rng(11);
+    let (mut lat_guess, mut lon_guess, mut with_state_bounds) = (0, 0, 0);
+    // Clarabel's controls are accurate to 1e-6-1e-5 (its gap tolerance is 1e-10 in the cost, and
+    // the cost is flat along a weakly active bound); an accepted active set is exact, so its cost
+    // is never above Clarabel's.
+    let close = |a: &[nalgebra::Vector1<f64>], b: &[nalgebra::Vector1<f64>]| {
+        a.iter().zip(b).all(|(x, y)| (x[0] - y[0]).abs() <= 1e-4)
+    };
+    for i in 0..500 {
+        let (x, v) = lateral_state(&mut r);
+        let (a, b) = (
+            lat.solve(nalgebra::Vector4::from(x), v),
+            lat_qp.solve(nalgebra::Vector4::from(x), v),
+        );
+        assert!(a.converged && b.converged, "lateral {i}");
+        assert!(
+            close(lat.planner.controls(), lat_qp.planner.controls()),
+            "lateral {i}: {:?} vs {:?}",
+            lat.planner.controls(),
+            lat_qp.planner.controls()
+        );
+        lat_guess += (a.iterations == 0) as usize;
+        // Half the longitudinal states fall behind a faster lead while accelerating hard, where
+        // the acceleration bound binds (the safe gap binds only where the jerk bound cannot avoid
+        // it: those are infeasible).
+        let (y, vl) = if i % 2 == 0 {
+            let vl = r.gen_range(10.0..25.0);
+            (
+                [
+                    r.gen_range(15.0..40.0),
+                    vl - r.gen_range(3.0..8.0),
+                    r.gen_range(3.5..4.9),
+                ],
+                vl,
+            )
+        } else {
+            longitudinal_state(&mut r)
+        };
+        let (a, b) = (
+            lon.solve(nalgebra::Vector3::from(y), vl, 0.0),
+            lon_qp.solve(nalgebra::Vector3::from(y), vl, 0.0),
+        );
+        assert_eq!(a.converged, b.converged, "longitudinal {i} {y:?} {vl}");
+        if a.converged {
+            assert!(
+                a.max_constraint <= 1e-6,
+                "longitudinal {i}: a bound left out of the QP is broken: {a:?}"
+            );
+            assert!(
+                close(lon.planner.controls(), lon_qp.planner.controls()),
+                "longitudinal {i} {y:?} {vl}"
+            );
+            assert!(
+                a.cost <= b.cost + 1e-9 * (1.0 + b.cost.abs()),
+                "longitudinal {i}: {} above Clarabel's {}",
+                a.cost,
+                b.cost
+            );
+            assert!(
+                b.cost - a.cost <= 1e-7 * (1.0 + b.cost.abs()),
+                "longitudinal {i}: {} vs {}",
+                a.cost,
+                b.cost
+            );
+        }
+        lon_guess += (a.iterations == 0) as usize;
+        with_state_bounds += (lon_qp.planner.qp.m > 2 * params.longitudinal.horizon) as usize;
+    }
+    // Closed loops (each state the previous plan's next one), where the guessed active set is
+    // the previous tick's: it must be kept often, bounds active included, and agree throughout.
+    let mut kept_active = 0;
+    for episode in 0..20 {
+        let (mut y, vl) = if episode % 2 == 0 {
+            longitudinal_state(&mut r)
+        } else {
+            let vl = r.gen_range(10.0..25.0);
+            (
+                [
+                    r.gen_range(15.0..40.0),
+                    vl - r.gen_range(3.0..8.0),
+                    r.gen_range(3.5..4.9),
+                ],
+                vl,
+            )
+        };
+        for tick in 0..25 {
+            let (a, b) = (
+                lon.solve(nalgebra::Vector3::from(y), vl, 0.0),
+                lon_qp.solve(nalgebra::Vector3::from(y), vl, 0.0),
+            );
+            assert_eq!(a.converged, b.converged, "episode {episode} tick {tick}");
+            if a.converged {
+                assert!(
+                    close(lon.planner.controls(), lon_qp.planner.controls()),
+                    "episode {episode} tick {tick} {y:?}"
+                );
+                assert!(
+                    a.cost <= b.cost + 1e-9 * (1.0 + b.cost.abs()),
+                    "episode {episode} tick {tick}: {} above Clarabel's {}",
+                    a.cost,
+                    b.cost
+                );
+                assert!(
+                    a.max_constraint <= 1e-6,
+                    "episode {episode} tick {tick}: {a:?}"
+                );
+            }
+            if a.iterations == 0 {
+                lon_guess += 1;
+                kept_active += lon.planner.solution.z.iter().any(|z| *z > 1e-6) as usize;
+            }
+            let next = lon.planner.states()[1];
+            y = [next[0], next[1], next[2]];
+        }
+    }
+    assert!(
+        kept_active > 50,
+        "only {kept_active} closed-loop longitudinal solves kept an active set with a bound in it"
+    );
+    eprintln!("settled by the active-set iteration: lateral {lat_guess}/500, longitudinal {lon_guess}/1000 (500 random, 500 in closed loops); longitudinal with state bounds {with_state_bounds}/500");
+    assert!(
+        lat_guess > 50,
+        "only {lat_guess} lateral solves settled by the active-set iteration"
+    );
+    assert!(
+        with_state_bounds > 20,
+        "only {with_state_bounds} longitudinal solves needed a state bound"
+    );
+}

@@ -5,6 +5,7 @@ use crate::camera::Camera;
 use crate::detect::DetectParams;
 use crate::engine::Engine;
 use crate::lanes::{LaneGeometry, LaneParams};
+use crate::pipeline::Parallelism;
 use crate::render::{render_mask, Road};
 use crate::runtime::{open_session, Model, SessionOptions, INPUT_SIZE};
 use crate::{Error, Result};
@@ -28,7 +29,7 @@ pub struct ModelBench {
     pub fps_b8: f64,
     pub fps_b1_best: f64,
     pub fps_b8_best: f64,
-    /// Inference alone, frames/s.
+    /// Inference alone, frames/s of one session (the model run time per frame).
     pub inference_fps_b1: f64,
     pub inference_fps_b8: f64,
     /// CPU time per frame at batch 1 and 8 (all threads), ms: on a machine shared with other work
@@ -63,6 +64,8 @@ pub struct Scaling {
 pub struct BenchReport {
     pub cores: usize,
     pub threads: usize,
+    /// How the models were run (as `vpd infer` runs them with the same --threads).
+    pub parallelism: Parallelism,
     /// fp32 matrix multiply (1024 x 1024 x 1024) through ONNX Runtime, GFLOP/s.
     pub matmul_gflops: f64,
     pub models: Vec<ModelBench>,
@@ -78,6 +81,7 @@ pub struct BenchOptions {
     pub models: Vec<(String, PathBuf, Option<String>)>,
     /// Seconds spent per measurement (at least one window is always run).
     pub seconds: f64,
+    /// Intra-op threads per session (0 = as `vpd infer` chooses: one single-threaded session per core).
     pub threads: usize,
     /// Measure 1 vs 2 threads on the first model.
     pub scaling: bool,
@@ -178,10 +182,36 @@ fn measure(model: Model, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Resu
     measure_sessions(model, Vec::new(), frames, batch, seconds)
 }
 
-fn measure_sessions(model: Model, extra: Vec<Model>, frames: &[Vec<u8>], batch: usize, seconds: f64) -> Result<Measured> {
+/// `plan.sessions` sessions of the model at `path`, measured together.
+fn measure_plan(
+    path: &std::path::Path,
+    plan: Parallelism,
+    frames: &[Vec<u8>],
+    batch: usize,
+    seconds: f64,
+) -> Result<Measured> {
+    let session = SessionOptions {
+        intra_threads: plan.threads_per_session,
+        optimization: 3,
+    };
+    let model = Model::load(path, &session)?;
+    let extra = (1..plan.sessions)
+        .map(|_| Model::load(path, &session))
+        .collect::<Result<Vec<_>>>()?;
+    measure_sessions(model, extra, frames, batch, seconds)
+}
+
+fn measure_sessions(
+    model: Model,
+    extra: Vec<Model>,
+    frames: &[Vec<u8>],
+    batch: usize,
+    seconds: f64,
+) -> Result<Measured> {
     let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+    // Every session gets at least 8 frames of a window (and a whole batch).
+    let window = batch.max(8) * (extra.len() + 1);
     let mut eng = Engine::new(model, geom, DetectParams::default(), batch).with_sessions(extra);
-    let window = batch.max(8);
     let refs: Vec<&[u8]> = frames.iter().map(|f| f.as_slice()).collect();
     // Warm-up: the first run pays for ONNX Runtime's allocations and kernel selection.
     eng.run(&refs[..window.min(refs.len())])?;
@@ -230,9 +260,11 @@ fn measure_sessions(model: Model, extra: Vec<Model>, frames: &[Vec<u8>], batch: 
 }
 
 pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport> {
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let threads = if opts.threads == 0 { cores } else { opts.threads };
-    let session = SessionOptions { intra_threads: threads, optimization: 3 };
+    let cores = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let plan = Parallelism::for_this_machine(opts.threads, 0);
+    let threads = plan.sessions * plan.threads_per_session;
     log("matmul roofline");
     let gflops = matmul_gflops(threads)?;
     let frames = match &opts.log {
@@ -267,13 +299,22 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
             continue;
         }
         log(&format!("{name}: batch 1"));
-        let m1 = measure(Model::load(path, &session)?, &frames, 1, opts.seconds)?;
+        let m1 = measure_plan(path, plan, &frames, 1, opts.seconds)?;
         log(&format!("{name}: batch 8"));
-        let model = Model::load(path, &session)?;
-        let sha = model.sha256().to_string();
+        let sha = Model::load(
+            path,
+            &SessionOptions {
+                intra_threads: 1,
+                optimization: 0,
+            },
+        )?
+        .sha256()
+        .to_string();
         let macs_g = macs_of(path).map(|m| m / 1e9);
-        let m8 = measure(model, &frames, 8, opts.seconds)?;
-        let row = paper.as_deref().and_then(|p| PAPER_TABLE_VI.iter().find(|r| r.0 == p));
+        let m8 = measure_plan(path, plan, &frames, 8, opts.seconds)?;
+        let row = paper
+            .as_deref()
+            .and_then(|p| PAPER_TABLE_VI.iter().find(|r| r.0 == p));
         models.push(ModelBench {
             name: name.clone(),
             path: path.clone(),
@@ -320,7 +361,16 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
         }
         _ => None,
     };
-    Ok(BenchReport { cores, threads, matmul_gflops: gflops, models, lane_postprocess_ms, scaling, skipped })
+    Ok(BenchReport {
+        cores,
+        threads,
+        parallelism: plan,
+        matmul_gflops: gflops,
+        models,
+        lane_postprocess_ms,
+        scaling,
+        skipped,
+    })
 }
 
 /// `vpd.macs` from the model's metadata (written by training/export.py).

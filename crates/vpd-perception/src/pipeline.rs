@@ -33,7 +33,7 @@ pub struct InferOptions {
     /// Frames decoded and post-processed together.
     pub window: usize,
     /// Sessions of the model inferring parts of a window concurrently (each with
-    /// `session.intra_threads` threads).
+    /// `session.intra_threads` threads). 0 = chosen by [`Parallelism::plan`].
     pub sessions: usize,
     pub lanes: LaneParams,
     pub detect: DetectParams,
@@ -48,7 +48,7 @@ impl InferOptions {
             session: SessionOptions::default(),
             batch: 1,
             window: 64,
-            sessions: 1,
+            sessions: 0,
             lanes: LaneParams::default(),
             detect: DetectParams::default(),
             dump_raw: None,
@@ -76,6 +76,8 @@ pub struct InferReport {
     pub decode_ms: f64,
     pub inference_ms: f64,
     pub postprocess_ms: f64,
+    /// Model sessions and intra-op threads each.
+    pub parallelism: Parallelism,
     pub model_sha256: String,
     /// Where the camera model came from.
     pub camera: String,
@@ -186,10 +188,55 @@ struct Dump {
     log_time: Vec<u64>,
 }
 
+/// How the cores are shared between model sessions and each session's intra-op threads.
+///
+/// Batch work wants throughput, and these models are small: one session per core with one thread
+/// each (frames split between them) runs 1.9-2x one core, while one session with two intra-op
+/// threads runs 1.3x (the per-operator work is too short to split well; `vpd bench perception`
+/// measures both). So by default every core gets its own single-threaded session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct Parallelism {
+    pub sessions: usize,
+    pub threads_per_session: usize,
+}
+
+impl Parallelism {
+    /// `threads` and `sessions` as the user gave them (0 = choose) on a machine of `cores`.
+    pub fn plan(threads: usize, sessions: usize, cores: usize) -> Parallelism {
+        let cores = cores.max(1);
+        let (sessions, threads_per_session) = match (sessions, threads) {
+            (0, 0) => (cores, 1),
+            (0, t) => ((cores / t).max(1), t),
+            (s, 0) => (s, (cores / s).max(1)),
+            (s, t) => (s, t),
+        };
+        Parallelism {
+            sessions,
+            threads_per_session,
+        }
+    }
+
+    /// The plan for this machine.
+    pub fn for_this_machine(threads: usize, sessions: usize) -> Parallelism {
+        Parallelism::plan(
+            threads,
+            sessions,
+            std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
+        )
+    }
+}
+
 /// Runs the model over every camera frame of `input` and writes `output`.
 pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mut dyn FnMut(usize)) -> Result<InferReport> {
     let t_start = Instant::now();
-    let model = Model::load(&opts.model, &opts.session)?;
+    let plan = Parallelism::for_this_machine(opts.session.intra_threads, opts.sessions);
+    let session = SessionOptions {
+        intra_threads: plan.threads_per_session,
+        ..opts.session.clone()
+    };
+    let model = Model::load(&opts.model, &session)?;
     let r = LogReader::open(input)?;
     let topic_list = r.topics()?;
     if !topic_list.iter().any(|(t, _)| t == topics::CAMERA_FRONT) {
@@ -207,7 +254,9 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     let sha = model.sha256().to_string();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
     let geom = LaneGeometry::new(&camera, opts.lanes.clone());
-    let extra = (1..opts.sessions.max(1)).map(|_| Model::load(&opts.model, &opts.session)).collect::<Result<Vec<_>>>()?;
+    let extra = (1..plan.sessions)
+        .map(|_| Model::load(&opts.model, &session))
+        .collect::<Result<Vec<_>>>()?;
     let mut engine = Engine::new(model, geom, opts.detect, opts.batch).with_sessions(extra);
     engine.keep_raw = opts.dump_raw.is_some();
 
@@ -232,6 +281,11 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     meta.insert("vpd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     meta.insert("lane_params".to_string(), format!("{:?}", opts.lanes));
     meta.insert("batch".to_string(), opts.batch.to_string());
+    meta.insert("sessions".to_string(), plan.sessions.to_string());
+    meta.insert(
+        "threads_per_session".to_string(),
+        plan.threads_per_session.to_string(),
+    );
     writer.metadata("perception", meta)?;
     let ch_lanes = writer.channel::<LaneEstimate>(topics::PERCEPTION_LANES)?;
     let ch_mask = writer.channel::<CompressedImage>(topics::PERCEPTION_LANE_MASK)?;
@@ -259,6 +313,7 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
             decode_ms: 0.0,
             inference_ms: 0.0,
             postprocess_ms: 0.0,
+            parallelism: plan,
             model_sha256: sha,
             camera: camera_src,
             output: output.to_path_buf(),
