@@ -345,6 +345,18 @@ impl CruiseLogic {
     }
 }
 
+impl FollowParams {
+    /// The planners' x0 = [D, v, a] and the lead's acceleration: a = a_l = 0 unless
+    /// `assume_zero_accel` is off (see there).
+    pub fn initial_state(&self, input: &ControlInput, lead: &LeadObservation) -> (LonState, f64) {
+        if self.assume_zero_accel {
+            (LonState::new(lead.gap_m, input.speed_mps, 0.0), 0.0)
+        } else {
+            (LonState::new(lead.gap_m, input.speed_mps, input.accel_mps2), lead.accel_mps2)
+        }
+    }
+}
+
 /// The longitudinal CILQR controller (eqs. 23-28).
 pub struct LongitudinalCilqr {
     pub params: LongitudinalParams,
@@ -402,9 +414,10 @@ impl LongitudinalController for LongitudinalCilqr {
         let was_planned = self.planned;
         self.planned = false;
         let mut logic = self.logic;
+        let follow = logic.follow;
         let cmd = logic.step(input, |l| {
-            let x0 = LonState::new(l.gap_m, input.speed_mps, input.accel_mps2);
-            let r = self.solve(x0, l.speed_mps, l.accel_mps2, was_planned);
+            let (x0, lead_accel) = follow.initial_state(input, &l);
+            let r = self.solve(x0, l.speed_mps, lead_accel, was_planned);
             (self.first_jerk(), r)
         });
         self.logic = logic;
@@ -462,9 +475,10 @@ impl LongitudinalController for LongitudinalSqp {
     fn step(&mut self, input: &ControlInput) -> LongitudinalCommand {
         self.planned = false;
         let mut logic = self.logic;
+        let follow = logic.follow;
         let cmd = logic.step(input, |l| {
-            let x0 = LonState::new(l.gap_m, input.speed_mps, input.accel_mps2);
-            let r = self.solve(x0, l.speed_mps, l.accel_mps2);
+            let (x0, lead_accel) = follow.initial_state(input, &l);
+            let r = self.solve(x0, l.speed_mps, lead_accel);
             (self.planner.controls()[0][0], r)
         });
         self.logic = logic;

@@ -246,11 +246,17 @@ pub struct FollowParams {
     pub brake_gap_m: f64,
     /// ... reaching 1 at this gap, m (our choice).
     pub full_brake_gap_m: f64,
+    /// The planners' initial state takes the ego and lead accelerations as zero, as the paper
+    /// does (section II-B: "a = a_l = 0 is assumed"); false feeds the measured ones back. With
+    /// AccelCmd = tanh(PI) + j0* (eq. 28) acting on the acceleration at once, feeding the measured
+    /// acceleration back closes a loop of gain dt⁻¹ around j0*: in the closed-loop replay it
+    /// chatters between full throttle and braking every control tick.
+    pub assume_zero_accel: bool,
 }
 
 impl Default for FollowParams {
     fn default() -> Self {
-        Self { follow_range_m: 60.0, brake_gap_m: 6.0, full_brake_gap_m: 2.0 }
+        Self { follow_range_m: 60.0, brake_gap_m: 6.0, full_brake_gap_m: 2.0, assume_zero_accel: true }
     }
 }
 

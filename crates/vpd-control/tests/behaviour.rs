@@ -158,3 +158,62 @@ fn every_name_builds_a_pair_and_unknown_names_fail() {
     }
     assert!(controller_by_name("pid", &params).is_err());
 }
+
+/// Car following through the commands (eq. 28) at the replay's 150 Hz, on a point mass whose
+/// acceleration follows AccelCmd and BrakeCmd at once (throttle up to 3 m/s², brakes up to 8,
+/// 0.3 m/s² of resistance the PI's integral must hold), as vpd-sim's plant does. The gap settles
+/// at D_r and the speed at the lead's; the acceleration does not chatter. (With the measured
+/// acceleration fed back into the plan instead of the paper's a = 0 it swings between full
+/// throttle and full brake every tick.)
+fn follow_through_commands(name: &str, params: &ControlParams) -> (Vec<f64>, Vec<f64>, f64) {
+    let (_, mut lon) = controller_by_name(name, params).unwrap();
+    let (dt, vl) = (1.0 / 150.0, 17.6);
+    let (mut gap, mut v, mut a) = (40.0, 21.1, 0.0);
+    let (mut gaps, mut accels) = (Vec::new(), Vec::new());
+    for _ in 0..(60.0 / dt) as usize {
+        let input = ControlInput {
+            speed_mps: v,
+            target_speed_mps: 21.1,
+            accel_mps2: a,
+            dt_s: dt,
+            lead: Some(vpd_control::LeadObservation { gap_m: gap, speed_mps: vl, accel_mps2: 0.0 }),
+            ..ControlInput::default()
+        };
+        let c = lon.step(&input);
+        let (throttle, brake) = (c.accel_cmd.max(0.0), c.brake_cmd.max(-c.accel_cmd).clamp(0.0, 1.0));
+        a = 3.0 * throttle - 8.0 * brake - 0.3;
+        v = (v + a * dt).max(0.0);
+        gap += (vl - v) * dt;
+        gaps.push(gap);
+        accels.push(a);
+    }
+    (gaps, accels, v)
+}
+
+#[test]
+fn car_following_through_the_commands_settles_at_the_reference() {
+    let params = ControlParams::default();
+    let dr = params.longitudinal.ref_gap_m;
+    for name in ["cilqr", "sqp"] {
+        let (gaps, accels, v) = follow_through_commands(name, &params);
+        let last = &gaps[gaps.len() - 1500..]; // the last 10 s
+        let mae = last.iter().map(|g| (g - dr).abs()).sum::<f64>() / last.len() as f64;
+        let min = gaps.iter().cloned().fold(f64::INFINITY, f64::min);
+        let a_last = &accels[accels.len() - 1500..];
+        let mean = a_last.iter().sum::<f64>() / a_last.len() as f64;
+        let sd = (a_last.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / a_last.len() as f64).sqrt();
+        eprintln!("{name}: gap MAE over the last 10 s {mae:.3} m, min gap {min:.2} m, final speed {v:.3} m/s, accel sd {sd:.3} m/s²");
+        assert!(mae < 0.5, "{name}: gap MAE {mae} over the last 10 s");
+        assert!(min >= 0.8 * dr, "{name}: gap fell to {min}");
+        assert!((v - 17.6).abs() < 0.3, "{name}: final speed {v}");
+        assert!(sd < 3.0, "{name}: acceleration sd {sd} m/s² (chattering)");
+    }
+    // The measured acceleration fed back instead: the loop chatters.
+    let mut fed = params;
+    fed.follow.assume_zero_accel = false;
+    let (_, accels, _) = follow_through_commands("cilqr", &fed);
+    let a_last = &accels[accels.len() - 1500..];
+    let flips = a_last.windows(2).filter(|w| (w[0] > 0.0) != (w[1] > 0.0)).count();
+    eprintln!("measured acceleration fed back: {flips} sign changes of the acceleration in 10 s");
+    assert!(flips > 100, "the measured-acceleration loop was expected to chatter ({flips} sign changes)");
+}
