@@ -61,6 +61,11 @@ pub struct StateBound {
     pub bound: f64,
 }
 
+/// Whether `v <= bound` fails to hold strictly (NaN included).
+fn broken(v: f64, bound: f64) -> bool {
+    v.is_nan() || v >= bound
+}
+
 /// Active sets [`SqpPlanner::solve_active_set`] tries before it leaves the QP to Clarabel.
 pub const ACTIVE_SET_STEPS: usize = 8;
 
@@ -410,7 +415,7 @@ impl<const NX: usize> SqpPlanner<NX> {
         let mut x = *pb.x0;
         for k in 0..n {
             x = pb.a * x + pb.b * self.rhs[k] + pb.c;
-            if bounds.iter().any(|sb| !(sb.sign * x[sb.index] < sb.bound)) {
+            if bounds.iter().any(|sb| broken(sb.sign * x[sb.index], sb.bound)) {
                 return false;
             }
         }
@@ -423,7 +428,7 @@ impl<const NX: usize> SqpPlanner<NX> {
                 -1 => (2 * k + 1, self.grad[k]),
                 _ => continue,
             };
-            if !(z >= 0.0) {
+            if z.is_nan() || z < 0.0 {
                 return false;
             }
             self.solution.z[row] = z;

@@ -74,6 +74,10 @@ impl Engine {
     pub fn model(&self) -> &Model {
         &self.model
     }
+    /// The lane geometry, shared (the writing thread of `vpd infer` needs it too).
+    pub fn geometry_shared(&self) -> Arc<LaneGeometry> {
+        Arc::clone(&self.geom)
+    }
     pub fn geometry(&self) -> &LaneGeometry {
         &self.geom
     }

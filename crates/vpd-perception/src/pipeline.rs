@@ -4,13 +4,15 @@
 //! model's sha256 goes into the output's metadata.
 //!
 //! Frames are taken in windows: decoded and post-processed in parallel (rayon), inferred in
-//! batches, then averaged over 8 frames and written strictly in frame order, so the output is the
-//! same for the same input whatever the thread count.
+//! batches (one model session per core by default), then averaged over 8 frames and written
+//! strictly in frame order by a writing thread one window behind, so the output is the same for
+//! the same input whatever the thread count.
 use crate::camera::Camera;
 use crate::detect::{self, DetectParams};
 use crate::engine::{Engine, FrameOut};
 use crate::lanes::{LaneAverager, LaneGeometry, LaneParams, Line};
-use crate::runtime::{Model, SessionOptions, INPUT_SIZE};
+use crate::runtime::{Model, ModelConventions, SessionOptions, INPUT_SIZE};
+use std::sync::Arc;
 use crate::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -158,10 +160,13 @@ struct Frame {
     msg: CompressedImage,
 }
 
-struct State<'a> {
+/// The writing side of `vpd infer`: it runs on its own thread, one window behind the inference,
+/// so writing and compressing the output overlaps the next window's model runs.
+struct Sink {
     input: PathBuf,
-    engine: Engine,
     writer: LogWriter,
+    geom: Arc<LaneGeometry>,
+    conventions: ModelConventions,
     ch_lanes: ChannelId,
     ch_mask: ChannelId,
     ch_boxes: ChannelId,
@@ -170,9 +175,15 @@ struct State<'a> {
     last: LaneEstimate,
     radar: Vec<(u64, RadarScan)>,
     report: InferReport,
-    dump: Option<Dump>,
     size_checked: bool,
-    progress: &'a mut dyn FnMut(usize),
+}
+
+/// One window, from the inference to the sink: the other topics' messages up to its last frame,
+/// its frames and their results.
+struct Window {
+    pending: Vec<Pending>,
+    frames: Vec<Frame>,
+    results: Vec<std::result::Result<FrameOut, String>>,
 }
 
 #[derive(Default)]
@@ -292,9 +303,10 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     let ch_boxes = writer.channel::<Boxes2D>(topics::PERCEPTION_BOXES)?;
     let ch_overlay = writer.channel::<ImageAnnotations>(topics::PERCEPTION_OVERLAY)?;
 
-    let mut st = State {
+    let mut sink = Sink {
         input: input.to_path_buf(),
-        engine,
+        geom: engine.geometry_shared(),
+        conventions: engine.model().conventions().clone(),
         writer,
         ch_lanes,
         ch_mask,
@@ -318,41 +330,80 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
             camera: camera_src,
             output: output.to_path_buf(),
         },
-        dump: opts.dump_raw.as_ref().map(|(d, n)| Dump { dir: d.clone(), max: *n, ..Default::default() }),
         size_checked: false,
-        progress,
     };
-    let mut pending: Vec<Pending> = Vec::new();
-    let mut frames: Vec<Frame> = Vec::new();
-    let mut failure: Option<Error> = None;
+    let mut dump = opts.dump_raw.as_ref().map(|(d, n)| Dump { dir: d.clone(), max: *n, ..Default::default() });
     let window = opts.window.max(1);
-    r.for_each(&ReadFilter::default(), |m| {
-        if let Some(Some(ch)) = channels.get(m.topic()) {
-            pending.push(Pending { log_time: m.log_time, ch: *ch, publish_time: m.publish_time, data: m.data.to_vec() });
-        }
-        if m.topic() == topics::CAMERA_FRONT {
-            let index = st.report.frames;
-            st.report.frames += 1;
-            match <CompressedImage as prost::Message>::decode(m.data) {
-                Ok(msg) => frames.push(Frame { index, log_time: m.log_time, msg }),
-                Err(e) => st.skip(index, m.log_time, format!("not a foxglove.CompressedImage: {e}")),
+    let (mut frames_seen, mut unreadable) = (0usize, Vec::<SkippedFrame>::new());
+    // One window in flight: the sink writes window k while the engine runs window k + 1.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Window>(1);
+    let (sink, read) = std::thread::scope(|scope| {
+        let writer_thread = scope.spawn(move || -> Result<Sink> {
+            for w in rx {
+                sink.write_window(w)?;
             }
-            if frames.len() >= window {
-                if let Err(e) = st.flush(&mut pending, &mut frames) {
-                    failure = Some(e);
-                    return Err(vpd_log::Error::Invalid { path: st.input.clone(), message: "stopped".into() });
+            Ok(sink)
+        });
+        let mut pending: Vec<Pending> = Vec::new();
+        let mut frames: Vec<Frame> = Vec::new();
+        let mut failure: Option<Error> = None;
+        let mut run_window = |pending: &mut Vec<Pending>, frames: &mut Vec<Frame>| -> Result<bool> {
+            let data: Vec<&[u8]> = frames.iter().map(|f| f.msg.data.as_slice()).collect();
+            let results = if data.is_empty() { Vec::new() } else { engine.run(&data)? };
+            if let Some(d) = &mut dump {
+                d.take(&engine, frames, &results);
+            }
+            progress(results.len());
+            let w = Window { pending: std::mem::take(pending), frames: std::mem::take(frames), results };
+            // A closed channel means the sink stopped on an error, which its join reports.
+            Ok(tx.send(w).is_ok())
+        };
+        let read = r
+            .for_each(&ReadFilter::default(), |m| {
+                if let Some(Some(ch)) = channels.get(m.topic()) {
+                    pending.push(Pending { log_time: m.log_time, ch: *ch, publish_time: m.publish_time, data: m.data.to_vec() });
                 }
-            }
-        }
-        Ok(())
-    })
-    .map_err(|e| failure.take().unwrap_or(Error::Log(e)))?;
-    st.flush(&mut pending, &mut frames)?;
-    if let Some(d) = &st.dump {
+                if m.topic() == topics::CAMERA_FRONT {
+                    let index = frames_seen;
+                    frames_seen += 1;
+                    match <CompressedImage as prost::Message>::decode(m.data) {
+                        Ok(msg) => frames.push(Frame { index, log_time: m.log_time, msg }),
+                        Err(e) => {
+                            let error = format!("not a foxglove.CompressedImage: {e}");
+                            tracing::warn!("{}: frame {index} (log_time {}): {error}; frame skipped", input.display(), m.log_time);
+                            unreadable.push(SkippedFrame { frame: index, log_time: m.log_time, error });
+                        }
+                    }
+                    if frames.len() >= window {
+                        match run_window(&mut pending, &mut frames) {
+                            Ok(true) => {}
+                            Ok(false) => return Err(vpd_log::Error::Invalid { path: input.to_path_buf(), message: "stopped".into() }),
+                            Err(e) => {
+                                failure = Some(e);
+                                return Err(vpd_log::Error::Invalid { path: input.to_path_buf(), message: "stopped".into() });
+                            }
+                        }
+                    }
+                }
+                Ok(())
+            })
+            .map_err(|e| failure.take().unwrap_or(Error::Log(e)))
+            .and_then(|()| run_window(&mut pending, &mut frames).map(|_| ()));
+        drop(tx);
+        let sink = writer_thread.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        (sink, read)
+    });
+    // The sink's error first: a read that stopped early stopped because of it.
+    let sink = sink?;
+    read?;
+    if let Some(d) = &dump {
         d.write()?;
     }
-    let State { writer, mut report, .. } = st;
+    let Sink { writer, mut report, .. } = sink;
     writer.finish()?;
+    report.frames = frames_seen;
+    report.skipped.extend(unreadable);
+    report.skipped.sort_by_key(|s| s.frame);
     let p = report.processed.max(1) as f64;
     report.decode_ms /= p;
     report.inference_ms /= p;
@@ -362,48 +413,48 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     Ok(report)
 }
 
-impl State<'_> {
+impl Dump {
+    /// Keeps the model input and raw outputs of the window's valid frames, up to `max` in all.
+    fn take(&mut self, engine: &Engine, frames: &[Frame], results: &[std::result::Result<FrameOut, String>]) {
+        let outs = engine.last_outputs();
+        let take = outs.n.min(self.max - self.n);
+        if take == 0 {
+            return;
+        }
+        const F: usize = 3 * INPUT_SIZE * INPUT_SIZE;
+        const P: usize = INPUT_SIZE * INPUT_SIZE;
+        self.image.extend_from_slice(&engine.last_input()[..take * F]);
+        self.lane_logits.extend_from_slice(&outs.lane_logits[..take * P]);
+        self.heading.extend_from_slice(&outs.heading[..take]);
+        self.road_type.extend_from_slice(&outs.road_type[..take * 3]);
+        self.detections.extend_from_slice(&outs.detections[..take * 18 * 225]);
+        self.log_time.extend(frames.iter().zip(results).filter(|(_, r)| r.is_ok()).map(|(f, _)| f.log_time).take(take));
+        self.n += take;
+    }
+}
+
+impl Sink {
     fn skip(&mut self, frame: usize, log_time: u64, error: String) {
         tracing::warn!("{}: frame {frame} (log_time {log_time}): {error}; frame skipped", self.input.display());
         self.report.skipped.push(SkippedFrame { frame, log_time, error });
     }
 
-    fn flush(&mut self, pending: &mut Vec<Pending>, frames: &mut Vec<Frame>) -> Result<()> {
-        let data: Vec<&[u8]> = frames.iter().map(|f| f.msg.data.as_slice()).collect();
-        let results = if data.is_empty() { Vec::new() } else { self.engine.run(&data)? };
-        if let Some(d) = &mut self.dump {
-            let outs = self.engine.last_outputs();
-            let take = outs.n.min(d.max - d.n);
-            if take > 0 {
-                const F: usize = 3 * INPUT_SIZE * INPUT_SIZE;
-                const P: usize = INPUT_SIZE * INPUT_SIZE;
-                d.image.extend_from_slice(&self.engine.last_input()[..take * F]);
-                d.lane_logits.extend_from_slice(&outs.lane_logits[..take * P]);
-                d.heading.extend_from_slice(&outs.heading[..take]);
-                d.road_type.extend_from_slice(&outs.road_type[..take * 3]);
-                d.detections.extend_from_slice(&outs.detections[..take * 18 * 225]);
-                let ok: Vec<u64> =
-                    frames.iter().zip(&results).filter(|(_, r)| r.is_ok()).map(|(f, _)| f.log_time).take(take).collect();
-                d.log_time.extend(ok);
-                d.n += take;
-            }
-        }
-        for p in pending.drain(..) {
+    fn write_window(&mut self, w: Window) -> Result<()> {
+        for p in w.pending {
             self.writer.write_raw(p.ch, p.log_time, p.publish_time, &p.data)?;
         }
-        for (f, res) in frames.drain(..).zip(results) {
+        for (f, res) in w.frames.iter().zip(w.results) {
             match res {
-                Ok(out) => self.write_frame(&f, &out)?,
+                Ok(out) => self.write_frame(f, &out)?,
                 Err(e) => self.skip(f.index, f.log_time, e),
             }
-            (self.progress)(1);
         }
         Ok(())
     }
 
     fn write_frame(&mut self, f: &Frame, out: &FrameOut) -> Result<()> {
         let t = f.log_time;
-        let cam = &self.engine.geometry().camera_source_size;
+        let cam = &self.geom.camera_source_size;
         if !self.size_checked {
             self.size_checked = true;
             if (out.info.width, out.info.height) != *cam {
@@ -414,7 +465,7 @@ impl State<'_> {
             }
         }
         let ts = Some(timestamp(t));
-        let geom = self.engine.geometry();
+        let geom = Arc::clone(&self.geom);
         let l = &out.lanes;
         self.report.processed += 1;
         self.report.decode_ms += out.decode_ms;
@@ -471,7 +522,7 @@ impl State<'_> {
             Some(s) => detect::associate(&out.boxes, &geom.camera, &s.targets, &DetectParams::default()),
             None => vec![None; out.boxes.len()],
         };
-        let conv = self.engine.model().conventions();
+        let conv = &self.conventions;
         let boxes: Vec<Box2D> = out
             .boxes
             .iter()
