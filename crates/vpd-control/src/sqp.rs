@@ -291,8 +291,9 @@ impl<const NX: usize> SqpPlanner<NX> {
     }
 
     /// The QP's optimum by the primal-dual active-set method for its control bounds (Hintermüller,
-    /// Ito and Kunisch 2002), started from the previous plan's active set shifted by one step
-    /// (none before the first solve): fix the guessed controls at their bounds, solve the
+    /// Ito and Kunisch 2002), started from the previous plan's active set, shifted by one step when
+    /// the new state is nearer the plan's next state than its first (none before the first
+    /// solve): fix the guessed controls at their bounds, solve the
     /// equality-constrained QP for the others (one dense Cholesky solve of P with the fixed rows
     /// replaced by identity rows), read the fixed controls' multipliers off the gradient, and
     /// move each control to the set its value and multiplier call for, until the set repeats.
@@ -318,9 +319,15 @@ impl<const NX: usize> SqpPlanner<NX> {
         };
         // The set: -1 at the lower bound, 1 at the upper, 0 free.
         self.guess.clear();
-        if self.u.len() == n {
-            self.guess.extend(self.u[1..].iter().map(|u| side(u[0])));
-            self.guess.push(side(self.u[n - 1][0]));
+        if self.u.len() == n && self.x.len() == n + 1 {
+            // Shifted when the new state is the plan's next one (a solve per dt); as it is when
+            // the state has hardly moved (replay solves 15 times per longitudinal dt).
+            let shift = (pb.x0 - self.x[1]).norm() < (pb.x0 - self.x[0]).norm();
+            let from = if shift { 1 } else { 0 };
+            self.guess.extend(self.u[from..].iter().map(|u| side(u[0])));
+            if shift {
+                self.guess.push(side(self.u[n - 1][0]));
+            }
         } else {
             self.guess.resize(n, 0);
         }
