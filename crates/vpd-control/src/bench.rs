@@ -133,6 +133,43 @@ fn measure<S: Copy>(samples: usize, rng: &mut SplitMix, draw: fn(&mut SplitMix) 
     entry(cold, warm, iters as f64 / samples as f64, Some(paper_ms))
 }
 
+/// Times an SQP controller twice on the same states (the generator restarted at the same point):
+/// as it runs (`new(true)`: the active-set iteration first) and with every QP through Clarabel
+/// (`new(false)`). Clarabel has no warm start: the "warm" figures are the same closed loop, for
+/// comparison. Returns both and the share of warm solves the active-set iteration settled (no
+/// Clarabel iterations).
+fn measure_sqp<S: Copy, C>(
+    samples: usize,
+    rng: &mut SplitMix,
+    draw: fn(&mut SplitMix) -> S,
+    paper_ms: f64,
+    new: impl Fn(bool) -> C,
+    solve: impl Fn(&mut C, S) -> (u32, S),
+) -> (BenchEntry, BenchEntry, f64) {
+    let at = rng.clone();
+    let mut run = |active_set_first: bool| {
+        *rng = at.clone();
+        let mut sqp = new(active_set_first);
+        let (mut settled, mut ticks) = (0usize, 0usize);
+        let entry = measure(
+            samples,
+            rng,
+            draw,
+            |s, warm| {
+                let (it, next) = solve(&mut sqp, s);
+                settled += (warm && it == 0) as usize;
+                ticks += warm as usize;
+                (it, next)
+            },
+            paper_ms,
+        );
+        (entry, settled as f64 / ticks.max(1) as f64)
+    };
+    let (as_run, share) = run(true);
+    let (clarabel, _) = run(false);
+    (as_run, clarabel, share)
+}
+
 /// Times `samples` solves of each kind, cold and warm. Deterministic states for a seed.
 pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
     let mut rng = SplitMix(seed);
@@ -140,34 +177,18 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
 
     let mut lat = LateralCilqr::new(params, false);
     let lateral_cilqr = measure(samples, &mut rng, random_lateral, |(x, v), warm| (lat.solve(x, v, warm).iterations, (lat.solver().states()[1], v)), 0.58);
-    // Clarabel has no warm start: its "warm" figures are the same closed loop, for comparison.
-    // Each SQP is measured twice on the same states (the generator restarted at the same point):
-    // as it runs (the active-set iteration first) and with every solve through Clarabel.
-    let (mut lateral_sqp, mut lateral_sqp_clarabel) =
-        (BenchEntry::default(), BenchEntry::default());
-    let mut lateral_sqp_guess_share = 0.0;
-    let at = rng.clone();
-    for (clarabel_only, out) in [(false, &mut lateral_sqp), (true, &mut lateral_sqp_clarabel)] {
-        rng = at.clone();
-        let mut sqp = LateralSqp::new(params, false);
-        sqp.planner.active_set_first = !clarabel_only;
-        let (mut shortcut, mut ticks) = (0usize, 0usize);
-        *out = measure(
-            samples,
-            &mut rng,
-            random_lateral,
-            |(x, v), warm| {
-                let it = sqp.solve(x, v).iterations;
-                shortcut += (warm && it == 0) as usize;
-                ticks += warm as usize;
-                (it, (sqp.planner.states()[1], v))
-            },
-            9.70,
-        );
-        if !clarabel_only {
-            lateral_sqp_guess_share = shortcut as f64 / ticks.max(1) as f64;
-        }
-    }
+    let (lateral_sqp, lateral_sqp_clarabel, lateral_sqp_guess_share) = measure_sqp(
+        samples,
+        &mut rng,
+        random_lateral,
+        9.70,
+        |first| {
+            let mut sqp = LateralSqp::new(params, false);
+            sqp.planner.active_set_first = first;
+            sqp
+        },
+        |sqp, (x, v)| (sqp.solve(x, v).iterations, (sqp.planner.states()[1], v)),
+    );
     let mut lon = LongitudinalCilqr::new(params);
     let longitudinal_cilqr = measure(
         samples,
@@ -181,34 +202,18 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
         },
         0.65,
     );
-    let (mut longitudinal_sqp, mut longitudinal_sqp_clarabel) =
-        (BenchEntry::default(), BenchEntry::default());
-    let mut longitudinal_sqp_guess_share = 0.0;
-    let at = rng.clone();
-    for (clarabel_only, out) in [
-        (false, &mut longitudinal_sqp),
-        (true, &mut longitudinal_sqp_clarabel),
-    ] {
-        rng = at.clone();
-        let mut lsqp = LongitudinalSqp::new(params);
-        lsqp.planner.active_set_first = !clarabel_only;
-        let (mut shortcut, mut ticks) = (0usize, 0usize);
-        *out = measure(
-            samples,
-            &mut rng,
-            random_longitudinal,
-            |(y, vl), warm| {
-                let it = lsqp.solve(y, vl, 0.0).iterations;
-                shortcut += (warm && it == 0) as usize;
-                ticks += warm as usize;
-                (it, (lsqp.planner.states()[1], vl))
-            },
-            14.01,
-        );
-        if !clarabel_only {
-            longitudinal_sqp_guess_share = shortcut as f64 / ticks.max(1) as f64;
-        }
-    }
+    let (longitudinal_sqp, longitudinal_sqp_clarabel, longitudinal_sqp_guess_share) = measure_sqp(
+        samples,
+        &mut rng,
+        random_longitudinal,
+        14.01,
+        |first| {
+            let mut sqp = LongitudinalSqp::new(params);
+            sqp.planner.active_set_first = first;
+            sqp
+        },
+        |sqp, (y, vl)| (sqp.solve(y, vl, 0.0).iterations, (sqp.planner.states()[1], vl)),
+    );
 
     // VPC: too fast for one call per timing; time batches of 1000 and divide.
     let vpc = Vpc::new(params.vpc);

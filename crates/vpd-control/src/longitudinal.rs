@@ -59,21 +59,24 @@ impl LongitudinalProblem {
         q[0] * e[0] * e[0] + q[1] * e[1] * e[1] + q[2] * e[2] * e[2]
     }
 
-    /// The state barriers (gap, eq. 27b; acceleration, eq. 27c or its log form) as value and the
-    /// derivatives in D and a.
+    /// The state barriers' (gap, eq. 27b; acceleration, eq. 27c or its log form) first and second
+    /// derivatives in D and a. Their value is [`Self::barrier_cost`]'s.
     #[inline]
-    fn state_barriers(&self, x: &LonState, t: f64) -> (f64, f64, f64, f64, f64) {
+    fn state_barrier_derivatives(&self, x: &LonState, t: f64) -> (f64, f64, f64, f64) {
         let p = &self.params;
-        let (vg, dg, hg) = exp_barrier(self.x_ref[0] - x[0], p.gap_q1, p.gap_q2);
-        let (va, da, ha) = match p.accel_barrier {
+        let (_, dg, hg) = exp_barrier(self.x_ref[0] - x[0], p.gap_q1, p.gap_q2);
+        let (da, ha) = match p.accel_barrier {
             AccelBarrier::Exponential { q1, q2 } => {
-                let (v1, d1, h1) = exp_barrier(p.accel_min - x[2], q1, q2);
-                let (v2, d2, h2) = exp_barrier(x[2] - p.accel_max, q1, q2);
-                (v1 + v2, d2 - d1, h1 + h2)
+                let (_, d1, h1) = exp_barrier(p.accel_min - x[2], q1, q2);
+                let (_, d2, h2) = exp_barrier(x[2] - p.accel_max, q1, q2);
+                (d2 - d1, h1 + h2)
             }
-            AccelBarrier::RelaxedLog { .. } => relaxed_log_box(x[2], p.accel_min, p.accel_max, t, self.accel_delta),
+            AccelBarrier::RelaxedLog { .. } => {
+                let (_, d, h) = relaxed_log_box(x[2], p.accel_min, p.accel_max, t, self.accel_delta);
+                (d, h)
+            }
         };
-        (vg + va, -dg, hg, da, ha)
+        (-dg, hg, da, ha)
     }
 
     /// The barrier terms' value alone, the jerk's (when given) included: the value the line search
@@ -111,7 +114,7 @@ impl LongitudinalProblem {
 
     fn state_expansion(&self, x: &LonState, t: f64) -> (LonState, SMatrix<f64, 3, 3>) {
         let q = SVector::<f64, 3>::from(self.params.q_diag);
-        let (_, dd, hd, da, ha) = self.state_barriers(x, t);
+        let (dd, hd, da, ha) = self.state_barrier_derivatives(x, t);
         let mut lx = 2.0 * q.component_mul(&(x - self.x_ref));
         lx[0] += dd;
         lx[2] += da;

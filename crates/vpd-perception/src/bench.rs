@@ -190,14 +190,7 @@ fn measure_plan(
     batch: usize,
     seconds: f64,
 ) -> Result<Measured> {
-    let session = SessionOptions {
-        intra_threads: plan.threads_per_session,
-        optimization: 3,
-    };
-    let model = Model::load(path, &session)?;
-    let extra = (1..plan.sessions)
-        .map(|_| Model::load(path, &session))
-        .collect::<Result<Vec<_>>>()?;
+    let (model, extra) = plan.load(path, &SessionOptions { intra_threads: 0, optimization: 3 })?;
     measure_sessions(model, extra, frames, batch, seconds)
 }
 

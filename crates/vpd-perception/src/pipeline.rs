@@ -227,6 +227,15 @@ impl Parallelism {
         }
     }
 
+    /// Loads the plan's sessions of the model at `path`: the first and the others, each with
+    /// `threads_per_session` intra-op threads (the rest of `session` as given).
+    pub fn load(&self, path: &Path, session: &SessionOptions) -> Result<(Model, Vec<Model>)> {
+        let session = SessionOptions { intra_threads: self.threads_per_session, ..session.clone() };
+        let first = Model::load(path, &session)?;
+        let extra = (1..self.sessions).map(|_| Model::load(path, &session)).collect::<Result<Vec<_>>>()?;
+        Ok((first, extra))
+    }
+
     /// The plan for this machine.
     pub fn for_this_machine(threads: usize, sessions: usize) -> Parallelism {
         Parallelism::plan(
@@ -243,11 +252,7 @@ impl Parallelism {
 pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mut dyn FnMut(usize)) -> Result<InferReport> {
     let t_start = Instant::now();
     let plan = Parallelism::for_this_machine(opts.session.intra_threads, opts.sessions);
-    let session = SessionOptions {
-        intra_threads: plan.threads_per_session,
-        ..opts.session.clone()
-    };
-    let model = Model::load(&opts.model, &session)?;
+    let (model, extra) = plan.load(&opts.model, &opts.session)?;
     let r = LogReader::open(input)?;
     let topic_list = r.topics()?;
     if !topic_list.iter().any(|(t, _)| t == topics::CAMERA_FRONT) {
@@ -265,9 +270,6 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     let sha = model.sha256().to_string();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
     let geom = LaneGeometry::new(&camera, opts.lanes.clone());
-    let extra = (1..plan.sessions)
-        .map(|_| Model::load(&opts.model, &session))
-        .collect::<Result<Vec<_>>>()?;
     let mut engine = Engine::new(model, geom, opts.detect, opts.batch).with_sessions(extra);
     engine.keep_raw = opts.dump_raw.is_some();
 
