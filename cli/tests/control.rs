@@ -3,8 +3,15 @@
 use std::process::Command;
 
 fn vpd(args: &[&str]) -> (i32, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_vpd")).args(args).output().expect("run vpd");
-    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    let out = Command::new(env!("CARGO_BIN_EXE_vpd"))
+        .args(args)
+        .output()
+        .expect("run vpd");
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
 }
 
 fn json(args: &[&str]) -> serde_json::Value {
@@ -15,21 +22,42 @@ fn json(args: &[&str]) -> serde_json::Value {
 
 #[test]
 fn lateral_solve_prints_plan_report_and_objective() {
-    let v = json(&["control", "solve", "--lateral", "--state", "-0.8,0,0.02,0", "--speed", "20", "--json"]);
+    let v = json(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "-0.8,0,0.02,0",
+        "--speed",
+        "20",
+        "--json",
+    ]);
     assert_eq!(v["problem"], "lateral");
     let plan = &v["plan"];
     assert_eq!(plan["controls"].as_array().unwrap().len(), 30);
     assert_eq!(plan["states"].as_array().unwrap().len(), 31);
     assert_eq!(plan["states"][0], serde_json::json!([-0.8, 0.0, 0.02, 0.0]));
-    assert!(plan["controls"].as_array().unwrap().iter().all(|u| u.as_f64().unwrap().abs() <= std::f64::consts::PI / 6.0));
+    assert!(plan["controls"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|u| u.as_f64().unwrap().abs() <= std::f64::consts::PI / 6.0));
     assert_eq!(v["report"]["converged"], true);
     assert_eq!(v["cost"], v["report"]["cost"]);
     let o = &v["objective"];
     assert_eq!(o["t"], v["report"]["final_t"]);
     assert_eq!(o["q_diag"], serde_json::json!([20.0, 1.0, 20.0, 1.0]));
     assert_eq!(o["horizon"], 30);
-    let names: Vec<&str> = o["terms"].as_array().unwrap().iter().map(|t| t["name"].as_str().unwrap()).collect();
-    assert_eq!(names, ["tracking", "effort", "steer_log_barrier", "offset_exp_barrier"]);
+    let names: Vec<&str> = o["terms"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["name"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        names,
+        ["tracking", "effort", "steer_log_barrier", "offset_exp_barrier"]
+    );
     // Right of the lane centre (offset < 0) the car steers left (positive).
     assert!(v["plan"]["controls"][0].as_f64().unwrap() > 0.0);
     assert!(v["command"]["steer_cmd"].as_f64().unwrap() > 0.0);
@@ -38,24 +66,72 @@ fn lateral_solve_prints_plan_report_and_objective() {
 #[test]
 fn longitudinal_solve_with_cilqr_and_sqp() {
     for c in ["cilqr", "sqp"] {
-        let v = json(&["control", "solve", "--longitudinal", "--state", "30,22,0", "--lead-speed", "18", "--controller", c, "--json"]);
+        let v = json(&[
+            "control",
+            "solve",
+            "--longitudinal",
+            "--state",
+            "30,22,0",
+            "--lead-speed",
+            "18",
+            "--controller",
+            c,
+            "--json",
+        ]);
         assert_eq!(v["report"]["converged"], true, "{c}: {}", v["report"]);
         let j = v["plan"]["controls"].as_array().unwrap();
         assert_eq!(j.len(), 30);
         assert!(j.iter().all(|u| u.as_f64().unwrap().abs() <= 1.0));
-        assert!(v["plan"]["states"].as_array().unwrap().iter().all(|x| x[2].as_f64().unwrap().abs() <= 5.0 + 1e-9));
-        let kinds: Vec<&str> = v["objective"]["terms"].as_array().unwrap().iter().map(|t| t["kind"].as_str().unwrap()).collect();
+        assert!(v["plan"]["states"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|x| x[2].as_f64().unwrap().abs() <= 5.0 + 1e-9));
+        let kinds: Vec<&str> = v["objective"]["terms"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| t["kind"].as_str().unwrap())
+            .collect();
         assert_eq!(kinds.contains(&"constraint"), c == "sqp");
     }
     // gap,accel with --speed is the same problem as gap,speed,accel.
-    let a = json(&["control", "solve", "--longitudinal", "--state", "30,22,0", "--lead-speed", "18", "--json"]);
-    let b = json(&["control", "solve", "--longitudinal", "--state", "30,0", "--speed", "22", "--lead-speed", "18", "--json"]);
+    let a = json(&[
+        "control",
+        "solve",
+        "--longitudinal",
+        "--state",
+        "30,22,0",
+        "--lead-speed",
+        "18",
+        "--json",
+    ]);
+    let b = json(&[
+        "control",
+        "solve",
+        "--longitudinal",
+        "--state",
+        "30,0",
+        "--speed",
+        "22",
+        "--lead-speed",
+        "18",
+        "--json",
+    ]);
     assert_eq!(a["plan"], b["plan"]);
 }
 
 #[test]
 fn bad_input_is_refused_with_a_reason() {
-    let (code, _, err) = vpd(&["control", "solve", "--lateral", "--state", "1,2,3", "--speed", "20"]);
+    let (code, _, err) = vpd(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "1,2,3",
+        "--speed",
+        "20",
+    ]);
     assert_eq!(code, 1);
     assert!(err.contains("got 3 values"), "{err}");
     let (code, _, err) = vpd(&["control", "solve", "--lateral", "--state", "1,0"]);
@@ -64,12 +140,32 @@ fn bad_input_is_refused_with_a_reason() {
     let (code, _, err) = vpd(&["control", "solve", "--longitudinal", "--state", "30,20,0"]);
     assert_eq!(code, 1);
     assert!(err.contains("--lead-speed"), "{err}");
-    let (code, _, err) = vpd(&["control", "solve", "--lateral", "--state", "1,0", "--speed", "20", "--controller", "pid"]);
+    let (code, _, err) = vpd(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "1,0",
+        "--speed",
+        "20",
+        "--controller",
+        "pid",
+    ]);
     assert_eq!(code, 1);
     assert!(err.contains("pid"), "{err}");
     let (code, _, _) = vpd(&["control", "solve", "--state", "1,0", "--speed", "20"]);
     assert_eq!(code, 2, "neither --lateral nor --longitudinal is a usage error");
-    let (code, _, err) = vpd(&["control", "solve", "--lateral", "--state", "1,0", "--speed", "20", "--params", "/nonexistent/p.json"]);
+    let (code, _, err) = vpd(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "1,0",
+        "--speed",
+        "20",
+        "--params",
+        "/nonexistent/p.json",
+    ]);
     assert_eq!(code, 1);
     assert!(err.contains("/nonexistent/p.json"), "{err}");
 }
@@ -78,8 +174,23 @@ fn bad_input_is_refused_with_a_reason() {
 fn params_file_changes_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("p.json");
-    std::fs::write(&p, r#"{"lateral": {"q_diag": [5.0, 1.0, 5.0, 1.0], "solver": {"t_final": 100.0}}}"#).unwrap();
-    let v = json(&["control", "solve", "--lateral", "--state", "0.5,0", "--speed", "20", "--params", p.to_str().unwrap(), "--json"]);
+    std::fs::write(
+        &p,
+        r#"{"lateral": {"q_diag": [5.0, 1.0, 5.0, 1.0], "solver": {"t_final": 100.0}}}"#,
+    )
+    .unwrap();
+    let v = json(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "0.5,0",
+        "--speed",
+        "20",
+        "--params",
+        p.to_str().unwrap(),
+        "--json",
+    ]);
     assert_eq!(v["objective"]["q_diag"], serde_json::json!([5.0, 1.0, 5.0, 1.0]));
     assert_eq!(v["objective"]["t"], 100.0);
 }
@@ -87,11 +198,20 @@ fn params_file_changes_the_problem() {
 #[test]
 fn bench_control_reports_percentiles_beside_the_paper() {
     let v = json(&["bench", "control", "--samples", "40", "--json"]);
-    for key in ["lateral_cilqr", "longitudinal_cilqr", "lateral_sqp", "longitudinal_sqp", "vpc"] {
+    for key in [
+        "lateral_cilqr",
+        "longitudinal_cilqr",
+        "lateral_sqp",
+        "longitudinal_sqp",
+        "vpc",
+    ] {
         let e = &v[key];
         let (p50, p99) = (e["p50_us"].as_f64().unwrap(), e["p99_us"].as_f64().unwrap());
         assert!(p50 > 0.0 && p99 >= p50, "{key}: {e}");
-        assert!(e["cold"]["p50_us"].as_f64().unwrap() > 0.0 && e["warm"]["samples"].as_u64().unwrap() > 0, "{key}: {e}");
+        assert!(
+            e["cold"]["p50_us"].as_f64().unwrap() > 0.0 && e["warm"]["samples"].as_u64().unwrap() > 0,
+            "{key}: {e}"
+        );
         assert!(e["paper_ms"].as_f64().is_some(), "{key}");
     }
     assert_eq!(v["lateral_cilqr"]["paper_ms"], 0.58);

@@ -4,12 +4,19 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn vpd(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_vpd")).args(args).output().expect("vpd runs")
+    Command::new(env!("CARGO_BIN_EXE_vpd"))
+        .args(args)
+        .output()
+        .expect("vpd runs")
 }
 
 fn ok(args: &[&str]) -> String {
     let o = vpd(args);
-    assert!(o.status.success(), "vpd {args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        o.status.success(),
+        "vpd {args:?}: {}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     String::from_utf8(o.stdout).unwrap()
 }
 
@@ -17,7 +24,10 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-const EXT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/external/annotations/datumaro/tests/assets");
+const EXT: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../shared/external/annotations/datumaro/tests/assets"
+);
 
 #[test]
 fn import_export_round_trip_through_every_format() {
@@ -25,34 +35,112 @@ fn import_export_round_trip_through_every_format() {
     let log = d.path().join("demo.mcap");
     let db = d.path().join("labels.db");
     ok(&["label", "demo", s(&log), "--frames", "6", "--jpeg"]);
-    ok(&["label", "import", s(&log), "--store", s(&db), "--from", "ground-truth"]);
+    ok(&[
+        "label",
+        "import",
+        s(&log),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+    ]);
     // Ground truth boxes as they came (not yet reviewed): export them by source.
-    let truth: serde_json::Value = serde_json::from_str(&ok(&["label", "eval", s(&db), "--pred", "ground-truth", "--truth", "ground-truth", "--json"])).unwrap();
-    assert!((truth["ap50"].as_f64().unwrap() - 1.0).abs() < 1e-9, "a set against itself: {truth}");
+    let truth: serde_json::Value = serde_json::from_str(&ok(&[
+        "label",
+        "eval",
+        s(&db),
+        "--pred",
+        "ground-truth",
+        "--truth",
+        "ground-truth",
+        "--json",
+    ]))
+    .unwrap();
+    assert!(
+        (truth["ap50"].as_f64().unwrap() - 1.0).abs() < 1e-9,
+        "a set against itself: {truth}"
+    );
     for f in ["coco", "yolo", "voc", "cvat"] {
         let out = d.path().join(f);
-        ok(&["label", "export", s(&db), "--format", f, "--out", s(&out), "--boxes", "ground-truth"]);
+        ok(&[
+            "label",
+            "export",
+            s(&db),
+            "--format",
+            f,
+            "--out",
+            s(&out),
+            "--boxes",
+            "ground-truth",
+        ]);
         let db2 = d.path().join(format!("{f}.db"));
-        let r: serde_json::Value = serde_json::from_str(&ok(&["label", "import-annotations", s(&out), "--format", f, "--store", s(&db2), "--json"])).unwrap();
+        let r: serde_json::Value = serde_json::from_str(&ok(&[
+            "label",
+            "import-annotations",
+            s(&out),
+            "--format",
+            f,
+            "--store",
+            s(&db2),
+            "--json",
+        ]))
+        .unwrap();
         assert_eq!(r["images"], 6, "{f}: {r}");
-        assert_eq!(r["missing_image_files"], 0, "{f}: JPEG images written beside the labels");
+        assert_eq!(
+            r["missing_image_files"], 0,
+            "{f}: JPEG images written beside the labels"
+        );
         // The imported (person, reviewed) boxes against the original ground truth: same images
         // by content, so evaluate in a store holding both.
-        let r: serde_json::Value = serde_json::from_str(&ok(&["label", "import-annotations", s(&out), "--format", f, "--store", s(&db), "--json"])).unwrap();
+        let r: serde_json::Value = serde_json::from_str(&ok(&[
+            "label",
+            "import-annotations",
+            s(&out),
+            "--format",
+            f,
+            "--store",
+            s(&db),
+            "--json",
+        ]))
+        .unwrap();
         assert_eq!(r["matched_frames"], 6, "{f}: {r}");
-        let e: serde_json::Value = serde_json::from_str(&ok(&["label", "eval", s(&db), "--pred", "ground-truth", "--truth", "person", "--json"])).unwrap();
-        assert!((e["ap50"].as_f64().unwrap() - 1.0).abs() < 1e-9 && e["recall"] == 1.0, "{f}: {e}");
+        let e: serde_json::Value = serde_json::from_str(&ok(&[
+            "label",
+            "eval",
+            s(&db),
+            "--pred",
+            "ground-truth",
+            "--truth",
+            "person",
+            "--json",
+        ]))
+        .unwrap();
+        assert!(
+            (e["ap50"].as_f64().unwrap() - 1.0).abs() < 1e-9 && e["recall"] == 1.0,
+            "{f}: {e}"
+        );
         // Next format starts from ground truth only again.
         std::fs::remove_file(&db).unwrap();
         let _ = std::fs::remove_file(d.path().join("labels.db-wal"));
         let _ = std::fs::remove_file(d.path().join("labels.db-shm"));
-        ok(&["label", "import", s(&log), "--store", s(&db), "--from", "ground-truth"]);
+        ok(&[
+            "label",
+            "import",
+            s(&log),
+            "--store",
+            s(&db),
+            "--from",
+            "ground-truth",
+        ]);
     }
 }
 
 #[test]
 fn datumaro_fixtures_import_through_the_cli() {
-        assert!(Path::new(EXT).is_dir(), "{EXT}: the datumaro fixtures are missing");
+    assert!(
+        Path::new(EXT).is_dir(),
+        "{EXT}: the datumaro fixtures are missing"
+    );
     let d = tempfile::tempdir().unwrap();
     for (f, dir, boxes) in [
         ("coco", "coco_dataset/coco_instances", 3),
@@ -62,7 +150,17 @@ fn datumaro_fixtures_import_through_the_cli() {
         ("cvat", "cvat_dataset/for_video", 1),
     ] {
         let db = d.path().join(format!("{}.db", dir.replace('/', "_")));
-        let r: serde_json::Value = serde_json::from_str(&ok(&["label", "import-annotations", &format!("{EXT}/{dir}"), "--format", f, "--store", s(&db), "--json"])).unwrap();
+        let r: serde_json::Value = serde_json::from_str(&ok(&[
+            "label",
+            "import-annotations",
+            &format!("{EXT}/{dir}"),
+            "--format",
+            f,
+            "--store",
+            s(&db),
+            "--json",
+        ]))
+        .unwrap();
         assert_eq!(r["boxes"], boxes, "{dir}: {r}");
         let out = d.path().join(format!("{}-out", dir.replace('/', "_")));
         ok(&["label", "export", s(&db), "--format", "coco", "--out", s(&out)]);
@@ -75,8 +173,26 @@ fn writeback_anchors_and_errors() {
     let log = d.path().join("demo.mcap");
     let db = d.path().join("labels.db");
     ok(&["label", "demo", s(&log), "--frames", "12"]);
-    ok(&["label", "import", s(&log), "--store", s(&db), "--from", "ground-truth"]);
-    let a: serde_json::Value = serde_json::from_str(&ok(&["label", "anchors", s(&db), "--k", "3", "--boxes", "ground-truth", "--json"])).unwrap();
+    ok(&[
+        "label",
+        "import",
+        s(&log),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+    ]);
+    let a: serde_json::Value = serde_json::from_str(&ok(&[
+        "label",
+        "anchors",
+        s(&db),
+        "--k",
+        "3",
+        "--boxes",
+        "ground-truth",
+        "--json",
+    ]))
+    .unwrap();
     assert_eq!(a["anchors"].as_array().unwrap().len(), 3);
     assert!(a["mean_iou"].as_f64().unwrap() > 0.4, "{a}");
     let text = ok(&["label", "anchors", s(&db), "--k", "3", "--boxes", "ground-truth"]);
@@ -92,23 +208,62 @@ fn writeback_anchors_and_errors() {
 
     // A person's labels in a log come in reviewed, and go back out.
     let lab = d.path().join("lab");
-    ok(&["label", "export", s(&db), "--format", "cvat", "--out", s(&lab), "--boxes", "ground-truth"]);
-    ok(&["label", "import-annotations", s(&lab), "--format", "cvat", "--store", s(&db)]);
+    ok(&[
+        "label",
+        "export",
+        s(&db),
+        "--format",
+        "cvat",
+        "--out",
+        s(&lab),
+        "--boxes",
+        "ground-truth",
+    ]);
+    ok(&[
+        "label",
+        "import-annotations",
+        s(&lab),
+        "--format",
+        "cvat",
+        "--store",
+        s(&db),
+    ]);
     let t = ok(&["label", "writeback", s(&db), s(&log), "-o", s(&out)]);
     assert!(t.contains("12 labelled frames"), "{t}");
     let db2 = d.path().join("again.db");
     let t = ok(&["label", "import", s(&out), "--store", s(&db2), "--from", "labels"]);
     assert!(t.contains("12 frames"), "{t}");
-    let e: serde_json::Value = serde_json::from_str(&ok(&["label", "eval", s(&db2), "--pred", "person", "--truth", "person", "--json"])).unwrap();
+    let e: serde_json::Value = serde_json::from_str(&ok(&[
+        "label",
+        "eval",
+        s(&db2),
+        "--pred",
+        "person",
+        "--truth",
+        "person",
+        "--json",
+    ]))
+    .unwrap();
     assert_eq!(e["recall"], 1.0, "{e}");
 
-    let bad = vpd(&["label", "export", s(&db), "--format", "kitti", "--out", s(&d.path().join("k"))]);
+    let bad = vpd(&[
+        "label",
+        "export",
+        s(&db),
+        "--format",
+        "kitti",
+        "--out",
+        s(&d.path().join("k")),
+    ]);
     assert_eq!(bad.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&bad.stderr).contains("expected coco, yolo, voc or cvat"));
     let missing = vpd(&["label", "eval", s(&d.path().join("nope.db"))]);
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("does not exist"));
-    assert!(!d.path().join("nope.db").exists(), "reading commands never create a store");
+    assert!(
+        !d.path().join("nope.db").exists(),
+        "reading commands never create a store"
+    );
     let usage = vpd(&["label", "import", s(&log), "--store", s(&db)]);
     assert_eq!(usage.status.code(), Some(2), "missing --from is a usage error");
 }

@@ -12,12 +12,21 @@ fn vpd() -> Command {
 }
 
 fn fixture(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../crates/vpd-perception/tests/fixtures").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../crates/vpd-perception/tests/fixtures")
+        .join(name)
 }
 
 fn synth(dir: &Path, name: &str, args: &[&str]) -> PathBuf {
     let out = dir.join(name);
-    let st = vpd().arg("-q").arg("synth").args(args).arg("-o").arg(&out).status().unwrap();
+    let st = vpd()
+        .arg("-q")
+        .arg("synth")
+        .args(args)
+        .arg("-o")
+        .arg(&out)
+        .status()
+        .unwrap();
     assert!(st.success(), "vpd synth {args:?}");
     out
 }
@@ -40,8 +49,12 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
     let (cam, _) = vpd_perception::pipeline::log_camera(&r).unwrap();
     let geom = LaneGeometry::new(&cam, LaneParams::default());
     let mut s = LaneScratch::new(&geom.params);
-    let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
-    let masks = r.read::<RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default()).unwrap();
+    let gts = r
+        .read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default())
+        .unwrap();
+    let masks = r
+        .read::<RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default())
+        .unwrap();
     assert_eq!(gts.len(), masks.len());
     let (mut eo, mut e0, mut e10, mut valid, mut worst) = (0.0, 0.0, 0.0, 0usize, 0.0f64);
     let (mut es, mut ns, mut eh) = (0.0, 0usize, 0.0);
@@ -62,7 +75,9 @@ fn gt_mask_errors(log: &Path) -> GtErrors {
             es += (f.curvature_0 - gt.curvature_0).abs();
             ns += 1;
         }
-        if std::env::var_os("VPD_TEST_VERBOSE").is_some() && ((f.curvature_0 - gt.curvature_0).abs() > 0.004 || (f.offset_m - gt.offset_m).abs() > 0.1) {
+        if std::env::var_os("VPD_TEST_VERBOSE").is_some()
+            && ((f.curvature_0 - gt.curvature_0).abs() > 0.004 || (f.offset_m - gt.offset_m).abs() > 0.1)
+        {
             eprintln!("s {:.0} gt off {:.3} h {:.3} k0 {:.4} k10 {:.4} | est off {:.3} h {:.3} k0 {:.4} k10 {:.4} n {} {} x {:.1}-{:.1} {:.1}-{:.1}", gt.s_m, gt.offset_m, gt.heading_rad, gt.curvature_0, gt.curvature_10, f.offset_m, f.heading_lines_rad, f.curvature_0, f.curvature_10, f.left.points, f.right.points, f.left.x_min, f.left.x_max, f.right.x_min, f.right.x_max);
         }
     }
@@ -83,7 +98,20 @@ fn post_processing_recovers_ground_truth_on_track_a_and_b() {
     let dir = tempfile::tempdir().unwrap();
     for track in ["track-a", "track-b"] {
         // A whole lap at 2 frames/s: straights, every bend, the driver weaving across the lane.
-        let log = synth(dir.path(), &format!("{track}.mcap"), &["--track", track, "--duration", "190", "--rate", "2", "--format", "png"]);
+        let log = synth(
+            dir.path(),
+            &format!("{track}.mcap"),
+            &[
+                "--track",
+                track,
+                "--duration",
+                "190",
+                "--rate",
+                "2",
+                "--format",
+                "png",
+            ],
+        );
         let e = gt_mask_errors(&log);
         eprintln!(
             "{track}: offset MAE {:.4} m (max {:.3}), curvature_0 MAE {:.5} 1/m ({:.5} where the curvature is steady over 10 m), curvature_10 MAE {:.5} 1/m, heading (lines) MAE {:.4} rad, lanes found in {:.1}% of frames",
@@ -92,21 +120,47 @@ fn post_processing_recovers_ground_truth_on_track_a_and_b() {
         assert!(e.valid > 0.95, "{track}: lanes found in {}", e.valid);
         assert!(e.offset <= 0.05, "{track}: offset MAE {}", e.offset);
         assert!(e.heading <= 0.02, "{track}: heading MAE {}", e.heading);
-        assert!(e.curvature_10 <= 0.002, "{track}: curvature_10 MAE {}", e.curvature_10);
-        assert!(e.curvature_0_steady <= 0.002, "{track}: curvature_0 MAE {}", e.curvature_0_steady);
+        assert!(
+            e.curvature_10 <= 0.002,
+            "{track}: curvature_10 MAE {}",
+            e.curvature_10
+        );
+        assert!(
+            e.curvature_0_steady <= 0.002,
+            "{track}: curvature_0 MAE {}",
+            e.curvature_0_steady
+        );
         // Where the curvature steps (TORCS tracks are straights and arcs) the road at the car is
         // out of the camera's view (the nearest visible road is ~4 m ahead of base_link), so the
         // step shows up a few metres early: bounded, not within 0.002.
-        assert!(e.curvature_0 <= 0.004, "{track}: curvature_0 MAE {}", e.curvature_0);
+        assert!(
+            e.curvature_0 <= 0.004,
+            "{track}: curvature_0 MAE {}",
+            e.curvature_0
+        );
     }
 }
 
 fn small_log(dir: &Path) -> PathBuf {
-    synth(dir, "small.mcap", &["--track", "track-a", "--duration", "2", "--format", "png"])
+    synth(
+        dir,
+        "small.mcap",
+        &["--track", "track-a", "--duration", "2", "--format", "png"],
+    )
 }
 
 fn infer(input: &Path, output: &Path, model: &Path, extra: &[&str]) -> std::process::Output {
-    vpd().arg("-q").arg("infer").arg(input).arg("-o").arg(output).arg("--model").arg(model).args(extra).output().unwrap()
+    vpd()
+        .arg("-q")
+        .arg("infer")
+        .arg(input)
+        .arg("-o")
+        .arg(output)
+        .arg("--model")
+        .arg(model)
+        .args(extra)
+        .output()
+        .unwrap()
 }
 
 /// Every message of one topic as (log_time, bytes).
@@ -136,15 +190,29 @@ fn infer_writes_perception_topics_and_copies_the_input() {
     for (t, _) in r_in.topics().unwrap() {
         assert_eq!(raw(&log, &t), raw(&out, &t), "{t} copied unchanged");
     }
-    for t in [topics::PERCEPTION_LANES, topics::PERCEPTION_LANE_MASK, topics::PERCEPTION_BOXES, topics::PERCEPTION_OVERLAY] {
+    for t in [
+        topics::PERCEPTION_LANES,
+        topics::PERCEPTION_LANE_MASK,
+        topics::PERCEPTION_BOXES,
+        topics::PERCEPTION_OVERLAY,
+    ] {
         assert_eq!(r_out.count(t).unwrap(), 40, "{t}");
     }
-    let lanes = r_out.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    let lanes = r_out
+        .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
+        .unwrap();
     let cams = raw(&log, topics::CAMERA_FRONT);
-    assert!(lanes.iter().zip(&cams).all(|((t, _), (tc, _))| t == tc), "one estimate per frame at its log_time");
-    assert!(lanes.iter().all(|(_, l)| l.road_type_probs.len() == 3 && l.heading_rad.is_finite()));
+    assert!(
+        lanes.iter().zip(&cams).all(|((t, _), (tc, _))| t == tc),
+        "one estimate per frame at its log_time"
+    );
+    assert!(lanes
+        .iter()
+        .all(|(_, l)| l.road_type_probs.len() == 3 && l.heading_rad.is_finite()));
     // The mask is a PNG of the input size.
-    let masks = r_out.read::<vpd_msgs::foxglove::CompressedImage>(topics::PERCEPTION_LANE_MASK, &ReadFilter::default()).unwrap();
+    let masks = r_out
+        .read::<vpd_msgs::foxglove::CompressedImage>(topics::PERCEPTION_LANE_MASK, &ReadFilter::default())
+        .unwrap();
     assert_eq!(masks[0].1.format, "png");
     assert_eq!(image_size(&masks[0].1.data), (228, 228));
     // The model's sha256 is in the metadata.
@@ -153,14 +221,20 @@ fn infer_writes_perception_topics_and_copies_the_input() {
         hex::encode(sha2::Sha256::digest(std::fs::read(fixture("tiny.onnx")).unwrap()))
     };
     let meta = r_out.metadata().unwrap();
-    let p = meta.iter().find(|m| m.name == "perception").expect("perception metadata");
+    let p = meta
+        .iter()
+        .find(|m| m.name == "perception")
+        .expect("perception metadata");
     assert_eq!(p.metadata["model_sha256"], sha);
 }
 
 fn image_size(png: &[u8]) -> (u32, u32) {
     // PNG IHDR: width and height big-endian at bytes 16..24.
     assert_eq!(&png[1..4], b"PNG");
-    (u32::from_be_bytes(png[16..20].try_into().unwrap()), u32::from_be_bytes(png[20..24].try_into().unwrap()))
+    (
+        u32::from_be_bytes(png[16..20].try_into().unwrap()),
+        u32::from_be_bytes(png[20..24].try_into().unwrap()),
+    )
 }
 
 #[test]
@@ -168,7 +242,15 @@ fn infer_is_deterministic_across_windows_and_threads() {
     let dir = tempfile::tempdir().unwrap();
     let log = synth(dir.path(), "det.mcap", &["--track", "track-b", "--duration", "3"]);
     let mut runs = Vec::new();
-    for (i, extra) in [&["--window", "64"][..], &["--window", "8"], &["--window", "24", "--threads", "1"], &["--window", "16", "--sessions", "2", "--threads", "1"]].iter().enumerate() {
+    for (i, extra) in [
+        &["--window", "64"][..],
+        &["--window", "8"],
+        &["--window", "24", "--threads", "1"],
+        &["--window", "16", "--sessions", "2", "--threads", "1"],
+    ]
+    .iter()
+    .enumerate()
+    {
         let out = dir.path().join(format!("det{i}.mcap"));
         let o = infer(&log, &out, &fixture("tiny.onnx"), extra);
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -185,7 +267,11 @@ fn infer_is_deterministic_across_windows_and_threads() {
                 l
             })
             .collect();
-        runs.push((lanes, raw(&out, topics::PERCEPTION_BOXES), raw(&out, topics::PERCEPTION_LANE_MASK)));
+        runs.push((
+            lanes,
+            raw(&out, topics::PERCEPTION_BOXES),
+            raw(&out, topics::PERCEPTION_LANE_MASK),
+        ));
     }
     for r in &runs[1..] {
         assert!(r.0 == runs[0].0, "lane estimates differ");
@@ -202,7 +288,12 @@ fn wrong_input_shape_is_a_clear_error() {
     let o = infer(&log, &out, &fixture("wrong_input.onnx"), &[]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("wrong_input.onnx") && err.contains("model contract") && err.contains("[N, 3, 228, 228]"), "{err}");
+    assert!(
+        err.contains("wrong_input.onnx")
+            && err.contains("model contract")
+            && err.contains("[N, 3, 228, 228]"),
+        "{err}"
+    );
     assert!(!out.exists(), "no partial output");
 }
 
@@ -223,7 +314,12 @@ fn missing_runtime_library_says_how_to_install_it() {
         .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("ONNX Runtime library not found") && err.contains("ORT_DYLIB_PATH") && err.contains("pip install onnxruntime"), "{err}");
+    assert!(
+        err.contains("ONNX Runtime library not found")
+            && err.contains("ORT_DYLIB_PATH")
+            && err.contains("pip install onnxruntime"),
+        "{err}"
+    );
     assert!(!out.exists());
 }
 
@@ -235,13 +331,21 @@ fn a_corrupt_frame_skips_that_frame_only() {
     let r = LogReader::open(&log).unwrap();
     let bad = dir.path().join("bad.mcap");
     let mut w = vpd_log::LogWriter::create(&bad).unwrap();
-    for (t, m) in r.read::<CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default()).unwrap() {
+    for (t, m) in r
+        .read::<CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default())
+        .unwrap()
+    {
         w.write(topics::CAMERA_CALIBRATION, t, &m).unwrap();
     }
-    for (t, m) in r.read::<FrameTransforms>(topics::TF, &ReadFilter::default()).unwrap() {
+    for (t, m) in r
+        .read::<FrameTransforms>(topics::TF, &ReadFilter::default())
+        .unwrap()
+    {
         w.write(topics::TF, t, &m).unwrap();
     }
-    let frames = r.read::<CompressedImage>(topics::CAMERA_FRONT, &ReadFilter::default()).unwrap();
+    let frames = r
+        .read::<CompressedImage>(topics::CAMERA_FRONT, &ReadFilter::default())
+        .unwrap();
     let mut bad_times = Vec::new();
     for (i, (t, mut m)) in frames.into_iter().enumerate() {
         if i == 5 {
@@ -260,14 +364,30 @@ fn a_corrupt_frame_skips_that_frame_only() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(report["processed"], 38);
-    let skipped: Vec<u64> = report["skipped"].as_array().unwrap().iter().map(|s| s["log_time"].as_u64().unwrap()).collect();
+    let skipped: Vec<u64> = report["skipped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["log_time"].as_u64().unwrap())
+        .collect();
     assert_eq!(skipped, bad_times);
-    assert!(report["skipped"][0]["error"].as_str().unwrap().contains("not a JPEG or PNG"));
-    let lanes = LogReader::open(&out).unwrap().read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    assert!(report["skipped"][0]["error"]
+        .as_str()
+        .unwrap()
+        .contains("not a JPEG or PNG"));
+    let lanes = LogReader::open(&out)
+        .unwrap()
+        .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
+        .unwrap();
     assert_eq!(lanes.len(), 38);
     assert!(lanes.iter().all(|(t, _)| !bad_times.contains(t)));
     // --strict turns a skipped frame into exit code 3.
-    let o = infer(&bad, &dir.path().join("out2.mcap"), &fixture("tiny.onnx"), &["--strict"]);
+    let o = infer(
+        &bad,
+        &dir.path().join("out2.mcap"),
+        &fixture("tiny.onnx"),
+        &["--strict"],
+    );
     assert_eq!(o.status.code(), Some(3));
 }
 
@@ -282,13 +402,30 @@ struct E2e {
 fn end_to_end(model: &Path) -> E2e {
     let dir = tempfile::tempdir().unwrap();
     // Track B is held out of the shipped model's training (training/make_compact.sh).
-    let log = synth(dir.path(), "e2e.mcap", &["--track", "track-b", "--duration", "15", "--seed", "5", "--weave", "1.0"]);
+    let log = synth(
+        dir.path(),
+        "e2e.mcap",
+        &[
+            "--track",
+            "track-b",
+            "--duration",
+            "15",
+            "--seed",
+            "5",
+            "--weave",
+            "1.0",
+        ],
+    );
     let out = dir.path().join("e2e.inf.mcap");
     let o = infer(&log, &out, model, &[]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = LogReader::open(&out).unwrap();
-    let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
-    let lanes = r.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    let gts = r
+        .read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default())
+        .unwrap();
+    let lanes = r
+        .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
+        .unwrap();
     assert_eq!(gts.len(), lanes.len());
     let (mut eo, mut ehl, mut eh, mut n) = (0.0, 0.0, 0.0, 0usize);
     for ((tg, g), (tl, l)) in gts.iter().zip(&lanes) {
@@ -301,7 +438,12 @@ fn end_to_end(model: &Path) -> E2e {
         }
     }
     let nn = n.max(1) as f64;
-    let e = E2e { valid: n as f64 / lanes.len() as f64, offset: eo / nn, heading_pose: eh / lanes.len() as f64, heading_lines: ehl / nn };
+    let e = E2e {
+        valid: n as f64 / lanes.len() as f64,
+        offset: eo / nn,
+        heading_pose: eh / lanes.len() as f64,
+        heading_lines: ehl / nn,
+    };
     eprintln!(
         "{} on track-b: lanes found in {:.1}% of frames; offset MAE {:.3} m (8-frame average), heading MAE {:.4} rad (pose head), {:.4} rad (lines)",
         model.file_name().unwrap().to_string_lossy(),
@@ -317,7 +459,9 @@ fn end_to_end(model: &Path) -> E2e {
 fn shipped_model_end_to_end_on_a_synthetic_log() {
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
     let e = end_to_end(&model);
-    let trained = vpd_perception::Model::load(&model, &Default::default()).unwrap().metadata("vpd.trained");
+    let trained = vpd_perception::Model::load(&model, &Default::default())
+        .unwrap()
+        .metadata("vpd.trained");
     if trained.as_deref() != Some("true") {
         eprintln!("models/mtunet-compact.onnx is not trained (vpd.trained = {trained:?}): accuracy bounds not checked");
         return;
@@ -340,11 +484,15 @@ fn classical_segmentation_end_to_end() {
 
 #[test]
 fn udacity_highway_frames_go_through_ingest_and_infer() {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/external/images/udacity-lanelines/test_images");
+    let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/external/images/udacity-lanelines/test_images");
     let dir = tempfile::tempdir().unwrap();
     let frames = dir.path().join("frames");
     std::fs::create_dir(&frames).unwrap();
-    let mut names: Vec<_> = std::fs::read_dir(&src).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let mut names: Vec<_> = std::fs::read_dir(&src)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
     names.sort();
     assert_eq!(names.len(), 6);
     let mut index = String::from("file,timestamp_ns\n");
@@ -358,7 +506,15 @@ fn udacity_highway_frames_go_through_ingest_and_infer() {
     let calib = dir.path().join("calib.json");
     std::fs::write(&calib, r#"{"width": 960, "height": 540, "fx": 830, "fy": 830, "cx": 479.5, "cy": 300, "camera_height_m": 1.2, "pitch_rad": 0.03}"#).unwrap();
     let log = dir.path().join("udacity.mcap");
-    let st = vpd().args(["-q", "ingest", "--images"]).arg(&frames).arg("--calib").arg(&calib).arg("-o").arg(&log).status().unwrap();
+    let st = vpd()
+        .args(["-q", "ingest", "--images"])
+        .arg(&frames)
+        .arg("--calib")
+        .arg(&calib)
+        .arg("-o")
+        .arg(&log)
+        .status()
+        .unwrap();
     assert!(st.success());
     let model = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/mtunet-compact.onnx");
     let out = dir.path().join("udacity.inf.mcap");
@@ -368,9 +524,15 @@ fn udacity_highway_frames_go_through_ingest_and_infer() {
     assert_eq!(report["processed"], 6);
     assert_eq!(report["skipped"].as_array().unwrap().len(), 0);
     let r = LogReader::open(&out).unwrap();
-    let boxes = r.read::<vpd_msgs::vpd::Boxes2D>(topics::PERCEPTION_BOXES, &ReadFilter::default()).unwrap();
-    assert!(boxes.iter().all(|(_, b)| b.image_width == 960 && b.image_height == 540));
-    let lanes = r.read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default()).unwrap();
+    let boxes = r
+        .read::<vpd_msgs::vpd::Boxes2D>(topics::PERCEPTION_BOXES, &ReadFilter::default())
+        .unwrap();
+    assert!(boxes
+        .iter()
+        .all(|(_, b)| b.image_width == 960 && b.image_height == 540));
+    let lanes = r
+        .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
+        .unwrap();
     assert_eq!(lanes.len(), 6);
     for ((name, (_, l)), (_, b)) in names.iter().zip(&lanes).zip(&boxes) {
         eprintln!(
@@ -393,13 +555,22 @@ fn missing_camera_topic_or_model_file_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("nocam.mcap");
     let mut w = vpd_log::LogWriter::create(&log).unwrap();
-    w.write(topics::GROUND_TRUTH_STATE, 0, &GroundTruth::default()).unwrap();
+    w.write(topics::GROUND_TRUTH_STATE, 0, &GroundTruth::default())
+        .unwrap();
     w.finish().unwrap();
     let o = infer(&log, &dir.path().join("o.mcap"), &fixture("tiny.onnx"), &[]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("nocam.mcap") && err.contains("/camera/front"), "{err}");
-    let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &dir.path().join("none.onnx"), &[]);
+    assert!(
+        err.contains("nocam.mcap") && err.contains("/camera/front"),
+        "{err}"
+    );
+    let o = infer(
+        &small_log(dir.path()),
+        &dir.path().join("o.mcap"),
+        &dir.path().join("none.onnx"),
+        &[],
+    );
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("none.onnx"), "{err}");
@@ -409,7 +580,10 @@ fn missing_camera_topic_or_model_file_are_clear_errors() {
     let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &junk, &[]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("junk.onnx") && err.contains("not a loadable ONNX model"), "{err}");
+    assert!(
+        err.contains("junk.onnx") && err.contains("not a loadable ONNX model"),
+        "{err}"
+    );
 }
 
 /// The lead car's ground-truth box and the simulated radar agree through `detect::associate`: the
@@ -419,23 +593,49 @@ fn ground_truth_lead_box_associates_with_its_radar_target() {
     use vpd_msgs::vpd::{Boxes2D, RadarScan};
     use vpd_perception::detect::{associate, DetectParams, Detection};
     let dir = tempfile::tempdir().unwrap();
-    let log = synth(dir.path(), "follow.mcap", &["--track", "track-b", "--scenario", "car-following", "--duration", "10"]);
+    let log = synth(
+        dir.path(),
+        "follow.mcap",
+        &[
+            "--track",
+            "track-b",
+            "--scenario",
+            "car-following",
+            "--duration",
+            "10",
+        ],
+    );
     let r = LogReader::open(&log).unwrap();
     let (cam, _) = vpd_perception::pipeline::log_camera(&r).unwrap();
     let geom = LaneGeometry::new(&cam, LaneParams::default());
-    let boxes = r.read::<Boxes2D>(topics::GROUND_TRUTH_BOXES, &ReadFilter::default()).unwrap();
-    let scans = r.read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default()).unwrap();
-    let gts = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
+    let boxes = r
+        .read::<Boxes2D>(topics::GROUND_TRUTH_BOXES, &ReadFilter::default())
+        .unwrap();
+    let scans = r
+        .read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default())
+        .unwrap();
+    let gts = r
+        .read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default())
+        .unwrap();
     let (mut with_box, mut matched, mut range_err) = (0usize, 0usize, 0.0);
     for ((t, b), (_, gt)) in boxes.iter().zip(&gts) {
         let Some(b0) = b.boxes.first() else { continue };
-        let Some((_, scan)) = scans.iter().find(|(ts, _)| ts == t) else { continue };
+        let Some((_, scan)) = scans.iter().find(|(ts, _)| ts == t) else {
+            continue;
+        };
         if scan.targets.is_empty() {
             continue;
         }
         with_box += 1;
         let s = 228.0 / b.image_width as f64;
-        let d = Detection { x: b0.x * s, y: b0.y * s, w: b0.w * s, h: b0.h * s, score: 1.0, class_id: 0 };
+        let d = Detection {
+            x: b0.x * s,
+            y: b0.y * s,
+            w: b0.w * s,
+            h: b0.h * s,
+            score: 1.0,
+            class_id: 0,
+        };
         if let Some(i) = associate(&[d], &geom.camera, &scan.targets, &DetectParams::default())[0] {
             matched += 1;
             range_err += (scan.targets[i].range_m - gt.lead_distance_m).abs();

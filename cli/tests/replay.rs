@@ -21,7 +21,18 @@ fn ok(out: Output) -> Output {
 
 fn closed(out: &Path, controller: &str, extra: &[&str]) -> Output {
     vpd()
-        .args(["-q", "replay", "--mode", "closed", "--track", "track-a", "--speed", "76", "--perception", "oracle"])
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--track",
+            "track-a",
+            "--speed",
+            "76",
+            "--perception",
+            "oracle",
+        ])
         .args(["--controller", controller, "-o"])
         .arg(out)
         .args(extra)
@@ -40,14 +51,21 @@ fn closed_loop_completes_track_a_with_vpc_cilqr_and_oracle() {
     let out = dir.path().join("run.parquet");
     // The paper's TORCS car steers without a rate limit and the loop waits for the controller:
     // no added latency and a fast actuator (see the README on what the default plant does).
-    ok(closed(&out, "vpc-cilqr", &["--latency", "fixed:0", "--steer-rate", "100"]));
+    ok(closed(
+        &out,
+        "vpc-cilqr",
+        &["--latency", "fixed:0", "--steer-rate", "100"],
+    ));
     let o = outcome(&out);
     assert_eq!(o.end, EndReason::Finish, "{o:?}");
     assert!(o.s_m >= 2843.0 - 1.0, "{o:?}");
     let m = read_metrics(&out).unwrap();
     assert_eq!(m.rows.len() as u64, o.frames);
     assert!(m.rows.iter().all(|r| r.true_offset_m.unwrap().abs() <= 2.0));
-    assert!(m.rows.iter().any(|r| r.vpc_correction != 0.0), "VPC acted somewhere on the lap");
+    assert!(
+        m.rows.iter().any(|r| r.vpc_correction != 0.0),
+        "VPC acted somewhere on the lap"
+    );
     let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
     assert_eq!(cfg["controller"], "vpc-cilqr");
     assert_eq!(m.metadata[meta::SEED], "0");
@@ -61,12 +79,21 @@ fn measured_rates_keep_cilqr_on_track_a_under_the_paper_latency() {
     let dir = tempfile::tempdir().unwrap();
     let zero = dir.path().join("zero.parquet");
     let measured = dir.path().join("measured.parquet");
-    ok(closed(&zero, "cilqr", &["--latency", "paper", "--steer-rate", "100"]));
-    ok(closed(&measured, "cilqr", &["--latency", "paper", "--steer-rate", "100", "--measured-rates"]));
+    ok(closed(
+        &zero,
+        "cilqr",
+        &["--latency", "paper", "--steer-rate", "100"],
+    ));
+    ok(closed(
+        &measured,
+        "cilqr",
+        &["--latency", "paper", "--steer-rate", "100", "--measured-rates"],
+    ));
     assert_eq!(outcome(&zero).end, EndReason::Departure, "{:?}", outcome(&zero));
     let o = outcome(&measured);
     assert_eq!(o.end, EndReason::Finish, "{o:?}");
-    let cfg: serde_json::Value = serde_json::from_str(&read_metrics(&measured).unwrap().metadata[meta::CONFIG]).unwrap();
+    let cfg: serde_json::Value =
+        serde_json::from_str(&read_metrics(&measured).unwrap().metadata[meta::CONFIG]).unwrap();
     assert_eq!(cfg["measured_rates"], true, "the option is recorded with the run");
 }
 
@@ -88,13 +115,22 @@ fn same_seed_same_rows_and_against_passes_on_itself() {
         for (i, c) in COLUMNS.iter().enumerate() {
             if !c.timing {
                 let (u, v) = (x.value(i), y.value(i));
-                assert!(u == v || (u.unwrap_or(0.0).is_nan() && v.unwrap_or(0.0).is_nan()), "{} differs at frame {}", c.name, x.frame);
+                assert!(
+                    u == v || (u.unwrap_or(0.0).is_nan() && v.unwrap_or(0.0).is_nan()),
+                    "{} differs at frame {}",
+                    c.name,
+                    x.frame
+                );
             }
         }
     }
     // Another seed gives other noise.
     let c = dir.path().join("c.parquet");
-    ok(closed(&c, "cilqr", &["--latency", "paper", "--distance", "150", "--seed", "4"]));
+    ok(closed(
+        &c,
+        "cilqr",
+        &["--latency", "paper", "--distance", "150", "--seed", "4"],
+    ));
     let rc = read_metrics(&c).unwrap();
     assert_ne!(ra.rows[5].est_offset_m, rc.rows[5].est_offset_m);
 }
@@ -103,10 +139,30 @@ fn same_seed_same_rows_and_against_passes_on_itself() {
 fn against_fails_with_exit_3_on_a_changed_controller() {
     let dir = tempfile::tempdir().unwrap();
     let reference = dir.path().join("ref.parquet");
-    ok(closed(&reference, "vpc-cilqr", &["--distance", "120", "--latency", "fixed:0"]));
+    ok(closed(
+        &reference,
+        "vpc-cilqr",
+        &["--distance", "120", "--latency", "fixed:0"],
+    ));
     let run = dir.path().join("run.parquet");
-    let out = closed(&run, "cilqr", &["--distance", "120", "--latency", "fixed:0", "--against", &reference.to_string_lossy()]);
-    assert_eq!(out.status.code(), Some(3), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = closed(
+        &run,
+        "cilqr",
+        &[
+            "--distance",
+            "120",
+            "--latency",
+            "fixed:0",
+            "--against",
+            &reference.to_string_lossy(),
+        ],
+    );
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("DRIFT") && err.contains("steer_cmd"), "{err}");
 }
@@ -122,7 +178,10 @@ fn departure_is_detected_when_steering_is_disabled() {
     let m = read_metrics(&out).unwrap();
     let last = m.rows.last().unwrap();
     assert!(last.departed);
-    assert!(m.rows[..m.rows.len() - 1].iter().all(|r| !r.departed), "the run ends at the first departure");
+    assert!(
+        m.rows[..m.rows.len() - 1].iter().all(|r| !r.departed),
+        "the run ends at the first departure"
+    );
     assert!(m.rows.iter().all(|r| r.steer_cmd == 0.0));
 }
 
@@ -131,20 +190,46 @@ fn open_loop_on_a_synthetic_log() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("sample.mcap");
     ok(vpd()
-        .args(["-q", "synth", "--track", "track-b", "--duration", "4", "--size", "64x64", "--seed", "2", "-o"])
+        .args([
+            "-q",
+            "synth",
+            "--track",
+            "track-b",
+            "--duration",
+            "4",
+            "--size",
+            "64x64",
+            "--seed",
+            "2",
+            "-o",
+        ])
         .arg(&log)
         .output()
         .unwrap());
     let out = dir.path().join("open.parquet");
-    let o = ok(vpd().args(["-q", "replay"]).arg(&log).args(["--mode", "open", "--controller", "vpc-cilqr", "--json", "-o"]).arg(&out).output().unwrap());
+    let o = ok(vpd()
+        .args(["-q", "replay"])
+        .arg(&log)
+        .args(["--mode", "open", "--controller", "vpc-cilqr", "--json", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap());
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["perception_source"], "ground_truth");
     let m = read_metrics(&out).unwrap();
     assert_eq!(m.rows.len() as u64, v["outcome"]["frames"].as_u64().unwrap());
     assert!(m.rows.len() >= 70, "4 s at 20 Hz");
-    assert!(m.rows.iter().all(|r| r.true_offset_m.is_some() && r.lat_iterations > 0));
+    assert!(m
+        .rows
+        .iter()
+        .all(|r| r.true_offset_m.is_some() && r.lat_iterations > 0));
     // Steering answers the offset: the car left of centre is steered right, and vice versa.
-    let opposite = m.rows.iter().filter(|r| r.est_offset_m.abs() > 0.3).filter(|r| r.steer_cmd * r.est_offset_m < 0.0).count();
+    let opposite = m
+        .rows
+        .iter()
+        .filter(|r| r.est_offset_m.abs() > 0.3)
+        .filter(|r| r.steer_cmd * r.est_offset_m < 0.0)
+        .count();
     let big = m.rows.iter().filter(|r| r.est_offset_m.abs() > 0.3).count();
     assert!(opposite * 10 >= big * 7, "{opposite} of {big}");
     let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
@@ -153,7 +238,13 @@ fn open_loop_on_a_synthetic_log() {
     // A log without perception or ground truth is refused with its name.
     let bad = dir.path().join("bad.mcap");
     std::fs::write(&bad, b"not an mcap").unwrap();
-    let o = vpd().args(["-q", "replay"]).arg(&bad).args(["-o"]).arg(dir.path().join("x.parquet")).output().unwrap();
+    let o = vpd()
+        .args(["-q", "replay"])
+        .arg(&bad)
+        .args(["-o"])
+        .arg(dir.path().join("x.parquet"))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("bad.mcap"));
     assert!(!dir.path().join("x.parquet").exists());
@@ -165,7 +256,16 @@ fn sweep_resumes_and_report_writes_tables_and_figures() {
     let sweep = dir.path().join("sweep");
     let run = |extra: &[&str]| {
         vpd()
-            .args(["-q", "sweep", "--controllers", "vpc-cilqr,cilqr", "--tracks", "track-a", "--speeds", "76"])
+            .args([
+                "-q",
+                "sweep",
+                "--controllers",
+                "vpc-cilqr,cilqr",
+                "--tracks",
+                "track-a",
+                "--speeds",
+                "76",
+            ])
             .args(["--latency", "paper", "--distance", "100", "-j", "2", "-o"])
             .arg(&sweep)
             .args(extra)
@@ -174,22 +274,41 @@ fn sweep_resumes_and_report_writes_tables_and_figures() {
     };
     let first = ok(run(&[]));
     assert!(String::from_utf8_lossy(&first.stderr).contains("2 cells, 0 already finished, 2 run"));
-    let cell = sweep.join("controller=cilqr/track=track-a/speed=76/latency=paper/perception=oracle/part-0.parquet");
+    let cell =
+        sweep.join("controller=cilqr/track=track-a/speed=76/latency=paper/perception=oracle/part-0.parquet");
     assert!(cell.exists());
     let again = ok(run(&[]));
     assert!(String::from_utf8_lossy(&again.stderr).contains("2 cells, 2 already finished, 0 run"));
 
     let figs = dir.path().join("figs");
     let md = dir.path().join("report.md");
-    let o = ok(vpd().args(["-q", "report"]).arg(&sweep).arg("--figures").arg(&figs).arg("-o").arg(&md).output().unwrap());
+    let o = ok(vpd()
+        .args(["-q", "report"])
+        .arg(&sweep)
+        .arg("--figures")
+        .arg(&figs)
+        .arg("-o")
+        .arg(&md)
+        .output()
+        .unwrap());
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("Table VIII") && text.contains("Table IX"), "{text}");
-    assert!(text.contains("| lane-keeping | track-a | 76 | vpc-cilqr |"), "{text}");
-    assert!(text.contains("(0.0980)"), "the paper's offset MAE beside ours: {text}");
+    assert!(
+        text.contains("| lane-keeping | track-a | 76 | vpc-cilqr |"),
+        "{text}"
+    );
+    assert!(
+        text.contains("(0.0980)"),
+        "the paper's offset MAE beside ours: {text}"
+    );
     assert_eq!(std::fs::read_to_string(&md).unwrap().trim(), text.trim());
     let pngs: Vec<_> = std::fs::read_dir(&figs).unwrap().collect();
     assert_eq!(pngs.len(), 2);
-    let o = ok(vpd().args(["-q", "report", "--json"]).arg(&sweep).output().unwrap());
+    let o = ok(vpd()
+        .args(["-q", "report", "--json"])
+        .arg(&sweep)
+        .output()
+        .unwrap());
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert_eq!(v["accuracy"].as_array().unwrap().len(), 2);
     assert_eq!(v["timing"][0]["paper_lateral_ms"], 0.58);
@@ -204,7 +323,19 @@ fn bad_flags_are_named() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected measured, paper or fixed:MS"));
     let o = closed(&out, "nope", &[]);
     assert!(String::from_utf8_lossy(&o.stderr).contains("unknown controller"));
-    let o = vpd().args(["-q", "replay", "--mode", "closed", "--track", "no-such-track", "-o"]).arg(&out).output().unwrap();
+    let o = vpd()
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--track",
+            "no-such-track",
+            "-o",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no-such-track"));
     assert!(!out.exists());
@@ -216,7 +347,18 @@ fn recorded_closed_loop_replays_open_loop_to_the_same_steering() {
     let rec = dir.path().join("rec.mcap");
     let run = dir.path().join("closed.parquet");
     ok(vpd()
-        .args(["-q", "replay", "--mode", "closed", "--track", "track-b", "--speed", "50", "--controller", "cilqr"])
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--track",
+            "track-b",
+            "--speed",
+            "50",
+            "--controller",
+            "cilqr",
+        ])
         .args(["--distance", "30", "--record"])
         .arg(&rec)
         .arg("-o")
@@ -235,7 +377,13 @@ fn recorded_closed_loop_replays_open_loop_to_the_same_steering() {
         assert!(r.count(t).unwrap() > 0, "{t} recorded");
     }
     let open = dir.path().join("open.parquet");
-    ok(vpd().args(["-q", "replay"]).arg(&rec).args(["--controller", "cilqr", "-o"]).arg(&open).output().unwrap());
+    ok(vpd()
+        .args(["-q", "replay"])
+        .arg(&rec)
+        .args(["--controller", "cilqr", "-o"])
+        .arg(&open)
+        .output()
+        .unwrap());
     let m = read_metrics(&open).unwrap();
     assert!(m.rows.len() > 50);
     // The same estimate and speed give the same optimum, whatever the warm start.
@@ -250,14 +398,23 @@ fn open_loop_on_the_bundled_sample() {
     let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("../sample_logs/sample.mcap");
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("sample.parquet");
-    ok(vpd().args(["-q", "replay"]).arg(&sample).args(["--controller", "cilqr", "-o"]).arg(&out).output().unwrap());
+    ok(vpd()
+        .args(["-q", "replay"])
+        .arg(&sample)
+        .args(["--controller", "cilqr", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap());
     let m = read_metrics(&out).unwrap();
     assert_eq!(m.rows.len(), 400, "20 s at 20 Hz");
     let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
     assert_eq!(cfg["scenario"], "car-following");
     assert_eq!(cfg["perception"], "ground_truth");
     // The radar sees the lead car and the longitudinal controller follows it.
-    assert!(m.rows.iter().filter(|r| r.radar_gap_m.is_some()).count() > 150, "the radar loses the lead on the bends (10 degree field of view)");
+    assert!(
+        m.rows.iter().filter(|r| r.radar_gap_m.is_some()).count() > 150,
+        "the radar loses the lead on the bends (10 degree field of view)"
+    );
     assert!(m.rows.iter().any(|r| r.following && r.lon_iterations > 0));
     let o = ok(vpd().args(["-q", "report", "--json"]).arg(&out).output().unwrap());
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
@@ -272,7 +429,18 @@ fn closed_loop_with_the_shipped_model() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("model.parquet");
     ok(vpd()
-        .args(["-q", "replay", "--mode", "closed", "--track", "track-b", "--speed", "50", "--controller", "cilqr"])
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--track",
+            "track-b",
+            "--speed",
+            "50",
+            "--controller",
+            "cilqr",
+        ])
         .args(["--perception", "model", "--distance", "20", "--model"])
         .arg(&model)
         .arg("-o")
@@ -283,8 +451,18 @@ fn closed_loop_with_the_shipped_model() {
     assert_eq!(m.metadata[meta::MODEL_SHA256].len(), 64);
     let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
     assert!(!frames.is_empty());
-    assert!(frames.iter().all(|r| r.inference_ms > 0.0 && r.render_time_ms > 0.0));
-    let o = vpd().args(["-q", "replay", "--mode", "closed", "--perception", "model", "-o"]).arg(dir.path().join("x.parquet")).output().unwrap();
+    assert!(frames
+        .iter()
+        .all(|r| r.inference_ms > 0.0 && r.render_time_ms > 0.0));
+    let o = vpd()
+        .args(["-q", "replay", "--mode", "closed", "--perception", "model", "-o"])
+        .arg(dir.path().join("x.parquet"))
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("needs --model"), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("needs --model"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }

@@ -7,13 +7,30 @@ use vpd_msgs::topics;
 use vpd_msgs::vpd::{Boxes2D, GroundTruth, RadarScan};
 
 fn vpd(dir: &Path, args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_vpd")).args(args).current_dir(dir).output().expect("vpd runs")
+    Command::new(env!("CARGO_BIN_EXE_vpd"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .expect("vpd runs")
 }
 
 /// The same command twice (in two folders, same relative output) gives byte-identical MCAP.
 #[test]
 fn synth_is_deterministic() {
-    let args = ["-q", "synth", "--track", "track-b", "--scenario", "car-following", "--duration", "3", "--seed", "7", "-o", "out.mcap"];
+    let args = [
+        "-q",
+        "synth",
+        "--track",
+        "track-b",
+        "--scenario",
+        "car-following",
+        "--duration",
+        "3",
+        "--seed",
+        "7",
+        "-o",
+        "out.mcap",
+    ];
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();
     for d in [&a, &b] {
@@ -35,7 +52,23 @@ fn synth_is_deterministic() {
 #[test]
 fn synth_writes_every_topic() {
     let d = tempfile::tempdir().unwrap();
-    let o = vpd(d.path(), &["-q", "synth", "--track", "track-b", "--scenario", "car-following", "--duration", "2", "--lead-gap", "25", "-o", "cf.mcap"]);
+    let o = vpd(
+        d.path(),
+        &[
+            "-q",
+            "synth",
+            "--track",
+            "track-b",
+            "--scenario",
+            "car-following",
+            "--duration",
+            "2",
+            "--lead-gap",
+            "25",
+            "-o",
+            "cf.mcap",
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = LogReader::open(d.path().join("cf.mcap")).unwrap();
     let frames = 40;
@@ -51,23 +84,39 @@ fn synth_writes_every_topic() {
     ] {
         assert_eq!(r.count(topic).unwrap(), n, "{topic}");
     }
-    let gt = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
+    let gt = r
+        .read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default())
+        .unwrap();
     let (_, g) = &gt[0];
     assert_eq!(g.track, "track-b");
-    assert!((g.s_m - 1075.0).abs() < 1.0, "Fig. 14 starts at 1075 m: {}", g.s_m);
+    assert!(
+        (g.s_m - 1075.0).abs() < 1.0,
+        "Fig. 14 starts at 1075 m: {}",
+        g.s_m
+    );
     assert!(g.lead_present && (g.lead_distance_m - 20.5).abs() < 0.5, "{g:?}");
     assert!((g.speed_mps - 76.0 / 3.6).abs() < 0.1);
     assert!((g.lead_speed_mps * 3.6 - 63.5).abs() < 0.6);
-    let boxes = r.read::<Boxes2D>(topics::GROUND_TRUTH_BOXES, &ReadFilter::default()).unwrap();
+    let boxes = r
+        .read::<Boxes2D>(topics::GROUND_TRUTH_BOXES, &ReadFilter::default())
+        .unwrap();
     let b = &boxes[0].1.boxes[0];
     assert_eq!((b.class_name.as_str(), b.class_id), ("car", 0));
     assert!(b.w > 5.0 && b.h > 5.0 && b.x > 50.0 && b.x + b.w < 178.0, "{b:?}");
-    let radar = r.read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default()).unwrap();
-    let hits: Vec<f64> = radar.iter().filter_map(|(_, s)| s.targets.first().map(|t| t.range_m)).collect();
+    let radar = r
+        .read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default())
+        .unwrap();
+    let hits: Vec<f64> = radar
+        .iter()
+        .filter_map(|(_, s)| s.targets.first().map(|t| t.range_m))
+        .collect();
     assert!(hits.len() >= 30, "few dropouts");
     assert!((hits[0] - 20.5).abs() < 1.0, "radar range {}", hits[0]);
     let meta = r.metadata().unwrap();
-    let src = meta.iter().find(|m| m.name == "vpd.source").expect("vpd.source metadata");
+    let src = meta
+        .iter()
+        .find(|m| m.name == "vpd.source")
+        .expect("vpd.source metadata");
     assert_eq!(src.metadata.get("track").map(String::as_str), Some("track-b"));
     assert!(src.metadata.get("command").unwrap().contains("synth"));
 }
@@ -75,7 +124,12 @@ fn synth_writes_every_topic() {
 #[test]
 fn track_show_json_and_png() {
     let d = tempfile::tempdir().unwrap();
-    let o = vpd(d.path(), &["track", "show", "track-a", "--json", "--png", "a.png", "--size", "256"]);
+    let o = vpd(
+        d.path(),
+        &[
+            "track", "show", "track-a", "--json", "--png", "a.png", "--size", "256",
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!((j["length_m"].as_f64().unwrap() - 2843.0).abs() < 1.0);
@@ -83,9 +137,17 @@ fn track_show_json_and_png() {
     assert!(j["closure_error_m"].as_f64().unwrap() < 1.0);
     assert_eq!(j["lane_count"], 3);
     assert_eq!(j["lane_width_m"], 4.0);
-    assert!(std::fs::read(d.path().join("a.png")).unwrap().starts_with(b"\x89PNG"));
-    let fixture = concat!(env!("CARGO_MANIFEST_DIR"), "/../crates/vpd-sim/tests/fixtures/mini-track.xml");
-    let o = vpd(d.path(), &["track", "show", &format!("torcs:{fixture}"), "--json"]);
+    assert!(std::fs::read(d.path().join("a.png"))
+        .unwrap()
+        .starts_with(b"\x89PNG"));
+    let fixture = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../crates/vpd-sim/tests/fixtures/mini-track.xml"
+    );
+    let o = vpd(
+        d.path(),
+        &["track", "show", &format!("torcs:{fixture}"), "--json"],
+    );
     assert!(o.status.success());
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!((j["max_curvature"].as_f64().unwrap() - 0.04).abs() < 1e-9);
@@ -123,18 +185,48 @@ fn bench_render_reports_rates() {
 #[test]
 fn synth_png_any_size_random_track() {
     let d = tempfile::tempdir().unwrap();
-    let o = vpd(d.path(), &["-q", "synth", "--track", "random:3", "--length", "1500", "--max-curvature", "0.05", "--format", "png", "--size", "96x64", "--duration", "0.5", "--rate", "10", "-o", "r.mcap"]);
+    let o = vpd(
+        d.path(),
+        &[
+            "-q",
+            "synth",
+            "--track",
+            "random:3",
+            "--length",
+            "1500",
+            "--max-curvature",
+            "0.05",
+            "--format",
+            "png",
+            "--size",
+            "96x64",
+            "--duration",
+            "0.5",
+            "--rate",
+            "10",
+            "-o",
+            "r.mcap",
+        ],
+    );
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let r = LogReader::open(d.path().join("r.mcap")).unwrap();
-    let imgs = r.read::<vpd_msgs::foxglove::CompressedImage>(topics::CAMERA_FRONT, &ReadFilter::default()).unwrap();
+    let imgs = r
+        .read::<vpd_msgs::foxglove::CompressedImage>(topics::CAMERA_FRONT, &ReadFilter::default())
+        .unwrap();
     assert_eq!(imgs.len(), 5);
     assert_eq!(imgs[0].1.format, "png");
     assert!(imgs[0].1.data.starts_with(b"\x89PNG"));
-    let cal = r.read::<vpd_msgs::foxglove::CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default()).unwrap();
+    let cal = r
+        .read::<vpd_msgs::foxglove::CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default())
+        .unwrap();
     assert_eq!((cal[0].1.width, cal[0].1.height), (96, 64));
-    let masks = r.read::<vpd_msgs::foxglove::RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default()).unwrap();
+    let masks = r
+        .read::<vpd_msgs::foxglove::RawImage>(topics::GROUND_TRUTH_LANE_MASK, &ReadFilter::default())
+        .unwrap();
     assert_eq!(masks[0].1.data.len(), 96 * 64);
-    let gt = r.read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default()).unwrap();
+    let gt = r
+        .read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default())
+        .unwrap();
     assert_eq!(gt[0].1.track, "random:3");
     let o = vpd(d.path(), &["synth", "--size", "12x9000", "-o", "x.mcap"]);
     assert_eq!(o.status.code(), Some(1));

@@ -164,8 +164,11 @@ fn render(a: RenderArgs) -> anyhow::Result<ExitCode> {
 }
 
 /// Full-size graphs of the paper's Table VI: file stem, training/export.py backbone, paper row.
-const FULL_SIZE: [(&str, &str, &str); 3] =
-    [("mtunet_1x", "unet1x", "MTUNet_1x"), ("mtunet_2x", "unet2x", "MTUNet_2x"), ("mtmresunet", "mresunet", "MTMResUNet")];
+const FULL_SIZE: [(&str, &str, &str); 3] = [
+    ("mtunet_1x", "unet1x", "MTUNet_1x"),
+    ("mtunet_2x", "unet2x", "MTUNet_2x"),
+    ("mtmresunet", "mresunet", "MTMResUNet"),
+];
 
 fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
     use vpd_perception::bench;
@@ -188,12 +191,23 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         }
     } else {
         for m in &a.models {
-            let (name, path) = m.split_once('=').ok_or_else(|| anyhow::anyhow!("--model {m:?}: expected NAME=PATH"))?;
-            let paper = bench::PAPER_TABLE_VI.iter().find(|r| r.0 == name).map(|r| r.0.to_string());
+            let (name, path) = m
+                .split_once('=')
+                .ok_or_else(|| anyhow::anyhow!("--model {m:?}: expected NAME=PATH"))?;
+            let paper = bench::PAPER_TABLE_VI
+                .iter()
+                .find(|r| r.0 == name)
+                .map(|r| r.0.to_string());
             models.push((name.to_string(), path.into(), paper));
         }
     }
-    let opts = bench::BenchOptions { models, seconds: a.seconds, threads: a.threads, scaling: !a.no_scaling, log: a.log.clone() };
+    let opts = bench::BenchOptions {
+        models,
+        seconds: a.seconds,
+        threads: a.threads,
+        scaling: !a.no_scaling,
+        log: a.log.clone(),
+    };
     let quiet = a.json;
     let r = bench::run(&opts, &mut |what| {
         if !quiet {
@@ -232,9 +246,7 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         );
     }
     println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing,");
-    println!(
-        " median and best of windows of 8 frames per session; roofline = matmul rate / (2 x MACs))"
-    );
+    println!(" median and best of windows of 8 frames per session; roofline = matmul rate / (2 x MACs))");
     println!(
         "lane post-processing alone: {:.3} ms per frame",
         r.lane_postprocess_ms
@@ -256,15 +268,25 @@ fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()>
         .map(|v| std::path::PathBuf::from(v).join("bin/python"))
         .unwrap_or_else(|| "python3".into());
     let script = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../training/export.py");
-    anyhow::ensure!(script.exists(), "{} not found: the full-size graphs are exported by the training code", script.display());
-    eprintln!("exporting {backbone} (width 1, random weights) to {}", out.display());
+    anyhow::ensure!(
+        script.exists(),
+        "{} not found: the full-size graphs are exported by the training code",
+        script.display()
+    );
+    eprintln!(
+        "exporting {backbone} (width 1, random weights) to {}",
+        out.display()
+    );
     let st = std::process::Command::new(&py)
         .arg(&script)
         .args(["--untrained", "--backbone", backbone, "--width", "1", "--out"])
         .arg(out)
         .status()
         .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
-    anyhow::ensure!(st.success(), "training/export.py --backbone {backbone} failed ({st})");
+    anyhow::ensure!(
+        st.success(),
+        "training/export.py --backbone {backbone} failed ({st})"
+    );
     Ok(())
 }
 
@@ -277,10 +299,16 @@ fn control(a: ControlArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(ExitCode::SUCCESS);
     }
-    println!("{:<20} {:>10} {:>10} {:>10} {:>10} {:>8} {:>10}", "solver", "warm p50", "warm p99", "cold p50", "cold p99", "iters", "paper");
+    println!(
+        "{:<20} {:>10} {:>10} {:>10} {:>10} {:>8} {:>10}",
+        "solver", "warm p50", "warm p99", "cold p50", "cold p99", "iters", "paper"
+    );
     let row = |name: &str, e: &vpd_control::bench::BenchEntry| {
         let paper = e.paper_ms.map_or("-".to_string(), |ms| format!("{ms:.2} ms"));
-        println!("{:<20} {:>8.2}us {:>8.2}us {:>8.2}us {:>8.2}us {:>8.1} {:>10}", name, e.warm.p50_us, e.warm.p99_us, e.cold.p50_us, e.cold.p99_us, e.mean_iterations, paper);
+        println!(
+            "{:<20} {:>8.2}us {:>8.2}us {:>8.2}us {:>8.2}us {:>8.1} {:>10}",
+            name, e.warm.p50_us, e.warm.p99_us, e.cold.p50_us, e.cold.p99_us, e.mean_iterations, paper
+        );
     };
     row("lateral_cilqr", &report.lateral_cilqr);
     row("longitudinal_cilqr", &report.longitudinal_cilqr);

@@ -6,7 +6,10 @@ use serde_json::json;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use vpd_control::sqp::{lateral_sqp_objective, longitudinal_sqp_objective};
-use vpd_control::{ControlInput, ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp, SolveReport, Vpc};
+use vpd_control::{
+    ControlInput, ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp, SolveReport,
+    Vpc,
+};
 
 #[derive(ClapArgs)]
 pub struct Args {
@@ -76,7 +79,12 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
     let params: ControlParams = match &a.params {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            serde_json::from_str(&text).with_context(|| format!("{}: expected controller parameters as JSON (vpd_control::ControlParams)", p.display()))?
+            serde_json::from_str(&text).with_context(|| {
+                format!(
+                    "{}: expected controller parameters as JSON (vpd_control::ControlParams)",
+                    p.display()
+                )
+            })?
         }
         None => ControlParams::default(),
     };
@@ -108,15 +116,33 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         let (report, plan, objective, first) = if sqp {
             let mut c = LateralSqp::new(&params, false);
             let r = c.solve(x0, speed);
-            (r, c.plan_spec(), lateral_sqp_objective(&c.problem(x0, speed)), c.planner.controls()[0][0])
+            (
+                r,
+                c.plan_spec(),
+                lateral_sqp_objective(&c.problem(x0, speed)),
+                c.planner.controls()[0][0],
+            )
         } else {
             let mut c = LateralCilqr::new(&params, false);
             let r = c.solve(x0, speed, false);
-            (r, c.plan_spec(), c.problem(x0, speed).objective(r.final_t), c.first_steer_rad())
+            (
+                r,
+                c.plan_spec(),
+                c.problem(x0, speed).objective(r.final_t),
+                c.first_steer_rad(),
+            )
         };
         let steer_cmd = first / params.lateral.steer_max_rad;
-        let input = ControlInput { curvature_0: k0, curvature_10: k10, ..ControlInput::default() };
-        let (cmd, corr) = if vpc { Vpc::new(params.vpc).apply(steer_cmd, input.curvature_0, input.curvature_10) } else { (steer_cmd, 0.0) };
+        let input = ControlInput {
+            curvature_0: k0,
+            curvature_10: k10,
+            ..ControlInput::default()
+        };
+        let (cmd, corr) = if vpc {
+            Vpc::new(params.vpc).apply(steer_cmd, input.curvature_0, input.curvature_10)
+        } else {
+            (steer_cmd, 0.0)
+        };
         json!({
             "problem": "lateral",
             "controller": a.controller,
@@ -134,7 +160,10 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
             ([_, _, _], Some(_)) => bail!("--longitudinal --state gap,speed,accel already gives the speed: leave out --speed, or give --state gap,accel"),
             _ => bail!("--longitudinal --state takes gap,speed,accel (or gap,accel with --speed); got {} values", a.state.len()),
         };
-        let vl = finite("--lead-speed", a.lead_speed.context("--longitudinal needs --lead-speed (m/s)")?)?;
+        let vl = finite(
+            "--lead-speed",
+            a.lead_speed.context("--longitudinal needs --lead-speed (m/s)")?,
+        )?;
         let al = finite("--lead-accel", a.lead_accel)?;
         if vpc {
             bail!("VPC corrects steering only: use --controller cilqr or sqp with --longitudinal");
@@ -142,7 +171,11 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         let (report, plan, objective): (SolveReport, _, _) = if sqp {
             let mut c = LongitudinalSqp::new(&params);
             let r = c.solve(x0, vl, al);
-            (r, c.plan_spec(), longitudinal_sqp_objective(&c.problem(x0, vl, al)))
+            (
+                r,
+                c.plan_spec(),
+                longitudinal_sqp_objective(&c.problem(x0, vl, al)),
+            )
         } else {
             let mut c = LongitudinalCilqr::new(&params);
             let r = c.solve(x0, vl, al, false);
@@ -165,7 +198,14 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         let r = &out["report"];
         println!("{} {} : cost {:.6} after {} iterations ({} outer), converged {}, max constraint {:.3e}, {:.1} us", out["problem"].as_str().unwrap_or(""), a.controller, r["cost"].as_f64().unwrap_or(f64::NAN), r["iterations"], r["outer_iterations"], r["converged"], r["max_constraint"].as_f64().unwrap_or(f64::NAN), r["solve_time_us"].as_f64().unwrap_or(f64::NAN));
         println!("command: {}", out["command"]);
-        let controls: Vec<String> = out["plan"]["controls"].as_array().map(|v| v.iter().map(|x| format!("{:.4}", x.as_f64().unwrap_or(f64::NAN))).collect()).unwrap_or_default();
+        let controls: Vec<String> = out["plan"]["controls"]
+            .as_array()
+            .map(|v| {
+                v.iter()
+                    .map(|x| format!("{:.4}", x.as_f64().unwrap_or(f64::NAN)))
+                    .collect()
+            })
+            .unwrap_or_default();
         println!("controls: {}", controls.join(" "));
         println!("(--json for the plan's states and the exact objective)");
     }

@@ -30,7 +30,11 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         }
     }
     if a.json {
-        let out = if infos.len() == 1 && a.files.len() == 1 { serde_json::to_string_pretty(&infos[0])? } else { serde_json::to_string_pretty(&infos)? };
+        let out = if infos.len() == 1 && a.files.len() == 1 {
+            serde_json::to_string_pretty(&infos[0])?
+        } else {
+            serde_json::to_string_pretty(&infos)?
+        };
         println!("{out}");
     } else {
         for (i, info) in infos.iter().enumerate() {
@@ -40,5 +44,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             print!("{}", info.to_text());
         }
     }
-    Ok(if failed { ExitCode::from(1) } else { ExitCode::SUCCESS })
+    Ok(if failed {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
 }

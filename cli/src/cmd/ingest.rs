@@ -12,7 +12,9 @@ use vpd_log::ingest::{self, ImageFolder, IngestReport, IngestSources};
 /// radar ranges, unparsable rows) are skipped and listed at the end; --strict fails on the first.
 /// The output appears only when the ingest succeeds.
 #[derive(ClapArgs)]
-#[command(after_help = "Examples:\n  vpd ingest --images frames/ --fps 20 --calib calib.json --radar radar.csv -o log.mcap\n  vpd ingest --ros2 my_bag/ -o log.mcap --topic-map /cam/image_raw=/camera/front")]
+#[command(
+    after_help = "Examples:\n  vpd ingest --images frames/ --fps 20 --calib calib.json --radar radar.csv -o log.mcap\n  vpd ingest --ros2 my_bag/ -o log.mcap --topic-map /cam/image_raw=/camera/front"
+)]
 pub struct Args {
     /// Folder of PNG or JPEG frames. Timestamps from DIR/index.csv (columns file,timestamp_ns) or
     /// from numeric file names with --fps.
@@ -59,7 +61,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let report = if let Some(bag) = &a.ros2 {
         let mut map = BTreeMap::new();
         for m in &a.topic_map {
-            let (s, d) = m.split_once('=').with_context(|| format!("--topic-map {m}: expected SRC=DST"))?;
+            let (s, d) = m
+                .split_once('=')
+                .with_context(|| format!("--topic-map {m}: expected SRC=DST"))?;
             map.insert(s.to_string(), d.to_string());
         }
         ingest::ingest_ros2(bag, &a.output, &map, a.strict, &progress)?
@@ -68,7 +72,13 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             anyhow::bail!("nothing to ingest: give --images DIR and/or --radar CSV, or --ros2 BAG");
         }
         let src = IngestSources {
-            images: a.images.as_ref().map(|d| ImageFolder { dir: d.clone(), index: a.index.clone(), fps: a.fps, start_ns: a.start_ns, frame_id: String::new() }),
+            images: a.images.as_ref().map(|d| ImageFolder {
+                dir: d.clone(),
+                index: a.index.clone(),
+                fps: a.fps,
+                start_ns: a.start_ns,
+                frame_id: String::new(),
+            }),
             radar: a.radar.clone(),
             calib: a.calib.clone(),
             strict: a.strict,
@@ -77,7 +87,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     };
     pb.finish_and_clear();
     if report.messages.values().all(|&n| n == 0) {
-        tracing::warn!("nothing was ingested: no camera, calibration or radar data found (see the skipped items)");
+        tracing::warn!(
+            "nothing was ingested: no camera, calibration or radar data found (see the skipped items)"
+        );
     }
     if a.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
@@ -88,9 +100,18 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
 }
 
 fn print_report(r: &IngestReport) {
-    println!("wrote {} ({} bytes) in {:.2} s", r.output.display(), r.output_bytes, r.seconds);
+    println!(
+        "wrote {} ({} bytes) in {:.2} s",
+        r.output.display(),
+        r.output_bytes,
+        r.seconds
+    );
     if r.seconds > 0.0 && r.input_bytes > 0 {
-        println!("input {:.1} MB at {:.1} MB/s", r.input_bytes as f64 / 1e6, r.input_bytes as f64 / 1e6 / r.seconds);
+        println!(
+            "input {:.1} MB at {:.1} MB/s",
+            r.input_bytes as f64 / 1e6,
+            r.input_bytes as f64 / 1e6 / r.seconds
+        );
     }
     for (src, dst) in &r.topic_map {
         println!("  {src} -> {dst}");

@@ -150,7 +150,8 @@ fn format(s: &str) -> anyhow::Result<Format> {
 }
 
 fn box_set(flag: &str, s: &str) -> anyhow::Result<BoxSet> {
-    BoxSet::parse(s).with_context(|| format!("{flag} {s:?}: expected reviewed, active, ground-truth, model or person"))
+    BoxSet::parse(s)
+        .with_context(|| format!("{flag} {s:?}: expected reviewed, active, ground-truth, model or person"))
 }
 
 fn print_json(v: &impl serde::Serialize) -> anyhow::Result<()> {
@@ -160,12 +161,23 @@ fn print_json(v: &impl serde::Serialize) -> anyhow::Result<()> {
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     match a.command {
-        Cmd::Import { log, store, from, camera, json } => {
-            let f = ImportFrom::parse(&from).with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
+        Cmd::Import {
+            log,
+            store,
+            from,
+            camera,
+            json,
+        } => {
+            let f = ImportFrom::parse(&from)
+                .with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
             let mut s = Store::open(&store, true)?;
             let r = vpd_label::import_log(&mut s, &log, f, &camera)?;
             if !r.topic_present {
-                eprintln!("warning: {} has no {} topic: frames imported, no boxes", log.display(), f.topic());
+                eprintln!(
+                    "warning: {} has no {} topic: frames imported, no boxes",
+                    log.display(),
+                    f.topic()
+                );
             }
             if json {
                 print_json(&r)?;
@@ -177,8 +189,16 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                     r.new_images,
                     r.boxes,
                     f.topic(),
-                    if r.already_imported > 0 { format!(", {} frames imported before", r.already_imported) } else { String::new() },
-                    if r.unmatched_messages > 0 { format!(", {} box messages matched no frame", r.unmatched_messages) } else { String::new() },
+                    if r.already_imported > 0 {
+                        format!(", {} frames imported before", r.already_imported)
+                    } else {
+                        String::new()
+                    },
+                    if r.unmatched_messages > 0 {
+                        format!(", {} box messages matched no frame", r.unmatched_messages)
+                    } else {
+                        String::new()
+                    },
                 );
             }
         }
@@ -187,16 +207,28 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             let server = vpd_label::serve::Server::bind(&store, &addr)?;
             let ip = server.addr().ip();
             if !ip.is_loopback() {
-                eprintln!("warning: serving on {ip}, reachable from other machines; the page has no authentication");
+                eprintln!(
+                    "warning: serving on {ip}, reachable from other machines; the page has no authentication"
+                );
             }
             println!("serving {} on http://{}/", store.display(), server.addr());
             std::io::stdout().flush()?;
             server.run()?;
         }
-        Cmd::Export { store, format: f, out, boxes, predictions, force } => {
+        Cmd::Export {
+            store,
+            format: f,
+            out,
+            boxes,
+            predictions,
+            force,
+        } => {
             let s = Store::open(&store, false)?;
             let set = box_set("--boxes", &boxes)?;
-            let pred = predictions.as_deref().map(|p| box_set("--predictions", p)).transpose()?;
+            let pred = predictions
+                .as_deref()
+                .map(|p| box_set("--predictions", p))
+                .transpose()?;
             let r = vpd_label::export(&s, format(&f)?, &out, set, pred, force)?;
             if r.images == 0 {
                 eprintln!("warning: no images for --boxes {boxes} (nothing reviewed yet?)");
@@ -206,11 +238,20 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                 r.dir.display(),
                 r.images,
                 r.boxes,
-                r.predictions.map(|n| format!(", {n} predictions")).unwrap_or_default()
+                r.predictions
+                    .map(|n| format!(", {n} predictions"))
+                    .unwrap_or_default()
             );
         }
-        Cmd::ImportAnnotations { dir, format: f, store, source, json } => {
-            let src = Source::parse(&source).with_context(|| format!("--source {source:?}: expected person, model or ground-truth"))?;
+        Cmd::ImportAnnotations {
+            dir,
+            format: f,
+            store,
+            source,
+            json,
+        } => {
+            let src = Source::parse(&source)
+                .with_context(|| format!("--source {source:?}: expected person, model or ground-truth"))?;
             let mut s = Store::open(&store, true)?;
             let r = vpd_label::import_annotations(&mut s, format(&f)?, &dir, src)?;
             if json {
@@ -224,24 +265,50 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                     r.new_images,
                     r.missing_image_files,
                     r.boxes,
-                    if r.already_imported > 0 { format!(", {} images imported before", r.already_imported) } else { String::new() }
+                    if r.already_imported > 0 {
+                        format!(", {} images imported before", r.already_imported)
+                    } else {
+                        String::new()
+                    }
                 );
             }
         }
-        Cmd::Writeback { store, log, output, camera } => {
+        Cmd::Writeback {
+            store,
+            log,
+            output,
+            camera,
+        } => {
             let s = Store::open(&store, false)?;
             let r = writeback::writeback(&s, &log, &output, &camera)?;
-            println!("{}: {} messages copied, {} labelled frames, {} boxes", output.display(), r.copied_messages, r.labelled_frames, r.boxes);
+            println!(
+                "{}: {} messages copied, {} labelled frames, {} boxes",
+                output.display(),
+                r.copied_messages,
+                r.labelled_frames,
+                r.boxes
+            );
             for t in &r.skipped_topics {
                 eprintln!("warning: {t} not copied");
             }
         }
-        Cmd::Anchors { store, k, boxes, restarts, seed, json } => {
+        Cmd::Anchors {
+            store,
+            k,
+            boxes,
+            restarts,
+            seed,
+            json,
+        } => {
             let s = Store::open(&store, false)?;
             let set = box_set("--boxes", &boxes)?;
             let sizes: Vec<[f64; 2]> = s.box_set(set)?.iter().map(|b| [b.w, b.h]).collect();
             let Some(a) = anchors::kmeans_iou(&sizes, k, restarts, seed) else {
-                bail!("{}: {} {boxes} boxes, fewer than k = {k}", store.display(), sizes.len());
+                bail!(
+                    "{}: {} {boxes} boxes, fewer than k = {k}",
+                    store.display(),
+                    sizes.len()
+                );
             };
             if json {
                 print_json(&a)?;
@@ -253,7 +320,13 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                 println!("mean IoU {:.4}", a.mean_iou);
             }
         }
-        Cmd::Eval { store, pred, truth, iou, json } => {
+        Cmd::Eval {
+            store,
+            pred,
+            truth,
+            iou,
+            json,
+        } => {
             let s = Store::open(&store, false)?;
             let p = box_set("--pred", &pred)?;
             let t = match truth.as_str() {
@@ -266,21 +339,47 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             }
             let r = eval::evaluate_store(&s, p, t, iou)?;
             if r.classes.is_empty() {
-                bail!("{}: no {truth} boxes on {} images: nothing to evaluate against (review frames first)", store.display(), r.images);
+                bail!(
+                    "{}: no {truth} boxes on {} images: nothing to evaluate against (review frames first)",
+                    store.display(),
+                    r.images
+                );
             }
             if json {
                 print_json(&r)?;
             } else {
-                println!("{} images, {} truth boxes ({truth}), {} predictions ({pred})", r.images, r.truth, r.predictions);
+                println!(
+                    "{} images, {} truth boxes ({truth}), {} predictions ({pred})",
+                    r.images, r.truth, r.predictions
+                );
                 for c in &r.classes {
-                    println!("  {:<16} truth {:>5}  pred {:>5}  recall {:.4}  AP@{iou} {:.4}", c.class, c.truth, c.predictions, c.recall, c.ap50);
+                    println!(
+                        "  {:<16} truth {:>5}  pred {:>5}  recall {:.4}  AP@{iou} {:.4}",
+                        c.class, c.truth, c.predictions, c.recall, c.ap50
+                    );
                 }
                 println!("recall {:.4}  ap50 {:.4}", r.recall, r.ap50);
             }
         }
-        Cmd::Demo { output, frames, seed, jpeg } => {
-            vpd_label::write_demo_log(&output, &vpd_label::DemoOptions { frames, seed, jpeg, ..Default::default() })?;
-            println!("{}: {frames} frames with /ground_truth/boxes and /perception/boxes", output.display());
+        Cmd::Demo {
+            output,
+            frames,
+            seed,
+            jpeg,
+        } => {
+            vpd_label::write_demo_log(
+                &output,
+                &vpd_label::DemoOptions {
+                    frames,
+                    seed,
+                    jpeg,
+                    ..Default::default()
+                },
+            )?;
+            println!(
+                "{}: {frames} frames with /ground_truth/boxes and /perception/boxes",
+                output.display()
+            );
         }
     }
     Ok(ExitCode::SUCCESS)

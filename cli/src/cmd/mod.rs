@@ -1,13 +1,13 @@
 //! One module per subcommand: its clap `Args` and a `run` that calls the library crates.
+pub mod bench;
 pub mod control;
 pub mod dataset;
-pub mod bench;
 pub mod infer;
 pub mod info;
 pub mod ingest;
+pub mod label;
 pub mod replay;
 pub mod report;
 pub mod sweep;
 pub mod synth;
 pub mod track;
-pub mod label;

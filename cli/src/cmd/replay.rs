@@ -60,7 +60,11 @@ pub struct ClosedArgs {
 
 impl ClosedArgs {
     pub fn base_config(&self) -> RunConfig {
-        let distance = self.distance.unwrap_or(if self.scenario == "car-following" { 600.0 } else { 0.0 });
+        let distance = self.distance.unwrap_or(if self.scenario == "car-following" {
+            600.0
+        } else {
+            0.0
+        });
         RunConfig {
             mode: Mode::Closed,
             scenario: self.scenario.clone(),
@@ -132,14 +136,20 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let latency: LatencyProfile = a.latency.parse()?;
-    let mut tol = Tolerances { default_abs: a.tol_default, ..Default::default() };
+    let mut tol = Tolerances {
+        default_abs: a.tol_default,
+        ..Default::default()
+    };
     for t in &a.tolerances {
         tol.set(t).map_err(anyhow::Error::msg)?;
     }
     let pb = crate::progress::bar(1000, "replay");
     let summary = if a.mode == "open" {
         let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
-        anyhow::ensure!(a.record.is_none(), "--record is for closed loop (an open-loop run replays a log that exists)");
+        anyhow::ensure!(
+            a.record.is_none(),
+            "--record is for closed loop (an open-loop run replays a log that exists)"
+        );
         let cfg = RunConfig {
             mode: Mode::Open,
             controller: a.controller.clone(),
@@ -161,12 +171,17 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                 st.perception_source,
                 a.controller,
                 a.output.display(),
-                st.steer_diff_mae.map(|d| format!("; steer MAE vs recorded {d:.4}")).unwrap_or_default()
+                st.steer_diff_mae
+                    .map(|d| format!("; steer MAE vs recorded {d:.4}"))
+                    .unwrap_or_default()
             );
         }
         serde_json::to_value(&st)?
     } else {
-        anyhow::ensure!(a.log.is_none(), "--mode closed drives the synthetic world: give --track, not a log");
+        anyhow::ensure!(
+            a.log.is_none(),
+            "--mode closed drives the synthetic world: give --track, not a log"
+        );
         let mut cfg = a.closed.base_config();
         cfg.controller = a.controller.clone();
         cfg.track = a.track.clone();
@@ -178,13 +193,23 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             Some(p) => Some(vpd_replay::closed::Recorder::create(p)?),
             None => None,
         };
-        let st = vpd_replay::closed::run(&cfg, &a.output, model, record, |f| pb.set_position((f * 1000.0) as u64))?;
+        let st = vpd_replay::closed::run(&cfg, &a.output, model, record, |f| {
+            pb.set_position((f * 1000.0) as u64)
+        })?;
         pb.finish_and_clear();
         if !a.json {
             let o = &st.outcome;
             eprintln!(
                 "{} on {} at {} km/h: {:?} at {:.0} m after {:.1} s ({} ticks, {:.0}x real time): {}",
-                cfg.controller, cfg.track, cfg.speed_kmh, o.end, o.s_m, o.t_s, o.frames, st.real_time_factor, a.output.display()
+                cfg.controller,
+                cfg.track,
+                cfg.speed_kmh,
+                o.end,
+                o.s_m,
+                o.t_s,
+                o.frames,
+                st.real_time_factor,
+                a.output.display()
             );
         }
         serde_json::to_value(&st)?
@@ -208,11 +233,16 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
 }
 
 /// The model perception of a configuration (None for oracle).
-pub fn model_perception(cfg: &RunConfig) -> anyhow::Result<Option<Box<dyn vpd_replay::closed::FramePerception>>> {
+pub fn model_perception(
+    cfg: &RunConfig,
+) -> anyhow::Result<Option<Box<dyn vpd_replay::closed::FramePerception>>> {
     if cfg.perception != "model" {
         return Ok(None);
     }
-    let path = cfg.model.as_ref().ok_or_else(|| anyhow::anyhow!("--perception model needs --model MODEL.onnx"))?;
+    let path = cfg
+        .model
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("--perception model needs --model MODEL.onnx"))?;
     let camera = vpd_replay::closed::world_for(cfg)?.camera;
     let mut m = vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera)?;
     m.line_heading = cfg.line_heading;

@@ -24,11 +24,16 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let runs = vpd_replay::runs::load_runs(&a.input)?;
     let report = vpd_replay::report::build(&runs);
-    let text = if a.json { report.to_json() } else { report.to_markdown() };
+    let text = if a.json {
+        report.to_json()
+    } else {
+        report.to_markdown()
+    };
     println!("{text}");
     if let Some(out) = &a.output {
         let (atomic, mut file) = vpd_log::AtomicFile::create(out)?;
-        file.write_all(text.as_bytes()).map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+        file.write_all(text.as_bytes())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
         atomic.commit(file)?;
     }
     if let Some(dir) = &a.figures {

@@ -37,7 +37,11 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
-    let latencies = a.latency.iter().map(|l| l.parse::<LatencyProfile>()).collect::<Result<Vec<_>, _>>()?;
+    let latencies = a
+        .latency
+        .iter()
+        .map(|l| l.parse::<LatencyProfile>())
+        .collect::<Result<Vec<_>, _>>()?;
     let grid = Grid {
         controllers: a.controllers.clone(),
         tracks: a.tracks.clone(),
@@ -48,14 +52,17 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     };
     std::fs::create_dir_all(&a.output).map_err(|e| anyhow::anyhow!("{}: {e}", a.output.display()))?;
     let cells = grid.cells(&a.output)?;
-    let jobs = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
+    let jobs = a
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let pb = crate::progress::bar(cells.len() as u64, "sweep");
     pb.set_position(cells.iter().filter(|c| c.path.exists()).count() as u64);
     let s = run_cells(
         &cells,
         jobs,
         |cell| {
-            let model = crate::cmd::replay::model_perception(&cell.config).map_err(|e| vpd_replay::Error::Config(e.to_string()))?;
+            let model = crate::cmd::replay::model_perception(&cell.config)
+                .map_err(|e| vpd_replay::Error::Config(e.to_string()))?;
             vpd_replay::closed::run(&cell.config, &cell.path, model, None, |_| {}).map(|st| st.outcome)
         },
         |cell, r| {
@@ -78,5 +85,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     for (p, e) in &s.failed {
         eprintln!("failed: {}: {e}", p.display());
     }
-    Ok(if s.failed.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
+    Ok(if s.failed.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
 }

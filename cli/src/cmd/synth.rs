@@ -64,10 +64,21 @@ pub struct Args {
 }
 
 pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
-    let (w, h) = s.split_once(['x', 'X']).with_context(|| format!("--size: expected WxH such as 228x228, got '{s}'"))?;
-    let w: u32 = w.trim().parse().with_context(|| format!("--size: bad width in '{s}'"))?;
-    let h: u32 = h.trim().parse().with_context(|| format!("--size: bad height in '{s}'"))?;
-    anyhow::ensure!((16..=4096).contains(&w) && (16..=4096).contains(&h), "--size: expected 16..4096 pixels a side, got '{s}'");
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--size: expected WxH such as 228x228, got '{s}'"))?;
+    let w: u32 = w
+        .trim()
+        .parse()
+        .with_context(|| format!("--size: bad width in '{s}'"))?;
+    let h: u32 = h
+        .trim()
+        .parse()
+        .with_context(|| format!("--size: bad height in '{s}'"))?;
+    anyhow::ensure!(
+        (16..=4096).contains(&w) && (16..=4096).contains(&h),
+        "--size: expected 16..4096 pixels a side, got '{s}'"
+    );
     Ok((w, h))
 }
 
@@ -93,7 +104,10 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     };
     cfg.jpeg_quality = a.jpeg_quality;
     // "vpd" whatever the binary's path, so that the same command gives the same bytes anywhere.
-    cfg.command_line = std::iter::once("vpd".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
+    cfg.command_line = std::iter::once("vpd".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
     let total = vpd_sim::synth::total_frames(&cfg);
     let pb = crate::progress::bar(total, "synth");
     let stats = vpd_sim::synth::run(&cfg, &a.output, &mut |n| pb.set_position(n))
@@ -105,8 +119,14 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         stats.frames,
         stats.radar_scans,
         stats.bytes as f64 / 1e6,
-        stats.departed_at_s.map(|t| format!("; left the lane at {t:.2} s")).unwrap_or_default(),
-        stats.collided_at_s.map(|t| format!("; collided at {t:.2} s")).unwrap_or_default(),
+        stats
+            .departed_at_s
+            .map(|t| format!("; left the lane at {t:.2} s"))
+            .unwrap_or_default(),
+        stats
+            .collided_at_s
+            .map(|t| format!("; collided at {t:.2} s"))
+            .unwrap_or_default(),
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -53,16 +53,32 @@ fn show(a: ShowArgs) -> anyhow::Result<ExitCode> {
     } else {
         println!("track          {}", s.name);
         println!("length         {:.2} m", s.length_m);
-        println!("max curvature  {:.5} 1/m (radius {:.1} m)", s.max_curvature, s.min_radius_m);
-        println!("closure error  {:.3} m, {:.5} rad ({})", s.closure_error_m, s.closure_heading_rad, if s.closed { "closed" } else { "open" });
-        println!("direction      {}", if s.winding > 0.0 { "counter-clockwise" } else { "clockwise" });
+        println!(
+            "max curvature  {:.5} 1/m (radius {:.1} m)",
+            s.max_curvature, s.min_radius_m
+        );
+        println!(
+            "closure error  {:.3} m, {:.5} rad ({})",
+            s.closure_error_m,
+            s.closure_heading_rad,
+            if s.closed { "closed" } else { "open" }
+        );
+        println!(
+            "direction      {}",
+            if s.winding > 0.0 {
+                "counter-clockwise"
+            } else {
+                "clockwise"
+            }
+        );
         println!("lanes          {} x {} m", s.lane_count, s.lane_width_m);
         println!("segments       {}", s.segments);
     }
     if let Some(path) = a.png {
         let png = vpd_sim::plot::track_png(&track, a.size)?;
         let (atomic, mut file) = vpd_log::AtomicFile::create(&path)?;
-        file.write_all(&png).with_context(|| format!("writing {}", path.display()))?;
+        file.write_all(&png)
+            .with_context(|| format!("writing {}", path.display()))?;
         atomic.commit(file)?;
     }
     Ok(ExitCode::SUCCESS)

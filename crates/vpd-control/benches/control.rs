@@ -11,7 +11,9 @@ fn benches(c: &mut Criterion) {
     let y = Vector3::new(30.0, 22.0, 0.0);
 
     let mut lat = LateralCilqr::new(&p, false);
-    c.bench_function("lateral_cilqr_cold", |b| b.iter(|| lat.solve(black_box(x), 20.0, false)));
+    c.bench_function("lateral_cilqr_cold", |b| {
+        b.iter(|| lat.solve(black_box(x), 20.0, false))
+    });
     // Warm: each solve starts from the previous plan shifted by one step, from the state it planned.
     lat.solve(x, 20.0, false);
     c.bench_function("lateral_cilqr_warm", |b| {
@@ -22,7 +24,9 @@ fn benches(c: &mut Criterion) {
         })
     });
     let mut lon = LongitudinalCilqr::new(&p);
-    c.bench_function("longitudinal_cilqr_cold", |b| b.iter(|| lon.solve(black_box(y), 18.0, 0.0, false)));
+    c.bench_function("longitudinal_cilqr_cold", |b| {
+        b.iter(|| lon.solve(black_box(y), 18.0, 0.0, false))
+    });
     lon.solve(y, 18.0, 0.0, false);
     c.bench_function("longitudinal_cilqr_warm", |b| {
         b.iter(|| {
@@ -34,9 +38,13 @@ fn benches(c: &mut Criterion) {
     let mut lsqp = LateralSqp::new(&p, false);
     c.bench_function("lateral_sqp", |b| b.iter(|| lsqp.solve(black_box(x), 20.0)));
     let mut gsqp = LongitudinalSqp::new(&p);
-    c.bench_function("longitudinal_sqp", |b| b.iter(|| gsqp.solve(black_box(y), 18.0, 0.0)));
+    c.bench_function("longitudinal_sqp", |b| {
+        b.iter(|| gsqp.solve(black_box(y), 18.0, 0.0))
+    });
     let vpc = Vpc::new(p.vpc);
-    c.bench_function("vpc", |b| b.iter(|| vpc.apply(black_box(0.3), black_box(0.01), black_box(0.03))));
+    c.bench_function("vpc", |b| {
+        b.iter(|| vpc.apply(black_box(0.3), black_box(0.01), black_box(0.03)))
+    });
 }
 
 criterion_group! {

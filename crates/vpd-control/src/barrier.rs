@@ -9,7 +9,11 @@ pub fn log_box(z: f64, lo: f64, hi: f64, t: f64) -> (f64, f64, f64) {
         return (f64::INFINITY, 0.0, 0.0);
     }
     let inv_t = 1.0 / t;
-    (-(a.ln() + b.ln()) * inv_t, (-1.0 / a + 1.0 / b) * inv_t, (1.0 / (a * a) + 1.0 / (b * b)) * inv_t)
+    (
+        -(a.ln() + b.ln()) * inv_t,
+        (-1.0 / a + 1.0 / b) * inv_t,
+        (1.0 / (a * a) + 1.0 / (b * b)) * inv_t,
+    )
 }
 
 /// -ln(s) for s >= delta, continued below delta by the quadratic that matches its value, slope and
@@ -23,7 +27,11 @@ pub fn relaxed_neg_log(s: f64, delta: f64) -> (f64, f64, f64) {
         (-s.ln(), -1.0 / s, 1.0 / (s * s))
     } else {
         let r = (s - 2.0 * delta) / delta;
-        (0.5 * (r * r - 1.0) - delta.ln(), (s - 2.0 * delta) / (delta * delta), 1.0 / (delta * delta))
+        (
+            0.5 * (r * r - 1.0) - delta.ln(),
+            (s - 2.0 * delta) / (delta * delta),
+            1.0 / (delta * delta),
+        )
     }
 }
 
@@ -66,7 +74,10 @@ mod tests {
         let fd = (f(z + h).0 - f(z - h).0) / (2.0 * h);
         let fdd = (f(z + h).1 - f(z - h).1) / (2.0 * h);
         assert!((d - fd).abs() <= 1e-5 * (1.0 + d.abs()), "d {d} fd {fd} at {z}");
-        assert!((dd - fdd).abs() <= 1e-4 * (1.0 + dd.abs()), "dd {dd} fdd {fdd} at {z}");
+        assert!(
+            (dd - fdd).abs() <= 1e-4 * (1.0 + dd.abs()),
+            "dd {dd} fdd {fdd} at {z}"
+        );
     }
 
     #[test]

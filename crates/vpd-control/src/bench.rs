@@ -3,7 +3,7 @@
 //! solve warm-started from the previous one), beside the paper's Table IX.
 
 use crate::lateral::{LatState, LateralCilqr};
-use crate::longitudinal::{LongitudinalCilqr, LonState, LongitudinalSqp};
+use crate::longitudinal::{LonState, LongitudinalCilqr, LongitudinalSqp};
 use crate::params::ControlParams;
 use crate::sqp::LateralSqp;
 use crate::vpc::Vpc;
@@ -31,14 +31,29 @@ impl SplitMix {
 
 /// A random lateral state [offset, offset rate, heading, heading rate] and speed of a car in its lane.
 pub fn random_lateral(rng: &mut SplitMix) -> (LatState, f64) {
-    (LatState::new(rng.uniform(-1.8, 1.8), rng.uniform(-1.0, 1.0), rng.uniform(-0.15, 0.15), rng.uniform(-0.3, 0.3)), rng.uniform(8.0, 35.0))
+    (
+        LatState::new(
+            rng.uniform(-1.8, 1.8),
+            rng.uniform(-1.0, 1.0),
+            rng.uniform(-0.15, 0.15),
+            rng.uniform(-0.3, 0.3),
+        ),
+        rng.uniform(8.0, 35.0),
+    )
 }
 
 /// A random car-following state [gap, speed, acceleration] and lead speed: a lead at 5-30 m/s,
 /// the ego car between 3 m/s slower and 6 m/s faster, 8-60 m behind.
 pub fn random_longitudinal(rng: &mut SplitMix) -> (LonState, f64) {
     let vl = rng.uniform(5.0, 30.0);
-    (LonState::new(rng.uniform(8.0, 60.0), (vl + rng.uniform(-3.0, 6.0)).max(0.0), rng.uniform(-2.0, 2.0)), vl)
+    (
+        LonState::new(
+            rng.uniform(8.0, 60.0),
+            (vl + rng.uniform(-3.0, 6.0)).max(0.0),
+            rng.uniform(-2.0, 2.0),
+        ),
+        vl,
+    )
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -56,7 +71,12 @@ impl Percentiles {
         }
         times_us.sort_by(f64::total_cmp);
         let at = |q: f64| times_us[((times_us.len() - 1) as f64 * q).round() as usize];
-        Self { p50_us: at(0.5), p99_us: at(0.99), mean_us: times_us.iter().sum::<f64>() / times_us.len() as f64, samples: times_us.len() }
+        Self {
+            p50_us: at(0.5),
+            p99_us: at(0.99),
+            mean_us: times_us.iter().sum::<f64>() / times_us.len() as f64,
+            samples: times_us.len(),
+        }
     }
 }
 
@@ -95,7 +115,14 @@ pub struct BenchReport {
 
 fn entry(mut cold: Vec<f64>, mut warm: Vec<f64>, iters: f64, paper_ms: Option<f64>) -> BenchEntry {
     let warm_p = Percentiles::of(&mut warm);
-    BenchEntry { p50_us: warm_p.p50_us, p99_us: warm_p.p99_us, cold: Percentiles::of(&mut cold), warm: warm_p, paper_ms, mean_iterations: iters }
+    BenchEntry {
+        p50_us: warm_p.p50_us,
+        p99_us: warm_p.p99_us,
+        cold: Percentiles::of(&mut cold),
+        warm: warm_p,
+        paper_ms,
+        mean_iterations: iters,
+    }
 }
 
 fn time_us(f: impl FnOnce()) -> f64 {
@@ -110,7 +137,13 @@ const EPISODE: usize = 50;
 /// Times `samples` cold solves from random states, then `samples` warm ones along closed loops on
 /// the model (episodes of EPISODE ticks, each tick from the state the previous plan predicted;
 /// an episode's first tick is cold). `solve(state, warm)` returns its iterations and next state.
-fn measure<S: Copy>(samples: usize, rng: &mut SplitMix, draw: fn(&mut SplitMix) -> S, mut solve: impl FnMut(S, bool) -> (u32, S), paper_ms: f64) -> BenchEntry {
+fn measure<S: Copy>(
+    samples: usize,
+    rng: &mut SplitMix,
+    draw: fn(&mut SplitMix) -> S,
+    mut solve: impl FnMut(S, bool) -> (u32, S),
+    paper_ms: f64,
+) -> BenchEntry {
     let cold: Vec<f64> = (0..samples)
         .map(|_| {
             let s = draw(rng);
@@ -176,7 +209,13 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
     let samples = samples.max(1);
 
     let mut lat = LateralCilqr::new(params, false);
-    let lateral_cilqr = measure(samples, &mut rng, random_lateral, |(x, v), warm| (lat.solve(x, v, warm).iterations, (lat.solver().states()[1], v)), 0.58);
+    let lateral_cilqr = measure(
+        samples,
+        &mut rng,
+        random_lateral,
+        |(x, v), warm| (lat.solve(x, v, warm).iterations, (lat.solver().states()[1], v)),
+        0.58,
+    );
     let (lateral_sqp, lateral_sqp_clarabel, lateral_sqp_guess_share) = measure_sqp(
         samples,
         &mut rng,
@@ -217,7 +256,15 @@ pub fn run(params: &ControlParams, samples: usize, seed: u64) -> BenchReport {
 
     // VPC: too fast for one call per timing; time batches of 1000 and divide.
     let vpc = Vpc::new(params.vpc);
-    let inputs: Vec<(f64, f64, f64)> = (0..1000).map(|_| (rng.uniform(-1.0, 1.0), rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05))).collect();
+    let inputs: Vec<(f64, f64, f64)> = (0..1000)
+        .map(|_| {
+            (
+                rng.uniform(-1.0, 1.0),
+                rng.uniform(-0.05, 0.05),
+                rng.uniform(-0.05, 0.05),
+            )
+        })
+        .collect();
     let batches: Vec<f64> = (0..samples.div_ceil(100).max(10))
         .map(|_| {
             let mut acc = 0.0;

@@ -28,10 +28,20 @@ pub trait CilqrProblem<const NX: usize, const NU: usize> {
     fn horizon(&self) -> usize;
     fn dynamics(&self, x: &SVector<f64, NX>, u: &SVector<f64, NU>) -> SVector<f64, NX>;
     /// f_x and f_u at (x, u).
-    fn jacobians(&self, x: &SVector<f64, NX>, u: &SVector<f64, NU>) -> (SMatrix<f64, NX, NX>, SMatrix<f64, NX, NU>);
+    fn jacobians(
+        &self,
+        x: &SVector<f64, NX>,
+        u: &SVector<f64, NU>,
+    ) -> (SMatrix<f64, NX, NX>, SMatrix<f64, NX, NU>);
     /// Running cost P(x_k, u_k) at barrier parameter t: +inf outside a log barrier's domain.
     fn stage_cost(&self, k: usize, x: &SVector<f64, NX>, u: &SVector<f64, NU>, t: f64) -> f64;
-    fn stage_expansion(&self, k: usize, x: &SVector<f64, NX>, u: &SVector<f64, NU>, t: f64) -> StageExpansion<NX, NU>;
+    fn stage_expansion(
+        &self,
+        k: usize,
+        x: &SVector<f64, NX>,
+        u: &SVector<f64, NU>,
+        t: f64,
+    ) -> StageExpansion<NX, NU>;
     /// Final cost P_f(x_N) at barrier parameter t.
     fn final_cost(&self, x: &SVector<f64, NX>, t: f64) -> f64;
     fn final_expansion(&self, x: &SVector<f64, NX>, t: f64) -> (SVector<f64, NX>, SMatrix<f64, NX, NX>);
@@ -126,7 +136,12 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
     /// one solve per dt; called more often (replay's 150 Hz) it is still only an initial guess.
     /// A warm start that does not converge (a plan far from the new optimum, begun at the final t)
     /// is retried cold; the report counts both.
-    pub fn solve<P: CilqrProblem<NX, NU>>(&mut self, problem: &P, x0: &SVector<f64, NX>, warm: bool) -> SolveReport {
+    pub fn solve<P: CilqrProblem<NX, NU>>(
+        &mut self,
+        problem: &P,
+        x0: &SVector<f64, NX>,
+        warm: bool,
+    ) -> SolveReport {
         let started = Instant::now();
         let n = problem.horizon();
         if n != self.u.len() {
@@ -144,7 +159,12 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
         report
     }
 
-    fn run<P: CilqrProblem<NX, NU>>(&mut self, problem: &P, x0: &SVector<f64, NX>, warm: bool) -> SolveReport {
+    fn run<P: CilqrProblem<NX, NU>>(
+        &mut self,
+        problem: &P,
+        x0: &SVector<f64, NX>,
+        warm: bool,
+    ) -> SolveReport {
         let n = self.u.len();
         let st = self.settings;
         let guess = |u: &mut Vec<SVector<f64, NU>>, shift: bool| {
@@ -158,7 +178,11 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
             }
         };
         guess(&mut self.u, warm);
-        let mut t = if warm && st.warm_starts_at_final_t { st.t_final } else { st.t_initial };
+        let mut t = if warm && st.warm_starts_at_final_t {
+            st.t_final
+        } else {
+            st.t_initial
+        };
         let mut cost = self.rollout(problem, x0, t);
         if !cost.is_finite() {
             // Only a shifted plan can leave a barrier's domain from the new x0: start cold.
@@ -174,11 +198,17 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
         loop {
             outer += 1;
             let last = t >= st.t_final;
-            let tol = if last { st.tolerance } else { st.intermediate_tolerance };
+            let tol = if last {
+                st.tolerance
+            } else {
+                st.intermediate_tolerance
+            };
             converged = false;
             for _ in 0..st.max_iterations {
                 iterations += 1;
-                let Some((dv1, dv2)) = self.backward(problem, t, &mut reg) else { break };
+                let Some((dv1, dv2)) = self.backward(problem, t, &mut reg) else {
+                    break;
+                };
                 let expected = -(dv1 + dv2);
                 if expected <= tol * (1.0 + cost.abs()) {
                     converged = true;
@@ -189,7 +219,11 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
                         cost = c;
                         std::mem::swap(&mut self.x, &mut self.xn);
                         std::mem::swap(&mut self.u, &mut self.un);
-                        reg = if reg > st.reg_initial { reg / st.reg_factor } else { 0.0 };
+                        reg = if reg > st.reg_initial {
+                            reg / st.reg_factor
+                        } else {
+                            0.0
+                        };
                     }
                     None => {
                         // No step decreased the cost: a flat optimum to rounding, or a bad model.
@@ -247,7 +281,12 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
 
     /// Eqs. 11-14 from k = N-1 down to 0; returns the expected decrease terms (Σ kᵀQ_u, Σ ½kᵀQ_uu k),
     /// or None when Q_uu cannot be made positive definite within reg_max.
-    fn backward<P: CilqrProblem<NX, NU>>(&mut self, problem: &P, t: f64, reg: &mut f64) -> Option<(f64, f64)> {
+    fn backward<P: CilqrProblem<NX, NU>>(
+        &mut self,
+        problem: &P,
+        t: f64,
+        reg: &mut f64,
+    ) -> Option<(f64, f64)> {
         let n = self.u.len();
         let st = self.settings;
         'retry: loop {
@@ -291,7 +330,15 @@ impl<const NX: usize, const NU: usize> Cilqr<NX, NU> {
     }
 
     /// Eq. 15 with λ = 1, 1/2, 1/4, ...: the new trajectory goes to xn/un; returns its cost.
-    fn line_search<P: CilqrProblem<NX, NU>>(&mut self, problem: &P, x0: &SVector<f64, NX>, t: f64, cost: f64, dv1: f64, dv2: f64) -> Option<f64> {
+    fn line_search<P: CilqrProblem<NX, NU>>(
+        &mut self,
+        problem: &P,
+        x0: &SVector<f64, NX>,
+        t: f64,
+        cost: f64,
+        dv1: f64,
+        dv2: f64,
+    ) -> Option<f64> {
         let n = self.u.len();
         let mut alpha = 1.0;
         for _ in 0..self.settings.line_search_steps {

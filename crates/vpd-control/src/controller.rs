@@ -109,11 +109,26 @@ pub type ControllerPair = (Box<dyn LateralController>, Box<dyn LongitudinalContr
 /// baselines; `stanley` pairs Stanley steering with the longitudinal CILQR.
 pub fn controller_by_name(name: &str, params: &ControlParams) -> Result<ControllerPair, UnknownController> {
     Ok(match name {
-        "vpc-cilqr" => (Box::new(LateralCilqr::new(params, true)), Box::new(LongitudinalCilqr::new(params))),
-        "cilqr" => (Box::new(LateralCilqr::new(params, false)), Box::new(LongitudinalCilqr::new(params))),
-        "vpc-sqp" => (Box::new(LateralSqp::new(params, true)), Box::new(LongitudinalSqp::new(params))),
-        "sqp" => (Box::new(LateralSqp::new(params, false)), Box::new(LongitudinalSqp::new(params))),
-        "stanley" => (Box::new(Stanley::new(params)), Box::new(LongitudinalCilqr::new(params))),
+        "vpc-cilqr" => (
+            Box::new(LateralCilqr::new(params, true)),
+            Box::new(LongitudinalCilqr::new(params)),
+        ),
+        "cilqr" => (
+            Box::new(LateralCilqr::new(params, false)),
+            Box::new(LongitudinalCilqr::new(params)),
+        ),
+        "vpc-sqp" => (
+            Box::new(LateralSqp::new(params, true)),
+            Box::new(LongitudinalSqp::new(params)),
+        ),
+        "sqp" => (
+            Box::new(LateralSqp::new(params, false)),
+            Box::new(LongitudinalSqp::new(params)),
+        ),
+        "stanley" => (
+            Box::new(Stanley::new(params)),
+            Box::new(LongitudinalCilqr::new(params)),
+        ),
         _ => return Err(UnknownController(name.to_string())),
     })
 }

@@ -13,13 +13,30 @@ pub type LatState = Vector4<f64>;
 pub type LatControl = Vector1<f64>;
 
 /// A and B of eq. 19 at speed v (clamped below to `min_model_speed_mps`).
-pub fn lateral_model(p: &LateralParams, veh: &VehicleParams, speed_mps: f64) -> (SMatrix<f64, 4, 4>, SVector<f64, 4>) {
+pub fn lateral_model(
+    p: &LateralParams,
+    veh: &VehicleParams,
+    speed_mps: f64,
+) -> (SMatrix<f64, 4, 4>, SVector<f64, 4>) {
     let v = speed_mps.max(p.min_model_speed_mps);
     let dt = p.dt_s;
-    let VehicleParams { mass_kg: m, iz_kgm2: iz, lf_m: lf, lr_m: lr, cf_npr: cf, cr_npr: cr } = *veh;
+    let VehicleParams {
+        mass_kg: m,
+        iz_kgm2: iz,
+        lf_m: lf,
+        lr_m: lr,
+        cf_npr: cf,
+        cr_npr: cr,
+    } = *veh;
     let (a42, a44) = match p.model {
-        LateralModelForm::Rajamani => (-2.0 * (cf * lf - cr * lr) * dt / (iz * v), 1.0 - 2.0 * (cf * lf * lf + cr * lr * lr) * dt / (iz * v)),
-        LateralModelForm::AsPrinted => (2.0 * (cf * lf - cr * lr) * dt / (iz * v), 1.0 - 2.0 * (cf * lf * lf - cr * lr * lr) * dt / (iz * v)),
+        LateralModelForm::Rajamani => (
+            -2.0 * (cf * lf - cr * lr) * dt / (iz * v),
+            1.0 - 2.0 * (cf * lf * lf + cr * lr * lr) * dt / (iz * v),
+        ),
+        LateralModelForm::AsPrinted => (
+            2.0 * (cf * lf - cr * lr) * dt / (iz * v),
+            1.0 - 2.0 * (cf * lf * lf - cr * lr * lr) * dt / (iz * v),
+        ),
     };
     #[rustfmt::skip]
     let a = SMatrix::<f64, 4, 4>::new(
@@ -56,7 +73,16 @@ impl LateralProblem {
         let (a, b) = lateral_model(params, veh, speed_mps);
         let offset_sign = if x0[0] >= 0.0 { 1.0 } else { -1.0 };
         let ea = SVector::<f64, 4>::new(a[(0, 0)] - 1.0, a[(0, 1)], a[(0, 2)], a[(0, 3)]) * offset_sign;
-        Self { a, b, x0, speed_mps, params: *params, offset_sign, ea, eb: b[0] * offset_sign }
+        Self {
+            a,
+            b,
+            x0,
+            speed_mps,
+            params: *params,
+            offset_sign,
+            ea,
+            eb: b[0] * offset_sign,
+        }
     }
 
     /// The exact objective at barrier parameter t.
@@ -117,7 +143,11 @@ impl CilqrProblem<4, 1> for LateralProblem {
             return f64::INFINITY;
         }
         let q = &p.q_diag;
-        let quad = q[0] * x[0] * x[0] + q[1] * x[1] * x[1] + q[2] * x[2] * x[2] + q[3] * x[3] * x[3] + p.r * u[0] * u[0];
+        let quad = q[0] * x[0] * x[0]
+            + q[1] * x[1] * x[1]
+            + q[2] * x[2] * x[2]
+            + q[3] * x[3] * x[3]
+            + p.r * u[0] * u[0];
         let (bo, _, _) = exp_barrier(self.ea.dot(x) + self.eb * u[0], p.offset_q1, p.offset_q2);
         quad + bu + bo
     }
@@ -231,10 +261,21 @@ impl LateralController for LateralCilqr {
     }
 
     fn step(&mut self, input: &ControlInput) -> LateralCommand {
-        let x0 = LatState::new(input.offset_m, input.offset_rate_mps, input.heading_rad, input.heading_rate_radps);
+        let x0 = LatState::new(
+            input.offset_m,
+            input.offset_rate_mps,
+            input.heading_rad,
+            input.heading_rate_radps,
+        );
         let report = self.solve(x0, input.speed_mps, true);
         let steer_cmd = self.first_steer_rad() / self.params.steer_max_rad; // eq. 22
-        steer_command(steer_cmd, self.params.steer_max_rad, self.vpc.as_ref(), input, Some(report))
+        steer_command(
+            steer_cmd,
+            self.params.steer_max_rad,
+            self.vpc.as_ref(),
+            input,
+            Some(report),
+        )
     }
 
     fn plan(&self, steer_rad: &mut Vec<f64>, states: &mut Vec<f64>) -> Option<f64> {
@@ -251,12 +292,23 @@ impl LateralController for LateralCilqr {
 }
 
 /// SteerCmd, corrected by VPC when there is one, as a command.
-pub(crate) fn steer_command(steer_cmd: f64, steer_max_rad: f64, vpc: Option<&Vpc>, input: &ControlInput, report: Option<SolveReport>) -> LateralCommand {
+pub(crate) fn steer_command(
+    steer_cmd: f64,
+    steer_max_rad: f64,
+    vpc: Option<&Vpc>,
+    input: &ControlInput,
+    report: Option<SolveReport>,
+) -> LateralCommand {
     let (cmd, corr) = match vpc {
         Some(v) => v.apply(steer_cmd, input.curvature_0, input.curvature_10),
         None => (steer_cmd.clamp(-1.0, 1.0), 0.0),
     };
-    LateralCommand { steer_cmd: cmd, steer_rad: cmd * steer_max_rad, vpc_correction: corr, report }
+    LateralCommand {
+        steer_cmd: cmd,
+        steer_rad: cmd * steer_max_rad,
+        vpc_correction: corr,
+        report,
+    }
 }
 
 #[cfg(test)]
@@ -270,20 +322,40 @@ mod tests {
         let (a, b) = lateral_model(&p, &veh, 20.0);
         // By hand from eq. 19 with m 1150, Iz 2000, lf 1.27, lr 1.37, C 80 000, dt 0.05.
         let close = |x: f64, y: f64| (x - y).abs() < 1e-12 * (1.0 + y.abs());
-        assert!(close(a[(0, 0)], 1.0) && close(a[(0, 1)], 0.05) && close(a[(2, 3)], 0.05) && close(a[(2, 2)], 1.0));
+        assert!(
+            close(a[(0, 0)], 1.0)
+                && close(a[(0, 1)], 0.05)
+                && close(a[(2, 3)], 0.05)
+                && close(a[(2, 2)], 1.0)
+        );
         assert!(close(a[(1, 1)], 1.0 - 16_000.0 / 23_000.0));
         assert!(close(a[(1, 2)], 16_000.0 / 1150.0));
         assert!(close(a[(1, 3)], 800.0 / 23_000.0));
         assert!(close(a[(3, 1)], 800.0 / 40_000.0));
         assert!(close(a[(3, 2)], -800.0 / 2000.0));
-        assert!(close(a[(3, 3)], 1.0 - 2.0 * (80_000.0 * 1.27 * 1.27 + 80_000.0 * 1.37 * 1.37) * 0.05 / 40_000.0));
-        assert!(close(b[1], 8000.0 / 1150.0) && close(b[3], 8000.0 * 1.27 / 2000.0) && b[0] == 0.0 && b[2] == 0.0);
+        assert!(close(
+            a[(3, 3)],
+            1.0 - 2.0 * (80_000.0 * 1.27 * 1.27 + 80_000.0 * 1.37 * 1.37) * 0.05 / 40_000.0
+        ));
+        assert!(
+            close(b[1], 8000.0 / 1150.0) && close(b[3], 8000.0 * 1.27 / 2000.0) && b[0] == 0.0 && b[2] == 0.0
+        );
         // As printed, the yaw row differs in two signs, and its heading-rate mode exceeds 1.
-        let (ap, bp) = lateral_model(&LateralParams { model: LateralModelForm::AsPrinted, ..p }, &veh, 20.0);
+        let (ap, bp) = lateral_model(
+            &LateralParams {
+                model: LateralModelForm::AsPrinted,
+                ..p
+            },
+            &veh,
+            20.0,
+        );
         assert!(close(ap[(3, 1)], -a[(3, 1)]));
         assert!(ap[(3, 3)] > 1.0);
         assert_eq!(bp, b);
         // Below the model speed floor the model is the floor's.
-        assert_eq!(lateral_model(&p, &veh, 2.0), lateral_model(&p, &veh, p.min_model_speed_mps));
+        assert_eq!(
+            lateral_model(&p, &veh, 2.0),
+            lateral_model(&p, &veh, p.min_model_speed_mps)
+        );
     }
 }

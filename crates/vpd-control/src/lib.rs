@@ -41,11 +41,19 @@ pub mod stanley;
 pub mod vpc;
 
 pub use cilqr::{Cilqr, CilqrProblem, SolveReport, StageExpansion};
-pub use controller::{controller_by_name, ControlInput, ControllerPair, LateralCommand, LateralController, LeadObservation, LongitudinalCommand, LongitudinalController, UnknownController, CONTROLLER_NAMES};
+pub use controller::{
+    controller_by_name, ControlInput, ControllerPair, LateralCommand, LateralController, LeadObservation,
+    LongitudinalCommand, LongitudinalController, UnknownController, CONTROLLER_NAMES,
+};
 pub use lateral::{lateral_model, LateralCilqr, LateralProblem};
-pub use longitudinal::{longitudinal_model, CruiseLogic, LongitudinalCilqr, LongitudinalProblem, LongitudinalSqp, PiController};
+pub use longitudinal::{
+    longitudinal_model, CruiseLogic, LongitudinalCilqr, LongitudinalProblem, LongitudinalSqp, PiController,
+};
 pub use objective::{ObjectiveSpec, PlanSpec, TermSpec};
-pub use params::{AccelBarrier, CilqrSettings, ControlParams, FollowParams, LateralModelForm, LateralParams, LongitudinalParams, PiParams, StanleyParams, VehicleParams, VpcParams};
+pub use params::{
+    AccelBarrier, CilqrSettings, ControlParams, FollowParams, LateralModelForm, LateralParams,
+    LongitudinalParams, PiParams, StanleyParams, VehicleParams, VpcParams,
+};
 pub use sqp::{LateralSqp, SqpPlanner};
 pub use stanley::Stanley;
 pub use vpc::Vpc;

@@ -13,7 +13,11 @@ pub type LonState = Vector3<f64>;
 pub type LonControl = Vector1<f64>;
 
 /// A', B' and C'w' of eq. 25 (x' = [D, v, a], u' = j, w' = [0, v_l, a_l]).
-pub fn longitudinal_model(dt: f64, lead_speed: f64, lead_accel: f64) -> (SMatrix<f64, 3, 3>, SVector<f64, 3>, SVector<f64, 3>) {
+pub fn longitudinal_model(
+    dt: f64,
+    lead_speed: f64,
+    lead_accel: f64,
+) -> (SMatrix<f64, 3, 3>, SVector<f64, 3>, SVector<f64, 3>) {
     #[rustfmt::skip]
     let a = SMatrix::<f64, 3, 3>::new(
         1.0, -dt, -0.5 * dt * dt,
@@ -46,10 +50,20 @@ impl LongitudinalProblem {
         let window_excess = (x0[0] - params.ref_gap_m - params.gap_window_m).max(0.0);
         let ref_gap = params.ref_gap_m + window_excess;
         let accel_delta = match params.accel_barrier {
-            AccelBarrier::RelaxedLog { delta } if !(x0[2] > params.accel_min && x0[2] < params.accel_max) => delta,
+            AccelBarrier::RelaxedLog { delta } if !(x0[2] > params.accel_min && x0[2] < params.accel_max) => {
+                delta
+            }
             _ => 0.0,
         };
-        Self { a, b, c, x0, x_ref: LonState::new(ref_gap, lead_speed, lead_accel), params: *params, accel_delta }
+        Self {
+            a,
+            b,
+            c,
+            x0,
+            x_ref: LonState::new(ref_gap, lead_speed, lead_accel),
+            params: *params,
+            accel_delta,
+        }
     }
 
     #[inline]
@@ -97,8 +111,7 @@ impl LongitudinalProblem {
         let mut rest = exp_barrier(self.x_ref[0] - x[0], p.gap_q1, p.gap_q2).0;
         match p.accel_barrier {
             AccelBarrier::Exponential { q1, q2 } => {
-                rest += exp_barrier(p.accel_min - x[2], q1, q2).0
-                    + exp_barrier(x[2] - p.accel_max, q1, q2).0;
+                rest += exp_barrier(p.accel_min - x[2], q1, q2).0 + exp_barrier(x[2] - p.accel_max, q1, q2).0;
             }
             AccelBarrier::RelaxedLog { .. } => {
                 let (sa, sb, d) = (x[2] - p.accel_min, p.accel_max - x[2], self.accel_delta);
@@ -126,7 +139,9 @@ impl LongitudinalProblem {
 
     fn state_constraint(&self, x: &LonState) -> f64 {
         let p = &self.params;
-        (x[2] - p.accel_max).max(p.accel_min - x[2]).max(p.min_gap_m - x[0])
+        (x[2] - p.accel_max)
+            .max(p.accel_min - x[2])
+            .max(p.min_gap_m - x[0])
     }
 
     /// The exact objective at barrier parameter t.
@@ -228,7 +243,9 @@ impl CilqrProblem<3, 1> for LongitudinalProblem {
 
     fn stage_constraint(&self, _k: usize, x: &LonState, u: &LonControl) -> f64 {
         let p = &self.params;
-        (u[0] - p.jerk_max).max(p.jerk_min - u[0]).max(self.state_constraint(x))
+        (u[0] - p.jerk_max)
+            .max(p.jerk_min - u[0])
+            .max(self.state_constraint(x))
     }
 
     fn final_constraint(&self, x: &LonState) -> f64 {
@@ -266,7 +283,10 @@ pub struct PiController {
 
 impl PiController {
     pub fn new(params: PiParams) -> Self {
-        Self { params, integral: 0.0 }
+        Self {
+            params,
+            integral: 0.0,
+        }
     }
 
     /// tanh(kp e + ki ∫e dt) with e = v_r - v; the integral advances by e dt.
@@ -303,26 +323,40 @@ pub struct CruiseLogic {
 
 impl CruiseLogic {
     pub fn new(params: &ControlParams) -> Self {
-        Self { follow: params.follow, pi: PiController::new(params.pi) }
+        Self {
+            follow: params.follow,
+            pi: PiController::new(params.pi),
+        }
     }
 
     /// The lead to follow: within range and slower than the cruise speed (our reading of "a slower
     /// preceding vehicle is encountered").
     pub fn lead_to_follow(&self, input: &ControlInput) -> Option<LeadObservation> {
-        input.lead.filter(|l| l.gap_m.is_finite() && l.speed_mps.is_finite() && l.gap_m < self.follow.follow_range_m && l.speed_mps < input.target_speed_mps)
+        input.lead.filter(|l| {
+            l.gap_m.is_finite()
+                && l.speed_mps.is_finite()
+                && l.gap_m < self.follow.follow_range_m
+                && l.speed_mps < input.target_speed_mps
+        })
     }
 
     /// BrakeCmd: 0 at or above brake_gap_m, linear to 1 at full_brake_gap_m.
     pub fn brake(&self, lead: Option<LeadObservation>) -> f64 {
         let f = &self.follow;
         match lead {
-            Some(l) if l.gap_m.is_finite() => ((f.brake_gap_m - l.gap_m) / (f.brake_gap_m - f.full_brake_gap_m)).clamp(0.0, 1.0),
+            Some(l) if l.gap_m.is_finite() => {
+                ((f.brake_gap_m - l.gap_m) / (f.brake_gap_m - f.full_brake_gap_m)).clamp(0.0, 1.0)
+            }
             _ => 0.0,
         }
     }
 
     /// One tick: `plan` runs the planner when following and returns j0* and its report.
-    pub fn step(&mut self, input: &ControlInput, plan: impl FnOnce(LeadObservation) -> (f64, SolveReport)) -> LongitudinalCommand {
+    pub fn step(
+        &mut self,
+        input: &ControlInput,
+        plan: impl FnOnce(LeadObservation) -> (f64, SolveReport),
+    ) -> LongitudinalCommand {
         let lead = self.lead_to_follow(input);
         // While following, the PI tracks the lead's speed and j0* regulates the gap (our reading of
         // eq. 28, which leaves the PI's reference open).
@@ -343,8 +377,18 @@ impl CruiseLogic {
         if brake > 0.0 {
             accel = accel.min(0.0);
         }
-        let accel = if accel.is_finite() { accel.clamp(-1.0, 1.0) } else { 0.0 };
-        LongitudinalCommand { accel_cmd: accel, brake_cmd: brake, jerk_mps3: jerk, following: lead.is_some(), report }
+        let accel = if accel.is_finite() {
+            accel.clamp(-1.0, 1.0)
+        } else {
+            0.0
+        };
+        LongitudinalCommand {
+            accel_cmd: accel,
+            brake_cmd: brake,
+            jerk_mps3: jerk,
+            following: lead.is_some(),
+            report,
+        }
     }
 }
 
@@ -355,7 +399,10 @@ impl FollowParams {
         if self.assume_zero_accel {
             (LonState::new(lead.gap_m, input.speed_mps, 0.0), 0.0)
         } else {
-            (LonState::new(lead.gap_m, input.speed_mps, input.accel_mps2), lead.accel_mps2)
+            (
+                LonState::new(lead.gap_m, input.speed_mps, input.accel_mps2),
+                lead.accel_mps2,
+            )
         }
     }
 }
@@ -451,7 +498,12 @@ pub struct LongitudinalSqp {
 
 impl LongitudinalSqp {
     pub fn new(params: &ControlParams) -> Self {
-        Self { params: params.longitudinal, logic: CruiseLogic::new(params), planner: SqpPlanner::new(), planned: false }
+        Self {
+            params: params.longitudinal,
+            logic: CruiseLogic::new(params),
+            planner: SqpPlanner::new(),
+            planned: false,
+        }
     }
 
     pub fn problem(&self, x0: LonState, lead_speed: f64, lead_accel: f64) -> LongitudinalProblem {
@@ -529,7 +581,11 @@ mod tests {
 
     #[test]
     fn pi_is_tanh_of_proportional_plus_integral() {
-        let mut pi = PiController::new(PiParams { kp: 0.3, ki: 0.05, integral_limit: 0.5 });
+        let mut pi = PiController::new(PiParams {
+            kp: 0.3,
+            ki: 0.05,
+            integral_limit: 0.5,
+        });
         let a = pi.update(18.0, 20.0, 0.1);
         assert!((a - (0.3f64 * 2.0 + 0.05 * 0.2).tanh()).abs() < 1e-15);
         // The integral is held at integral_limit / ki.

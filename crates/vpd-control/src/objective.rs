@@ -62,7 +62,12 @@ pub struct PlanSpec {
 }
 
 /// Copies a solved horizon into flat row-major buffers (the vpd.ControlPlan layout).
-pub(crate) fn write_plan<const NX: usize>(controls: &[Vector1<f64>], states: &[SVector<f64, NX>], u_out: &mut Vec<f64>, x_out: &mut Vec<f64>) {
+pub(crate) fn write_plan<const NX: usize>(
+    controls: &[Vector1<f64>],
+    states: &[SVector<f64, NX>],
+    u_out: &mut Vec<f64>,
+    x_out: &mut Vec<f64>,
+) {
     u_out.clear();
     u_out.extend(controls.iter().map(|u| u[0]));
     x_out.clear();
@@ -71,6 +76,14 @@ pub(crate) fn write_plan<const NX: usize>(controls: &[Vector1<f64>], states: &[S
     }
 }
 
-pub(crate) fn plan_spec<const NX: usize>(dt_s: f64, controls: &[Vector1<f64>], states: &[SVector<f64, NX>]) -> PlanSpec {
-    PlanSpec { dt_s, controls: controls.iter().map(|u| u[0]).collect(), states: states.iter().map(|x| x.iter().copied().collect()).collect() }
+pub(crate) fn plan_spec<const NX: usize>(
+    dt_s: f64,
+    controls: &[Vector1<f64>],
+    states: &[SVector<f64, NX>],
+) -> PlanSpec {
+    PlanSpec {
+        dt_s,
+        controls: controls.iter().map(|u| u[0]).collect(),
+        states: states.iter().map(|x| x.iter().copied().collect()).collect(),
+    }
 }

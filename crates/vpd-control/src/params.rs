@@ -24,7 +24,14 @@ pub struct VehicleParams {
 
 impl Default for VehicleParams {
     fn default() -> Self {
-        Self { mass_kg: 1150.0, iz_kgm2: 2000.0, lf_m: 1.27, lr_m: 1.37, cf_npr: 80_000.0, cr_npr: 80_000.0 }
+        Self {
+            mass_kg: 1150.0,
+            iz_kgm2: 2000.0,
+            lf_m: 1.27,
+            lr_m: 1.37,
+            cf_npr: 80_000.0,
+            cr_npr: 80_000.0,
+        }
     }
 }
 
@@ -211,7 +218,10 @@ impl Default for LongitudinalParams {
             // The gap barrier's gradient reaches 1e5 on a closing course, which at t = 10 would leave
             // the jerk 1e-6 from its bound after ~50 Newton steps per t; starting at t = 1e-3 follows
             // the central path instead (our choice, measured: no failures over 2000 random states).
-            solver: CilqrSettings { t_initial: 1e-3, ..CilqrSettings::default() },
+            solver: CilqrSettings {
+                t_initial: 1e-3,
+                ..CilqrSettings::default()
+            },
         }
     }
 }
@@ -232,7 +242,11 @@ pub struct PiParams {
 
 impl Default for PiParams {
     fn default() -> Self {
-        Self { kp: 0.3, ki: 0.05, integral_limit: 0.5 }
+        Self {
+            kp: 0.3,
+            ki: 0.05,
+            integral_limit: 0.5,
+        }
     }
 }
 
@@ -256,7 +270,12 @@ pub struct FollowParams {
 
 impl Default for FollowParams {
     fn default() -> Self {
-        Self { follow_range_m: 60.0, brake_gap_m: 6.0, full_brake_gap_m: 2.0, assume_zero_accel: true }
+        Self {
+            follow_range_m: 60.0,
+            brake_gap_m: 6.0,
+            full_brake_gap_m: 2.0,
+            assume_zero_accel: true,
+        }
     }
 }
 
@@ -274,7 +293,10 @@ pub struct VpcParams {
 
 impl Default for VpcParams {
     fn default() -> Self {
-        Self { c_m: VehicleParams::default().wheelbase_m(), look_ahead_m: 10.0 }
+        Self {
+            c_m: VehicleParams::default().wheelbase_m(),
+            look_ahead_m: 10.0,
+        }
     }
 }
 
@@ -292,7 +314,11 @@ pub struct StanleyParams {
 
 impl Default for StanleyParams {
     fn default() -> Self {
-        Self { gain: 1.0, soft_speed_mps: 1.0, steer_max_rad: PI / 6.0 }
+        Self {
+            gain: 1.0,
+            soft_speed_mps: 1.0,
+            steer_max_rad: PI / 6.0,
+        }
     }
 }
 

@@ -18,9 +18,7 @@ use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec}
 use crate::params::{ControlParams, LateralParams, VehicleParams};
 use crate::vpc::Vpc;
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{
-    DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT,
-};
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
 use nalgebra::{DMatrix, DVector, SMatrix, SVector, Vector1};
 use std::time::Instant;
 
@@ -185,7 +183,12 @@ impl<const NX: usize> SqpPlanner<NX> {
         qp.n = n;
         qp.m_eq = 0;
         qp.m = m;
-        for v in [&mut qp.p_colptr, &mut qp.p_rowval, &mut qp.a_colptr, &mut qp.a_rowval] {
+        for v in [
+            &mut qp.p_colptr,
+            &mut qp.p_rowval,
+            &mut qp.a_colptr,
+            &mut qp.a_rowval,
+        ] {
             v.clear();
         }
         for v in [&mut qp.p_nzval, &mut qp.q, &mut qp.a_nzval, &mut qp.b] {
@@ -205,9 +208,7 @@ impl<const NX: usize> SqpPlanner<NX> {
             // q_j = 2 Σ_{s=0}^{n-1-j} G_sᵀ Q (f_{s+j+1} - x_ref).
             let mut qj = 0.0;
             for s in 0..n - j {
-                qj += self.g[s]
-                    .component_mul(pb.q)
-                    .dot(&(self.f[s + j + 1] - pb.x_ref));
+                qj += self.g[s].component_mul(pb.q).dot(&(self.f[s + j + 1] - pb.x_ref));
             }
             qp.q.push(2.0 * qj);
             // A, column j: its control bounds, then u_j's effect on each bounded state at k > j.
@@ -246,8 +247,20 @@ impl<const NX: usize> SqpPlanner<NX> {
                 i
             }
             None => {
-                let p = CscMatrix::new(qp.n, qp.n, qp.p_colptr.clone(), qp.p_rowval.clone(), qp.p_nzval.clone());
-                let a = CscMatrix::new(qp.m, qp.n, qp.a_colptr.clone(), qp.a_rowval.clone(), qp.a_nzval.clone());
+                let p = CscMatrix::new(
+                    qp.n,
+                    qp.n,
+                    qp.p_colptr.clone(),
+                    qp.p_rowval.clone(),
+                    qp.p_nzval.clone(),
+                );
+                let a = CscMatrix::new(
+                    qp.m,
+                    qp.n,
+                    qp.a_colptr.clone(),
+                    qp.a_rowval.clone(),
+                    qp.a_nzval.clone(),
+                );
                 // Iterative refinement off: it doubles the solve time. The gap tolerance is tightened
                 // from 1e-8 so each complementarity product is small beside the KKT terms, not only
                 // beside the objective (tests/optimality.rs checks the KKT conditions to 1e-6).
@@ -269,8 +282,8 @@ impl<const NX: usize> SqpPlanner<NX> {
                     cones.push(ZeroConeT(qp.m_eq));
                 }
                 cones.push(NonnegativeConeT(qp.m - qp.m_eq));
-                let s = DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings)
-                    .map_err(|e| e.to_string())?;
+                let s =
+                    DefaultSolver::new(&p, &qp.q, &a, &qp.b, &cones, settings).map_err(|e| e.to_string())?;
                 self.solvers.push((key, QpSolver(s)));
                 self.solvers.len() - 1
             }
@@ -468,7 +481,11 @@ impl<const NX: usize> SqpPlanner<NX> {
     }
 
     fn quadratic_cost(&self, q: &SVector<f64, NX>, r: f64, x_ref: &SVector<f64, NX>) -> f64 {
-        let sx: f64 = self.x.iter().map(|x| (x - x_ref).component_mul(q).dot(&(x - x_ref))).sum();
+        let sx: f64 = self
+            .x
+            .iter()
+            .map(|x| (x - x_ref).component_mul(q).dot(&(x - x_ref)))
+            .sum();
         sx + self.u.iter().map(|u| r * u[0] * u[0]).sum::<f64>()
     }
 }
@@ -480,12 +497,27 @@ impl SqpPlanner<4> {
         let p = &pb.params;
         let q = SVector::<f64, 4>::from(p.q_diag);
         let zero = SVector::<f64, 4>::zeros();
-        let qp = QpProblem { a: &pb.a, b: &pb.b, c: &zero, x0: &pb.x0, n: p.horizon, q: &q, r: p.r, x_ref: &zero, u_lo: -p.steer_max_rad, u_hi: p.steer_max_rad, state_bounds: &[] };
+        let qp = QpProblem {
+            a: &pb.a,
+            b: &pb.b,
+            c: &zero,
+            x0: &pb.x0,
+            n: p.horizon,
+            q: &q,
+            r: p.r,
+            x_ref: &zero,
+            u_lo: -p.steer_max_rad,
+            u_hi: p.steer_max_rad,
+            state_bounds: &[],
+        };
         self.build(&qp);
-        let ok =
-            (self.active_set_first && self.solve_active_set(&qp, &[])) || self.solve_qp(0).is_ok();
+        let ok = (self.active_set_first && self.solve_active_set(&qp, &[])) || self.solve_qp(0).is_ok();
         self.store_plan(&qp, ok);
-        let max_constraint = self.u.iter().map(|u| u[0].abs() - p.steer_max_rad).fold(f64::NEG_INFINITY, f64::max);
+        let max_constraint = self
+            .u
+            .iter()
+            .map(|u| u[0].abs() - p.steer_max_rad)
+            .fold(f64::NEG_INFINITY, f64::max);
         SolveReport {
             iterations: self.solution.iterations,
             outer_iterations: 1,
@@ -584,9 +616,7 @@ impl SqpPlanner<3> {
                 for (i, sb) in all.iter().enumerate() {
                     let tol = 1e-9 * (1.0 + sb.bound.abs());
                     if mask & (1 << i) == 0
-                        && self.x[1..]
-                            .iter()
-                            .any(|x| sb.sign * x[sb.index] > sb.bound + tol)
+                        && self.x[1..].iter().any(|x| sb.sign * x[sb.index] > sb.bound + tol)
                     {
                         broken |= 1 << i;
                     }
@@ -605,7 +635,9 @@ impl SqpPlanner<3> {
         }
         let mut max_constraint = f64::NEG_INFINITY;
         for (k, x) in self.x.iter().enumerate() {
-            let mut g = (x[2] - p.accel_max).max(p.accel_min - x[2]).max(p.min_gap_m - x[0]);
+            let mut g = (x[2] - p.accel_max)
+                .max(p.accel_min - x[2])
+                .max(p.min_gap_m - x[0]);
             if let Some(u) = self.u.get(k) {
                 g = g.max(u[0] - p.jerk_max).max(p.jerk_min - u[0]);
             }
@@ -630,7 +662,13 @@ pub fn lateral_sqp_objective(pb: &LateralProblem) -> ObjectiveSpec {
     o.solver = "sqp".into();
     o.t = None;
     o.terms.truncate(2);
-    o.terms.push(TermSpec::new("steer_bound", "constraint", "lo <= u_k <= hi", "k = 0..N-1", &[("lo", -p.steer_max_rad), ("hi", p.steer_max_rad)]));
+    o.terms.push(TermSpec::new(
+        "steer_bound",
+        "constraint",
+        "lo <= u_k <= hi",
+        "k = 0..N-1",
+        &[("lo", -p.steer_max_rad), ("hi", p.steer_max_rad)],
+    ));
     o
 }
 
@@ -641,8 +679,20 @@ pub fn longitudinal_sqp_objective(pb: &LongitudinalProblem) -> ObjectiveSpec {
     o.solver = "sqp".into();
     o.t = None;
     o.terms.truncate(2);
-    o.terms.push(TermSpec::new("jerk_bound", "constraint", "lo <= u_k <= hi", "k = 0..N-1", &[("lo", p.jerk_min), ("hi", p.jerk_max)]));
-    o.terms.push(TermSpec::new("accel_bound", "constraint", "lo <= x_k[2] <= hi", "k = 1..N", &[("lo", p.accel_min), ("hi", p.accel_max)]));
+    o.terms.push(TermSpec::new(
+        "jerk_bound",
+        "constraint",
+        "lo <= u_k <= hi",
+        "k = 0..N-1",
+        &[("lo", p.jerk_min), ("hi", p.jerk_max)],
+    ));
+    o.terms.push(TermSpec::new(
+        "accel_bound",
+        "constraint",
+        "lo <= x_k[2] <= hi",
+        "k = 1..N",
+        &[("lo", p.accel_min), ("hi", p.accel_max)],
+    ));
     o.terms.push(TermSpec::new(
         "gap_bound",
         "constraint",
@@ -664,7 +714,13 @@ pub struct LateralSqp {
 
 impl LateralSqp {
     pub fn new(params: &ControlParams, with_vpc: bool) -> Self {
-        Self { params: params.lateral, vehicle: params.vehicle, vpc: with_vpc.then(|| Vpc::new(params.vpc)), planner: SqpPlanner::new(), solved: false }
+        Self {
+            params: params.lateral,
+            vehicle: params.vehicle,
+            vpc: with_vpc.then(|| Vpc::new(params.vpc)),
+            planner: SqpPlanner::new(),
+            solved: false,
+        }
     }
 
     pub fn problem(&self, x0: LatState, speed_mps: f64) -> LateralProblem {
@@ -692,10 +748,21 @@ impl LateralController for LateralSqp {
     }
 
     fn step(&mut self, input: &ControlInput) -> LateralCommand {
-        let x0 = LatState::new(input.offset_m, input.offset_rate_mps, input.heading_rad, input.heading_rate_radps);
+        let x0 = LatState::new(
+            input.offset_m,
+            input.offset_rate_mps,
+            input.heading_rad,
+            input.heading_rate_radps,
+        );
         let report = self.solve(x0, input.speed_mps);
         let steer_cmd = self.planner.controls()[0][0] / self.params.steer_max_rad;
-        steer_command(steer_cmd, self.params.steer_max_rad, self.vpc.as_ref(), input, Some(report))
+        steer_command(
+            steer_cmd,
+            self.params.steer_max_rad,
+            self.vpc.as_ref(),
+            input,
+            Some(report),
+        )
     }
 
     fn plan(&self, steer_rad: &mut Vec<f64>, states: &mut Vec<f64>) -> Option<f64> {

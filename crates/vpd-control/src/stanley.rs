@@ -12,7 +12,10 @@ pub struct Stanley {
 
 impl Stanley {
     pub fn new(params: &ControlParams) -> Self {
-        Self { params: params.stanley, lf_m: params.vehicle.lf_m }
+        Self {
+            params: params.stanley,
+            lf_m: params.vehicle.lf_m,
+        }
     }
 
     /// δ = -θ - atan(k e_f / (v + v_soft)), e_f = Δ + lf sin θ the front axle's offset (left
@@ -36,7 +39,12 @@ impl LateralController for Stanley {
 
     fn step(&mut self, input: &ControlInput) -> LateralCommand {
         let d = self.steer_rad(input.offset_m, input.heading_rad, input.speed_mps);
-        LateralCommand { steer_cmd: d / self.params.steer_max_rad, steer_rad: d, vpc_correction: 0.0, report: None }
+        LateralCommand {
+            steer_cmd: d / self.params.steer_max_rad,
+            steer_rad: d,
+            vpc_correction: 0.0,
+            report: None,
+        }
     }
 
     fn plan(&self, _steer_rad: &mut Vec<f64>, _states: &mut Vec<f64>) -> Option<f64> {

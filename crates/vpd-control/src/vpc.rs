@@ -27,7 +27,11 @@ impl Vpc {
     pub fn apply(&self, steer_cmd: f64, curvature_0: f64, curvature_10: f64) -> (f64, f64) {
         let d = self.delta_delta(curvature_0, curvature_10).abs();
         let d = if d.is_finite() { d } else { 0.0 };
-        let corrected = if steer_cmd >= 0.0 { steer_cmd + d } else { steer_cmd - d };
+        let corrected = if steer_cmd >= 0.0 {
+            steer_cmd + d
+        } else {
+            steer_cmd - d
+        };
         let out = corrected.clamp(-1.0, 1.0);
         (out, out - steer_cmd)
     }
@@ -39,7 +43,10 @@ mod tests {
 
     #[test]
     fn eq_34_adds_the_curvature_change_by_the_sign_of_the_command() {
-        let vpc = Vpc::new(VpcParams { c_m: 2.0, look_ahead_m: 10.0 });
+        let vpc = Vpc::new(VpcParams {
+            c_m: 2.0,
+            look_ahead_m: 10.0,
+        });
         let dd = (2.0f64 * 0.03).atan() - (2.0f64 * 0.01).atan();
         assert!((vpc.delta_delta(0.01, 0.03) - dd).abs() < 1e-15);
         let (l, cl) = vpc.apply(0.2, 0.01, 0.03);

@@ -2,7 +2,10 @@
 //! own model, so these test the controllers, not the model.
 
 use nalgebra::Vector3;
-use vpd_control::{controller_by_name, lateral_model, longitudinal_model, ControlInput, ControlParams, LateralParams, LongitudinalCilqr, LongitudinalSqp, VehicleParams};
+use vpd_control::{
+    controller_by_name, lateral_model, longitudinal_model, ControlInput, ControlParams, LateralParams,
+    LongitudinalCilqr, LongitudinalSqp, VehicleParams,
+};
 
 /// From 1 m left of centre at 20 m/s: the offset trajectory over `seconds`, at the lateral dt.
 fn lateral_response(name: &str, seconds: f64, feed_rates: bool) -> Vec<f64> {
@@ -36,11 +39,21 @@ fn assert_settles(name: &str, feed_rates: bool) {
     let per_s = (1.0 / LateralParams::default().dt_s) as usize;
     // Under 0.05 m within 3 s, and staying there.
     let first = off.iter().position(|o| o.abs() < 0.05).unwrap_or(usize::MAX);
-    assert!(first <= 3 * per_s, "{name}: offset first under 0.05 m at step {first}: {off:?}");
-    assert!(off[3 * per_s..].iter().all(|o| o.abs() < 0.05), "{name}: offset left 0.05 m after 3 s: {off:?}");
+    assert!(
+        first <= 3 * per_s,
+        "{name}: offset first under 0.05 m at step {first}: {off:?}"
+    );
+    assert!(
+        off[3 * per_s..].iter().all(|o| o.abs() < 0.05),
+        "{name}: offset left 0.05 m after 3 s: {off:?}"
+    );
     let overshoot = -off.iter().cloned().fold(f64::INFINITY, f64::min);
     assert!(overshoot < 0.2, "{name}: overshoot {overshoot} m");
-    eprintln!("{name} (rates {feed_rates}): under 0.05 m after {:.2} s, overshoot {:.3} m", first as f64 / per_s as f64, overshoot.max(0.0));
+    eprintln!(
+        "{name} (rates {feed_rates}): under 0.05 m after {:.2} s, overshoot {:.3} m",
+        first as f64 / per_s as f64,
+        overshoot.max(0.0)
+    );
 }
 
 #[test]
@@ -94,14 +107,29 @@ fn follow(gap: f64, speed: f64, vl: f64, sqp: bool) -> (Vec<f64>, f64) {
 fn gap_settles_at_the_reference_behind_a_slower_lead() {
     let dr = vpd_control::LongitudinalParams::default().ref_gap_m;
     // Closing speeds up to 10 m/s, from 15-60 m; the paper's case (Fig. 14) is 76 km/h behind 63.5 km/h.
-    for (gap, speed, vl) in [(60.0, 21.1, 17.6), (40.0, 21.1, 17.6), (40.0, 25.0, 20.0), (25.0, 24.0, 20.0), (15.0, 22.0, 20.0), (60.0, 30.0, 20.0)] {
+    for (gap, speed, vl) in [
+        (60.0, 21.1, 17.6),
+        (40.0, 21.1, 17.6),
+        (40.0, 25.0, 20.0),
+        (25.0, 24.0, 20.0),
+        (15.0, 22.0, 20.0),
+        (60.0, 30.0, 20.0),
+    ] {
         for sqp in [false, true] {
             let (gaps, v) = follow(gap, speed, vl, sqp);
             let min = gaps.iter().cloned().fold(f64::INFINITY, f64::min);
             let end = *gaps.last().unwrap();
-            eprintln!("from {gap} m at {speed} m/s (sqp {sqp}): min gap {min:.2} m, final {end:.3} m at {v:.3} m/s");
-            assert!(min >= 0.8 * dr, "from {gap} m at {speed} m/s (sqp {sqp}): gap fell to {min}");
-            assert!((end - dr).abs() < 0.1 && (v - vl).abs() < 0.05, "from {gap} m at {speed} m/s (sqp {sqp}): ended at {end} m, {v} m/s");
+            eprintln!(
+                "from {gap} m at {speed} m/s (sqp {sqp}): min gap {min:.2} m, final {end:.3} m at {v:.3} m/s"
+            );
+            assert!(
+                min >= 0.8 * dr,
+                "from {gap} m at {speed} m/s (sqp {sqp}): gap fell to {min}"
+            );
+            assert!(
+                (end - dr).abs() < 0.1 && (v - vl).abs() < 0.05,
+                "from {gap} m at {speed} m/s (sqp {sqp}): ended at {end} m, {v} m/s"
+            );
         }
     }
 }
@@ -110,25 +138,48 @@ fn gap_settles_at_the_reference_behind_a_slower_lead() {
 fn cruise_and_brake_logic() {
     let params = ControlParams::default();
     let (_, mut lon) = controller_by_name("cilqr", &params).unwrap();
-    let base = ControlInput { speed_mps: 15.0, target_speed_mps: 20.0, dt_s: 0.1, ..ControlInput::default() };
+    let base = ControlInput {
+        speed_mps: 15.0,
+        target_speed_mps: 20.0,
+        dt_s: 0.1,
+        ..ControlInput::default()
+    };
     // Cruising below the set speed: positive AccelCmd = tanh(PI), no plan.
     let c = lon.step(&base);
-    assert!(c.accel_cmd > 0.0 && c.accel_cmd < 1.0 && !c.following && c.report.is_none() && c.brake_cmd == 0.0);
+    assert!(
+        c.accel_cmd > 0.0 && c.accel_cmd < 1.0 && !c.following && c.report.is_none() && c.brake_cmd == 0.0
+    );
     let (mut j, mut s) = (Vec::new(), Vec::new());
     assert!(lon.plan(&mut j, &mut s).is_none());
     // A slower lead in range: the planner runs and the plan is N jerks and N+1 states.
-    let lead = vpd_control::LeadObservation { gap_m: 20.0, speed_mps: 10.0, accel_mps2: 0.0 };
-    let c = lon.step(&ControlInput { lead: Some(lead), ..base });
+    let lead = vpd_control::LeadObservation {
+        gap_m: 20.0,
+        speed_mps: 10.0,
+        accel_mps2: 0.0,
+    };
+    let c = lon.step(&ControlInput {
+        lead: Some(lead),
+        ..base
+    });
     assert!(c.following && c.report.is_some() && c.jerk_mps3 < 0.0);
     assert_eq!(lon.plan(&mut j, &mut s), Some(0.1));
     assert_eq!((j.len(), s.len()), (30, 31 * 3));
     // A faster lead is not followed.
-    let c = lon.step(&ControlInput { lead: Some(vpd_control::LeadObservation { speed_mps: 25.0, ..lead }), ..base });
+    let c = lon.step(&ControlInput {
+        lead: Some(vpd_control::LeadObservation {
+            speed_mps: 25.0,
+            ..lead
+        }),
+        ..base
+    });
     assert!(!c.following);
     // Inside the critical gap the brake ramps from 0 to 1 and the throttle is cut.
     let brake = |gap: f64| {
         let mut l = controller_by_name("cilqr", &params).unwrap().1;
-        l.step(&ControlInput { lead: Some(vpd_control::LeadObservation { gap_m: gap, ..lead }), ..base })
+        l.step(&ControlInput {
+            lead: Some(vpd_control::LeadObservation { gap_m: gap, ..lead }),
+            ..base
+        })
     };
     assert_eq!(brake(10.0).brake_cmd, 0.0);
     let (b1, b2) = (brake(5.0), brake(3.0));
@@ -143,7 +194,15 @@ fn every_name_builds_a_pair_and_unknown_names_fail() {
     for name in vpd_control::CONTROLLER_NAMES {
         let (mut lat, mut lon) = controller_by_name(name, &params).unwrap();
         assert_eq!(lat.name(), name);
-        let input = ControlInput { offset_m: 0.5, heading_rad: 0.02, curvature_10: 0.01, speed_mps: 20.0, target_speed_mps: 20.0, dt_s: 0.05, ..ControlInput::default() };
+        let input = ControlInput {
+            offset_m: 0.5,
+            heading_rad: 0.02,
+            curvature_10: 0.01,
+            speed_mps: 20.0,
+            target_speed_mps: 20.0,
+            dt_s: 0.05,
+            ..ControlInput::default()
+        };
         let cmd = lat.step(&input);
         assert!(cmd.steer_cmd.is_finite() && cmd.steer_cmd.abs() <= 1.0);
         assert_eq!(cmd.report.is_some(), name != "stanley");
@@ -176,11 +235,18 @@ fn follow_through_commands(name: &str, params: &ControlParams) -> (Vec<f64>, Vec
             target_speed_mps: 21.1,
             accel_mps2: a,
             dt_s: dt,
-            lead: Some(vpd_control::LeadObservation { gap_m: gap, speed_mps: vl, accel_mps2: 0.0 }),
+            lead: Some(vpd_control::LeadObservation {
+                gap_m: gap,
+                speed_mps: vl,
+                accel_mps2: 0.0,
+            }),
             ..ControlInput::default()
         };
         let c = lon.step(&input);
-        let (throttle, brake) = (c.accel_cmd.max(0.0), c.brake_cmd.max(-c.accel_cmd).clamp(0.0, 1.0));
+        let (throttle, brake) = (
+            c.accel_cmd.max(0.0),
+            c.brake_cmd.max(-c.accel_cmd).clamp(0.0, 1.0),
+        );
         a = 3.0 * throttle - 8.0 * brake - 0.3;
         v = (v + a * dt).max(0.0);
         gap += (vl - v) * dt;
@@ -215,5 +281,8 @@ fn car_following_through_the_commands_settles_at_the_reference() {
     let a_last = &accels[accels.len() - 1500..];
     let flips = a_last.windows(2).filter(|w| (w[0] > 0.0) != (w[1] > 0.0)).count();
     eprintln!("measured acceleration fed back: {flips} sign changes of the acceleration in 10 s");
-    assert!(flips > 100, "the measured-acceleration loop was expected to chatter ({flips} sign changes)");
+    assert!(
+        flips > 100,
+        "the measured-acceleration loop was expected to chatter ({flips} sign changes)"
+    );
 }

@@ -25,8 +25,20 @@ fn cilqr_controllers_do_not_allocate_per_tick() {
     let params = ControlParams::default();
     let (mut lat, mut lon) = controller_by_name("vpc-cilqr", &params).unwrap();
     let (mut u, mut s) = (Vec::with_capacity(64), Vec::with_capacity(256));
-    let mut input = ControlInput { offset_m: 0.8, heading_rad: 0.03, curvature_10: 0.02, speed_mps: 22.0, target_speed_mps: 22.0, dt_s: 0.05, ..ControlInput::default() };
-    input.lead = Some(LeadObservation { gap_m: 30.0, speed_mps: 18.0, accel_mps2: 0.0 });
+    let mut input = ControlInput {
+        offset_m: 0.8,
+        heading_rad: 0.03,
+        curvature_10: 0.02,
+        speed_mps: 22.0,
+        target_speed_mps: 22.0,
+        dt_s: 0.05,
+        ..ControlInput::default()
+    };
+    input.lead = Some(LeadObservation {
+        gap_m: 30.0,
+        speed_mps: 18.0,
+        accel_mps2: 0.0,
+    });
     lat.step(&input);
     lon.step(&input);
     let before = ALLOCS.load(Ordering::Relaxed);

@@ -7,7 +7,9 @@ mod common;
 use common::{lateral_state, longitudinal_state, newton_optimum, rng, Objective};
 use nalgebra::DVector;
 use vpd_control::sqp::{QpSolution, SparseQp};
-use vpd_control::{ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp, ObjectiveSpec, SolveReport};
+use vpd_control::{
+    ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp, ObjectiveSpec, SolveReport,
+};
 
 fn rel_gap(a: f64, b: f64) -> f64 {
     (a - b).abs() / b.abs().max(1e-9)
@@ -15,11 +17,20 @@ fn rel_gap(a: f64, b: f64) -> f64 {
 
 /// Checks one converged CILQR solve against Newton's optimum of the same objective: the reported
 /// cost is the objective at the plan, and within 1e-6 (relative) of the optimum. Returns the gap.
-fn check_optimal(what: &str, report: &SolveReport, spec: &ObjectiveSpec, controls: impl Iterator<Item = f64>) -> f64 {
+fn check_optimal(
+    what: &str,
+    report: &SolveReport,
+    spec: &ObjectiveSpec,
+    controls: impl Iterator<Item = f64>,
+) -> f64 {
     assert!(report.converged, "{what}: {report:?}");
     let u = DVector::from_iterator(spec.horizon, controls);
     let at_plan = Objective::new(spec).value(&u);
-    assert!(rel_gap(report.cost, at_plan) < 1e-9, "{what}: reported {} vs {at_plan}", report.cost);
+    assert!(
+        rel_gap(report.cost, at_plan) < 1e-9,
+        "{what}: reported {} vs {at_plan}",
+        report.cost
+    );
     let jn = newton_optimum(spec);
     let gap = rel_gap(report.cost, jn);
     assert!(gap < 1e-6, "{what}: CILQR {} vs Newton {jn}", report.cost);
@@ -36,7 +47,12 @@ fn lateral_cilqr_matches_newton_on_1000_random_states() {
         let x0 = nalgebra::Vector4::from(x);
         let report = c.solve(x0, v, i % 2 == 1);
         let spec = c.problem(x0, v).objective(report.final_t);
-        worst = worst.max(check_optimal(&format!("state {i}: {x:?} at {v} m/s"), &report, &spec, c.solver().controls().iter().map(|u| u[0])));
+        worst = worst.max(check_optimal(
+            &format!("state {i}: {x:?} at {v} m/s"),
+            &report,
+            &spec,
+            c.solver().controls().iter().map(|u| u[0]),
+        ));
     }
     eprintln!("lateral: worst relative gap to Newton {worst:e}");
 }
@@ -51,7 +67,12 @@ fn longitudinal_cilqr_matches_newton_on_1000_random_states() {
         let x0 = nalgebra::Vector3::from(x);
         let report = c.solve(x0, vl, 0.0, i % 2 == 1);
         let spec = c.problem(x0, vl, 0.0).objective(report.final_t);
-        worst = worst.max(check_optimal(&format!("state {i}: {x:?} lead {vl}"), &report, &spec, c.solver().controls().iter().map(|u| u[0])));
+        worst = worst.max(check_optimal(
+            &format!("state {i}: {x:?} lead {vl}"),
+            &report,
+            &spec,
+            c.solver().controls().iter().map(|u| u[0]),
+        ));
     }
     eprintln!("longitudinal: worst relative gap to Newton {worst:e}");
 }
@@ -79,20 +100,32 @@ fn assert_kkt(qp: &SparseQp, sol: &QpSolution, what: &str) {
             az[r] += v * x[j];
         }
     }
-    let scale = (0..n).map(|i| pz[i].abs().max(qp.q[i].abs()).max(aty[i].abs())).fold(1.0, f64::max);
+    let scale = (0..n)
+        .map(|i| pz[i].abs().max(qp.q[i].abs()).max(aty[i].abs()))
+        .fold(1.0, f64::max);
     for i in 0..n {
         let res = pz[i] + qp.q[i] + aty[i];
-        assert!(res.abs() <= 1e-6 * scale, "{what}: stationarity {res} (scale {scale}) at {i}");
+        assert!(
+            res.abs() <= 1e-6 * scale,
+            "{what}: stationarity {res} (scale {scale}) at {i}"
+        );
     }
     for r in 0..m {
         let slack = qp.b[r] - az[r];
         let bscale = 1.0 + qp.b[r].abs();
         if r < qp.m_eq {
-            assert!(slack.abs() <= 1e-6 * bscale, "{what}: dynamics row {r} off by {slack}");
+            assert!(
+                slack.abs() <= 1e-6 * bscale,
+                "{what}: dynamics row {r} off by {slack}"
+            );
         } else {
             assert!(slack >= -1e-6 * bscale, "{what}: row {r} violated by {slack}");
             assert!(y[r] >= -1e-6, "{what}: multiplier {r} = {}", y[r]);
-            assert!((y[r] * slack).abs() <= 1e-6 * scale, "{what}: complementarity {} at row {r}", y[r] * slack);
+            assert!(
+                (y[r] * slack).abs() <= 1e-6 * scale,
+                "{what}: complementarity {} at row {r}",
+                y[r] * slack
+            );
         }
     }
 }
@@ -107,16 +140,31 @@ fn sqp_solutions_satisfy_kkt() {
     for i in 0..1000 {
         let (x, v) = lateral_state(&mut r);
         let rep = lat.solve(nalgebra::Vector4::from(x), v);
-        assert!(rep.converged, "lateral {i}: {rep:?} {}", lat.planner.solution.status);
-        assert_kkt(&lat.planner.qp, &lat.planner.solution, &format!("lateral {i} {x:?} {v}"));
+        assert!(
+            rep.converged,
+            "lateral {i}: {rep:?} {}",
+            lat.planner.solution.status
+        );
+        assert_kkt(
+            &lat.planner.qp,
+            &lat.planner.solution,
+            &format!("lateral {i} {x:?} {v}"),
+        );
         let m_eq = lat.planner.qp.m_eq;
         active += lat.planner.solution.z[m_eq..].iter().any(|z| *z > 1e-3) as usize;
         let (y, vl) = longitudinal_state(&mut r);
         let rep = lon.solve(nalgebra::Vector3::from(y), vl, 0.0);
-        assert_kkt(&lon.planner.qp, &lon.planner.solution, &format!("longitudinal {i} {y:?} {vl} ({rep:?})"));
+        assert_kkt(
+            &lon.planner.qp,
+            &lon.planner.solution,
+            &format!("longitudinal {i} {y:?} {vl} ({rep:?})"),
+        );
     }
     // The steer bound is active in some of these problems, so the multipliers were exercised.
-    assert!(active > 10, "only {active} lateral problems touched the steer bound");
+    assert!(
+        active > 10,
+        "only {active} lateral problems touched the steer bound"
+    );
 }
 
 /// The SQP's two shortcuts leave its answer unchanged: the active-set iteration's result is taken
@@ -126,10 +174,7 @@ fn sqp_solutions_satisfy_kkt() {
 fn sqp_shortcuts_agree_with_clarabel_on_every_solve() {
     use rand::Rng;
     let params = ControlParams::default();
-    let (mut lat, mut lat_qp) = (
-        LateralSqp::new(&params, false),
-        LateralSqp::new(&params, false),
-    );
+    let (mut lat, mut lat_qp) = (LateralSqp::new(&params, false), LateralSqp::new(&params, false));
     lat_qp.planner.active_set_first = false;
     let (mut lon, mut lon_qp) = (LongitudinalSqp::new(&params), LongitudinalSqp::new(&params));
     lon_qp.planner.active_set_first = false;
@@ -235,10 +280,7 @@ fn sqp_shortcuts_agree_with_clarabel_on_every_solve() {
                     a.cost,
                     b.cost
                 );
-                assert!(
-                    a.max_constraint <= 1e-6,
-                    "episode {episode} tick {tick}: {a:?}"
-                );
+                assert!(a.max_constraint <= 1e-6, "episode {episode} tick {tick}: {a:?}");
             }
             if a.iterations == 0 {
                 lon_guess += 1;

@@ -28,7 +28,11 @@ pub enum Error {
     #[error(transparent)]
     Log(#[from] vpd_log::Error),
     #[error("{path}: frame at log_time {log_time}: {message}")]
-    Frame { path: PathBuf, log_time: u64, message: String },
+    Frame {
+        path: PathBuf,
+        log_time: u64,
+        message: String,
+    },
     #[error("{path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
     #[error("{0}")]
@@ -36,13 +40,21 @@ pub enum Error {
     #[error("output {0} exists: choose another --out or pass --force to replace it")]
     OutputExists(PathBuf),
     #[error("{path}: no usable frames: expected {camera} with {gt} and {mask} at the same log times")]
-    NoFrames { path: PathBuf, camera: &'static str, gt: &'static str, mask: &'static str },
+    NoFrames {
+        path: PathBuf,
+        camera: &'static str,
+        gt: &'static str,
+        mask: &'static str,
+    },
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 fn io(path: &Path, source: std::io::Error) -> Error {
-    Error::Io { path: path.to_path_buf(), source }
+    Error::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 /// How to export.
@@ -60,7 +72,12 @@ pub struct ExportOptions {
 
 impl Default for ExportOptions {
     fn default() -> Self {
-        ExportOptions { test_tracks: Vec::new(), test_fraction: 0.1, every: 1, force: false }
+        ExportOptions {
+            test_tracks: Vec::new(),
+            test_fraction: 0.1,
+            every: 1,
+            force: false,
+        }
     }
 }
 
@@ -142,7 +159,11 @@ pub fn road_type_index(rt: i32) -> i32 {
 
 /// Choose the test tracks: the given ones (each must exist), or whole tracks, in a fixed order,
 /// until about `fraction` of the frames are in test. Needs at least two tracks.
-pub fn choose_split(counts: &BTreeMap<String, u64>, given: &[String], fraction: f64) -> Result<BTreeSet<String>> {
+pub fn choose_split(
+    counts: &BTreeMap<String, u64>,
+    given: &[String],
+    fraction: f64,
+) -> Result<BTreeSet<String>> {
     if counts.len() < 2 {
         return Err(Error::Split(format!(
             "the split is by track and the logs hold {} track(s) ({}): export logs of at least two tracks",
@@ -162,12 +183,16 @@ pub fn choose_split(counts: &BTreeMap<String, u64>, given: &[String], fraction: 
             out.insert(t.clone());
         }
         if out.len() == counts.len() {
-            return Err(Error::Split("every track is a test track: nothing is left to train on".into()));
+            return Err(Error::Split(
+                "every track is a test track: nothing is left to train on".into(),
+            ));
         }
         return Ok(out);
     }
     if !(0.0..1.0).contains(&fraction) {
-        return Err(Error::Split(format!("test fraction {fraction} must be in [0, 1)")));
+        return Err(Error::Split(format!(
+            "test fraction {fraction} must be in [0, 1)"
+        )));
     }
     let total: u64 = counts.values().sum();
     // A fixed pseudo-random order of the names (FNV-1a), so the choice does not favour a prefix.
@@ -245,7 +270,10 @@ pub fn decode_mask(m: &RawImage) -> Result<image::GrayImage, String> {
     let (w, h) = (m.width as usize, m.height as usize);
     let step = if m.step == 0 { w } else { m.step as usize };
     if step < w || m.data.len() < step * h.saturating_sub(1) + w * (h > 0) as usize {
-        return Err(format!("lane mask {w}x{h} step {step} has {} bytes", m.data.len()));
+        return Err(format!(
+            "lane mask {w}x{h} step {step} has {} bytes",
+            m.data.len()
+        ));
     }
     let mut out = image::GrayImage::new(w as u32, h as u32);
     for y in 0..h {
@@ -282,7 +310,12 @@ impl Drop for TempDir {
 
 /// Export `logs` into the folder `out` (see the crate documentation). `progress` is called with
 /// the number of camera frames handled so far, against the total returned by [`count_frames`].
-pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dyn Fn(u64) + Sync)) -> Result<ExportSummary> {
+pub fn export(
+    logs: &[PathBuf],
+    out: &Path,
+    opts: &ExportOptions,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<ExportSummary> {
     if out.exists() && !opts.force {
         return Err(Error::OutputExists(out.to_path_buf()));
     }
@@ -299,11 +332,20 @@ pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dy
     }
     let test = choose_split(&counts, &opts.test_tracks, opts.test_fraction)?;
 
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     fs::create_dir_all(parent).map_err(|e| io(parent, e))?;
-    let name = out.file_name().ok_or_else(|| Error::Split(format!("--out {} has no folder name", out.display())))?;
+    let name = out
+        .file_name()
+        .ok_or_else(|| Error::Split(format!("--out {} has no folder name", out.display())))?;
     let tmp = TempDir {
-        path: parent.join(format!(".{}.partial-{}", name.to_string_lossy(), std::process::id())),
+        path: parent.join(format!(
+            ".{}.partial-{}",
+            name.to_string_lossy(),
+            std::process::id()
+        )),
         keep: false,
     };
     let _ = fs::remove_dir_all(&tmp.path);
@@ -335,8 +377,15 @@ pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dy
         let mut tracks = BTreeSet::new();
 
         // Completed frames (all messages at earlier log times have arrived) become jobs.
-        let mut flush = |pending: &mut BTreeMap<u64, Pending>, before: Option<u64>, jobs: &mut Vec<Job>, frames: &mut Vec<FrameRecord>| {
-            let keys: Vec<u64> = pending.keys().copied().take_while(|&t| before.is_none_or(|b| t < b)).collect();
+        let mut flush = |pending: &mut BTreeMap<u64, Pending>,
+                         before: Option<u64>,
+                         jobs: &mut Vec<Job>,
+                         frames: &mut Vec<FrameRecord>| {
+            let keys: Vec<u64> = pending
+                .keys()
+                .copied()
+                .take_while(|&t| before.is_none_or(|b| t < b))
+                .collect();
             for t in keys {
                 let p = pending.remove(&t).expect("key listed");
                 let Some(image) = p.image else { continue };
@@ -385,7 +434,12 @@ pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dy
                     boxes,
                 });
                 log_frames += 1;
-                jobs.push(Job { id, log_time: t, image, mask });
+                jobs.push(Job {
+                    id,
+                    log_time: t,
+                    image,
+                    mask,
+                });
             }
         };
 
@@ -393,7 +447,11 @@ pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dy
             let dims: Vec<(u32, u32)> = jobs
                 .par_iter()
                 .map(|j| -> Result<(u32, u32)> {
-                    let fr = |message: String| Error::Frame { path: path.clone(), log_time: j.log_time, message };
+                    let fr = |message: String| Error::Frame {
+                        path: path.clone(),
+                        log_time: j.log_time,
+                        message,
+                    };
                     let rgb = decode_camera(&j.image).map_err(fr)?;
                     let mask = decode_mask(&j.mask).map_err(fr)?;
                     if rgb.dimensions() != mask.dimensions() {
@@ -406,8 +464,20 @@ pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dy
                         )));
                     }
                     let (w, h) = rgb.dimensions();
-                    write_png(&tmp.path.join(format!("images/{:06}.png", j.id)), rgb.as_raw(), w, h, image::ExtendedColorType::Rgb8)?;
-                    write_png(&tmp.path.join(format!("masks/{:06}.png", j.id)), mask.as_raw(), w, h, image::ExtendedColorType::L8)?;
+                    write_png(
+                        &tmp.path.join(format!("images/{:06}.png", j.id)),
+                        rgb.as_raw(),
+                        w,
+                        h,
+                        image::ExtendedColorType::Rgb8,
+                    )?;
+                    write_png(
+                        &tmp.path.join(format!("masks/{:06}.png", j.id)),
+                        mask.as_raw(),
+                        w,
+                        h,
+                        image::ExtendedColorType::L8,
+                    )?;
                     Ok((w, h))
                 })
                 .collect::<Result<_>>()?;
@@ -441,14 +511,25 @@ pub fn export(logs: &[PathBuf], out: &Path, opts: &ExportOptions, progress: &(dy
                     handled += 1;
                 }),
                 topics::GROUND_TRUTH_STATE => decode::<GroundTruth>(&path, t, m.data).map(|x| p.gt = Some(x)),
-                topics::GROUND_TRUTH_LANE_MASK => decode::<RawImage>(&path, t, m.data).map(|x| p.mask = Some(x)),
+                topics::GROUND_TRUTH_LANE_MASK => {
+                    decode::<RawImage>(&path, t, m.data).map(|x| p.mask = Some(x))
+                }
                 topics::GROUND_TRUTH_BOXES => decode::<Boxes2D>(&path, t, m.data).map(|x| p.boxes = Some(x)),
                 _ => Ok(()),
             };
-            let res = res.and_then(|_| if jobs.len() >= 64 { run_jobs(&mut jobs, &mut size) } else { Ok(()) });
+            let res = res.and_then(|_| {
+                if jobs.len() >= 64 {
+                    run_jobs(&mut jobs, &mut size)
+                } else {
+                    Ok(())
+                }
+            });
             if let Err(e) = res {
                 err = Some(e);
-                return Err(vpd_log::Error::Invalid { path: path.clone(), message: "stopped".into() });
+                return Err(vpd_log::Error::Invalid {
+                    path: path.clone(),
+                    message: "stopped".into(),
+                });
             }
             progress(handled);
             Ok(())

@@ -21,7 +21,14 @@ fn mask(w: u32, h: u32, col: u32) -> RawImage {
             data[(y * step + x) as usize] = if x == col { 255 } else { 0 };
         }
     }
-    RawImage { width: w, height: h, encoding: "mono8".into(), step, data, ..Default::default() }
+    RawImage {
+        width: w,
+        height: h,
+        encoding: "mono8".into(),
+        step,
+        data,
+        ..Default::default()
+    }
 }
 
 struct Spec {
@@ -42,20 +49,55 @@ fn write_log(path: &Path, spec: &Spec) {
             s_m: i as f64,
             heading_rad: 0.01 * i as f64,
             offset_m: -0.1,
-            road_type: [RoadType::Left, RoadType::Straight, RoadType::Right, RoadType::Unknown][(i % 4) as usize] as i32,
+            road_type: [
+                RoadType::Left,
+                RoadType::Straight,
+                RoadType::Right,
+                RoadType::Unknown,
+            ][(i % 4) as usize] as i32,
             lead_present: i % 2 == 0,
             ..Default::default()
         };
         w.write(topics::GROUND_TRUTH_STATE, t, &gt).unwrap();
-        w.write(topics::CAMERA_FRONT, t, &CompressedImage { data: png_rgb(i as u8), format: "png".into(), ..Default::default() })
-            .unwrap();
+        w.write(
+            topics::CAMERA_FRONT,
+            t,
+            &CompressedImage {
+                data: png_rgb(i as u8),
+                format: "png".into(),
+                ..Default::default()
+            },
+        )
+        .unwrap();
         if spec.no_mask != Some(i) {
-            w.write(topics::GROUND_TRUTH_LANE_MASK, t, &mask(spec.mask_size.0, spec.mask_size.1, (i % W as u64) as u32)).unwrap();
+            w.write(
+                topics::GROUND_TRUTH_LANE_MASK,
+                t,
+                &mask(spec.mask_size.0, spec.mask_size.1, (i % W as u64) as u32),
+            )
+            .unwrap();
         }
         if i % 2 == 0 {
-            let b = Box2D { x: 3.0, y: 4.0, w: 10.0, h: 8.0, class_id: 0, class_name: "car".into(), ..Default::default() };
-            w.write(topics::GROUND_TRUTH_BOXES, t, &Boxes2D { boxes: vec![b], image_width: W, image_height: H, ..Default::default() })
-                .unwrap();
+            let b = Box2D {
+                x: 3.0,
+                y: 4.0,
+                w: 10.0,
+                h: 8.0,
+                class_id: 0,
+                class_name: "car".into(),
+                ..Default::default()
+            };
+            w.write(
+                topics::GROUND_TRUTH_BOXES,
+                t,
+                &Boxes2D {
+                    boxes: vec![b],
+                    image_width: W,
+                    image_height: H,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
         }
     }
     w.finish().unwrap();
@@ -83,12 +125,25 @@ fn exports_frames_masks_and_pose_split_by_track() {
     let paths = logs(
         d.path(),
         &[
-            Spec { track: "track-a", frames: 6, no_mask: Some(2), mask_size: (W, H) },
-            Spec { track: "random:3", frames: 4, no_mask: None, mask_size: (W, H) },
+            Spec {
+                track: "track-a",
+                frames: 6,
+                no_mask: Some(2),
+                mask_size: (W, H),
+            },
+            Spec {
+                track: "random:3",
+                frames: 4,
+                no_mask: None,
+                mask_size: (W, H),
+            },
         ],
     );
     let out = d.path().join("ds");
-    let opts = ExportOptions { test_tracks: vec!["random:3".into()], ..Default::default() };
+    let opts = ExportOptions {
+        test_tracks: vec!["random:3".into()],
+        ..Default::default()
+    };
     let s = export(&paths, &out, &opts, &|_| {}).unwrap();
     assert_eq!((s.train_frames, s.test_frames), (5, 4));
     assert_eq!(s.skipped_incomplete, 1);
@@ -102,7 +157,11 @@ fn exports_frames_masks_and_pose_split_by_track() {
     assert_eq!(frames.len(), 9);
     for f in frames {
         let split = f["split"].as_str().unwrap();
-        assert_eq!(split == "test", f["track"] == "random:3", "split must follow the track");
+        assert_eq!(
+            split == "test",
+            f["track"] == "random:3",
+            "split must follow the track"
+        );
     }
     // Frame 0 of log 0: straight from the ground truth.
     let f0 = &frames[0];
@@ -115,14 +174,21 @@ fn exports_frames_masks_and_pose_split_by_track() {
     assert_eq!(frames[2]["road_type"], -1);
 
     // Images round-trip; the mask honours the padded step.
-    let img = image::open(out.join(f0["image"].as_str().unwrap())).unwrap().to_rgb8();
+    let img = image::open(out.join(f0["image"].as_str().unwrap()))
+        .unwrap()
+        .to_rgb8();
     assert_eq!(img.get_pixel(5, 7).0, [0, 5, 7]);
-    let mk = image::open(out.join(frames[1]["lane_mask"].as_str().unwrap())).unwrap().to_luma8();
+    let mk = image::open(out.join(frames[1]["lane_mask"].as_str().unwrap()))
+        .unwrap()
+        .to_luma8();
     assert_eq!(mk.dimensions(), (W, H));
     assert_eq!(mk.get_pixel(1, 3).0, [255]);
     assert_eq!(mk.get_pixel(2, 3).0, [0]);
     // Nothing partial left beside the output.
-    let names: Vec<String> = fs::read_dir(d.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     assert!(names.iter().all(|n| !n.contains("partial")), "{names:?}");
 }
 
@@ -132,28 +198,66 @@ fn every_and_default_split() {
     let paths = logs(
         d.path(),
         &[
-            Spec { track: "a", frames: 8, no_mask: None, mask_size: (W, H) },
-            Spec { track: "b", frames: 8, no_mask: None, mask_size: (W, H) },
-            Spec { track: "c", frames: 8, no_mask: None, mask_size: (W, H) },
+            Spec {
+                track: "a",
+                frames: 8,
+                no_mask: None,
+                mask_size: (W, H),
+            },
+            Spec {
+                track: "b",
+                frames: 8,
+                no_mask: None,
+                mask_size: (W, H),
+            },
+            Spec {
+                track: "c",
+                frames: 8,
+                no_mask: None,
+                mask_size: (W, H),
+            },
         ],
     );
     let out = d.path().join("ds");
-    let opts = ExportOptions { every: 2, ..Default::default() };
+    let opts = ExportOptions {
+        every: 2,
+        ..Default::default()
+    };
     let s = export(&paths, &out, &opts, &|_| {}).unwrap();
     assert_eq!(s.train_frames + s.test_frames, 12);
     assert_eq!(s.test_tracks.len(), 1);
     assert_eq!(s.train_tracks.len(), 2);
     // Same input, same split.
-    let again = export(&paths, &out, &ExportOptions { every: 2, force: true, ..Default::default() }, &|_| {}).unwrap();
+    let again = export(
+        &paths,
+        &out,
+        &ExportOptions {
+            every: 2,
+            force: true,
+            ..Default::default()
+        },
+        &|_| {},
+    )
+    .unwrap();
     assert_eq!(again.test_tracks, s.test_tracks);
 }
 
 #[test]
 fn refuses_one_track_existing_output_and_unknown_test_track() {
     let d = tempfile::tempdir().unwrap();
-    let one = logs(d.path(), &[Spec { track: "only", frames: 2, no_mask: None, mask_size: (W, H) }]);
+    let one = logs(
+        d.path(),
+        &[Spec {
+            track: "only",
+            frames: 2,
+            no_mask: None,
+            mask_size: (W, H),
+        }],
+    );
     let out = d.path().join("ds");
-    let e = export(&one, &out, &ExportOptions::default(), &|_| {}).unwrap_err().to_string();
+    let e = export(&one, &out, &ExportOptions::default(), &|_| {})
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("at least two tracks"), "{e}");
     assert!(!out.exists());
 
@@ -165,12 +269,27 @@ fn refuses_one_track_existing_output_and_unknown_test_track() {
     let two = logs(
         d2.path(),
         &[
-            Spec { track: "a", frames: 2, no_mask: None, mask_size: (W, H) },
-            Spec { track: "b", frames: 2, no_mask: None, mask_size: (W, H) },
+            Spec {
+                track: "a",
+                frames: 2,
+                no_mask: None,
+                mask_size: (W, H),
+            },
+            Spec {
+                track: "b",
+                frames: 2,
+                no_mask: None,
+                mask_size: (W, H),
+            },
         ],
     );
-    let opts = ExportOptions { test_tracks: vec!["zzz".into()], ..Default::default() };
-    let e = export(&two, &d2.path().join("ds"), &opts, &|_| {}).unwrap_err().to_string();
+    let opts = ExportOptions {
+        test_tracks: vec!["zzz".into()],
+        ..Default::default()
+    };
+    let e = export(&two, &d2.path().join("ds"), &opts, &|_| {})
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("\"zzz\"") && e.contains("a, b"), "{e}");
 }
 
@@ -180,17 +299,41 @@ fn bad_mask_names_the_file_and_frame_and_leaves_nothing() {
     let paths = logs(
         d.path(),
         &[
-            Spec { track: "a", frames: 3, no_mask: None, mask_size: (W, H) },
-            Spec { track: "b", frames: 3, no_mask: None, mask_size: (W, H - 1) },
+            Spec {
+                track: "a",
+                frames: 3,
+                no_mask: None,
+                mask_size: (W, H),
+            },
+            Spec {
+                track: "b",
+                frames: 3,
+                no_mask: None,
+                mask_size: (W, H - 1),
+            },
         ],
     );
     let out = d.path().join("ds");
-    let e = export(&paths, &out, &ExportOptions { test_tracks: vec!["b".into()], ..Default::default() }, &|_| {})
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("log1.mcap") && e.contains("log_time 1000000000") && e.contains("lane mask is 32x23"), "{e}");
+    let e = export(
+        &paths,
+        &out,
+        &ExportOptions {
+            test_tracks: vec!["b".into()],
+            ..Default::default()
+        },
+        &|_| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("log1.mcap") && e.contains("log_time 1000000000") && e.contains("lane mask is 32x23"),
+        "{e}"
+    );
     assert!(!out.exists());
-    let names: Vec<String> = fs::read_dir(d.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let names: Vec<String> = fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     assert!(names.iter().all(|n| !n.starts_with('.')), "{names:?}");
 }
 
@@ -204,5 +347,10 @@ fn split_choice_is_by_whole_tracks() {
     let n: u64 = t.iter().map(|k| counts[k]).sum();
     assert!(!t.is_empty() && t.len() < counts.len());
     assert!(n <= 200, "{t:?}");
-    assert!(choose_split(&counts, &["a".into(), "b".into(), "c".into(), "d".into(), "e".into()], 0.1).is_err());
+    assert!(choose_split(
+        &counts,
+        &["a".into(), "b".into(), "c".into(), "d".into(), "e".into()],
+        0.1
+    )
+    .is_err());
 }

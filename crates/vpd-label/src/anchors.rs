@@ -36,7 +36,11 @@ pub fn mean_iou(sizes: &[[f64; 2]], anchors: &[[f64; 2]]) -> f64 {
     if sizes.is_empty() {
         return 0.0;
     }
-    sizes.iter().map(|s| anchors.iter().map(|a| size_iou(*s, *a)).fold(0.0, f64::max)).sum::<f64>() / sizes.len() as f64
+    sizes
+        .iter()
+        .map(|s| anchors.iter().map(|a| size_iou(*s, *a)).fold(0.0, f64::max))
+        .sum::<f64>()
+        / sizes.len() as f64
 }
 
 struct Rng(u64);
@@ -52,17 +56,27 @@ impl Rng {
 /// k-means with 1 - IoU distance: k-means++ seeding, `restarts` runs from `seed`, the run with
 /// the highest mean IoU kept. Centroids are cluster means (YOLOv2). Deterministic for a seed.
 pub fn kmeans_iou(sizes: &[[f64; 2]], k: usize, restarts: usize, seed: u64) -> Option<Anchors> {
-    let sizes: Vec<[f64; 2]> = sizes.iter().copied().filter(|s| s[0] > 0.0 && s[1] > 0.0 && s[0].is_finite() && s[1].is_finite()).collect();
+    let sizes: Vec<[f64; 2]> = sizes
+        .iter()
+        .copied()
+        .filter(|s| s[0] > 0.0 && s[1] > 0.0 && s[0].is_finite() && s[1].is_finite())
+        .collect();
     if k == 0 || sizes.len() < k {
         return None;
     }
     let dist = |a: [f64; 2], b: [f64; 2]| 1.0 - size_iou(a, b);
     let mut best: Option<Anchors> = None;
     for r in 0..restarts.max(1) {
-        let mut rng = Rng(seed.wrapping_mul(0x9E3779B97F4A7C15).wrapping_add(r as u64 * 7919 + 1) | 1);
+        let mut rng = Rng(seed
+            .wrapping_mul(0x9E3779B97F4A7C15)
+            .wrapping_add(r as u64 * 7919 + 1)
+            | 1);
         let mut cent = vec![sizes[(rng.next() * sizes.len() as f64) as usize % sizes.len()]];
         while cent.len() < k {
-            let d2: Vec<f64> = sizes.iter().map(|s| cent.iter().map(|c| dist(*s, *c)).fold(f64::MAX, f64::min).powi(2)).collect();
+            let d2: Vec<f64> = sizes
+                .iter()
+                .map(|s| cent.iter().map(|c| dist(*s, *c)).fold(f64::MAX, f64::min).powi(2))
+                .collect();
             let total: f64 = d2.iter().sum();
             if total <= 0.0 {
                 // Fewer distinct sizes than k: duplicate a centroid (its cluster stays empty).
@@ -120,10 +134,19 @@ pub fn kmeans_iou(sizes: &[[f64; 2]], k: usize, restarts: usize, seed: u64) -> O
         let mut order: Vec<usize> = (0..k).collect();
         order.sort_by(|&a, &b| (cent[a][0] * cent[a][1]).total_cmp(&(cent[b][0] * cent[b][1])));
         let anchors: Vec<[f64; 2]> = order.iter().map(|&j| cent[j]).collect();
-        let counts = order.iter().map(|&j| assign.iter().filter(|&&a| a == j).count()).collect();
+        let counts = order
+            .iter()
+            .map(|&j| assign.iter().filter(|&&a| a == j).count())
+            .collect();
         let m = mean_iou(&sizes, &anchors);
         if best.as_ref().is_none_or(|b| m > b.mean_iou) {
-            best = Some(Anchors { anchors, mean_iou: m, counts, boxes: sizes.len(), iterations });
+            best = Some(Anchors {
+                anchors,
+                mean_iou: m,
+                counts,
+                boxes: sizes.len(),
+                iterations,
+            });
         }
     }
     best
@@ -144,15 +167,22 @@ mod tests {
         }
         let a = kmeans_iou(&s, 3, 5, 1).unwrap();
         assert_eq!(a.counts, vec![30, 30, 30]);
-        assert!((a.anchors[0][0] - 10.4).abs() < 1e-9 && (a.anchors[2][1] - 80.4).abs() < 1e-9, "{a:?}");
+        assert!(
+            (a.anchors[0][0] - 10.4).abs() < 1e-9 && (a.anchors[2][1] - 80.4).abs() < 1e-9,
+            "{a:?}"
+        );
         assert!(a.mean_iou > 0.95);
         assert_eq!(kmeans_iou(&s, 3, 5, 1), Some(a), "deterministic");
     }
 
     #[test]
     fn more_anchors_fit_at_least_as_well() {
-        let s: Vec<[f64; 2]> = (0..200).map(|i| [5.0 + (i * 37 % 97) as f64, 5.0 + (i * 53 % 89) as f64]).collect();
-        let m: Vec<f64> = (1..=5).map(|k| kmeans_iou(&s, k, 5, 3).unwrap().mean_iou).collect();
+        let s: Vec<[f64; 2]> = (0..200)
+            .map(|i| [5.0 + (i * 37 % 97) as f64, 5.0 + (i * 53 % 89) as f64])
+            .collect();
+        let m: Vec<f64> = (1..=5)
+            .map(|k| kmeans_iou(&s, k, 5, 3).unwrap().mean_iou)
+            .collect();
         assert!(m.windows(2).all(|w| w[1] >= w[0] - 1e-9), "{m:?}");
         assert!(kmeans_iou(&s[..2], 3, 1, 1).is_none());
     }

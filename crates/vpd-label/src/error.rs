@@ -12,7 +12,11 @@ pub enum Error {
     Log(#[from] vpd_log::Error),
     /// Bad input: `position` says where (e.g. "line 3", "annotation id 7", "<object> 2").
     #[error("{path}: {position}: {message}")]
-    Invalid { path: PathBuf, position: String, message: String },
+    Invalid {
+        path: PathBuf,
+        position: String,
+        message: String,
+    },
     #[error("{0}")]
     NotFound(String),
     #[error("{0}")]
@@ -23,9 +27,20 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
-    pub(crate) fn invalid(path: impl Into<PathBuf>, position: impl Into<String>, message: impl Into<String>) -> Self {
-        Error::Invalid { path: path.into(), position: position.into(), message: message.into() }
+    pub(crate) fn invalid(
+        path: impl Into<PathBuf>,
+        position: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        Error::Invalid {
+            path: path.into(),
+            position: position.into(),
+            message: message.into(),
+        }
     }
 }

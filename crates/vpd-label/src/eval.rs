@@ -46,7 +46,12 @@ pub struct EvalBox {
 
 impl From<&LabelBox> for EvalBox {
     fn from(b: &LabelBox) -> Self {
-        EvalBox { image: b.image_id, class: b.class_name.clone(), xywh: [b.x, b.y, b.w, b.h], score: b.score }
+        EvalBox {
+            image: b.image_id,
+            class: b.class_name.clone(),
+            xywh: [b.x, b.y, b.w, b.h],
+            score: b.score,
+        }
     }
 }
 
@@ -54,8 +59,18 @@ impl From<&LabelBox> for EvalBox {
 pub fn evaluate_store(store: &Store, pred: BoxSet, truth: BoxSet, iou_threshold: f64) -> Result<EvalReport> {
     let images: Vec<i64> = images_for(store, truth)?.iter().map(|i| i.id).collect();
     let keep: HashSet<i64> = images.iter().copied().collect();
-    let t: Vec<EvalBox> = store.box_set(truth)?.iter().filter(|b| keep.contains(&b.image_id)).map(EvalBox::from).collect();
-    let p: Vec<EvalBox> = store.box_set(pred)?.iter().filter(|b| keep.contains(&b.image_id)).map(EvalBox::from).collect();
+    let t: Vec<EvalBox> = store
+        .box_set(truth)?
+        .iter()
+        .filter(|b| keep.contains(&b.image_id))
+        .map(EvalBox::from)
+        .collect();
+    let p: Vec<EvalBox> = store
+        .box_set(pred)?
+        .iter()
+        .filter(|b| keep.contains(&b.image_id))
+        .map(EvalBox::from)
+        .collect();
     Ok(evaluate(&images, &t, &p, iou_threshold))
 }
 
@@ -84,8 +99,14 @@ pub fn evaluate(images: &[i64], truth: &[EvalBox], pred: &[EvalBox], iou_thresho
         let mut npig = 0usize;
         let mut npred = 0usize;
         for &img in &img_ids {
-            let gts: Vec<&EvalBox> = truth.iter().filter(|b| b.image == img && b.class == class).collect();
-            let mut dts: Vec<&EvalBox> = pred.iter().filter(|b| b.image == img && b.class == class).collect();
+            let gts: Vec<&EvalBox> = truth
+                .iter()
+                .filter(|b| b.image == img && b.class == class)
+                .collect();
+            let mut dts: Vec<&EvalBox> = pred
+                .iter()
+                .filter(|b| b.image == img && b.class == class)
+                .collect();
             // Stable sort by descending score, as np.argsort(-scores, kind='mergesort').
             dts.sort_by(|a, b| b.score.partial_cmp(&a.score).unwrap_or(std::cmp::Ordering::Equal));
             dts.truncate(MAX_DETS);
@@ -114,7 +135,11 @@ pub fn evaluate(images: &[i64], truth: &[EvalBox], pred: &[EvalBox], iou_thresho
             }
         }
         let mut order: Vec<usize> = (0..scores.len()).collect();
-        order.sort_by(|&a, &b| scores[b].partial_cmp(&scores[a]).unwrap_or(std::cmp::Ordering::Equal));
+        order.sort_by(|&a, &b| {
+            scores[b]
+                .partial_cmp(&scores[a])
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
         let nd = order.len();
         let mut rc = Vec::with_capacity(nd);
         let mut pr = Vec::with_capacity(nd);
@@ -143,17 +168,32 @@ pub fn evaluate(images: &[i64], truth: &[EvalBox], pred: &[EvalBox], iou_thresho
             }
         }
         ap /= 101.0;
-        out.push(ClassEval { class: class.to_string(), truth: npig, predictions: npred, recall, ap50: ap });
+        out.push(ClassEval {
+            class: class.to_string(),
+            truth: npig,
+            predictions: npred,
+            recall,
+            ap50: ap,
+        });
     }
     // No class with truth boxes: nothing to average (pycocotools prints -1); 0 here, and the
     // caller sees `classes` empty.
     let n = out.len().max(1) as f64;
-    let mean = |f: fn(&ClassEval) -> f64| if out.is_empty() { 0.0 } else { out.iter().map(f).sum::<f64>() / n };
+    let mean = |f: fn(&ClassEval) -> f64| {
+        if out.is_empty() {
+            0.0
+        } else {
+            out.iter().map(f).sum::<f64>() / n
+        }
+    };
     let (recall, ap50) = (mean(|c| c.recall), mean(|c| c.ap50));
     EvalReport {
         iou_threshold,
         images: img_ids.len(),
-        truth: truth.iter().filter(|b| img_ids.binary_search(&b.image).is_ok()).count(),
+        truth: truth
+            .iter()
+            .filter(|b| img_ids.binary_search(&b.image).is_ok())
+            .count(),
         predictions: out.iter().map(|c| c.predictions).sum(),
         recall,
         ap50,
@@ -166,7 +206,12 @@ mod tests {
     use super::*;
 
     fn b(image: i64, x: f64, score: f64) -> EvalBox {
-        EvalBox { image, class: "car".into(), xywh: [x, 0.0, 10.0, 10.0], score }
+        EvalBox {
+            image,
+            class: "car".into(),
+            xywh: [x, 0.0, 10.0, 10.0],
+            score,
+        }
     }
 
     #[test]
@@ -197,7 +242,10 @@ mod tests {
     #[test]
     fn no_predictions_score_zero_and_classes_average() {
         let mut t = vec![b(1, 0.0, 1.0)];
-        t.push(EvalBox { class: "truck".into(), ..b(1, 40.0, 1.0) });
+        t.push(EvalBox {
+            class: "truck".into(),
+            ..b(1, 40.0, 1.0)
+        });
         let r = evaluate(&[1], &t, &t[..1], 0.5);
         assert_eq!(r.classes.len(), 2);
         assert_eq!(r.recall, 0.5);

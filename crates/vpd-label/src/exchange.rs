@@ -16,8 +16,15 @@ pub fn images_for(store: &Store, set: BoxSet) -> Result<Vec<Image>> {
     if set != BoxSet::Reviewed {
         return Ok(all);
     }
-    let with: HashSet<i64> = store.box_set(BoxSet::Reviewed)?.iter().map(|b| b.image_id).collect();
-    Ok(all.into_iter().filter(|i| i.reviewed || with.contains(&i.id)).collect())
+    let with: HashSet<i64> = store
+        .box_set(BoxSet::Reviewed)?
+        .iter()
+        .map(|b| b.image_id)
+        .collect();
+    Ok(all
+        .into_iter()
+        .filter(|i| i.reviewed || with.contains(&i.id))
+        .collect())
 }
 
 /// Class names ordered by class id (the store's label map).
@@ -31,13 +38,23 @@ pub fn labels(store: &Store) -> Result<Vec<String>> {
     Ok(out)
 }
 
-fn to_dataset(store: &Store, images: &[Image], boxes: &[LabelBox], labels: &[String], with_data: bool, scores: bool) -> Result<Dataset> {
+fn to_dataset(
+    store: &Store,
+    images: &[Image],
+    boxes: &[LabelBox],
+    labels: &[String],
+    with_data: bool,
+    scores: bool,
+) -> Result<Dataset> {
     let mut by_image: HashMap<i64, Vec<&LabelBox>> = HashMap::new();
     for b in boxes {
         by_image.entry(b.image_id).or_default().push(b);
     }
     let mut src = ImageSource::new();
-    let mut ds = Dataset { labels: labels.to_vec(), images: Vec::new() };
+    let mut ds = Dataset {
+        labels: labels.to_vec(),
+        images: Vec::new(),
+    };
     for im in images {
         let data = if with_data { Some(src.bytes(im)?.0) } else { None };
         let mut extra = BTreeMap::new();
@@ -58,7 +75,15 @@ fn to_dataset(store: &Store, images: &[Image], boxes: &[LabelBox], labels: &[Str
                 .get(&im.id)
                 .map(|v| {
                     v.iter()
-                        .map(|b| DsBox { id: b.id, x: b.x, y: b.y, w: b.w, h: b.h, label: b.class_name.clone(), score: scores.then_some(b.score) })
+                        .map(|b| DsBox {
+                            id: b.id,
+                            x: b.x,
+                            y: b.y,
+                            w: b.w,
+                            h: b.h,
+                            label: b.class_name.clone(),
+                            score: scores.then_some(b.score),
+                        })
                         .collect()
                 })
                 .unwrap_or_default(),
@@ -78,30 +103,39 @@ fn write_image_files(images: &[Image], folder: &Path) -> Result<()> {
             let target = folder.join(export_name(im));
             std::fs::copy(&im.log, &target).map_err(|e| Error::io(&im.log, e))?;
         } else {
-            by_log.entry((im.log.as_str(), im.topic.as_str())).or_default().insert(im.log_time, export_name(im));
+            by_log
+                .entry((im.log.as_str(), im.topic.as_str()))
+                .or_default()
+                .insert(im.log_time, export_name(im));
         }
     }
     for ((log, topic), want) in by_log {
         let r = vpd_log::LogReader::open(log)?;
         let mut err: Option<Error> = None;
         let mut found = 0usize;
-        r.for_each_decoded::<vpd_msgs::foxglove::CompressedImage, _>(&vpd_log::ReadFilter::topic(topic), |t, m| {
-            if err.is_none() {
-                if let Some(name) = want.get(&t) {
-                    let p = folder.join(name);
-                    match std::fs::write(&p, &m.data) {
-                        Ok(()) => found += 1,
-                        Err(e) => err = Some(Error::io(p, e)),
+        r.for_each_decoded::<vpd_msgs::foxglove::CompressedImage, _>(
+            &vpd_log::ReadFilter::topic(topic),
+            |t, m| {
+                if err.is_none() {
+                    if let Some(name) = want.get(&t) {
+                        let p = folder.join(name);
+                        match std::fs::write(&p, &m.data) {
+                            Ok(()) => found += 1,
+                            Err(e) => err = Some(Error::io(p, e)),
+                        }
                     }
                 }
-            }
-            Ok(())
-        })?;
+                Ok(())
+            },
+        )?;
         if let Some(e) = err {
             return Err(e);
         }
         if found < want.len() {
-            return Err(Error::NotFound(format!("{log}: {} frames of {topic} the store names are not in the log", want.len() - found)));
+            return Err(Error::NotFound(format!(
+                "{log}: {} frames of {topic} the store names are not in the log",
+                want.len() - found
+            )));
         }
     }
     Ok(())
@@ -119,34 +153,67 @@ pub struct ExportReport {
 /// Writes `set` in `format` to the folder `out`, with the images beside the labels. The folder is
 /// built beside `out` and renamed into place; an existing non-empty `out` is replaced only with
 /// `force`. `predictions` (COCO only) adds predictions.json, a results file of that set.
-pub fn export(store: &Store, format: Format, out: &Path, set: BoxSet, predictions: Option<BoxSet>, force: bool) -> Result<ExportReport> {
+pub fn export(
+    store: &Store,
+    format: Format,
+    out: &Path,
+    set: BoxSet,
+    predictions: Option<BoxSet>,
+    force: bool,
+) -> Result<ExportReport> {
     if predictions.is_some() && format != Format::Coco {
-        return Err(Error::Usage("--predictions is for --format coco (a COCO results file)".into()));
+        return Err(Error::Usage(
+            "--predictions is for --format coco (a COCO results file)".into(),
+        ));
     }
     if out.exists() {
-        let empty = out.is_dir() && std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_none();
+        let empty = out.is_dir()
+            && std::fs::read_dir(out)
+                .map_err(|e| Error::io(out, e))?
+                .next()
+                .is_none();
         if !empty && !force {
-            return Err(Error::Usage(format!("{} exists and is not empty (--force replaces it)", out.display())));
+            return Err(Error::Usage(format!(
+                "{} exists and is not empty (--force replaces it)",
+                out.display()
+            )));
         }
     }
     let images = images_for(store, set)?;
     let keep: HashSet<i64> = images.iter().map(|i| i.id).collect();
-    let boxes: Vec<LabelBox> = store.box_set(set)?.into_iter().filter(|b| keep.contains(&b.image_id)).collect();
+    let boxes: Vec<LabelBox> = store
+        .box_set(set)?
+        .into_iter()
+        .filter(|b| keep.contains(&b.image_id))
+        .collect();
     let labels = labels(store)?;
     // Images are written after the labels, one pass per log, not kept in memory.
     let ds = to_dataset(store, &images, &boxes, &labels, false, false)?;
     let pred = match predictions {
         Some(p) => {
-            let pb: Vec<LabelBox> = store.box_set(p)?.into_iter().filter(|b| keep.contains(&b.image_id)).collect();
+            let pb: Vec<LabelBox> = store
+                .box_set(p)?
+                .into_iter()
+                .filter(|b| keep.contains(&b.image_id))
+                .collect();
             Some((pb.len(), to_dataset(store, &images, &pb, &labels, false, true)?))
         }
         None => None,
     };
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let parent = out
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     if !parent.is_dir() {
-        return Err(Error::NotFound(format!("output folder {} does not exist", parent.display())));
+        return Err(Error::NotFound(format!(
+            "output folder {} does not exist",
+            parent.display()
+        )));
     }
-    let name = out.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "export".into());
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "export".into());
     let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
@@ -160,11 +227,20 @@ pub fn export(store: &Store, format: Format, out: &Path, set: BoxSet, prediction
         let old = parent.join(format!(".{name}.old-{}", std::process::id()));
         std::fs::rename(out, &old).map_err(|e| Error::io(out, e))?;
         std::fs::rename(&tmp, out).map_err(|e| Error::io(out, e))?;
-        let _ = if old.is_dir() { std::fs::remove_dir_all(&old) } else { std::fs::remove_file(&old) };
+        let _ = if old.is_dir() {
+            std::fs::remove_dir_all(&old)
+        } else {
+            std::fs::remove_file(&old)
+        };
     } else {
         std::fs::rename(&tmp, out).map_err(|e| Error::io(out, e))?;
     }
-    Ok(ExportReport { dir: out.to_path_buf(), images: ds.images.len(), boxes: boxes.len(), predictions: pred.map(|p| p.0) })
+    Ok(ExportReport {
+        dir: out.to_path_buf(),
+        images: ds.images.len(),
+        boxes: boxes.len(),
+        predictions: pred.map(|p| p.0),
+    })
 }
 
 /// What an import of annotations did.
@@ -183,10 +259,18 @@ pub struct AnnotationImportReport {
 /// Imports annotations in `format` from `path` into the store, as boxes of `source` (a person's
 /// are marked reviewed). An image whose file has the sha256 of a stored log frame is that frame;
 /// any other becomes a file image.
-pub fn import_annotations(store: &mut Store, format: Format, path: &Path, source: Source) -> Result<AnnotationImportReport> {
+pub fn import_annotations(
+    store: &mut Store,
+    format: Format,
+    path: &Path,
+    source: Source,
+) -> Result<AnnotationImportReport> {
     let imported = formats::read(format, path)?;
     let ds = imported.dataset;
-    let mut rep = AnnotationImportReport { images: ds.images.len(), ..Default::default() };
+    let mut rep = AnnotationImportReport {
+        images: ds.images.len(),
+        ..Default::default()
+    };
     // Resolve images (reads files) before the transaction.
     let mut targets: Vec<(Option<i64>, Option<Image>)> = Vec::new();
     for (im, origin) in ds.images.iter().zip(&imported.origins) {
@@ -194,14 +278,31 @@ pub fn import_annotations(store: &mut Store, format: Format, path: &Path, source
             Some(p) => {
                 let data = std::fs::read(p).map_err(|e| Error::io(p, e))?;
                 let sha = sha256_hex(&data);
-                let frame = store.images_by_sha256(&sha)?.into_iter().find(|i| !i.topic.is_empty());
+                let frame = store
+                    .images_by_sha256(&sha)?
+                    .into_iter()
+                    .find(|i| !i.topic.is_empty());
                 if let Some(f) = frame {
                     rep.matched_frames += 1;
                     targets.push((Some(f.id), None));
                     continue;
                 }
                 let (w, h, fmt) = probe(&data, &|| p.display().to_string())?;
-                targets.push((None, Some(Image { id: 0, log: canonical(p)?, topic: String::new(), log_time: 0, sha256: sha, width: w, height: h, bytes: data.len() as u64, format: fmt, reviewed: false })));
+                targets.push((
+                    None,
+                    Some(Image {
+                        id: 0,
+                        log: canonical(p)?,
+                        topic: String::new(),
+                        log_time: 0,
+                        sha256: sha,
+                        width: w,
+                        height: h,
+                        bytes: data.len() as u64,
+                        format: fmt,
+                        reviewed: false,
+                    }),
+                ));
             }
             None => {
                 rep.missing_image_files += 1;
@@ -209,8 +310,26 @@ pub fn import_annotations(store: &mut Store, format: Format, path: &Path, source
                 let fake = dir.join(&im.file);
                 let lower = im.file.to_ascii_lowercase();
                 let fmt = if lower.ends_with(".png") { "png" } else { "jpeg" };
-                tracing::warn!("{}: image {} not found; its boxes are stored without pixels", origin.display(), im.file);
-                targets.push((None, Some(Image { id: 0, log: fake.to_string_lossy().into_owned(), topic: String::new(), log_time: 0, sha256: String::new(), width: im.width, height: im.height, bytes: 0, format: fmt.into(), reviewed: false })));
+                tracing::warn!(
+                    "{}: image {} not found; its boxes are stored without pixels",
+                    origin.display(),
+                    im.file
+                );
+                targets.push((
+                    None,
+                    Some(Image {
+                        id: 0,
+                        log: fake.to_string_lossy().into_owned(),
+                        topic: String::new(),
+                        log_time: 0,
+                        sha256: String::new(),
+                        width: im.width,
+                        height: im.height,
+                        bytes: 0,
+                        format: fmt.into(),
+                        reviewed: false,
+                    }),
+                ));
             }
         }
     }
@@ -262,10 +381,13 @@ pub fn import_annotations(store: &mut Store, format: Format, path: &Path, source
                     reviewed: source == Source::Person,
                     origin: origin_s.clone(),
                 };
-                tx.add_box(image_id, &nb, "import-annotations").map_err(|e| match e {
-                    Error::Usage(m) => Error::invalid(origin, format!("image {} annotation id {}", im.file, b.id), m),
-                    e => e,
-                })?;
+                tx.add_box(image_id, &nb, "import-annotations")
+                    .map_err(|e| match e {
+                        Error::Usage(m) => {
+                            Error::invalid(origin, format!("image {} annotation id {}", im.file, b.id), m)
+                        }
+                        e => e,
+                    })?;
                 rep.boxes += 1;
             }
             if source == Source::Person {
@@ -284,10 +406,29 @@ mod tests {
 
     fn reviewed_store(dir: &Path) -> Store {
         let log = dir.join("demo.mcap");
-        write_demo_log(&log, &DemoOptions { frames: 6, ..Default::default() }).unwrap();
+        write_demo_log(
+            &log,
+            &DemoOptions {
+                frames: 6,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let mut s = Store::open(dir.join("s.db"), true).unwrap();
-        import_log(&mut s, &log, ImportFrom::GroundTruth, vpd_msgs::topics::CAMERA_FRONT).unwrap();
-        import_log(&mut s, &log, ImportFrom::Perception, vpd_msgs::topics::CAMERA_FRONT).unwrap();
+        import_log(
+            &mut s,
+            &log,
+            ImportFrom::GroundTruth,
+            vpd_msgs::topics::CAMERA_FRONT,
+        )
+        .unwrap();
+        import_log(
+            &mut s,
+            &log,
+            ImportFrom::Perception,
+            vpd_msgs::topics::CAMERA_FRONT,
+        )
+        .unwrap();
         // Review: accept ground truth on 4 frames, nudge one box by a fraction of a pixel.
         let imgs = s.images().unwrap();
         for im in &imgs[..4] {
@@ -299,7 +440,16 @@ mod tests {
             s.accept_image(im.id, "t").unwrap();
         }
         let b = s.boxes(imgs[0].id).unwrap()[0].clone();
-        s.update_box(b.id, &crate::BoxPatch { x: Some(b.x + 0.37), w: Some(b.w + 0.25), ..Default::default() }, "t").unwrap();
+        s.update_box(
+            b.id,
+            &crate::BoxPatch {
+                x: Some(b.x + 0.37),
+                w: Some(b.w + 0.25),
+                ..Default::default()
+            },
+            "t",
+        )
+        .unwrap();
         s
     }
 
@@ -316,12 +466,33 @@ mod tests {
             // Into a fresh store: images come back as files, matched by sha256.
             let mut t = Store::open(dir.path().join(format!("t-{}.db", f.name())), true).unwrap();
             let rep = import_annotations(&mut t, f, &out, Source::Person).unwrap();
-            assert_eq!((rep.images, rep.new_images, rep.boxes, rep.missing_image_files), (4, 4, want.len(), 0), "{f:?}");
-            let sha_of: HashMap<i64, String> = s.images().unwrap().into_iter().map(|i| (i.id, i.sha256)).collect();
+            assert_eq!(
+                (rep.images, rep.new_images, rep.boxes, rep.missing_image_files),
+                (4, 4, want.len(), 0),
+                "{f:?}"
+            );
+            let sha_of: HashMap<i64, String> = s
+                .images()
+                .unwrap()
+                .into_iter()
+                .map(|i| (i.id, i.sha256))
+                .collect();
             let got = t.box_set(BoxSet::Reviewed).unwrap();
-            let tsha: HashMap<i64, String> = t.images().unwrap().into_iter().map(|i| (i.id, i.sha256)).collect();
+            let tsha: HashMap<i64, String> = t
+                .images()
+                .unwrap()
+                .into_iter()
+                .map(|i| (i.id, i.sha256))
+                .collect();
             for w in &want {
-                let m = got.iter().find(|g| tsha[&g.image_id] == sha_of[&w.image_id] && g.class_name == w.class_name && (g.x - w.x).abs() <= 0.5 && (g.y - w.y).abs() <= 0.5 && (g.w - w.w).abs() <= 0.5 && (g.h - w.h).abs() <= 0.5);
+                let m = got.iter().find(|g| {
+                    tsha[&g.image_id] == sha_of[&w.image_id]
+                        && g.class_name == w.class_name
+                        && (g.x - w.x).abs() <= 0.5
+                        && (g.y - w.y).abs() <= 0.5
+                        && (g.w - w.w).abs() <= 0.5
+                        && (g.h - w.h).abs() <= 0.5
+                });
                 assert!(m.is_some(), "{f:?}: {w:?} lost");
             }
             assert_eq!(labels(&t).unwrap(), labels(&s).unwrap(), "{f:?}: class ids kept");
@@ -343,12 +514,27 @@ mod tests {
         let out = dir.path().join("out");
         std::fs::create_dir(&out).unwrap();
         std::fs::write(out.join("keep.txt"), "x").unwrap();
-        assert!(export(&s, Format::Coco, &out, BoxSet::Reviewed, None, false).unwrap_err().to_string().contains("--force"));
+        assert!(export(&s, Format::Coco, &out, BoxSet::Reviewed, None, false)
+            .unwrap_err()
+            .to_string()
+            .contains("--force"));
         assert!(out.join("keep.txt").exists());
-        export(&s, Format::Coco, &out, BoxSet::Reviewed, Some(BoxSet::Source(Source::Model)), true).unwrap();
+        export(
+            &s,
+            Format::Coco,
+            &out,
+            BoxSet::Reviewed,
+            Some(BoxSet::Source(Source::Model)),
+            true,
+        )
+        .unwrap();
         assert!(!out.join("keep.txt").exists());
         assert!(out.join("annotations.json").exists() && out.join("predictions.json").exists());
-        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().starts_with('.')).collect();
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+            .collect();
         assert!(leftovers.is_empty());
     }
 }

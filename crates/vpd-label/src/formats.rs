@@ -182,8 +182,12 @@ fn with_image_exts(stem: &Path) -> Vec<PathBuf> {
 
 fn coco_write(ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result<()> {
     let cat = |l: &str| label_index(&ds.labels)[l] as i64 + 1;
-    let categories: Vec<Value> =
-        ds.labels.iter().enumerate().map(|(i, n)| json!({"id": i + 1, "name": n, "supercategory": ""})).collect();
+    let categories: Vec<Value> = ds
+        .labels
+        .iter()
+        .enumerate()
+        .map(|(i, n)| json!({"id": i + 1, "name": n, "supercategory": ""}))
+        .collect();
     let mut images = Vec::new();
     let mut anns = Vec::new();
     for im in &ds.images {
@@ -210,7 +214,10 @@ fn coco_write(ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result
         "images": images,
         "annotations": anns,
     });
-    write_file(&dir.join("annotations.json"), serde_json::to_string_pretty(&doc).expect("json").as_bytes())?;
+    write_file(
+        &dir.join("annotations.json"),
+        serde_json::to_string_pretty(&doc).expect("json").as_bytes(),
+    )?;
     if let Some(p) = predictions {
         let res: Vec<Value> = p
             .images
@@ -222,7 +229,10 @@ fn coco_write(ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result
                 })
             })
             .collect();
-        write_file(&dir.join("predictions.json"), serde_json::to_string_pretty(&res).expect("json").as_bytes())?;
+        write_file(
+            &dir.join("predictions.json"),
+            serde_json::to_string_pretty(&res).expect("json").as_bytes(),
+        )?;
     }
     write_images(ds, dir, Format::Coco.image_folder())
 }
@@ -232,7 +242,17 @@ fn coco_read(path: &Path) -> Result<Imported> {
     let mut files: Vec<(PathBuf, String)> = Vec::new();
     let root: PathBuf;
     if path.is_file() {
-        root = path.parent().and_then(|p| if p.ends_with("annotations") { p.parent() } else { Some(p) }).unwrap_or(Path::new(".")).to_path_buf();
+        root = path
+            .parent()
+            .and_then(|p| {
+                if p.ends_with("annotations") {
+                    p.parent()
+                } else {
+                    Some(p)
+                }
+            })
+            .unwrap_or(Path::new("."))
+            .to_path_buf();
         files.push((path.to_path_buf(), String::new()));
     } else if path.join("annotations.json").is_file() {
         root = path.to_path_buf();
@@ -241,23 +261,39 @@ fn coco_read(path: &Path) -> Result<Imported> {
         root = path.to_path_buf();
         let ad = path.join("annotations");
         let rd = std::fs::read_dir(&ad).map_err(|e| Error::io(&ad, e))?;
-        let mut all: Vec<PathBuf> = rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|e| e == "json")).collect();
+        let mut all: Vec<PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|e| e == "json"))
+            .collect();
         all.sort();
-        let inst: Vec<PathBuf> = all.iter().filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("instances_")).cloned().collect();
+        let inst: Vec<PathBuf> = all
+            .iter()
+            .filter(|p| p.file_name().unwrap().to_string_lossy().starts_with("instances_"))
+            .cloned()
+            .collect();
         for f in if inst.is_empty() { all } else { inst } {
             let stem = f.file_stem().unwrap().to_string_lossy().into_owned();
             let subset = stem.strip_prefix("instances_").unwrap_or("").to_string();
             files.push((f, subset));
         }
         if files.is_empty() {
-            return Err(Error::NotFound(format!("{}: no annotations.json and no annotations/*.json", path.display())));
+            return Err(Error::NotFound(format!(
+                "{}: no annotations.json and no annotations/*.json",
+                path.display()
+            )));
         }
     }
     let mut ds = Dataset::default();
     let mut origins = Vec::new();
     for (f, subset) in files {
         let text = read_text(&f)?;
-        let doc: Value = serde_json::from_str(&text).map_err(|e| Error::invalid(&f, format!("line {} column {}", e.line(), e.column()), format!("not JSON: {e}")))?;
+        let doc: Value = serde_json::from_str(&text).map_err(|e| {
+            Error::invalid(
+                &f,
+                format!("line {} column {}", e.line(), e.column()),
+                format!("not JSON: {e}"),
+            )
+        })?;
         let Some(obj) = doc.as_object() else {
             return Err(Error::invalid(&f, "top level", "expected a COCO object with images, annotations, categories (a results list needs its ground truth)"));
         };
@@ -269,14 +305,20 @@ fn coco_read(path: &Path) -> Result<Imported> {
             }
         };
         let int = |v: &Value, what: &str, k: &str| -> Result<i64> {
-            v.get(k).and_then(|x| x.as_i64().or_else(|| x.as_f64().filter(|f| f.fract() == 0.0).map(|f| f as i64)))
+            v.get(k)
+                .and_then(|x| {
+                    x.as_i64()
+                        .or_else(|| x.as_f64().filter(|f| f.fract() == 0.0).map(|f| f as i64))
+                })
                 .ok_or_else(|| Error::invalid(&f, what.to_string(), format!("expected an integer \"{k}\"")))
         };
         let mut cats = HashMap::new();
         let mut cat_list: Vec<(i64, String)> = Vec::new();
         for (i, c) in arr("categories")?.iter().enumerate() {
             let id = int(c, &format!("category {}", i + 1), "id")?;
-            let name = c.get("name").and_then(Value::as_str).ok_or_else(|| Error::invalid(&f, format!("category id {id}"), "expected a string \"name\""))?;
+            let name = c.get("name").and_then(Value::as_str).ok_or_else(|| {
+                Error::invalid(&f, format!("category id {id}"), "expected a string \"name\"")
+            })?;
             cat_list.push((id, name.to_string()));
         }
         cat_list.sort();
@@ -289,12 +331,29 @@ fn coco_read(path: &Path) -> Result<Imported> {
         let mut idx = HashMap::new();
         for (i, im) in arr("images")?.iter().enumerate() {
             let id = int(im, &format!("image {}", i + 1), "id")?;
-            let file = im.get("file_name").and_then(Value::as_str).ok_or_else(|| Error::invalid(&f, format!("image id {id}"), "expected a string \"file_name\""))?;
+            let file = im.get("file_name").and_then(Value::as_str).ok_or_else(|| {
+                Error::invalid(&f, format!("image id {id}"), "expected a string \"file_name\"")
+            })?;
             let dim = |k: &str| im.get(k).and_then(Value::as_u64).unwrap_or(0) as u32;
-            let rel = if subset.is_empty() { file.to_string() } else { format!("{subset}/{file}") };
-            let path = find_image(&[root.join("images").join(&rel), root.join("images").join(file), root.join(file)]);
+            let rel = if subset.is_empty() {
+                file.to_string()
+            } else {
+                format!("{subset}/{file}")
+            };
+            let path = find_image(&[
+                root.join("images").join(&rel),
+                root.join("images").join(file),
+                root.join(file),
+            ]);
             idx.insert(id, ds.images.len());
-            ds.images.push(DsImage { id, file: file.to_string(), path, width: dim("width"), height: dim("height"), ..Default::default() });
+            ds.images.push(DsImage {
+                id,
+                file: file.to_string(),
+                path,
+                width: dim("width"),
+                height: dim("height"),
+                ..Default::default()
+            });
             origins.push(f.clone());
         }
         for (i, a) in arr("annotations")?.iter().enumerate() {
@@ -302,20 +361,41 @@ fn coco_read(path: &Path) -> Result<Imported> {
             let pos = format!("annotation id {id}");
             let image_id = int(a, &pos, "image_id")?;
             let Some(&ii) = idx.get(&image_id) else {
-                return Err(Error::invalid(&f, pos, format!("image_id {image_id} is not among \"images\"")));
+                return Err(Error::invalid(
+                    &f,
+                    pos,
+                    format!("image_id {image_id} is not among \"images\""),
+                ));
             };
             let Some(bbox) = a.get("bbox") else {
                 tracing::warn!("{}: {pos}: no bbox, skipped", f.display());
                 continue;
             };
-            let v: Vec<f64> = bbox.as_array().map(|b| b.iter().filter_map(Value::as_f64).collect()).unwrap_or_default();
+            let v: Vec<f64> = bbox
+                .as_array()
+                .map(|b| b.iter().filter_map(Value::as_f64).collect())
+                .unwrap_or_default();
             if v.len() != 4 || v.iter().any(|x| !x.is_finite()) {
-                return Err(Error::invalid(&f, pos, format!("expected \"bbox\": [x, y, w, h] of 4 numbers, got {bbox}")));
+                return Err(Error::invalid(
+                    &f,
+                    pos,
+                    format!("expected \"bbox\": [x, y, w, h] of 4 numbers, got {bbox}"),
+                ));
             }
             let cid = int(a, &pos, "category_id")?;
-            let label = cats.get(&cid).cloned().ok_or_else(|| Error::invalid(&f, &pos, format!("category_id {cid} is not among \"categories\"")))?;
+            let label = cats.get(&cid).cloned().ok_or_else(|| {
+                Error::invalid(&f, &pos, format!("category_id {cid} is not among \"categories\""))
+            })?;
             let score = a.get("score").and_then(Value::as_f64);
-            ds.images[ii].boxes.push(DsBox { id, x: v[0], y: v[1], w: v[2], h: v[3], label, score });
+            ds.images[ii].boxes.push(DsBox {
+                id,
+                x: v[0],
+                y: v[1],
+                w: v[2],
+                h: v[3],
+                label,
+                score,
+            });
         }
     }
     Ok(Imported { dataset: ds, origins })
@@ -331,12 +411,18 @@ fn yolo_write(ds: &Dataset, dir: &Path) -> Result<()> {
         names.push('\n');
     }
     write_file(&dir.join("obj.names"), names.as_bytes())?;
-    let data = format!("classes = {}\ntrain = data/train.txt\nnames = data/obj.names\nbackup = backup/\n", ds.labels.len());
+    let data = format!(
+        "classes = {}\ntrain = data/train.txt\nnames = data/obj.names\nbackup = backup/\n",
+        ds.labels.len()
+    );
     write_file(&dir.join("obj.data"), data.as_bytes())?;
     let mut list = String::new();
     for im in &ds.images {
         if im.width == 0 || im.height == 0 {
-            return Err(Error::Usage(format!("image {}: YOLO needs the image's size, which is unknown", im.file)));
+            return Err(Error::Usage(format!(
+                "image {}: YOLO needs the image's size, which is unknown",
+                im.file
+            )));
         }
         let (iw, ih) = (im.width as f64, im.height as f64);
         let mut txt = String::new();
@@ -378,12 +464,17 @@ fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
 fn yolo_image_for(txt: &Path, root: &Path) -> Option<PathBuf> {
     let mut cands = with_image_exts(&txt.with_extension(""));
     if let Ok(rel) = txt.strip_prefix(root) {
-        let comps: Vec<String> = rel.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+        let comps: Vec<String> = rel
+            .components()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect();
         for (from, to) in [("labels", "images"), ("Annotations", "Images")] {
             if let Some(i) = comps.iter().position(|c| c == from) {
                 let mut c2 = comps.clone();
                 c2[i] = to.to_string();
-                let p: PathBuf = std::iter::once(root.to_path_buf()).chain(c2.iter().map(PathBuf::from)).collect();
+                let p: PathBuf = std::iter::once(root.to_path_buf())
+                    .chain(c2.iter().map(PathBuf::from))
+                    .collect();
                 cands.extend(with_image_exts(&p.with_extension("")));
             }
         }
@@ -405,17 +496,32 @@ fn parse_yolo_line(line: &str) -> Option<(usize, [f64; 4])> {
 }
 
 fn yolo_read(path: &Path) -> Result<Imported> {
-    let root = if path.is_file() { path.parent().unwrap_or(Path::new(".")).to_path_buf() } else { path.to_path_buf() };
+    let root = if path.is_file() {
+        path.parent().unwrap_or(Path::new(".")).to_path_buf()
+    } else {
+        path.to_path_buf()
+    };
     let names_path = root.join("obj.names");
     let labels: Vec<String> = if names_path.is_file() {
-        read_text(&names_path)?.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect()
+        read_text(&names_path)?
+            .lines()
+            .map(str::trim)
+            .filter(|l| !l.is_empty())
+            .map(String::from)
+            .collect()
     } else {
-        return Err(Error::NotFound(format!("{}: no obj.names (the class names, one a line)", root.display())));
+        return Err(Error::NotFound(format!(
+            "{}: no obj.names (the class names, one a line)",
+            root.display()
+        )));
     };
     let mut files = Vec::new();
     walk(&root, &mut files)?;
     let lists = ["obj.names", "train.txt", "valid.txt", "val.txt", "test.txt"];
-    let mut ds = Dataset { labels: labels.clone(), images: Vec::new() };
+    let mut ds = Dataset {
+        labels: labels.clone(),
+        images: Vec::new(),
+    };
     let mut origins = Vec::new();
     for f in files {
         let name = f.file_name().unwrap().to_string_lossy().into_owned();
@@ -424,10 +530,17 @@ fn yolo_read(path: &Path) -> Result<Imported> {
         }
         let text = read_text(&f)?;
         let image = yolo_image_for(&f, &root);
-        let parses = text.lines().filter(|l| !l.trim().is_empty()).all(|l| parse_yolo_line(l).is_some());
+        let parses = text
+            .lines()
+            .filter(|l| !l.trim().is_empty())
+            .all(|l| parse_yolo_line(l).is_some());
         let Some(image) = image else {
             if parses && !text.trim().is_empty() {
-                return Err(Error::invalid(&f, "file", "no image beside this labels file (its size is needed to convert the normalised boxes)"));
+                return Err(Error::invalid(
+                    &f,
+                    "file",
+                    "no image beside this labels file (its size is needed to convert the normalised boxes)",
+                ));
             }
             tracing::debug!("{}: not a YOLO labels file, skipped", f.display());
             continue;
@@ -435,7 +548,11 @@ fn yolo_read(path: &Path) -> Result<Imported> {
         let data = std::fs::read(&image).map_err(|e| Error::io(&image, e))?;
         let (w, h, _) = crate::logs::probe(&data, &|| image.display().to_string())?;
         let mut im = DsImage {
-            file: image.strip_prefix(&root).unwrap_or(&image).to_string_lossy().into_owned(),
+            file: image
+                .strip_prefix(&root)
+                .unwrap_or(&image)
+                .to_string_lossy()
+                .into_owned(),
             path: Some(image.clone()),
             width: w,
             height: h,
@@ -446,10 +563,18 @@ fn yolo_read(path: &Path) -> Result<Imported> {
                 continue;
             }
             let Some((c, v)) = parse_yolo_line(line) else {
-                return Err(Error::invalid(&f, format!("line {}", ln + 1), format!("expected `class cx cy w h` (an integer and 4 numbers), got {line:?}")));
+                return Err(Error::invalid(
+                    &f,
+                    format!("line {}", ln + 1),
+                    format!("expected `class cx cy w h` (an integer and 4 numbers), got {line:?}"),
+                ));
             };
             let label = labels.get(c).cloned().ok_or_else(|| {
-                Error::invalid(&f, format!("line {}", ln + 1), format!("class {c} is not in obj.names ({} names)", labels.len()))
+                Error::invalid(
+                    &f,
+                    format!("line {}", ln + 1),
+                    format!("class {c} is not in obj.names ({} names)", labels.len()),
+                )
             })?;
             let (iw, ih) = (w as f64, h as f64);
             im.boxes.push(DsBox {
@@ -475,8 +600,16 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
     for im in &ds.images {
         let mut x = String::new();
         let _ = writeln!(x, "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<annotation>");
-        let _ = writeln!(x, "  <folder>JPEGImages</folder>\n  <filename>{}</filename>", esc(&im.file));
-        let _ = writeln!(x, "  <size>\n    <width>{}</width>\n    <height>{}</height>\n    <depth>3</depth>\n  </size>", im.width, im.height);
+        let _ = writeln!(
+            x,
+            "  <folder>JPEGImages</folder>\n  <filename>{}</filename>",
+            esc(&im.file)
+        );
+        let _ = writeln!(
+            x,
+            "  <size>\n    <width>{}</width>\n    <height>{}</height>\n    <depth>3</depth>\n  </size>",
+            im.width, im.height
+        );
         let _ = writeln!(x, "  <segmented>0</segmented>");
         for b in &im.boxes {
             let _ = writeln!(x, "  <object>\n    <name>{}</name>\n    <pose>Unspecified</pose>\n    <truncated>0</truncated>\n    <difficult>0</difficult>", esc(&b.label));
@@ -491,7 +624,10 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
         }
         x.push_str("</annotation>\n");
         let stem = Path::new(&im.file).with_extension("");
-        write_file(&dir.join("Annotations").join(stem.with_extension("xml")), x.as_bytes())?;
+        write_file(
+            &dir.join("Annotations").join(stem.with_extension("xml")),
+            x.as_bytes(),
+        )?;
         let _ = writeln!(list, "{}", stem.display());
     }
     write_file(&dir.join("ImageSets/Main/default.txt"), list.as_bytes())?;
@@ -514,7 +650,11 @@ fn child_text<'a>(n: roxmltree::Node<'a, 'a>, name: &str) -> Option<&'a str> {
 fn parse_xml<'a>(path: &Path, text: &'a str) -> Result<roxmltree::Document<'a>> {
     roxmltree::Document::parse(text).map_err(|e| {
         let p = e.pos();
-        Error::invalid(path, format!("line {} column {}", p.row, p.col), format!("not well-formed XML: {e}"))
+        Error::invalid(
+            path,
+            format!("line {} column {}", p.row, p.col),
+            format!("not well-formed XML: {e}"),
+        )
     })
 }
 
@@ -524,12 +664,23 @@ fn line_of(doc: &roxmltree::Document, n: roxmltree::Node) -> String {
 
 fn voc_read(path: &Path) -> Result<Imported> {
     let (root, files) = if path.is_file() {
-        (path.parent().and_then(Path::parent).unwrap_or(Path::new(".")).to_path_buf(), vec![path.to_path_buf()])
+        (
+            path.parent()
+                .and_then(Path::parent)
+                .unwrap_or(Path::new("."))
+                .to_path_buf(),
+            vec![path.to_path_buf()],
+        )
     } else {
         let ad = path.join("Annotations");
         let mut v = Vec::new();
         walk(&ad, &mut v)?;
-        (path.to_path_buf(), v.into_iter().filter(|p| p.extension().is_some_and(|e| e == "xml")).collect())
+        (
+            path.to_path_buf(),
+            v.into_iter()
+                .filter(|p| p.extension().is_some_and(|e| e == "xml"))
+                .collect(),
+        )
     };
     let mut ds = Dataset::default();
     let lm = root.join("labelmap.txt");
@@ -548,29 +699,60 @@ fn voc_read(path: &Path) -> Result<Imported> {
         let doc = parse_xml(&f, &text)?;
         let ann = doc.root_element();
         if !ann.has_tag_name("annotation") {
-            return Err(Error::invalid(&f, line_of(&doc, ann), format!("expected <annotation>, found <{}>", ann.tag_name().name())));
+            return Err(Error::invalid(
+                &f,
+                line_of(&doc, ann),
+                format!("expected <annotation>, found <{}>", ann.tag_name().name()),
+            ));
         }
-        let file = child_text(ann, "filename").map(String::from).unwrap_or_else(|| f.file_stem().unwrap().to_string_lossy().into_owned() + ".jpg");
+        let file = child_text(ann, "filename")
+            .map(String::from)
+            .unwrap_or_else(|| f.file_stem().unwrap().to_string_lossy().into_owned() + ".jpg");
         let size = child(ann, "size");
-        let dim = |k: &str| size.and_then(|s| child_text(s, k)).and_then(|t| t.parse::<f64>().ok()).unwrap_or(0.0) as u32;
+        let dim = |k: &str| {
+            size.and_then(|s| child_text(s, k))
+                .and_then(|t| t.parse::<f64>().ok())
+                .unwrap_or(0.0) as u32
+        };
         let jp = root.join("JPEGImages");
         let mut cands = vec![jp.join(&file)];
         cands.extend(with_image_exts(&jp.join(Path::new(&file).with_extension(""))));
-        let mut im = DsImage { file: file.clone(), path: find_image(&cands), width: dim("width"), height: dim("height"), ..Default::default() };
+        let mut im = DsImage {
+            file: file.clone(),
+            path: find_image(&cands),
+            width: dim("width"),
+            height: dim("height"),
+            ..Default::default()
+        };
         for (k, obj) in ann.children().filter(|c| c.has_tag_name("object")).enumerate() {
             let pos = format!("<object> {} ({})", k + 1, line_of(&doc, obj));
-            let name = child_text(obj, "name").ok_or_else(|| Error::invalid(&f, &pos, "expected a <name>"))?.to_string();
+            let name = child_text(obj, "name")
+                .ok_or_else(|| Error::invalid(&f, &pos, "expected a <name>"))?
+                .to_string();
             let bb = child(obj, "bndbox").ok_or_else(|| Error::invalid(&f, &pos, "expected a <bndbox>"))?;
             let mut c = [0.0; 4];
             for (i, tag) in ["xmin", "ymin", "xmax", "ymax"].iter().enumerate() {
-                let t = child_text(bb, tag).ok_or_else(|| Error::invalid(&f, &pos, format!("expected <bndbox><{tag}>")))?;
-                c[i] = t.parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::invalid(&f, &pos, format!("<{tag}> {t:?} is not a number")))?;
+                let t = child_text(bb, tag)
+                    .ok_or_else(|| Error::invalid(&f, &pos, format!("expected <bndbox><{tag}>")))?;
+                c[i] = t
+                    .parse::<f64>()
+                    .ok()
+                    .filter(|v| v.is_finite())
+                    .ok_or_else(|| Error::invalid(&f, &pos, format!("<{tag}> {t:?} is not a number")))?;
             }
             if !ds.labels.contains(&name) {
                 ds.labels.push(name.clone());
             }
             // 1-based inclusive corners.
-            im.boxes.push(DsBox { id: k as i64 + 1, x: c[0] - 1.0, y: c[1] - 1.0, w: c[2] - c[0] + 1.0, h: c[3] - c[1] + 1.0, label: name, score: None });
+            im.boxes.push(DsBox {
+                id: k as i64 + 1,
+                x: c[0] - 1.0,
+                y: c[1] - 1.0,
+                w: c[2] - c[0] + 1.0,
+                h: c[3] - c[1] + 1.0,
+                label: name,
+                score: None,
+            });
         }
         ds.images.push(im);
         origins.push(f);
@@ -582,13 +764,23 @@ fn voc_read(path: &Path) -> Result<Imported> {
 
 fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
     let mut x = String::from("<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<annotations>\n  <version>1.1</version>\n  <meta>\n    <task>\n");
-    let _ = writeln!(x, "      <size>{}</size>\n      <mode>annotation</mode>\n      <labels>", ds.images.len());
+    let _ = writeln!(
+        x,
+        "      <size>{}</size>\n      <mode>annotation</mode>\n      <labels>",
+        ds.images.len()
+    );
     for l in &ds.labels {
         let _ = writeln!(x, "        <label>\n          <name>{}</name>\n          <attributes>\n          </attributes>\n        </label>", esc(l));
     }
     x.push_str("      </labels>\n    </task>\n  </meta>\n");
     for (i, im) in ds.images.iter().enumerate() {
-        let _ = writeln!(x, "  <image id=\"{i}\" name=\"{}\" width=\"{}\" height=\"{}\">", esc(&im.file), im.width, im.height);
+        let _ = writeln!(
+            x,
+            "  <image id=\"{i}\" name=\"{}\" width=\"{}\" height=\"{}\">",
+            esc(&im.file),
+            im.width,
+            im.height
+        );
         for b in &im.boxes {
             let _ = writeln!(
                 x,
@@ -608,16 +800,38 @@ fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
 }
 
 fn attr_f64(f: &Path, doc: &roxmltree::Document, n: roxmltree::Node, k: &str, pos: &str) -> Result<f64> {
-    let t = n.attribute(k).ok_or_else(|| Error::invalid(f, format!("{pos} ({})", line_of(doc, n)), format!("expected attribute {k}")))?;
-    t.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| Error::invalid(f, format!("{pos} ({})", line_of(doc, n)), format!("{k}={t:?} is not a number")))
+    let t = n.attribute(k).ok_or_else(|| {
+        Error::invalid(
+            f,
+            format!("{pos} ({})", line_of(doc, n)),
+            format!("expected attribute {k}"),
+        )
+    })?;
+    t.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite())
+        .ok_or_else(|| {
+            Error::invalid(
+                f,
+                format!("{pos} ({})", line_of(doc, n)),
+                format!("{k}={t:?} is not a number"),
+            )
+        })
 }
 
 fn cvat_read(path: &Path) -> Result<Imported> {
     let (root, files) = if path.is_file() {
-        (path.parent().unwrap_or(Path::new(".")).to_path_buf(), vec![path.to_path_buf()])
+        (
+            path.parent().unwrap_or(Path::new(".")).to_path_buf(),
+            vec![path.to_path_buf()],
+        )
     } else {
         let rd = std::fs::read_dir(path).map_err(|e| Error::io(path, e))?;
-        let mut v: Vec<PathBuf> = rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "xml")).collect();
+        let mut v: Vec<PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && p.extension().is_some_and(|e| e == "xml"))
+            .collect();
         v.sort();
         if v.is_empty() {
             return Err(Error::NotFound(format!("{}: no CVAT .xml file", path.display())));
@@ -631,7 +845,11 @@ fn cvat_read(path: &Path) -> Result<Imported> {
         let doc = parse_xml(&f, &text)?;
         let top = doc.root_element();
         if !top.has_tag_name("annotations") {
-            return Err(Error::invalid(&f, line_of(&doc, top), format!("expected <annotations>, found <{}>", top.tag_name().name())));
+            return Err(Error::invalid(
+                &f,
+                line_of(&doc, top),
+                format!("expected <annotations>, found <{}>", top.tag_name().name()),
+            ));
         }
         let task = child(top, "meta").and_then(|m| child(m, "task").or_else(|| child(m, "project")));
         if let Some(task) = task {
@@ -663,17 +881,41 @@ fn cvat_read(path: &Path) -> Result<Imported> {
             let ytl = attr_f64(&f, &doc, b, "ytl", pos)?;
             let xbr = attr_f64(&f, &doc, b, "xbr", pos)?;
             let ybr = attr_f64(&f, &doc, b, "ybr", pos)?;
-            Ok(DsBox { id, x: xtl, y: ytl, w: xbr - xtl, h: ybr - ytl, label, score: None })
+            Ok(DsBox {
+                id,
+                x: xtl,
+                y: ytl,
+                w: xbr - xtl,
+                h: ybr - ytl,
+                label,
+                score: None,
+            })
         };
         for (i, im) in top.children().filter(|c| c.has_tag_name("image")).enumerate() {
-            let name = im.attribute("name").ok_or_else(|| Error::invalid(&f, format!("<image> {} ({})", i + 1, line_of(&doc, im)), "expected attribute name"))?;
+            let name = im.attribute("name").ok_or_else(|| {
+                Error::invalid(
+                    &f,
+                    format!("<image> {} ({})", i + 1, line_of(&doc, im)),
+                    "expected attribute name",
+                )
+            })?;
             let subset = im.attribute("subset");
             let dim = |k| im.attribute(k).and_then(|v| v.parse::<u32>().ok()).unwrap_or(0);
             let file = match subset {
                 Some(s) => format!("{s}/{name}"),
                 None => name.to_string(),
             };
-            let mut d = DsImage { id: im.attribute("id").and_then(|v| v.parse().ok()).unwrap_or(i as i64), file, path: img_path(name, subset), width: dim("width"), height: dim("height"), ..Default::default() };
+            let mut d = DsImage {
+                id: im
+                    .attribute("id")
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(i as i64),
+                file,
+                path: img_path(name, subset),
+                width: dim("width"),
+                height: dim("height"),
+                ..Default::default()
+            };
             for (k, b) in im.children().filter(|c| c.has_tag_name("box")).enumerate() {
                 let bx = box_of(b, &format!("<image name={name:?}> <box> {}", k + 1), k as i64 + 1)?;
                 add_label(&mut ds, &bx.label);
@@ -684,7 +926,11 @@ fn cvat_read(path: &Path) -> Result<Imported> {
         }
         // Video tasks: tracks of boxes per frame; a box with outside="1" ends the track there.
         let orig = task.and_then(|t| child(t, "original_size"));
-        let odim = |k| orig.and_then(|o| child_text(o, k)).and_then(|v| v.parse::<u32>().ok()).unwrap_or(0);
+        let odim = |k| {
+            orig.and_then(|o| child_text(o, k))
+                .and_then(|v| v.parse::<u32>().ok())
+                .unwrap_or(0)
+        };
         let mut frames: BTreeMap<i64, usize> = BTreeMap::new();
         for (ti, tr) in top.children().filter(|c| c.has_tag_name("track")).enumerate() {
             let label = tr.attribute("label").unwrap_or("").to_string();
@@ -693,12 +939,29 @@ fn cvat_read(path: &Path) -> Result<Imported> {
                     continue;
                 }
                 let pos = format!("<track> {} <box> {}", ti + 1, k + 1);
-                let frame: i64 = b.attribute("frame").and_then(|v| v.parse().ok()).ok_or_else(|| Error::invalid(&f, format!("{pos} ({})", line_of(&doc, b)), "expected an integer attribute frame"))?;
+                let frame: i64 = b.attribute("frame").and_then(|v| v.parse().ok()).ok_or_else(|| {
+                    Error::invalid(
+                        &f,
+                        format!("{pos} ({})", line_of(&doc, b)),
+                        "expected an integer attribute frame",
+                    )
+                })?;
                 let ii = *frames.entry(frame).or_insert_with(|| {
                     let stem = format!("frame_{frame:06}");
                     let path = find_image(&with_image_exts(&root.join("images").join(&stem)));
-                    let file = path.as_ref().and_then(|p| p.file_name()).map(|n| n.to_string_lossy().into_owned()).unwrap_or(stem + ".png");
-                    ds.images.push(DsImage { id: frame, file, path, width: odim("width"), height: odim("height"), ..Default::default() });
+                    let file = path
+                        .as_ref()
+                        .and_then(|p| p.file_name())
+                        .map(|n| n.to_string_lossy().into_owned())
+                        .unwrap_or(stem + ".png");
+                    ds.images.push(DsImage {
+                        id: frame,
+                        file,
+                        path,
+                        width: odim("width"),
+                        height: odim("height"),
+                        ..Default::default()
+                    });
                     origins.push(f.clone());
                     ds.images.len() - 1
                 });
@@ -717,11 +980,16 @@ mod tests {
     use super::*;
 
     // The clone's sibling shared/ folder holds other projects' test material.
-    const EXT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/external/annotations/datumaro/tests/assets");
+    const EXT: &str = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../../shared/external/annotations/datumaro/tests/assets"
+    );
 
     fn sample() -> Dataset {
         let mut png = Vec::new();
-        image::RgbImage::new(64, 48).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        image::RgbImage::new(64, 48)
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
         Dataset {
             labels: vec!["car".into(), "truck & bus".into()],
             images: vec![
@@ -732,12 +1000,35 @@ mod tests {
                     width: 64,
                     height: 48,
                     boxes: vec![
-                        DsBox { id: 1, x: 0.0, y: 0.0, w: 10.25, h: 7.5, label: "car".into(), score: None },
-                        DsBox { id: 2, x: 33.3, y: 12.7, w: 30.7, h: 35.3, label: "truck & bus".into(), score: None },
+                        DsBox {
+                            id: 1,
+                            x: 0.0,
+                            y: 0.0,
+                            w: 10.25,
+                            h: 7.5,
+                            label: "car".into(),
+                            score: None,
+                        },
+                        DsBox {
+                            id: 2,
+                            x: 33.3,
+                            y: 12.7,
+                            w: 30.7,
+                            h: 35.3,
+                            label: "truck & bus".into(),
+                            score: None,
+                        },
                     ],
                     ..Default::default()
                 },
-                DsImage { id: 4, file: "b.png".into(), data: Some(png), width: 64, height: 48, ..Default::default() },
+                DsImage {
+                    id: 4,
+                    file: "b.png".into(),
+                    data: Some(png),
+                    width: 64,
+                    height: 48,
+                    ..Default::default()
+                },
             ],
         }
     }
@@ -752,7 +1043,11 @@ mod tests {
             assert_eq!(back.labels, ds.labels, "{f:?}");
             assert_eq!(back.images.len(), 2, "{f:?}");
             for im in &ds.images {
-                let b = back.images.iter().find(|b| b.file.ends_with(&im.file)).unwrap_or_else(|| panic!("{f:?} {}", im.file));
+                let b = back
+                    .images
+                    .iter()
+                    .find(|b| b.file.ends_with(&im.file))
+                    .unwrap_or_else(|| panic!("{f:?} {}", im.file));
                 assert!(b.path.is_some(), "{f:?}: image file found");
                 assert_eq!((b.width, b.height), (im.width, im.height));
                 assert_eq!(b.boxes.len(), im.boxes.len(), "{f:?}");
@@ -803,59 +1098,137 @@ mod tests {
         let mut ds = sample();
         ds.images.truncate(1);
         ds.images[0].boxes.truncate(1);
-        ds.images[0].boxes[0] = DsBox { id: 1, x: 4.0, y: 8.0, w: 16.0, h: 24.0, label: "car".into(), score: None };
+        ds.images[0].boxes[0] = DsBox {
+            id: 1,
+            x: 4.0,
+            y: 8.0,
+            w: 16.0,
+            h: 24.0,
+            label: "car".into(),
+            score: None,
+        };
         for f in [Format::Coco, Format::Yolo, Format::Voc, Format::Cvat] {
             write(f, &ds, &dir.path().join(f.name()), None).unwrap();
         }
-        let coco: Value = serde_json::from_str(&read_text(&dir.path().join("coco/annotations.json")).unwrap()).unwrap();
+        let coco: Value =
+            serde_json::from_str(&read_text(&dir.path().join("coco/annotations.json")).unwrap()).unwrap();
         assert_eq!(coco["annotations"][0]["bbox"], json!([4.0, 8.0, 16.0, 24.0]));
         let yolo = read_text(&dir.path().join("yolo/obj_train_data/a.txt")).unwrap();
         assert_eq!(yolo.trim(), "0 0.187500 0.416667 0.250000 0.500000");
         let voc = read_text(&dir.path().join("voc/Annotations/a.xml")).unwrap();
-        assert!(voc.contains("<xmin>5</xmin>") && voc.contains("<ymin>9</ymin>") && voc.contains("<xmax>20</xmax>") && voc.contains("<ymax>32</ymax>"), "{voc}");
+        assert!(
+            voc.contains("<xmin>5</xmin>")
+                && voc.contains("<ymin>9</ymin>")
+                && voc.contains("<xmax>20</xmax>")
+                && voc.contains("<ymax>32</ymax>"),
+            "{voc}"
+        );
         let cvat = read_text(&dir.path().join("cvat/annotations.xml")).unwrap();
         assert!(cvat.contains(r#"xtl="4" ytl="8" xbr="20" ybr="32""#), "{cvat}");
     }
 
     #[test]
     fn datumaro_fixtures_import() {
-        assert!(Path::new(EXT).is_dir(), "{EXT}: the datumaro fixtures are missing");
-        let coco = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco_instances")).unwrap().dataset;
+        assert!(
+            Path::new(EXT).is_dir(),
+            "{EXT}: the datumaro fixtures are missing"
+        );
+        let coco = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco_instances"))
+            .unwrap()
+            .dataset;
         assert_eq!(coco.images.len(), 2);
         let a = coco.images.iter().find(|i| i.file == "a.jpg").unwrap();
-        assert_eq!(a.boxes[0], DsBox { id: 1, x: 2.0, y: 2.0, w: 3.0, h: 1.0, label: "b".into(), score: None });
+        assert_eq!(
+            a.boxes[0],
+            DsBox {
+                id: 1,
+                x: 2.0,
+                y: 2.0,
+                w: 3.0,
+                h: 1.0,
+                label: "b".into(),
+                score: None
+            }
+        );
         assert!(a.path.is_some());
-        let coco2 = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco")).unwrap().dataset;
+        let coco2 = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco"))
+            .unwrap()
+            .dataset;
         assert!(coco2.images.iter().map(|i| i.boxes.len()).sum::<usize>() >= 2);
 
         for sub in ["strict", "annotations", "labels"] {
-            let y = read(Format::Yolo, &Path::new(EXT).join("yolo_dataset").join(sub)).unwrap().dataset;
+            let y = read(Format::Yolo, &Path::new(EXT).join("yolo_dataset").join(sub))
+                .unwrap()
+                .dataset;
             assert!(!y.images.is_empty(), "{sub}");
             let b = &y.images[0].boxes;
             assert_eq!(b.len(), 2, "{sub}");
             assert_eq!(b[0].label, "label_2");
             let (w, h) = (y.images[0].width as f64, y.images[0].height as f64);
-            assert!((b[0].x - (0.133333 - 0.266667 / 2.0) * w).abs() < 1e-6 && (b[0].h - 0.2 * h).abs() < 1e-6);
+            assert!(
+                (b[0].x - (0.133333 - 0.266667 / 2.0) * w).abs() < 1e-6 && (b[0].h - 0.2 * h).abs() < 1e-6
+            );
         }
 
-        let v1 = read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset1")).unwrap().dataset;
+        let v1 = read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset1"))
+            .unwrap()
+            .dataset;
         let im = &v1.images[0];
         assert_eq!((im.width, im.height), (20, 10));
-        assert_eq!(im.boxes[0], DsBox { id: 1, x: 0.0, y: 1.0, w: 3.0, h: 3.0, label: "cat".into(), score: None });
+        assert_eq!(
+            im.boxes[0],
+            DsBox {
+                id: 1,
+                x: 0.0,
+                y: 1.0,
+                w: 3.0,
+                h: 3.0,
+                label: "cat".into(),
+                score: None
+            }
+        );
         assert_eq!(im.boxes.len(), 2, "parts are not boxes of their own");
-        let v2 = read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset2")).unwrap().dataset;
+        let v2 = read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset2"))
+            .unwrap()
+            .dataset;
         assert_eq!(v2.images.len(), 5);
         assert_eq!(v2.labels[0], "background");
         read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset3")).unwrap();
 
-        let t = read(Format::Cvat, &Path::new(EXT).join("cvat_dataset/for_images/export_task")).unwrap().dataset;
+        let t = read(
+            Format::Cvat,
+            &Path::new(EXT).join("cvat_dataset/for_images/export_task"),
+        )
+        .unwrap()
+        .dataset;
         assert_eq!(t.images.len(), 2);
-        assert_eq!(t.images[0].boxes[0], DsBox { id: 1, x: 0.0, y: 2.0, w: 4.0, h: 2.0, label: "label1".into(), score: None });
+        assert_eq!(
+            t.images[0].boxes[0],
+            DsBox {
+                id: 1,
+                x: 0.0,
+                y: 2.0,
+                w: 4.0,
+                h: 2.0,
+                label: "label1".into(),
+                score: None
+            }
+        );
         assert!(t.images[0].path.is_some());
-        let p = read(Format::Cvat, &Path::new(EXT).join("cvat_dataset/for_images/export_project")).unwrap().dataset;
+        let p = read(
+            Format::Cvat,
+            &Path::new(EXT).join("cvat_dataset/for_images/export_project"),
+        )
+        .unwrap()
+        .dataset;
         assert_eq!(p.images.len(), 6);
-        assert!(p.images.iter().all(|i| i.path.is_some()), "subset folders resolve");
-        let v = read(Format::Cvat, &Path::new(EXT).join("cvat_dataset/for_video")).unwrap().dataset;
+        assert!(
+            p.images.iter().all(|i| i.path.is_some()),
+            "subset folders resolve"
+        );
+        let v = read(Format::Cvat, &Path::new(EXT).join("cvat_dataset/for_video"))
+            .unwrap()
+            .dataset;
         assert_eq!(v.images.len(), 1, "only frame 10 has a box inside");
         assert_eq!(v.images[0].boxes[0].w, 7.0);
         assert_eq!((v.images[0].width, v.images[0].height), (25, 20));
@@ -867,12 +1240,18 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("annotations.json"), r#"{"images":[{"id":1,"file_name":"a.png"}],"categories":[{"id":1,"name":"car"}],"annotations":[{"id":7,"image_id":1,"category_id":1,"bbox":[1,2,3]}]}"#).unwrap();
         let e = read(Format::Coco, dir.path()).unwrap_err().to_string();
-        assert!(e.contains("annotations.json") && e.contains("annotation id 7") && e.contains("4 numbers"), "{e}");
+        assert!(
+            e.contains("annotations.json") && e.contains("annotation id 7") && e.contains("4 numbers"),
+            "{e}"
+        );
         let d = dir.path().join("voc");
         std::fs::create_dir_all(d.join("Annotations")).unwrap();
         std::fs::write(d.join("Annotations/x.xml"), "<annotation>\n<object><name>car</name><bndbox><xmin>1</xmin><ymin>a</ymin><xmax>3</xmax><ymax>4</ymax></bndbox></object></annotation>").unwrap();
         let e = read(Format::Voc, &d).unwrap_err().to_string();
-        assert!(e.contains("x.xml") && e.contains("<object> 1") && e.contains("line 2") && e.contains("<ymin>"), "{e}");
+        assert!(
+            e.contains("x.xml") && e.contains("<object> 1") && e.contains("line 2") && e.contains("<ymin>"),
+            "{e}"
+        );
         std::fs::write(d.join("Annotations/x.xml"), "<annotation><object>").unwrap();
         let e = read(Format::Voc, &d).unwrap_err().to_string();
         assert!(e.contains("x.xml: line 1"), "{e}");
@@ -880,10 +1259,15 @@ mod tests {
         std::fs::create_dir_all(&y).unwrap();
         std::fs::write(y.join("obj.names"), "car\n").unwrap();
         let mut png = Vec::new();
-        image::RgbImage::new(8, 8).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        image::RgbImage::new(8, 8)
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
         std::fs::write(y.join("1.png"), &png).unwrap();
         std::fs::write(y.join("1.txt"), "0 0.5 0.5 0.1 0.1\n3 0.5 0.5 0.1 0.1\n").unwrap();
         let e = read(Format::Yolo, &y).unwrap_err().to_string();
-        assert!(e.contains("1.txt: line 2") && e.contains("class 3 is not in obj.names"), "{e}");
+        assert!(
+            e.contains("1.txt: line 2") && e.contains("class 3 is not in obj.names"),
+            "{e}"
+        );
     }
 }

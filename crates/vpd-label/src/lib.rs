@@ -31,7 +31,7 @@ pub mod store;
 pub mod writeback;
 
 pub use error::{Error, Result};
-pub use logs::{import_log, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport};
-pub use store::{BoxPatch, BoxSet, Image, ImageFilter, LabelBox, NewBox, Progress, Source, Store};
 pub use exchange::{export, import_annotations};
 pub use formats::Format;
+pub use logs::{import_log, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport};
+pub use store::{BoxPatch, BoxSet, Image, ImageFilter, LabelBox, NewBox, Progress, Source, Store};

@@ -66,7 +66,9 @@ pub fn probe(data: &[u8], what: &dyn Fn() -> String) -> Result<(u32, u32, String
         Some(image::ImageFormat::Jpeg) => "jpeg",
         _ => return Err(Error::Usage(format!("{}: expected a PNG or JPEG image", what()))),
     };
-    let (w, h) = r.into_dimensions().map_err(|e| Error::Usage(format!("{}: {e}", what())))?;
+    let (w, h) = r
+        .into_dimensions()
+        .map_err(|e| Error::Usage(format!("{}: {e}", what())))?;
     Ok((w, h, fmt.to_string()))
 }
 
@@ -79,13 +81,21 @@ pub fn canonical(path: &Path) -> Result<String> {
 /// Fills the store from a log: every frame of `camera_topic`, and the boxes of `from`'s topic
 /// joined to the frames on log_time. One transaction; frames already stored are kept, and a
 /// frame's boxes from the same topic are imported once.
-pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic: &str) -> Result<ImportReport> {
+pub fn import_log(
+    store: &mut Store,
+    log: &Path,
+    from: ImportFrom,
+    camera_topic: &str,
+) -> Result<ImportReport> {
     let reader = LogReader::open(log)?;
     let log_s = canonical(log)?;
     let present = reader.topics()?;
     // Checked first: a filter naming no topic of the log reads every topic.
     if !present.iter().any(|(t, _)| t == camera_topic) {
-        return Err(Error::Usage(format!("{}: no frames on {camera_topic}", log.display())));
+        return Err(Error::Usage(format!(
+            "{}: no frames on {camera_topic}",
+            log.display()
+        )));
     }
     let mut frames: Vec<Image> = Vec::new();
     let mut err = None;
@@ -95,7 +105,12 @@ pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic:
         if err.is_some() {
             return Ok(());
         }
-        let what = || format!("{}: {camera_topic} message {index} at log_time {t}", log.display());
+        let what = || {
+            format!(
+                "{}: {camera_topic} message {index} at log_time {t}",
+                log.display()
+            )
+        };
         match probe(&m.data, &what) {
             Ok((w, h, fmt)) => frames.push(Image {
                 id: 0,
@@ -117,13 +132,23 @@ pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic:
         return Err(e);
     }
     let topic = from.topic();
-    let boxes: Vec<(u64, Boxes2D)> =
-        if present.iter().any(|(t, _)| t == topic) { reader.read::<Boxes2D>(topic, &ReadFilter::default())? } else { Vec::new() };
+    let boxes: Vec<(u64, Boxes2D)> = if present.iter().any(|(t, _)| t == topic) {
+        reader.read::<Boxes2D>(topic, &ReadFilter::default())?
+    } else {
+        Vec::new()
+    };
     if frames.is_empty() {
-        return Err(Error::Usage(format!("{}: no frames on {camera_topic}", log.display())));
+        return Err(Error::Usage(format!(
+            "{}: no frames on {camera_topic}",
+            log.display()
+        )));
     }
     let topic_present = present.iter().any(|(t, _)| t == topic);
-    let mut report = ImportReport { frames: frames.len() as u64, topic_present, ..Default::default() };
+    let mut report = ImportReport {
+        frames: frames.len() as u64,
+        topic_present,
+        ..Default::default()
+    };
     store.batch(|tx| {
         let mut ids = HashMap::new();
         for f in &frames {
@@ -155,7 +180,11 @@ pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic:
                 } else {
                     default_source
                 };
-                let class_name = if b.class_name.is_empty() { format!("class{}", b.class_id) } else { b.class_name.clone() };
+                let class_name = if b.class_name.is_empty() {
+                    format!("class{}", b.class_id)
+                } else {
+                    b.class_name.clone()
+                };
                 let nb = NewBox {
                     x: b.x,
                     y: b.y,
@@ -165,7 +194,11 @@ pub fn import_log(store: &mut Store, log: &Path, from: ImportFrom, camera_topic:
                     class_name,
                     source,
                     // Ground truth and people without a score are certain.
-                    score: if from == ImportFrom::Perception || b.score > 0.0 { b.score } else { 1.0 },
+                    score: if from == ImportFrom::Perception || b.score > 0.0 {
+                        b.score
+                    } else {
+                        1.0
+                    },
                     model_sha256: msg.model_sha256.clone(),
                     track_id: b.track_id,
                     reviewed,
@@ -199,7 +232,11 @@ impl ImageSource {
 
     /// The encoded bytes of an image and its MIME type.
     pub fn bytes(&mut self, img: &Image) -> Result<(Vec<u8>, &'static str)> {
-        let mime = if img.format == "jpeg" { "image/jpeg" } else { "image/png" };
+        let mime = if img.format == "jpeg" {
+            "image/jpeg"
+        } else {
+            "image/png"
+        };
         if img.topic.is_empty() {
             let data = std::fs::read(&img.log).map_err(|e| Error::io(&img.log, e))?;
             return Ok((data, mime));
@@ -212,7 +249,10 @@ impl ImageSource {
         let filter = ReadFilter::topic(&img.topic).between(Some(img.log_time), Some(img.log_time + 1));
         let msgs = r.read::<CompressedImage>(&img.topic, &filter)?;
         let (_, m) = msgs.into_iter().next().ok_or_else(|| {
-            Error::NotFound(format!("{}: no {} message at log_time {}", img.log, img.topic, img.log_time))
+            Error::NotFound(format!(
+                "{}: no {} message at log_time {}",
+                img.log, img.topic, img.log_time
+            ))
         })?;
         Ok((m.data, mime))
     }
@@ -222,10 +262,16 @@ impl ImageSource {
 pub fn export_name(img: &Image) -> String {
     let ext = if img.format == "jpeg" { "jpg" } else { "png" };
     if img.topic.is_empty() {
-        let stem = Path::new(&img.log).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = Path::new(&img.log)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         format!("{stem}_{}.{ext}", &img.sha256[..8])
     } else {
-        let stem = Path::new(&img.log).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let stem = Path::new(&img.log)
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
         format!("{stem}_{:020}.{ext}", img.log_time)
     }
 }
@@ -243,7 +289,13 @@ pub struct DemoOptions {
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        DemoOptions { frames: 8, width: 228, height: 228, seed: 1, jpeg: false }
+        DemoOptions {
+            frames: 8,
+            width: 228,
+            height: 228,
+            seed: 1,
+            jpeg: false,
+        }
     }
 }
 
@@ -251,7 +303,10 @@ impl Default for DemoOptions {
 /// /ground_truth/boxes, and noisy, sometimes missing or spurious, boxes on /perception/boxes as a
 /// model would give. Deterministic for a seed.
 pub fn write_demo_log(path: &Path, o: &DemoOptions) -> Result<PathBuf> {
-    let mut rng = o.seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut rng = o
+        .seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     let mut next = move || {
         // xorshift64*: enough for test scenes, no dependency.
         rng ^= rng >> 12;
@@ -325,7 +380,11 @@ pub fn write_demo_log(path: &Path, o: &DemoOptions) -> Result<PathBuf> {
             });
         }
         let mut data = Vec::new();
-        let fmt = if o.jpeg { image::ImageFormat::Jpeg } else { image::ImageFormat::Png };
+        let fmt = if o.jpeg {
+            image::ImageFormat::Jpeg
+        } else {
+            image::ImageFormat::Png
+        };
         img.write_to(&mut std::io::Cursor::new(&mut data), fmt)
             .map_err(|e| Error::Usage(format!("encoding demo frame {f}: {e}")))?;
         let ts = Some(vpd_msgs::timestamp(t));
@@ -362,7 +421,14 @@ mod tests {
     fn import_joins_boxes_to_frames_once() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("demo.mcap");
-        write_demo_log(&log, &DemoOptions { frames: 5, ..Default::default() }).unwrap();
+        write_demo_log(
+            &log,
+            &DemoOptions {
+                frames: 5,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
         let r = import_log(&mut s, &log, ImportFrom::GroundTruth, topics::CAMERA_FRONT).unwrap();
         assert_eq!((r.frames, r.new_images, r.unmatched_messages), (5, 5, 0));
@@ -373,13 +439,18 @@ mod tests {
         assert_eq!(m.new_images, 0);
         let imgs = s.images().unwrap();
         assert_eq!(imgs.len(), 5);
-        assert_eq!((imgs[0].width, imgs[0].height, imgs[0].format.as_str()), (228, 228, "png"));
+        assert_eq!(
+            (imgs[0].width, imgs[0].height, imgs[0].format.as_str()),
+            (228, 228, "png")
+        );
         let mut src = ImageSource::new();
         let (bytes, mime) = src.bytes(&imgs[2]).unwrap();
         assert_eq!(mime, "image/png");
         assert_eq!(sha256_hex(&bytes), imgs[2].sha256);
         let model = s.box_set(crate::BoxSet::Source(Source::Model)).unwrap();
-        assert!(model.iter().all(|b| b.model_sha256 == "demo-model" && b.score < 1.0));
+        assert!(model
+            .iter()
+            .all(|b| b.model_sha256 == "demo-model" && b.score < 1.0));
     }
 
     #[test]
@@ -387,7 +458,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("empty.mcap");
         let mut w = LogWriter::create(&log).unwrap();
-        w.write(topics::GROUND_TRUTH_BOXES, 1, &Boxes2D::default()).unwrap();
+        w.write(topics::GROUND_TRUTH_BOXES, 1, &Boxes2D::default())
+            .unwrap();
         w.finish().unwrap();
         let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
         let e = import_log(&mut s, &log, ImportFrom::GroundTruth, topics::CAMERA_FRONT).unwrap_err();

@@ -48,7 +48,11 @@ struct Reply {
 }
 
 fn json_reply(status: u16, v: Value) -> Reply {
-    Reply { status, body: serde_json::to_vec(&v).expect("json"), mime: "application/json" }
+    Reply {
+        status,
+        body: serde_json::to_vec(&v).expect("json"),
+        mime: "application/json",
+    }
 }
 
 fn err_reply(status: u16, msg: impl Into<String>) -> Reply {
@@ -80,20 +84,37 @@ fn pct_decode(s: &str) -> String {
 }
 
 fn query(q: &str, key: &str) -> Option<String> {
-    q.split('&').filter_map(|kv| kv.split_once('=')).find(|(k, _)| pct_decode(k) == key).map(|(_, v)| pct_decode(v))
+    q.split('&')
+        .filter_map(|kv| kv.split_once('='))
+        .find(|(k, _)| pct_decode(k) == key)
+        .map(|(_, v)| pct_decode(v))
 }
 
 impl Server {
     /// Binds `addr` (port 0 picks a free one) and opens the store.
     pub fn bind(store_path: &Path, addr: &str) -> Result<Server> {
         let store = Store::open(store_path, false)?;
-        let http = tiny_http::Server::http(addr).map_err(|e| Error::Usage(format!("cannot listen on {addr}: {e}")))?;
-        let addr = http.server_addr().to_ip().ok_or_else(|| Error::Usage(format!("{addr} is not an IP address")))?;
+        let http = tiny_http::Server::http(addr)
+            .map_err(|e| Error::Usage(format!("cannot listen on {addr}: {e}")))?;
+        let addr = http
+            .server_addr()
+            .to_ip()
+            .ok_or_else(|| Error::Usage(format!("{addr} is not an IP address")))?;
         let mut allowed = HashSet::new();
         for s in store.sources()? {
-            allowed.insert(std::fs::canonicalize(&s).map(|p| p.to_string_lossy().into_owned()).unwrap_or(s));
+            allowed.insert(
+                std::fs::canonicalize(&s)
+                    .map(|p| p.to_string_lossy().into_owned())
+                    .unwrap_or(s),
+            );
         }
-        Ok(Server { http: Arc::new(http), store, images: ImageSource::new(), addr, allowed })
+        Ok(Server {
+            http: Arc::new(http),
+            store,
+            images: ImageSource::new(),
+            addr,
+            allowed,
+        })
     }
 
     pub fn addr(&self) -> SocketAddr {
@@ -122,19 +143,38 @@ impl Server {
 
     fn handle(&mut self, req: &mut Request) -> Reply {
         // A page from another site must not drive the API through the browser (DNS rebinding).
-        let host = req.headers().iter().find(|h| h.field.equiv("Host")).map(|h| h.value.as_str().to_string());
+        let host = req
+            .headers()
+            .iter()
+            .find(|h| h.field.equiv("Host"))
+            .map(|h| h.value.as_str().to_string());
         if let Some(h) = &host {
             let port = self.addr.port();
-            let ok = [format!("127.0.0.1:{port}"), format!("localhost:{port}"), format!("[::1]:{port}"), self.addr.to_string()];
+            let ok = [
+                format!("127.0.0.1:{port}"),
+                format!("localhost:{port}"),
+                format!("[::1]:{port}"),
+                self.addr.to_string(),
+            ];
             if !ok.iter().any(|o| o == h) {
                 return err_reply(403, format!("host {h} refused"));
             }
         }
         // Another site's page may POST here (a simple cross-origin request needs no preflight):
         // browsers name the page's origin, and only the page's own is let through.
-        if let Some(o) = req.headers().iter().find(|h| h.field.equiv("Origin")).map(|h| h.value.as_str().to_string()) {
+        if let Some(o) = req
+            .headers()
+            .iter()
+            .find(|h| h.field.equiv("Origin"))
+            .map(|h| h.value.as_str().to_string())
+        {
             let port = self.addr.port();
-            let ok = [format!("http://127.0.0.1:{port}"), format!("http://localhost:{port}"), format!("http://[::1]:{port}"), format!("http://{}", self.addr)];
+            let ok = [
+                format!("http://127.0.0.1:{port}"),
+                format!("http://localhost:{port}"),
+                format!("http://[::1]:{port}"),
+                format!("http://{}", self.addr),
+            ];
             if !ok.iter().any(|x| *x == o) {
                 return err_reply(403, format!("origin {o} refused"));
             }
@@ -160,7 +200,9 @@ impl Server {
             Ok(reply) => reply,
             Err(Error::NotFound(m)) => err_reply(404, m),
             Err(Error::Usage(m)) => err_reply(400, m),
-            Err(Error::Invalid { position, message, .. }) => err_reply(400, format!("{position}: {message}")),
+            Err(Error::Invalid {
+                position, message, ..
+            }) => err_reply(400, format!("{position}: {message}")),
             Err(e) => {
                 tracing::error!("{method} {path}: {e}");
                 err_reply(500, e.to_string())
@@ -173,7 +215,8 @@ impl Server {
     }
 
     fn id(s: &str) -> Result<i64> {
-        s.parse().map_err(|_| Error::NotFound(format!("{s:?} is not an id")))
+        s.parse()
+            .map_err(|_| Error::NotFound(format!("{s:?} is not an id")))
     }
 
     fn image_json(&self, id: i64) -> Result<Value> {
@@ -183,14 +226,30 @@ impl Server {
     fn route(&mut self, m: &Method, p: &[&str], q: &str, body: &[u8]) -> Result<Reply> {
         let actor = "page";
         Ok(match (m, p) {
-            (Method::Get, [""]) | (Method::Get, ["index.html"]) => Reply { status: 200, body: PAGE.as_bytes().to_vec(), mime: "text/html; charset=utf-8" },
+            (Method::Get, [""]) | (Method::Get, ["index.html"]) => Reply {
+                status: 200,
+                body: PAGE.as_bytes().to_vec(),
+                mime: "text/html; charset=utf-8",
+            },
             (Method::Get, ["api", "stats"]) => {
-                let classes: Vec<Value> = self.store.classes()?.into_iter().map(|(i, n)| json!({"id": i, "name": n})).collect();
-                json_reply(200, json!({"progress": self.store.progress()?, "classes": classes, "store": self.store.path()}))
+                let classes: Vec<Value> = self
+                    .store
+                    .classes()?
+                    .into_iter()
+                    .map(|(i, n)| json!({"id": i, "name": n}))
+                    .collect();
+                json_reply(
+                    200,
+                    json!({"progress": self.store.progress()?, "classes": classes, "store": self.store.path()}),
+                )
             }
             (Method::Get, ["api", "images"]) => {
                 let f = query(q, "filter").unwrap_or_default();
-                let filter = ImageFilter::parse(&f).ok_or_else(|| Error::Usage(format!("filter {f:?}: expected all, unreviewed, low-score or disagree")))?;
+                let filter = ImageFilter::parse(&f).ok_or_else(|| {
+                    Error::Usage(format!(
+                        "filter {f:?}: expected all, unreviewed, low-score or disagree"
+                    ))
+                })?;
                 let low: f64 = query(q, "low").and_then(|v| v.parse().ok()).unwrap_or(0.5);
                 let list: Vec<Value> = self
                     .store
@@ -204,7 +263,11 @@ impl Server {
             (Method::Get, ["api", "images", id, "data"]) => {
                 let img = self.store.image(Self::id(id)?)?;
                 let (data, mime) = self.images.bytes(&img)?;
-                Reply { status: 200, body: data, mime }
+                Reply {
+                    status: 200,
+                    body: data,
+                    mime,
+                }
             }
             (Method::Get, ["api", "frame"]) => {
                 // Frames by log path and time, only from the logs this store's images come from.
@@ -214,13 +277,22 @@ impl Server {
                     Ok(c) if self.allowed.contains(&c) => c,
                     _ => return Ok(err_reply(403, format!("{log}: not a log this store serves"))),
                 };
-                let t: u64 = query(q, "t").and_then(|v| v.parse().ok()).ok_or_else(|| Error::Usage("t: expected a log time in ns".into()))?;
+                let t: u64 = query(q, "t")
+                    .and_then(|v| v.parse().ok())
+                    .ok_or_else(|| Error::Usage("t: expected a log time in ns".into()))?;
                 let img = self.store.images()?.into_iter().find(|i| {
-                    std::fs::canonicalize(&i.log).map(|p| p.to_string_lossy() == canon.as_str()).unwrap_or(false) && i.log_time == t
+                    std::fs::canonicalize(&i.log)
+                        .map(|p| p.to_string_lossy() == canon.as_str())
+                        .unwrap_or(false)
+                        && i.log_time == t
                 });
                 let img = img.ok_or_else(|| Error::NotFound(format!("no frame at log_time {t} in {log}")))?;
                 let (data, mime) = self.images.bytes(&img)?;
-                Reply { status: 200, body: data, mime }
+                Reply {
+                    status: 200,
+                    body: data,
+                    mime,
+                }
             }
             (Method::Post, ["api", "images", id, "boxes"]) => {
                 let nb: NewBox = Self::parse(body)?;
@@ -246,9 +318,15 @@ impl Server {
                 self.store.delete_box(Self::id(id)?, actor)?;
                 json_reply(200, json!({"deleted": id}))
             }
-            (Method::Post, ["api", "boxes", id, "accept"]) => json_reply(200, json!(self.store.accept_box(Self::id(id)?, actor)?)),
+            (Method::Post, ["api", "boxes", id, "accept"]) => {
+                json_reply(200, json!(self.store.accept_box(Self::id(id)?, actor)?))
+            }
             (Method::Post, ["api", "undo"]) => {
-                let v: Value = if body.is_empty() { json!({}) } else { Self::parse(body)? };
+                let v: Value = if body.is_empty() {
+                    json!({})
+                } else {
+                    Self::parse(body)?
+                };
                 let image = v.get("image_id").and_then(Value::as_i64);
                 json_reply(200, json!({"undone": self.store.undo(image, actor)?}))
             }
@@ -273,7 +351,13 @@ mod tests {
         http_with(addr, method, path, body, "")
     }
 
-    fn http_with(addr: SocketAddr, method: &str, path: &str, body: Option<&str>, extra: &str) -> (u16, Vec<u8>) {
+    fn http_with(
+        addr: SocketAddr,
+        method: &str,
+        path: &str,
+        body: Option<&str>,
+        extra: &str,
+    ) -> (u16, Vec<u8>) {
         let mut s = TcpStream::connect(addr).unwrap();
         let b = body.unwrap_or("");
         write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n{extra}Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{b}", b.len()).unwrap();
@@ -293,10 +377,23 @@ mod tests {
     fn api_edits_are_stored_and_paths_outside_the_logs_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("demo.mcap");
-        write_demo_log(&log, &DemoOptions { frames: 3, ..Default::default() }).unwrap();
+        write_demo_log(
+            &log,
+            &DemoOptions {
+                frames: 3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let db = dir.path().join("s.db");
         let mut s = Store::open(&db, true).unwrap();
-        import_log(&mut s, &log, ImportFrom::GroundTruth, vpd_msgs::topics::CAMERA_FRONT).unwrap();
+        import_log(
+            &mut s,
+            &log,
+            ImportFrom::GroundTruth,
+            vpd_msgs::topics::CAMERA_FRONT,
+        )
+        .unwrap();
         drop(s);
         let server = Server::bind(&db, "127.0.0.1:0").unwrap();
         let addr = server.addr();
@@ -313,7 +410,12 @@ mod tests {
         let (st, png) = http(addr, "GET", &format!("/api/images/{id}/data"), None);
         assert_eq!(st, 200);
         assert_eq!(&png[1..4], b"PNG");
-        let (st, b) = http(addr, "POST", &format!("/api/images/{id}/boxes"), Some(r#"{"x":5,"y":6,"w":20,"h":10,"class_name":"car"}"#));
+        let (st, b) = http(
+            addr,
+            "POST",
+            &format!("/api/images/{id}/boxes"),
+            Some(r#"{"x":5,"y":6,"w":20,"h":10,"class_name":"car"}"#),
+        );
         assert_eq!(st, 201, "{}", String::from_utf8_lossy(&b));
         let bid = js(&b)["id"].as_i64().unwrap();
         let (st, _) = http(addr, "PATCH", &format!("/api/boxes/{bid}"), Some(r#"{"x":7.5}"#));
@@ -334,17 +436,38 @@ mod tests {
         let enc = |p: &str| p.replace('/', "%2F");
         let (st, _) = http(addr, "GET", &format!("/api/frame?log={}&t={t}", enc(&real)), None);
         assert_eq!(st, 200);
-        for bad in ["/etc/passwd".to_string(), format!("{real}/../../../../etc/passwd"), db.display().to_string()] {
+        for bad in [
+            "/etc/passwd".to_string(),
+            format!("{real}/../../../../etc/passwd"),
+            db.display().to_string(),
+        ] {
             let (st, _) = http(addr, "GET", &format!("/api/frame?log={}&t=0", enc(&bad)), None);
             assert_eq!(st, 403, "{bad}");
         }
         // Another site's page, or a rebound DNS name, gets nothing.
-        let (st, _) = http_with(addr, "POST", &format!("/api/images/{id}/accept"), None, "Origin: http://evil.example\r\n");
+        let (st, _) = http_with(
+            addr,
+            "POST",
+            &format!("/api/images/{id}/accept"),
+            None,
+            "Origin: http://evil.example\r\n",
+        );
         assert_eq!(st, 403);
-        let (st, _) = http_with(addr, "POST", &format!("/api/images/{id}/accept"), None, &format!("Origin: http://{addr}\r\n"));
+        let (st, _) = http_with(
+            addr,
+            "POST",
+            &format!("/api/images/{id}/accept"),
+            None,
+            &format!("Origin: http://{addr}\r\n"),
+        );
         assert_eq!(st, 200);
         let mut raw = TcpStream::connect(addr).unwrap();
-        write!(raw, "GET /api/stats HTTP/1.1\r\nHost: evil.example:{}\r\nConnection: close\r\n\r\n", addr.port()).unwrap();
+        write!(
+            raw,
+            "GET /api/stats HTTP/1.1\r\nHost: evil.example:{}\r\nConnection: close\r\n\r\n",
+            addr.port()
+        )
+        .unwrap();
         let mut out = String::new();
         raw.read_to_string(&mut out).unwrap();
         assert!(out.starts_with("HTTP/1.1 403"), "{out}");

@@ -291,17 +291,25 @@ impl Store {
                 path.display()
             )));
         }
-        let sql = |e| Error::Sql { path: path.clone(), source: e };
+        let sql = |e| Error::Sql {
+            path: path.clone(),
+            source: e,
+        };
         let conn = Connection::open(&path).map_err(sql)?;
         // Concurrent writers wait for the lock instead of failing.
         conn.busy_timeout(Duration::from_secs(30)).map_err(sql)?;
-        let mode: String = conn.query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0)).map_err(sql)?;
+        let mode: String = conn
+            .query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))
+            .map_err(sql)?;
         if !mode.eq_ignore_ascii_case("wal") {
             tracing::warn!("{}: journal mode is {mode}, not WAL", path.display());
         }
         // FULL: a committed edit survives power loss too, not only a killed process.
-        conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;").map_err(sql)?;
-        let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0)).map_err(sql)?;
+        conn.execute_batch("PRAGMA synchronous = FULL; PRAGMA foreign_keys = ON;")
+            .map_err(sql)?;
+        let version: i64 = conn
+            .query_row("PRAGMA user_version", [], |r| r.get(0))
+            .map_err(sql)?;
         if version > SCHEMA_VERSION {
             return Err(Error::Usage(format!(
                 "label store {}: schema version {version}, newer than this vpd's {SCHEMA_VERSION}",
@@ -309,7 +317,8 @@ impl Store {
             )));
         }
         conn.execute_batch(SCHEMA).map_err(sql)?;
-        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}")).map_err(sql)?;
+        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
+            .map_err(sql)?;
         Ok(Store { conn, path })
     }
 
@@ -318,18 +327,33 @@ impl Store {
     }
 
     fn sql(&self, e: rusqlite::Error) -> Error {
-        Error::Sql { path: self.path.clone(), source: e }
+        Error::Sql {
+            path: self.path.clone(),
+            source: e,
+        }
     }
 
     /// Runs `f` in one immediate transaction, with a fresh history batch number.
     fn edit<T>(&mut self, f: impl FnOnce(&Tx) -> Result<T>) -> Result<T> {
         let path = self.path.clone();
-        let sql = |e| Error::Sql { path: path.clone(), source: e };
-        let tx = self.conn.transaction_with_behavior(TransactionBehavior::Immediate).map_err(sql)?;
-        let batch: i64 = tx
-            .query_row("SELECT COALESCE(MAX(batch), 0) + 1 FROM history", [], |r| r.get(0))
+        let sql = |e| Error::Sql {
+            path: path.clone(),
+            source: e,
+        };
+        let tx = self
+            .conn
+            .transaction_with_behavior(TransactionBehavior::Immediate)
             .map_err(sql)?;
-        let t = Tx { tx: &tx, batch, path: &path };
+        let batch: i64 = tx
+            .query_row("SELECT COALESCE(MAX(batch), 0) + 1 FROM history", [], |r| {
+                r.get(0)
+            })
+            .map_err(sql)?;
+        let t = Tx {
+            tx: &tx,
+            batch,
+            path: &path,
+        };
         let out = f(&t)?;
         tx.commit().map_err(sql)?;
         Ok(out)
@@ -349,7 +373,11 @@ impl Store {
 
     pub fn image(&self, id: i64) -> Result<Image> {
         self.conn
-            .query_row(&format!("SELECT {IMAGE_COLS} FROM images WHERE id = ?1"), [id], image_row)
+            .query_row(
+                &format!("SELECT {IMAGE_COLS} FROM images WHERE id = ?1"),
+                [id],
+                image_row,
+            )
             .optional()
             .map_err(|e| self.sql(e))?
             .ok_or_else(|| Error::NotFound(format!("no image {id} in {}", self.path.display())))
@@ -358,7 +386,9 @@ impl Store {
     pub fn images(&self) -> Result<Vec<Image>> {
         let mut st = self
             .conn
-            .prepare(&format!("SELECT {IMAGE_COLS} FROM images ORDER BY log, topic, log_time, id"))
+            .prepare(&format!(
+                "SELECT {IMAGE_COLS} FROM images ORDER BY log, topic, log_time, id"
+            ))
             .map_err(|e| self.sql(e))?;
         let rows = st.query_map([], image_row).map_err(|e| self.sql(e))?;
         rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
@@ -367,7 +397,9 @@ impl Store {
     pub fn images_by_sha256(&self, sha: &str) -> Result<Vec<Image>> {
         let mut st = self
             .conn
-            .prepare(&format!("SELECT {IMAGE_COLS} FROM images WHERE sha256 = ?1 ORDER BY id"))
+            .prepare(&format!(
+                "SELECT {IMAGE_COLS} FROM images WHERE sha256 = ?1 ORDER BY id"
+            ))
             .map_err(|e| self.sql(e))?;
         let rows = st.query_map([sha], image_row).map_err(|e| self.sql(e))?;
         rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
@@ -405,7 +437,8 @@ impl Store {
                     let gt: Vec<&LabelBox> = b.iter().filter(|b| b.source == Source::GroundTruth).collect();
                     let md: Vec<&LabelBox> = b.iter().filter(|b| b.source == Source::Model).collect();
                     let unmatched = |a: &[&LabelBox], o: &[&LabelBox]| {
-                        a.iter().any(|x| !o.iter().any(|y| y.class_name == x.class_name && iou(x, y) >= 0.5))
+                        a.iter()
+                            .any(|x| !o.iter().any(|y| y.class_name == x.class_name && iou(x, y) >= 0.5))
                     };
                     if unmatched(&gt, &md) || unmatched(&md, &gt) {
                         keep.push(i);
@@ -421,16 +454,35 @@ impl Store {
         self.image(image_id)?;
         self.edit(|t| {
             let before = t.image(image_id)?;
-            let boxes = t.boxes_where("image_id = ?1 AND deleted = 0 AND reviewed = 0", params![image_id])?;
+            let boxes = t.boxes_where(
+                "image_id = ?1 AND deleted = 0 AND reviewed = 0",
+                params![image_id],
+            )?;
             for b in boxes {
                 let mut a = b.clone();
                 a.reviewed = true;
                 t.write_box(&a)?;
-                t.history("box", b.id, image_id, "accept", Some(&b), Some(&t.box_(b.id)?), actor)?;
+                t.history(
+                    "box",
+                    b.id,
+                    image_id,
+                    "accept",
+                    Some(&b),
+                    Some(&t.box_(b.id)?),
+                    actor,
+                )?;
             }
             t.exec("UPDATE images SET reviewed = 1 WHERE id = ?1", params![image_id])?;
             let after = t.image(image_id)?;
-            t.history("image", image_id, image_id, "accept", Some(&before), Some(&after), actor)?;
+            t.history(
+                "image",
+                image_id,
+                image_id,
+                "accept",
+                Some(&before),
+                Some(&after),
+                actor,
+            )?;
             Ok(after)
         })
     }
@@ -454,7 +506,9 @@ impl Store {
     fn boxes_where(&self, cond: &str, p: impl rusqlite::Params) -> Result<Vec<LabelBox>> {
         let mut st = self
             .conn
-            .prepare(&format!("SELECT {BOX_COLS} FROM boxes WHERE {cond} ORDER BY image_id, id"))
+            .prepare(&format!(
+                "SELECT {BOX_COLS} FROM boxes WHERE {cond} ORDER BY image_id, id"
+            ))
             .map_err(|e| self.sql(e))?;
         let rows = st.query_map(p, box_row).map_err(|e| self.sql(e))?;
         rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
@@ -462,7 +516,11 @@ impl Store {
 
     pub fn get_box(&self, id: i64) -> Result<LabelBox> {
         self.conn
-            .query_row(&format!("SELECT {BOX_COLS} FROM boxes WHERE id = ?1"), [id], box_row)
+            .query_row(
+                &format!("SELECT {BOX_COLS} FROM boxes WHERE id = ?1"),
+                [id],
+                box_row,
+            )
             .optional()
             .map_err(|e| self.sql(e))?
             .ok_or_else(|| Error::NotFound(format!("no box {id} in {}", self.path.display())))
@@ -500,7 +558,15 @@ impl Store {
             if cur.source == Source::Person {
                 n.reviewed = true;
                 t.write_box(&n)?;
-                t.history("box", id, cur.image_id, "update", Some(&cur), Some(&t.box_(id)?), actor)?;
+                t.history(
+                    "box",
+                    id,
+                    cur.image_id,
+                    "update",
+                    Some(&cur),
+                    Some(&t.box_(id)?),
+                    actor,
+                )?;
                 t.box_(id)
             } else {
                 let nb = NewBox {
@@ -522,7 +588,15 @@ impl Store {
                 old.deleted = true;
                 old.replaced_by = Some(created.id);
                 t.write_box(&old)?;
-                t.history("box", id, cur.image_id, "replace", Some(&cur), Some(&t.box_(id)?), actor)?;
+                t.history(
+                    "box",
+                    id,
+                    cur.image_id,
+                    "replace",
+                    Some(&cur),
+                    Some(&t.box_(id)?),
+                    actor,
+                )?;
                 Ok(created)
             }
         })
@@ -538,7 +612,15 @@ impl Store {
             let mut d = cur.clone();
             d.deleted = true;
             t.write_box(&d)?;
-            t.history("box", id, cur.image_id, "delete", Some(&cur), Some(&t.box_(id)?), actor)
+            t.history(
+                "box",
+                id,
+                cur.image_id,
+                "delete",
+                Some(&cur),
+                Some(&t.box_(id)?),
+                actor,
+            )
         })
     }
 
@@ -650,13 +732,18 @@ impl Store {
             .conn
             .prepare("SELECT DISTINCT class_id, class_name FROM boxes ORDER BY class_id, class_name")
             .map_err(|e| self.sql(e))?;
-        let rows = st.query_map([], |r| Ok((r.get(0)?, r.get(1)?))).map_err(|e| self.sql(e))?;
+        let rows = st
+            .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))
+            .map_err(|e| self.sql(e))?;
         rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
     }
 
     pub fn progress(&self) -> Result<Progress> {
         let q = |s: &str| -> Result<u64> {
-            self.conn.query_row(s, [], |r| r.get::<_, i64>(0)).map(|v| v as u64).map_err(|e| self.sql(e))
+            self.conn
+                .query_row(s, [], |r| r.get::<_, i64>(0))
+                .map(|v| v as u64)
+                .map_err(|e| self.sql(e))
         };
         Ok(Progress {
             images: q("SELECT COUNT(*) FROM images")?,
@@ -668,7 +755,10 @@ impl Store {
 
     /// The distinct logs the store's images come from (and image files, for file images).
     pub fn sources(&self) -> Result<Vec<String>> {
-        let mut st = self.conn.prepare("SELECT DISTINCT log FROM images ORDER BY log").map_err(|e| self.sql(e))?;
+        let mut st = self
+            .conn
+            .prepare("SELECT DISTINCT log FROM images ORDER BY log")
+            .map_err(|e| self.sql(e))?;
         let rows = st.query_map([], |r| r.get(0)).map_err(|e| self.sql(e))?;
         rows.collect::<Result<Vec<_>, _>>().map_err(|e| self.sql(e))
     }
@@ -678,8 +768,10 @@ fn check_patch(p: &BoxPatch) -> Result<()> {
     for (name, v) in [("x", p.x), ("y", p.y), ("w", p.w), ("h", p.h)] {
         if let Some(v) = v {
             if !v.is_finite() || (matches!(name, "w" | "h") && v <= 0.0) {
-                return Err(Error::Usage(format!("box {name} must be a finite number{}, got {v}",
-                    if matches!(name, "w" | "h") { " above 0" } else { "" })));
+                return Err(Error::Usage(format!(
+                    "box {name} must be a finite number{}, got {v}",
+                    if matches!(name, "w" | "h") { " above 0" } else { "" }
+                )));
             }
         }
     }
@@ -687,7 +779,13 @@ fn check_patch(p: &BoxPatch) -> Result<()> {
 }
 
 pub(crate) fn check_new(b: &NewBox) -> Result<()> {
-    check_patch(&BoxPatch { x: Some(b.x), y: Some(b.y), w: Some(b.w), h: Some(b.h), ..Default::default() })?;
+    check_patch(&BoxPatch {
+        x: Some(b.x),
+        y: Some(b.y),
+        w: Some(b.w),
+        h: Some(b.h),
+        ..Default::default()
+    })?;
     if b.class_name.is_empty() {
         return Err(Error::Usage("a box needs a class name".into()));
     }
@@ -741,7 +839,11 @@ fn box_row(r: &Row) -> rusqlite::Result<LabelBox> {
         class_id: r.get(6)?,
         class_name: r.get(7)?,
         source: Source::parse(&s).ok_or_else(|| {
-            rusqlite::Error::FromSqlConversionFailure(8, rusqlite::types::Type::Text, format!("bad source {s}").into())
+            rusqlite::Error::FromSqlConversionFailure(
+                8,
+                rusqlite::types::Type::Text,
+                format!("bad source {s}").into(),
+            )
         })?,
         score: r.get(9)?,
         model_sha256: r.get(10)?,
@@ -764,7 +866,10 @@ pub struct Tx<'a> {
 
 impl Tx<'_> {
     fn sql(&self, e: rusqlite::Error) -> Error {
-        Error::Sql { path: self.path.to_path_buf(), source: e }
+        Error::Sql {
+            path: self.path.to_path_buf(),
+            source: e,
+        }
     }
     fn exec(&self, s: &str, p: impl rusqlite::Params) -> Result<usize> {
         self.tx.execute(s, p).map_err(|e| self.sql(e))
@@ -804,17 +909,29 @@ impl Tx<'_> {
 
     pub fn image(&self, id: i64) -> Result<Image> {
         self.tx
-            .query_row(&format!("SELECT {IMAGE_COLS} FROM images WHERE id = ?1"), [id], image_row)
+            .query_row(
+                &format!("SELECT {IMAGE_COLS} FROM images WHERE id = ?1"),
+                [id],
+                image_row,
+            )
             .map_err(|e| self.sql(e))
     }
 
     pub fn set_image_reviewed(&self, id: i64, reviewed: bool) -> Result<()> {
-        self.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![reviewed, id]).map(|_| ())
+        self.exec(
+            "UPDATE images SET reviewed = ?1 WHERE id = ?2",
+            params![reviewed, id],
+        )
+        .map(|_| ())
     }
 
     fn box_(&self, id: i64) -> Result<LabelBox> {
         self.tx
-            .query_row(&format!("SELECT {BOX_COLS} FROM boxes WHERE id = ?1"), [id], box_row)
+            .query_row(
+                &format!("SELECT {BOX_COLS} FROM boxes WHERE id = ?1"),
+                [id],
+                box_row,
+            )
             .map_err(|e| self.sql(e))
     }
 
@@ -842,13 +959,19 @@ impl Tx<'_> {
     pub fn class_id_for(&self, name: &str) -> Result<u32> {
         let found: Option<u32> = self
             .tx
-            .query_row("SELECT MIN(class_id) FROM boxes WHERE class_name = ?1", [name], |r| r.get(0))
+            .query_row(
+                "SELECT MIN(class_id) FROM boxes WHERE class_name = ?1",
+                [name],
+                |r| r.get(0),
+            )
             .map_err(|e| self.sql(e))?;
         match found {
             Some(c) => Ok(c),
             None => self
                 .tx
-                .query_row("SELECT COALESCE(MAX(class_id) + 1, 0) FROM boxes", [], |r| r.get(0))
+                .query_row("SELECT COALESCE(MAX(class_id) + 1, 0) FROM boxes", [], |r| {
+                    r.get(0)
+                })
                 .map_err(|e| self.sql(e)),
         }
     }
@@ -885,7 +1008,15 @@ impl Tx<'_> {
         let id = self.tx.last_insert_rowid();
         let after = self.box_(id)?;
         let action = if b.origin.is_empty() { "create" } else { "import" };
-        self.history("box", id, image_id, action, None::<&LabelBox>, Some(&after), actor)?;
+        self.history(
+            "box",
+            id,
+            image_id,
+            action,
+            None::<&LabelBox>,
+            Some(&after),
+            actor,
+        )?;
         Ok(after)
     }
 
@@ -917,7 +1048,16 @@ impl Tx<'_> {
                 "INSERT INTO history (batch, entity, entity_id, image_id, action, before, after, actor, at) \
                  VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, {NOW})"
             ),
-            params![self.batch, entity, entity_id, image_id, action, j(before), j(after), actor],
+            params![
+                self.batch,
+                entity,
+                entity_id,
+                image_id,
+                action,
+                j(before),
+                j(after),
+                actor
+            ],
         )
         .map(|_| ())
     }
@@ -968,7 +1108,16 @@ mod tests {
         assert_eq!(s.add_image(&img("a.mcap", 1)).unwrap(), (im, false));
         let b = s.add_box(im, &nb(1.0, Source::Person), "t").unwrap();
         assert_eq!(b.class_id, 0);
-        let moved = s.update_box(b.id, &BoxPatch { x: Some(7.0), ..Default::default() }, "t").unwrap();
+        let moved = s
+            .update_box(
+                b.id,
+                &BoxPatch {
+                    x: Some(7.0),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
         assert_eq!((moved.id, moved.x), (b.id, 7.0));
         assert_eq!(s.undo(Some(im), "t").unwrap(), Some(im));
         assert_eq!(s.get_box(b.id).unwrap().x, 1.0);
@@ -979,7 +1128,10 @@ mod tests {
         // create, update, delete, their undos
         let h = s.history(Some(im)).unwrap();
         assert_eq!(h.iter().filter(|c| c.action == "undo").count(), 2);
-        assert!(h.iter().filter(|c| c.action != "undo").all(|c| c.undone || c.action == "create"));
+        assert!(h
+            .iter()
+            .filter(|c| c.action != "undo")
+            .all(|c| c.undone || c.action == "create"));
     }
 
     #[test]
@@ -988,9 +1140,22 @@ mod tests {
         let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
         let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
         let m = s.add_box(im, &nb(1.0, Source::Model), "t").unwrap();
-        let p = s.update_box(m.id, &BoxPatch { w: Some(30.0), class_name: Some("truck".into()), ..Default::default() }, "t").unwrap();
+        let p = s
+            .update_box(
+                m.id,
+                &BoxPatch {
+                    w: Some(30.0),
+                    class_name: Some("truck".into()),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
         assert_ne!(p.id, m.id);
-        assert_eq!((p.source, p.reviewed, p.w, p.class_id), (Source::Person, true, 30.0, 1));
+        assert_eq!(
+            (p.source, p.reviewed, p.w, p.class_id),
+            (Source::Person, true, 30.0, 1)
+        );
         let old = s.get_box(m.id).unwrap();
         assert!(old.deleted);
         assert_eq!(old.replaced_by, Some(p.id));
@@ -1001,7 +1166,16 @@ mod tests {
         let active = s.boxes(im).unwrap();
         assert_eq!(active.len(), 1);
         assert_eq!(active[0].id, m.id);
-        assert!(s.update_box(m.id, &BoxPatch { w: Some(-1.0), ..Default::default() }, "t").is_err());
+        assert!(s
+            .update_box(
+                m.id,
+                &BoxPatch {
+                    w: Some(-1.0),
+                    ..Default::default()
+                },
+                "t"
+            )
+            .is_err());
     }
 
     #[test]
@@ -1013,16 +1187,33 @@ mod tests {
         s.add_box(a, &nb(1.0, Source::GroundTruth), "t").unwrap();
         s.add_box(a, &nb(50.0, Source::Model), "t").unwrap();
         assert_eq!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().len(), 1);
-        assert_eq!(s.filtered_images(ImageFilter::LowScore, 0.5).unwrap().len(), 0, "the model box scores 0.9");
+        assert_eq!(
+            s.filtered_images(ImageFilter::LowScore, 0.5).unwrap().len(),
+            0,
+            "the model box scores 0.9"
+        );
         assert_eq!(s.filtered_images(ImageFilter::LowScore, 0.95).unwrap()[0].id, a);
         // Once the model box sits on the ground truth, they agree.
-        let m = s.boxes(a).unwrap().into_iter().find(|b| b.source == Source::Model).unwrap();
+        let m = s
+            .boxes(a)
+            .unwrap()
+            .into_iter()
+            .find(|b| b.source == Source::Model)
+            .unwrap();
         s.delete_box(m.id, "t").unwrap();
         s.add_box(a, &nb(1.5, Source::Model), "t").unwrap();
         assert!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().is_empty());
         s.accept_image(a, "t").unwrap();
         let p = s.progress().unwrap();
-        assert_eq!(p, Progress { images: 2, reviewed_images: 1, active_boxes: 2, reviewed_boxes: 2 });
+        assert_eq!(
+            p,
+            Progress {
+                images: 2,
+                reviewed_images: 1,
+                active_boxes: 2,
+                reviewed_boxes: 2
+            }
+        );
         assert_eq!(s.filtered_images(ImageFilter::Unreviewed, 0.5).unwrap().len(), 1);
         s.undo(Some(a), "t").unwrap();
         assert_eq!(s.progress().unwrap().reviewed_boxes, 0);
@@ -1041,12 +1232,19 @@ mod tests {
                 std::thread::spawn(move || {
                     let mut s = Store::open(&path, false).unwrap();
                     for i in 0..100 {
-                        s.add_box(im, &nb(i as f64, Source::Person), &format!("w{k}")).unwrap();
+                        s.add_box(im, &nb(i as f64, Source::Person), &format!("w{k}"))
+                            .unwrap();
                         // Both writers edit the same box, each its own field.
                         let p = if k == 0 {
-                            BoxPatch { x: Some(i as f64), ..Default::default() }
+                            BoxPatch {
+                                x: Some(i as f64),
+                                ..Default::default()
+                            }
                         } else {
-                            BoxPatch { y: Some(i as f64), ..Default::default() }
+                            BoxPatch {
+                                y: Some(i as f64),
+                                ..Default::default()
+                            }
                         };
                         s.update_box(shared.id, &p, &format!("w{k}")).unwrap();
                     }

@@ -43,9 +43,21 @@ fn channel_for(w: &mut LogWriter, schema: &str, topic: &str) -> Result<Option<Ch
 
 /// A colour per class id, distinct for the first few.
 fn class_color(id: u32) -> Color {
-    const P: [[f64; 3]; 6] = [[0.1, 0.9, 0.2], [1.0, 0.6, 0.0], [0.2, 0.6, 1.0], [1.0, 0.2, 0.6], [0.9, 0.9, 0.1], [0.6, 0.3, 1.0]];
+    const P: [[f64; 3]; 6] = [
+        [0.1, 0.9, 0.2],
+        [1.0, 0.6, 0.0],
+        [0.2, 0.6, 1.0],
+        [1.0, 0.2, 0.6],
+        [0.9, 0.9, 0.1],
+        [0.6, 0.3, 1.0],
+    ];
     let c = P[id as usize % P.len()];
-    Color { r: c[0], g: c[1], b: c[2], a: 1.0 }
+    Color {
+        r: c[0],
+        g: c[1],
+        b: c[2],
+        a: 1.0,
+    }
 }
 
 /// The overlay of a frame's boxes: one LINE_LOOP and one label per box.
@@ -57,7 +69,12 @@ pub fn overlay(log_time: u64, boxes: &[LabelBox]) -> ImageAnnotations {
         a.points.push(PointsAnnotation {
             timestamp: ts,
             r#type: fg::points_annotation::Type::LineLoop as i32,
-            points: vec![p(b.x, b.y), p(b.x + b.w, b.y), p(b.x + b.w, b.y + b.h), p(b.x, b.y + b.h)],
+            points: vec![
+                p(b.x, b.y),
+                p(b.x + b.w, b.y),
+                p(b.x + b.w, b.y + b.h),
+                p(b.x, b.y + b.h),
+            ],
             outline_color: Some(class_color(b.class_id)),
             outline_colors: vec![],
             fill_color: None,
@@ -69,7 +86,12 @@ pub fn overlay(log_time: u64, boxes: &[LabelBox]) -> ImageAnnotations {
             text: b.class_name.clone(),
             font_size: 10.0,
             text_color: Some(class_color(b.class_id)),
-            background_color: Some(Color { r: 0.0, g: 0.0, b: 0.0, a: 0.6 }),
+            background_color: Some(Color {
+                r: 0.0,
+                g: 0.0,
+                b: 0.0,
+                a: 0.6,
+            }),
         });
     }
     a
@@ -79,7 +101,10 @@ pub fn overlay(log_time: u64, boxes: &[LabelBox]) -> ImageAnnotations {
 pub fn writeback(store: &Store, log: &Path, out: &Path, camera_topic: &str) -> Result<WritebackReport> {
     let log_s = canonical(log)?;
     if out.exists() && canonical(out)? == log_s {
-        return Err(Error::Usage(format!("{}: the output must be another file than the input log", out.display())));
+        return Err(Error::Usage(format!(
+            "{}: the output must be another file than the input log",
+            out.display()
+        )));
     }
     let frames: BTreeMap<u64, (i64, u32, u32)> = images_for(store, BoxSet::Reviewed)?
         .into_iter()
@@ -105,40 +130,43 @@ pub fn writeback(store: &Store, log: &Path, out: &Path, camera_topic: &str) -> R
     let mut rep = WritebackReport::default();
     let mut chans: HashMap<u16, Option<ChannelId>> = HashMap::new();
     let mut written: std::collections::HashSet<u64> = Default::default();
-    let mut write_labels = |w: &mut LogWriter, t: u64, frame_id: &str, rep: &mut WritebackReport| -> Result<()> {
-        let Some(&(id, width, height)) = frames.get(&t) else { return Ok(()) };
-        if !written.insert(t) {
-            return Ok(());
-        }
-        let boxes = by_image.get(&id).cloned().unwrap_or_default();
-        let msg = Boxes2D {
-            timestamp: Some(vpd_msgs::timestamp(t)),
-            frame_id: frame_id.to_string(),
-            image_width: width,
-            image_height: height,
-            boxes: boxes
-                .iter()
-                .map(|b| Box2D {
-                    x: b.x,
-                    y: b.y,
-                    w: b.w,
-                    h: b.h,
-                    class_id: b.class_id,
-                    class_name: b.class_name.clone(),
-                    score: b.score,
-                    source: b.source.to_msg() as i32,
-                    track_id: b.track_id,
-                    ..Default::default()
-                })
-                .collect(),
-            model_sha256: String::new(),
+    let mut write_labels =
+        |w: &mut LogWriter, t: u64, frame_id: &str, rep: &mut WritebackReport| -> Result<()> {
+            let Some(&(id, width, height)) = frames.get(&t) else {
+                return Ok(());
+            };
+            if !written.insert(t) {
+                return Ok(());
+            }
+            let boxes = by_image.get(&id).cloned().unwrap_or_default();
+            let msg = Boxes2D {
+                timestamp: Some(vpd_msgs::timestamp(t)),
+                frame_id: frame_id.to_string(),
+                image_width: width,
+                image_height: height,
+                boxes: boxes
+                    .iter()
+                    .map(|b| Box2D {
+                        x: b.x,
+                        y: b.y,
+                        w: b.w,
+                        h: b.h,
+                        class_id: b.class_id,
+                        class_name: b.class_name.clone(),
+                        score: b.score,
+                        source: b.source.to_msg() as i32,
+                        track_id: b.track_id,
+                        ..Default::default()
+                    })
+                    .collect(),
+                model_sha256: String::new(),
+            };
+            w.write_to(labels_ch, t, &msg)?;
+            w.write_to(overlay_ch, t, &overlay(t, &boxes))?;
+            rep.labelled_frames += 1;
+            rep.boxes += boxes.len() as u64;
+            Ok(())
         };
-        w.write_to(labels_ch, t, &msg)?;
-        w.write_to(overlay_ch, t, &overlay(t, &boxes))?;
-        rep.labelled_frames += 1;
-        rep.boxes += boxes.len() as u64;
-        Ok(())
-    };
     let mut failed: Option<Error> = None;
     reader.for_each(&ReadFilter::default(), |m| {
         if failed.is_some() {
@@ -157,7 +185,11 @@ pub fn writeback(store: &Store, log: &Path, out: &Path, camera_topic: &str) -> R
                 None => {
                     let c = channel_for(&mut w, m.schema_name(), topic)?;
                     if c.is_none() {
-                        tracing::warn!("{}: {topic} carries {}, which vpd cannot copy; left out", log.display(), m.schema_name());
+                        tracing::warn!(
+                            "{}: {topic} carries {}, which vpd cannot copy; left out",
+                            log.display(),
+                            m.schema_name()
+                        );
                         rep.skipped_topics.push(topic.to_string());
                     }
                     chans.insert(m.channel.id, c);
@@ -169,7 +201,9 @@ pub fn writeback(store: &Store, log: &Path, out: &Path, camera_topic: &str) -> R
                 rep.copied_messages += 1;
             }
             if topic == camera_topic {
-                let frame_id = <fg::CompressedImage as vpd_msgs::prost::Message>::decode(m.data).map(|c| c.frame_id).unwrap_or_default();
+                let frame_id = <fg::CompressedImage as vpd_msgs::prost::Message>::decode(m.data)
+                    .map(|c| c.frame_id)
+                    .unwrap_or_default();
                 write_labels(&mut w, m.log_time, &frame_id, &mut rep)?;
             }
             Ok(())
@@ -198,7 +232,14 @@ mod tests {
     fn reviewed_boxes_come_back_as_labels_and_overlay() {
         let dir = tempfile::tempdir().unwrap();
         let log = dir.path().join("demo.mcap");
-        write_demo_log(&log, &DemoOptions { frames: 4, ..Default::default() }).unwrap();
+        write_demo_log(
+            &log,
+            &DemoOptions {
+                frames: 4,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
         import_log(&mut s, &log, ImportFrom::GroundTruth, topics::CAMERA_FRONT).unwrap();
         let imgs = s.images().unwrap();
@@ -208,19 +249,30 @@ mod tests {
         let rep = writeback(&s, &log, &out, topics::CAMERA_FRONT).unwrap();
         assert_eq!((rep.labelled_frames, rep.boxes as usize), (1, want.len()));
         let r = LogReader::open(&out).unwrap();
-        let labels = r.read::<Boxes2D>(topics::LABELS_BOXES, &ReadFilter::default()).unwrap();
+        let labels = r
+            .read::<Boxes2D>(topics::LABELS_BOXES, &ReadFilter::default())
+            .unwrap();
         assert_eq!(labels.len(), 1);
         assert_eq!(labels[0].0, imgs[1].log_time);
         assert_eq!(labels[0].1.frame_id, "camera_front");
         assert_eq!(labels[0].1.boxes.len(), want.len());
         assert_eq!(labels[0].1.boxes[0].x, want[0].x);
-        let ov = r.read::<ImageAnnotations>(topics::LABELS_OVERLAY, &ReadFilter::default()).unwrap();
+        let ov = r
+            .read::<ImageAnnotations>(topics::LABELS_OVERLAY, &ReadFilter::default())
+            .unwrap();
         assert_eq!(ov[0].1.points.len(), want.len());
         assert_eq!(ov[0].1.points[0].points.len(), 4);
         let orig = LogReader::open(&log).unwrap();
-        for t in [topics::CAMERA_FRONT, topics::GROUND_TRUTH_BOXES, topics::PERCEPTION_BOXES] {
+        for t in [
+            topics::CAMERA_FRONT,
+            topics::GROUND_TRUTH_BOXES,
+            topics::PERCEPTION_BOXES,
+        ] {
             assert_eq!(r.count(t).unwrap(), orig.count(t).unwrap(), "{t} copied");
         }
-        assert!(writeback(&s, &log, &log, topics::CAMERA_FRONT).is_err(), "never overwrites its input");
+        assert!(
+            writeback(&s, &log, &log, topics::CAMERA_FRONT).is_err(),
+            "never overwrites its input"
+        );
     }
 }

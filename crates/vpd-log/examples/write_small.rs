@@ -9,8 +9,14 @@ fn main() {
     let mut w = vpd_log::LogWriter::create(&path).unwrap_or_else(|e| panic!("{e}"));
     for i in 0..n {
         let t = i * 10_000_000;
-        let m = vpd::EgoState { timestamp: Some(timestamp(t)), speed_mps: 20.0 + (i % 7) as f64, odometer_m: i as f64 * 0.2, ..Default::default() };
-        w.write(topics::EGO_STATE, t, &m).unwrap_or_else(|e| panic!("{e}"));
+        let m = vpd::EgoState {
+            timestamp: Some(timestamp(t)),
+            speed_mps: 20.0 + (i % 7) as f64,
+            odometer_m: i as f64 * 0.2,
+            ..Default::default()
+        };
+        w.write(topics::EGO_STATE, t, &m)
+            .unwrap_or_else(|e| panic!("{e}"));
     }
     w.finish().unwrap_or_else(|e| panic!("{e}"));
 }

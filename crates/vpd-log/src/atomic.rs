@@ -23,7 +23,10 @@ impl AtomicFile {
         if !dir.is_dir() {
             return Err(Error::MissingOutputDir(dir));
         }
-        let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = target
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         let tmp = tempfile::Builder::new()
             .prefix(&format!(".{name}."))
             .suffix(".tmp")
@@ -50,12 +53,16 @@ impl AtomicFile {
         #[cfg(unix)]
         {
             use std::os::unix::fs::PermissionsExt;
-            file.set_permissions(std::fs::Permissions::from_mode(0o644)).map_err(|e| Error::io(self.temp.to_path_buf(), e))?;
+            file.set_permissions(std::fs::Permissions::from_mode(0o644))
+                .map_err(|e| Error::io(self.temp.to_path_buf(), e))?;
         }
-        file.sync_all().map_err(|e| Error::io(self.temp.to_path_buf(), e))?;
+        file.sync_all()
+            .map_err(|e| Error::io(self.temp.to_path_buf(), e))?;
         drop(file);
         let target = self.target;
-        self.temp.persist(&target).map_err(|e| Error::io(&target, e.error))?;
+        self.temp
+            .persist(&target)
+            .map_err(|e| Error::io(&target, e.error))?;
         Ok(())
     }
 }

@@ -110,12 +110,19 @@ impl Walk {
                 self.schemas.insert(header.id, (header.name, header.encoding));
             }
             Record::Channel(c) => {
-                self.channels.insert(c.id, (c.topic, c.schema_id, c.message_encoding));
+                self.channels
+                    .insert(c.id, (c.topic, c.schema_id, c.message_encoding));
             }
-            Record::Message { header, .. } => self.times.entry(header.channel_id).or_default().push(header.log_time),
+            Record::Message { header, .. } => self
+                .times
+                .entry(header.channel_id)
+                .or_default()
+                .push(header.log_time),
             Record::Attachment { .. } if !in_summary => self.attachments += 1,
             Record::Metadata(m) if !in_summary => self.metadata.push(m.name),
-            Record::Statistics(_) | Record::ChunkIndex(_) | Record::SummaryOffset(_) => self.has_summary = true,
+            Record::Statistics(_) | Record::ChunkIndex(_) | Record::SummaryOffset(_) => {
+                self.has_summary = true
+            }
             _ => {}
         }
     }
@@ -126,7 +133,10 @@ pub fn info(path: &Path) -> Result<McapInfo> {
     let data = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     let len = data.len();
     if len < 8 || &data[..8] != mcap::MAGIC {
-        return Err(Error::invalid(path, "not an MCAP file: expected the magic bytes \\x89MCAP0\\r\\n at offset 0"));
+        return Err(Error::invalid(
+            path,
+            "not an MCAP file: expected the magic bytes \\x89MCAP0\\r\\n at offset 0",
+        ));
     }
     let mut w = Walk::default();
     let mut pos = 8usize;
@@ -140,7 +150,13 @@ pub fn info(path: &Path) -> Result<McapInfo> {
             return Err(Error::invalid(path, format!("offset {pos}: expected the closing magic bytes after the Footer record, found {} other bytes", len - pos)));
         }
         if len - pos < 9 {
-            return Err(Error::invalid(path, format!("offset {pos}: file ends inside a record header ({} bytes left, 9 needed): truncated", len - pos)));
+            return Err(Error::invalid(
+                path,
+                format!(
+                    "offset {pos}: file ends inside a record header ({} bytes left, 9 needed): truncated",
+                    len - pos
+                ),
+            ));
         }
         let opcode = data[pos];
         let rlen = u64::from_le_bytes(data[pos + 1..pos + 9].try_into().unwrap());
@@ -157,18 +173,29 @@ pub fn info(path: &Path) -> Result<McapInfo> {
         }
         let body = &data[body_start..body_start + rlen as usize];
         let rec = mcap::parse_record(opcode, body).map_err(|e| {
-            Error::invalid(path, format!("offset {pos}: {} record (opcode 0x{opcode:02x}) does not parse: {e}", op_name(opcode)))
+            Error::invalid(
+                path,
+                format!(
+                    "offset {pos}: {} record (opcode 0x{opcode:02x}) does not parse: {e}",
+                    op_name(opcode)
+                ),
+            )
         })?;
         match rec {
             Record::Chunk { header, data: cdata } => {
                 w.info_chunks.count += 1;
                 w.info_chunks.compressed_bytes += header.compressed_size;
                 w.info_chunks.uncompressed_bytes += header.uncompressed_size;
-                *w.info_chunks.compression.entry(header.compression.clone()).or_insert(0) += 1;
+                *w.info_chunks
+                    .compression
+                    .entry(header.compression.clone())
+                    .or_insert(0) += 1;
                 let reader = mcap::read::ChunkReader::new(header, &cdata)
                     .map_err(|e| Error::invalid(path, format!("offset {pos}: Chunk record: {e}")))?;
                 for r in reader {
-                    let r = r.map_err(|e| Error::invalid(path, format!("offset {pos}: inside the Chunk record: {e}")))?;
+                    let r = r.map_err(|e| {
+                        Error::invalid(path, format!("offset {pos}: inside the Chunk record: {e}"))
+                    })?;
                     w.record(r, false);
                 }
             }
@@ -184,7 +211,8 @@ pub fn info(path: &Path) -> Result<McapInfo> {
         pos = body_start + rlen as usize;
     }
     if !footer {
-        w.warnings.push("no Footer record: the file was not closed (a reader must scan it linearly)".into());
+        w.warnings
+            .push("no Footer record: the file was not closed (a reader must scan it linearly)".into());
     }
     Ok(build(path, len as u64, w))
 }
@@ -202,7 +230,10 @@ fn build(path: &Path, file_bytes: u64, mut w: Walk) -> McapInfo {
         let (topic, schema_id, enc) = match w.channels.get(&id) {
             Some(c) => c.clone(),
             None => {
-                w.warnings.push(format!("{} messages reference channel {id}, which has no Channel record", times.len()));
+                w.warnings.push(format!(
+                    "{} messages reference channel {id}, which has no Channel record",
+                    times.len()
+                ));
                 (format!("(channel {id})"), 0, String::new())
             }
         };
@@ -222,7 +253,11 @@ fn build(path: &Path, file_bytes: u64, mut w: Walk) -> McapInfo {
             (0.0, 0.0, Vec::new())
         } else {
             let span = (last.unwrap() - first.unwrap()) as f64 / 1e9;
-            let rate = if span > 0.0 { periods.len() as f64 / span } else { 0.0 };
+            let rate = if span > 0.0 {
+                periods.len() as f64 / span
+            } else {
+                0.0
+            };
             let mut sorted = periods.clone();
             sorted.sort_unstable();
             let median = sorted[sorted.len() / 2];
@@ -230,7 +265,11 @@ fn build(path: &Path, file_bytes: u64, mut w: Walk) -> McapInfo {
                 times
                     .windows(2)
                     .filter(|p| p[1] - p[0] > 3 * median)
-                    .map(|p| Gap { start_ns: p[0], end_ns: p[1], seconds: (p[1] - p[0]) as f64 / 1e9 })
+                    .map(|p| Gap {
+                        start_ns: p[0],
+                        end_ns: p[1],
+                        seconds: (p[1] - p[0]) as f64 / 1e9,
+                    })
                     .collect()
             } else {
                 Vec::new()
@@ -279,27 +318,74 @@ impl McapInfo {
     pub fn to_text(&self) -> String {
         use std::fmt::Write;
         let mut s = String::new();
-        let _ = writeln!(s, "file:      {} ({} bytes)", self.path.display(), self.file_bytes);
-        let _ = writeln!(s, "profile:   {}", if self.profile.is_empty() { "(none)" } else { &self.profile });
+        let _ = writeln!(
+            s,
+            "file:      {} ({} bytes)",
+            self.path.display(),
+            self.file_bytes
+        );
+        let _ = writeln!(
+            s,
+            "profile:   {}",
+            if self.profile.is_empty() {
+                "(none)"
+            } else {
+                &self.profile
+            }
+        );
         let _ = writeln!(s, "library:   {}", self.library);
-        let _ = writeln!(s, "summary:   {}", if self.has_summary { "yes (indexed)" } else { "no (readers scan linearly)" });
+        let _ = writeln!(
+            s,
+            "summary:   {}",
+            if self.has_summary {
+                "yes (indexed)"
+            } else {
+                "no (readers scan linearly)"
+            }
+        );
         let _ = writeln!(s, "messages:  {}", self.message_count);
         if let (Some(a), Some(b)) = (self.start_ns, self.end_ns) {
             let _ = writeln!(s, "time:      {a} .. {b} ns ({:.3} s)", self.duration_s);
         }
         let c = &self.chunks;
         if c.count > 0 {
-            let comp: Vec<String> = c.compression.iter().map(|(k, v)| format!("{}: {v}", if k.is_empty() { "none" } else { k })).collect();
-            let ratio = if c.compressed_bytes > 0 { c.uncompressed_bytes as f64 / c.compressed_bytes as f64 } else { 0.0 };
-            let _ = writeln!(s, "chunks:    {} ({}), {} -> {} bytes, ratio {ratio:.2}", c.count, comp.join(", "), c.uncompressed_bytes, c.compressed_bytes);
+            let comp: Vec<String> = c
+                .compression
+                .iter()
+                .map(|(k, v)| format!("{}: {v}", if k.is_empty() { "none" } else { k }))
+                .collect();
+            let ratio = if c.compressed_bytes > 0 {
+                c.uncompressed_bytes as f64 / c.compressed_bytes as f64
+            } else {
+                0.0
+            };
+            let _ = writeln!(
+                s,
+                "chunks:    {} ({}), {} -> {} bytes, ratio {ratio:.2}",
+                c.count,
+                comp.join(", "),
+                c.uncompressed_bytes,
+                c.compressed_bytes
+            );
         } else {
             let _ = writeln!(s, "chunks:    none");
         }
         if self.attachments > 0 || !self.metadata.is_empty() {
-            let _ = writeln!(s, "attachments: {}, metadata: {}", self.attachments, self.metadata.join(", "));
+            let _ = writeln!(
+                s,
+                "attachments: {}, metadata: {}",
+                self.attachments,
+                self.metadata.join(", ")
+            );
         }
         let _ = writeln!(s, "topics:");
-        let w = self.topics.iter().map(|t| t.topic.len()).max().unwrap_or(5).max(5);
+        let w = self
+            .topics
+            .iter()
+            .map(|t| t.topic.len())
+            .max()
+            .unwrap_or(5)
+            .max(5);
         for t in &self.topics {
             let _ = writeln!(
                 s,
@@ -307,10 +393,22 @@ impl McapInfo {
                 t.topic,
                 t.count,
                 t.rate_hz,
-                if t.schema.is_empty() { "(no schema)" } else { &t.schema },
+                if t.schema.is_empty() {
+                    "(no schema)"
+                } else {
+                    &t.schema
+                },
                 t.schema_encoding,
                 t.message_encoding,
-                if t.gaps.is_empty() { String::new() } else { format!("  {} gaps > 3x median period (longest {:.3} s)", t.gaps.len(), t.gaps.iter().map(|g| g.seconds).fold(0.0, f64::max)) },
+                if t.gaps.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "  {} gaps > 3x median period (longest {:.3} s)",
+                        t.gaps.len(),
+                        t.gaps.iter().map(|g| g.seconds).fold(0.0, f64::max)
+                    )
+                },
             );
         }
         for warn in &self.warnings {

@@ -18,10 +18,16 @@ pub struct ReadFilter {
 
 impl ReadFilter {
     pub fn topic(t: &str) -> Self {
-        ReadFilter { topics: vec![t.to_string()], ..Default::default() }
+        ReadFilter {
+            topics: vec![t.to_string()],
+            ..Default::default()
+        }
     }
     pub fn topics<I: IntoIterator<Item = S>, S: Into<String>>(ts: I) -> Self {
-        ReadFilter { topics: ts.into_iter().map(Into::into).collect(), ..Default::default() }
+        ReadFilter {
+            topics: ts.into_iter().map(Into::into).collect(),
+            ..Default::default()
+        }
     }
     pub fn between(mut self, start: Option<u64>, end: Option<u64>) -> Self {
         self.start = start;
@@ -51,7 +57,11 @@ impl Message {
     }
     /// Name of the channel's schema (`""` when it has none).
     pub fn schema_name(&self) -> &str {
-        self.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("")
+        self.channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.as_str())
+            .unwrap_or("")
     }
 }
 
@@ -86,13 +96,24 @@ impl LogReader {
         // summary (some writers leave channels only inside the chunks).
         let indexed = match &summary {
             None => {
-                tracing::warn!("{}: no summary section; falling back to a linear scan", path.display());
+                tracing::warn!(
+                    "{}: no summary section; falling back to a linear scan",
+                    path.display()
+                );
                 false
             }
             Some(s) if s.chunk_indexes.is_empty() => false,
             Some(s) => {
-                let in_chunks = s.chunk_indexes.iter().all(|ci| ci.message_index_offsets.keys().all(|id| s.channels.contains_key(id)));
-                let in_stats = s.stats.as_ref().is_none_or(|st| st.channel_message_counts.keys().all(|id| s.channels.contains_key(id)));
+                let in_chunks = s.chunk_indexes.iter().all(|ci| {
+                    ci.message_index_offsets
+                        .keys()
+                        .all(|id| s.channels.contains_key(id))
+                });
+                let in_stats = s.stats.as_ref().is_none_or(|st| {
+                    st.channel_message_counts
+                        .keys()
+                        .all(|id| s.channels.contains_key(id))
+                });
                 let complete = !s.channels.is_empty() && in_chunks && in_stats;
                 if !complete {
                     tracing::warn!("{}: summary lacks Channel records for indexed messages; falling back to a linear scan", path.display());
@@ -100,7 +121,12 @@ impl LogReader {
                 complete
             }
         };
-        Ok(LogReader { path, mmap, summary, indexed })
+        Ok(LogReader {
+            path,
+            mmap,
+            summary,
+            indexed,
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -127,7 +153,12 @@ impl LogReader {
             Some(s) => s
                 .channels
                 .values()
-                .map(|c| (c.topic.clone(), c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default()))
+                .map(|c| {
+                    (
+                        c.topic.clone(),
+                        c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    )
+                })
                 .collect(),
             None => {
                 let mut set = BTreeSet::new();
@@ -179,8 +210,8 @@ impl LogReader {
                 if let Some(e) = filter.end {
                     opts = opts.ending_before(e);
                 }
-                let mut reader = IndexedReader::new_with_options(summary, opts)
-                    .map_err(|e| Error::mcap(&self.path, e))?;
+                let mut reader =
+                    IndexedReader::new_with_options(summary, opts).map_err(|e| Error::mcap(&self.path, e))?;
                 while let Some(ev) = reader.next_event() {
                     match ev.map_err(|e| Error::mcap(&self.path, e))? {
                         IndexedReadEvent::ReadChunkRequest { offset, length } => {
@@ -194,7 +225,10 @@ impl LogReader {
                         }
                         IndexedReadEvent::Message { header, data } => {
                             let channel = summary.channels.get(&header.channel_id).ok_or_else(|| {
-                                Error::invalid(&self.path, format!("message references unknown channel {}", header.channel_id))
+                                Error::invalid(
+                                    &self.path,
+                                    format!("message references unknown channel {}", header.channel_id),
+                                )
                             })?;
                             f(MessageRef {
                                 channel,
@@ -307,7 +341,11 @@ impl MessageRef<'_> {
         &self.channel.topic
     }
     pub fn schema_name(&self) -> &str {
-        self.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("")
+        self.channel
+            .schema
+            .as_ref()
+            .map(|s| s.name.as_str())
+            .unwrap_or("")
     }
     pub fn to_owned(&self) -> Message {
         Message {

@@ -21,7 +21,11 @@ pub struct WriterOptions {
 
 impl Default for WriterOptions {
     fn default() -> Self {
-        WriterOptions { chunk_size: 2 << 20, compression_level: 0, compression_threads: 0 }
+        WriterOptions {
+            chunk_size: 2 << 20,
+            compression_level: 0,
+            compression_threads: 0,
+        }
     }
 }
 
@@ -147,9 +151,16 @@ impl LogWriter {
     pub fn write_raw(&mut self, ch: ChannelId, log_time: u64, publish_time: u64, data: &[u8]) -> Result<()> {
         let seq = self.sequences.entry(ch.0).or_insert(0);
         *seq += 1;
-        let header = MessageHeader { channel_id: ch.0, sequence: *seq, log_time, publish_time };
+        let header = MessageHeader {
+            channel_id: ch.0,
+            sequence: *seq,
+            log_time,
+            publish_time,
+        };
         let path = self.path.clone();
-        self.inner().write_to_known_channel(&header, data).map_err(|e| Error::mcap(&path, e))?;
+        self.inner()
+            .write_to_known_channel(&header, data)
+            .map_err(|e| Error::mcap(&path, e))?;
         *self.counts.entry(ch.0).or_insert(0) += 1;
         Ok(())
     }
@@ -158,7 +169,10 @@ impl LogWriter {
     pub fn metadata(&mut self, name: &str, entries: BTreeMap<String, String>) -> Result<()> {
         let path = self.path.clone();
         self.inner()
-            .write_metadata(&Metadata { name: name.to_string(), metadata: entries })
+            .write_metadata(&Metadata {
+                name: name.to_string(),
+                metadata: entries,
+            })
             .map_err(|e| Error::mcap(&path, e))
     }
 

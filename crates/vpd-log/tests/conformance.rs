@@ -6,7 +6,8 @@ use vpd_log::{LogReader, ReadFilter};
 
 #[test]
 fn ten_messages_in_every_layout() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/external/mcap/conformance/TenMessages");
+    let dir =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/external/mcap/conformance/TenMessages");
     let mut files: Vec<_> = std::fs::read_dir(&dir)
         .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
         .map(|e| e.unwrap().path())
@@ -23,9 +24,18 @@ fn ten_messages_in_every_layout() {
         } else {
             linear += 1;
         }
-        let mut msgs: Vec<(u64, Vec<u8>)> = r.messages(&ReadFilter::default()).unwrap().into_iter().map(|m| (m.log_time, m.data)).collect();
+        let mut msgs: Vec<(u64, Vec<u8>)> = r
+            .messages(&ReadFilter::default())
+            .unwrap()
+            .into_iter()
+            .map(|m| (m.log_time, m.data))
+            .collect();
         if r.is_indexed() {
-            assert!(msgs.windows(2).all(|w| w[0].0 <= w[1].0), "indexed reads come in log-time order: {}", f.display());
+            assert!(
+                msgs.windows(2).all(|w| w[0].0 <= w[1].0),
+                "indexed reads come in log-time order: {}",
+                f.display()
+            );
         }
         // A linear scan yields file order, which these files do not keep sorted.
         msgs.sort();
@@ -36,8 +46,13 @@ fn ten_messages_in_every_layout() {
         }
         // A time window through whichever path applies.
         let first = reference.as_ref().unwrap()[0].0;
-        let some = r.messages(&ReadFilter::default().between(Some(first + 1), None)).unwrap();
+        let some = r
+            .messages(&ReadFilter::default().between(Some(first + 1), None))
+            .unwrap();
         assert!(some.len() < 10, "{}", f.display());
     }
-    assert!(indexed > 0 && linear > 0, "both read paths exercised ({indexed} indexed, {linear} linear)");
+    assert!(
+        indexed > 0 && linear > 0,
+        "both read paths exercised ({indexed} indexed, {linear} linear)"
+    );
 }

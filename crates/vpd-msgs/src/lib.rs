@@ -89,9 +89,9 @@ fn all_files() -> &'static HashMap<String, FileDescriptorProto> {
 pub fn schema_descriptor(full_name: &str) -> Option<Vec<u8>> {
     let files = all_files();
     let (pkg, msg) = full_name.rsplit_once('.')?;
-    let root = files.values().find(|f| {
-        f.package() == pkg && f.message_type.iter().any(|m| m.name() == msg)
-    })?;
+    let root = files
+        .values()
+        .find(|f| f.package() == pkg && f.message_type.iter().any(|m| m.name() == msg))?;
     // Depth-first, dependencies before dependants, each file once.
     fn visit<'a>(
         f: &'a FileDescriptorProto,
@@ -116,7 +116,10 @@ pub fn schema_descriptor(full_name: &str) -> Option<Vec<u8>> {
 
 /// Nanoseconds since the epoch as a protobuf timestamp.
 pub fn timestamp(ns: u64) -> Timestamp {
-    Timestamp { seconds: (ns / 1_000_000_000) as i64, nanos: (ns % 1_000_000_000) as i32 }
+    Timestamp {
+        seconds: (ns / 1_000_000_000) as i64,
+        nanos: (ns % 1_000_000_000) as i32,
+    }
 }
 
 /// A protobuf timestamp as nanoseconds since the epoch (0 for negative times).

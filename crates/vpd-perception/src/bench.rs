@@ -13,8 +13,11 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 /// The paper's Table VI (Det + Seg + Pose, RTX 2080 Ti): name, parameters (M), MACs (G), FPS.
-pub const PAPER_TABLE_VI: [(&str, f64, f64, f64); 3] =
-    [("MTUNet_2x", 83.31, 50.55, 23.28), ("MTUNet_1x", 25.50, 13.69, 40.77), ("MTMResUNet", 26.56, 16.95, 27.30)];
+pub const PAPER_TABLE_VI: [(&str, f64, f64, f64); 3] = [
+    ("MTUNet_2x", 83.31, 50.55, 23.28),
+    ("MTUNet_1x", 25.50, 13.69, 40.77),
+    ("MTMResUNet", 26.56, 16.95, 27.30),
+];
 
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ModelBench {
@@ -103,7 +106,10 @@ pub fn log_frames(path: &std::path::Path, n: usize) -> Result<Vec<Vec<u8>>> {
         },
     )?;
     if v.is_empty() {
-        return Err(Error::Input { path: path.to_path_buf(), message: "no /camera/front frames".into() });
+        return Err(Error::Input {
+            path: path.to_path_buf(),
+            message: "no /camera/front frames".into(),
+        });
     }
     Ok(v)
 }
@@ -146,14 +152,24 @@ pub fn synthetic_frames(n: usize) -> Vec<Vec<u8>> {
 /// fp32 GFLOP/s of a 1024^3 matrix multiply through ONNX Runtime.
 pub fn matmul_gflops(threads: usize) -> Result<f64> {
     let bytes = include_bytes!("../tests/fixtures/matmul.onnx");
-    let mut s = open_session(bytes, &SessionOptions { intra_threads: threads, optimization: 3 })?;
+    let mut s = open_session(
+        bytes,
+        &SessionOptions {
+            intra_threads: threads,
+            optimization: 3,
+        },
+    )?;
     let n = 1024usize;
     let a: Vec<f32> = (0..n * n).map(|i| ((i % 97) as f32) * 0.01).collect();
     let run = |s: &mut ort::session::Session| -> Result<f64> {
-        let ta = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice())).map_err(Error::runtime)?;
-        let tb = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice())).map_err(Error::runtime)?;
+        let ta = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice()))
+            .map_err(Error::runtime)?;
+        let tb = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice()))
+            .map_err(Error::runtime)?;
         let t = Instant::now();
-        let out = s.run(ort::inputs!["a" => ta, "b" => tb]).map_err(Error::runtime)?;
+        let out = s
+            .run(ort::inputs!["a" => ta, "b" => tb])
+            .map_err(Error::runtime)?;
         let el = t.elapsed().as_secs_f64();
         drop(out);
         Ok(el)
@@ -190,7 +206,13 @@ fn measure_plan(
     batch: usize,
     seconds: f64,
 ) -> Result<Measured> {
-    let (model, extra) = plan.load(path, &SessionOptions { intra_threads: 0, optimization: 3 })?;
+    let (model, extra) = plan.load(
+        path,
+        &SessionOptions {
+            intra_threads: 0,
+            optimization: 3,
+        },
+    )?;
     measure_sessions(model, extra, frames, batch, seconds)
 }
 
@@ -253,9 +275,7 @@ fn measure_sessions(
 }
 
 pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport> {
-    let cores = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
+    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let plan = Parallelism::for_this_machine(opts.threads, 0);
     let threads = plan.sessions * plan.threads_per_session;
     log("matmul roofline");
@@ -270,7 +290,11 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
     let masks: Vec<Vec<u8>> = (0..64)
         .map(|i| {
             let mut m = vec![0u8; INPUT_SIZE * INPUT_SIZE];
-            let road = Road { offset_m: 0.3 * (i as f64 * 0.4).sin(), curvature: 0.03 * (i as f64 * 0.1).sin(), ..Default::default() };
+            let road = Road {
+                offset_m: 0.3 * (i as f64 * 0.4).sin(),
+                curvature: 0.03 * (i as f64 * 0.1).sin(),
+                ..Default::default()
+            };
             render_mask(&geom.camera, &road, &mut m);
             m
         })
@@ -332,17 +356,36 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
     let scaling = match (opts.scaling, opts.models.iter().find(|m| m.1.exists())) {
         (true, Some((name, path, _))) => {
             let mut fps = [0.0; 3];
-            let one = SessionOptions { intra_threads: 1, optimization: 3 };
+            let one = SessionOptions {
+                intra_threads: 1,
+                optimization: 3,
+            };
             for (i, t) in [1usize, 2].into_iter().enumerate() {
                 log(&format!("{name}: {t} thread(s)"));
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(Error::runtime)?;
-                let model = Model::load(path, &SessionOptions { intra_threads: t, optimization: 3 })?;
-                fps[i] = pool.install(|| measure(model, &frames, 1, opts.seconds))?.fps_best;
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .map_err(Error::runtime)?;
+                let model = Model::load(
+                    path,
+                    &SessionOptions {
+                        intra_threads: t,
+                        optimization: 3,
+                    },
+                )?;
+                fps[i] = pool
+                    .install(|| measure(model, &frames, 1, opts.seconds))?
+                    .fps_best;
             }
             log(&format!("{name}: 2 sessions of 1 thread"));
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().map_err(Error::runtime)?;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(2)
+                .build()
+                .map_err(Error::runtime)?;
             let (a, b) = (Model::load(path, &one)?, Model::load(path, &one)?);
-            fps[2] = pool.install(|| measure_sessions(a, vec![b], &frames, 1, opts.seconds))?.fps_best;
+            fps[2] = pool
+                .install(|| measure_sessions(a, vec![b], &frames, 1, opts.seconds))?
+                .fps_best;
             Some(Scaling {
                 model: name.clone(),
                 fps_1_thread: fps[0],
@@ -368,15 +411,26 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
 
 /// `vpd.macs` from the model's metadata (written by training/export.py).
 fn macs_of(path: &std::path::Path) -> Option<f64> {
-    let m = Model::load(path, &SessionOptions { intra_threads: 1, optimization: 0 }).ok()?;
+    let m = Model::load(
+        path,
+        &SessionOptions {
+            intra_threads: 1,
+            optimization: 0,
+        },
+    )
+    .ok()?;
     m.metadata("vpd.macs").and_then(|v| v.trim().parse().ok())
 }
 
 /// CPU time of this process (user + system, all threads), seconds; 0 where /proc is missing.
 fn cpu_seconds() -> f64 {
-    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
     // Fields after the command name (which may hold spaces) start at ") ".
-    let Some(rest) = stat.rsplit_once(") ").map(|r| r.1) else { return 0.0 };
+    let Some(rest) = stat.rsplit_once(") ").map(|r| r.1) else {
+        return 0.0;
+    };
     let f: Vec<&str> = rest.split_whitespace().collect();
     // utime and stime are fields 14 and 15 of stat(5), 12 and 13 after the name.
     let ticks: f64 = f.get(11).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0)

@@ -29,13 +29,22 @@ pub struct Camera {
 impl Camera {
     /// From intrinsics and the camera's pose on the car. Fails when the camera does not see the road
     /// plane (the homography is singular).
-    pub fn new(width: u32, height: u32, k: [f64; 4], r: Matrix3<f64>, t: Vector3<f64>) -> Result<Camera, String> {
+    pub fn new(
+        width: u32,
+        height: u32,
+        k: [f64; 4],
+        r: Matrix3<f64>,
+        t: Vector3<f64>,
+    ) -> Result<Camera, String> {
         let [fx, fy, cx, cy] = k;
         if !(fx > 0.0 && fy > 0.0) {
             return Err(format!("focal lengths fx={fx}, fy={fy}: expected positive"));
         }
         if t.z <= 0.0 {
-            return Err(format!("camera height {} m above base_link: expected positive", t.z));
+            return Err(format!(
+                "camera height {} m above base_link: expected positive",
+                t.z
+            ));
         }
         let kmat = Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0);
         let rt = r.transpose();
@@ -46,9 +55,21 @@ impl Camera {
         m.set_column(1, &(rt * Vector3::y()));
         m.set_column(2, &(rt * Vector3::new(0.0, 0.0, -t.z)));
         let ground_to_image = kmat * m;
-        let image_to_ground =
-            ground_to_image.try_inverse().ok_or_else(|| "camera does not see the road plane".to_string())?;
-        Ok(Camera { width, height, fx, fy, cx, cy, r, t, ground_to_image, image_to_ground })
+        let image_to_ground = ground_to_image
+            .try_inverse()
+            .ok_or_else(|| "camera does not see the road plane".to_string())?;
+        Ok(Camera {
+            width,
+            height,
+            fx,
+            fy,
+            cx,
+            cy,
+            r,
+            t,
+            ground_to_image,
+            image_to_ground,
+        })
     }
 
     /// Rotation of an optical frame pitched down by `pitch` rad (positive = nose down) on base_link
@@ -64,10 +85,16 @@ impl Camera {
     /// height 0 is rejected, so callers pass the one found in /tf).
     pub fn from_msgs(calib: &CameraCalibration, tf: &FrameTransform) -> Result<Camera, String> {
         if calib.width == 0 || calib.height == 0 {
-            return Err(format!("calibration image size {}x{}: expected the camera frames' size", calib.width, calib.height));
+            return Err(format!(
+                "calibration image size {}x{}: expected the camera frames' size",
+                calib.width, calib.height
+            ));
         }
         if calib.k.len() != 9 {
-            return Err(format!("calibration K has {} values, expected 9 (3x3 row-major)", calib.k.len()));
+            return Err(format!(
+                "calibration K has {} values, expected 9 (3x3 row-major)",
+                calib.k.len()
+            ));
         }
         let k = [calib.k[0], calib.k[4], calib.k[2], calib.k[5]];
         let tr = tf.translation.unwrap_or_default();
@@ -81,8 +108,14 @@ impl Camera {
     /// horizontal field of view, 1.2 m high, pitched 5 deg down, 1.5 m ahead of base_link).
     pub fn default_front() -> Camera {
         let f = 114.0 / (30f64.to_radians()).tan();
-        Camera::new(228, 228, [f, f, 113.5, 113.5], Self::optical_rotation(5f64.to_radians()), Vector3::new(1.5, 0.0, 1.2))
-            .expect("valid default camera")
+        Camera::new(
+            228,
+            228,
+            [f, f, 113.5, 113.5],
+            Self::optical_rotation(5f64.to_radians()),
+            Vector3::new(1.5, 0.0, 1.2),
+        )
+        .expect("valid default camera")
     }
 
     /// The same camera for an image resized from width x height to `w` x `h` (pixel centres at
@@ -93,7 +126,12 @@ impl Camera {
         }
         let sx = w as f64 / self.width as f64;
         let sy = h as f64 / self.height as f64;
-        let k = [self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5];
+        let k = [
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+        ];
         Camera::new(w, h, k, self.r, self.t).expect("scaling keeps a valid camera")
     }
 
@@ -148,12 +186,28 @@ mod tests {
             ..Default::default()
         };
         let tf = FrameTransform {
-            translation: Some(vpd_msgs::foxglove::Vector3 { x: 1.0, y: 0.0, z: 1.3 }),
-            rotation: Some(vpd_msgs::foxglove::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+            translation: Some(vpd_msgs::foxglove::Vector3 {
+                x: 1.0,
+                y: 0.0,
+                z: 1.3,
+            }),
+            rotation: Some(vpd_msgs::foxglove::Quaternion {
+                x: q.i,
+                y: q.j,
+                z: q.k,
+                w: q.w,
+            }),
             ..Default::default()
         };
         let a = Camera::from_msgs(&calib, &tf).unwrap();
-        let b = Camera::new(228, 228, [200.0, 200.0, 113.5, 113.5], r, Vector3::new(1.0, 0.0, 1.3)).unwrap();
+        let b = Camera::new(
+            228,
+            228,
+            [200.0, 200.0, 113.5, 113.5],
+            r,
+            Vector3::new(1.0, 0.0, 1.3),
+        )
+        .unwrap();
         let (ua, va) = a.ground_to_image(8.0, -1.0).unwrap();
         let (ub, vb) = b.ground_to_image(8.0, -1.0).unwrap();
         assert!((ua - ub).abs() < 1e-9 && (va - vb).abs() < 1e-9);

@@ -99,7 +99,12 @@ impl Dbscan {
                 self.labels[q as usize] = c;
                 self.region(q);
                 if self.neighbours.len() >= self.params.min_pts {
-                    let Dbscan { stack, neighbours, labels, .. } = self;
+                    let Dbscan {
+                        stack,
+                        neighbours,
+                        labels,
+                        ..
+                    } = self;
                     stack.extend(neighbours.iter().copied().filter(|&n| labels[n as usize] < 0));
                 }
             }
@@ -161,7 +166,11 @@ mod tests {
         let l1 = d.label((3 * w + 5) as u32);
         let l2 = d.label((3 * w + 40) as u32);
         assert_ne!(l1, l2);
-        assert_eq!(d.label((39 * w + 40) as u32), l2, "the gap does not split the line");
+        assert_eq!(
+            d.label((39 * w + 40) as u32),
+            l2,
+            "the gap does not split the line"
+        );
         assert_eq!(d.label((10 * w + 25) as u32), NOISE);
         d.clear(&fg);
         assert_eq!(d.run(&[]), 0);

@@ -28,7 +28,11 @@ pub struct DetectParams {
 
 impl Default for DetectParams {
     fn default() -> Self {
-        DetectParams { score_threshold: 0.25, nms_iou: 0.45, azimuth_margin_rad: 1f64.to_radians() }
+        DetectParams {
+            score_threshold: 0.25,
+            nms_iou: 0.45,
+            azimuth_margin_rad: 1f64.to_radians(),
+        }
     }
 }
 
@@ -58,7 +62,14 @@ pub fn decode(det: &[f32], conv: &ModelConventions, p: &DetectParams, out: &mut 
             let cy = (gy + sigmoid(ch(1, cell))) * stride;
             let w = aw * (ch(2, cell) as f64).min(10.0).exp();
             let h = ah * (ch(3, cell) as f64).min(10.0).exp();
-            out.push(Detection { x: cx - w / 2.0, y: cy - h / 2.0, w, h, score, class_id: 0 });
+            out.push(Detection {
+                x: cx - w / 2.0,
+                y: cy - h / 2.0,
+                w,
+                h,
+                score,
+                class_id: 0,
+            });
         }
     }
     nms(out, p.nms_iou);
@@ -91,7 +102,12 @@ pub fn nms(boxes: &mut Vec<Detection>, iou_max: f64) {
 /// For each box (best first), the radar target whose azimuth falls within the box's horizontal
 /// extent (plus a margin) closest to its centre; each target is used once. Returns indices into
 /// `targets`. `camera` is the 228 x 228 model camera; its yaw on the car is taken as the radar's.
-pub fn associate(boxes: &[Detection], camera: &Camera, targets: &[RadarTarget], p: &DetectParams) -> Vec<Option<usize>> {
+pub fn associate(
+    boxes: &[Detection],
+    camera: &Camera,
+    targets: &[RadarTarget],
+    p: &DetectParams,
+) -> Vec<Option<usize>> {
     let az = |u: f64| ((camera.cx - u) / camera.fx).atan();
     let mut used = vec![false; targets.len()];
     boxes
@@ -102,9 +118,15 @@ pub fn associate(boxes: &[Detection], camera: &Camera, targets: &[RadarTarget], 
                 .iter()
                 .enumerate()
                 .filter(|(i, t)| {
-                    !used[*i] && t.azimuth_rad <= left + p.azimuth_margin_rad && t.azimuth_rad >= right - p.azimuth_margin_rad
+                    !used[*i]
+                        && t.azimuth_rad <= left + p.azimuth_margin_rad
+                        && t.azimuth_rad >= right - p.azimuth_margin_rad
                 })
-                .min_by(|(_, a), (_, b)| (a.azimuth_rad - centre).abs().total_cmp(&(b.azimuth_rad - centre).abs()))
+                .min_by(|(_, a), (_, b)| {
+                    (a.azimuth_rad - centre)
+                        .abs()
+                        .total_cmp(&(b.azimuth_rad - centre).abs())
+                })
                 .map(|(i, _)| i);
             if let Some(i) = best {
                 used[i] = true;
@@ -164,10 +186,28 @@ mod tests {
     #[test]
     fn radar_by_azimuth() {
         let cam = Camera::default_front();
-        let b = Detection { x: 100.0, y: 100.0, w: 28.0, h: 20.0, score: 0.9, class_id: 0 };
-        let t = |id, az: f64| RadarTarget { id, range_m: 30.0, azimuth_rad: az, ..Default::default() };
+        let b = Detection {
+            x: 100.0,
+            y: 100.0,
+            w: 28.0,
+            h: 20.0,
+            score: 0.9,
+            class_id: 0,
+        };
+        let t = |id, az: f64| RadarTarget {
+            id,
+            range_m: 30.0,
+            azimuth_rad: az,
+            ..Default::default()
+        };
         let targets = [t(1, 0.3), t(2, 0.01), t(3, -0.3)];
-        assert_eq!(associate(&[b], &cam, &targets, &DetectParams::default()), vec![Some(1)]);
-        assert_eq!(associate(&[b], &cam, &targets[..1], &DetectParams::default()), vec![None]);
+        assert_eq!(
+            associate(&[b], &cam, &targets, &DetectParams::default()),
+            vec![Some(1)]
+        );
+        assert_eq!(
+            associate(&[b], &cam, &targets[..1], &DetectParams::default()),
+            vec![None]
+        );
     }
 }

@@ -130,7 +130,8 @@ impl Engine {
             while j < m {
                 let b = self.batch.min(m - j);
                 let t = Instant::now();
-                self.model.run(&self.input[j * FRAME..(j + b) * FRAME], b, &mut self.batch_out)?;
+                self.model
+                    .run(&self.input[j * FRAME..(j + b) * FRAME], b, &mut self.batch_out)?;
                 let per = t.elapsed().as_secs_f64() * 1e3 / b as f64;
                 infer_ms[j..j + b].fill(per);
                 append(&mut self.all, &self.batch_out);
@@ -142,7 +143,9 @@ impl Engine {
             let part = m.div_ceil(k).max(1);
             let batch = self.batch;
             let input = &self.input[..m * FRAME];
-            let mut sessions: Vec<&mut Model> = std::iter::once(&mut self.model).chain(self.extra.iter_mut()).collect();
+            let mut sessions: Vec<&mut Model> = std::iter::once(&mut self.model)
+                .chain(self.extra.iter_mut())
+                .collect();
             let parts: Vec<Result<(Outputs, Vec<f64>)>> = sessions
                 .par_iter_mut()
                 .enumerate()
@@ -211,7 +214,11 @@ impl Engine {
                     }
                     let mut boxes = Vec::new();
                     detect::decode(all.det(k), &conv, &detect, &mut boxes);
-                    let mask_png = if encode { mask_png(logits, conv.lane_threshold) } else { Vec::new() };
+                    let mask_png = if encode {
+                        mask_png(logits, conv.lane_threshold)
+                    } else {
+                        Vec::new()
+                    };
                     FrameOut {
                         info: FrameInfo { width: 0, height: 0 },
                         lanes,
@@ -255,7 +262,10 @@ fn append(all: &mut Outputs, b: &Outputs) {
 /// The thresholded mask as an 8-bit grey PNG (0 / 255).
 fn mask_png(logits: &[f32], threshold: f32) -> Vec<u8> {
     use image::ImageEncoder;
-    let mask: Vec<u8> = logits.iter().map(|&l| if l > threshold { 255 } else { 0 }).collect();
+    let mask: Vec<u8> = logits
+        .iter()
+        .map(|&l| if l > threshold { 255 } else { 0 })
+        .collect();
     debug_assert_eq!(mask.len(), PIXELS);
     let mut png = Vec::new();
     let enc = image::codecs::png::PngEncoder::new_with_quality(
@@ -263,7 +273,12 @@ fn mask_png(logits: &[f32], threshold: f32) -> Vec<u8> {
         image::codecs::png::CompressionType::Fast,
         image::codecs::png::FilterType::NoFilter,
     );
-    enc.write_image(&mask, INPUT_SIZE as u32, INPUT_SIZE as u32, image::ExtendedColorType::L8)
-        .expect("encoding a PNG into memory does not fail");
+    enc.write_image(
+        &mask,
+        INPUT_SIZE as u32,
+        INPUT_SIZE as u32,
+        image::ExtendedColorType::L8,
+    )
+    .expect("encoding a PNG into memory does not fail");
     png
 }

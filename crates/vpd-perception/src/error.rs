@@ -19,7 +19,12 @@ pub enum Error {
     #[error("ONNX Runtime: {0}")]
     Runtime(String),
     #[error("{path}: frame {frame} (log_time {log_time}): {message}")]
-    Frame { path: PathBuf, frame: usize, log_time: u64, message: String },
+    Frame {
+        path: PathBuf,
+        frame: usize,
+        log_time: u64,
+        message: String,
+    },
     #[error("{path}: {message}")]
     Input { path: PathBuf, message: String },
     #[error(transparent)]

@@ -130,7 +130,14 @@ impl LaneGeometry {
             }
         }
         let (car_x, car_y) = (-cam.t.x, -cam.t.y);
-        LaneGeometry { camera: cam, params, bev, car_x, car_y, camera_source_size: (camera.width, camera.height) }
+        LaneGeometry {
+            camera: cam,
+            params,
+            bev,
+            car_x,
+            car_y,
+            camera_source_size: (camera.width, camera.height),
+        }
     }
 
     /// Whether a mask pixel sees the road within the used BEV range.
@@ -185,18 +192,34 @@ impl LaneScratch {
 }
 
 /// Post-processes one frame's lane logits (228 x 228) thresholded at `threshold`.
-pub fn process_logits(geom: &LaneGeometry, s: &mut LaneScratch, logits: &[f32], threshold: f32) -> FrameLanes {
+pub fn process_logits(
+    geom: &LaneGeometry,
+    s: &mut LaneScratch,
+    logits: &[f32],
+    threshold: f32,
+) -> FrameLanes {
     s.fg.clear();
     // Only pixels inside the BEV range are clustered: near the horizon the two lines converge,
     // and a blobby mask there joins them into one cluster.
-    s.fg.extend(logits.iter().enumerate().filter(|(i, &l)| l > threshold && geom.in_range(*i)).map(|(i, _)| i as u32));
+    s.fg.extend(
+        logits
+            .iter()
+            .enumerate()
+            .filter(|(i, &l)| l > threshold && geom.in_range(*i))
+            .map(|(i, _)| i as u32),
+    );
     process_fg(geom, s)
 }
 
 /// Post-processes a binary mask (228 x 228, nonzero = lane).
 pub fn process_mask(geom: &LaneGeometry, s: &mut LaneScratch, mask: &[u8]) -> FrameLanes {
     s.fg.clear();
-    s.fg.extend(mask.iter().enumerate().filter(|(i, &m)| m != 0 && geom.in_range(*i)).map(|(i, _)| i as u32));
+    s.fg.extend(
+        mask.iter()
+            .enumerate()
+            .filter(|(i, &m)| m != 0 && geom.in_range(*i))
+            .map(|(i, _)| i as u32),
+    );
     process_fg(geom, s)
 }
 
@@ -205,7 +228,14 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
     let t0 = Instant::now();
     let n_clusters = s.dbscan.run(&s.fg);
     s.stats.clear();
-    s.stats.resize(n_clusters, ClusterStats { x_min: f64::INFINITY, x_max: f64::NEG_INFINITY, ..Default::default() });
+    s.stats.resize(
+        n_clusters,
+        ClusterStats {
+            x_min: f64::INFINITY,
+            x_max: f64::NEG_INFINITY,
+            ..Default::default()
+        },
+    );
     s.pts.clear();
     for &i in &s.fg {
         let l = s.dbscan.label(i);
@@ -225,7 +255,10 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
         }
     }
     s.dbscan.clear(&s.fg);
-    let mut out = FrameLanes { clusters: n_clusters as u32, ..Default::default() };
+    let mut out = FrameLanes {
+        clusters: n_clusters as u32,
+        ..Default::default()
+    };
     // Each cluster's lateral position extrapolated to x = 0 along its own straight-line fit.
     for c in s.stats.iter_mut() {
         if c.n < p.min_cluster_pixels {
@@ -235,7 +268,11 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
         let n = c.n as f64;
         let (mx, my) = (c.sx / n, c.sy / n);
         let var = c.sxx / n - mx * mx;
-        let slope = if c.x_max - c.x_min > 1.5 && var > 1e-9 { (c.sxy / n - mx * my) / var } else { 0.0 };
+        let slope = if c.x_max - c.x_min > 1.5 && var > 1e-9 {
+            (c.sxy / n - mx * my) / var
+        } else {
+            0.0
+        };
         c.y0 = my - slope * mx;
     }
     // Seeds: the nearest line on either side among the clusters that start close to the car.
@@ -286,7 +323,12 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
             }
             for side in [1u8, 2] {
                 s.resid.clear();
-                s.resid.extend(s.pts.iter().filter(|q| q.0 as usize == k).map(|&(_, x, y)| (y - fit.y(side, x)).abs()));
+                s.resid.extend(
+                    s.pts
+                        .iter()
+                        .filter(|q| q.0 as usize == k)
+                        .map(|&(_, x, y)| (y - fit.y(side, x)).abs()),
+                );
                 if s.resid.is_empty() {
                     break;
                 }
@@ -313,14 +355,22 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
     // curvature) is therefore read from a second fit of the near points only, when there are
     // enough of them on both sides; the curvature 10 m ahead from the fit of all points.
     let near = fit_parallel(&s.pts, &s.stats, p.ridge, p.near_fit_m)
-        .filter(|f| f.n[0] >= p.min_cluster_pixels as u32 && f.n[1] >= p.min_cluster_pixels as u32 && f.x_max[0].min(f.x_max[1]) - f.x_min[0].max(f.x_min[1]) > 3.0)
+        .filter(|f| {
+            f.n[0] >= p.min_cluster_pixels as u32
+                && f.n[1] >= p.min_cluster_pixels as u32
+                && f.x_max[0].min(f.x_max[1]) - f.x_min[0].max(f.x_min[1]) > 3.0
+        })
         .unwrap_or(fit);
-    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (near.eval(1, xc), near.eval(2, xc)) else { return out };
+    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (near.eval(1, xc), near.eval(2, xc)) else {
+        return out;
+    };
     if yl - yr <= 0.5 {
         // The two "lines" crossed: not a lane.
         return out;
     }
-    let (Some((_, _, kl10)), Some((_, _, kr10))) = (fit.eval(1, xc + 10.0), fit.eval(2, xc + 10.0)) else { return out };
+    let (Some((_, _, kl10)), Some((_, _, kr10))) = (fit.eval(1, xc + 10.0), fit.eval(2, xc + 10.0)) else {
+        return out;
+    };
     out.valid = true;
     out.left = fit.line(1);
     out.right = fit.line(2);
@@ -395,7 +445,12 @@ impl ParallelFit {
 
 /// Least squares over the points of the clusters assigned to a side; normal equations of the five
 /// unknowns (F_left, F_right, D, a, e), accumulated without storing the design matrix.
-fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64, x_lim: f64) -> Option<ParallelFit> {
+fn fit_parallel(
+    pts: &[(u32, f64, f64)],
+    stats: &[ClusterStats],
+    ridge: f64,
+    x_lim: f64,
+) -> Option<ParallelFit> {
     let mut m = Matrix5::<f64>::zeros();
     let mut b = Vector5::<f64>::zeros();
     let mut n = [0u32; 2];
@@ -435,7 +490,15 @@ fn fit_parallel(pts: &[(u32, f64, f64)], stats: &[ClusterStats], ridge: f64, x_l
     m[(3, 3)] += ridge * 1e2;
     m[(4, 4)] += ridge * 1e9;
     let c = m.cholesky()?.solve(&b);
-    Some(ParallelFit { f: [c[0], c[1]], d: c[2], a: c[3], e: c[4], n, x_min, x_max })
+    Some(ParallelFit {
+        f: [c[0], c[1]],
+        d: c[2],
+        a: c[3],
+        e: c[4],
+        n,
+        x_min,
+        x_max,
+    })
 }
 
 /// The 8-frame average of offset and curvatures over the last valid frames, in frame order.
@@ -448,7 +511,11 @@ pub struct LaneAverager {
 
 impl LaneAverager {
     pub fn new(len: usize) -> LaneAverager {
-        LaneAverager { len: len.max(1), ring: Vec::with_capacity(len.max(1)), next: 0 }
+        LaneAverager {
+            len: len.max(1),
+            ring: Vec::with_capacity(len.max(1)),
+            next: 0,
+        }
     }
 
     /// Adds a frame (ignored when invalid) and returns the average [offset, curvature_0,
@@ -502,17 +569,34 @@ mod tests {
         let f = run(&Road::default());
         assert!(f.valid, "{f:?}");
         assert!(f.offset_m.abs() < 0.05, "{f:?}");
-        assert!(f.curvature_0.abs() < 0.002 && f.curvature_10.abs() < 0.002, "{f:?}");
+        assert!(
+            f.curvature_0.abs() < 0.002 && f.curvature_10.abs() < 0.002,
+            "{f:?}"
+        );
         assert!((f.lane_width_m - 4.0).abs() < 0.1, "{f:?}");
         assert!(f.heading_lines_rad.abs() < 0.01, "{f:?}");
     }
 
     #[test]
     fn recovers_offset_heading_curvature() {
-        for &(off, hd, k) in &[(0.5, 0.0, 0.0), (-0.7, 0.02, 0.01), (0.3, -0.03, -0.033), (0.0, 0.0, 0.05), (-0.4, 0.01, -0.05)] {
-            let road = Road { offset_m: off, heading_rad: hd, curvature: k, ..Default::default() };
+        for &(off, hd, k) in &[
+            (0.5, 0.0, 0.0),
+            (-0.7, 0.02, 0.01),
+            (0.3, -0.03, -0.033),
+            (0.0, 0.0, 0.05),
+            (-0.4, 0.01, -0.05),
+        ] {
+            let road = Road {
+                offset_m: off,
+                heading_rad: hd,
+                curvature: k,
+                ..Default::default()
+            };
             let f = run(&road);
-            eprintln!("{off} {hd} {k}: offset {:.3} k0 {:.4} k10 {:.4} heading {:.4} width {:.2}", f.offset_m, f.curvature_0, f.curvature_10, f.heading_lines_rad, f.lane_width_m);
+            eprintln!(
+                "{off} {hd} {k}: offset {:.3} k0 {:.4} k10 {:.4} heading {:.4} width {:.2}",
+                f.offset_m, f.curvature_0, f.curvature_10, f.heading_lines_rad, f.lane_width_m
+            );
             assert!(f.valid, "{road:?} {f:?}");
             assert!((f.offset_m - off).abs() < 0.05, "offset {road:?} {f:?}");
             assert!((f.curvature_0 - k).abs() < 0.002, "curvature {road:?} {f:?}");
@@ -540,7 +624,11 @@ mod tests {
         let mut a = LaneAverager::new(8);
         assert!(a.push(&FrameLanes::default()).is_none());
         for i in 0..10 {
-            let f = FrameLanes { valid: true, offset_m: i as f64, ..Default::default() };
+            let f = FrameLanes {
+                valid: true,
+                offset_m: i as f64,
+                ..Default::default()
+            };
             let m = a.push(&f).unwrap();
             let lo = (i as f64 - 7.0).max(0.0);
             assert!((m[0] - (lo + i as f64) / 2.0).abs() < 1e-12);

@@ -12,10 +12,10 @@ use crate::detect::{self, DetectParams};
 use crate::engine::{Engine, FrameOut};
 use crate::lanes::{LaneAverager, LaneGeometry, LaneParams, Line};
 use crate::runtime::{Model, ModelConventions, SessionOptions, INPUT_SIZE};
-use std::sync::Arc;
 use crate::{Error, Result};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 use vpd_log::{ChannelId, LogReader, LogWriter, ReadFilter};
 use vpd_msgs::foxglove::{
@@ -93,11 +93,17 @@ pub fn log_camera(r: &LogReader) -> Result<(Camera, String)> {
     let names: Vec<String> = r.topics()?.into_iter().map(|(t, _)| t).collect();
     let has = |t: &str| names.iter().any(|n| n == t);
     if !has(topics::CAMERA_CALIBRATION) {
-        return Ok((Camera::default_front(), "default (no /camera/front/calibration in the log)".into()));
+        return Ok((
+            Camera::default_front(),
+            "default (no /camera/front/calibration in the log)".into(),
+        ));
     }
     let calib = r.read::<CameraCalibration>(topics::CAMERA_CALIBRATION, &ReadFilter::default())?;
     let Some((t_cal, calib)) = calib.into_iter().next() else {
-        return Ok((Camera::default_front(), "default (empty /camera/front/calibration)".into()));
+        return Ok((
+            Camera::default_front(),
+            "default (empty /camera/front/calibration)".into(),
+        ));
     };
     let mut tf = None;
     if has(topics::TF) {
@@ -127,7 +133,12 @@ pub fn log_camera(r: &LogReader) -> Result<(Camera, String)> {
         path: r.path().to_path_buf(),
         message: format!("camera calibration at log_time {t_cal}: {m}"),
     })?;
-    let src = format!("{} + /tf {} -> {}", topics::CAMERA_CALIBRATION, tf.parent_frame_id, tf.child_frame_id);
+    let src = format!(
+        "{} + /tf {} -> {}",
+        topics::CAMERA_CALIBRATION,
+        tf.parent_frame_id,
+        tf.child_frame_id
+    );
     Ok((cam, src))
 }
 
@@ -141,8 +152,18 @@ fn channel_like(w: &mut LogWriter, topic: &str, schema: &str) -> Result<Option<C
         };
     }
     by_name!(
-        f::CompressedImage, f::RawImage, f::CameraCalibration, f::FrameTransforms, f::ImageAnnotations,
-        v::RadarScan, v::EgoState, v::GroundTruth, v::Boxes2D, v::LaneEstimate, v::ControlCommand, v::ControlPlan
+        f::CompressedImage,
+        f::RawImage,
+        f::CameraCalibration,
+        f::FrameTransforms,
+        f::ImageAnnotations,
+        v::RadarScan,
+        v::EgoState,
+        v::GroundTruth,
+        v::Boxes2D,
+        v::LaneEstimate,
+        v::ControlCommand,
+        v::ControlPlan
     );
     Ok(None)
 }
@@ -230,9 +251,14 @@ impl Parallelism {
     /// Loads the plan's sessions of the model at `path`: the first and the others, each with
     /// `threads_per_session` intra-op threads (the rest of `session` as given).
     pub fn load(&self, path: &Path, session: &SessionOptions) -> Result<(Model, Vec<Model>)> {
-        let session = SessionOptions { intra_threads: self.threads_per_session, ..session.clone() };
+        let session = SessionOptions {
+            intra_threads: self.threads_per_session,
+            ..session.clone()
+        };
         let first = Model::load(path, &session)?;
-        let extra = (1..self.sessions).map(|_| Model::load(path, &session)).collect::<Result<Vec<_>>>()?;
+        let extra = (1..self.sessions)
+            .map(|_| Model::load(path, &session))
+            .collect::<Result<Vec<_>>>()?;
         Ok((first, extra))
     }
 
@@ -241,15 +267,18 @@ impl Parallelism {
         Parallelism::plan(
             threads,
             sessions,
-            std::thread::available_parallelism()
-                .map(|n| n.get())
-                .unwrap_or(1),
+            std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
         )
     }
 }
 
 /// Runs the model over every camera frame of `input` and writes `output`.
-pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mut dyn FnMut(usize)) -> Result<InferReport> {
+pub fn infer_log(
+    input: &Path,
+    output: &Path,
+    opts: &InferOptions,
+    progress: &mut dyn FnMut(usize),
+) -> Result<InferReport> {
     let t_start = Instant::now();
     let plan = Parallelism::for_this_machine(opts.session.intra_threads, opts.sessions);
     let (model, extra) = plan.load(&opts.model, &opts.session)?;
@@ -258,7 +287,10 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     if !topic_list.iter().any(|(t, _)| t == topics::CAMERA_FRONT) {
         return Err(Error::Input {
             path: input.to_path_buf(),
-            message: format!("no {} topic: expected camera frames (foxglove.CompressedImage)", topics::CAMERA_FRONT),
+            message: format!(
+                "no {} topic: expected camera frames (foxglove.CompressedImage)",
+                topics::CAMERA_FRONT
+            ),
         });
     }
     let (camera, camera_src) = log_camera(&r)?;
@@ -278,7 +310,10 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     for (t, schema) in &topic_list {
         let ch = channel_like(&mut writer, t, schema)?;
         if ch.is_none() {
-            tracing::warn!("{}: topic {t} has schema {schema:?}, which vpd does not know; not copied", input.display());
+            tracing::warn!(
+                "{}: topic {t} has schema {schema:?}, which vpd does not know; not copied",
+                input.display()
+            );
         }
         channels.insert(t.clone(), ch);
     }
@@ -334,7 +369,11 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
         },
         size_checked: false,
     };
-    let mut dump = opts.dump_raw.as_ref().map(|(d, n)| Dump { dir: d.clone(), max: *n, ..Default::default() });
+    let mut dump = opts.dump_raw.as_ref().map(|(d, n)| Dump {
+        dir: d.clone(),
+        max: *n,
+        ..Default::default()
+    });
     let window = opts.window.max(1);
     let (mut frames_seen, mut unreadable) = (0usize, Vec::<SkippedFrame>::new());
     // One window in flight: the sink writes window k while the engine runs window k + 1.
@@ -351,38 +390,71 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
         let mut failure: Option<Error> = None;
         let mut run_window = |pending: &mut Vec<Pending>, frames: &mut Vec<Frame>| -> Result<bool> {
             let data: Vec<&[u8]> = frames.iter().map(|f| f.msg.data.as_slice()).collect();
-            let results = if data.is_empty() { Vec::new() } else { engine.run(&data)? };
+            let results = if data.is_empty() {
+                Vec::new()
+            } else {
+                engine.run(&data)?
+            };
             if let Some(d) = &mut dump {
                 d.take(&engine, frames, &results);
             }
             progress(results.len());
-            let w = Window { pending: std::mem::take(pending), frames: std::mem::take(frames), results };
+            let w = Window {
+                pending: std::mem::take(pending),
+                frames: std::mem::take(frames),
+                results,
+            };
             // A closed channel means the sink stopped on an error, which its join reports.
             Ok(tx.send(w).is_ok())
         };
         let read = r
             .for_each(&ReadFilter::default(), |m| {
                 if let Some(Some(ch)) = channels.get(m.topic()) {
-                    pending.push(Pending { log_time: m.log_time, ch: *ch, publish_time: m.publish_time, data: m.data.to_vec() });
+                    pending.push(Pending {
+                        log_time: m.log_time,
+                        ch: *ch,
+                        publish_time: m.publish_time,
+                        data: m.data.to_vec(),
+                    });
                 }
                 if m.topic() == topics::CAMERA_FRONT {
                     let index = frames_seen;
                     frames_seen += 1;
                     match <CompressedImage as prost::Message>::decode(m.data) {
-                        Ok(msg) => frames.push(Frame { index, log_time: m.log_time, msg }),
+                        Ok(msg) => frames.push(Frame {
+                            index,
+                            log_time: m.log_time,
+                            msg,
+                        }),
                         Err(e) => {
                             let error = format!("not a foxglove.CompressedImage: {e}");
-                            tracing::warn!("{}: frame {index} (log_time {}): {error}; frame skipped", input.display(), m.log_time);
-                            unreadable.push(SkippedFrame { frame: index, log_time: m.log_time, error });
+                            tracing::warn!(
+                                "{}: frame {index} (log_time {}): {error}; frame skipped",
+                                input.display(),
+                                m.log_time
+                            );
+                            unreadable.push(SkippedFrame {
+                                frame: index,
+                                log_time: m.log_time,
+                                error,
+                            });
                         }
                     }
                     if frames.len() >= window {
                         match run_window(&mut pending, &mut frames) {
                             Ok(true) => {}
-                            Ok(false) => return Err(vpd_log::Error::Invalid { path: input.to_path_buf(), message: "stopped".into() }),
+                            Ok(false) => {
+                                return Err(vpd_log::Error::Invalid {
+                                    path: input.to_path_buf(),
+                                    message: "stopped".into(),
+                                })
+                            }
                             Err(e) => {
                                 failure = Some(e);
-                                return Err(vpd_log::Error::Invalid { path: input.to_path_buf(), message: "stopped".into() });
+                                return Err(vpd_log::Error::Invalid {
+                                    path: input.to_path_buf(),
+                                    message: "stopped".into(),
+                                });
                             }
                         }
                     }
@@ -392,7 +464,9 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
             .map_err(|e| failure.take().unwrap_or(Error::Log(e)))
             .and_then(|()| run_window(&mut pending, &mut frames).map(|_| ()));
         drop(tx);
-        let sink = writer_thread.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        let sink = writer_thread
+            .join()
+            .unwrap_or_else(|panic| std::panic::resume_unwind(panic));
         (sink, read)
     });
     // The sink's error first: a read that stopped early stopped because of it.
@@ -401,7 +475,9 @@ pub fn infer_log(input: &Path, output: &Path, opts: &InferOptions, progress: &mu
     if let Some(d) = &dump {
         d.write()?;
     }
-    let Sink { writer, mut report, .. } = sink;
+    let Sink {
+        writer, mut report, ..
+    } = sink;
     writer.finish()?;
     report.frames = frames_seen;
     report.skipped.extend(unreadable);
@@ -429,16 +505,31 @@ impl Dump {
         self.lane_logits.extend_from_slice(&outs.lane_logits[..take * P]);
         self.heading.extend_from_slice(&outs.heading[..take]);
         self.road_type.extend_from_slice(&outs.road_type[..take * 3]);
-        self.detections.extend_from_slice(&outs.detections[..take * 18 * 225]);
-        self.log_time.extend(frames.iter().zip(results).filter(|(_, r)| r.is_ok()).map(|(f, _)| f.log_time).take(take));
+        self.detections
+            .extend_from_slice(&outs.detections[..take * 18 * 225]);
+        self.log_time.extend(
+            frames
+                .iter()
+                .zip(results)
+                .filter(|(_, r)| r.is_ok())
+                .map(|(f, _)| f.log_time)
+                .take(take),
+        );
         self.n += take;
     }
 }
 
 impl Sink {
     fn skip(&mut self, frame: usize, log_time: u64, error: String) {
-        tracing::warn!("{}: frame {frame} (log_time {log_time}): {error}; frame skipped", self.input.display());
-        self.report.skipped.push(SkippedFrame { frame, log_time, error });
+        tracing::warn!(
+            "{}: frame {frame} (log_time {log_time}): {error}; frame skipped",
+            self.input.display()
+        );
+        self.report.skipped.push(SkippedFrame {
+            frame,
+            log_time,
+            error,
+        });
     }
 
     fn write_window(&mut self, w: Window) -> Result<()> {
@@ -474,7 +565,14 @@ impl Sink {
         self.report.inference_ms += out.inference_ms;
         self.report.postprocess_ms += out.postprocess_ms;
         let avg = self.avg.push(l);
-        let poly = |p: &Line| LanePolynomial { c0: p.c0, c1: p.c1, c2: p.c2, points: p.points, x_min_m: p.x_min, x_max_m: p.x_max };
+        let poly = |p: &Line| LanePolynomial {
+            c0: p.c0,
+            c1: p.c1,
+            c2: p.c2,
+            points: p.points,
+            x_min_m: p.x_min,
+            x_max_m: p.x_max,
+        };
         let mut est = if l.valid {
             self.report.lanes_valid += 1;
             LaneEstimate {
@@ -513,7 +611,12 @@ impl Sink {
         self.writer.write_to(
             self.ch_mask,
             t,
-            &CompressedImage { timestamp: ts, frame_id: frame_id.clone(), data: out.mask_png.clone(), format: "png".into() },
+            &CompressedImage {
+                timestamp: ts,
+                frame_id: frame_id.clone(),
+                data: out.mask_png.clone(),
+                format: "png".into(),
+            },
         )?;
 
         // Boxes in the original frame's pixels.
@@ -537,7 +640,11 @@ impl Sink {
                     w: b.w * sx,
                     h: b.h * sy,
                     class_id: b.class_id,
-                    class_name: conv.class_names.get(b.class_id as usize).cloned().unwrap_or_default(),
+                    class_name: conv
+                        .class_names
+                        .get(b.class_id as usize)
+                        .cloned()
+                        .unwrap_or_default(),
                     score: b.score,
                     source: BoxSource::Model as i32,
                     track_id: 0,
@@ -548,9 +655,19 @@ impl Sink {
             .collect();
         let sha = self.report.model_sha256.clone();
         let mut ann = ImageAnnotations::default();
-        let box_color = Color { r: 1.0, g: 0.3, b: 0.1, a: 1.0 };
+        let box_color = Color {
+            r: 1.0,
+            g: 0.3,
+            b: 0.1,
+            a: 1.0,
+        };
         for b in &boxes {
-            let pts = [(b.x, b.y), (b.x + b.w, b.y), (b.x + b.w, b.y + b.h), (b.x, b.y + b.h)];
+            let pts = [
+                (b.x, b.y),
+                (b.x + b.w, b.y),
+                (b.x + b.w, b.y + b.h),
+                (b.x, b.y + b.h),
+            ];
             ann.points.push(PointsAnnotation {
                 timestamp: ts,
                 r#type: points_annotation::Type::LineLoop as i32,
@@ -561,13 +678,21 @@ impl Sink {
             });
         }
         if l.valid {
-            let lane_color = Color { r: 0.1, g: 1.0, b: 0.3, a: 1.0 };
+            let lane_color = Color {
+                r: 0.1,
+                g: 1.0,
+                b: 0.3,
+                a: 1.0,
+            };
             for line in [&l.left, &l.right] {
                 let mut pts = Vec::new();
                 let mut x = line.x_min.max(geom.params.x_min_m);
                 while x <= line.x_max {
                     if let Some((u, v)) = geom.camera.ground_to_image(x, line.y(x)) {
-                        pts.push(Point2 { x: (u + 0.5) * sx - 0.5, y: (v + 0.5) * sy - 0.5 });
+                        pts.push(Point2 {
+                            x: (u + 0.5) * sx - 0.5,
+                            y: (v + 0.5) * sy - 0.5,
+                        });
                     }
                     x += 0.5;
                 }
@@ -584,7 +709,14 @@ impl Sink {
         self.writer.write_to(
             self.ch_boxes,
             t,
-            &Boxes2D { timestamp: ts, frame_id, image_width: w as u32, image_height: h as u32, boxes, model_sha256: sha },
+            &Boxes2D {
+                timestamp: ts,
+                frame_id,
+                image_width: w as u32,
+                image_height: h as u32,
+                boxes,
+                model_sha256: sha,
+            },
         )?;
         self.writer.write_to(self.ch_overlay, t, &ann)?;
         Ok(())
@@ -604,14 +736,42 @@ fn nearest_scan(scans: &[(u64, RadarScan)], t: u64, max_dt: u64) -> Option<&Rada
 
 impl Dump {
     fn write(&self) -> Result<()> {
-        std::fs::create_dir_all(&self.dir).map_err(|source| Error::Io { path: self.dir.clone(), source })?;
+        std::fs::create_dir_all(&self.dir).map_err(|source| Error::Io {
+            path: self.dir.clone(),
+            source,
+        })?;
         let n = self.n;
         let s = INPUT_SIZE;
-        write_npy(&self.dir.join("image.npy"), "<f4", &[n, 3, s, s], bytes_f32(&self.image))?;
-        write_npy(&self.dir.join("lane_logits.npy"), "<f4", &[n, 1, s, s], bytes_f32(&self.lane_logits))?;
-        write_npy(&self.dir.join("heading.npy"), "<f4", &[n, 1], bytes_f32(&self.heading))?;
-        write_npy(&self.dir.join("road_type.npy"), "<f4", &[n, 3], bytes_f32(&self.road_type))?;
-        write_npy(&self.dir.join("detections.npy"), "<f4", &[n, 18, 15, 15], bytes_f32(&self.detections))?;
+        write_npy(
+            &self.dir.join("image.npy"),
+            "<f4",
+            &[n, 3, s, s],
+            bytes_f32(&self.image),
+        )?;
+        write_npy(
+            &self.dir.join("lane_logits.npy"),
+            "<f4",
+            &[n, 1, s, s],
+            bytes_f32(&self.lane_logits),
+        )?;
+        write_npy(
+            &self.dir.join("heading.npy"),
+            "<f4",
+            &[n, 1],
+            bytes_f32(&self.heading),
+        )?;
+        write_npy(
+            &self.dir.join("road_type.npy"),
+            "<f4",
+            &[n, 3],
+            bytes_f32(&self.road_type),
+        )?;
+        write_npy(
+            &self.dir.join("detections.npy"),
+            "<f4",
+            &[n, 18, 15, 15],
+            bytes_f32(&self.detections),
+        )?;
         let lt: Vec<u8> = self.log_time.iter().flat_map(|t| t.to_le_bytes()).collect();
         write_npy(&self.dir.join("log_time.npy"), "<u8", &[n], lt)
     }
@@ -625,13 +785,20 @@ fn bytes_f32(v: &[f32]) -> Vec<u8> {
 pub fn write_npy(path: &Path, descr: &str, shape: &[usize], data: Vec<u8>) -> Result<()> {
     use std::io::Write;
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_s = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');
     }
     header.push('\n');
-    let io = |source| Error::Io { path: path.to_path_buf(), source };
+    let io = |source| Error::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     let (atomic, mut file) = vpd_log::AtomicFile::create(path)?;
     file.write_all(b"\x93NUMPY\x01\x00").map_err(io)?;
     file.write_all(&(header.len() as u16).to_le_bytes()).map_err(io)?;
@@ -647,8 +814,18 @@ mod tests {
 
     #[test]
     fn nearest_radar_scan_within_tolerance() {
-        let scans: Vec<(u64, RadarScan)> =
-            [100u64, 200, 300].iter().map(|&t| (t, RadarScan { frame_id: t.to_string(), ..Default::default() })).collect();
+        let scans: Vec<(u64, RadarScan)> = [100u64, 200, 300]
+            .iter()
+            .map(|&t| {
+                (
+                    t,
+                    RadarScan {
+                        frame_id: t.to_string(),
+                        ..Default::default()
+                    },
+                )
+            })
+            .collect();
         let id = |t, dt| nearest_scan(&scans, t, dt).map(|s| s.frame_id.clone());
         assert_eq!(id(190, 50), Some("200".into()));
         assert_eq!(id(260, 50), Some("300".into()));
@@ -666,7 +843,9 @@ mod tests {
         assert_eq!(&b[..6], b"\x93NUMPY");
         let hlen = u16::from_le_bytes([b[8], b[9]]) as usize;
         assert_eq!((10 + hlen) % 64, 0);
-        assert!(std::str::from_utf8(&b[10..10 + hlen]).unwrap().contains("'shape': (2, 3)"));
+        assert!(std::str::from_utf8(&b[10..10 + hlen])
+            .unwrap()
+            .contains("'shape': (2, 3)"));
         assert_eq!(b.len(), 10 + hlen + 24);
     }
 }

@@ -20,13 +20,21 @@ pub struct FrameInfo {
 pub fn decode_into(data: &[u8], format: &str, out: &mut [f32]) -> Result<FrameInfo, String> {
     debug_assert_eq!(out.len(), 3 * INPUT_SIZE * INPUT_SIZE);
     let fmt = image::guess_format(data).map_err(|_| {
-        format!("not a JPEG or PNG image (format field {format:?}, {} bytes, starts {:02x?})", data.len(), &data[..data.len().min(4)])
+        format!(
+            "not a JPEG or PNG image (format field {format:?}, {} bytes, starts {:02x?})",
+            data.len(),
+            &data[..data.len().min(4)]
+        )
     })?;
     if !matches!(fmt, image::ImageFormat::Jpeg | image::ImageFormat::Png) {
         return Err(format!("image is {fmt:?}, expected JPEG or PNG"));
     }
-    let img = image::load_from_memory_with_format(data, fmt).map_err(|e| format!("corrupt {fmt:?} image: {e}"))?;
-    let info = FrameInfo { width: img.width(), height: img.height() };
+    let img =
+        image::load_from_memory_with_format(data, fmt).map_err(|e| format!("corrupt {fmt:?} image: {e}"))?;
+    let info = FrameInfo {
+        width: img.width(),
+        height: img.height(),
+    };
     if info.width == 0 || info.height == 0 {
         return Err("image has no pixels".into());
     }
@@ -60,7 +68,8 @@ mod tests {
     fn png(w: u32, h: u32, f: impl Fn(u32, u32) -> [u8; 3]) -> Vec<u8> {
         let img = image::RgbImage::from_fn(w, h, |x, y| image::Rgb(f(x, y)));
         let mut v = Vec::new();
-        img.write_to(&mut std::io::Cursor::new(&mut v), image::ImageFormat::Png).unwrap();
+        img.write_to(&mut std::io::Cursor::new(&mut v), image::ImageFormat::Png)
+            .unwrap();
         v
     }
 
@@ -69,7 +78,13 @@ mod tests {
         let data = png(228, 228, |x, y| [x as u8, y as u8, 255]);
         let mut out = vec![0.0; 3 * 228 * 228];
         let info = decode_into(&data, "png", &mut out).unwrap();
-        assert_eq!(info, FrameInfo { width: 228, height: 228 });
+        assert_eq!(
+            info,
+            FrameInfo {
+                width: 228,
+                height: 228
+            }
+        );
         let n = 228 * 228;
         // pixel (x=10, y=20)
         let i = 20 * 228 + 10;
@@ -90,9 +105,13 @@ mod tests {
     #[test]
     fn corrupt_frames_are_errors() {
         let mut out = vec![0.0; 3 * 228 * 228];
-        assert!(decode_into(b"garbage", "jpeg", &mut out).unwrap_err().contains("not a JPEG or PNG"));
+        assert!(decode_into(b"garbage", "jpeg", &mut out)
+            .unwrap_err()
+            .contains("not a JPEG or PNG"));
         let mut data = png(228, 228, |_, _| [1, 2, 3]);
         data.truncate(60);
-        assert!(decode_into(&data, "png", &mut out).unwrap_err().contains("corrupt"));
+        assert!(decode_into(&data, "png", &mut out)
+            .unwrap_err()
+            .contains("corrupt"));
     }
 }

@@ -22,7 +22,14 @@ pub struct Road {
 
 impl Default for Road {
     fn default() -> Self {
-        Road { offset_m: 0.0, heading_rad: 0.0, curvature: 0.0, lane_width_m: 4.0, dashed_left: true, marking_m: 0.15 }
+        Road {
+            offset_m: 0.0,
+            heading_rad: 0.0,
+            curvature: 0.0,
+            lane_width_m: 4.0,
+            dashed_left: true,
+            marking_m: 0.15,
+        }
     }
 }
 
@@ -41,7 +48,11 @@ pub fn render_mask(cam: &Camera, road: &Road, mask: &mut [u8]) {
                 // Centreline point and normal at arc length s (road frame: car's projection at the
                 // origin, x along the road).
                 let (a, b) = ((k * s).sin(), (k * s).cos());
-                let (cx, cy) = if k.abs() < 1e-12 { (s, 0.0) } else { (a / k, (1.0 - b) / k) };
+                let (cx, cy) = if k.abs() < 1e-12 {
+                    (s, 0.0)
+                } else {
+                    (a / k, (1.0 - b) / k)
+                };
                 let mut e = e0 - road.marking_m / 2.0;
                 while e <= e0 + road.marking_m / 2.0 + 1e-9 {
                     let (rx, ry) = (cx - a * e, cy + b * e - road.offset_m);

@@ -25,7 +25,9 @@ pub fn find_library() -> Result<PathBuf> {
         return if p.is_file() {
             Ok(p)
         } else {
-            Err(Error::LibraryMissing { why: format!("ORT_DYLIB_PATH={} is not a file", p.display()) })
+            Err(Error::LibraryMissing {
+                why: format!("ORT_DYLIB_PATH={} is not a file", p.display()),
+            })
         };
     }
     let mut venvs = Vec::new();
@@ -43,21 +45,31 @@ pub fn find_library() -> Result<PathBuf> {
             let mut found: Vec<PathBuf> = rd
                 .flatten()
                 .map(|e| e.path())
-                .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("venv-")))
+                .filter(|p| {
+                    p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("venv-"))
+                })
                 .collect();
             found.sort();
             venvs.extend(found);
         }
     }
     for venv in &venvs {
-        let Ok(libs) = std::fs::read_dir(venv.join("lib")) else { continue };
+        let Ok(libs) = std::fs::read_dir(venv.join("lib")) else {
+            continue;
+        };
         for py in libs.flatten() {
             let capi = py.path().join("site-packages/onnxruntime/capi");
-            let Ok(files) = std::fs::read_dir(&capi) else { continue };
+            let Ok(files) = std::fs::read_dir(&capi) else {
+                continue;
+            };
             let mut so: Vec<PathBuf> = files
                 .flatten()
                 .map(|e| e.path())
-                .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("libonnxruntime.so")))
+                .filter(|p| {
+                    p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("libonnxruntime.so"))
+                })
                 .collect();
             so.sort();
             if let Some(p) = so.pop() {
@@ -65,7 +77,9 @@ pub fn find_library() -> Result<PathBuf> {
             }
         }
     }
-    Err(Error::LibraryMissing { why: "ORT_DYLIB_PATH is unset and no project venv holds onnxruntime".into() })
+    Err(Error::LibraryMissing {
+        why: "ORT_DYLIB_PATH is unset and no project venv holds onnxruntime".into(),
+    })
 }
 
 static ENV: OnceLock<std::result::Result<ort::environment::Environment, String>> = OnceLock::new();
@@ -75,9 +89,16 @@ fn environment() -> Result<&'static ort::environment::Environment> {
     let r = ENV.get_or_init(|| {
         let path = find_library().map_err(|e| e.to_string())?;
         let b = ort::init_from(&path).map_err(|e| {
-            Error::LibraryLoad { path: path.clone(), message: e.to_string() }.to_string()
+            Error::LibraryLoad {
+                path: path.clone(),
+                message: e.to_string(),
+            }
+            .to_string()
         })?;
-        b.with_name("vpd").with_telemetry(false).build().map_err(|e| e.to_string())
+        b.with_name("vpd")
+            .with_telemetry(false)
+            .build()
+            .map_err(|e| e.to_string())
     });
     r.as_ref().map_err(|e| Error::Runtime(e.clone()))
 }
@@ -94,7 +115,10 @@ pub struct SessionOptions {
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        SessionOptions { intra_threads: 0, optimization: 3 }
+        SessionOptions {
+            intra_threads: 0,
+            optimization: 3,
+        }
     }
 }
 
@@ -172,7 +196,10 @@ impl Model {
     /// Opens `path`, checks the contract and reads the decoding conventions.
     pub fn load(path: impl AsRef<Path>, opts: &SessionOptions) -> Result<Model> {
         let path = path.as_ref().to_path_buf();
-        let bytes = std::fs::read(&path).map_err(|source| Error::Io { path: path.clone(), source })?;
+        let bytes = std::fs::read(&path).map_err(|source| Error::Io {
+            path: path.clone(),
+            source,
+        })?;
         let sha256 = hex::encode(Sha256::digest(&bytes));
         let env = environment()?;
         let level = match opts.optimization {
@@ -186,7 +213,10 @@ impl Model {
         } else {
             opts.intra_threads
         };
-        let model_err = |e: &dyn std::fmt::Display| Error::Model { path: path.clone(), message: e.to_string() };
+        let model_err = |e: &dyn std::fmt::Display| Error::Model {
+            path: path.clone(),
+            message: e.to_string(),
+        };
         let session = Session::builder(env)
             .map_err(|e| model_err(&e))?
             .with_intra_threads(threads)
@@ -200,10 +230,18 @@ impl Model {
             .with_optimization_level(level)
             .map_err(|e| model_err(&e))?
             .commit_from_memory(&bytes)
-            .map_err(|e| Error::Model { path: path.clone(), message: format!("not a loadable ONNX model: {e}") })?;
+            .map_err(|e| Error::Model {
+                path: path.clone(),
+                message: format!("not a loadable ONNX model: {e}"),
+            })?;
         check_contract(&session, &path)?;
         let conventions = read_conventions(&session, &path)?;
-        Ok(Model { session, path, sha256, conventions })
+        Ok(Model {
+            session,
+            path,
+            sha256,
+            conventions,
+        })
     }
 
     pub fn path(&self) -> &Path {
@@ -225,13 +263,21 @@ impl Model {
     pub fn run(&mut self, input: &[f32], n: usize, out: &mut Outputs) -> Result<()> {
         let s = INPUT_SIZE as i64;
         if input.len() != n * 3 * PIXELS {
-            return Err(Error::Runtime(format!("input holds {} floats, expected {n} x 3 x 228 x 228", input.len())));
+            return Err(Error::Runtime(format!(
+                "input holds {} floats, expected {n} x 3 x 228 x 228",
+                input.len()
+            )));
         }
         let tensor = TensorRef::from_array_view(([n as i64, 3, s, s], input)).map_err(Error::runtime)?;
-        let outputs = self.session.run(ort::inputs!["image" => tensor]).map_err(Error::runtime)?;
+        let outputs = self
+            .session
+            .run(ort::inputs!["image" => tensor])
+            .map_err(Error::runtime)?;
         out.n = n;
         for (name, per) in OUTPUTS {
-            let (shape, data) = outputs[name].try_extract_tensor::<f32>().map_err(Error::runtime)?;
+            let (shape, data) = outputs[name]
+                .try_extract_tensor::<f32>()
+                .map_err(Error::runtime)?;
             let want: i64 = per.iter().product::<i64>() * n as i64;
             if data.len() as i64 != want || shape.first().copied() != Some(n as i64) {
                 return Err(Error::Contract {
@@ -284,7 +330,10 @@ fn check_contract(session: &Session, path: &Path) -> Result<()> {
     if problems.is_empty() {
         Ok(())
     } else {
-        Err(Error::Contract { path: path.to_path_buf(), message: problems.join("; ") })
+        Err(Error::Contract {
+            path: path.to_path_buf(),
+            message: problems.join("; "),
+        })
     }
 }
 
@@ -297,7 +346,10 @@ fn check_tensor(t: &ValueType, name: &str, per: &[i64], problems: &mut Vec<Strin
             let mut want = vec![-1i64];
             want.extend_from_slice(per);
             if !dims_match(shape, &want) {
-                problems.push(format!("`{name}` has shape {shape}, expected [N, {}]", fmt_dims(per)));
+                problems.push(format!(
+                    "`{name}` has shape {shape}, expected [N, {}]",
+                    fmt_dims(per)
+                ));
             }
         }
         other => problems.push(format!("`{name}` is {other:?}, expected a float32 tensor")),
@@ -316,12 +368,17 @@ fn read_conventions(session: &Session, path: &Path) -> Result<ModelConventions> 
         message: format!("metadata_props `{key}` = {v:?}: expected {want}"),
     };
     if let Some(v) = meta.custom("vpd.heading_scale_rad") {
-        c.heading_scale = v.trim().parse().map_err(|_| bad("vpd.heading_scale_rad", &v, "a number"))?;
+        c.heading_scale = v
+            .trim()
+            .parse()
+            .map_err(|_| bad("vpd.heading_scale_rad", &v, "a number"))?;
     }
     if let Some(v) = meta.custom("vpd.anchors_px") {
-        let a: Vec<[f64; 2]> =
-            serde_json::from_str(&v).map_err(|_| bad("vpd.anchors_px", &v, "JSON [[w,h],[w,h],[w,h]] in pixels"))?;
-        c.anchors = a.try_into().map_err(|_| bad("vpd.anchors_px", &v, "exactly 3 anchors"))?;
+        let a: Vec<[f64; 2]> = serde_json::from_str(&v)
+            .map_err(|_| bad("vpd.anchors_px", &v, "JSON [[w,h],[w,h],[w,h]] in pixels"))?;
+        c.anchors = a
+            .try_into()
+            .map_err(|_| bad("vpd.anchors_px", &v, "exactly 3 anchors"))?;
     }
     if let Some(v) = meta.custom("vpd.cell_px") {
         c.cell_px = v.trim().parse().map_err(|_| bad("vpd.cell_px", &v, "a number"))?;

@@ -115,7 +115,10 @@ pub struct ClosedLoopStats {
 pub fn world_for(cfg: &RunConfig) -> Result<World> {
     let track = Track::parse(&cfg.track).map_err(|e| Error::Config(format!("--track {}: {e}", cfg.track)))?;
     let mut sc = SynthConfig::new(Arc::new(track));
-    sc.scenario = cfg.scenario.parse::<Scenario>().map_err(|e| Error::Config(format!("--scenario: {e}")))?;
+    sc.scenario = cfg
+        .scenario
+        .parse::<Scenario>()
+        .map_err(|e| Error::Config(format!("--scenario: {e}")))?;
     sc.speed_kmh = cfg.speed_kmh;
     sc.seed = cfg.seed;
     let mut wc = sc.world_config();
@@ -130,16 +133,29 @@ pub fn world_for(cfg: &RunConfig) -> Result<World> {
 
 fn check(cfg: &RunConfig) -> Result<()> {
     if !(cfg.speed_kmh > 0.0 && cfg.speed_kmh <= 250.0) {
-        return Err(Error::Config(format!("--speed: expected 0 < km/h <= 250, got {}", cfg.speed_kmh)));
+        return Err(Error::Config(format!(
+            "--speed: expected 0 < km/h <= 250, got {}",
+            cfg.speed_kmh
+        )));
     }
     if !(cfg.control_hz >= 10.0 && cfg.control_hz <= 2000.0) {
-        return Err(Error::Config(format!("--control-hz: expected 10..2000, got {}", cfg.control_hz)));
+        return Err(Error::Config(format!(
+            "--control-hz: expected 10..2000, got {}",
+            cfg.control_hz
+        )));
     }
     if !(cfg.camera_hz >= 1.0 && cfg.camera_hz <= cfg.control_hz) {
-        return Err(Error::Config(format!("--camera-hz: expected 1..control rate ({}), got {}", cfg.control_hz, cfg.camera_hz)));
+        return Err(Error::Config(format!(
+            "--camera-hz: expected 1..control rate ({}), got {}",
+            cfg.control_hz, cfg.camera_hz
+        )));
     }
-    if cfg.steer_rate_radps.is_some_and(|r| r.is_nan() || r <= 0.0) || cfg.steer_delay_ms.is_some_and(|d| d.is_nan() || d < 0.0) {
-        return Err(Error::Config("--steer-rate must be > 0 rad/s and --steer-delay >= 0 ms".into()));
+    if cfg.steer_rate_radps.is_some_and(|r| r.is_nan() || r <= 0.0)
+        || cfg.steer_delay_ms.is_some_and(|d| d.is_nan() || d < 0.0)
+    {
+        return Err(Error::Config(
+            "--steer-rate must be > 0 rad/s and --steer-delay >= 0 ms".into(),
+        ));
     }
     if cfg.laps == 0 {
         return Err(Error::Config("--laps: expected at least 1".into()));
@@ -155,7 +171,10 @@ pub struct Recorder {
 
 impl Recorder {
     pub fn create(path: &Path) -> Result<Self> {
-        Ok(Recorder { writer: vpd_log::LogWriter::create(path)?, jpeg: Vec::new() })
+        Ok(Recorder {
+            writer: vpd_log::LogWriter::create(path)?,
+            jpeg: Vec::new(),
+        })
     }
 }
 
@@ -169,16 +188,22 @@ pub fn run(
 ) -> Result<ClosedLoopStats> {
     check(cfg)?;
     if cfg.perception == "model" && model.is_none() {
-        return Err(Error::Config("--perception model needs --model MODEL.onnx".into()));
+        return Err(Error::Config(
+            "--perception model needs --model MODEL.onnx".into(),
+        ));
     }
     let wall0 = Instant::now();
     let mut world = world_for(cfg)?;
     let track_len = world.track.length();
     let start_s = world.s();
-    let goal_m = if cfg.max_distance_m > 0.0 { cfg.max_distance_m } else { track_len * cfg.laps as f64 };
+    let goal_m = if cfg.max_distance_m > 0.0 {
+        cfg.max_distance_m
+    } else {
+        track_len * cfg.laps as f64
+    };
     let params = ControlParams::default();
-    let (mut lat, mut lon) =
-        vpd_control::controller::controller_by_name(&cfg.controller, &params).map_err(|e| Error::Config(e.to_string()))?;
+    let (mut lat, mut lon) = vpd_control::controller::controller_by_name(&cfg.controller, &params)
+        .map_err(|e| Error::Config(e.to_string()))?;
     let latency = LatencyModel::new(cfg.latency, &cfg.controller);
     let model_sha = model.as_ref().and_then(|m| m.model_sha256());
     let mut writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
@@ -194,7 +219,11 @@ pub fn run(
     let mut oracle = Oracle::new(cfg);
     let mut radar_rng = Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x00AD_A000));
     let render_needed = model.is_some() || record.is_some() || cfg.render;
-    let mut frame = if render_needed { Frame::new(world.camera.width, world.camera.height) } else { Frame::default() };
+    let mut frame = if render_needed {
+        Frame::new(world.camera.width, world.camera.height)
+    } else {
+        Frame::default()
+    };
     let target = cfg.speed_kmh / 3.6;
 
     let mut est = Estimate::default();
@@ -217,7 +246,13 @@ pub fn run(
         let t0 = Instant::now();
         let gt = world.ground_truth();
         let travelled = world.s() - start_s;
-        let mut row = FrameRow { frame: k, t_s: t_ns as f64 * 1e-9, log_time_ns: t_ns, s_m: world.s(), ..Default::default() };
+        let mut row = FrameRow {
+            frame: k,
+            t_s: t_ns as f64 * 1e-9,
+            log_time_ns: t_ns,
+            s_m: world.s(),
+            ..Default::default()
+        };
 
         // Perception at camera frames.
         if t_ns >= next_cam_ns {
@@ -233,7 +268,12 @@ pub fn run(
             }
             let tp = Instant::now();
             let new = match model.as_mut() {
-                Some(m) => m.perceive(&frame, t_ns).map_err(|e| Error::Config(format!("perception at frame {camera_frames} (t = {:.3} s): {e}", row.t_s)))?,
+                Some(m) => m.perceive(&frame, t_ns).map_err(|e| {
+                    Error::Config(format!(
+                        "perception at frame {camera_frames} (t = {:.3} s): {e}",
+                        row.t_s
+                    ))
+                })?,
                 None => oracle.estimate(&gt),
             };
             let p_ms = tp.elapsed().as_secs_f64() * 1e3;
@@ -266,7 +306,11 @@ pub fn run(
             next_radar_ns += radar_ns;
             let scan = world.radar_scan(&mut radar_rng, t_ns);
             if let Some(tgt) = scan.targets.iter().min_by(|a, b| a.range_m.total_cmp(&b.range_m)) {
-                lead = Some(LeadObservation { gap_m: tgt.range_m, speed_mps: gt.speed + tgt.range_rate_mps, accel_mps2: 0.0 });
+                lead = Some(LeadObservation {
+                    gap_m: tgt.range_m,
+                    speed_mps: gt.speed + tgt.range_rate_mps,
+                    accel_mps2: 0.0,
+                });
                 lead_seen_ns = t_ns;
             } else if t_ns.saturating_sub(lead_seen_ns) > 500_000_000 {
                 lead = None;
@@ -280,7 +324,10 @@ pub fn run(
 
         // Control.
         let (offset_rate_mps, heading_rate_radps) = if cfg.measured_rates {
-            (gt.speed * est.heading_rad.sin(), world.plant.state.r - gt.speed * est.curvature_0)
+            (
+                gt.speed * est.heading_rad.sin(),
+                world.plant.state.r - gt.speed * est.curvature_0,
+            )
         } else {
             (0.0, 0.0)
         };
@@ -299,7 +346,11 @@ pub fn run(
             ..Default::default()
         };
         let tc = Instant::now();
-        let lc = if cfg.steering_disabled { Default::default() } else { lat.step(&input) };
+        let lc = if cfg.steering_disabled {
+            Default::default()
+        } else {
+            lat.step(&input)
+        };
         let gc = lon.step(&input);
         let control_us = tc.elapsed().as_secs_f64() * 1e6;
         split.control_s += control_us * 1e-6;
@@ -391,7 +442,11 @@ pub fn run(
             break;
         }
         if travelled >= goal_m {
-            end = if cfg.max_distance_m > 0.0 { EndReason::DistanceLimit } else { EndReason::Finish };
+            end = if cfg.max_distance_m > 0.0 {
+                EndReason::DistanceLimit
+            } else {
+                EndReason::Finish
+            };
             break;
         }
         // A car that stopped will never finish: 10 minutes of simulated time past the expected
@@ -409,7 +464,13 @@ pub fn run(
         }
     }
     progress(1.0);
-    let outcome = Outcome { end, frames: k + 1, t_s: last.t_s, s_m: last.s_m, offset_m: last.true_offset_m.unwrap_or(0.0) };
+    let outcome = Outcome {
+        end,
+        frames: k + 1,
+        t_s: last.t_s,
+        s_m: last.s_m,
+        offset_m: last.true_offset_m.unwrap_or(0.0),
+    };
     let tm = Instant::now();
     writer.finish(&outcome_metadata(&outcome))?;
     split.metrics_s += tm.elapsed().as_secs_f64();
@@ -440,9 +501,15 @@ fn record_frame(r: &mut Recorder, world: &World, frame: &Frame, est: &Estimate, 
     r.writer.write(
         topics::CAMERA_FRONT,
         t_ns,
-        &vpd_msgs::foxglove::CompressedImage { timestamp: ts, frame_id: "camera_front".into(), data: r.jpeg.clone(), format: fmt.into() },
+        &vpd_msgs::foxglove::CompressedImage {
+            timestamp: ts,
+            frame_id: "camera_front".into(),
+            data: r.jpeg.clone(),
+            format: fmt.into(),
+        },
     )?;
-    r.writer.write(topics::GROUND_TRUTH_STATE, t_ns, &world.ground_truth_msg(t_ns))?;
+    r.writer
+        .write(topics::GROUND_TRUTH_STATE, t_ns, &world.ground_truth_msg(t_ns))?;
     r.writer.write(
         topics::PERCEPTION_LANES,
         t_ns,

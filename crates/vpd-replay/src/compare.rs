@@ -22,16 +22,24 @@ impl Default for Tolerances {
     fn default() -> Self {
         // The replay is deterministic, so a rerun matches to the last bit; these leave room only
         // for floating-point reassociation between builds (another compiler, another CPU).
-        Tolerances { default_abs: 1e-6, default_rel: 1e-9, per_column: BTreeMap::new() }
+        Tolerances {
+            default_abs: 1e-6,
+            default_rel: 1e-9,
+            per_column: BTreeMap::new(),
+        }
     }
 }
 
 impl Tolerances {
     /// Parses `COLUMN=ABS`, checking the column exists.
     pub fn set(&mut self, spec: &str) -> Result<(), String> {
-        let (col, v) = spec.split_once('=').ok_or_else(|| format!("tolerance {spec:?}: expected COLUMN=ABS"))?;
+        let (col, v) = spec
+            .split_once('=')
+            .ok_or_else(|| format!("tolerance {spec:?}: expected COLUMN=ABS"))?;
         if !COLUMNS.iter().any(|c| c.name == col) {
-            return Err(format!("tolerance {spec:?}: no column {col:?} (see crates/vpd-replay/SCHEMA.md)"));
+            return Err(format!(
+                "tolerance {spec:?}: no column {col:?} (see crates/vpd-replay/SCHEMA.md)"
+            ));
         }
         let v: f64 = v
             .parse()
@@ -87,7 +95,10 @@ impl Comparison {
             return s;
         }
         if self.rows_run != self.rows_ref {
-            s.push_str(&format!("against: DRIFT: the run has {} frames, the reference {}\n", self.rows_run, self.rows_ref));
+            s.push_str(&format!(
+                "against: DRIFT: the run has {} frames, the reference {}\n",
+                self.rows_run, self.rows_ref
+            ));
         }
         for d in &self.drifts {
             s.push_str(&format!(
@@ -154,7 +165,12 @@ pub fn compare(run: &[FrameRow], reference: &[FrameRow], tol: &Tolerances) -> Co
         }
         drifts.extend(drift);
     }
-    Comparison { rows_run: run.len(), rows_ref: reference.len(), columns_compared: compared, drifts }
+    Comparison {
+        rows_run: run.len(),
+        rows_ref: reference.len(),
+        columns_compared: compared,
+        drifts,
+    }
 }
 
 #[cfg(test)]

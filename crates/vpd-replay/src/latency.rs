@@ -50,7 +50,9 @@ impl FromStr for LatencyProfile {
                     .and_then(|v| v.trim_end_matches("ms").parse::<f64>().ok())
                     .filter(|v| v.is_finite() && *v >= 0.0)
                     .ok_or_else(|| {
-                        Error::Config(format!("latency {s:?}: expected measured, paper or fixed:MS (MS >= 0 milliseconds)"))
+                        Error::Config(format!(
+                            "latency {s:?}: expected measured, paper or fixed:MS (MS >= 0 milliseconds)"
+                        ))
                     })?;
                 Ok(LatencyProfile::Fixed { ms })
             }
@@ -143,7 +145,10 @@ impl LatencyModel {
             }
             LatencyProfile::Measured => {
                 let vpc = if self.vpc { measured.vpc_ms } else { 0.0 };
-                (measured.perception_ms + vpc + measured.lateral_ms, measured.longitudinal_ms)
+                (
+                    measured.perception_ms + vpc + measured.lateral_ms,
+                    measured.longitudinal_ms,
+                )
             }
         }
     }
@@ -162,7 +167,12 @@ pub struct DelayQueue<T: Copy> {
 
 impl<T: Copy + Default> DelayQueue<T> {
     pub fn with_capacity(cap: usize) -> Self {
-        DelayQueue { buf: vec![(0, T::default()); cap.max(1)], head: 0, len: 0, last_due: 0 }
+        DelayQueue {
+            buf: vec![(0, T::default()); cap.max(1)],
+            head: 0,
+            len: 0,
+            last_due: 0,
+        }
     }
 
     /// Enqueues `value` due at `due_ns`; a value never becomes due before an earlier one.
@@ -213,9 +223,18 @@ mod tests {
     #[test]
     fn parses_profiles() {
         assert_eq!("paper".parse::<LatencyProfile>().unwrap(), LatencyProfile::Paper);
-        assert_eq!("measured".parse::<LatencyProfile>().unwrap(), LatencyProfile::Measured);
-        assert_eq!("fixed:12.5".parse::<LatencyProfile>().unwrap(), LatencyProfile::Fixed { ms: 12.5 });
-        assert_eq!("fixed-3".parse::<LatencyProfile>().unwrap(), LatencyProfile::Fixed { ms: 3.0 });
+        assert_eq!(
+            "measured".parse::<LatencyProfile>().unwrap(),
+            LatencyProfile::Measured
+        );
+        assert_eq!(
+            "fixed:12.5".parse::<LatencyProfile>().unwrap(),
+            LatencyProfile::Fixed { ms: 12.5 }
+        );
+        assert_eq!(
+            "fixed-3".parse::<LatencyProfile>().unwrap(),
+            LatencyProfile::Fixed { ms: 3.0 }
+        );
         for bad in ["", "fixed:", "fixed:-1", "fixed:nan", "slow"] {
             let e = bad.parse::<LatencyProfile>().unwrap_err().to_string();
             assert!(e.contains("expected measured, paper or fixed:MS"), "{bad}: {e}");
@@ -240,9 +259,20 @@ mod tests {
 
     #[test]
     fn measured_adds_vpc_only_for_vpc_controllers() {
-        let t = StepTimes { perception_ms: 2.0, vpc_ms: 1.0, lateral_ms: 0.5, longitudinal_ms: 0.25 };
-        assert_eq!(LatencyModel::new(LatencyProfile::Measured, "vpc-cilqr").delays_ms(&t), (3.5, 0.25));
-        assert_eq!(LatencyModel::new(LatencyProfile::Measured, "cilqr").delays_ms(&t), (2.5, 0.25));
+        let t = StepTimes {
+            perception_ms: 2.0,
+            vpc_ms: 1.0,
+            lateral_ms: 0.5,
+            longitudinal_ms: 0.25,
+        };
+        assert_eq!(
+            LatencyModel::new(LatencyProfile::Measured, "vpc-cilqr").delays_ms(&t),
+            (3.5, 0.25)
+        );
+        assert_eq!(
+            LatencyModel::new(LatencyProfile::Measured, "cilqr").delays_ms(&t),
+            (2.5, 0.25)
+        );
     }
 
     #[test]

@@ -5,9 +5,9 @@
 //! over grids of runs in Hive-partitioned folders, and the paper-style report (Tables VIII and IX,
 //! figures of heading and offset against distance).
 
-mod error;
 pub mod closed;
 pub mod compare;
+mod error;
 pub mod latency;
 pub mod metrics;
 pub mod model;
@@ -139,7 +139,10 @@ pub struct Outcome {
 pub fn run_metadata(config: &RunConfig, model_sha256: Option<&str>) -> BTreeMap<String, String> {
     use metrics::meta;
     let mut m = BTreeMap::new();
-    m.insert(meta::CONFIG.into(), serde_json::to_string(config).expect("config serialises"));
+    m.insert(
+        meta::CONFIG.into(),
+        serde_json::to_string(config).expect("config serialises"),
+    );
     m.insert(meta::VERSION.into(), env!("CARGO_PKG_VERSION").into());
     m.insert(meta::GIT_SHA.into(), GIT_SHA.into());
     m.insert(meta::MODEL_SHA256.into(), model_sha256.unwrap_or("").into());
@@ -150,6 +153,9 @@ pub fn run_metadata(config: &RunConfig, model_sha256: Option<&str>) -> BTreeMap<
 /// The trailer a finished run appends.
 pub fn outcome_metadata(outcome: &Outcome) -> BTreeMap<String, String> {
     let mut m = BTreeMap::new();
-    m.insert(metrics::meta::OUTCOME.into(), serde_json::to_string(outcome).expect("outcome serialises"));
+    m.insert(
+        metrics::meta::OUTCOME.into(),
+        serde_json::to_string(outcome).expect("outcome serialises"),
+    );
     m
 }

@@ -73,27 +73,51 @@ macro_rules! rust_ty {
 }
 
 macro_rules! build_array {
-    (F64, $it:expr) => { Arc::new(Float64Array::from_iter_values($it)) as ArrayRef };
-    (OptF64, $it:expr) => { Arc::new($it.collect::<Float64Array>()) as ArrayRef };
-    (U32, $it:expr) => { Arc::new(UInt32Array::from_iter_values($it)) as ArrayRef };
-    (U64, $it:expr) => { Arc::new(UInt64Array::from_iter_values($it)) as ArrayRef };
-    (Bool, $it:expr) => { Arc::new($it.map(Some).collect::<BooleanArray>()) as ArrayRef };
+    (F64, $it:expr) => {
+        Arc::new(Float64Array::from_iter_values($it)) as ArrayRef
+    };
+    (OptF64, $it:expr) => {
+        Arc::new($it.collect::<Float64Array>()) as ArrayRef
+    };
+    (U32, $it:expr) => {
+        Arc::new(UInt32Array::from_iter_values($it)) as ArrayRef
+    };
+    (U64, $it:expr) => {
+        Arc::new(UInt64Array::from_iter_values($it)) as ArrayRef
+    };
+    (Bool, $it:expr) => {
+        Arc::new($it.map(Some).collect::<BooleanArray>()) as ArrayRef
+    };
 }
 
 macro_rules! as_f64 {
-    (F64, $v:expr) => { Some($v) };
-    (OptF64, $v:expr) => { $v };
-    (U32, $v:expr) => { Some($v as f64) };
-    (U64, $v:expr) => { Some($v as f64) };
-    (Bool, $v:expr) => { Some(if $v { 1.0 } else { 0.0 }) };
+    (F64, $v:expr) => {
+        Some($v)
+    };
+    (OptF64, $v:expr) => {
+        $v
+    };
+    (U32, $v:expr) => {
+        Some($v as f64)
+    };
+    (U64, $v:expr) => {
+        Some($v as f64)
+    };
+    (Bool, $v:expr) => {
+        Some(if $v { 1.0 } else { 0.0 })
+    };
 }
 
 macro_rules! read_value {
     (F64, $col:expr, $i:expr) => {
-        $col.as_any().downcast_ref::<Float64Array>().map(|a| if a.is_null($i) { f64::NAN } else { a.value($i) })
+        $col.as_any()
+            .downcast_ref::<Float64Array>()
+            .map(|a| if a.is_null($i) { f64::NAN } else { a.value($i) })
     };
     (OptF64, $col:expr, $i:expr) => {
-        $col.as_any().downcast_ref::<Float64Array>().map(|a| if a.is_null($i) { None } else { Some(a.value($i)) })
+        $col.as_any()
+            .downcast_ref::<Float64Array>()
+            .map(|a| if a.is_null($i) { None } else { Some(a.value($i)) })
     };
     (U32, $col:expr, $i:expr) => {
         $col.as_any().downcast_ref::<UInt32Array>().map(|a| a.value($i))
@@ -102,7 +126,9 @@ macro_rules! read_value {
         $col.as_any().downcast_ref::<UInt64Array>().map(|a| a.value($i))
     };
     (Bool, $col:expr, $i:expr) => {
-        $col.as_any().downcast_ref::<BooleanArray>().map(|a| !a.is_null($i) && a.value($i))
+        $col.as_any()
+            .downcast_ref::<BooleanArray>()
+            .map(|a| !a.is_null($i) && a.value($i))
     };
 }
 
@@ -223,7 +249,10 @@ frame_columns! {
 /// The Arrow schema of the table.
 pub fn schema() -> SchemaRef {
     Arc::new(Schema::new(
-        COLUMNS.iter().map(|c| Field::new(c.name, c.kind.arrow(), c.kind.nullable())).collect::<Vec<_>>(),
+        COLUMNS
+            .iter()
+            .map(|c| Field::new(c.name, c.kind.arrow(), c.kind.nullable()))
+            .collect::<Vec<_>>(),
     ))
 }
 
@@ -270,10 +299,18 @@ impl MetricsWriter {
     pub fn create(path: impl AsRef<Path>, metadata: &BTreeMap<String, String>) -> Result<Self> {
         let path = path.as_ref().to_path_buf();
         let (atomic, file) = vpd_log::AtomicFile::create(&path)?;
-        let mut kv: Vec<KeyValue> = metadata.iter().map(|(k, v)| KeyValue::new(k.clone(), v.clone())).collect();
-        kv.push(KeyValue::new(meta::SCHEMA_VERSION.to_string(), SCHEMA_VERSION.to_string()));
+        let mut kv: Vec<KeyValue> = metadata
+            .iter()
+            .map(|(k, v)| KeyValue::new(k.clone(), v.clone()))
+            .collect();
+        kv.push(KeyValue::new(
+            meta::SCHEMA_VERSION.to_string(),
+            SCHEMA_VERSION.to_string(),
+        ));
         let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(ZstdLevel::try_new(1).expect("valid zstd level")))
+            .set_compression(Compression::ZSTD(
+                ZstdLevel::try_new(1).expect("valid zstd level"),
+            ))
             .set_max_row_group_size(ROW_GROUP_ROWS)
             .set_key_value_metadata(Some(kv))
             .set_created_by(format!("vpd {}", env!("CARGO_PKG_VERSION")))
@@ -282,8 +319,16 @@ impl MetricsWriter {
             .set_statistics_enabled(parquet::file::properties::EnabledStatistics::Chunk)
             .build();
         let schema = schema();
-        let writer = ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| Error::parquet(&path, e))?;
-        Ok(MetricsWriter { writer, atomic, buf: Vec::with_capacity(ROW_GROUP_ROWS), schema, path, rows: 0 })
+        let writer =
+            ArrowWriter::try_new(file, schema.clone(), Some(props)).map_err(|e| Error::parquet(&path, e))?;
+        Ok(MetricsWriter {
+            writer,
+            atomic,
+            buf: Vec::with_capacity(ROW_GROUP_ROWS),
+            schema,
+            path,
+            rows: 0,
+        })
     }
 
     /// Appends one row; writes a row group when the buffer is full.
@@ -305,9 +350,14 @@ impl MetricsWriter {
         if self.buf.is_empty() {
             return Ok(());
         }
-        let batch = RecordBatch::try_new(self.schema.clone(), arrays(&self.buf))
-            .map_err(|e| Error::Arrow { path: self.path.clone(), source: e })?;
-        self.writer.write(&batch).map_err(|e| Error::parquet(&self.path, e))?;
+        let batch =
+            RecordBatch::try_new(self.schema.clone(), arrays(&self.buf)).map_err(|e| Error::Arrow {
+                path: self.path.clone(),
+                source: e,
+            })?;
+        self.writer
+            .write(&batch)
+            .map_err(|e| Error::parquet(&self.path, e))?;
         self.writer.flush().map_err(|e| Error::parquet(&self.path, e))?;
         self.buf.clear();
         Ok(())
@@ -318,7 +368,8 @@ impl MetricsWriter {
     pub fn finish(mut self, trailer: &BTreeMap<String, String>) -> Result<PathBuf> {
         self.flush()?;
         for (k, v) in trailer {
-            self.writer.append_key_value_metadata(KeyValue::new(k.clone(), v.clone()));
+            self.writer
+                .append_key_value_metadata(KeyValue::new(k.clone(), v.clone()));
         }
         let path = self.path.clone();
         let file = self.writer.into_inner().map_err(|e| Error::parquet(&path, e))?;
@@ -348,10 +399,16 @@ pub fn read_metrics(path: impl AsRef<Path>) -> Result<MetricsFile> {
             }
         }
     }
-    let reader = builder.with_batch_size(8192).build().map_err(|e| Error::parquet(&path, e))?;
+    let reader = builder
+        .with_batch_size(8192)
+        .build()
+        .map_err(|e| Error::parquet(&path, e))?;
     let mut rows = Vec::new();
     for batch in reader {
-        let batch = batch.map_err(|e| Error::Arrow { path: path.clone(), source: e })?;
+        let batch = batch.map_err(|e| Error::Arrow {
+            path: path.clone(),
+            source: e,
+        })?;
         let first = rows.len();
         rows_from_batch(&batch, &path, first, &mut rows)?;
     }
@@ -364,7 +421,14 @@ pub fn schema_markdown_table() -> String {
     for c in COLUMNS {
         let unit = if c.unit.is_empty() { "-" } else { c.unit };
         let timing = if c.timing { "yes" } else { "" };
-        s.push_str(&format!("| `{}` | {} | {} | {} | {} |\n", c.name, c.kind.doc_name(), unit, timing, c.doc.replace('|', "\\|")));
+        s.push_str(&format!(
+            "| `{}` | {} | {} | {} | {} |\n",
+            c.name,
+            c.kind.doc_name(),
+            unit,
+            timing,
+            c.doc.replace('|', "\\|")
+        ));
     }
     s
 }
@@ -408,7 +472,10 @@ mod tests {
         }
         assert_eq!(back.metadata.get(meta::SEED).map(String::as_str), Some("7"));
         assert_eq!(back.metadata.get(meta::OUTCOME).map(String::as_str), Some("{}"));
-        assert_eq!(back.metadata.get(meta::SCHEMA_VERSION).map(String::as_str), Some(SCHEMA_VERSION));
+        assert_eq!(
+            back.metadata.get(meta::SCHEMA_VERSION).map(String::as_str),
+            Some(SCHEMA_VERSION)
+        );
     }
 
     #[test]
@@ -436,7 +503,10 @@ mod tests {
         if std::env::var_os("VPD_WRITE_SCHEMA").is_some() {
             // Regenerates the table in place: VPD_WRITE_SCHEMA=1 cargo test -p vpd-replay schema_md
             let start = md.find("| column |").expect("SCHEMA.md has a column table");
-            let end = md[start..].find("\n\n").map(|e| start + e + 1).unwrap_or(md.len());
+            let end = md[start..]
+                .find("\n\n")
+                .map(|e| start + e + 1)
+                .unwrap_or(md.len());
             let new = format!("{}{}{}", &md[..start], schema_markdown_table(), &md[end..]);
             std::fs::write(concat!(env!("CARGO_MANIFEST_DIR"), "/SCHEMA.md"), new).unwrap();
             return;

@@ -32,11 +32,16 @@ impl ModelPerception {
                 camera.width, camera.height
             )));
         }
-        let model = Model::load(path, &SessionOptions::default()).map_err(|e| Error::Config(format!("--model {}: {e}", path.display())))?;
+        let model = Model::load(path, &SessionOptions::default())
+            .map_err(|e| Error::Config(format!("--model {}: {e}", path.display())))?;
         let cal = camera.calibration(0);
         let tf = camera.transform(0);
-        let t = tf.transforms.first().ok_or_else(|| Error::Config("camera has no transform".into()))?;
-        let cam = vpd_perception::camera::Camera::from_msgs(&cal, t).map_err(|e| Error::Config(format!("camera: {e}")))?;
+        let t = tf
+            .transforms
+            .first()
+            .ok_or_else(|| Error::Config("camera has no transform".into()))?;
+        let cam = vpd_perception::camera::Camera::from_msgs(&cal, t)
+            .map_err(|e| Error::Config(format!("camera: {e}")))?;
         let params = LaneParams::default();
         let avg = LaneAverager::new(params.average);
         Ok(ModelPerception {
@@ -56,11 +61,18 @@ impl FramePerception for ModelPerception {
     fn perceive(&mut self, frame: &Frame, _t_ns: u64) -> std::result::Result<Estimate, String> {
         let t0 = Instant::now();
         vpd_perception::preprocess::rgb_to_planar(&frame.rgb, &mut self.input);
-        self.model.run(&self.input, 1, &mut self.out).map_err(|e| e.to_string())?;
+        self.model
+            .run(&self.input, 1, &mut self.out)
+            .map_err(|e| e.to_string())?;
         let inference_ms = t0.elapsed().as_secs_f64() * 1e3;
         let t1 = Instant::now();
         let conv = self.model.conventions();
-        let l = lanes::process_logits(&self.geom, &mut self.scratch, self.out.lane(0), conv.lane_threshold);
+        let l = lanes::process_logits(
+            &self.geom,
+            &mut self.scratch,
+            self.out.lane(0),
+            conv.lane_threshold,
+        );
         let h = self.out.heading.first().copied().unwrap_or(0.5);
         let heading = match conv.heading_activation.as_str() {
             "logit" => {
@@ -69,12 +81,28 @@ impl FramePerception for ModelPerception {
             }
             _ => conv.heading_scale * h as f64,
         };
-        let heading = if self.line_heading && l.valid { l.heading_lines_rad } else { heading };
+        let heading = if self.line_heading && l.valid {
+            l.heading_lines_rad
+        } else {
+            heading
+        };
         let avg = self.avg.push(&l);
         let postprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
         // Without two lane lines the geometry keeps its last valid values (LaneEstimate's rule).
-        let (offset, k0, k10) = avg.map(|a| (a[0], a[1], a[2])).unwrap_or((self.last.offset_m, self.last.curvature_0, self.last.curvature_10));
-        self.last = Estimate { valid: l.valid, heading_rad: heading, offset_m: offset, curvature_0: k0, curvature_10: k10, inference_ms, postprocess_ms };
+        let (offset, k0, k10) = avg.map(|a| (a[0], a[1], a[2])).unwrap_or((
+            self.last.offset_m,
+            self.last.curvature_0,
+            self.last.curvature_10,
+        ));
+        self.last = Estimate {
+            valid: l.valid,
+            heading_rad: heading,
+            offset_m: offset,
+            curvature_0: k0,
+            curvature_10: k10,
+            inference_ms,
+            postprocess_ms,
+        };
         Ok(self.last)
     }
 

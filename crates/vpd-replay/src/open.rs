@@ -50,15 +50,38 @@ fn nearest<T>(v: &[(u64, T)], t: u64) -> Option<usize> {
 /// Replays `cfg.log` into `out`.
 pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result<OpenLoopStats> {
     let wall0 = Instant::now();
-    let log = cfg.log.as_deref().ok_or_else(|| Error::Config("open loop needs a LOG.mcap".into()))?;
+    let log = cfg
+        .log
+        .as_deref()
+        .ok_or_else(|| Error::Config("open loop needs a LOG.mcap".into()))?;
     let reader = LogReader::open(log)?;
     let all = ReadFilter::default();
     let has = |t: &str| reader.count(t).map(|n| n > 0);
-    let lanes: Vec<(u64, LaneEstimate)> = if has(topics::PERCEPTION_LANES)? { reader.read(topics::PERCEPTION_LANES, &all)? } else { Vec::new() };
-    let gts: Vec<(u64, GroundTruth)> = if has(topics::GROUND_TRUTH_STATE)? { reader.read(topics::GROUND_TRUTH_STATE, &all)? } else { Vec::new() };
-    let egos: Vec<(u64, EgoState)> = if has(topics::EGO_STATE)? { reader.read(topics::EGO_STATE, &all)? } else { Vec::new() };
-    let radars: Vec<(u64, RadarScan)> = if has(topics::RADAR_FRONT)? { reader.read(topics::RADAR_FRONT, &all)? } else { Vec::new() };
-    let cmds: Vec<(u64, ControlCommand)> = if has(topics::CONTROL_COMMAND)? { reader.read(topics::CONTROL_COMMAND, &all)? } else { Vec::new() };
+    let lanes: Vec<(u64, LaneEstimate)> = if has(topics::PERCEPTION_LANES)? {
+        reader.read(topics::PERCEPTION_LANES, &all)?
+    } else {
+        Vec::new()
+    };
+    let gts: Vec<(u64, GroundTruth)> = if has(topics::GROUND_TRUTH_STATE)? {
+        reader.read(topics::GROUND_TRUTH_STATE, &all)?
+    } else {
+        Vec::new()
+    };
+    let egos: Vec<(u64, EgoState)> = if has(topics::EGO_STATE)? {
+        reader.read(topics::EGO_STATE, &all)?
+    } else {
+        Vec::new()
+    };
+    let radars: Vec<(u64, RadarScan)> = if has(topics::RADAR_FRONT)? {
+        reader.read(topics::RADAR_FRONT, &all)?
+    } else {
+        Vec::new()
+    };
+    let cmds: Vec<(u64, ControlCommand)> = if has(topics::CONTROL_COMMAND)? {
+        reader.read(topics::CONTROL_COMMAND, &all)?
+    } else {
+        Vec::new()
+    };
     let (source, frame_times): (&str, Vec<u64>) = if !lanes.is_empty() {
         ("log", lanes.iter().map(|(t, _)| *t).collect())
     } else if !gts.is_empty() {
@@ -66,7 +89,11 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
     } else {
         return Err(Error::invalid(
             log,
-            format!("no {} or {} messages to drive the controllers (run `vpd infer` on it first)", topics::PERCEPTION_LANES, topics::GROUND_TRUTH_STATE),
+            format!(
+                "no {} or {} messages to drive the controllers (run `vpd infer` on it first)",
+                topics::PERCEPTION_LANES,
+                topics::GROUND_TRUTH_STATE
+            ),
         ));
     };
     let mut cfg = cfg.clone();
@@ -77,38 +104,73 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
         }
     }
     let params = ControlParams::default();
-    let (mut lat, mut lon) =
-        vpd_control::controller::controller_by_name(&cfg.controller, &params).map_err(|e| Error::Config(e.to_string()))?;
+    let (mut lat, mut lon) = vpd_control::controller::controller_by_name(&cfg.controller, &params)
+        .map_err(|e| Error::Config(e.to_string()))?;
     let metas = reader.metadata()?;
     let model_sha = metas.iter().find_map(|m| m.metadata.get("model_sha256").cloned());
     // vpd synth records its scenario (`Free`, `CarFollowing`); the report needs it.
     if let Some(sc) = metas.iter().find_map(|m| m.metadata.get("scenario")) {
-        cfg.scenario = if sc.to_ascii_lowercase().replace(['-', '_'], "") == "carfollowing" { "car-following".into() } else { "free".into() };
+        cfg.scenario = if sc.to_ascii_lowercase().replace(['-', '_'], "") == "carfollowing" {
+            "car-following".into()
+        } else {
+            "free".into()
+        };
     }
     let mut writer = MetricsWriter::create(out, &run_metadata(&cfg, model_sha.as_deref()))?;
-    let target = if cfg.speed_kmh > 0.0 { cfg.speed_kmh / 3.6 } else { egos.first().map(|e| e.1.speed_mps).unwrap_or(0.0) };
+    let target = if cfg.speed_kmh > 0.0 {
+        cfg.speed_kmh / 3.6
+    } else {
+        egos.first().map(|e| e.1.speed_mps).unwrap_or(0.0)
+    };
     let t_first = frame_times[0];
     let n = frame_times.len();
     let (mut diff_sum, mut diff_n) = (0.0, 0usize);
     let mut last = FrameRow::default();
     for (k, &t) in frame_times.iter().enumerate() {
-        let gt = nearest(&gts, t).filter(|&i| gts[i].0.abs_diff(t) <= 50_000_000).map(|i| &gts[i].1);
+        let gt = nearest(&gts, t)
+            .filter(|&i| gts[i].0.abs_diff(t) <= 50_000_000)
+            .map(|i| &gts[i].1);
         let (est, valid, p_ms) = match source {
             "log" => {
                 let l = &lanes[k].1;
-                ((l.heading_rad, l.offset_m, l.curvature_0, l.curvature_10), l.valid, (l.inference_ms, l.postprocess_ms, l.decode_ms))
+                (
+                    (l.heading_rad, l.offset_m, l.curvature_0, l.curvature_10),
+                    l.valid,
+                    (l.inference_ms, l.postprocess_ms, l.decode_ms),
+                )
             }
             _ => {
                 let g = &gts[k].1;
-                ((g.heading_rad, g.offset_m, g.curvature_0, g.curvature_10), true, (0.0, 0.0, 0.0))
+                (
+                    (g.heading_rad, g.offset_m, g.curvature_0, g.curvature_10),
+                    true,
+                    (0.0, 0.0, 0.0),
+                )
             }
         };
         let ego = at_or_before(&egos, t).map(|i| &egos[i].1);
-        let speed = ego.map(|e| e.speed_mps).or(gt.map(|g| g.speed_mps)).unwrap_or(0.0);
+        let speed = ego
+            .map(|e| e.speed_mps)
+            .or(gt.map(|g| g.speed_mps))
+            .unwrap_or(0.0);
         let lead = at_or_before(&radars, t)
-            .and_then(|i| radars[i].1.targets.iter().min_by(|a, b| a.range_m.total_cmp(&b.range_m)))
-            .map(|tg| LeadObservation { gap_m: tg.range_m, speed_mps: speed + tg.range_rate_mps, accel_mps2: 0.0 });
-        let dt = if k > 0 { (t - frame_times[k - 1]) as f64 * 1e-9 } else { 0.0 };
+            .and_then(|i| {
+                radars[i]
+                    .1
+                    .targets
+                    .iter()
+                    .min_by(|a, b| a.range_m.total_cmp(&b.range_m))
+            })
+            .map(|tg| LeadObservation {
+                gap_m: tg.range_m,
+                speed_mps: speed + tg.range_rate_mps,
+                accel_mps2: 0.0,
+            });
+        let dt = if k > 0 {
+            (t - frame_times[k - 1]) as f64 * 1e-9
+        } else {
+            0.0
+        };
         let input = ControlInput {
             offset_m: est.1,
             heading_rad: est.0,
@@ -169,7 +231,9 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             rec_brake_cmd: rec.map(|c| c.brake_cmd),
             steer_diff: rec.map(|c| lc.steer_cmd - c.steer_cmd),
             accel_diff: rec.map(|c| gc.accel_cmd - c.accel_cmd),
-            departed: gt.map(|g| g.offset_m.abs() > vpd_sim::world::DEPARTURE_OFFSET).unwrap_or(false),
+            departed: gt
+                .map(|g| g.offset_m.abs() > vpd_sim::world::DEPARTURE_OFFSET)
+                .unwrap_or(false),
             ..Default::default()
         };
         if let Some(r) = lc.report {
@@ -192,7 +256,13 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
         }
     }
     progress(1.0);
-    let outcome = Outcome { end: EndReason::EndOfLog, frames: n as u64, t_s: last.t_s, s_m: last.s_m, offset_m: last.true_offset_m.unwrap_or(last.est_offset_m) };
+    let outcome = Outcome {
+        end: EndReason::EndOfLog,
+        frames: n as u64,
+        t_s: last.t_s,
+        s_m: last.s_m,
+        offset_m: last.true_offset_m.unwrap_or(last.est_offset_m),
+    };
     writer.finish(&outcome_metadata(&outcome))?;
     Ok(OpenLoopStats {
         outcome,

@@ -81,7 +81,11 @@ pub fn run_figure(run: &Run, path: &Path) -> Result<()> {
                 series: vec![
                     ("gap", TRUE, series(rows, |r| r.lead_gap_m)),
                     ("radar", EST, series(rows, |r| r.radar_gap_m)),
-                    ("D_r", LEAD, series(rows, |r| r.lead_gap_m.map(|_| crate::report::REF_GAP_M))),
+                    (
+                        "D_r",
+                        LEAD,
+                        series(rows, |r| r.lead_gap_m.map(|_| crate::report::REF_GAP_M)),
+                    ),
                 ],
             },
         ]
@@ -111,11 +115,16 @@ pub fn run_figure(run: &Run, path: &Path) -> Result<()> {
         _ => (0.0, 1.0),
     };
     let mut buf = vec![255u8; (WIDTH * HEIGHT * 3) as usize];
-    let perr = |e: String| Error::Plot { path: path.to_path_buf(), message: e };
+    let perr = |e: String| Error::Plot {
+        path: path.to_path_buf(),
+        message: e,
+    };
     {
         let root = BitMapBackend::with_buffer(&mut buf, (WIDTH, HEIGHT)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| perr(e.to_string()))?;
-        let root = root.titled(&title, ("sans-serif", 22)).map_err(|e| perr(e.to_string()))?;
+        let root = root
+            .titled(&title, ("sans-serif", 22))
+            .map_err(|e| perr(e.to_string()))?;
         let areas = root.split_evenly((panels.len(), 1));
         for (area, panel) in areas.iter().zip(&panels) {
             let (y0, y1) = range(panel);
@@ -163,7 +172,11 @@ fn write_png(path: &Path, w: u32, h: u32, rgb: Vec<u8>) -> Result<()> {
     let img = image::RgbImage::from_raw(w, h, rgb).expect("buffer has w x h x 3 bytes");
     let (atomic, file) = vpd_log::AtomicFile::create(path)?;
     let mut out = std::io::BufWriter::new(file);
-    img.write_to(&mut out, image::ImageFormat::Png).map_err(|e| Error::Plot { path: path.to_path_buf(), message: e.to_string() })?;
+    img.write_to(&mut out, image::ImageFormat::Png)
+        .map_err(|e| Error::Plot {
+            path: path.to_path_buf(),
+            message: e.to_string(),
+        })?;
     let file = out.into_inner().map_err(|e| Error::io(path, e.into_error()))?;
     atomic.commit(file)?;
     Ok(())
@@ -188,7 +201,11 @@ mod tests {
             })
             .collect();
         let run = Run {
-            file: MetricsFile { path: "x".into(), rows, metadata: BTreeMap::new() },
+            file: MetricsFile {
+                path: "x".into(),
+                rows,
+                metadata: BTreeMap::new(),
+            },
             config: Some(crate::RunConfig::default()),
             outcome: None,
             partition: BTreeMap::new(),
@@ -199,6 +216,8 @@ mod tests {
         let img = image::open(&p).unwrap().to_rgb8();
         assert_eq!(img.dimensions(), (WIDTH, HEIGHT));
         // Something other than white was drawn, including red estimate lines.
-        assert!(img.pixels().any(|p| p.0 == [214, 39, 40] || (p.0[0] > 150 && p.0[1] < 100)));
+        assert!(img
+            .pixels()
+            .any(|p| p.0 == [214, 39, 40] || (p.0[0] > 150 && p.0[1] < 100)));
     }
 }

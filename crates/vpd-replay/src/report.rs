@@ -27,10 +27,25 @@ pub fn paper_lane_keeping(track: &str, speed: f64, controller: &str) -> Option<O
         _ => return None,
     };
     let row: [Option<(f64, f64)>; 4] = match (t, speed as i64) {
-        ("A", 76) => [Some((0.0086, 0.0980)), Some((0.0083, 0.1058)), Some((0.0122, 0.1071)), Some((0.0118, 0.1187))],
+        ("A", 76) => [
+            Some((0.0086, 0.0980)),
+            Some((0.0083, 0.1058)),
+            Some((0.0122, 0.1071)),
+            Some((0.0118, 0.1187)),
+        ],
         ("A", 80) => [Some((0.0099, 0.1091)), Some((0.0098, 0.1097)), None, None],
-        ("B", 50) => [Some((0.0079, 0.0748)), Some((0.0074, 0.0775)), Some((0.0099, 0.1286)), Some((0.0121, 0.1470))],
-        ("B", 60) => [Some((0.0078, 0.0779)), Some((0.0079, 0.0783)), Some((0.0099, 0.1083)), Some((0.0112, 0.1147))],
+        ("B", 50) => [
+            Some((0.0079, 0.0748)),
+            Some((0.0074, 0.0775)),
+            Some((0.0099, 0.1286)),
+            Some((0.0121, 0.1470)),
+        ],
+        ("B", 60) => [
+            Some((0.0078, 0.0779)),
+            Some((0.0079, 0.0783)),
+            Some((0.0099, 0.1083)),
+            Some((0.0112, 0.1147)),
+        ],
         _ => return None,
     };
     let i = match controller {
@@ -146,13 +161,28 @@ pub fn accuracy_row(run: &Run) -> AccuracyRow {
         maneuver = "car-following";
         let (lo, hi) = CAR_FOLLOWING_WINDOW_M;
         let mut window: Vec<&crate::FrameRow> = rows.iter().filter(|r| r.s_m >= lo && r.s_m <= hi).collect();
-        if window.iter().all(|r| r.lead_gap_m.is_none() && r.radar_gap_m.is_none()) {
+        if window
+            .iter()
+            .all(|r| r.lead_gap_m.is_none() && r.radar_gap_m.is_none())
+        {
             // Not the paper's track or lead: fall back to the ticks spent following.
             window = rows.iter().filter(|r| r.following).collect();
         }
-        mae_a = mean(window.iter().filter_map(|r| r.lead_speed_mps.or(r.radar_lead_speed_mps).map(|l| (r.speed_mps - l).abs())));
-        mae_b = mean(window.iter().filter_map(|r| r.lead_gap_m.or(r.radar_gap_m).map(|g| (g - REF_GAP_M).abs())));
-        let p = if track == "track-b" { paper_car_following(&controller) } else { None };
+        mae_a = mean(window.iter().filter_map(|r| {
+            r.lead_speed_mps
+                .or(r.radar_lead_speed_mps)
+                .map(|l| (r.speed_mps - l).abs())
+        }));
+        mae_b = mean(
+            window
+                .iter()
+                .filter_map(|r| r.lead_gap_m.or(r.radar_gap_m).map(|g| (g - REF_GAP_M).abs())),
+        );
+        let p = if track == "track-b" {
+            paper_car_following(&controller)
+        } else {
+            None
+        };
         paper_a = p.map(|p| p.0);
         paper_b = p.map(|p| p.1);
         paper_departed = false;
@@ -182,8 +212,14 @@ pub fn accuracy_row(run: &Run) -> AccuracyRow {
         mae_b,
         max_abs_offset_m: max.map(|m| m.0),
         max_abs_offset_at_m: max.map(|m| m.1),
-        est_heading_err_mae: mean(rows.iter().filter_map(|r| r.true_heading_rad.map(|t| (r.est_heading_rad - t).abs()))),
-        est_offset_err_mae: mean(rows.iter().filter_map(|r| r.true_offset_m.map(|t| (r.est_offset_m - t).abs()))),
+        est_heading_err_mae: mean(
+            rows.iter()
+                .filter_map(|r| r.true_heading_rad.map(|t| (r.est_heading_rad - t).abs())),
+        ),
+        est_offset_err_mae: mean(
+            rows.iter()
+                .filter_map(|r| r.true_offset_m.map(|t| (r.est_offset_m - t).abs())),
+        ),
         ground_truth: gt,
         end: run.outcome.map(|o| o.end),
         end_s_m: run.outcome.map(|o| o.s_m),
@@ -203,14 +239,26 @@ pub fn timing_rows(runs: &[Run]) -> Vec<TimingRow> {
         .map(|name| {
             let mine: Vec<&Run> = runs.iter().filter(|r| r.controller() == name).collect();
             let all = || mine.iter().flat_map(|r| r.file.rows.iter());
-            let lat: Vec<f64> = all().filter(|r| r.lat_iterations > 0 || r.lat_solve_time_us > 0.0).map(|r| r.lat_solve_time_us / 1e3).collect();
-            let lon: Vec<f64> = all().filter(|r| r.following).map(|r| r.lon_solve_time_us / 1e3).collect();
+            let lat: Vec<f64> = all()
+                .filter(|r| r.lat_iterations > 0 || r.lat_solve_time_us > 0.0)
+                .map(|r| r.lat_solve_time_us / 1e3)
+                .collect();
+            let lon: Vec<f64> = all()
+                .filter(|r| r.following)
+                .map(|r| r.lon_solve_time_us / 1e3)
+                .collect();
             let frames = || all().filter(|r| r.new_frame);
             let (family, vpc) = crate::latency::controller_family(&name);
             use crate::latency::SolverFamily;
             let (pl, plo) = match family {
-                SolverFamily::Cilqr => (Some(table_ix::CILQR_LATERAL_MS), Some(table_ix::CILQR_LONGITUDINAL_MS)),
-                SolverFamily::Sqp => (Some(table_ix::SQP_LATERAL_MS), Some(table_ix::SQP_LONGITUDINAL_MS)),
+                SolverFamily::Cilqr => (
+                    Some(table_ix::CILQR_LATERAL_MS),
+                    Some(table_ix::CILQR_LONGITUDINAL_MS),
+                ),
+                SolverFamily::Sqp => (
+                    Some(table_ix::SQP_LATERAL_MS),
+                    Some(table_ix::SQP_LONGITUDINAL_MS),
+                ),
                 SolverFamily::Closed => (None, Some(table_ix::CILQR_LONGITUDINAL_MS)),
             };
             TimingRow {
@@ -237,14 +285,32 @@ pub fn timing_rows(runs: &[Run]) -> Vec<TimingRow> {
 /// The report of a set of runs.
 pub fn build(runs: &[Run]) -> Report {
     let mut accuracy: Vec<AccuracyRow> = runs.iter().map(accuracy_row).collect();
-    let order = |c: &str| ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp", "stanley"].iter().position(|n| *n == c).unwrap_or(9);
+    let order = |c: &str| {
+        ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp", "stanley"]
+            .iter()
+            .position(|n| *n == c)
+            .unwrap_or(9)
+    };
     accuracy.sort_by(|a, b| {
-        (a.maneuver.as_str(), a.latency.as_str(), a.perception.as_str(), a.track.as_str())
-            .cmp(&(b.maneuver.as_str(), b.latency.as_str(), b.perception.as_str(), b.track.as_str()))
+        (
+            a.maneuver.as_str(),
+            a.latency.as_str(),
+            a.perception.as_str(),
+            a.track.as_str(),
+        )
+            .cmp(&(
+                b.maneuver.as_str(),
+                b.latency.as_str(),
+                b.perception.as_str(),
+                b.track.as_str(),
+            ))
             .then(a.speed_kmh.total_cmp(&b.speed_kmh))
             .then(order(&a.controller).cmp(&order(&b.controller)))
     });
-    Report { accuracy, timing: timing_rows(runs) }
+    Report {
+        accuracy,
+        timing: timing_rows(runs),
+    }
 }
 
 fn f4(v: Option<f64>) -> String {
@@ -287,7 +353,11 @@ impl Report {
                     _ => o,
                 }
             };
-            let gt = if r.ground_truth { "" } else { " (no ground truth: estimates)" };
+            let gt = if r.ground_truth {
+                ""
+            } else {
+                " (no ground truth: estimates)"
+            };
             s.push_str(&format!(
                 "| {} | {} | {} | {} | {} | {} | {} | {} | {} at {} | {} / {} | {}{} |\n",
                 r.maneuver,
@@ -299,20 +369,27 @@ impl Report {
                 paper(r.mae_a, r.paper_a),
                 paper(r.mae_b, r.paper_b),
                 f2(r.max_abs_offset_m),
-                r.max_abs_offset_at_m.map(|v| format!("{v:.0}")).unwrap_or_else(|| "-".into()),
+                r.max_abs_offset_at_m
+                    .map(|v| format!("{v:.0}"))
+                    .unwrap_or_else(|| "-".into()),
                 f4(r.est_heading_err_mae),
                 f4(r.est_offset_err_mae),
                 ended(r),
                 gt
             ));
         }
-        s.push_str("\n## Table IX: average computation time, ms (ours on this machine; the paper's in brackets)\n\n");
+        s.push_str(
+            "\n## Table IX: average computation time, ms (ours on this machine; the paper's in brackets)\n\n",
+        );
         s.push_str("Means with the paper's in brackets, then median / p99 (the means of a shared machine carry its preemptions).\n\n");
         s.push_str("| controller | runs | lateral solve | lateral median / p99 | longitudinal solve | longitudinal median / p99 | lane post-processing (VPC) | inference | render | perception |\n");
         s.push_str("|---|---|---|---|---|---|---|---|---|---|\n");
         for t in &self.timing {
             let with = |ours: Option<f64>, p: Option<f64>| match p {
-                Some(p) => format!("{} ({p:.2})", ours.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())),
+                Some(p) => format!(
+                    "{} ({p:.2})",
+                    ours.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())
+                ),
                 None => ours.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
             };
             s.push_str(&format!(
@@ -325,8 +402,12 @@ impl Report {
                 format!("{} / {}", f3(t.longitudinal_median_ms), f3(t.longitudinal_p99_ms)),
                 with(t.postprocess_ms, t.paper_vpc_ms),
                 with(t.inference_ms, Some(table_ix::MTUNET_MS)),
-                t.render_ms.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
-                t.perception_ms.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
+                t.render_ms
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or_else(|| "-".into()),
+                t.perception_ms
+                    .map(|v| format!("{v:.3}"))
+                    .unwrap_or_else(|| "-".into()),
             ));
         }
         s
@@ -362,9 +443,25 @@ mod tests {
             })
             .collect();
         Run {
-            file: MetricsFile { path: "x.parquet".into(), rows, metadata: BTreeMap::new() },
-            config: Some(RunConfig { mode: Mode::Closed, controller: controller.into(), track: "track-a".into(), speed_kmh: 76.0, ..Default::default() }),
-            outcome: Some(Outcome { end: EndReason::Finish, frames: 3, t_s: 1.0, s_m: 2.0, offset_m: 0.0 }),
+            file: MetricsFile {
+                path: "x.parquet".into(),
+                rows,
+                metadata: BTreeMap::new(),
+            },
+            config: Some(RunConfig {
+                mode: Mode::Closed,
+                controller: controller.into(),
+                track: "track-a".into(),
+                speed_kmh: 76.0,
+                ..Default::default()
+            }),
+            outcome: Some(Outcome {
+                end: EndReason::Finish,
+                frames: 3,
+                t_s: 1.0,
+                s_m: 2.0,
+                offset_m: 0.0,
+            }),
             partition: BTreeMap::new(),
         }
     }
@@ -391,7 +488,10 @@ mod tests {
     #[test]
     fn paper_departures_are_marked() {
         assert_eq!(paper_lane_keeping("track-a", 80.0, "sqp"), Some(None));
-        assert_eq!(paper_lane_keeping("track-b", 50.0, "cilqr"), Some(Some((0.0074, 0.0775))));
+        assert_eq!(
+            paper_lane_keeping("track-b", 50.0, "cilqr"),
+            Some(Some((0.0074, 0.0775)))
+        );
         assert_eq!(paper_lane_keeping("random:1", 50.0, "cilqr"), None);
     }
 }

@@ -37,27 +37,57 @@ impl Run {
         self.config.as_ref().map(|c| c.speed_kmh).unwrap_or(f64::NAN)
     }
     pub fn scenario(&self) -> String {
-        self.config.as_ref().map(|c| c.scenario.clone()).unwrap_or_else(|| "free".into())
+        self.config
+            .as_ref()
+            .map(|c| c.scenario.clone())
+            .unwrap_or_else(|| "free".into())
     }
     pub fn latency(&self) -> String {
-        self.config.as_ref().map(|c| c.latency.to_string()).unwrap_or_else(|| "?".into())
+        self.config
+            .as_ref()
+            .map(|c| c.latency.to_string())
+            .unwrap_or_else(|| "?".into())
     }
     pub fn perception(&self) -> String {
-        self.config.as_ref().map(|c| c.perception.clone()).unwrap_or_else(|| "?".into())
+        self.config
+            .as_ref()
+            .map(|c| c.perception.clone())
+            .unwrap_or_else(|| "?".into())
     }
     /// A short label for file names and legends.
     pub fn label(&self) -> String {
-        format!("{}_{}_{}kmh_{}_{}", self.controller(), sanitize(&self.track()), fmt_num(self.speed_kmh()), sanitize(&self.latency()), self.perception())
+        format!(
+            "{}_{}_{}kmh_{}_{}",
+            self.controller(),
+            sanitize(&self.track()),
+            fmt_num(self.speed_kmh()),
+            sanitize(&self.latency()),
+            self.perception()
+        )
     }
 }
 
 /// Keeps a value usable in a file name or Hive partition: letters, digits, '.', '-', '_'.
 pub fn sanitize(s: &str) -> String {
     let name = match s.strip_prefix("torcs:") {
-        Some(p) => format!("torcs-{}", Path::new(p).file_stem().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default()),
+        Some(p) => format!(
+            "torcs-{}",
+            Path::new(p)
+                .file_stem()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        ),
         None => s.to_string(),
     };
-    name.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_') { c } else { '-' }).collect()
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_') {
+                c
+            } else {
+                '-'
+            }
+        })
+        .collect()
 }
 
 /// 76 -> "76", 76.5 -> "76.5".
@@ -86,7 +116,12 @@ pub fn load_run(path: &Path, partition: BTreeMap<String, String>) -> Result<Run>
         ),
         None => None,
     };
-    Ok(Run { file, config, outcome, partition })
+    Ok(Run {
+        file,
+        config,
+        outcome,
+        partition,
+    })
 }
 
 /// The metrics files of `path`: itself when it is a file, else every `*.parquet` below it
@@ -115,7 +150,10 @@ fn walk(root: &Path, dir: &Path, out: &mut Vec<(PathBuf, BTreeMap<String, String
         .collect();
     entries.sort();
     for p in entries {
-        let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = p
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         if name.starts_with('.') {
             continue;
         }
@@ -139,7 +177,10 @@ fn walk(root: &Path, dir: &Path, out: &mut Vec<(PathBuf, BTreeMap<String, String
 
 /// Loads every run of a file or sweep folder.
 pub fn load_runs(path: &Path) -> Result<Vec<Run>> {
-    find_runs(path)?.into_iter().map(|(p, part)| load_run(&p, part)).collect()
+    find_runs(path)?
+        .into_iter()
+        .map(|(p, part)| load_run(&p, part))
+        .collect()
 }
 
 #[cfg(test)]
@@ -149,7 +190,10 @@ mod tests {
     #[test]
     fn sanitizes_track_specs() {
         assert_eq!(sanitize("track-a"), "track-a");
-        assert_eq!(sanitize("torcs:/usr/share/games/torcs/tracks/road/g-track-3/g-track-3.xml"), "torcs-g-track-3");
+        assert_eq!(
+            sanitize("torcs:/usr/share/games/torcs/tracks/road/g-track-3/g-track-3.xml"),
+            "torcs-g-track-3"
+        );
         assert_eq!(sanitize("random:7"), "random-7");
         assert_eq!(fmt_num(76.0), "76");
         assert_eq!(fmt_num(76.5), "76.5");

@@ -99,7 +99,11 @@ where
 {
     use rayon::prelude::*;
     let todo: Vec<&Cell> = cells.iter().filter(|c| !c.path.exists()).collect();
-    let summary = Mutex::new(SweepSummary { cells: cells.len(), skipped: cells.len() - todo.len(), ..Default::default() });
+    let summary = Mutex::new(SweepSummary {
+        cells: cells.len(),
+        skipped: cells.len() - todo.len(),
+        ..Default::default()
+    });
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(jobs.max(1))
         .build()
@@ -147,10 +151,16 @@ mod tests {
         assert_eq!(cells.len(), 16);
         let p = cells[3].path.to_string_lossy().into_owned();
         assert_eq!(p, "out/controller=vpc-cilqr/track=track-a/speed=80.5/latency=fixed-20/perception=oracle/part-0.parquet");
-        assert!(cells.iter().any(|c| c.path.to_string_lossy().contains("track=torcs-g-track-3/")));
+        assert!(cells
+            .iter()
+            .any(|c| c.path.to_string_lossy().contains("track=torcs-g-track-3/")));
         let mut g = grid();
         g.speeds_kmh.clear();
-        assert!(g.cells(Path::new("out")).unwrap_err().to_string().contains("no speeds"));
+        assert!(g
+            .cells(Path::new("out"))
+            .unwrap_err()
+            .to_string()
+            .contains("no speeds"));
     }
 
     #[test]
@@ -164,12 +174,22 @@ mod tests {
                 return Err(Error::Config("boom".into()));
             }
             std::fs::write(&c.path, b"done").unwrap();
-            Ok(Outcome { end: EndReason::Finish, frames: 1, t_s: 0.0, s_m: 0.0, offset_m: 0.0 })
+            Ok(Outcome {
+                end: EndReason::Finish,
+                frames: 1,
+                t_s: 0.0,
+                s_m: 0.0,
+                offset_m: 0.0,
+            })
         };
         let s = run_cells(&cells, 3, run, |_, _| {}).unwrap();
         assert_eq!((s.cells, s.skipped, s.ran.len(), s.failed.len()), (16, 0, 12, 4));
         assert_eq!(calls.load(Ordering::Relaxed), 16);
         let s = run_cells(&cells, 3, run, |_, _| {}).unwrap();
-        assert_eq!((s.skipped, s.ran.len(), s.failed.len()), (12, 0, 4), "only the failed cells run again");
+        assert_eq!(
+            (s.skipped, s.ran.len(), s.failed.len()),
+            (12, 0, 4),
+            "only the failed cells run again"
+        );
     }
 }

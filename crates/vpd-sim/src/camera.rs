@@ -94,12 +94,23 @@ impl Camera {
     }
 
     pub fn calibration(&self, t_ns: u64) -> CameraCalibration {
-        vpd_log::ingest::camera_calibration(t_ns, CAMERA_FRAME, self.width, self.height, self.k(), &[0.0; 5], "plumb_bob")
+        vpd_log::ingest::camera_calibration(
+            t_ns,
+            CAMERA_FRAME,
+            self.width,
+            self.height,
+            self.k(),
+            &[0.0; 5],
+            "plumb_bob",
+        )
     }
 
     /// Rotation of camera_front in base_link as a quaternion (x, y, z, w).
     pub fn rotation_quaternion(&self) -> [f64; 4] {
-        let q = self.transform(0).transforms[0].rotation.clone().unwrap_or_default();
+        let q = self.transform(0).transforms[0]
+            .rotation
+            .clone()
+            .unwrap_or_default();
         [q.x, q.y, q.z, q.w]
     }
 
@@ -117,9 +128,21 @@ mod tests {
     fn qrot(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {
         let [x, y, z, w] = q;
         let m = [
-            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+            [
+                1.0 - 2.0 * (y * y + z * z),
+                2.0 * (x * y - z * w),
+                2.0 * (x * z + y * w),
+            ],
+            [
+                2.0 * (x * y + z * w),
+                1.0 - 2.0 * (x * x + z * z),
+                2.0 * (y * z - x * w),
+            ],
+            [
+                2.0 * (x * z - y * w),
+                2.0 * (y * z + x * w),
+                1.0 - 2.0 * (x * x + y * y),
+            ],
         ];
         std::array::from_fn(|i| m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2])
     }

@@ -23,7 +23,13 @@ pub struct DriverParams {
 
 impl Default for DriverParams {
     fn default() -> Self {
-        DriverParams { speed: 20.0, weave: 1.5, speed_variation: 0.1, time_gap: 1.0, min_gap: 5.0 }
+        DriverParams {
+            speed: 20.0,
+            weave: 1.5,
+            speed_variation: 0.1,
+            time_gap: 1.0,
+            min_gap: 5.0,
+        }
     }
 }
 
@@ -45,8 +51,16 @@ impl Driver {
             (0.3, r.uniform(60.0, 120.0), r.uniform(0.0, 2.0 * PI)),
             (0.1, r.uniform(25.0, 45.0), r.uniform(0.0, 2.0 * PI)),
         ];
-        let speed_terms = [(0.7, r.uniform(20.0, 40.0), r.uniform(0.0, 2.0 * PI)), (0.3, r.uniform(7.0, 13.0), r.uniform(0.0, 2.0 * PI))];
-        Driver { params, weave, speed_terms, integ: 0.0 }
+        let speed_terms = [
+            (0.7, r.uniform(20.0, 40.0), r.uniform(0.0, 2.0 * PI)),
+            (0.3, r.uniform(7.0, 13.0), r.uniform(0.0, 2.0 * PI)),
+        ];
+        Driver {
+            params,
+            weave,
+            speed_terms,
+            integ: 0.0,
+        }
     }
 
     /// Target lateral offset from the lane centre at arc length s, m.
@@ -81,7 +95,11 @@ impl Driver {
         let lane = world.track.layout.lane_centre(world.lane_index);
         // The goal point's arc length: the look-ahead measured from the rear axle.
         // Weave less in tight bends, where pure pursuit cuts the corner anyway.
-        let k_near = world.track.curvature(s).abs().max(world.track.curvature(s + ld).abs());
+        let k_near = world
+            .track
+            .curvature(s)
+            .abs()
+            .max(world.track.curvature(s + ld).abs());
         let weave = self.weave_at(s + ld) / (1.0 + 25.0 * k_near);
         let goal = world.track.pose_at(s + ld, lane + weave);
         let (sp, cp) = st.psi.sin_cos();
@@ -114,8 +132,16 @@ impl Driver {
         let a_des = a_des.clamp(-6.0, 3.0);
         // Invert the plant's longitudinal model.
         let f = p.m * a_des + resistance(&p, st.vx);
-        let (accel_cmd, brake_cmd) = if f >= 0.0 { ((f / drive_force(&p, st.vx)).min(1.0), 0.0) } else { (0.0, (-f / p.max_brake_force).min(1.0)) };
-        ActuatorCommand { steer_cmd: delta / p.max_steer, accel_cmd, brake_cmd }
+        let (accel_cmd, brake_cmd) = if f >= 0.0 {
+            ((f / drive_force(&p, st.vx)).min(1.0), 0.0)
+        } else {
+            (0.0, (-f / p.max_brake_force).min(1.0))
+        };
+        ActuatorCommand {
+            steer_cmd: delta / p.max_steer,
+            accel_cmd,
+            brake_cmd,
+        }
     }
 }
 
@@ -149,7 +175,12 @@ mod tests {
             let (mut lo, mut hi, mut hmax, mut hsum2, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0, 0.0);
             let world = run(&cfg, 120.0, |w| {
                 let g = w.ground_truth();
-                assert!(g.offset.abs() < 2.0, "{track}: left the lane at s {} (offset {})", g.s, g.offset);
+                assert!(
+                    g.offset.abs() < 2.0,
+                    "{track}: left the lane at s {} (offset {})",
+                    g.s,
+                    g.offset
+                );
                 lo = lo.min(g.offset);
                 hi = hi.max(g.offset);
                 hmax = hmax.max(g.heading.abs());
@@ -157,9 +188,15 @@ mod tests {
                 n += 1.0;
             });
             let hstd = (hsum2 / n).sqrt();
-            eprintln!("{track} seed {seed}: offset {lo:.2}..{hi:.2}, heading rms {hstd:.3} max {hmax:.3}, s {:.0}", world.s());
+            eprintln!(
+                "{track} seed {seed}: offset {lo:.2}..{hi:.2}, heading rms {hstd:.3} max {hmax:.3}, s {:.0}",
+                world.s()
+            );
             assert!(lo < -1.25 && hi > 1.25, "{track}: offsets {lo}..{hi}");
-            assert!(hstd > 0.01 && hmax < 0.25, "{track}: heading rms {hstd}, max {hmax}");
+            assert!(
+                hstd > 0.01 && hmax < 0.25,
+                "{track}: heading rms {hstd}, max {hmax}"
+            );
             assert!(world.s() > 1000.0, "{track}: the car made progress");
         }
     }
@@ -176,9 +213,23 @@ mod tests {
             min_gap = min_gap.min(w.ground_truth().lead_distance);
         });
         let g = world.ground_truth();
-        eprintln!("gap {:.1} m (min {min_gap:.1}), ego {:.1} km/h, lead {:.1} km/h", g.lead_distance, g.speed * 3.6, g.lead_speed * 3.6);
+        eprintln!(
+            "gap {:.1} m (min {min_gap:.1}), ego {:.1} km/h, lead {:.1} km/h",
+            g.lead_distance,
+            g.speed * 3.6,
+            g.lead_speed * 3.6
+        );
         assert!(min_gap > 10.0);
-        assert!((g.speed - g.lead_speed).abs() < 1.0, "speed {} lead {}", g.speed, g.lead_speed);
-        assert!(g.lead_distance > 15.0 && g.lead_distance < 50.0, "{}", g.lead_distance);
+        assert!(
+            (g.speed - g.lead_speed).abs() < 1.0,
+            "speed {} lead {}",
+            g.speed,
+            g.lead_speed
+        );
+        assert!(
+            g.lead_distance > 15.0 && g.lead_distance < 50.0,
+            "{}",
+            g.lead_distance
+        );
     }
 }

@@ -133,10 +133,23 @@ impl Plant {
     /// Applies `cmd` (after the steering delay) and integrates `dt` seconds in fixed substeps.
     pub fn step(&mut self, dt: f64, cmd: &ActuatorCommand) {
         let p = self.params;
-        let sc = if cmd.steer_cmd.is_finite() { cmd.steer_cmd.clamp(-1.0, 1.0) } else { 0.0 };
-        self.delay_line.push_back((self.time + p.steer_delay, sc * p.max_steer));
-        self.throttle = if cmd.accel_cmd.is_finite() { cmd.accel_cmd.clamp(0.0, 1.0) } else { 0.0 };
-        self.brake = if cmd.brake_cmd.is_finite() { cmd.brake_cmd.clamp(0.0, 1.0) } else { 0.0 };
+        let sc = if cmd.steer_cmd.is_finite() {
+            cmd.steer_cmd.clamp(-1.0, 1.0)
+        } else {
+            0.0
+        };
+        self.delay_line
+            .push_back((self.time + p.steer_delay, sc * p.max_steer));
+        self.throttle = if cmd.accel_cmd.is_finite() {
+            cmd.accel_cmd.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        self.brake = if cmd.brake_cmd.is_finite() {
+            cmd.brake_cmd.clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
         let h = 1.0 / p.rate_hz;
         let n = ((dt / h).round() as usize).max(1);
         let h = dt / n as f64;
@@ -195,7 +208,9 @@ fn tyre(c_axle: f64, alpha: f64, fmax: f64) -> f64 {
 fn deriv(p: &PlantParams, s: &PlantState, delta: f64, throttle: f64, brake: f64) -> PlantState {
     let l = p.lf + p.lr;
     let vx = s.vx.max(0.0);
-    let fx = throttle * drive_force(p, vx) - if vx > 0.0 { brake * p.max_brake_force } else { 0.0 } - resistance(p, vx);
+    let fx = throttle * drive_force(p, vx)
+        - if vx > 0.0 { brake * p.max_brake_force } else { 0.0 }
+        - resistance(p, vx);
     let (sd, cd) = delta.sin_cos();
     let (sp, cp) = s.psi.sin_cos();
     // Below walking pace the slip angles are ill-defined: blend into the kinematic model.
@@ -287,9 +302,21 @@ mod tests {
     #[test]
     fn plant_matches_eq19_at_small_steering() {
         // eq. 19 holds speed constant and has no actuator: so does the plant here.
-        let p = PlantParams { drag: 0.0, rolling: 0.0, steer_delay: 0.0, max_steer_rate: 100.0, ..Default::default() };
+        let p = PlantParams {
+            drag: 0.0,
+            rolling: 0.0,
+            steer_delay: 0.0,
+            max_steer_rate: 100.0,
+            ..Default::default()
+        };
         let v = 20.0;
-        let mut plant = Plant::new(p, PlantState { vx: v, ..Default::default() });
+        let mut plant = Plant::new(
+            p,
+            PlantState {
+                vx: v,
+                ..Default::default()
+            },
+        );
         let mut lin = [0.0; 4];
         let dt = 0.001;
         let mut max_off: f64 = 0.0;
@@ -299,7 +326,13 @@ mod tests {
         for i in 0..2000 {
             let t = i as f64 * dt;
             let delta = 0.01 * (2.0 * std::f64::consts::PI * 0.4 * t).sin();
-            plant.step(dt, &ActuatorCommand { steer_cmd: delta / p.max_steer, ..Default::default() });
+            plant.step(
+                dt,
+                &ActuatorCommand {
+                    steer_cmd: delta / p.max_steer,
+                    ..Default::default()
+                },
+            );
             // Midpoint RK2 of the linear model with the same input.
             let k1 = lateral_linear_deriv(&p, v, lin, delta);
             let mid: [f64; 4] = std::array::from_fn(|j| lin[j] + 0.5 * dt * k1[j]);
@@ -313,7 +346,10 @@ mod tests {
             err_head = err_head.max((plant.state.psi - lin[2]).abs());
         }
         eprintln!("eq. 19 vs plant over 2 s at 20 m/s: offset {:.3} % of {max_off:.3} m, heading {:.3} % of {max_head:.4} rad", 100.0 * err_off / max_off, 100.0 * err_head / max_head);
-        assert!(max_off > 0.1 && max_head > 0.01, "the manoeuvre must move the car: {max_off} {max_head}");
+        assert!(
+            max_off > 0.1 && max_head > 0.01,
+            "the manoeuvre must move the car: {max_off} {max_head}"
+        );
         assert!(err_off / max_off < 0.02, "offset {err_off} of {max_off}");
         assert!(err_head / max_head < 0.02, "heading {err_head} of {max_head}");
     }
@@ -321,8 +357,17 @@ mod tests {
     #[test]
     fn steering_is_delayed_rate_limited_and_bounded() {
         let p = PlantParams::default();
-        let mut plant = Plant::new(p, PlantState { vx: 10.0, ..Default::default() });
-        let full = ActuatorCommand { steer_cmd: 5.0, ..Default::default() };
+        let mut plant = Plant::new(
+            p,
+            PlantState {
+                vx: 10.0,
+                ..Default::default()
+            },
+        );
+        let full = ActuatorCommand {
+            steer_cmd: 5.0,
+            ..Default::default()
+        };
         plant.step(0.005, &full);
         assert_eq!(plant.steer, 0.0, "nothing before the delay");
         plant.step(0.1, &full);
@@ -336,23 +381,60 @@ mod tests {
     fn tyres_saturate_and_brakes_stop() {
         let p = PlantParams::default();
         // Full lock at 25 m/s: lateral acceleration is bounded by mu g.
-        let mut plant = Plant::new(p, PlantState { vx: 25.0, ..Default::default() });
-        let cmd = ActuatorCommand { steer_cmd: 1.0, ..Default::default() };
+        let mut plant = Plant::new(
+            p,
+            PlantState {
+                vx: 25.0,
+                ..Default::default()
+            },
+        );
+        let cmd = ActuatorCommand {
+            steer_cmd: 1.0,
+            ..Default::default()
+        };
         let mut max_ay: f64 = 0.0;
         for _ in 0..300 {
             plant.step(0.01, &cmd);
             max_ay = max_ay.max((plant.state.vx * plant.state.r).abs());
         }
         assert!(max_ay < 1.3 * p.mu * G, "ay {max_ay}");
-        let mut plant = Plant::new(p, PlantState { vx: 20.0, ..Default::default() });
+        let mut plant = Plant::new(
+            p,
+            PlantState {
+                vx: 20.0,
+                ..Default::default()
+            },
+        );
         for _ in 0..1000 {
-            plant.step(0.01, &ActuatorCommand { brake_cmd: 1.0, ..Default::default() });
+            plant.step(
+                0.01,
+                &ActuatorCommand {
+                    brake_cmd: 1.0,
+                    ..Default::default()
+                },
+            );
         }
         assert_eq!(plant.state.vx, 0.0);
-        assert!(plant.odometer > 10.0 && plant.odometer < 40.0, "{}", plant.odometer);
+        assert!(
+            plant.odometer > 10.0 && plant.odometer < 40.0,
+            "{}",
+            plant.odometer
+        );
         // Throttle accelerates; drag limits the top speed.
-        let mut plant = Plant::new(p, PlantState { vx: 20.0, ..Default::default() });
-        plant.step(1.0, &ActuatorCommand { accel_cmd: 1.0, ..Default::default() });
+        let mut plant = Plant::new(
+            p,
+            PlantState {
+                vx: 20.0,
+                ..Default::default()
+            },
+        );
+        plant.step(
+            1.0,
+            &ActuatorCommand {
+                accel_cmd: 1.0,
+                ..Default::default()
+            },
+        );
         assert!(plant.state.vx > 22.0);
     }
 }

@@ -17,7 +17,9 @@ fn colour(k: f64, kmax: f64) -> [u8; 3] {
 /// Renders the track from above into a `size`-pixel square RGB image (PNG bytes).
 pub fn track_png(track: &Track, size: u32) -> Result<Vec<u8>> {
     if !(64..=8192).contains(&size) {
-        return Err(Error::Config(format!("--size: expected 64..8192 pixels, got {size}")));
+        return Err(Error::Config(format!(
+            "--size: expected 64..8192 pixels, got {size}"
+        )));
     }
     let (x0, y0, x1, y1) = track.bounds(20.0);
     let scale = (size as f64 - 20.0) / (x1 - x0).max(y1 - y0);
@@ -28,8 +30,14 @@ pub fn track_png(track: &Track, size: u32) -> Result<Vec<u8>> {
     let r = (half * scale).max(1.5);
     let to_px = |x: f64, y: f64| (10.0 + (x - x0) * scale, size as f64 - 10.0 - (y - y0) * scale);
     let stamp = |cx: f64, cy: f64, rad: f64, col: [u8; 3], img: &mut Vec<u8>| {
-        let (ua, ub) = ((cx - rad).floor().max(0.0) as usize, ((cx + rad).ceil() as usize).min(n - 1));
-        let (va, vb) = ((cy - rad).floor().max(0.0) as usize, ((cy + rad).ceil() as usize).min(n - 1));
+        let (ua, ub) = (
+            (cx - rad).floor().max(0.0) as usize,
+            ((cx + rad).ceil() as usize).min(n - 1),
+        );
+        let (va, vb) = (
+            (cy - rad).floor().max(0.0) as usize,
+            ((cy + rad).ceil() as usize).min(n - 1),
+        );
         for v in va..=vb {
             for u in ua..=ub {
                 let (du, dv) = (u as f64 - cx, v as f64 - cy);

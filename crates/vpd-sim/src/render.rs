@@ -50,9 +50,19 @@ impl Style {
         let mut u = |a: f64, b: f64| r.uniform(a, b) as f32;
         let light = u(0.8, 1.15);
         let sand = u(0.0, 1.0) < 0.3;
-        let offroad = if sand { [u(0.62, 0.72), u(0.55, 0.62), u(0.38, 0.45)] } else { [u(0.22, 0.3), u(0.38, 0.48), u(0.14, 0.2)] };
+        let offroad = if sand {
+            [u(0.62, 0.72), u(0.55, 0.62), u(0.38, 0.45)]
+        } else {
+            [u(0.22, 0.3), u(0.38, 0.48), u(0.14, 0.2)]
+        };
         let g = u(0.33, 0.45);
-        let car_palette = [[0.75, 0.1, 0.08], [0.1, 0.25, 0.7], [0.85, 0.75, 0.1], [0.85, 0.85, 0.85], [0.1, 0.5, 0.2]];
+        let car_palette = [
+            [0.75, 0.1, 0.08],
+            [0.1, 0.25, 0.7],
+            [0.85, 0.75, 0.1],
+            [0.85, 0.85, 0.85],
+            [0.1, 0.5, 0.2],
+        ];
         let ci = (u(0.0, 4.999)) as usize;
         let az = u(0.0, std::f64::consts::TAU) as f64;
         let el = u(0.35, 1.1) as f64;
@@ -184,7 +194,9 @@ fn cover_periodic(c: f64, w: f64, on: f64, period: f64) -> f64 {
 
 #[inline]
 fn hash2(i: i64, j: i64, seed: u64) -> f32 {
-    let h = mix((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed);
+    let h = mix((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
+        ^ seed);
     (h >> 40) as f32 * (2.0 / (1u64 << 24) as f32) - 1.0
 }
 
@@ -255,7 +267,11 @@ const SHADOW_BLOCK: f64 = 25.0;
 
 #[inline]
 fn mixc(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
+    [
+        a[0] + (b[0] - a[0]) * t,
+        a[1] + (b[1] - a[1]) * t,
+        a[2] + (b[2] - a[2]) * t,
+    ]
 }
 
 #[inline]
@@ -300,7 +316,14 @@ impl Renderer {
                 })
             })
             .collect();
-        Renderer { track, camera, style, tex, shadows: Arc::new(shadows), inv_blocks: 1.0 / nb as f64 }
+        Renderer {
+            track,
+            camera,
+            style,
+            tex,
+            shadows: Arc::new(shadows),
+            inv_blocks: 1.0 / nb as f64,
+        }
     }
 
     /// Renders `scene` into `frame` (RGB, lane mask and the lead-car box).
@@ -331,7 +354,11 @@ impl Renderer {
                         hint = s;
                         Knot { s, n, x }
                     }
-                    _ => Knot { s: hint, n: 1e3, x: 0.0 },
+                    _ => Knot {
+                        s: hint,
+                        n: 1e3,
+                        x: 0.0,
+                    },
                 };
                 frame.grid[v * nk + k] = knot;
             }
@@ -431,7 +458,8 @@ impl Renderer {
                     let s = a.s + dsu * f;
                     let n = a.n + dnu * f;
                     if a.x <= 0.0 || b.x <= 0.0 || a.n.abs() > 900.0 || b.n.abs() > 900.0 {
-                        let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
+                        let c =
+                            self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
                         let c = mixc(c, st.haze, ground_frac);
                         row[3 * u] = to_u8(c[0]);
                         row[3 * u + 1] = to_u8(c[1]);
@@ -447,12 +475,17 @@ impl Renderer {
                         (0.0, 0.0)
                     } else {
                         let a = cover_i(n, wn, inv_wn, -asphalt_edge, asphalt_edge) as f32;
-                        (a, cover_i(n, wn, inv_wn, -shoulder_edge, shoulder_edge) as f32 - a)
+                        (
+                            a,
+                            cover_i(n, wn, inv_wn, -shoulder_edge, shoulder_edge) as f32 - a,
+                        )
                     };
                     let c_off = 1.0 - c_asph - c_sh;
                     let mut col = [0.0f32; 3];
                     if c_asph > 0.0 {
-                        let t = tex.at(s, n, 1.0 / 0.09, 0) * 0.06 * fine_att + tex.at(s, n, 1.0 / 0.35, 1) * 0.05 * tex_att + tex.at(s, n, 1.0 / 2.3, 2) * 0.05;
+                        let t = tex.at(s, n, 1.0 / 0.09, 0) * 0.06 * fine_att
+                            + tex.at(s, n, 1.0 / 0.35, 1) * 0.05 * tex_att
+                            + tex.at(s, n, 1.0 / 2.3, 2) * 0.05;
                         let mut asph = scale(st.asphalt, 1.0 + t);
                         // Painted lines.
                         let reach = 0.5 * mw + hf;
@@ -480,14 +513,19 @@ impl Renderer {
                         }
                     }
                     if c_off > 0.0 {
-                        let t = tex.at(s, n, 1.0 / 0.6, 5) * 0.12 * tex_att + tex.at(s, n, 1.0 / 5.0, 6) * 0.1;
+                        let t =
+                            tex.at(s, n, 1.0 / 0.6, 5) * 0.12 * tex_att + tex.at(s, n, 1.0 / 5.0, 6) * 0.1;
                         let off = scale(st.offroad, (1.0 + t) * c_off);
                         for i in 0..3 {
                             col[i] += off[i];
                         }
                     }
                     // Shadow bands across the road, world-anchored.
-                    let sh = if shadow_here { self.shadow(s, n, ws, wn, inv_wsp, inv_wn) } else { 0.0 };
+                    let sh = if shadow_here {
+                        self.shadow(s, n, ws, wn, inv_wsp, inv_wn)
+                    } else {
+                        0.0
+                    };
                     let mut light = sun_k * (1.0 - st.shadow_darkness * sh);
                     if let Some((ls, ln, hl, hwid)) = lead_shadow {
                         let cs = cover(s, ws, ls - hl, ls + hl);
@@ -500,13 +538,16 @@ impl Renderer {
                         c = mixc(c, st.haze, haze);
                     }
                     if ground_frac < 1.0 {
-                        let skyc = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
+                        let skyc =
+                            self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
                         c = mixc(skyc, c, ground_frac);
                     }
                     row[3 * u] = to_u8(c[0]);
                     row[3 * u + 1] = to_u8(c[1]);
                     row[3 * u + 2] = to_u8(c[2]);
-                    if xrow < MASK_RANGE && ((n - l_line).abs() <= mask_half || (n - r_line).abs() <= mask_half) {
+                    if xrow < MASK_RANGE
+                        && ((n - l_line).abs() <= mask_half || (n - r_line).abs() <= mask_half)
+                    {
                         mrow[u] = 255;
                     }
                 }
@@ -537,7 +578,15 @@ impl Renderer {
 
     /// Sky and treeline for pixel (u, v), with `ground` of the pixel below the horizon.
     #[inline]
-    fn sky_pixel(&self, tree_top: f64, shade: f32, v: usize, vh: f64, sky: [f32; 3], ground: f32) -> [f32; 3] {
+    fn sky_pixel(
+        &self,
+        tree_top: f64,
+        shade: f32,
+        v: usize,
+        vh: f64,
+        sky: [f32; 3],
+        ground: f32,
+    ) -> [f32; 3] {
         let st = &self.style;
         let top = v as f64 - 0.5;
         let bottom = (v as f64 + 0.5).min(vh);
@@ -560,8 +609,16 @@ impl Renderer {
         let base = blk - ffloor(blk as f64 * self.inv_blocks) as i64 * nb;
         let mut total = 0.0f32;
         for (b, i) in [(blk - 1, base - 1), (blk, base), (blk + 1, base + 1)] {
-            let i = if i < 0 { i + nb } else if i >= nb { i - nb } else { i };
-            let Some(band) = self.shadows[(i.clamp(0, nb - 1)) as usize] else { continue };
+            let i = if i < 0 {
+                i + nb
+            } else if i >= nb {
+                i - nb
+            } else {
+                i
+            };
+            let Some(band) = self.shadows[(i.clamp(0, nb - 1)) as usize] else {
+                continue;
+            };
             let start = b as f64 * SHADOW_BLOCK + band.start;
             let sp = s + band.tilt * n;
             // Soft edges: a penumbra of about half a metre.
@@ -618,7 +675,15 @@ impl Renderer {
         let boxes: [CarBox; 3] = [
             (-l2 + 0.25, l2 - 0.25, w2 - 0.08, 0.0, 0.35, dark, false),
             (-l2, l2, w2, 0.3, 0.95, st.car, false),
-            (-l2 * 0.45 - 0.3, l2 * 0.45 - 0.3, w2 - 0.15, 0.95, 1.42, glass, true),
+            (
+                -l2 * 0.45 - 0.3,
+                l2 * 0.45 - 0.3,
+                w2 - 0.15,
+                0.95,
+                1.42,
+                glass,
+                true,
+            ),
         ];
         let to_cam = |x: f64, y: f64, z: f64| {
             let px = bx + x * rc - y * rs;
@@ -657,11 +722,26 @@ impl Renderer {
         for &(x0, x1, hy, z0, z1, colour, glassy) in &boxes {
             // Faces: (normal, 4 corners).
             let faces: [([f64; 3], [[f64; 3]; 4]); 5] = [
-                ([-1.0, 0.0, 0.0], [[x0, -hy, z0], [x0, hy, z0], [x0, hy, z1], [x0, -hy, z1]]),
-                ([1.0, 0.0, 0.0], [[x1, -hy, z0], [x1, hy, z0], [x1, hy, z1], [x1, -hy, z1]]),
-                ([0.0, 1.0, 0.0], [[x0, hy, z0], [x1, hy, z0], [x1, hy, z1], [x0, hy, z1]]),
-                ([0.0, -1.0, 0.0], [[x0, -hy, z0], [x1, -hy, z0], [x1, -hy, z1], [x0, -hy, z1]]),
-                ([0.0, 0.0, 1.0], [[x0, -hy, z1], [x1, -hy, z1], [x1, hy, z1], [x0, hy, z1]]),
+                (
+                    [-1.0, 0.0, 0.0],
+                    [[x0, -hy, z0], [x0, hy, z0], [x0, hy, z1], [x0, -hy, z1]],
+                ),
+                (
+                    [1.0, 0.0, 0.0],
+                    [[x1, -hy, z0], [x1, hy, z0], [x1, hy, z1], [x1, -hy, z1]],
+                ),
+                (
+                    [0.0, 1.0, 0.0],
+                    [[x0, hy, z0], [x1, hy, z0], [x1, hy, z1], [x0, hy, z1]],
+                ),
+                (
+                    [0.0, -1.0, 0.0],
+                    [[x0, -hy, z0], [x1, -hy, z0], [x1, -hy, z1], [x0, -hy, z1]],
+                ),
+                (
+                    [0.0, 0.0, 1.0],
+                    [[x0, -hy, z1], [x1, -hy, z1], [x1, hy, z1], [x0, hy, z1]],
+                ),
             ];
             for (nrm, q) in faces {
                 let c = [
@@ -696,8 +776,14 @@ impl Renderer {
             }
         }
         // Lines hidden by the car are not labelled.
-        let (x0, y0) = (bbox[0].floor().max(0.0) as usize, bbox[1].floor().max(0.0) as usize);
-        let (x1, y1) = ((bbox[2].ceil() as usize).min(w - 1), (bbox[3].ceil() as usize).min(h - 1));
+        let (x0, y0) = (
+            bbox[0].floor().max(0.0) as usize,
+            bbox[1].floor().max(0.0) as usize,
+        );
+        let (x1, y1) = (
+            (bbox[2].ceil() as usize).min(w - 1),
+            (bbox[3].ceil() as usize).min(h - 1),
+        );
         for v in y0..=y1 {
             for u in x0..=x1 {
                 let i = v * w + u;
@@ -722,10 +808,12 @@ impl Renderer {
 /// are 4x4 supersampled. Records coverage in `frame.car_cov`.
 fn fill_quad(frame: &mut Frame, w: usize, h: usize, p: &[(f64, f64); 4], col: [f32; 3]) {
     // Orientation so that inside is positive for every edge.
-    let area: f64 = (0..4).map(|i| {
-        let (a, b) = (p[i], p[(i + 1) % 4]);
-        a.0 * b.1 - b.0 * a.1
-    }).sum();
+    let area: f64 = (0..4)
+        .map(|i| {
+            let (a, b) = (p[i], p[(i + 1) % 4]);
+            a.0 * b.1 - b.0 * a.1
+        })
+        .sum();
     if area.abs() < 1e-6 {
         return;
     }
@@ -740,10 +828,30 @@ fn fill_quad(frame: &mut Frame, w: usize, h: usize, p: &[(f64, f64); 4], col: [f
         let ny = ex / len * sgn;
         edges[i] = (nx, ny, -(nx * a.0 + ny * a.1));
     }
-    let umin = p.iter().map(|q| q.0).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
-    let vmin = p.iter().map(|q| q.1).fold(f64::INFINITY, f64::min).floor().max(0.0) as usize;
-    let umax = p.iter().map(|q| q.0).fold(f64::NEG_INFINITY, f64::max).ceil().min(w as f64 - 1.0);
-    let vmax = p.iter().map(|q| q.1).fold(f64::NEG_INFINITY, f64::max).ceil().min(h as f64 - 1.0);
+    let umin = p
+        .iter()
+        .map(|q| q.0)
+        .fold(f64::INFINITY, f64::min)
+        .floor()
+        .max(0.0) as usize;
+    let vmin = p
+        .iter()
+        .map(|q| q.1)
+        .fold(f64::INFINITY, f64::min)
+        .floor()
+        .max(0.0) as usize;
+    let umax = p
+        .iter()
+        .map(|q| q.0)
+        .fold(f64::NEG_INFINITY, f64::max)
+        .ceil()
+        .min(w as f64 - 1.0);
+    let vmax = p
+        .iter()
+        .map(|q| q.1)
+        .fold(f64::NEG_INFINITY, f64::max)
+        .ceil()
+        .min(h as f64 - 1.0);
     if umax < 0.0 || vmax < 0.0 {
         return;
     }
@@ -796,7 +904,9 @@ mod tests {
         let r = Renderer::new(t, Camera::default(), Style::from_seed(1));
         let active = r.shadows.iter().filter(|b| b.is_some()).count();
         assert!(active > 5, "{active} of {}", r.shadows.len());
-        let shaded = (0..2000).filter(|i| r.shadow(*i as f64, 0.0, 0.1, 0.1, 1.0 / 0.7, 10.0) > 0.5).count();
+        let shaded = (0..2000)
+            .filter(|i| r.shadow(*i as f64, 0.0, 0.1, 0.1, 1.0 / 0.7, 10.0) > 0.5)
+            .count();
         assert!(shaded > 100, "{shaded}");
     }
 
@@ -811,4 +921,3 @@ mod tests {
         assert_eq!(ffloor(2.0), 2.0);
     }
 }
-

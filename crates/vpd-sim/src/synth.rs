@@ -32,7 +32,9 @@ impl std::str::FromStr for Scenario {
         match s {
             "free" => Ok(Scenario::Free),
             "car-following" => Ok(Scenario::CarFollowing),
-            _ => Err(Error::Config(format!("unknown scenario '{s}' (expected free or car-following)"))),
+            _ => Err(Error::Config(format!(
+                "unknown scenario '{s}' (expected free or car-following)"
+            ))),
         }
     }
 }
@@ -92,22 +94,41 @@ impl SynthConfig {
     fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
         if !(self.speed_kmh > 0.0 && self.speed_kmh <= 250.0) {
-            return bad(format!("--speed: expected 0 < km/h <= 250, got {}", self.speed_kmh));
+            return bad(format!(
+                "--speed: expected 0 < km/h <= 250, got {}",
+                self.speed_kmh
+            ));
         }
         if !(self.duration_s > 0.0 && self.duration_s <= 36_000.0) {
-            return bad(format!("--duration: expected 0 < s <= 36000, got {}", self.duration_s));
+            return bad(format!(
+                "--duration: expected 0 < s <= 36000, got {}",
+                self.duration_s
+            ));
         }
         if !(self.camera_rate_hz >= 1.0 && self.camera_rate_hz <= 100.0) {
             return bad(format!("--rate: expected 1..100 Hz, got {}", self.camera_rate_hz));
         }
         if !(self.radar_rate_hz >= 1.0 && self.radar_rate_hz <= 100.0) {
-            return bad(format!("--radar-rate: expected 1..100 Hz, got {}", self.radar_rate_hz));
+            return bad(format!(
+                "--radar-rate: expected 1..100 Hz, got {}",
+                self.radar_rate_hz
+            ));
         }
-        if self.camera.width < 16 || self.camera.height < 16 || self.camera.width > 4096 || self.camera.height > 4096 {
-            return bad(format!("--size: expected 16..4096 pixels a side, got {}x{}", self.camera.width, self.camera.height));
+        if self.camera.width < 16
+            || self.camera.height < 16
+            || self.camera.width > 4096
+            || self.camera.height > 4096
+        {
+            return bad(format!(
+                "--size: expected 16..4096 pixels a side, got {}x{}",
+                self.camera.width, self.camera.height
+            ));
         }
         if !(1..=100).contains(&self.jpeg_quality) {
-            return bad(format!("--jpeg-quality: expected 1..100, got {}", self.jpeg_quality));
+            return bad(format!(
+                "--jpeg-quality: expected 1..100, got {}",
+                self.jpeg_quality
+            ));
         }
         Ok(())
     }
@@ -123,10 +144,21 @@ impl SynthConfig {
             Scenario::Free => None,
             Scenario::CarFollowing => Some((
                 self.lead_gap_m,
-                SpeedProfile { base: self.lead_speed_kmh / 3.6, amplitude: 0.5 / 3.6, period: 20.0 },
+                SpeedProfile {
+                    base: self.lead_speed_kmh / 3.6,
+                    amplitude: 0.5 / 3.6,
+                    period: 20.0,
+                },
             )),
         };
-        WorldConfig { camera: self.camera, start_s, start_speed: v, lead, style_seed: self.seed, ..Default::default() }
+        WorldConfig {
+            camera: self.camera,
+            start_s,
+            start_speed: v,
+            lead,
+            style_seed: self.seed,
+            ..Default::default()
+        }
     }
 
     pub fn driver(&self) -> Driver {
@@ -179,7 +211,13 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     let mut world = World::new(cfg.track.clone(), &cfg.world_config());
     let mut driver = cfg.driver();
     let mut radar_rng = Rng::new(cfg.seed ^ 0x0052_4144_4152);
-    let mut w = LogWriter::with_options(out, WriterOptions { chunk_size: 4 << 20, ..Default::default() })?;
+    let mut w = LogWriter::with_options(
+        out,
+        WriterOptions {
+            chunk_size: 4 << 20,
+            ..Default::default()
+        },
+    )?;
     let mut meta = BTreeMap::new();
     meta.insert("track".to_string(), cfg.track.name().to_string());
     meta.insert("seed".to_string(), cfg.seed.to_string());
@@ -219,7 +257,12 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
             next_radar += radar_ns;
         }
         if t >= next_cam && t < total_ns {
-            pending.push(Snapshot { t_ns: t, scene: world.scene(), gt: world.ground_truth_msg(t), ego: world.ego_state(t) });
+            pending.push(Snapshot {
+                t_ns: t,
+                scene: world.scene(),
+                gt: world.ground_truth_msg(t),
+                ego: world.ego_state(t),
+            });
             next_cam += cam_ns;
         }
         if pending.len() == BATCH || (t >= total_ns && !pending.is_empty()) {
@@ -227,7 +270,14 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
             for (snap, e) in pending.iter().zip(enc) {
                 let ts = Some(vpd_msgs::timestamp(snap.t_ns));
                 w.write_to(ch_img, snap.t_ns, &e.image)?;
-                w.write_to(ch_cal, snap.t_ns, &vpd_msgs::foxglove::CameraCalibration { timestamp: ts, ..cal.clone() })?;
+                w.write_to(
+                    ch_cal,
+                    snap.t_ns,
+                    &vpd_msgs::foxglove::CameraCalibration {
+                        timestamp: ts,
+                        ..cal.clone()
+                    },
+                )?;
                 let mut tf = tf.clone();
                 tf.transforms[0].timestamp = ts;
                 w.write_to(ch_tf, snap.t_ns, &tf)?;
@@ -284,7 +334,12 @@ fn encode_batch(renderer: &Renderer, cfg: &SynthConfig, snaps: &[Snapshot]) -> R
                 let ts = Some(vpd_msgs::timestamp(snap.t_ns));
                 buf.clear();
                 let format = encode_image(frame, cfg.format, cfg.jpeg_quality, buf)?;
-                let image = CompressedImage { timestamp: ts, frame_id: crate::camera::CAMERA_FRAME.into(), data: buf.clone(), format: format.into() };
+                let image = CompressedImage {
+                    timestamp: ts,
+                    frame_id: crate::camera::CAMERA_FRAME.into(),
+                    data: buf.clone(),
+                    format: format.into(),
+                };
                 let mask = RawImage {
                     timestamp: ts,
                     frame_id: crate::camera::CAMERA_FRAME.into(),
@@ -325,18 +380,33 @@ fn encode_batch(renderer: &Renderer, cfg: &SynthConfig, snaps: &[Snapshot]) -> R
 }
 
 /// Encodes the frame's RGB as JPEG or PNG into `out`; returns the foxglove format string.
-pub fn encode_image(frame: &Frame, format: ImageFormat, quality: u8, out: &mut Vec<u8>) -> Result<&'static str> {
+pub fn encode_image(
+    frame: &Frame,
+    format: ImageFormat,
+    quality: u8,
+    out: &mut Vec<u8>,
+) -> Result<&'static str> {
     use image::ImageEncoder;
     match format {
         ImageFormat::Jpeg => {
             image::codecs::jpeg::JpegEncoder::new_with_quality(&mut *out, quality)
-                .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
+                .write_image(
+                    &frame.rgb,
+                    frame.width,
+                    frame.height,
+                    image::ExtendedColorType::Rgb8,
+                )
                 .map_err(|e| Error::Image(e.to_string()))?;
             Ok("jpeg")
         }
         ImageFormat::Png => {
             image::codecs::png::PngEncoder::new(&mut *out)
-                .write_image(&frame.rgb, frame.width, frame.height, image::ExtendedColorType::Rgb8)
+                .write_image(
+                    &frame.rgb,
+                    frame.width,
+                    frame.height,
+                    image::ExtendedColorType::Rgb8,
+                )
                 .map_err(|e| Error::Image(e.to_string()))?;
             Ok("png")
         }
@@ -370,7 +440,18 @@ fn thread_cpu_ns() -> Option<u64> {
 /// parallel.
 pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
     let track = Arc::new(Track::builtin("track-a")?);
-    let cfg = WorldConfig { camera, lead: Some((25.0, SpeedProfile { base: 18.0, amplitude: 0.0, period: 0.0 })), ..Default::default() };
+    let cfg = WorldConfig {
+        camera,
+        lead: Some((
+            25.0,
+            SpeedProfile {
+                base: 18.0,
+                amplitude: 0.0,
+                period: 0.0,
+            },
+        )),
+        ..Default::default()
+    };
     let world = World::new(track.clone(), &cfg);
     let renderer = world.renderer.clone();
     let scenes: Vec<Scene> = (0..frames)
@@ -399,7 +480,10 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
         _ => single,
     };
     let t1 = std::time::Instant::now();
-    scenes.par_iter().for_each_init(|| Frame::new(camera.width, camera.height), |f, sc| renderer.render(sc, f));
+    scenes.par_iter().for_each_init(
+        || Frame::new(camera.width, camera.height),
+        |f, sc| renderer.render(sc, f),
+    );
     let par = t1.elapsed().as_secs_f64();
     Ok(RenderBench {
         width: camera.width,

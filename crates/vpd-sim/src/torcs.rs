@@ -16,7 +16,10 @@ use crate::{Error, Result};
 use std::path::Path;
 
 pub fn parse_file(path: &Path) -> Result<Vec<Segment>> {
-    let bytes = std::fs::read(path).map_err(|e| Error::Io { path: path.to_path_buf(), source: e })?;
+    let bytes = std::fs::read(path).map_err(|e| Error::Io {
+        path: path.to_path_buf(),
+        source: e,
+    })?;
     parse_bytes(&bytes, path)
 }
 
@@ -28,11 +31,18 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
         Err(_) => bytes.iter().map(|&b| b as char).collect(),
     };
     let text = sanitize(&text);
-    let err = |line: u32, msg: String| Error::Torcs { path: path.to_path_buf(), line, msg };
-    let doc = roxmltree::Document::parse(&text).map_err(|e| err(e.pos().row, format!("not well-formed XML: {e}")))?;
+    let err = |line: u32, msg: String| Error::Torcs {
+        path: path.to_path_buf(),
+        line,
+        msg,
+    };
+    let doc = roxmltree::Document::parse(&text)
+        .map_err(|e| err(e.pos().row, format!("not well-formed XML: {e}")))?;
     let line_of = |n: roxmltree::Node| doc.text_pos_at(n.range().start).row;
     let is_section = |n: &roxmltree::Node, name: &str| {
-        n.is_element() && n.has_tag_name("section") && n.attribute("name").is_some_and(|a| a.eq_ignore_ascii_case(name))
+        n.is_element()
+            && n.has_tag_name("section")
+            && n.attribute("name").is_some_and(|a| a.eq_ignore_ascii_case(name))
     };
     let main = doc
         .descendants()
@@ -41,16 +51,26 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
     let segs = main
         .children()
         .find(|n| is_section(n, "Track Segments") || is_section(n, "segments"))
-        .ok_or_else(|| err(line_of(main), "expected a <section name=\"Track Segments\"> in \"Main Track\"".into()))?;
+        .ok_or_else(|| {
+            err(
+                line_of(main),
+                "expected a <section name=\"Track Segments\"> in \"Main Track\"".into(),
+            )
+        })?;
     // The main track's default step length (0: none).
     let global_step = main
         .children()
-        .find(|n| n.is_element() && n.has_tag_name("attnum") && n.attribute("name") == Some("profil steps length"))
+        .find(|n| {
+            n.is_element() && n.has_tag_name("attnum") && n.attribute("name") == Some("profil steps length")
+        })
         .and_then(|n| n.attribute("val"))
         .and_then(|v| v.trim().parse::<f64>().ok())
         .unwrap_or(0.0);
     let mut out = Vec::new();
-    for seg in segs.children().filter(|n| n.is_element() && n.has_tag_name("section")) {
+    for seg in segs
+        .children()
+        .filter(|n| n.is_element() && n.has_tag_name("section"))
+    {
         let line = line_of(seg);
         let sname = seg.attribute("name").unwrap_or("?").to_string();
         let e = |msg: String| err(line, format!("segment \"{sname}\": {msg}"));
@@ -59,14 +79,19 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
                 .find(|n| n.is_element() && n.has_tag_name(tag) && n.attribute("name") == Some(name))
         };
         let num = |name: &str, kind: Unit| -> Result<Option<f64>> {
-            let Some(n) = attr("attnum", name) else { return Ok(None) };
-            let val = n.attribute("val").ok_or_else(|| e(format!("attnum \"{name}\" has no val")))?;
+            let Some(n) = attr("attnum", name) else {
+                return Ok(None);
+            };
+            let val = n
+                .attribute("val")
+                .ok_or_else(|| e(format!("attnum \"{name}\" has no val")))?;
             let v: f64 = val
                 .trim()
                 .parse()
                 .map_err(|_| e(format!("attnum \"{name}\": expected a number, got \"{val}\"")))?;
             let unit = n.attribute("unit").unwrap_or("");
-            let f = convert(unit, kind).ok_or_else(|| e(format!("attnum \"{name}\": unknown unit \"{unit}\"")))?;
+            let f = convert(unit, kind)
+                .ok_or_else(|| e(format!("attnum \"{name}\": unknown unit \"{unit}\"")))?;
             if !(v * f).is_finite() {
                 return Err(e(format!("attnum \"{name}\": not finite")));
             }
@@ -89,13 +114,17 @@ pub fn parse_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Segment>> {
                 let r1 = num("end radius", Unit::Length)?.unwrap_or(r0);
                 let arc = num("arc", Unit::Angle)?.ok_or_else(|| e("turn without \"arc\"".into()))?;
                 if r0 <= 0.0 || r1 <= 0.0 || arc <= 0.0 {
-                    return Err(e(format!("expected radius, end radius and arc > 0, got {r0}, {r1}, {arc}")));
+                    return Err(e(format!(
+                        "expected radius, end radius and arc > 0, got {r0}, {r1}, {arc}"
+                    )));
                 }
                 if (r1 - r0).abs() < 1e-9 {
                     out.push(Segment::arc(r0 * arc, sign / r0));
                 } else {
                     let length = 0.5 * (r0 + r1) * arc;
-                    let profil = attr("attstr", "profil").and_then(|n| n.attribute("val")).unwrap_or("spline");
+                    let profil = attr("attstr", "profil")
+                        .and_then(|n| n.attribute("val"))
+                        .unwrap_or("spline");
                     let mut steps = if profil == "spline" {
                         num("profil steps", Unit::Count)?.map(|v| v as i64).unwrap_or(1)
                     } else {
@@ -136,7 +165,9 @@ fn turn(sign: f64, r0: f64, r1: f64, arc: f64, steps: usize) -> Vec<Segment> {
     let mut step_len = length / steps as f64;
     let turned: f64 = (0..steps).map(|i| step_len / (r0 + i as f64 * dr)).sum();
     step_len *= arc / turned;
-    (0..steps).map(|i| Segment::arc(step_len, sign / (r0 + i as f64 * dr))).collect()
+    (0..steps)
+        .map(|i| Segment::arc(step_len, sign / (r0 + i as f64 * dr)))
+        .collect()
 }
 
 /// A built-in table of (type, lg or arc in degrees, radius, end radius, steps) as segments.
@@ -145,7 +176,13 @@ pub(crate) fn segments_of(table: &[(&str, f64, f64, f64, usize)]) -> Vec<Segment
     for &(ty, a, r0, r1, steps) in table {
         match ty {
             "str" => out.push(Segment::straight(a)),
-            t => out.extend(turn(if t == "lft" { 1.0 } else { -1.0 }, r0, r1, a.to_radians(), steps)),
+            t => out.extend(turn(
+                if t == "lft" { 1.0 } else { -1.0 },
+                r0,
+                r1,
+                a.to_radians(),
+                steps,
+            )),
         }
     }
     out
@@ -216,12 +253,16 @@ fn sanitize(text: &str) -> String {
     while i < bytes.len() {
         if bytes[i] == b'&' {
             let mut j = i + 1;
-            while j < bytes.len() && j - i < 64 && (bytes[j].is_ascii_alphanumeric() || b"_-.:#".contains(&bytes[j])) {
+            while j < bytes.len()
+                && j - i < 64
+                && (bytes[j].is_ascii_alphanumeric() || b"_-.:#".contains(&bytes[j]))
+            {
                 j += 1;
             }
             if j < bytes.len() && bytes[j] == b';' {
                 let name = &text[i + 1..j];
-                let predefined = matches!(name, "amp" | "lt" | "gt" | "quot" | "apos") || name.starts_with('#');
+                let predefined =
+                    matches!(name, "amp" | "lt" | "gt" | "quot" | "apos") || name.starts_with('#');
                 if !predefined && out[i] == b'&' {
                     blank(&mut out, i, j + 1);
                 }
@@ -265,14 +306,21 @@ mod tests {
 <section name="a"><attstr name="type" val="str"/><attnum name="lg" val="ten"/></section>
 </section></section></params>"#;
         let e = parse_bytes(bad, Path::new("bad.xml")).unwrap_err().to_string();
-        assert!(e.starts_with("bad.xml:2:") && e.contains("expected a number"), "{e}");
+        assert!(
+            e.starts_with("bad.xml:2:") && e.contains("expected a number"),
+            "{e}"
+        );
         let bad = br#"<params><section name="Main Track"><section name="Track Segments">
 <section name="a"><attstr name="type" val="zig"/></section></section></section></params>"#;
         let e = parse_bytes(bad, Path::new("x.xml")).unwrap_err().to_string();
         assert!(e.contains("x.xml:2") && e.contains("str, lft or rgt"), "{e}");
-        let e = parse_bytes(b"<params><unclosed></params>", Path::new("y.xml")).unwrap_err().to_string();
+        let e = parse_bytes(b"<params><unclosed></params>", Path::new("y.xml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("y.xml:1") && e.contains("XML"), "{e}");
-        let e = parse_bytes(b"<params/>", Path::new("z.xml")).unwrap_err().to_string();
+        let e = parse_bytes(b"<params/>", Path::new("z.xml"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("Main Track"), "{e}");
     }
 
@@ -282,7 +330,10 @@ mod tests {
     fn installed_torcs_tracks() {
         let dir = Path::new("/usr/share/games/torcs/tracks/road");
         let Ok(entries) = std::fs::read_dir(dir) else {
-            eprintln!("skipped: {} not found (apt-get install torcs-data)", dir.display());
+            eprintln!(
+                "skipped: {} not found (apt-get install torcs-data)",
+                dir.display()
+            );
             return;
         };
         let mut n = 0;
@@ -307,7 +358,9 @@ mod tests {
                 assert!((b.length() - t.length()).abs() < 1e-6);
                 assert_eq!(b.segments().len(), t.segments().len());
                 let same = b.segments().iter().zip(t.segments()).all(|(x, y)| {
-                    (x.length - y.length).abs() < 1e-9 && (x.k0 - y.k0).abs() < 1e-12 && (x.k1 - y.k1).abs() < 1e-12
+                    (x.length - y.length).abs() < 1e-9
+                        && (x.k0 - y.k0).abs() < 1e-12
+                        && (x.k1 - y.k1).abs() < 1e-12
                 });
                 assert!(same, "track-b's table is Brondehach's geometry");
             }

@@ -22,7 +22,11 @@ pub struct Segment {
 
 impl Segment {
     pub fn straight(length: f64) -> Self {
-        Segment { length, k0: 0.0, k1: 0.0 }
+        Segment {
+            length,
+            k0: 0.0,
+            k1: 0.0,
+        }
     }
     pub fn arc(length: f64, k: f64) -> Self {
         Segment { length, k0: k, k1: k }
@@ -156,18 +160,34 @@ impl Track {
         // curvature: heading is then exact, position 3-point Gauss-Legendre per piece.
         let (mut x, mut y, mut h) = (0.0f64, 0.0f64, 0.0f64);
         let kat = |s: f64| curvature_in(&segments, s);
-        let gl = [(-0.774_596_669_241_483_4, 5.0 / 18.0), (0.0, 8.0 / 18.0), (0.774_596_669_241_483_4, 5.0 / 18.0)];
+        let gl = [
+            (-0.774_596_669_241_483_4, 5.0 / 18.0),
+            (0.0, 8.0 / 18.0),
+            (0.774_596_669_241_483_4, 5.0 / 18.0),
+        ];
         let (mut j, mut acc) = (0usize, 0.0f64);
         for i in 0..=n {
             let s = i as f64 * DS;
             let k = kat(s);
             let dk = (kat((s + DS).min(length)) - k) / DS;
-            samples.push(Sample { x, y, heading: h, cos: h.cos(), sin: h.sin(), k, dk });
+            samples.push(Sample {
+                x,
+                y,
+                heading: h,
+                cos: h.cos(),
+                sin: h.sin(),
+                k,
+                dk,
+            });
             let s_end = s + DS;
             let mut cur = s;
             while cur < s_end - 1e-12 {
                 let seg = segments[j.min(segments.len() - 1)];
-                let seg_end = if j + 1 < segments.len() { acc + seg.length } else { f64::INFINITY };
+                let seg_end = if j + 1 < segments.len() {
+                    acc + seg.length
+                } else {
+                    f64::INFINITY
+                };
                 let e = s_end.min(seg_end);
                 let d = e - cur;
                 let slope = (seg.k1 - seg.k0) / seg.length;
@@ -194,7 +214,15 @@ impl Track {
         };
         let closure_error = (end.0 * end.0 + end.1 * end.1).sqrt();
         let closed = closure_error < CLOSURE_TOLERANCE && (wrap(end.2)).abs() < 0.05;
-        Ok(Track { name, segments, samples, length, closed, closure_error, layout: Layout::default() })
+        Ok(Track {
+            name,
+            segments,
+            samples,
+            length,
+            closed,
+            closure_error,
+            layout: Layout::default(),
+        })
     }
 
     /// A built-in track: `track-a` (TORCS g-track-3, the paper's Track A: 2843 m, max curvature
@@ -204,7 +232,9 @@ impl Track {
         match name {
             "track-a" => Self::from_segments("track-a", torcs::segments_of(TRACK_A)),
             "track-b" => Self::from_segments("track-b", torcs::segments_of(TRACK_B)),
-            _ => Err(Error::Track(format!("unknown built-in track '{name}' (expected track-a or track-b)"))),
+            _ => Err(Error::Track(format!(
+                "unknown built-in track '{name}' (expected track-a or track-b)"
+            ))),
         }
     }
 
@@ -220,13 +250,17 @@ impl Track {
             let segs = torcs::parse_file(std::path::Path::new(path))?;
             Self::from_segments(spec, segs)
         } else if let Some(seed) = spec.strip_prefix("random:") {
-            let seed: u64 = seed
-                .parse()
-                .map_err(|_| Error::Track(format!("track '{spec}': expected random:SEED with an integer seed")))?;
+            let seed: u64 = seed.parse().map_err(|_| {
+                Error::Track(format!(
+                    "track '{spec}': expected random:SEED with an integer seed"
+                ))
+            })?;
             Self::random(seed, random_length, random_max_curvature)
         } else {
             Self::builtin(spec).map_err(|_| {
-                Error::Track(format!("unknown track '{spec}' (expected track-a, track-b, torcs:PATH or random:SEED)"))
+                Error::Track(format!(
+                    "unknown track '{spec}' (expected track-a, track-b, torcs:PATH or random:SEED)"
+                ))
             })
         }
     }
@@ -237,7 +271,9 @@ impl Track {
     pub fn random(seed: u64, length: f64, max_curvature: f64) -> Result<Self> {
         let name = format!("random:{seed}");
         if !(length >= 400.0 && length.is_finite()) {
-            return Err(Error::Track(format!("{name}: expected --length >= 400 m, got {length}")));
+            return Err(Error::Track(format!(
+                "{name}: expected --length >= 400 m, got {length}"
+            )));
         }
         if !(max_curvature > 0.004 && max_curvature <= 0.2) {
             return Err(Error::Track(format!(
@@ -270,7 +306,10 @@ impl Track {
                 (curve(k, lc, la), 2.0 * lc + la)
             } else {
                 let k = rem / lc;
-                (vec![Segment::clothoid(lc, 0.0, k), Segment::clothoid(lc, k, 0.0)], 2.0 * lc)
+                (
+                    vec![Segment::clothoid(lc, 0.0, k), Segment::clothoid(lc, k, 0.0)],
+                    2.0 * lc,
+                )
             };
             if rem.abs() > 2.5 * PI {
                 continue;
@@ -289,7 +328,9 @@ impl Track {
             }
             return Ok(t);
         }
-        Err(Error::Track(format!("{name}: no track of {length} m fits max curvature {max_curvature}")))
+        Err(Error::Track(format!(
+            "{name}: no track of {length} m fits max curvature {max_curvature}"
+        )))
     }
 
     pub fn name(&self) -> &str {
@@ -307,7 +348,10 @@ impl Track {
 
     /// Maximum |curvature| of the profile, 1/m.
     pub fn max_curvature(&self) -> f64 {
-        self.segments.iter().map(|s| s.k0.abs().max(s.k1.abs())).fold(0.0, f64::max)
+        self.segments
+            .iter()
+            .map(|s| s.k0.abs().max(s.k1.abs()))
+            .fold(0.0, f64::max)
     }
 
     pub fn summary(&self) -> TrackSummary {
@@ -372,7 +416,11 @@ impl Track {
         let (p, d) = self.sample_at(s);
         let (x, y, h) = eval_sample(p, d);
         let (sn, cs) = h.sin_cos();
-        Pose2 { x: x - sn * lateral, y: y + cs * lateral, heading: h }
+        Pose2 {
+            x: x - sn * lateral,
+            y: y + cs * lateral,
+            heading: h,
+        }
     }
 
     /// Projects a point onto the centreline near `s_hint` (Newton on the foot-point condition):
@@ -422,8 +470,13 @@ impl Track {
     /// track (cyclically on a closed track): how close the road comes to itself.
     pub fn min_separation(&self, min_gap: f64) -> f64 {
         let stride = (5.0 / DS) as usize;
-        let pts: Vec<(f64, f64, f64)> =
-            self.samples.iter().enumerate().step_by(stride).map(|(i, p)| (i as f64 * DS, p.x, p.y)).collect();
+        let pts: Vec<(f64, f64, f64)> = self
+            .samples
+            .iter()
+            .enumerate()
+            .step_by(stride)
+            .map(|(i, p)| (i as f64 * DS, p.x, p.y))
+            .collect();
         let mut best = f64::INFINITY;
         for (i, a) in pts.iter().enumerate() {
             for b in &pts[i + 1..] {
@@ -468,7 +521,11 @@ fn eval_sample(p: &Sample, d: f64) -> (f64, f64, f64) {
     let k = p.k;
     let a = d - k * k * d * d * d / 6.0;
     let b = 0.5 * k * d * d + p.dk * d * d * d / 6.0;
-    (p.x + p.cos * a - p.sin * b, p.y + p.sin * a + p.cos * b, p.heading + th)
+    (
+        p.x + p.cos * a - p.sin * b,
+        p.y + p.sin * a + p.cos * b,
+        p.heading + th,
+    )
 }
 
 fn curvature_in(segs: &[Segment], s: f64) -> f64 {
@@ -494,7 +551,11 @@ pub fn wrap(a: f64) -> f64 {
 
 /// Clothoid in, arc, clothoid out.
 fn curve(k: f64, lc: f64, la: f64) -> Vec<Segment> {
-    vec![Segment::clothoid(lc, 0.0, k), Segment::arc(la, k), Segment::clothoid(lc, k, 0.0)]
+    vec![
+        Segment::clothoid(lc, 0.0, k),
+        Segment::arc(la, k),
+        Segment::clothoid(lc, k, 0.0),
+    ]
 }
 
 /// A closed track from a half that turns by pi: the half twice. The second copy starts where the
@@ -503,7 +564,9 @@ fn curve(k: f64, lc: f64, la: f64) -> Vec<Segment> {
 fn mirror_half(half: &[Segment], length: f64) -> Result<Vec<Segment>> {
     let turn: f64 = half.iter().map(|s| s.turning()).sum();
     if (turn - PI).abs() > 1e-9 {
-        return Err(Error::Track(format!("half profile turns by {turn} rad, expected pi")));
+        return Err(Error::Track(format!(
+            "half profile turns by {turn} rad, expected pi"
+        )));
     }
     let used: f64 = half.iter().map(|s| s.length).sum();
     let mut h = half.to_vec();
@@ -513,7 +576,10 @@ fn mirror_half(half: &[Segment], length: f64) -> Result<Vec<Segment>> {
     }
     last.length += 0.5 * length - used;
     if last.length <= 0.0 {
-        return Err(Error::Track(format!("half profile is longer than {} m", 0.5 * length)));
+        return Err(Error::Track(format!(
+            "half profile is longer than {} m",
+            0.5 * length
+        )));
     }
     let mut full = h.clone();
     full.extend(h);
@@ -524,16 +590,45 @@ fn mirror_half(half: &[Segment], length: f64) -> Result<Vec<Segment>> {
 /// radius, end radius). From tracks/road/g-track-3/g-track-3.xml of TORCS 1.3.7 (the geometry
 /// only: lengths and radii).
 pub(crate) const TRACK_A: &[(&str, f64, f64, f64, usize)] = &[
-    ("str", 40.0, 0.0, 0.0, 1), ("rgt", 40.0, 40.0, 40.0, 1), ("str", 70.0, 0.0, 0.0, 1), ("str", 80.0, 0.0, 0.0, 1),
-    ("lft", 110.0, 40.0, 40.0, 1), ("str", 20.0, 0.0, 0.0, 1), ("lft", 80.0, 90.0, 90.0, 1), ("rgt", 60.0, 50.0, 50.0, 1),
-    ("str", 143.1376, 0.0, 0.0, 1), ("lft", 90.0, 50.0, 50.0, 1), ("str", 38.0, 0.0, 0.0, 1), ("str", 20.0, 0.0, 0.0, 1),
-    ("str", 20.0, 0.0, 0.0, 1), ("rgt", 140.0, 50.0, 50.0, 1), ("str", 60.0, 0.0, 0.0, 1), ("str", 100.0, 0.0, 0.0, 1),
-    ("lft", 20.0, 250.0, 250.0, 1), ("lft", 20.0, 250.0, 250.0, 1), ("lft", 90.0, 90.0, 90.0, 1), ("lft", 45.0, 150.0, 150.0, 1),
-    ("lft", 45.0, 150.0, 150.0, 1), ("rgt", 70.0, 90.0, 90.0, 1), ("str", 50.0, 0.0, 0.0, 1), ("lft", 80.0, 90.0, 90.0, 1),
-    ("rgt", 60.0, 30.0, 30.0, 1), ("str", 30.0, 0.0, 0.0, 1), ("str", 40.0, 0.0, 0.0, 1), ("str", 40.0, 0.0, 0.0, 1),
-    ("str", 40.0, 0.0, 0.0, 1), ("lft", 50.0, 150.0, 150.0, 1), ("lft", 30.0, 100.0, 100.0, 1), ("rgt", 30.0, 100.0, 100.0, 1),
-    ("str", 27.9, 0.0, 0.0, 1), ("lft", 50.0, 90.0, 90.0, 1), ("lft", 10.0, 30.0, 30.0, 1), ("lft", 40.0, 60.0, 60.0, 1),
-    ("str", 50.667, 0.0, 0.0, 1), ("str", 50.0, 0.0, 0.0, 1), ("str", 260.09, 0.0, 0.0, 1),
+    ("str", 40.0, 0.0, 0.0, 1),
+    ("rgt", 40.0, 40.0, 40.0, 1),
+    ("str", 70.0, 0.0, 0.0, 1),
+    ("str", 80.0, 0.0, 0.0, 1),
+    ("lft", 110.0, 40.0, 40.0, 1),
+    ("str", 20.0, 0.0, 0.0, 1),
+    ("lft", 80.0, 90.0, 90.0, 1),
+    ("rgt", 60.0, 50.0, 50.0, 1),
+    ("str", 143.1376, 0.0, 0.0, 1),
+    ("lft", 90.0, 50.0, 50.0, 1),
+    ("str", 38.0, 0.0, 0.0, 1),
+    ("str", 20.0, 0.0, 0.0, 1),
+    ("str", 20.0, 0.0, 0.0, 1),
+    ("rgt", 140.0, 50.0, 50.0, 1),
+    ("str", 60.0, 0.0, 0.0, 1),
+    ("str", 100.0, 0.0, 0.0, 1),
+    ("lft", 20.0, 250.0, 250.0, 1),
+    ("lft", 20.0, 250.0, 250.0, 1),
+    ("lft", 90.0, 90.0, 90.0, 1),
+    ("lft", 45.0, 150.0, 150.0, 1),
+    ("lft", 45.0, 150.0, 150.0, 1),
+    ("rgt", 70.0, 90.0, 90.0, 1),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("lft", 80.0, 90.0, 90.0, 1),
+    ("rgt", 60.0, 30.0, 30.0, 1),
+    ("str", 30.0, 0.0, 0.0, 1),
+    ("str", 40.0, 0.0, 0.0, 1),
+    ("str", 40.0, 0.0, 0.0, 1),
+    ("str", 40.0, 0.0, 0.0, 1),
+    ("lft", 50.0, 150.0, 150.0, 1),
+    ("lft", 30.0, 100.0, 100.0, 1),
+    ("rgt", 30.0, 100.0, 100.0, 1),
+    ("str", 27.9, 0.0, 0.0, 1),
+    ("lft", 50.0, 90.0, 90.0, 1),
+    ("lft", 10.0, 30.0, 30.0, 1),
+    ("lft", 40.0, 60.0, 60.0, 1),
+    ("str", 50.667, 0.0, 0.0, 1),
+    ("str", 50.0, 0.0, 0.0, 1),
+    ("str", 260.09, 0.0, 0.0, 1),
 ];
 
 /// TORCS Brondehach, the paper's Track B (3919 m, max curvature 0.05 1/m), as its segment table
@@ -666,8 +761,15 @@ mod tests {
             let t = Track::random(seed, 2500.0, 0.04).unwrap();
             assert!((t.length() - 2500.0).abs() < 1e-6);
             assert!(t.max_curvature() <= 0.04 + 1e-12);
-            assert!(t.summary().closure_error_m < 1.0, "seed {seed}: {:?}", t.summary());
-            assert!(t.min_separation(80.0) > 25.0, "seed {seed}: the road crosses itself");
+            assert!(
+                t.summary().closure_error_m < 1.0,
+                "seed {seed}: {:?}",
+                t.summary()
+            );
+            assert!(
+                t.min_separation(80.0) > 25.0,
+                "seed {seed}: the road crosses itself"
+            );
         }
         let a = Track::random(3, 2000.0, 0.05).unwrap();
         let b = Track::random(3, 2000.0, 0.05).unwrap();
@@ -684,7 +786,10 @@ mod tests {
             let p = t.pose_at(s, n);
             let (s2, n2) = t.project(p.x, p.y);
             let ds = wrap((s2 - t.wrap_s(s)) / t.length() * 2.0 * PI) / (2.0 * PI) * t.length();
-            assert!(ds.abs() < 1e-3 && (n2 - n).abs() < 1e-3, "s {s} n {n} -> {s2} {n2}");
+            assert!(
+                ds.abs() < 1e-3 && (n2 - n).abs() < 1e-3,
+                "s {s} n {n} -> {s2} {n2}"
+            );
         }
     }
 

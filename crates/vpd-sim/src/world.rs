@@ -166,7 +166,14 @@ impl World {
     pub fn new(track: Arc<Track>, cfg: &WorldConfig) -> Self {
         let lane_n = track.layout.lane_centre(cfg.lane_index);
         let p = track.pose_at(cfg.start_s, lane_n + cfg.start_offset);
-        let state = PlantState { x: p.x, y: p.y, psi: p.heading + cfg.start_heading, vx: cfg.start_speed, vy: 0.0, r: 0.0 };
+        let state = PlantState {
+            x: p.x,
+            y: p.y,
+            psi: p.heading + cfg.start_heading,
+            vx: cfg.start_speed,
+            vy: 0.0,
+            r: 0.0,
+        };
         let lead = cfg.lead.map(|(gap, profile)| LeadCar {
             s: cfg.start_s + gap,
             lateral: lane_n,
@@ -236,13 +243,21 @@ impl World {
 
     pub fn ego_pose(&self) -> Pose2 {
         let st = &self.plant.state;
-        Pose2 { x: st.x, y: st.y, heading: st.psi }
+        Pose2 {
+            x: st.x,
+            y: st.y,
+            heading: st.psi,
+        }
     }
 
     fn lead_pose(&self) -> Option<CarPose> {
         self.lead.map(|l| {
             let p = self.track.pose_at(l.s, l.lateral);
-            CarPose { pose: p, length: l.length, width: l.width }
+            CarPose {
+                pose: p,
+                length: l.length,
+                width: l.width,
+            }
         })
     }
 
@@ -347,7 +362,12 @@ impl World {
     /// sight) plus noise.
     pub fn radar_scan(&mut self, rng: &mut Rng, t_ns: u64) -> RadarScan {
         let rp = self.radar;
-        let mut scan = RadarScan { timestamp: Some(vpd_msgs::timestamp(t_ns)), frame_id: "radar_front".into(), targets: vec![], max_range_m: rp.max_range };
+        let mut scan = RadarScan {
+            timestamp: Some(vpd_msgs::timestamp(t_ns)),
+            frame_id: "radar_front".into(),
+            targets: vec![],
+            max_range_m: rp.max_range,
+        };
         let Some(l) = self.lead else { return scan };
         let ego = self.ego_pose();
         let st = self.plant.state;
@@ -368,7 +388,8 @@ impl World {
         let rate = ((lvx - vxw) * dx + (lvy - vyw) * dy) / range.max(1e-6);
         let dropped = rng.f64() < rp.dropout;
         let noise = (rng.normal(), rng.normal(), rng.normal(), rng.normal());
-        let in_beam = (range <= rp.max_range && az.abs() <= rp.half_fov) || (range <= rp.near_range && az.abs() <= rp.near_half_fov);
+        let in_beam = (range <= rp.max_range && az.abs() <= rp.half_fov)
+            || (range <= rp.near_range && az.abs() <= rp.near_half_fov);
         if in_beam && !dropped && range > 0.0 {
             scan.targets.push(RadarTarget {
                 id: 1,
@@ -393,26 +414,71 @@ mod tests {
     /// Sign conventions of GroundTruth.proto: offset + left, heading + CCW, curvature + left.
     #[test]
     fn ground_truth_signs() {
-        let w = world("track-a", WorldConfig { start_s: 20.0, start_offset: 0.5, start_heading: 0.02, ..Default::default() });
+        let w = world(
+            "track-a",
+            WorldConfig {
+                start_s: 20.0,
+                start_offset: 0.5,
+                start_heading: 0.02,
+                ..Default::default()
+            },
+        );
         let g = w.ground_truth();
-        assert!((g.offset - 0.5).abs() < 1e-6 && (g.heading - 0.02).abs() < 1e-9, "{g:?}");
+        assert!(
+            (g.offset - 0.5).abs() < 1e-6 && (g.heading - 0.02).abs() < 1e-9,
+            "{g:?}"
+        );
         assert_eq!(g.road_type, RoadType::Straight);
         assert_eq!(g.lane_index, 1);
         // track-a's second segment turns right (R 40 m), its fifth left (R 40 m).
-        let w = world("track-a", WorldConfig { start_s: 60.0, ..Default::default() });
+        let w = world(
+            "track-a",
+            WorldConfig {
+                start_s: 60.0,
+                ..Default::default()
+            },
+        );
         let g = w.ground_truth();
-        assert!((g.curvature_0 + 1.0 / 40.0).abs() < 1e-9 && g.road_type == RoadType::Right, "{g:?}");
-        let w = world("track-a", WorldConfig { start_s: 250.0, ..Default::default() });
+        assert!(
+            (g.curvature_0 + 1.0 / 40.0).abs() < 1e-9 && g.road_type == RoadType::Right,
+            "{g:?}"
+        );
+        let w = world(
+            "track-a",
+            WorldConfig {
+                start_s: 250.0,
+                ..Default::default()
+            },
+        );
         assert_eq!(w.ground_truth().road_type, RoadType::Left);
         // Curvature 10 m ahead sees the bend before the car is in it.
-        let w = world("track-a", WorldConfig { start_s: 35.0, ..Default::default() });
+        let w = world(
+            "track-a",
+            WorldConfig {
+                start_s: 35.0,
+                ..Default::default()
+            },
+        );
         let g = w.ground_truth();
         assert_eq!(g.curvature_0, 0.0);
         assert!(g.curvature_10 < 0.0);
         // Steering left turns the car left of the lane centre.
-        let mut w = world("track-b", WorldConfig { start_s: 1640.0, ..Default::default() });
+        let mut w = world(
+            "track-b",
+            WorldConfig {
+                start_s: 1640.0,
+                ..Default::default()
+            },
+        );
         for _ in 0..100 {
-            w.step(0.01, &ActuatorCommand { steer_cmd: 0.02, accel_cmd: 0.3, brake_cmd: 0.0 });
+            w.step(
+                0.01,
+                &ActuatorCommand {
+                    steer_cmd: 0.02,
+                    accel_cmd: 0.3,
+                    brake_cmd: 0.0,
+                },
+            );
         }
         let g = w.ground_truth();
         assert!(g.offset > 0.05 && g.heading > 0.0, "{g:?}");
@@ -420,28 +486,74 @@ mod tests {
 
     #[test]
     fn departure_and_collision() {
-        let mut w = world("track-b", WorldConfig { start_s: 1640.0, start_offset: 1.9, ..Default::default() });
+        let mut w = world(
+            "track-b",
+            WorldConfig {
+                start_s: 1640.0,
+                start_offset: 1.9,
+                ..Default::default()
+            },
+        );
         assert!(!w.departed());
         for _ in 0..200 {
-            w.step(0.01, &ActuatorCommand { steer_cmd: 0.05, ..Default::default() });
+            w.step(
+                0.01,
+                &ActuatorCommand {
+                    steer_cmd: 0.05,
+                    ..Default::default()
+                },
+            );
         }
         assert!(w.departed());
-        let lead = Some((10.0, SpeedProfile { base: 5.0, amplitude: 0.0, period: 0.0 }));
-        let mut w = world("track-b", WorldConfig { start_s: 1640.0, start_speed: 20.0, lead, ..Default::default() });
+        let lead = Some((
+            10.0,
+            SpeedProfile {
+                base: 5.0,
+                amplitude: 0.0,
+                period: 0.0,
+            },
+        ));
+        let mut w = world(
+            "track-b",
+            WorldConfig {
+                start_s: 1640.0,
+                start_speed: 20.0,
+                lead,
+                ..Default::default()
+            },
+        );
         assert!(!w.collided());
         let mut t = 0.0;
         while !w.collided() && t < 5.0 {
             w.step(0.01, &ActuatorCommand::default());
             t += 0.01;
         }
-        assert!(w.collided(), "a 15 m/s closing speed closes 5.5 m in well under 5 s");
+        assert!(
+            w.collided(),
+            "a 15 m/s closing speed closes 5.5 m in well under 5 s"
+        );
         assert!(t > 0.2 && t < 1.0, "{t}");
     }
 
     #[test]
     fn radar_noise_dropouts_range_and_rate() {
-        let lead = Some((40.0, SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
-        let mut w = world("track-b", WorldConfig { start_s: 1640.0, start_speed: 20.0, lead, ..Default::default() });
+        let lead = Some((
+            40.0,
+            SpeedProfile {
+                base: 15.0,
+                amplitude: 0.0,
+                period: 0.0,
+            },
+        ));
+        let mut w = world(
+            "track-b",
+            WorldConfig {
+                start_s: 1640.0,
+                start_speed: 20.0,
+                lead,
+                ..Default::default()
+            },
+        );
         let mut rng = Rng::new(9);
         let (mut hits, mut sum, mut rate) = (0, 0.0, 0.0);
         for _ in 0..2000 {
@@ -456,11 +568,33 @@ mod tests {
         let drop = 1.0 - hits as f64 / 2000.0;
         assert!(drop > 0.03 && drop < 0.08, "dropout {drop}");
         // The radar sits at the front bumper: range is the bumper-to-bumper gap.
-        assert!((sum / hits as f64).abs() < 0.02, "range bias {}", sum / hits as f64);
-        assert!((rate / hits as f64 + 5.0).abs() < 0.02, "closing at 5 m/s: {}", rate / hits as f64);
+        assert!(
+            (sum / hits as f64).abs() < 0.02,
+            "range bias {}",
+            sum / hits as f64
+        );
+        assert!(
+            (rate / hits as f64 + 5.0).abs() < 0.02,
+            "closing at 5 m/s: {}",
+            rate / hits as f64
+        );
         // Out of range: nothing.
-        let lead = Some((200.0, SpeedProfile { base: 15.0, amplitude: 0.0, period: 0.0 }));
-        let mut w = world("track-b", WorldConfig { start_s: 1640.0, lead, ..Default::default() });
+        let lead = Some((
+            200.0,
+            SpeedProfile {
+                base: 15.0,
+                amplitude: 0.0,
+                period: 0.0,
+            },
+        ));
+        let mut w = world(
+            "track-b",
+            WorldConfig {
+                start_s: 1640.0,
+                lead,
+                ..Default::default()
+            },
+        );
         assert!((0..50).all(|_| w.radar_scan(&mut rng, 0).targets.is_empty()));
     }
 }

@@ -14,25 +14,55 @@ pub fn rng(seed: u64) -> ChaCha8Rng {
 
 /// A random in-lane lateral state and a speed.
 pub fn lateral_state(r: &mut ChaCha8Rng) -> ([f64; 4], f64) {
-    ([r.gen_range(-1.8..1.8), r.gen_range(-1.0..1.0), r.gen_range(-0.15..0.15), r.gen_range(-0.3..0.3)], r.gen_range(8.0..35.0))
+    (
+        [
+            r.gen_range(-1.8..1.8),
+            r.gen_range(-1.0..1.0),
+            r.gen_range(-0.15..0.15),
+            r.gen_range(-0.3..0.3),
+        ],
+        r.gen_range(8.0..35.0),
+    )
 }
 
 /// A random car-following state [gap, speed, accel] and lead speed: a lead at 5-30 m/s, the ego
 /// car between 3 m/s slower and 6 m/s faster, 8-60 m behind, accelerating within ±2 m/s².
 pub fn longitudinal_state(r: &mut ChaCha8Rng) -> ([f64; 3], f64) {
     let vl = r.gen_range(5.0..30.0);
-    ([r.gen_range(8.0..60.0), (vl + r.gen_range(-3.0..6.0f64)).max(0.0), r.gen_range(-2.0..2.0)], vl)
+    (
+        [
+            r.gen_range(8.0..60.0),
+            (vl + r.gen_range(-3.0..6.0f64)).max(0.0),
+            r.gen_range(-2.0..2.0),
+        ],
+        vl,
+    )
 }
 
 /// Anything the sensors could report: gaps from 0.5 to 120 m, speeds 0-40 m/s, accelerations
 /// within the bounds, including unavoidable collisions.
 pub fn wide_longitudinal_state(r: &mut ChaCha8Rng) -> ([f64; 3], f64) {
-    ([r.gen_range(0.5..120.0), r.gen_range(0.0..40.0), r.gen_range(-4.99..4.99)], r.gen_range(0.0..40.0))
+    (
+        [
+            r.gen_range(0.5..120.0),
+            r.gen_range(0.0..40.0),
+            r.gen_range(-4.99..4.99),
+        ],
+        r.gen_range(0.0..40.0),
+    )
 }
 
 /// Wide lateral states: up to 3 m off centre, 0.5 rad of heading, 2-40 m/s.
 pub fn wide_lateral_state(r: &mut ChaCha8Rng) -> ([f64; 4], f64) {
-    ([r.gen_range(-3.0..3.0), r.gen_range(-3.0..3.0), r.gen_range(-0.5..0.5), r.gen_range(-1.0..1.0)], r.gen_range(2.0..40.0))
+    (
+        [
+            r.gen_range(-3.0..3.0),
+            r.gen_range(-3.0..3.0),
+            r.gen_range(-0.5..0.5),
+            r.gen_range(-1.0..1.0),
+        ],
+        r.gen_range(2.0..40.0),
+    )
 }
 
 /// x_k = xbar_k + Phi_k U for k = 0..N.
@@ -73,7 +103,11 @@ fn capped_exp(z: f64, q1: f64, cap: f64) -> (f64, f64, f64) {
         (q1 * z.exp(), q1 * z.exp(), q1 * z.exp())
     } else {
         let e = q1 * cap.exp();
-        (e * (1.0 + (z - cap) + 0.5 * (z - cap).powi(2)), e * (1.0 + (z - cap)), e)
+        (
+            e * (1.0 + (z - cap) + 0.5 * (z - cap).powi(2)),
+            e * (1.0 + (z - cap)),
+            e,
+        )
     }
 }
 
@@ -83,7 +117,11 @@ fn relaxed(s: f64, d: f64) -> (f64, f64, f64) {
     } else if s >= d {
         (-s.ln(), -1.0 / s, 1.0 / (s * s))
     } else {
-        (0.5 * (((s - 2.0 * d) / d).powi(2) - 1.0) - d.ln(), (s - 2.0 * d) / (d * d), 1.0 / (d * d))
+        (
+            0.5 * (((s - 2.0 * d) / d).powi(2) - 1.0) - d.ln(),
+            (s - 2.0 * d) / (d * d),
+            1.0 / (d * d),
+        )
     }
 }
 
@@ -114,7 +152,11 @@ impl Objective {
                         for i in 0..nx {
                             let (w, w0) = state(k, i);
                             let (q, r) = (spec.q_diag[i], spec.x_ref[i]);
-                            terms.push(Term { w, w0: w0 - r, f: Box::new(move |z| (q * z * z, 2.0 * q * z, 2.0 * q)) });
+                            terms.push(Term {
+                                w,
+                                w0: w0 - r,
+                                f: Box::new(move |z| (q * z * z, 2.0 * q * z, 2.0 * q)),
+                            });
                         }
                     }
                 }
@@ -122,7 +164,11 @@ impl Objective {
                     for k in 0..n {
                         let (w, w0) = control(k);
                         let r = spec.r;
-                        terms.push(Term { w, w0, f: Box::new(move |z| (r * z * z, 2.0 * r * z, 2.0 * r)) });
+                        terms.push(Term {
+                            w,
+                            w0,
+                            f: Box::new(move |z| (r * z * z, 2.0 * r * z, 2.0 * r)),
+                        });
                     }
                 }
                 "steer_log_barrier" | "jerk_log_barrier" => {
@@ -136,7 +182,11 @@ impl Objective {
                                 if z <= lo || z >= hi {
                                     return (f64::INFINITY, 0.0, 0.0);
                                 }
-                                (-((z - lo).ln() + (hi - z).ln()) / t, (-1.0 / (z - lo) + 1.0 / (hi - z)) / t, (1.0 / (z - lo).powi(2) + 1.0 / (hi - z).powi(2)) / t)
+                                (
+                                    -((z - lo).ln() + (hi - z).ln()) / t,
+                                    (-1.0 / (z - lo) + 1.0 / (hi - z)) / t,
+                                    (1.0 / (z - lo).powi(2) + 1.0 / (hi - z).powi(2)) / t,
+                                )
                             }),
                         });
                     }
@@ -214,7 +264,10 @@ impl Objective {
         let mut j = self.value(&u);
         for _ in 0..500 {
             let (_, g, h) = self.grad_hess(&u);
-            let d = h.cholesky().expect("the objective is strictly convex").solve(&(-&g));
+            let d = h
+                .cholesky()
+                .expect("the objective is strictly convex")
+                .solve(&(-&g));
             let dec = -g.dot(&d);
             if dec <= 1e-15 * (1.0 + j.abs()) {
                 break;

@@ -77,7 +77,12 @@ impl<'a> Cursor<'a> {
     }
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
         if self.pos + n > self.buf.len() {
-            return Err(format!("CDR data ends at byte {} but {} more were needed at byte {}", self.buf.len(), n, self.pos));
+            return Err(format!(
+                "CDR data ends at byte {} but {} more were needed at byte {}",
+                self.buf.len(),
+                n,
+                self.pos
+            ));
         }
         let s = &self.buf[self.pos..self.pos + n];
         self.pos += n;
@@ -99,22 +104,37 @@ impl<'a> Cursor<'a> {
 /// Decodes one CDR message of the definitions' root type.
 pub fn decode<'a>(defs: &MessageDefs, data: &'a [u8]) -> Result<Value<'a>, String> {
     if data.len() < 4 {
-        return Err(format!("CDR message of {} bytes is shorter than its 4-byte header", data.len()));
+        return Err(format!(
+            "CDR message of {} bytes is shorter than its 4-byte header",
+            data.len()
+        ));
     }
     let little = match data[1] {
         0x01 | 0x03 => true,
         0x00 | 0x02 => false,
         k => return Err(format!("unknown CDR encapsulation kind 0x{k:02x}")),
     };
-    let mut c = Cursor { buf: data, pos: 4, little };
+    let mut c = Cursor {
+        buf: data,
+        pos: 4,
+        little,
+    };
     decode_struct(defs, &defs.root, &mut c, 0)
 }
 
-fn decode_struct<'a>(defs: &MessageDefs, ty: &str, c: &mut Cursor<'a>, depth: usize) -> Result<Value<'a>, String> {
+fn decode_struct<'a>(
+    defs: &MessageDefs,
+    ty: &str,
+    c: &mut Cursor<'a>,
+    depth: usize,
+) -> Result<Value<'a>, String> {
     if depth > 64 {
         return Err(format!("type {ty} nests more than 64 levels deep"));
     }
-    let fields: &Vec<Field> = defs.types.get(ty).ok_or_else(|| format!("no definition for {ty}"))?;
+    let fields: &Vec<Field> = defs
+        .types
+        .get(ty)
+        .ok_or_else(|| format!("no definition for {ty}"))?;
     let mut out = Vec::with_capacity(fields.len());
     for f in fields {
         let v = match (&f.arity, &f.ty) {
@@ -124,12 +144,18 @@ fn decode_struct<'a>(defs: &MessageDefs, ty: &str, c: &mut Cursor<'a>, depth: us
                     Arity::Fixed(n) => *n,
                     _ => c.u32()? as usize,
                 };
-                if matches!(t, FieldType::Primitive(Primitive::U8 | Primitive::Byte | Primitive::Char)) {
+                if matches!(
+                    t,
+                    FieldType::Primitive(Primitive::U8 | Primitive::Byte | Primitive::Char)
+                ) {
                     Value::Bytes(c.take(n).map_err(|e| format!("field {}: {e}", f.name))?)
                 } else {
                     // Guard against absurd lengths before allocating.
                     if n > c.buf.len() {
-                        return Err(format!("field {}: sequence length {n} exceeds the message size", f.name));
+                        return Err(format!(
+                            "field {}: sequence length {n} exceeds the message size",
+                            f.name
+                        ));
                     }
                     let mut items = Vec::with_capacity(n);
                     for _ in 0..n {
@@ -144,7 +170,12 @@ fn decode_struct<'a>(defs: &MessageDefs, ty: &str, c: &mut Cursor<'a>, depth: us
     Ok(Value::Struct(out))
 }
 
-fn decode_one<'a>(defs: &MessageDefs, t: &FieldType, c: &mut Cursor<'a>, depth: usize) -> Result<Value<'a>, String> {
+fn decode_one<'a>(
+    defs: &MessageDefs,
+    t: &FieldType,
+    c: &mut Cursor<'a>,
+    depth: usize,
+) -> Result<Value<'a>, String> {
     use Primitive::*;
     Ok(match t {
         FieldType::Message(m) => decode_struct(defs, m, c, depth + 1)?,

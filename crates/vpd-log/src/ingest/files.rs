@@ -26,7 +26,12 @@ struct Frame {
 }
 
 enum Checked {
-    Ok { data: Vec<u8>, format: &'static str, width: u32, height: u32 },
+    Ok {
+        data: Vec<u8>,
+        format: &'static str,
+        width: u32,
+        height: u32,
+    },
     Bad(SkipReason, String),
 }
 
@@ -40,11 +45,20 @@ impl ImageFolder {
             p.is_file().then_some(p)
         });
         if let Some(index) = index {
-            let mut rdr = csv::ReaderBuilder::new().trim(csv::Trim::All).from_path(&index).map_err(|e| csv_err(&index, e))?;
+            let mut rdr = csv::ReaderBuilder::new()
+                .trim(csv::Trim::All)
+                .from_path(&index)
+                .map_err(|e| csv_err(&index, e))?;
             let headers = rdr.headers().map_err(|e| csv_err(&index, e))?.clone();
             let col = |n: &str| {
                 headers.iter().position(|h| h == n).ok_or_else(|| {
-                    Error::invalid(&index, format!("line 1: expected columns `file,timestamp_ns`, found `{}`", headers.iter().collect::<Vec<_>>().join(",")))
+                    Error::invalid(
+                        &index,
+                        format!(
+                            "line 1: expected columns `file,timestamp_ns`, found `{}`",
+                            headers.iter().collect::<Vec<_>>().join(",")
+                        ),
+                    )
                 })
             };
             let (cf, ct) = (col("file")?, col("timestamp_ns")?);
@@ -56,27 +70,49 @@ impl ImageFolder {
                 let t = rec.get(ct).unwrap_or("").parse::<u64>().map_err(|_| {
                     Error::invalid(&index, format!("line {line}: column timestamp_ns: expected an integer of nanoseconds, found `{}`", rec.get(ct).unwrap_or("")))
                 })?;
-                out.push(Frame { path: self.dir.join(&name), name, t: Some(t) });
+                out.push(Frame {
+                    path: self.dir.join(&name),
+                    name,
+                    t: Some(t),
+                });
             }
             return Ok(out);
         }
         let mut out = Vec::new();
         for e in std::fs::read_dir(&self.dir).map_err(|e| Error::io(&self.dir, e))? {
             let p = e.map_err(|e| Error::io(&self.dir, e))?.path();
-            let ext = p.extension().and_then(|x| x.to_str()).map(|x| x.to_ascii_lowercase());
+            let ext = p
+                .extension()
+                .and_then(|x| x.to_str())
+                .map(|x| x.to_ascii_lowercase());
             if !matches!(ext.as_deref(), Some("png" | "jpg" | "jpeg")) {
                 continue;
             }
             let name = p.file_name().unwrap().to_string_lossy().into_owned();
-            out.push(Frame { path: p, name, t: None });
+            out.push(Frame {
+                path: p,
+                name,
+                t: None,
+            });
         }
-        let numbered: Vec<Option<u64>> = out.iter().map(|f| Path::new(&f.name).file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse().ok())).collect();
+        let numbered: Vec<Option<u64>> = out
+            .iter()
+            .map(|f| {
+                Path::new(&f.name)
+                    .file_stem()
+                    .and_then(|s| s.to_str())
+                    .and_then(|s| s.parse().ok())
+            })
+            .collect();
         if numbered.iter().all(Option::is_some) {
             let fps = self.fps.ok_or_else(|| {
                 Error::invalid(&self.dir, "frames have numeric names but no --fps was given (or add an index.csv with columns file,timestamp_ns)")
             })?;
             if !(fps > 0.0 && fps.is_finite()) {
-                return Err(Error::invalid(&self.dir, format!("--fps must be positive, got {fps}")));
+                return Err(Error::invalid(
+                    &self.dir,
+                    format!("--fps must be positive, got {fps}"),
+                ));
             }
             for (f, n) in out.iter_mut().zip(&numbered) {
                 f.t = Some(self.start_ns + (n.unwrap() as f64 * 1e9 / fps).round() as u64);
@@ -98,7 +134,11 @@ impl ImageFolder {
         progress: &(dyn Fn(u64, u64) + Sync),
     ) -> Result<(u64, Option<u64>)> {
         let frames = self.frames()?;
-        let frame_id = if self.frame_id.is_empty() { "camera_front" } else { &self.frame_id };
+        let frame_id = if self.frame_id.is_empty() {
+            "camera_front"
+        } else {
+            &self.frame_id
+        };
         let ch = w.channel::<fg::CompressedImage>(topics::CAMERA_FRONT)?;
         let mut expected = calib.map(|c| (c.width, c.height));
         let mut last_t: Option<u64> = None;
@@ -114,33 +154,63 @@ impl ImageFolder {
                 let pos = format!("frame {}", f.name);
                 match c {
                     Checked::Bad(reason, detail) => skips.skip(&f.path, pos, reason, detail)?,
-                    Checked::Ok { data, format, width, height } => {
+                    Checked::Ok {
+                        data,
+                        format,
+                        width,
+                        height,
+                    } => {
                         bytes += data.len() as u64;
                         match expected {
                             Some((ew, eh)) if (ew, eh) != (width, height) => {
-                                skips.skip(&f.path, pos, SkipReason::ImageSizeMismatch, format!("{width}x{height}, expected {ew}x{eh}"))?;
+                                skips.skip(
+                                    &f.path,
+                                    pos,
+                                    SkipReason::ImageSizeMismatch,
+                                    format!("{width}x{height}, expected {ew}x{eh}"),
+                                )?;
                                 continue;
                             }
                             None => expected = Some((width, height)),
                             _ => {}
                         }
                         let Some(t) = f.t else {
-                            skips.skip(&f.path, pos, SkipReason::MissingTimestamp, "name is not a frame number and no index.csv")?;
+                            skips.skip(
+                                &f.path,
+                                pos,
+                                SkipReason::MissingTimestamp,
+                                "name is not a frame number and no index.csv",
+                            )?;
                             continue;
                         };
                         if let Some(prev) = last_t {
                             if t == prev {
-                                skips.skip(&f.path, pos, SkipReason::DuplicateTimestamp, format!("{t} ns again"))?;
+                                skips.skip(
+                                    &f.path,
+                                    pos,
+                                    SkipReason::DuplicateTimestamp,
+                                    format!("{t} ns again"),
+                                )?;
                                 continue;
                             }
                             if t < prev {
-                                skips.skip(&f.path, pos, SkipReason::NonMonotonicTimestamp, format!("{t} ns after {prev} ns"))?;
+                                skips.skip(
+                                    &f.path,
+                                    pos,
+                                    SkipReason::NonMonotonicTimestamp,
+                                    format!("{t} ns after {prev} ns"),
+                                )?;
                                 continue;
                             }
                         }
                         last_t = Some(t);
                         first.get_or_insert(t);
-                        let msg = fg::CompressedImage { timestamp: Some(timestamp(t)), frame_id: frame_id.to_string(), data, format: format.to_string() };
+                        let msg = fg::CompressedImage {
+                            timestamp: Some(timestamp(t)),
+                            frame_id: frame_id.to_string(),
+                            data,
+                            format: format.to_string(),
+                        };
                         w.write_to(ch, t, &msg)?;
                     }
                 }
@@ -159,18 +229,36 @@ fn check_image(f: &Frame) -> Checked {
     let format = match image::guess_format(&data) {
         Ok(image::ImageFormat::Png) => "png",
         Ok(image::ImageFormat::Jpeg) => "jpeg",
-        Ok(other) => return Checked::Bad(SkipReason::UnreadableImage, format!("{other:?} image; expected PNG or JPEG")),
-        Err(_) => return Checked::Bad(SkipReason::UnreadableImage, "neither PNG nor JPEG (unknown magic bytes)".into()),
+        Ok(other) => {
+            return Checked::Bad(
+                SkipReason::UnreadableImage,
+                format!("{other:?} image; expected PNG or JPEG"),
+            )
+        }
+        Err(_) => {
+            return Checked::Bad(
+                SkipReason::UnreadableImage,
+                "neither PNG nor JPEG (unknown magic bytes)".into(),
+            )
+        }
     };
     // A full decode: a truncated or corrupt file must not reach the log.
     match image::load_from_memory(&data) {
-        Ok(img) => Checked::Ok { width: img.width(), height: img.height(), data, format },
+        Ok(img) => Checked::Ok {
+            width: img.width(),
+            height: img.height(),
+            data,
+            format,
+        },
         Err(e) => Checked::Bad(SkipReason::UnreadableImage, format!("corrupt {format}: {e}")),
     }
 }
 
 fn csv_err(path: &Path, e: csv::Error) -> Error {
-    let pos = e.position().map(|p| format!("line {}: ", p.line())).unwrap_or_default();
+    let pos = e
+        .position()
+        .map(|p| format!("line {}: ", p.line()))
+        .unwrap_or_default();
     Error::invalid(path, format!("{pos}{e}"))
 }
 
@@ -179,16 +267,33 @@ fn csv_err(path: &Path, e: csv::Error) -> Error {
 pub struct RadarCsv;
 
 impl RadarCsv {
-    pub const COLUMNS: [&'static str; 6] = ["timestamp_ns", "target_id", "range_m", "range_rate_mps", "azimuth_rad", "strength"];
+    pub const COLUMNS: [&'static str; 6] = [
+        "timestamp_ns",
+        "target_id",
+        "range_m",
+        "range_rate_mps",
+        "azimuth_rad",
+        "strength",
+    ];
 
     pub(super) fn ingest(path: &Path, w: &mut LogWriter, skips: &mut Skips) -> Result<u64> {
         let bytes = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
-        let mut rdr = csv::ReaderBuilder::new().trim(csv::Trim::All).flexible(true).from_path(path).map_err(|e| csv_err(path, e))?;
+        let mut rdr = csv::ReaderBuilder::new()
+            .trim(csv::Trim::All)
+            .flexible(true)
+            .from_path(path)
+            .map_err(|e| csv_err(path, e))?;
         let headers = rdr.headers().map_err(|e| csv_err(path, e))?.clone();
         let mut cols = [0usize; 6];
         for (i, name) in Self::COLUMNS.iter().enumerate() {
             cols[i] = headers.iter().position(|h| h == *name).ok_or_else(|| {
-                Error::invalid(path, format!("line 1: missing column `{name}`; expected columns {}", Self::COLUMNS.join(",")))
+                Error::invalid(
+                    path,
+                    format!(
+                        "line 1: missing column `{name}`; expected columns {}",
+                        Self::COLUMNS.join(",")
+                    ),
+                )
             })?;
         }
         let ch = w.channel::<vpd::RadarScan>(topics::RADAR_FRONT)?;
@@ -215,14 +320,27 @@ impl RadarCsv {
             let t = match field(0).parse::<u64>() {
                 Ok(t) => t,
                 Err(_) => {
-                    skips.skip(path, pos, SkipReason::BadCsvRow, format!("column timestamp_ns: expected an integer, found `{}`", field(0)))?;
+                    skips.skip(
+                        path,
+                        pos,
+                        SkipReason::BadCsvRow,
+                        format!("column timestamp_ns: expected an integer, found `{}`", field(0)),
+                    )?;
                     continue;
                 }
             };
             let id = match field(1).parse::<u32>() {
                 Ok(v) => v,
                 Err(_) => {
-                    skips.skip(path, pos, SkipReason::BadCsvRow, format!("column target_id: expected an unsigned integer, found `{}`", field(1)))?;
+                    skips.skip(
+                        path,
+                        pos,
+                        SkipReason::BadCsvRow,
+                        format!(
+                            "column target_id: expected an unsigned integer, found `{}`",
+                            field(1)
+                        ),
+                    )?;
                     continue;
                 }
             };
@@ -233,36 +351,63 @@ impl RadarCsv {
                 match s.parse::<f64>() {
                     Ok(x) => *v = x,
                     Err(_) => {
-                        bad = Some((SkipReason::BadCsvRow, format!("column {}: expected a number, found `{s}`", Self::COLUMNS[2 + k])));
+                        bad = Some((
+                            SkipReason::BadCsvRow,
+                            format!("column {}: expected a number, found `{s}`", Self::COLUMNS[2 + k]),
+                        ));
                         break;
                     }
                 }
             }
             if bad.is_none() {
                 if let Some(k) = vals.iter().position(|v| !v.is_finite()) {
-                    bad = Some((SkipReason::BadRadarValue, format!("column {} is {}", Self::COLUMNS[2 + k], vals[k])));
+                    bad = Some((
+                        SkipReason::BadRadarValue,
+                        format!("column {} is {}", Self::COLUMNS[2 + k], vals[k]),
+                    ));
                 } else if vals[0] < 0.0 {
-                    bad = Some((SkipReason::BadRadarValue, format!("column range_m is negative ({})", vals[0])));
+                    bad = Some((
+                        SkipReason::BadRadarValue,
+                        format!("column range_m is negative ({})", vals[0]),
+                    ));
                 }
             }
             if let Some((reason, detail)) = bad {
                 skips.skip(path, pos, reason, detail)?;
                 continue;
             }
-            let target = vpd::RadarTarget { id, range_m: vals[0], range_rate_mps: vals[1], azimuth_rad: vals[2], strength: vals[3] };
+            let target = vpd::RadarTarget {
+                id,
+                range_m: vals[0],
+                range_rate_mps: vals[1],
+                azimuth_rad: vals[2],
+                strength: vals[3],
+            };
             match &mut scan {
                 Some((st, s)) if *st == t => s.targets.push(target),
                 _ => {
                     if let Some(prev) = last_t {
                         if t <= prev {
-                            let reason = if t == prev { SkipReason::DuplicateTimestamp } else { SkipReason::NonMonotonicTimestamp };
+                            let reason = if t == prev {
+                                SkipReason::DuplicateTimestamp
+                            } else {
+                                SkipReason::NonMonotonicTimestamp
+                            };
                             skips.skip(path, pos, reason, format!("{t} ns after a scan at {prev} ns"))?;
                             continue;
                         }
                     }
                     flush(&mut scan, w)?;
                     last_t = Some(t);
-                    scan = Some((t, vpd::RadarScan { timestamp: Some(timestamp(t)), frame_id: "radar_front".into(), targets: vec![target], max_range_m: 0.0 }));
+                    scan = Some((
+                        t,
+                        vpd::RadarScan {
+                            timestamp: Some(timestamp(t)),
+                            frame_id: "radar_front".into(),
+                            targets: vec![target],
+                            max_range_m: 0.0,
+                        },
+                    ));
                 }
             }
         }
@@ -319,25 +464,56 @@ impl CalibrationFile {
     /// Row-major 3x3 camera matrix.
     pub fn intrinsics(&self) -> Result<[f64; 9]> {
         if let Some(k) = &self.k {
-            return k.as_slice().try_into().map_err(|_| Error::invalid(&self.path, format!("\"K\" has {} values, expected 9", k.len())));
+            return k.as_slice().try_into().map_err(|_| {
+                Error::invalid(&self.path, format!("\"K\" has {} values, expected 9", k.len()))
+            });
         }
         match (self.fx, self.fy, self.cx, self.cy) {
             (Some(fx), Some(fy), Some(cx), Some(cy)) => Ok([fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]),
-            _ => Err(Error::invalid(&self.path, "expected intrinsics as \"fx\", \"fy\", \"cx\", \"cy\" or as \"K\" (9 values)")),
+            _ => Err(Error::invalid(
+                &self.path,
+                "expected intrinsics as \"fx\", \"fy\", \"cx\", \"cy\" or as \"K\" (9 values)",
+            )),
         }
     }
 
     pub(super) fn write(&self, w: &mut LogWriter, t: u64) -> Result<()> {
         let k = self.intrinsics()?;
-        let calib = camera_calibration(t, "camera_front", self.width, self.height, k, &self.d, &self.distortion_model);
+        let calib = camera_calibration(
+            t,
+            "camera_front",
+            self.width,
+            self.height,
+            k,
+            &self.d,
+            &self.distortion_model,
+        );
         w.write(topics::CAMERA_CALIBRATION, t, &calib)?;
-        w.write(topics::TF, t, &camera_mount(t, "camera_front", self.camera_x_m, self.camera_height_m, self.pitch_rad))?;
+        w.write(
+            topics::TF,
+            t,
+            &camera_mount(
+                t,
+                "camera_front",
+                self.camera_x_m,
+                self.camera_height_m,
+                self.pitch_rad,
+            ),
+        )?;
         Ok(())
     }
 }
 
 /// A Foxglove calibration with P = K | 0 and identity R.
-pub fn camera_calibration(t: u64, frame_id: &str, width: u32, height: u32, k: [f64; 9], d: &[f64], model: &str) -> fg::CameraCalibration {
+pub fn camera_calibration(
+    t: u64,
+    frame_id: &str,
+    width: u32,
+    height: u32,
+    k: [f64; 9],
+    d: &[f64],
+    model: &str,
+) -> fg::CameraCalibration {
     fg::CameraCalibration {
         timestamp: Some(timestamp(t)),
         frame_id: frame_id.to_string(),
@@ -347,7 +523,9 @@ pub fn camera_calibration(t: u64, frame_id: &str, width: u32, height: u32, k: [f
         d: d.to_vec(),
         k: k.to_vec(),
         r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-        p: vec![k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0],
+        p: vec![
+            k[0], k[1], k[2], 0.0, k[3], k[4], k[5], 0.0, k[6], k[7], k[8], 0.0,
+        ],
     }
 }
 
@@ -372,7 +550,12 @@ pub fn camera_mount(t: u64, frame_id: &str, x: f64, height: f64, pitch: f64) -> 
             parent_frame_id: "base_link".into(),
             child_frame_id: frame_id.to_string(),
             translation: Some(fg::Vector3 { x, y: 0.0, z: height }),
-            rotation: Some(fg::Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] }),
+            rotation: Some(fg::Quaternion {
+                x: q[0],
+                y: q[1],
+                z: q[2],
+                w: q[3],
+            }),
         }],
     }
 }
@@ -382,18 +565,42 @@ fn quaternion(r: &[[f64; 3]; 3]) -> [f64; 4] {
     let tr = r[0][0] + r[1][1] + r[2][2];
     let q = if tr > 0.0 {
         let s = (tr + 1.0).sqrt() * 2.0;
-        [(r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s, 0.25 * s]
+        [
+            (r[2][1] - r[1][2]) / s,
+            (r[0][2] - r[2][0]) / s,
+            (r[1][0] - r[0][1]) / s,
+            0.25 * s,
+        ]
     } else if r[0][0] > r[1][1] && r[0][0] > r[2][2] {
         let s = (1.0 + r[0][0] - r[1][1] - r[2][2]).sqrt() * 2.0;
-        [0.25 * s, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s, (r[2][1] - r[1][2]) / s]
+        [
+            0.25 * s,
+            (r[0][1] + r[1][0]) / s,
+            (r[0][2] + r[2][0]) / s,
+            (r[2][1] - r[1][2]) / s,
+        ]
     } else if r[1][1] > r[2][2] {
         let s = (1.0 + r[1][1] - r[0][0] - r[2][2]).sqrt() * 2.0;
-        [(r[0][1] + r[1][0]) / s, 0.25 * s, (r[1][2] + r[2][1]) / s, (r[0][2] - r[2][0]) / s]
+        [
+            (r[0][1] + r[1][0]) / s,
+            0.25 * s,
+            (r[1][2] + r[2][1]) / s,
+            (r[0][2] - r[2][0]) / s,
+        ]
     } else {
         let s = (1.0 + r[2][2] - r[0][0] - r[1][1]).sqrt() * 2.0;
-        [(r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, 0.25 * s, (r[1][0] - r[0][1]) / s]
+        [
+            (r[0][2] + r[2][0]) / s,
+            (r[1][2] + r[2][1]) / s,
+            0.25 * s,
+            (r[1][0] - r[0][1]) / s,
+        ]
     };
-    if q[3] < 0.0 { [-q[0], -q[1], -q[2], -q[3]] } else { q }
+    if q[3] < 0.0 {
+        [-q[0], -q[1], -q[2], -q[3]]
+    } else {
+        q
+    }
 }
 
 #[cfg(test)]
@@ -407,11 +614,22 @@ mod tests {
         // Rotate optical z (0,0,1) by q: v' = v + 2w(q x v) + 2 q x (q x v).
         let (x, y, z, w) = (q.x, q.y, q.z, q.w);
         let v = [0.0, 0.0, 1.0];
-        let cross = |a: [f64; 3], b: [f64; 3]| [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+        let cross = |a: [f64; 3], b: [f64; 3]| {
+            [
+                a[1] * b[2] - a[2] * b[1],
+                a[2] * b[0] - a[0] * b[2],
+                a[0] * b[1] - a[1] * b[0],
+            ]
+        };
         let qv = [x, y, z];
         let t = cross(qv, v);
         let t2 = cross(qv, t);
         let out: Vec<f64> = (0..3).map(|i| v[i] + 2.0 * w * t[i] + 2.0 * t2[i]).collect();
-        assert!((out[0] - 0.1f64.cos()).abs() < 1e-12 && out[1].abs() < 1e-12 && (out[2] + 0.1f64.sin()).abs() < 1e-12, "{out:?}");
+        assert!(
+            (out[0] - 0.1f64.cos()).abs() < 1e-12
+                && out[1].abs() < 1e-12
+                && (out[2] + 0.1f64.sin()).abs() < 1e-12,
+            "{out:?}"
+        );
     }
 }

@@ -82,17 +82,37 @@ pub struct Skips {
 
 impl Skips {
     pub fn new(strict: bool) -> Self {
-        Skips { strict, items: Vec::new() }
+        Skips {
+            strict,
+            items: Vec::new(),
+        }
     }
-    pub fn skip(&mut self, source: &Path, position: impl Into<String>, reason: SkipReason, detail: impl Into<String>) -> Result<()> {
-        let s = Skipped { source: source.to_path_buf(), position: position.into(), reason, detail: detail.into() };
+    pub fn skip(
+        &mut self,
+        source: &Path,
+        position: impl Into<String>,
+        reason: SkipReason,
+        detail: impl Into<String>,
+    ) -> Result<()> {
+        let s = Skipped {
+            source: source.to_path_buf(),
+            position: position.into(),
+            reason,
+            detail: detail.into(),
+        };
         if self.strict {
             return Err(Error::invalid(
                 &s.source,
                 format!("{}: {}: {} (--strict)", s.position, s.reason.describe(), s.detail),
             ));
         }
-        tracing::warn!("skipping {} {}: {}: {}", s.source.display(), s.position, s.reason.describe(), s.detail);
+        tracing::warn!(
+            "skipping {} {}: {}: {}",
+            s.source.display(),
+            s.position,
+            s.reason.describe(),
+            s.detail
+        );
         self.items.push(s);
         Ok(())
     }
@@ -111,7 +131,11 @@ pub struct IngestSources {
 }
 
 /// Ingests an image folder, a radar CSV and a calibration into `output`.
-pub fn ingest_files(src: &IngestSources, output: &Path, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<IngestReport> {
+pub fn ingest_files(
+    src: &IngestSources,
+    output: &Path,
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<IngestReport> {
     let started = std::time::Instant::now();
     let mut skips = Skips::new(src.strict);
     let mut w = LogWriter::create(output)?;
@@ -141,7 +165,14 @@ pub fn ingest_files(src: &IngestSources, output: &Path, progress: &(dyn Fn(u64, 
     w.metadata("vpd.source", sources)?;
     let stats = w.finish()?;
     let skipped = skips.into_items();
-    Ok(report(output, stats, skipped, BTreeMap::new(), input_bytes, started))
+    Ok(report(
+        output,
+        stats,
+        skipped,
+        BTreeMap::new(),
+        input_bytes,
+        started,
+    ))
 }
 
 pub(crate) fn report(

@@ -52,7 +52,10 @@ pub fn bag_files(bag: &Path) -> Result<Vec<PathBuf>> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(Error::invalid(bag, "folder holds no .mcap file (vpd reads ROS 2 bags in MCAP storage)"));
+        return Err(Error::invalid(
+            bag,
+            "folder holds no .mcap file (vpd reads ROS 2 bags in MCAP storage)",
+        ));
     }
     Ok(files)
 }
@@ -62,7 +65,14 @@ pub fn bag_files(bag: &Path) -> Result<Vec<PathBuf>> {
 fn default_topic(kind: Kind, src: &str) -> String {
     let mut t = src.trim_end_matches('/').to_string();
     let suffixes: &[&str] = match kind {
-        Kind::Image | Kind::CompressedImage => &["/compressed", "/image_raw", "/image_rect_color", "/image_rect", "/image_color", "/image"],
+        Kind::Image | Kind::CompressedImage => &[
+            "/compressed",
+            "/image_raw",
+            "/image_rect_color",
+            "/image_rect",
+            "/image_color",
+            "/image",
+        ],
         Kind::CameraInfo => &["/camera_info"],
         Kind::RadarScan => &["/scan", "/radar_scan"],
     };
@@ -98,7 +108,11 @@ pub fn ingest_ros2(
     let total: u64 = files
         .iter()
         .filter_map(|f| LogReader::open(f).ok())
-        .filter_map(|r| r.summary().and_then(|s| s.stats.as_ref()).map(|s| s.message_count))
+        .filter_map(|r| {
+            r.summary()
+                .and_then(|s| s.stats.as_ref())
+                .map(|s| s.message_count)
+        })
         .sum();
     let mut done = 0u64;
     for file in &files {
@@ -213,7 +227,13 @@ pub fn ingest_ros2(
             .skipped
             .iter()
             .filter(|s| s.reason == SkipReason::UnknownType)
-            .map(|s| s.detail.split(' ').next().and_then(|n| n.parse::<u64>().ok()).unwrap_or(1))
+            .map(|s| {
+                s.detail
+                    .split(' ')
+                    .next()
+                    .and_then(|n| n.parse::<u64>().ok())
+                    .unwrap_or(1)
+            })
             .sum();
     }
     Ok(rep)
@@ -230,7 +250,9 @@ fn field<'v, 'a>(v: &'v Value<'a>, name: &str) -> std::result::Result<&'v Value<
 }
 
 fn compressed(v: &Value, stamp: u64, frame_id: String) -> std::result::Result<fg::CompressedImage, String> {
-    let data = field(v, "data")?.as_bytes().ok_or("field `data` is not a byte array")?;
+    let data = field(v, "data")?
+        .as_bytes()
+        .ok_or("field `data` is not a byte array")?;
     let fmt = field(v, "format")?.as_str().unwrap_or("").to_ascii_lowercase();
     // ROS image_transport writes e.g. "rgb8; jpeg compressed bgr8"; Foxglove wants the codec.
     let format = if fmt.contains("png") {
@@ -246,7 +268,12 @@ fn compressed(v: &Value, stamp: u64, frame_id: String) -> std::result::Result<fg
             _ => return Err(format!("unknown compressed format `{fmt}`")),
         }
     };
-    Ok(fg::CompressedImage { timestamp: Some(timestamp(stamp)), frame_id, data: data.to_vec(), format: format.into() })
+    Ok(fg::CompressedImage {
+        timestamp: Some(timestamp(stamp)),
+        frame_id,
+        data: data.to_vec(),
+        format: format.into(),
+    })
 }
 
 /// sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8) to PNG, as RGB or grey, row padding removed.
@@ -255,17 +282,30 @@ fn raw_to_png(v: &Value, out: &mut Vec<u8>) -> std::result::Result<(), String> {
     let height = field(v, "height")?.as_u64().ok_or("bad height")? as usize;
     let step = field(v, "step")?.as_u64().ok_or("bad step")? as usize;
     let enc = field(v, "encoding")?.as_str().unwrap_or("").to_string();
-    let data = field(v, "data")?.as_bytes().ok_or("field `data` is not a byte array")?;
+    let data = field(v, "data")?
+        .as_bytes()
+        .ok_or("field `data` is not a byte array")?;
     let (channels, order): (usize, Option<[usize; 3]>) = match enc.as_str() {
         "rgb8" => (3, Some([0, 1, 2])),
         "bgr8" => (3, Some([2, 1, 0])),
         "rgba8" => (4, Some([0, 1, 2])),
         "bgra8" => (4, Some([2, 1, 0])),
         "mono8" | "8UC1" => (1, None),
-        other => return Err(format!("image encoding `{other}` not supported (rgb8, bgr8, rgba8, bgra8, mono8)")),
+        other => {
+            return Err(format!(
+                "image encoding `{other}` not supported (rgb8, bgr8, rgba8, bgra8, mono8)"
+            ))
+        }
     };
-    if width == 0 || height == 0 || step < width * channels || data.len() < step * (height - 1) + width * channels {
-        return Err(format!("{width}x{height} {enc} with step {step} needs more than the {} data bytes", data.len()));
+    if width == 0
+        || height == 0
+        || step < width * channels
+        || data.len() < step * (height - 1) + width * channels
+    {
+        return Err(format!(
+            "{width}x{height} {enc} with step {step} needs more than the {} data bytes",
+            data.len()
+        ));
     }
     let out_ch = if order.is_some() { 3 } else { 1 };
     let mut pixels = Vec::with_capacity(width * height * out_ch);
@@ -281,7 +321,11 @@ fn raw_to_png(v: &Value, out: &mut Vec<u8>) -> std::result::Result<(), String> {
         }
     }
     out.clear();
-    let color = if out_ch == 3 { image::ExtendedColorType::Rgb8 } else { image::ExtendedColorType::L8 };
+    let color = if out_ch == 3 {
+        image::ExtendedColorType::Rgb8
+    } else {
+        image::ExtendedColorType::L8
+    };
     use image::ImageEncoder;
     image::codecs::png::PngEncoder::new(&mut *out)
         .write_image(&pixels, width as u32, height as u32, color)
@@ -289,11 +333,22 @@ fn raw_to_png(v: &Value, out: &mut Vec<u8>) -> std::result::Result<(), String> {
 }
 
 fn doubles(v: &Value, name: &str) -> std::result::Result<Vec<f64>, String> {
-    let a = field(v, name)?.as_array().ok_or_else(|| format!("field `{name}` is not an array"))?;
-    a.iter().map(|x| x.as_f64().ok_or_else(|| format!("field `{name}` holds a non-number"))).collect()
+    let a = field(v, name)?
+        .as_array()
+        .ok_or_else(|| format!("field `{name}` is not an array"))?;
+    a.iter()
+        .map(|x| {
+            x.as_f64()
+                .ok_or_else(|| format!("field `{name}` holds a non-number"))
+        })
+        .collect()
 }
 
-fn camera_info(v: &Value, stamp: u64, frame_id: String) -> std::result::Result<fg::CameraCalibration, String> {
+fn camera_info(
+    v: &Value,
+    stamp: u64,
+    frame_id: String,
+) -> std::result::Result<fg::CameraCalibration, String> {
     Ok(fg::CameraCalibration {
         timestamp: Some(timestamp(stamp)),
         frame_id,
@@ -316,10 +371,16 @@ fn radar(v: &Value, stamp: u64, frame_id: String) -> std::result::Result<vpd::Ra
         .ok_or("no `returns` array of radar_msgs/RadarReturn")?;
     let mut targets = Vec::with_capacity(returns.len());
     for (i, r) in returns.iter().enumerate() {
-        let g = |n: &str| r.get(n).and_then(Value::as_f64).ok_or_else(|| format!("return {i}: field `{n}` missing"));
+        let g = |n: &str| {
+            r.get(n)
+                .and_then(Value::as_f64)
+                .ok_or_else(|| format!("return {i}: field `{n}` missing"))
+        };
         let range = g("range")?;
         if !range.is_finite() || range < 0.0 {
-            return Err(format!("return {i}: range {range} is not a finite non-negative number"));
+            return Err(format!(
+                "return {i}: range {range} is not a finite non-negative number"
+            ));
         }
         targets.push(vpd::RadarTarget {
             id: i as u32 + 1,
@@ -329,7 +390,12 @@ fn radar(v: &Value, stamp: u64, frame_id: String) -> std::result::Result<vpd::Ra
             strength: g("amplitude").unwrap_or(0.0),
         });
     }
-    Ok(vpd::RadarScan { timestamp: Some(timestamp(stamp)), frame_id, targets, max_range_m: 0.0 })
+    Ok(vpd::RadarScan {
+        timestamp: Some(timestamp(stamp)),
+        frame_id,
+        targets,
+        max_range_m: 0.0,
+    })
 }
 
 #[cfg(test)]
@@ -338,9 +404,21 @@ mod tests {
 
     #[test]
     fn default_topics() {
-        assert_eq!(default_topic(Kind::Image, "/camera/front/image_raw"), "/camera/front");
-        assert_eq!(default_topic(Kind::CompressedImage, "/camera/front/image_raw/compressed"), "/camera/front");
-        assert_eq!(default_topic(Kind::CameraInfo, "/camera/front/camera_info"), "/camera/front/calibration");
-        assert_eq!(default_topic(Kind::RadarScan, "/radar/front/scan"), "/radar/front");
+        assert_eq!(
+            default_topic(Kind::Image, "/camera/front/image_raw"),
+            "/camera/front"
+        );
+        assert_eq!(
+            default_topic(Kind::CompressedImage, "/camera/front/image_raw/compressed"),
+            "/camera/front"
+        );
+        assert_eq!(
+            default_topic(Kind::CameraInfo, "/camera/front/camera_info"),
+            "/camera/front/calibration"
+        );
+        assert_eq!(
+            default_topic(Kind::RadarScan, "/radar/front/scan"),
+            "/radar/front"
+        );
     }
 }

@@ -100,7 +100,10 @@ pub fn normalise(name: &str) -> String {
 /// Parses a `ros2msg` schema for `root_name`. Errors name the line (1-based, within the schema).
 pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
     let root = normalise(root_name);
-    let mut defs = MessageDefs { root: root.clone(), types: HashMap::new() };
+    let mut defs = MessageDefs {
+        root: root.clone(),
+        types: HashMap::new(),
+    };
     let mut current = root.clone();
     let mut fields = Vec::new();
     let pkg_of = |n: &str| n.split('/').next().unwrap_or("").to_string();
@@ -110,7 +113,10 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
             continue;
         }
         if line.starts_with("===") {
-            defs.types.insert(std::mem::replace(&mut current, String::new()), std::mem::take(&mut fields));
+            defs.types.insert(
+                std::mem::replace(&mut current, String::new()),
+                std::mem::take(&mut fields),
+            );
             continue;
         }
         if let Some(name) = line.strip_prefix("MSG:") {
@@ -131,7 +137,11 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
                 let arity = if inner.is_empty() || inner.starts_with("<=") {
                     Arity::Sequence
                 } else {
-                    Arity::Fixed(inner.parse().map_err(|_| format!("line {}: bad array size in `{ty}`", i + 1))?)
+                    Arity::Fixed(
+                        inner
+                            .parse()
+                            .map_err(|_| format!("line {}: bad array size in `{ty}`", i + 1))?,
+                    )
                 };
                 (&ty[..p], arity)
             }
@@ -145,7 +155,11 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
             None if base.contains('/') => FieldType::Message(normalise(base)),
             None => FieldType::Message(format!("{}/{base}", pkg_of(&current))),
         };
-        fields.push(Field { name: name.to_string(), ty, arity });
+        fields.push(Field {
+            name: name.to_string(),
+            ty,
+            arity,
+        });
     }
     defs.types.insert(current, fields);
     // Every referenced type must be defined.
@@ -153,7 +167,10 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
         for f in fs {
             if let FieldType::Message(m) = &f.ty {
                 if !defs.types.contains_key(m) {
-                    return Err(format!("type {t} field {}: definition of {m} missing from the schema", f.name));
+                    return Err(format!(
+                        "type {t} field {}: definition of {m} missing from the schema",
+                        f.name
+                    ));
                 }
             }
         }
