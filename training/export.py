@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import inspect
 import json
 import os
 import sys
@@ -73,6 +74,7 @@ def contract_metadata(net: mtunet.MTUNet, extra: dict | None = None) -> dict:
         "vpd.cell_px": f"{mtunet.INPUT_SIZE / mtunet.GRID:.10g}",
         "vpd.anchors_px": json.dumps(anchors),
         "vpd.classes": "car",
+        "vpd.pose_grid": str(cfg.pose_grid),
         "vpd.params": str(mtunet.count_params(net)),
         "vpd.macs": str(mtunet.count_macs(net)),
     }
@@ -90,6 +92,9 @@ def export(net: mtunet.MTUNet, out_path: str, extra_meta: dict | None = None, ch
     fd, tmp = tempfile.mkstemp(prefix=".export-", suffix=".onnx", dir=out_dir)
     os.close(fd)
     try:
+        # The TorchScript exporter (torch >= 2.9 defaults to the dynamo one, which needs onnxscript
+        # and writes another graph); 1.13 has no such argument.
+        legacy = {"dynamo": False} if "dynamo" in inspect.signature(torch.onnx.export).parameters else {}
         with torch.no_grad():
             torch.onnx.export(
                 model,
@@ -100,6 +105,7 @@ def export(net: mtunet.MTUNet, out_path: str, extra_meta: dict | None = None, ch
                 dynamic_axes={n: {0: "N"} for n in ("image",) + mtunet.OUTPUT_NAMES},
                 opset_version=OPSET,
                 do_constant_folding=True,
+                **legacy,
             )
         with open(tmp, "ab") as f:
             f.write(metadata_bytes(contract_metadata(net, extra_meta)))

@@ -55,6 +55,10 @@ class MTUNetConfig:
     width: float = 1.0
     anchors: tuple = DEFAULT_ANCHORS
     heading_scale_rad: float = HEADING_SCALE_RAD
+    # Pose subnet pooling: 0 is the paper's global average pooling; G > 0 pools Block 4 to a G x G
+    # grid and flattens it, so the heads see *where* the lines and the vanishing point are (a
+    # heading of 0.006 rad moves the vanishing point by about 1 px, which global pooling discards).
+    pose_grid: int = 0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -68,6 +72,7 @@ class MTUNetConfig:
             width=float(d["width"]),
             anchors=tuple(tuple(float(v) for v in a) for a in d["anchors"]),
             heading_scale_rad=float(d.get("heading_scale_rad", HEADING_SCALE_RAD)),
+            pose_grid=int(d.get("pose_grid", 0)),
         )
 
 
@@ -201,16 +206,28 @@ class Backbone(nn.Module):
 
 
 class PoseSubnet(nn.Module):
-    """Table II: two 3x3 convs, GAP, FC 256 -> 1 (heading) and FC 256 -> 3 (road type)."""
+    """Table II: two 3x3 convs, GAP, FC 256 -> 1 (heading) and FC 256 -> 3 (road type).
 
-    def __init__(self, cin: int, filters: int):
+    With `grid` > 0 the pooling keeps position: Block 4 (29 x 29) is average-pooled to grid x grid
+    cells (a fixed kernel and stride, so the ONNX graph has no adaptive pooling) and flattened."""
+
+    def __init__(self, cin: int, filters: int, grid: int = 0):
         super().__init__()
+        self.grid = grid
         self.convs = nn.Sequential(conv_bn(cin, filters), conv_bn(filters, filters))
-        self.fc_heading = nn.Sequential(nn.Linear(filters, FC_UNITS), nn.ReLU(inplace=True), nn.Linear(FC_UNITS, 1))
-        self.fc_road = nn.Sequential(nn.Linear(filters, FC_UNITS), nn.ReLU(inplace=True), nn.Linear(FC_UNITS, 3))
+        feat = filters * grid * grid if grid else filters
+        self.fc_heading = nn.Sequential(nn.Linear(feat, FC_UNITS), nn.ReLU(inplace=True), nn.Linear(FC_UNITS, 1))
+        self.fc_road = nn.Sequential(nn.Linear(feat, FC_UNITS), nn.ReLU(inplace=True), nn.Linear(FC_UNITS, 3))
 
     def forward(self, x):
-        g = self.convs(x).mean(dim=(2, 3))
+        y = self.convs(x)
+        if self.grid:
+            n = y.shape[-1]
+            stride = n // self.grid
+            k = n - stride * (self.grid - 1)
+            g = torch.flatten(F.avg_pool2d(y, k, stride), 1)
+        else:
+            g = y.mean(dim=(2, 3))
         return self.fc_heading(g), self.fc_road(g)
 
 
@@ -254,7 +271,7 @@ class MTUNet(nn.Module):
         self.backbone = Backbone(cfg.backbone, cfg.width)
         ch = self.backbone.channels
         self.seg_head = nn.Conv2d(self.backbone.out_channels, 1, 1)
-        self.pose = PoseSubnet(ch[3], scaled(POSE_FILTERS[cfg.backbone], cfg.width))
+        self.pose = PoseSubnet(ch[3], scaled(POSE_FILTERS[cfg.backbone], cfg.width), cfg.pose_grid)
         self.det = DetSubnet(ch[4], DET_FILTERS[cfg.backbone], cfg.width)
         self.register_buffer("anchors", torch.tensor(cfg.anchors, dtype=torch.float32))
         # Mild prior: lane pixels are a few percent of the image.
@@ -366,10 +383,12 @@ def count_macs(net: MTUNet, size: int = INPUT_SIZE) -> int:
     return macs
 
 
-def build(backbone: str = "unet1x", width: float = 1.0, anchors=DEFAULT_ANCHORS, seed: int | None = 0) -> MTUNet:
+def build(backbone: str = "unet1x", width: float = 1.0, anchors=DEFAULT_ANCHORS, seed: int | None = 0,
+          pose_grid: int = 0) -> MTUNet:
     if seed is not None:
         torch.manual_seed(seed)
-    return MTUNet(MTUNetConfig(backbone=backbone, width=width, anchors=tuple(tuple(a) for a in anchors)))
+    return MTUNet(MTUNetConfig(backbone=backbone, width=width, anchors=tuple(tuple(a) for a in anchors),
+                               pose_grid=pose_grid))
 
 
 if __name__ == "__main__":

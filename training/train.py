@@ -15,9 +15,11 @@ one CPU thread by default; a GPU when present.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import platform
 import sys
 import time
 
@@ -78,6 +80,13 @@ def parse_args(argv=None):
     p.add_argument("--w-road", type=float, default=1.0)
     p.add_argument("--w-det", type=float, default=1.0)
     p.add_argument("--lambda-noobj", type=float, default=1.0)
+    p.add_argument("--pose-grid", type=int, default=0,
+                   help="pose subnet pooling: 0 the paper's global average pooling, G a G x G grid that keeps position")
+    p.add_argument("--amp", default="auto", choices=["auto", "bf16", "off"],
+                   help="bf16 autocast (auto: on a CPU with AVX-512 BF16 / AMX, or a CUDA GPU; 2x faster here)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from OUT/resume.pt when it exists (written every --ckpt-minutes)")
+    p.add_argument("--ckpt-minutes", type=float, default=5.0, help="minutes between resume checkpoints")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (1: the second core stays free)")
     p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
@@ -120,7 +129,35 @@ def save_checkpoint(net, path: str, summary: dict) -> None:
     os.replace(path + ".tmp", path)
 
 
-def run_stage(stage: int, net, ds, a, dev, log, rng, deadline: float | None = None) -> dict:
+class Clock:
+    """Training time that survives a resume: seconds of earlier sittings plus this one's."""
+
+    def __init__(self, before: float = 0.0):
+        self.before, self.t0 = before, time.time()
+
+    def __call__(self) -> float:
+        return self.before + time.time() - self.t0
+
+
+def autocast(a, dev):
+    if a.amp == "off" or (a.amp == "auto" and not amp_supported(dev)):
+        return contextlib.nullcontext()
+    return torch.autocast(dev.type, dtype=torch.bfloat16)
+
+
+def amp_supported(dev) -> bool:
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    try:
+        flags = open("/proc/cpuinfo").read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def run_stage(stage: int, net, ds, a, dev, log, rng, clock, deadline: float | None = None,
+              resume: dict | None = None, save_resume=None) -> dict:
+    """One stage; `deadline` is on `clock`. `resume` is the stage's state from resume.pt."""
     heads = STAGE_HEADS[stage]
     idx = stage - 1
     epochs, bs, lr0, opt_name = a.epochs[idx], a.bs[idx], a.lr[idx], a.opt[idx]
@@ -140,16 +177,26 @@ def run_stage(stage: int, net, ds, a, dev, log, rng, deadline: float | None = No
     total = epochs * steps_per_epoch
     if a.max_steps:
         total = min(total, a.max_steps)
-    step, t0, seen = 0, time.time(), 0
+    step, seen, epoch0, k0, order = 0, 0, 0, 0, None
+    stage_t0 = clock()
+    if resume:
+        opt.load_state_dict(resume["opt_state"])
+        step, seen, epoch0, k0 = resume["step"], resume["seen"], resume["epoch"], resume["k"]
+        order = np.asarray(resume["order"])
+        rng.bit_generator.state = resume["rng_state"]
+        stage_t0 = clock() - resume["stage_elapsed"]
+        log(event="resume", stage=stage, step=step, epoch=epoch0 + 1)
+    last_ckpt = time.time()
     last = {}
     stopped_early = False
     net.train()
-    for epoch in range(epochs):
-        order = rng.permutation(len(ds))
-        for k in range(steps_per_epoch):
+    for epoch in range(epoch0, epochs):
+        if order is None or epoch != epoch0:
+            order, k0 = rng.permutation(len(ds)), 0
+        for k in range(k0, steps_per_epoch):
             if step >= total:
                 break
-            if deadline is not None and time.time() > deadline:
+            if deadline is not None and clock() > deadline:
                 stopped_early = True
                 log(event="time_budget", stage=stage, step=step, steps=total)
                 break
@@ -157,14 +204,16 @@ def run_stage(stage: int, net, ds, a, dev, log, rng, deadline: float | None = No
             if deadline is not None:
                 # Under a time budget the schedule follows whichever runs out first, steps or time,
                 # so the learning-rate drops still happen when the budget cuts the stage short.
-                frac = max(frac, (time.time() - t0) / max(deadline - t0, 1e-9))
+                frac = max(frac, (clock() - stage_t0) / max(deadline - stage_t0, 1e-9))
             for g in opt.param_groups:
                 g["lr"] = lr0 * lr_factor(stage, a.preset, epoch, frac)
             flips = rng.random(bs) < (0.0 if a.no_flip else 0.5)
             batch = [ds.get(int(i), bool(f)) for i, f in zip(order[k * bs:(k + 1) * bs], flips)]
             img, mask, heading, road, boxes = collate(batch)
             img, mask, heading, road = img.to(dev), mask.to(dev), heading.to(dev), road.to(dev)
-            out = net(img, heads)
+            with autocast(a, dev):
+                out = net(img, heads)
+            out = {key: v.float() for key, v in out.items()}
             loss = 0.0
             parts = {}
             if "pose" in heads:
@@ -187,16 +236,22 @@ def run_stage(stage: int, net, ds, a, dev, log, rng, deadline: float | None = No
             if not math.isfinite(float(loss)):
                 raise SystemExit(f"stage {stage} step {step}: loss is {float(loss)}; lower --lr")
             if step % a.log_every == 0 or step == total:
-                el = time.time() - t0
+                el = clock() - stage_t0
                 last = dict(stage=stage, epoch=epoch + 1, step=step, steps=total, loss=float(loss),
-                            lr=opt.param_groups[0]["lr"], img_per_s=seen / el, elapsed_s=round(el, 1), **parts)
+                            lr=opt.param_groups[0]["lr"], img_per_s=seen / max(el, 1e-9), elapsed_s=round(el, 1),
+                            train_s=round(clock(), 1), **parts)
                 log(**last)
+            if save_resume is not None and time.time() - last_ckpt > 60 * a.ckpt_minutes:
+                save_resume(stage, dict(opt_state=opt.state_dict(), step=step, seen=seen, epoch=epoch, k=k + 1,
+                                        order=order.tolist(), rng_state=rng.bit_generator.state,
+                                        stage_elapsed=clock() - stage_t0))
+                last_ckpt = time.time()
         if stopped_early:
             break
         save_checkpoint(net, os.path.join(a.out, "last.pt"), {"stage": stage, "epoch": epoch + 1, "step": step})
         net.train()
     return {"stage": stage, "epochs": epochs, "batch": bs, "lr": lr0, "optimizer": opt_name, "steps": step,
-            "planned_steps": total, "images": seen, "seconds": round(time.time() - t0, 1)}
+            "planned_steps": total, "images": seen, "seconds": round(clock() - stage_t0, 1)}
 
 
 @torch.no_grad()
@@ -239,10 +294,16 @@ def main(argv=None) -> int:
     ds = VpdDataset(a.data, "train", cache=a.cache, limit=a.limit_train)
     if len(ds) == 0:
         raise SystemExit(f"{a.data}: no training frames")
-    if a.init:
+    resume_path = os.path.join(a.out, "resume.pt")
+    ck = None
+    if a.resume and os.path.exists(resume_path):
+        ck = torch.load(resume_path, map_location="cpu", weights_only=False)
+        net = mtunet.MTUNet(mtunet.MTUNetConfig.from_dict(ck["config"]))
+        net.load_state_dict(ck["state_dict"])
+    elif a.init:
         net, _ = export_mod.load_checkpoint(a.init)
     else:
-        net = mtunet.build(a.backbone, a.width, seed=a.seed)
+        net = mtunet.build(a.backbone, a.width, seed=a.seed, pose_grid=a.pose_grid)
         wh = ds.all_boxes()[:, 2:4]
         try:
             anc = anchors_mod.kmeans_anchors(wh, mtunet.NUM_ANCHORS, seed=a.seed)
@@ -252,21 +313,38 @@ def main(argv=None) -> int:
         except ValueError as e:
             log(event="anchors", note=f"default anchors kept: {e}")
     net.to(dev)
-    log(event="start", device=str(dev), threads=a.threads, train_frames=len(ds), tracks=",".join(ds.tracks),
-        params=mtunet.count_params(net), backbone=net.cfg.backbone, width=net.cfg.width, torch=torch.__version__)
+    clock = Clock(ck["clock"] if ck else 0.0)
+    stages = list(ck["stages"]) if ck else []
+    pos0 = ck["stage_pos"] if ck else 0
+    if ck and ck.get("stage_state") is None:
+        rng.bit_generator.state = ck["rng_state"]
+    amp = not isinstance(autocast(a, dev), contextlib.nullcontext)
+    log(event="resume_start" if ck else "start", device=str(dev), threads=a.threads, train_frames=len(ds),
+        tracks=",".join(ds.tracks), params=mtunet.count_params(net), backbone=net.cfg.backbone, width=net.cfg.width,
+        pose_grid=net.cfg.pose_grid, amp="bf16" if amp else "off", torch=torch.__version__,
+        cpu=platform.processor() or platform.machine(), train_s=round(clock(), 1))
 
-    t_start = time.time()
-    stages = []
+    def save_resume(pos: int, stage_state: dict | None) -> None:
+        torch.save({"config": net.cfg.to_dict(), "state_dict": net.state_dict(), "stage_pos": pos,
+                    "stage_state": stage_state, "stages": stages, "clock": clock(),
+                    "rng_state": rng.bit_generator.state}, resume_path + ".tmp")
+        os.replace(resume_path + ".tmp", resume_path)
+
     if a.max_minutes:
         share = dict(zip((1, 2, 3), triple(a.stage_share, float)))
         total_share = sum(share[s] for s in a.stages)
-    cum = 0.0
-    for s in a.stages:
+    for pos, s in enumerate(a.stages):
+        if pos < pos0:
+            continue
         deadline = None
         if a.max_minutes:
-            cum += share[s] / total_share
-            deadline = t_start + 60 * a.max_minutes * cum
-        stages.append(run_stage(s, net, ds, a, dev, log, rng, deadline))
+            cum = sum(share[x] for x in a.stages[:pos + 1]) / total_share
+            deadline = 60 * a.max_minutes * cum
+        state = ck["stage_state"] if (ck and pos == pos0) else None
+        stages.append(run_stage(s, net, ds, a, dev, log, rng, clock, deadline, state,
+                                lambda _stage, st, pos=pos: save_resume(pos, st)))
+        save_resume(pos + 1, None)
+    t_train = clock()
     lane_thr = None
     if not a.no_calibrate_lane and 3 in a.stages:
         lane_thr = calibrate_lane(net, ds, dev)
@@ -275,14 +353,15 @@ def main(argv=None) -> int:
     summary = {
         "data": os.path.abspath(a.data), "train_frames": len(ds), "train_tracks": ds.tracks,
         "backbone": net.cfg.backbone, "width": net.cfg.width, "seed": a.seed, "preset": a.preset,
-        "stages": stages, "train_seconds": round(time.time() - t_start, 1), "lane_threshold": lane_thr,
+        "stages": stages, "train_seconds": round(t_train, 1), "lane_threshold": lane_thr,
+        "pose_grid": net.cfg.pose_grid, "amp": "bf16" if amp else "off",
         "device": str(dev), "threads": a.threads, "torch": torch.__version__,
         "command": " ".join(["python", "training/train.py"] + (argv if argv is not None else sys.argv[1:])),
     }
     save_checkpoint(net, os.path.join(a.out, "model.pt"), summary)
     onnx_path = os.path.join(a.out, "model.onnx")
     brief = {k: summary[k] for k in ("train_frames", "train_tracks", "backbone", "width", "seed", "preset",
-                                     "train_seconds", "lane_threshold", "device", "torch")}
+                                     "train_seconds", "lane_threshold", "device", "torch", "pose_grid", "amp")}
     brief["schedule"] = [{k: s[k] for k in ("stage", "epochs", "batch", "lr", "optimizer", "steps", "planned_steps")} for s in stages]
     report = export_mod.export(net, onnx_path, {"vpd.trained": "true", "vpd.training": json.dumps(brief)})
     log(event="export", path=onnx_path, max_abs_diff=max(report.values()), sha256=export_mod.sha256(onnx_path))

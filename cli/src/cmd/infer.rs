@@ -36,6 +36,11 @@ pub struct Args {
     pub dump_raw: Option<PathBuf>,
     #[arg(long, default_value_t = 20)]
     pub dump_frames: usize,
+    /// The offset and heading written as LaneEstimate.offset_m / heading_rad (what the controllers
+    /// get): kalman (a filter over the lane fit and the pose head with /ego/state's speed and yaw
+    /// rate) or paper (pose head, 8-frame average offset). Both are written beside it.
+    #[arg(long, default_value = "kalman", value_parser = crate::cmd::replay::parse_estimator)]
+    pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
     /// Exit with 3 when a frame had to be skipped.
     #[arg(long)]
     pub strict: bool,
@@ -65,6 +70,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     opts.session.intra_threads = a.threads;
     opts.sessions = a.sessions;
     opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
+    opts.estimator = a.lane_estimator;
     let total = vpd_log::LogReader::open(&a.input)
         .and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))
         .with_context(|| format!("reading {}", a.input.display()))?;

@@ -45,6 +45,14 @@ pub struct ClosedArgs {
     /// Plant override: steering actuator delay, ms (default vpd-sim's 6.66 ms).
     #[arg(long)]
     pub steer_delay: Option<f64>,
+    /// Plant override: wheel angle at a full steering command, rad (TORCS's steer lock; default
+    /// vpd-sim's pi/6, eq. 22's normalisation).
+    #[arg(long)]
+    pub steer_lock: Option<f64>,
+    /// VPC's correction sign: as-printed (eq. 34: |Δδ| by the command's sign) or curvature
+    /// (Δδ's own sign: less steering where the road straightens).
+    #[arg(long, default_value = "as-printed")]
+    pub vpc_sign: vpd_control::params::VpcSign,
     /// Hold the steering at 0 (checks lane-departure detection).
     #[arg(long, hide = true)]
     pub disable_steering: bool,
@@ -56,6 +64,15 @@ pub struct ClosedArgs {
     /// found) instead of the pose head's.
     #[arg(long)]
     pub line_heading: bool,
+    /// Model perception: the offset and heading the controllers get. kalman: a Kalman filter over
+    /// the frame's lane fit and pose head with the ego's speed and yaw rate (no lag, less noise);
+    /// paper: the pose head's heading and the 8-frame average offset (section II-C).
+    #[arg(long, default_value = "kalman", value_parser = parse_estimator)]
+    pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
+}
+
+pub fn parse_estimator(s: &str) -> Result<vpd_perception::perceiver::LaneEstimator, String> {
+    s.parse()
 }
 
 impl ClosedArgs {
@@ -80,8 +97,11 @@ impl ClosedArgs {
             steering_disabled: self.disable_steering,
             measured_rates: self.measured_rates,
             line_heading: self.line_heading,
+            lane_estimator: self.lane_estimator,
             steer_rate_radps: self.steer_rate,
             steer_delay_ms: self.steer_delay,
+            steer_lock_rad: self.steer_lock,
+            vpc_sign: self.vpc_sign,
             ..Default::default()
         }
     }
@@ -244,7 +264,8 @@ pub fn model_perception(
         .as_ref()
         .ok_or_else(|| anyhow::anyhow!("--perception model needs --model MODEL.onnx"))?;
     let camera = vpd_replay::closed::world_for(cfg)?.camera;
-    let mut m = vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera)?;
+    let mut m =
+        vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera, cfg.lane_estimator)?;
     m.line_heading = cfg.line_heading;
     Ok(Some(Box::new(m)))
 }

@@ -289,6 +289,34 @@ pub struct VpcParams {
     /// Look-ahead distance of κ1, m (section II-C: 10 m). Informational: the perception estimate
     /// supplies the curvature at this distance.
     pub look_ahead_m: f64,
+    /// How the correction's sign is chosen (eq. 34).
+    pub sign: VpcSign,
+}
+
+/// The sign of VPC's correction Δδ = atan(c κ1) - atan(c κ0).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VpcSign {
+    /// Eq. 34 as printed: |Δδ| added in the direction of the steering command. Leaving a bend
+    /// (κ1 < κ0) this steers further into it.
+    #[default]
+    AsPrinted,
+    /// Δδ with its own sign: more steering where the road ahead bends more to that side, less
+    /// where it straightens (the reading of eqs. 31-33 that the sign of the curvature gives).
+    Curvature,
+}
+
+impl std::str::FromStr for VpcSign {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "as-printed" => Ok(VpcSign::AsPrinted),
+            "curvature" => Ok(VpcSign::Curvature),
+            _ => Err(format!(
+                "unknown VPC sign {s:?}: expected as-printed or curvature"
+            )),
+        }
+    }
 }
 
 impl Default for VpcParams {
@@ -296,6 +324,7 @@ impl Default for VpcParams {
         Self {
             c_m: VehicleParams::default().wheelbase_m(),
             look_ahead_m: 10.0,
+            sign: VpcSign::default(),
         }
     }
 }

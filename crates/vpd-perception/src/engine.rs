@@ -4,7 +4,7 @@
 use crate::detect::{self, DetectParams, Detection};
 use crate::lanes::{self, FrameLanes, LaneGeometry, LaneScratch};
 use crate::preprocess::{self, FrameInfo};
-use crate::runtime::{Model, Outputs, INPUT_SIZE, ROAD_TYPES};
+use crate::runtime::{Model, Outputs, RoadTypeActivation, INPUT_SIZE, ROAD_TYPES};
 use crate::Result;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -189,19 +189,10 @@ impl Engine {
                     let t = Instant::now();
                     let logits = all.lane(k);
                     let lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
-                    let h = all.heading[k];
-                    let heading_rad = match conv.heading_activation.as_str() {
-                        // h = sigmoid(heading / s): clamp away from 0 and 1 so a saturated output
-                        // gives a large finite angle rather than infinity.
-                        "logit" => {
-                            let h = (h as f64).clamp(1e-7, 1.0 - 1e-7);
-                            conv.heading_scale * (h / (1.0 - h)).ln()
-                        }
-                        _ => conv.heading_scale * h as f64,
-                    };
+                    let heading_rad = conv.heading_rad(all.heading[k]);
                     let rt = &all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES];
                     let mut road_type = [0.0; ROAD_TYPES];
-                    if conv.road_type_activation == "softmax" {
+                    if conv.road_type_activation == RoadTypeActivation::Softmax {
                         let mx = rt.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
                         let z: f64 = rt.iter().map(|&v| (v as f64 - mx).exp()).sum();
                         for (o, &v) in road_type.iter_mut().zip(rt) {

@@ -3,7 +3,9 @@
 //! crate, libonnxruntime.so loaded at run time), pre-processing of camera frames ([`preprocess`]),
 //! the lane post-processing of the paper's section II-C ([`lanes`], on the camera model of
 //! [`camera`] and the grid DBSCAN of [`dbscan`]), detection decoding and radar association
-//! ([`detect`]), the parallel batch pass over a log that `vpd infer` runs ([`engine`],
+//! ([`detect`]), the stateful per-frame perceiver that turns a frame's outputs into the estimate
+//! the controllers get (the paper's 8-frame average or a Kalman filter with the ego's motion,
+//! [`perceiver`]), the parallel batch pass over a log that `vpd infer` runs ([`engine`],
 //! [`pipeline`]) and the measurements of `vpd bench perception` ([`bench`]).
 //!
 //! Where it departs from the paper, and why:
@@ -22,6 +24,7 @@ pub mod detect;
 pub mod engine;
 mod error;
 pub mod lanes;
+pub mod perceiver;
 pub mod pipeline;
 pub mod preprocess;
 pub mod render;

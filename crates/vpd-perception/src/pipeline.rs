@@ -10,7 +10,8 @@
 use crate::camera::Camera;
 use crate::detect::{self, DetectParams};
 use crate::engine::{Engine, FrameOut};
-use crate::lanes::{LaneAverager, LaneGeometry, LaneParams, Line};
+use crate::lanes::{LaneGeometry, LaneParams, Line};
+use crate::perceiver::{EgoMotion, KalmanParams, LaneEstimator, Perceiver};
 use crate::runtime::{Model, ModelConventions, SessionOptions, INPUT_SIZE};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
@@ -23,7 +24,7 @@ use vpd_msgs::foxglove::{
     PointsAnnotation,
 };
 use vpd_msgs::topics;
-use vpd_msgs::vpd::{Box2D, BoxSource, Boxes2D, LaneEstimate, LanePolynomial, RadarScan};
+use vpd_msgs::vpd::{Box2D, BoxSource, Boxes2D, EgoState, LaneEstimate, LanePolynomial, RadarScan};
 use vpd_msgs::{timestamp, Schema};
 
 #[derive(Debug, Clone)]
@@ -38,6 +39,9 @@ pub struct InferOptions {
     /// `session.intra_threads` threads). 0 = chosen by [`Parallelism::plan`].
     pub sessions: usize,
     pub lanes: LaneParams,
+    /// The estimate of offset and heading written as LaneEstimate.offset_m / heading_rad.
+    pub estimator: LaneEstimator,
+    pub kalman: KalmanParams,
     pub detect: DetectParams,
     /// Write the model input and raw outputs of the first `usize` frames as .npy files here.
     pub dump_raw: Option<(PathBuf, usize)>,
@@ -52,6 +56,8 @@ impl InferOptions {
             window: 64,
             sessions: 0,
             lanes: LaneParams::default(),
+            estimator: LaneEstimator::default(),
+            kalman: KalmanParams::default(),
             detect: DetectParams::default(),
             dump_raw: None,
         }
@@ -192,9 +198,11 @@ struct Sink {
     ch_mask: ChannelId,
     ch_boxes: ChannelId,
     ch_overlay: ChannelId,
-    avg: LaneAverager,
+    perceiver: Perceiver,
     last: LaneEstimate,
     radar: Vec<(u64, RadarScan)>,
+    /// /ego/state, in log-time order (the Kalman estimator predicts with it).
+    ego: Vec<(u64, EgoMotion)>,
     report: InferReport,
     size_checked: bool,
 }
@@ -299,6 +307,34 @@ pub fn infer_log(
     } else {
         Vec::new()
     };
+    let mut ego: Vec<(u64, EgoMotion)> = if topic_list.iter().any(|(t, _)| t == topics::EGO_STATE) {
+        r.read::<EgoState>(topics::EGO_STATE, &ReadFilter::default())?
+            .into_iter()
+            .map(|(t, e)| {
+                (
+                    t,
+                    EgoMotion {
+                        speed_mps: e.speed_mps,
+                        yaw_rate_rps: e.yaw_rate_rps,
+                        lateral_speed_mps: e.lateral_speed_mps,
+                    },
+                )
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    ego.sort_by_key(|(t, _)| *t);
+    let estimator = if opts.estimator == LaneEstimator::Kalman && ego.is_empty() {
+        tracing::warn!(
+            "{}: no {} topic: the lane estimate falls back from kalman to the paper's 8-frame average",
+            input.display(),
+            topics::EGO_STATE
+        );
+        "paper (no /ego/state)".to_string()
+    } else {
+        opts.estimator.to_string()
+    };
     let sha = model.sha256().to_string();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
     let geom = LaneGeometry::new(&camera, opts.lanes.clone());
@@ -328,6 +364,13 @@ pub fn infer_log(
     meta.insert("input".to_string(), input.display().to_string());
     meta.insert("vpd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     meta.insert("lane_params".to_string(), format!("{:?}", opts.lanes));
+    meta.insert("lane_estimator".to_string(), estimator);
+    if opts.estimator == LaneEstimator::Kalman {
+        meta.insert(
+            "kalman_params".to_string(),
+            serde_json::to_string(&opts.kalman).unwrap_or_default(),
+        );
+    }
     meta.insert("batch".to_string(), opts.batch.to_string());
     meta.insert("sessions".to_string(), plan.sessions.to_string());
     meta.insert(
@@ -349,9 +392,10 @@ pub fn infer_log(
         ch_mask,
         ch_boxes,
         ch_overlay,
-        avg: LaneAverager::new(opts.lanes.average),
+        perceiver: Perceiver::new(opts.estimator, opts.lanes.average, opts.kalman),
         last: LaneEstimate::default(),
         radar,
+        ego,
         report: InferReport {
             frames: 0,
             processed: 0,
@@ -564,7 +608,8 @@ impl Sink {
         self.report.decode_ms += out.decode_ms;
         self.report.inference_ms += out.inference_ms;
         self.report.postprocess_ms += out.postprocess_ms;
-        let avg = self.avg.push(l);
+        let ego = latest_before(&self.ego, t);
+        let p = self.perceiver.update(t, l, out.heading_rad, ego);
         let poly = |p: &Line| LanePolynomial {
             c0: p.c0,
             c1: p.c1,
@@ -573,7 +618,7 @@ impl Sink {
             x_min_m: p.x_min,
             x_max_m: p.x_max,
         };
-        let mut est = if l.valid {
+        let mut est = if p.valid {
             self.report.lanes_valid += 1;
             LaneEstimate {
                 heading_lines_rad: l.heading_lines_rad,
@@ -589,20 +634,21 @@ impl Sink {
             // The geometric fields hold the last valid values (LaneEstimate.proto).
             self.last.clone()
         };
-        if let Some([o, k0, k10]) = avg {
-            est.offset_m = o;
-            est.curvature_0 = k0;
-            est.curvature_10 = k10;
-        }
+        est.offset_m = p.offset_m;
+        est.offset_avg_m = p.offset_avg_m;
+        est.curvature_0 = p.curvature_0;
+        est.curvature_10 = p.curvature_10;
         est.timestamp = ts;
-        est.valid = l.valid;
-        est.heading_rad = out.heading_rad;
+        est.valid = p.valid;
+        est.heading_rad = p.heading_rad;
+        est.heading_pose_rad = p.heading_pose_rad;
+        est.estimator = p.estimator.to_string();
         est.road_type_probs = out.road_type.to_vec();
         est.clusters = l.clusters;
         est.decode_ms = out.decode_ms;
         est.inference_ms = out.inference_ms;
         est.postprocess_ms = out.postprocess_ms;
-        if l.valid {
+        if p.valid {
             self.last = est.clone();
         }
         self.writer.write_to(self.ch_lanes, t, &est)?;
@@ -721,6 +767,12 @@ impl Sink {
         self.writer.write_to(self.ch_overlay, t, &ann)?;
         Ok(())
     }
+}
+
+/// The last entry at or before `t` of a time-sorted list (the ego state a frame was taken in).
+fn latest_before<T>(v: &[(u64, T)], t: u64) -> Option<&T> {
+    let i = v.partition_point(|(ti, _)| *ti <= t);
+    (i > 0).then(|| &v[i - 1].1)
 }
 
 fn nearest_scan(scans: &[(u64, RadarScan)], t: u64, max_dt: u64) -> Option<&RadarScan> {

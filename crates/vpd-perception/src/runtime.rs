@@ -128,10 +128,10 @@ impl Default for SessionOptions {
 pub struct ModelConventions {
     /// `vpd.heading_scale_rad`: the `heading` output h is a sigmoid; heading_rad = s * ln(h/(1-h)).
     pub heading_scale: f64,
-    /// "logit" (the contract: h is a sigmoid output) or "none" (h is radians / s).
-    pub heading_activation: String,
-    /// `road_type` holds softmax probabilities (left, straight, right): "none"; "softmax" for logits.
-    pub road_type_activation: String,
+    /// How the `heading` output maps to radians.
+    pub heading_activation: HeadingActivation,
+    /// Whether `road_type` still needs a softmax.
+    pub road_type_activation: RoadTypeActivation,
     /// `vpd.anchors_px`: JSON [[w,h],[w,h],[w,h]] in input pixels (228 x 228).
     pub anchors: [[f64; 2]; ANCHORS],
     /// `vpd.cell_px`: detection cell size, pixels (228 / 15).
@@ -142,12 +142,46 @@ pub struct ModelConventions {
     pub class_names: Vec<String>,
 }
 
+/// The `heading` output's form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum HeadingActivation {
+    /// The contract: h is a sigmoid output, heading_rad = s * ln(h / (1 - h)).
+    Logit,
+    /// h is radians / s.
+    None,
+}
+
+/// The `road_type` output's form.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RoadTypeActivation {
+    /// The contract: softmax probabilities (left, straight, right).
+    None,
+    /// Logits: apply a softmax.
+    Softmax,
+}
+
+impl ModelConventions {
+    /// Radians from one `heading` output. A saturated sigmoid (0 or 1) gives a large finite angle
+    /// rather than infinity; a non-finite output stays non-finite, for the caller to reject.
+    pub fn heading_rad(&self, h: f32) -> f64 {
+        match self.heading_activation {
+            HeadingActivation::Logit => {
+                let h = (h as f64).clamp(1e-7, 1.0 - 1e-7);
+                self.heading_scale * (h / (1.0 - h)).ln()
+            }
+            HeadingActivation::None => self.heading_scale * h as f64,
+        }
+    }
+}
+
 impl Default for ModelConventions {
     fn default() -> Self {
         ModelConventions {
             heading_scale: 0.1,
-            heading_activation: "logit".into(),
-            road_type_activation: "none".into(),
+            heading_activation: HeadingActivation::Logit,
+            road_type_activation: RoadTypeActivation::None,
             anchors: [[20.0, 16.0], [45.0, 36.0], [90.0, 72.0]],
             cell_px: INPUT_SIZE as f64 / GRID as f64,
             lane_threshold: 0.0,

@@ -24,6 +24,7 @@ use std::sync::Arc;
 use std::time::Instant;
 use vpd_control::controller::{ControlInput, LeadObservation};
 use vpd_control::params::ControlParams;
+use vpd_perception::perceiver::EgoMotion;
 use vpd_sim::render::Frame;
 use vpd_sim::rng::Rng;
 use vpd_sim::synth::{Scenario, SynthConfig};
@@ -43,8 +44,14 @@ pub struct Estimate {
 
 /// Perception from camera frames (the model). Oracle perception needs no frame and is built in.
 pub trait FramePerception: Send {
-    /// The estimate of one rendered frame taken at `t_ns`.
-    fn perceive(&mut self, frame: &Frame, t_ns: u64) -> std::result::Result<Estimate, String>;
+    /// The estimate of one rendered frame taken at `t_ns`, with the ego's motion then (what the
+    /// car's /ego/state would say: the plant's speed, yaw rate and lateral speed).
+    fn perceive(
+        &mut self,
+        frame: &Frame,
+        t_ns: u64,
+        ego: &EgoMotion,
+    ) -> std::result::Result<Estimate, String>;
     /// sha256 of the model, for the metadata.
     fn model_sha256(&self) -> Option<String>;
 }
@@ -128,7 +135,20 @@ pub fn world_for(cfg: &RunConfig) -> Result<World> {
     if let Some(d) = cfg.steer_delay_ms {
         wc.plant.steer_delay = d * 1e-3;
     }
+    if let Some(l) = cfg.steer_lock_rad {
+        wc.plant.max_steer = l;
+    }
     Ok(World::new(sc.track.clone(), &wc))
+}
+
+/// The ego motion the perceiver predicts with: the plant's, as /ego/state records it.
+fn ego_motion(world: &World, t_ns: u64) -> EgoMotion {
+    let e = world.ego_state(t_ns);
+    EgoMotion {
+        speed_mps: e.speed_mps,
+        yaw_rate_rps: e.yaw_rate_rps,
+        lateral_speed_mps: e.lateral_speed_mps,
+    }
 }
 
 fn check(cfg: &RunConfig) -> Result<()> {
@@ -152,9 +172,10 @@ fn check(cfg: &RunConfig) -> Result<()> {
     }
     if cfg.steer_rate_radps.is_some_and(|r| r.is_nan() || r <= 0.0)
         || cfg.steer_delay_ms.is_some_and(|d| d.is_nan() || d < 0.0)
+        || cfg.steer_lock_rad.is_some_and(|l| !(l > 0.0 && l < 1.5))
     {
         return Err(Error::Config(
-            "--steer-rate must be > 0 rad/s and --steer-delay >= 0 ms".into(),
+            "--steer-rate must be > 0 rad/s, --steer-delay >= 0 ms and --steer-lock in (0, 1.5) rad".into(),
         ));
     }
     if cfg.laps == 0 {
@@ -201,7 +222,8 @@ pub fn run(
     } else {
         track_len * cfg.laps as f64
     };
-    let params = ControlParams::default();
+    let mut params = ControlParams::default();
+    params.vpc.sign = cfg.vpc_sign;
     let (mut lat, mut lon) = vpd_control::controller::controller_by_name(&cfg.controller, &params)
         .map_err(|e| Error::Config(e.to_string()))?;
     let latency = LatencyModel::new(cfg.latency, &cfg.controller);
@@ -268,7 +290,7 @@ pub fn run(
             }
             let tp = Instant::now();
             let new = match model.as_mut() {
-                Some(m) => m.perceive(&frame, t_ns).map_err(|e| {
+                Some(m) => m.perceive(&frame, t_ns, &ego_motion(&world, t_ns)).map_err(|e| {
                     Error::Config(format!(
                         "perception at frame {camera_frames} (t = {:.3} s): {e}",
                         row.t_s

@@ -62,8 +62,11 @@ pub struct RunConfig {
     /// Feed the lateral controller measured offset and heading rates (v sin θ from perception,
     /// yaw rate minus v κ0 from the IMU) instead of the paper's zero-rate assumption (II-B).
     pub measured_rates: bool,
-    /// Model perception: heading from the fitted lane lines when valid, not the pose head.
+    /// Model perception: heading from the fitted lane lines when valid, not the pose head
+    /// (with the paper's estimator; the Kalman filter uses both).
     pub line_heading: bool,
+    /// Model perception: the estimate of offset and heading the controllers get.
+    pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
     /// Oracle noise: standard deviations of heading (rad), offset (m) and curvature (1/m).
     pub noise_heading_rad: f64,
     pub noise_offset_m: f64,
@@ -75,6 +78,11 @@ pub struct RunConfig {
     /// Plant overrides: steering rate limit (rad/s) and actuator delay (ms); None: vpd-sim's.
     pub steer_rate_radps: Option<f64>,
     pub steer_delay_ms: Option<f64>,
+    /// VPC's correction sign (eq. 34 as printed, or the curvature change's own sign).
+    pub vpc_sign: vpd_control::params::VpcSign,
+    /// Plant override: the wheel angle at a full steering command (TORCS's steer lock), rad.
+    /// None: vpd-sim's (pi/6, the normalisation of eq. 22, so the wheels turn by delta*).
+    pub steer_lock_rad: Option<f64>,
     /// Render camera frames even when nothing needs them (oracle perception, no recording): for
     /// measuring the renderer's share of a run.
     pub render: bool,
@@ -98,6 +106,7 @@ impl Default for RunConfig {
             steering_disabled: false,
             measured_rates: false,
             line_heading: false,
+            lane_estimator: Default::default(),
             // About the paper's MTUNet heading MAE (0.004-0.005 rad, Table V) and a few cm of
             // offset error from the lane fit.
             noise_heading_rad: 0.005,
@@ -107,6 +116,8 @@ impl Default for RunConfig {
             max_distance_m: 0.0,
             steer_rate_radps: None,
             steer_delay_ms: None,
+            steer_lock_rad: None,
+            vpc_sign: Default::default(),
             render: false,
         }
     }

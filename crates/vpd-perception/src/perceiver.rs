@@ -1,0 +1,480 @@
+//! The per-frame perceiver: one stateful object that turns each frame's model outputs (the lane
+//! fit of [`crate::lanes`] and the pose head's heading) into the estimate the controllers get.
+//! `vpd infer` (one per log, frames in order) and closed-loop replay (one per run) both use it, so
+//! a log replayed open loop and the same frames in the loop see the same numbers.
+//!
+//! Two estimators ([`LaneEstimator`]):
+//! - `paper`, the paper's section II-C: heading from the pose head; offset and curvatures the
+//!   average of the last 8 frames with two lines.
+//! - `kalman` (the default), beyond the paper: a Kalman filter [`LaneKalman`] over the offset e,
+//!   the heading psi and the road curvature at the car kappa. It predicts with the ego's speed v,
+//!   yaw rate r and lateral speed v_y (`/ego/state`, or the plant in the loop):
+//!   e' = v psi + v_y, psi' = r - v kappa, kappa' = 0 (a random walk), and corrects with the
+//!   frame's offset, pose heading, line heading and curvature. The 8-frame average lags a weaving
+//!   car by 3.5 frames (0.18 s at 20 Hz: 0.1-0.2 m of offset), and a single frame's heading is
+//!   noisy at the pixel scale of a 228 x 228 mask; the yaw rate knows how the heading moved
+//!   between frames, so the filter has neither lag nor most of the noise.
+//!
+//! Without ego motion (a log with no /ego/state) the Kalman estimator falls back to `paper`.
+use crate::lanes::{FrameLanes, LaneAverager};
+use nalgebra::{Matrix3, Vector3};
+use std::fmt;
+use std::str::FromStr;
+
+/// Which estimate of offset and heading the controllers get.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LaneEstimator {
+    /// The paper's: pose-head heading, 8-frame average of offset and curvature.
+    Paper,
+    /// The Kalman filter over offset, heading and curvature with the ego's motion.
+    #[default]
+    Kalman,
+}
+
+impl LaneEstimator {
+    pub const ALL: [LaneEstimator; 2] = [LaneEstimator::Paper, LaneEstimator::Kalman];
+    pub fn name(self) -> &'static str {
+        match self {
+            LaneEstimator::Paper => "paper",
+            LaneEstimator::Kalman => "kalman",
+        }
+    }
+}
+
+impl fmt::Display for LaneEstimator {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for LaneEstimator {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|e| e.name() == s)
+            .ok_or_else(|| format!("unknown lane estimator {s:?}: expected paper or kalman"))
+    }
+}
+
+/// The ego's motion at a frame (vpd.EgoState's fields the filter predicts with).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EgoMotion {
+    /// Longitudinal speed, m/s.
+    pub speed_mps: f64,
+    /// Yaw rate, rad/s, positive counter-clockwise.
+    pub yaw_rate_rps: f64,
+    /// Lateral speed in the body frame, m/s, positive left (0 when not measured).
+    pub lateral_speed_mps: f64,
+}
+
+impl EgoMotion {
+    fn is_finite(&self) -> bool {
+        self.speed_mps.is_finite() && self.yaw_rate_rps.is_finite() && self.lateral_speed_mps.is_finite()
+    }
+}
+
+/// Noise model of [`LaneKalman`]: standard deviations, so they read in the measurements' units.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct KalmanParams {
+    /// Process noise of the offset, m per sqrt(s) (slip and model error of e' = v psi + v_y).
+    pub q_offset: f64,
+    /// Process noise of the heading, rad per sqrt(s) (yaw-rate error).
+    pub q_heading: f64,
+    /// Process noise of the curvature, 1/m per sqrt(s) (the road's curvature changes along s).
+    pub q_curvature: f64,
+    /// One frame's offset from the lane fit, m.
+    pub r_offset: f64,
+    /// One frame's heading from the pose head, rad.
+    pub r_heading_pose: f64,
+    /// One frame's heading from the fitted lines, rad.
+    pub r_heading_lines: f64,
+    /// One frame's curvature at the car from the lane fit, 1/m.
+    pub r_curvature: f64,
+    /// A measurement further than this many standard deviations of its innovation is an outlier
+    /// (a line fitted to the wrong marking) and is not used...
+    pub gate_sigma: f64,
+    /// ...unless this many in a row were rejected: then the filter restarts from the frame.
+    pub reset_after: u32,
+}
+
+impl Default for KalmanParams {
+    fn default() -> Self {
+        // Measurement noise: the per-frame errors of the shipped model on the held-out tracks
+        // (track-b, random tracks; models/mtunet-compact.md). Process noise: the yaw rate is
+        // measured well, so the heading's is small; the curvature jumps at the start of an arc.
+        KalmanParams {
+            q_offset: 0.05,
+            q_heading: 0.01,
+            q_curvature: 0.01,
+            r_offset: 0.10,
+            r_heading_pose: 0.015,
+            r_heading_lines: 0.02,
+            r_curvature: 0.004,
+            gate_sigma: 4.0,
+            reset_after: 10,
+        }
+    }
+}
+
+/// Kalman filter over x = [offset e (m), heading psi (rad), curvature kappa (1/m)].
+#[derive(Debug, Clone)]
+pub struct LaneKalman {
+    pub params: KalmanParams,
+    x: Vector3<f64>,
+    p: Matrix3<f64>,
+    t_ns: Option<u64>,
+    rejected: [u32; 4],
+}
+
+impl LaneKalman {
+    pub fn new(params: KalmanParams) -> LaneKalman {
+        LaneKalman {
+            params,
+            x: Vector3::zeros(),
+            p: Matrix3::zeros(),
+            t_ns: None,
+            rejected: [0; 4],
+        }
+    }
+
+    /// Whether the filter has a state (after its first frame with two lines).
+    pub fn started(&self) -> bool {
+        self.t_ns.is_some()
+    }
+
+    /// [offset, heading, curvature].
+    pub fn state(&self) -> [f64; 3] {
+        [self.x[0], self.x[1], self.x[2]]
+    }
+
+    /// Standard deviations of the state.
+    pub fn sigma(&self) -> [f64; 3] {
+        [
+            self.p[(0, 0)].sqrt(),
+            self.p[(1, 1)].sqrt(),
+            self.p[(2, 2)].sqrt(),
+        ]
+    }
+
+    fn start(&mut self, t_ns: u64, f: &FrameLanes, heading: f64) {
+        let p = &self.params;
+        self.x = Vector3::new(f.offset_m, heading, f.curvature_0);
+        self.p = Matrix3::from_diagonal(&Vector3::new(
+            p.r_offset.powi(2),
+            p.r_heading_lines.min(p.r_heading_pose).powi(2),
+            p.r_curvature.powi(2),
+        ));
+        self.t_ns = Some(t_ns);
+        self.rejected = [0; 4];
+    }
+
+    /// Moves the state to `t_ns` with the ego's motion.
+    pub fn predict(&mut self, t_ns: u64, ego: &EgoMotion) {
+        let Some(t0) = self.t_ns else { return };
+        // A frame older than the state (out-of-order log) is corrected at the state's time.
+        let dt = t_ns.saturating_sub(t0) as f64 * 1e-9;
+        self.t_ns = Some(t_ns.max(t0));
+        if dt <= 0.0 {
+            return;
+        }
+        let v = ego.speed_mps;
+        let r = ego.yaw_rate_rps;
+        let (e, psi, k) = (self.x[0], self.x[1], self.x[2]);
+        let psi_rate = r - v * k;
+        self.x = Vector3::new(
+            e + (v * psi + ego.lateral_speed_mps) * dt + 0.5 * v * psi_rate * dt * dt,
+            psi + psi_rate * dt,
+            k,
+        );
+        #[rustfmt::skip]
+        let f = Matrix3::new(
+            1.0, v * dt, -0.5 * v * v * dt * dt,
+            0.0, 1.0,    -v * dt,
+            0.0, 0.0,    1.0,
+        );
+        let p = &self.params;
+        let q = Matrix3::from_diagonal(&Vector3::new(
+            p.q_offset.powi(2) * dt,
+            p.q_heading.powi(2) * dt,
+            p.q_curvature.powi(2) * dt,
+        ));
+        self.p = f * self.p * f.transpose() + q;
+    }
+
+    /// Scalar update of state component `i` with measurement `z` of standard deviation `sigma`;
+    /// `slot` counts the rejections of that measurement. Returns whether it was used.
+    fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64) -> bool {
+        if !z.is_finite() {
+            return false;
+        }
+        let r = sigma * sigma;
+        let s = self.p[(i, i)] + r;
+        let innov = z - self.x[i];
+        if innov * innov > self.params.gate_sigma.powi(2) * s {
+            self.rejected[slot] += 1;
+            if self.rejected[slot] < self.params.reset_after {
+                return false;
+            }
+            // The measurement has disagreed for too long to be an outlier (a lane change, a
+            // filter that diverged): restart this component from it.
+            self.rejected[slot] = 0;
+            self.x[i] = z;
+            for j in 0..3 {
+                self.p[(i, j)] = 0.0;
+                self.p[(j, i)] = 0.0;
+            }
+            self.p[(i, i)] = r;
+            return true;
+        }
+        self.rejected[slot] = 0;
+        let k = self.p.column(i) / s;
+        self.x += k * innov;
+        // Joseph form would keep P symmetric under round-off; with three states and scalar
+        // updates the plain form, symmetrised, is enough.
+        let kp = k * self.p.row(i);
+        self.p -= kp;
+        self.p = 0.5 * (self.p + self.p.transpose());
+        true
+    }
+
+    /// One frame: predict to `t_ns`, then correct with what the frame measured.
+    pub fn step(&mut self, t_ns: u64, ego: &EgoMotion, f: &FrameLanes, heading_pose: f64) {
+        if !self.started() {
+            if f.valid {
+                let h = if heading_pose.is_finite() {
+                    heading_pose
+                } else {
+                    f.heading_lines_rad
+                };
+                self.start(t_ns, f, h);
+            }
+            return;
+        }
+        self.predict(t_ns, ego);
+        let p = self.params;
+        self.update(1, 1, heading_pose, p.r_heading_pose);
+        if f.valid {
+            self.update(0, 0, f.offset_m, p.r_offset);
+            self.update(1, 2, f.heading_lines_rad, p.r_heading_lines);
+            self.update(2, 3, f.curvature_0, p.r_curvature);
+        }
+    }
+}
+
+/// What the perceiver gives for one frame.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Perceived {
+    /// Two ego-lane lines were found in this frame.
+    pub valid: bool,
+    /// The heading the controllers get, rad (per the estimator).
+    pub heading_rad: f64,
+    /// The pose head's heading of this frame alone, rad.
+    pub heading_pose_rad: f64,
+    /// The offset the controllers get, m (per the estimator).
+    pub offset_m: f64,
+    /// The paper's 8-frame average of the offset, m.
+    pub offset_avg_m: f64,
+    /// Curvature at the car and 10 m ahead, 1/m (8-frame averages).
+    pub curvature_0: f64,
+    pub curvature_10: f64,
+    /// The estimator that produced heading_rad and offset_m (Kalman falls back to the paper's
+    /// until it has ego motion and a first frame with two lines).
+    pub estimator: LaneEstimator,
+}
+
+/// The stateful per-frame perceiver (see the module documentation).
+#[derive(Debug, Clone)]
+pub struct Perceiver {
+    pub estimator: LaneEstimator,
+    avg: LaneAverager,
+    kalman: LaneKalman,
+    last: Perceived,
+    have_geometry: bool,
+}
+
+impl Perceiver {
+    /// `average`: frames of the paper's average (LaneParams::average, 8).
+    pub fn new(estimator: LaneEstimator, average: usize, kalman: KalmanParams) -> Perceiver {
+        Perceiver {
+            estimator,
+            avg: LaneAverager::new(average),
+            kalman: LaneKalman::new(kalman),
+            last: Perceived::default(),
+            have_geometry: false,
+        }
+    }
+
+    /// One frame taken at `t_ns` (frames in time order): its lane fit, its pose-head heading and
+    /// the ego's motion at that time, if known. A non-finite pose heading is not used (the last
+    /// valid one is kept).
+    pub fn update(
+        &mut self,
+        t_ns: u64,
+        lanes: &FrameLanes,
+        heading_pose_rad: f64,
+        ego: Option<&EgoMotion>,
+    ) -> Perceived {
+        let pose = if heading_pose_rad.is_finite() {
+            heading_pose_rad
+        } else {
+            self.last.heading_pose_rad
+        };
+        let lanes_ok = lanes.valid
+            && lanes.offset_m.is_finite()
+            && lanes.heading_lines_rad.is_finite()
+            && lanes.curvature_0.is_finite()
+            && lanes.curvature_10.is_finite();
+        let mut l = *lanes;
+        l.valid = lanes_ok;
+        let mut out = self.last;
+        out.valid = lanes_ok;
+        out.heading_pose_rad = pose;
+        if let Some([o, k0, k10]) = self.avg.push(&l) {
+            out.offset_avg_m = o;
+            out.curvature_0 = k0;
+            out.curvature_10 = k10;
+            self.have_geometry = true;
+        }
+        let ego = ego.filter(|e| e.is_finite());
+        out.estimator = LaneEstimator::Paper;
+        out.heading_rad = pose;
+        out.offset_m = out.offset_avg_m;
+        if self.estimator == LaneEstimator::Kalman {
+            if let Some(ego) = ego {
+                self.kalman.step(t_ns, ego, &l, heading_pose_rad);
+                if self.kalman.started() {
+                    let [e, psi, _] = self.kalman.state();
+                    out.offset_m = e;
+                    out.heading_rad = psi;
+                    out.estimator = LaneEstimator::Kalman;
+                }
+            }
+        }
+        if !self.have_geometry {
+            out.offset_m = 0.0;
+        }
+        self.last = out;
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(offset: f64, heading: f64, curvature: f64) -> FrameLanes {
+        FrameLanes {
+            valid: true,
+            offset_m: offset,
+            heading_lines_rad: heading,
+            curvature_0: curvature,
+            curvature_10: curvature,
+            ..Default::default()
+        }
+    }
+
+    /// A car weaving on a straight road: e = A sin(w t), psi = e' / v. Noisy measurements.
+    #[test]
+    fn kalman_tracks_a_weaving_car_better_than_the_average() {
+        let (v, a, w) = (20.0, 1.0, 2.0 * std::f64::consts::PI / 6.0);
+        let mut rng = 12345u64;
+        let mut noise = || {
+            // xorshift, then a sum of uniforms: close enough to Gaussian for this test.
+            let mut s = 0.0;
+            for _ in 0..12 {
+                rng ^= rng << 13;
+                rng ^= rng >> 7;
+                rng ^= rng << 17;
+                s += (rng >> 11) as f64 / (1u64 << 53) as f64;
+            }
+            s - 6.0
+        };
+        let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, KalmanParams::default());
+        let mut pap = Perceiver::new(LaneEstimator::Paper, 8, KalmanParams::default());
+        let (mut ek, mut ep, mut hk, mut hp) = (0.0, 0.0, 0.0, 0.0);
+        let n = 400;
+        for i in 0..n {
+            let t = i as f64 * 0.05;
+            let e = a * (w * t).sin();
+            let psi = a * w * (w * t).cos() / v;
+            let r = -a * w * w * (w * t).sin() / v;
+            let ego = EgoMotion {
+                speed_mps: v,
+                yaw_rate_rps: r,
+                lateral_speed_mps: 0.0,
+            };
+            let f = frame(e + 0.08 * noise(), psi + 0.02 * noise(), 0.002 * noise());
+            let pose = psi + 0.015 * noise();
+            let t_ns = (t * 1e9) as u64;
+            let k = kal.update(t_ns, &f, pose, Some(&ego));
+            let p = pap.update(t_ns, &f, pose, Some(&ego));
+            assert_eq!(k.estimator, LaneEstimator::Kalman);
+            assert_eq!(p.estimator, LaneEstimator::Paper);
+            if i >= 40 {
+                ek += (k.offset_m - e).abs();
+                ep += (p.offset_m - e).abs();
+                hk += (k.heading_rad - psi).abs();
+                hp += (p.heading_rad - psi).abs();
+            }
+        }
+        let m = (n - 40) as f64;
+        let (ek, ep, hk, hp) = (ek / m, ep / m, hk / m, hp / m);
+        assert!(ek < 0.6 * ep, "offset MAE kalman {ek} vs average {ep}");
+        assert!(hk < 0.6 * hp, "heading MAE kalman {hk} vs pose {hp}");
+        assert!(hk < 0.006, "heading MAE {hk}");
+    }
+
+    #[test]
+    fn falls_back_without_ego_motion_and_ignores_non_finite() {
+        let mut p = Perceiver::new(LaneEstimator::Kalman, 8, KalmanParams::default());
+        let out = p.update(0, &frame(0.3, 0.01, 0.0), 0.02, None);
+        assert_eq!(out.estimator, LaneEstimator::Paper);
+        assert!((out.offset_m - 0.3).abs() < 1e-12 && (out.heading_rad - 0.02).abs() < 1e-12);
+        let bad = FrameLanes {
+            offset_m: f64::NAN,
+            ..frame(0.0, 0.0, 0.0)
+        };
+        let out = p.update(50_000_000, &bad, f64::NAN, None);
+        assert!(!out.valid);
+        assert!(out.offset_m.is_finite() && out.heading_rad.is_finite(), "{out:?}");
+        let ego = EgoMotion {
+            speed_mps: f64::INFINITY,
+            ..Default::default()
+        };
+        let out = p.update(100_000_000, &frame(0.3, 0.01, 0.0), 0.02, Some(&ego));
+        assert_eq!(out.estimator, LaneEstimator::Paper);
+    }
+
+    #[test]
+    fn an_outlier_is_gated_and_a_lasting_jump_resets() {
+        let mut k = LaneKalman::new(KalmanParams::default());
+        let ego = EgoMotion {
+            speed_mps: 20.0,
+            ..Default::default()
+        };
+        let mut t = 0u64;
+        for _ in 0..40 {
+            k.step(t, &ego, &frame(0.0, 0.0, 0.0), 0.0);
+            t += 50_000_000;
+        }
+        // One frame fitted to the next lane's line, 3.5 m away: ignored.
+        k.step(t, &ego, &frame(3.5, 0.0, 0.0), 0.0);
+        assert!(k.state()[0].abs() < 0.05, "{:?}", k.state());
+        // The car really is there (a lane change): after reset_after frames the filter follows.
+        for _ in 0..KalmanParams::default().reset_after + 5 {
+            t += 50_000_000;
+            k.step(t, &ego, &frame(3.5, 0.0, 0.0), 0.0);
+        }
+        assert!((k.state()[0] - 3.5).abs() < 0.2, "{:?}", k.state());
+    }
+
+    #[test]
+    fn estimator_names_round_trip() {
+        for e in LaneEstimator::ALL {
+            assert_eq!(e.name().parse::<LaneEstimator>().unwrap(), e);
+        }
+        assert!("kalmann".parse::<LaneEstimator>().is_err());
+    }
+}
