@@ -7,6 +7,7 @@
 //! `vpd ingest --strict` fails (1) on the first bad item and writes nothing.
 
 mod cmd;
+mod paths;
 mod progress;
 
 use clap::{Parser, Subcommand};

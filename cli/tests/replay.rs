@@ -74,20 +74,21 @@ fn closed_loop_completes_track_a_with_vpc_cilqr_and_oracle() {
 
 #[test]
 fn measured_rates_keep_cilqr_on_track_a_under_the_paper_latency() {
-    // With the paper's zero-rate assumption the Table IX delay chain drives CILQR off Track A;
-    // measured offset and heading rates (v sin(heading), yaw rate - v curvature) keep it on.
+    // With the paper's zero-rate assumption the Table IX delays, when the world does not wait
+    // for them (--timing physical), drive CILQR off Track A; measured offset and heading rates
+    // (v sin(heading), yaw rate - v curvature) keep it on.
     let dir = tempfile::tempdir().unwrap();
     let zero = dir.path().join("zero.parquet");
     let measured = dir.path().join("measured.parquet");
     ok(closed(
         &zero,
         "cilqr",
-        &["--latency", "paper", "--steer-rate", "100"],
+        &["--latency", "paper", "--timing", "physical"],
     ));
     ok(closed(
         &measured,
         "cilqr",
-        &["--latency", "paper", "--steer-rate", "100", "--measured-rates"],
+        &["--latency", "paper", "--timing", "physical", "--measured-rates"],
     ));
     assert_eq!(outcome(&zero).end, EndReason::Departure, "{:?}", outcome(&zero));
     let o = outcome(&measured);
@@ -454,14 +455,47 @@ fn closed_loop_with_the_shipped_model() {
     assert!(frames
         .iter()
         .all(|r| r.inference_ms > 0.0 && r.render_time_ms > 0.0));
+    // Without --model the shipped model is found at run time (here: in the working tree).
+    let default = dir.path().join("default.parquet");
+    ok(vpd()
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--perception",
+            "model",
+            "--distance",
+            "20",
+            "-o",
+        ])
+        .arg(&default)
+        .output()
+        .unwrap());
+    assert_eq!(
+        read_metrics(&default).unwrap().metadata[meta::MODEL_SHA256],
+        m.metadata[meta::MODEL_SHA256],
+        "the default is the shipped model"
+    );
+    // A named model that does not exist is an error naming it.
     let o = vpd()
-        .args(["-q", "replay", "--mode", "closed", "--perception", "model", "-o"])
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--perception",
+            "model",
+            "--model",
+            "nope.onnx",
+            "-o",
+        ])
         .arg(dir.path().join("x.parquet"))
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(1));
     assert!(
-        String::from_utf8_lossy(&o.stderr).contains("needs --model"),
+        String::from_utf8_lossy(&o.stderr).contains("nope.onnx"),
         "{}",
         String::from_utf8_lossy(&o.stderr)
     );

@@ -174,7 +174,7 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
     use vpd_perception::bench;
     let mut models: Vec<(String, std::path::PathBuf, Option<String>)> = Vec::new();
     if a.models.is_empty() {
-        models.push(("shipped".into(), crate::cmd::infer::default_model(), None));
+        models.push(("shipped".into(), crate::paths::model(None)?, None));
         let dir = a.models_dir.clone().unwrap_or_else(|| {
             let cache = std::env::var_os("XDG_CACHE_HOME")
                 .map(std::path::PathBuf::from)
@@ -267,12 +267,8 @@ fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()>
     let py = std::env::var_os("VPD_VENV")
         .map(|v| std::path::PathBuf::from(v).join("bin/python"))
         .unwrap_or_else(|| "python3".into());
-    let script = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../training/export.py");
-    anyhow::ensure!(
-        script.exists(),
-        "{} not found: the full-size graphs are exported by the training code",
-        script.display()
-    );
+    let script = crate::paths::find("training/export.py")
+        .map_err(|e| anyhow::anyhow!("{e}: the full-size graphs are exported by the training code"))?;
     eprintln!(
         "exporting {backbone} (width 1, random weights) to {}",
         out.display()

@@ -13,7 +13,8 @@ pub struct Args {
     /// Output MCAP file (written beside, renamed when complete).
     #[arg(short, long)]
     pub output: PathBuf,
-    /// ONNX model following DESIGN.md's contract [default: $VPD_MODEL, else models/mtunet-compact.onnx].
+    /// ONNX model following DESIGN.md's contract [default: $VPD_MODEL, else the shipped models/mtunet-compact.onnx, found in
+    /// $VPD_ROOT, the working tree or beside the binary].
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Frames per inference call. 1 by default: on CPU these UNets run slower in batches of 8
@@ -49,21 +50,8 @@ pub struct Args {
     pub json: bool,
 }
 
-/// The model `vpd` uses when none is named.
-pub fn default_model() -> PathBuf {
-    if let Some(p) = std::env::var_os("VPD_MODEL") {
-        return PathBuf::from(p);
-    }
-    let rel = PathBuf::from("models/mtunet-compact.onnx");
-    if rel.exists() {
-        return rel;
-    }
-    // The repository the binary was built from.
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
-}
-
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
-    let model = a.model.unwrap_or_else(default_model);
+    let model = crate::paths::model(a.model.as_deref())?;
     let mut opts = InferOptions::new(&model);
     opts.batch = a.batch.max(1);
     opts.window = a.window.max(opts.batch);

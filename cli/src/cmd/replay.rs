@@ -12,7 +12,8 @@ pub struct ClosedArgs {
     /// lead car at 63-64 km/h).
     #[arg(long, default_value = "free")]
     pub scenario: String,
-    /// ONNX model for --perception model.
+    /// ONNX model for --perception model [default: $VPD_MODEL, else the shipped
+    /// models/mtunet-compact.onnx].
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Seed of the perception noise (oracle), the radar noise and the scene style.
@@ -39,16 +40,22 @@ pub struct ClosedArgs {
     /// Oracle noise: standard deviation of the curvatures, 1/m.
     #[arg(long, default_value_t = 0.0005)]
     pub noise_curvature: f64,
-    /// Plant override: steering rate limit of the actuator, rad/s (default vpd-sim's).
-    #[arg(long)]
-    pub steer_rate: Option<f64>,
-    /// Plant override: steering actuator delay, ms (default vpd-sim's 6.66 ms).
+    /// Steering rate limit of the actuator, rad/s (default: TORCS car1-trb1's max steer speed,
+    /// 360 deg/s).
+    #[arg(long, default_value_t = vpd_sim::plant::TORCS_MAX_STEER_RATE_RADPS)]
+    pub steer_rate: f64,
+    /// Steering actuator delay, ms (default vpd-sim's 6.66 ms, the paper's T_act).
     #[arg(long)]
     pub steer_delay: Option<f64>,
-    /// Plant override: wheel angle at a full steering command, rad (TORCS's steer lock; default
-    /// vpd-sim's pi/6, eq. 22's normalisation).
-    #[arg(long)]
-    pub steer_lock: Option<f64>,
+    /// Wheel angle at a full steering command, rad (default: TORCS car1-trb1's steer lock, 21 deg;
+    /// pi/6 = 0.5236 turns the wheels by eq. 22's delta* exactly).
+    #[arg(long, default_value_t = vpd_sim::plant::TORCS_STEER_LOCK_RAD)]
+    pub steer_lock: f64,
+    /// Where the latency's delays sit: physical (a frame's estimate waits for perception and the
+    /// lane fit, a command for its solve), chain (the whole chain delays the command, the
+    /// controllers see the latest frame at once) or sync (the world waits: no compute delay).
+    #[arg(long, default_value = "sync")]
+    pub timing: vpd_replay::latency::LatencyTiming,
     /// VPC's correction sign: as-printed (eq. 34: |Δδ| by the command's sign) or curvature
     /// (Δδ's own sign: less steering where the road straightens).
     #[arg(long, default_value = "as-printed")]
@@ -98,10 +105,11 @@ impl ClosedArgs {
             measured_rates: self.measured_rates,
             line_heading: self.line_heading,
             lane_estimator: self.lane_estimator,
-            steer_rate_radps: self.steer_rate,
+            steer_rate_radps: Some(self.steer_rate),
             steer_delay_ms: self.steer_delay,
-            steer_lock_rad: self.steer_lock,
+            steer_lock_rad: Some(self.steer_lock),
             vpc_sign: self.vpc_sign,
+            timing: self.timing,
             ..Default::default()
         }
     }
@@ -259,13 +267,9 @@ pub fn model_perception(
     if cfg.perception != "model" {
         return Ok(None);
     }
-    let path = cfg
-        .model
-        .as_ref()
-        .ok_or_else(|| anyhow::anyhow!("--perception model needs --model MODEL.onnx"))?;
+    let path = crate::paths::model(cfg.model.as_deref().map(std::path::Path::new))?;
     let camera = vpd_replay::closed::world_for(cfg)?.camera;
-    let mut m =
-        vpd_replay::model::ModelPerception::load(std::path::Path::new(path), &camera, cfg.lane_estimator)?;
+    let mut m = vpd_replay::model::ModelPerception::load(&path, &camera, cfg.lane_estimator)?;
     m.line_heading = cfg.line_heading;
     Ok(Some(Box::new(m)))
 }

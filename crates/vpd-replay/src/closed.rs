@@ -238,6 +238,8 @@ pub fn run(
     let cap = (cfg.control_hz as usize).max(16);
     let mut lat_q = DelayQueue::<f64>::with_capacity(cap);
     let mut lon_q = DelayQueue::<(f64, f64)>::with_capacity(cap);
+    // Estimates on their way from the camera to the controllers (physical timing).
+    let mut est_q = DelayQueue::<Estimate>::with_capacity(cap);
     let mut oracle = Oracle::new(cfg);
     let mut radar_rng = Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x00AD_A000));
     let render_needed = model.is_some() || record.is_some() || cfg.render;
@@ -310,16 +312,11 @@ pub fn run(
             row.perception_time_ms = p_ms;
             last_times.perception_ms = if model.is_some() { new.inference_ms } else { p_ms };
             last_times.vpc_ms = new.postprocess_ms;
-            // An invalid estimate keeps the last valid geometry (as LaneEstimate documents).
-            if new.valid || !est_valid_once {
-                est = new;
-                est_valid_once |= new.valid;
-            } else {
-                est.valid = false;
-            }
+            let est_ms = latency.delays(&last_times, cfg.timing).estimate_ms;
+            est_q.push(t_ns + ms_to_ns(est_ms), new);
             if let Some(r) = record.as_mut() {
                 let trc = Instant::now();
-                record_frame(r, &world, &frame, &est, t_ns)?;
+                record_frame(r, &world, &frame, &new, t_ns)?;
                 split.record_s += trc.elapsed().as_secs_f64();
             }
         }
@@ -343,6 +340,17 @@ pub fn run(
         }
         let t1 = Instant::now();
         split.world_s += (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
+
+        // The estimate that has reached the controllers by now. An invalid one keeps the last
+        // valid geometry (as LaneEstimate documents).
+        if let Some(new) = est_q.pop_due(t_ns) {
+            if new.valid || !est_valid_once {
+                est = new;
+                est_valid_once |= new.valid;
+            } else {
+                est.valid = false;
+            }
+        }
 
         // Control.
         let (offset_rate_mps, heading_rate_radps) = if cfg.measured_rates {
@@ -380,8 +388,9 @@ pub fn run(
         let lon_us = gc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
         last_times.lateral_ms = lat_us * 1e-3;
         last_times.longitudinal_ms = lon_us * 1e-3;
-        let (lat_ms, lon_ms) = latency.delays_ms(&last_times);
-        lat_q.push(t_ns + ms_to_ns(lat_ms), lc.steer_cmd);
+        let delays = latency.delays(&last_times, cfg.timing);
+        let (lat_ms, lon_ms) = (delays.frame_to_steer_ms(), delays.lon_ms);
+        lat_q.push(t_ns + ms_to_ns(delays.steer_ms), lc.steer_cmd);
         lon_q.push(t_ns + ms_to_ns(lon_ms), (gc.accel_cmd, gc.brake_cmd));
         if let Some(s) = lat_q.pop_due(t_ns) {
             applied.0 = s;

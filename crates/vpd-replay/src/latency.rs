@@ -80,6 +80,69 @@ impl LatencyProfile {
     }
 }
 
+/// Where the compute times of a profile sit in the loop.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LatencyTiming {
+    /// Each delay is a delay of what takes that long: a frame's estimate reaches the controllers
+    /// after the perception (and, for VPC controllers, the lane fit VPC needs); a command reaches
+    /// the actuator after its solve. The IMU (speed, yaw rate) is read fresh by each solve.
+    #[default]
+    Physical,
+    /// The whole chain delays the command: the controllers see the latest frame's estimate at
+    /// once and their command waits for perception + VPC + solve (the IMU is as old as the
+    /// command). The same frame-to-actuator delay as `physical`; older inputs.
+    Chain,
+    /// The world waits for perception and control (a simulator stepping with its driver): no
+    /// compute delay; the camera and control rates and the actuator's own delay remain.
+    Sync,
+}
+
+impl LatencyTiming {
+    pub const ALL: [LatencyTiming; 3] = [LatencyTiming::Physical, LatencyTiming::Chain, LatencyTiming::Sync];
+    pub fn name(self) -> &'static str {
+        match self {
+            LatencyTiming::Physical => "physical",
+            LatencyTiming::Chain => "chain",
+            LatencyTiming::Sync => "sync",
+        }
+    }
+}
+
+impl fmt::Display for LatencyTiming {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for LatencyTiming {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| Error::Config(format!("latency timing {s:?}: expected physical, chain or sync")))
+    }
+}
+
+/// The delays of one tick, milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Delays {
+    /// From a camera frame to its estimate reaching the controllers.
+    pub estimate_ms: f64,
+    /// From a lateral solve's start to its steering command reaching the actuator.
+    pub steer_ms: f64,
+    /// From a longitudinal solve's start to its command reaching the actuator.
+    pub lon_ms: f64,
+}
+
+impl Delays {
+    /// Camera frame to actuator (before the actuator's own delay).
+    pub fn frame_to_steer_ms(&self) -> f64 {
+        self.estimate_ms + self.steer_ms
+    }
+}
+
 /// Which solver family a controller uses, for the paper's times.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SolverFamily {
@@ -129,7 +192,52 @@ impl LatencyModel {
         self.profile
     }
 
-    /// (steering delay, longitudinal delay), milliseconds.
+    /// The delays of a tick under `timing`, from the profile's times.
+    pub fn delays(&self, measured: &StepTimes, timing: LatencyTiming) -> Delays {
+        let (perception, vpc, lat, lon) = self.parts_ms(measured);
+        match timing {
+            LatencyTiming::Sync => Delays::default(),
+            LatencyTiming::Chain => Delays {
+                estimate_ms: 0.0,
+                steer_ms: perception + vpc + lat,
+                lon_ms: lon,
+            },
+            LatencyTiming::Physical => Delays {
+                estimate_ms: perception + vpc,
+                steer_ms: lat,
+                lon_ms: lon,
+            },
+        }
+    }
+
+    /// (perception, VPC's lane fit when used, lateral solve, longitudinal solve), milliseconds.
+    /// `fixed:MS` puts MS on the perception and on the longitudinal solve.
+    fn parts_ms(&self, measured: &StepTimes) -> (f64, f64, f64, f64) {
+        match self.profile {
+            LatencyProfile::Fixed { ms } => (ms, 0.0, 0.0, ms),
+            LatencyProfile::Paper => {
+                let (lat, lon) = match self.family {
+                    SolverFamily::Cilqr => (paper::CILQR_LATERAL_MS, paper::CILQR_LONGITUDINAL_MS),
+                    SolverFamily::Sqp => (paper::SQP_LATERAL_MS, paper::SQP_LONGITUDINAL_MS),
+                    SolverFamily::Closed => (0.0, paper::CILQR_LONGITUDINAL_MS),
+                };
+                let vpc = if self.vpc { paper::VPC_MS } else { 0.0 };
+                (paper::MTUNET_MS, vpc, lat, lon)
+            }
+            LatencyProfile::Measured => {
+                let vpc = if self.vpc { measured.vpc_ms } else { 0.0 };
+                (
+                    measured.perception_ms,
+                    vpc,
+                    measured.lateral_ms,
+                    measured.longitudinal_ms,
+                )
+            }
+        }
+    }
+
+    /// (steering delay, longitudinal delay), milliseconds, with the whole chain on the command
+    /// (`LatencyTiming::Chain`).
     pub fn delays_ms(&self, measured: &StepTimes) -> (f64, f64) {
         match self.profile {
             LatencyProfile::Fixed { ms } => (ms, ms),
@@ -255,6 +363,21 @@ mod tests {
         assert!((lon - 14.01).abs() < 1e-12);
         let (lat, _) = LatencyModel::new(LatencyProfile::Paper, "vpc-sqp").delays_ms(&z);
         assert!((lat - (24.52 + 15.56 + 9.70)).abs() < 1e-12);
+    }
+
+    #[test]
+    fn timings_split_the_same_chain() {
+        let z = StepTimes::default();
+        let m = LatencyModel::new(LatencyProfile::Paper, "vpc-cilqr");
+        let p = m.delays(&z, LatencyTiming::Physical);
+        let c = m.delays(&z, LatencyTiming::Chain);
+        assert!((p.estimate_ms - (24.52 + 15.56)).abs() < 1e-12 && (p.steer_ms - 0.58).abs() < 1e-12);
+        assert!((p.frame_to_steer_ms() - c.frame_to_steer_ms()).abs() < 1e-12);
+        assert_eq!(c.estimate_ms, 0.0);
+        assert_eq!(m.delays(&z, LatencyTiming::Sync), Delays::default());
+        for t in LatencyTiming::ALL {
+            assert_eq!(t.name().parse::<LatencyTiming>().unwrap(), t);
+        }
     }
 
     #[test]

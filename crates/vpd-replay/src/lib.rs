@@ -50,6 +50,9 @@ pub struct RunConfig {
     /// `oracle`, `model` or (open loop) `log`.
     pub perception: String,
     pub latency: LatencyProfile,
+    /// Where the latency's delays sit: on the estimate and the command (physical), all on the
+    /// command (chain) or nowhere (sync: the world waits).
+    pub timing: latency::LatencyTiming,
     pub seed: u64,
     /// Open loop: the log replayed.
     pub log: Option<String>,
@@ -76,6 +79,7 @@ pub struct RunConfig {
     /// Stop after this many metres (0: the whole lap).
     pub max_distance_m: f64,
     /// Plant overrides: steering rate limit (rad/s) and actuator delay (ms); None: vpd-sim's.
+    /// Default: TORCS car1-trb1's rate (360 deg/s) and vpd-sim's 6.66 ms delay (the paper's T_act).
     pub steer_rate_radps: Option<f64>,
     pub steer_delay_ms: Option<f64>,
     /// VPC's correction sign (eq. 34 as printed, or the curvature change's own sign).
@@ -98,6 +102,9 @@ impl Default for RunConfig {
             scenario: "free".into(),
             perception: "oracle".into(),
             latency: LatencyProfile::Paper,
+            // TORCS steps the world and calls its drivers in turn: the world waits for them (see
+            // crates/vpd-replay/results/latency-study.md for what the other timings do).
+            timing: latency::LatencyTiming::Sync,
             seed: 0,
             log: None,
             model: None,
@@ -114,9 +121,9 @@ impl Default for RunConfig {
             noise_curvature: 0.0005,
             laps: 1,
             max_distance_m: 0.0,
-            steer_rate_radps: None,
+            steer_rate_radps: Some(vpd_sim::plant::TORCS_MAX_STEER_RATE_RADPS),
             steer_delay_ms: None,
-            steer_lock_rad: None,
+            steer_lock_rad: Some(vpd_sim::plant::TORCS_STEER_LOCK_RAD),
             vpc_sign: Default::default(),
             render: false,
         }

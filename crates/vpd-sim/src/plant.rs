@@ -71,6 +71,13 @@ impl Default for PlantParams {
     }
 }
 
+/// TORCS's `car1-trb1`, the paper's car (Debian torcs-data, cars/car1-trb1/car1-trb1.xml): the
+/// front wheels turn to `steer command x steer lock`, 21 deg, rate-limited at the max steer speed,
+/// 360 deg/s (simuv2 steer.cpp). With eq. 22's command (delta* normalised by pi/6) passed as is,
+/// the wheels turn by 21/30 of delta*. The closed loop's defaults (vpd-replay's RunConfig).
+pub const TORCS_STEER_LOCK_RAD: f64 = 21.0 * std::f64::consts::PI / 180.0;
+pub const TORCS_MAX_STEER_RATE_RADPS: f64 = 2.0 * std::f64::consts::PI;
+
 const G: f64 = 9.81;
 
 /// What a driver or controller asks of the car.
