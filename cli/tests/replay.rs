@@ -500,3 +500,55 @@ fn closed_loop_with_the_shipped_model() {
         String::from_utf8_lossy(&o.stderr)
     );
 }
+
+/// A closed-loop run with every setting at its default but the track, speed and distance.
+fn defaults_run(out: &Path, controller: &str, track: &str, speed: &str, distance: &str) -> Outcome {
+    ok(vpd()
+        .args(["-q", "replay", "--mode", "closed", "--controller", controller, "--track", track])
+        .args(["--speed", speed, "--distance", distance, "-o"])
+        .arg(out)
+        .output()
+        .unwrap());
+    outcome(out)
+}
+
+#[test]
+fn the_defaults_drive_each_built_in_track() {
+    // The defaults model the paper's TORCS setup (sync timing, TORCS car1-trb1 steering, the
+    // paper's zero rates): the lane-keeping controllers stay in lane on the bends of both tracks
+    // (Track A's first 1.2 km holds its 40 m bends; Track B's first 1.5 km its 25-40 m ones).
+    let dir = tempfile::tempdir().unwrap();
+    for (controller, track, speed, distance) in [
+        ("vpc-cilqr", "track-a", "76", "1200"),
+        ("cilqr", "track-a", "76", "1200"),
+        ("vpc-cilqr", "track-b", "60", "1500"),
+        ("sqp", "track-b", "50", "1500"),
+    ] {
+        let out = dir.path().join(format!("{controller}-{track}.parquet"));
+        let o = defaults_run(&out, controller, track, speed, distance);
+        assert_eq!(o.end, EndReason::DistanceLimit, "{controller} {track}: {o:?}");
+        let m = read_metrics(&out).unwrap();
+        let mae = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).sum::<f64>() / m.rows.len() as f64;
+        let max = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).fold(0.0, f64::max);
+        assert!(mae < 0.15 && max < 1.2, "{controller} {track}: offset MAE {mae}, max {max}");
+        let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
+        assert_eq!(cfg["timing"], "sync");
+        assert!((cfg["steer_lock_rad"].as_f64().unwrap() - 21f64.to_radians()).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn the_defaults_are_deterministic() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.parquet"), dir.path().join("b.parquet"));
+    defaults_run(&a, "vpc-cilqr", "track-b", "60", "400");
+    defaults_run(&b, "vpc-cilqr", "track-b", "60", "400");
+    let (ma, mb) = (read_metrics(&a).unwrap(), read_metrics(&b).unwrap());
+    assert_eq!(ma.rows.len(), mb.rows.len());
+    for (x, y) in ma.rows.iter().zip(&mb.rows) {
+        assert_eq!(
+            (x.true_offset_m, x.true_heading_rad, x.steer_cmd, x.applied_steer_cmd),
+            (y.true_offset_m, y.true_heading_rad, y.steer_cmd, y.applied_steer_cmd)
+        );
+    }
+}
