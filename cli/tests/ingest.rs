@@ -8,9 +8,8 @@ fn vpd() -> Command {
     Command::new(env!("CARGO_BIN_EXE_vpd"))
 }
 
-fn external() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/external")
-}
+#[path = "../../tests/fixtures/paths.rs"]
+mod fixture_paths;
 
 fn png(path: &Path, w: u32, h: u32, seed: u8) {
     let img = image::RgbImage::from_fn(w, h, |x, y| {
@@ -185,17 +184,24 @@ fn numeric_names_need_fps_and_missing_output_folder_is_an_error() {
 
 #[test]
 fn ros2_bag_ingest_is_byte_exact_for_jpeg() {
-    let bag = external().join("mcap/ros2-camera-radar-bag");
+    let rel = "mcap/ros2-camera-radar-bag";
+    ros2_bag_ingest(&fixture_paths::fixtures().join(rel));
+    if let Some(ext) = fixture_paths::external("ROS 2 camera/radar bag") {
+        ros2_bag_ingest(&ext.join(rel));
+    }
+}
+
+fn ros2_bag_ingest(bag: &Path) {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("bag.mcap");
     let (ok, rep, err) = run_json(
         vpd()
             .args(["ingest", "--json", "--ros2"])
-            .arg(&bag)
+            .arg(bag)
             .arg("-o")
             .arg(&out),
     );
-    assert!(ok, "{err}");
+    assert!(ok, "{}: {err}", bag.display());
     assert_eq!(rep["skipped"].as_array().unwrap().len(), 0, "{rep:#}");
     let r = LogReader::open(&out).unwrap();
     let jpegs = r
@@ -221,11 +227,19 @@ fn ros2_bag_ingest_is_byte_exact_for_jpeg() {
     // (Byte- and pixel-identity against the rosbags reader: tests/python/test_ros2_ingest.py.)
 }
 
+/// Every .mcap of the committed fixtures (a few of each conformance family, ROS 2 bags, the
+/// truncated file), then of the whole external corpus when present (416 conformance files and more).
 #[test]
 fn info_describes_every_external_mcap_or_names_the_offset() {
-    let root = external().join("mcap");
-    let mut files = Vec::new();
-    let mut stack = vec![root];
+    info_on_every_mcap(&fixture_paths::fixtures().join("mcap"), 23);
+    if let Some(ext) = fixture_paths::external("every external .mcap") {
+        info_on_every_mcap(&ext.join("mcap"), 400);
+    }
+}
+
+fn info_on_every_mcap(root: &Path, at_least: usize) {
+    let mut files: Vec<PathBuf> = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).unwrap() {
             let p = e.unwrap().path();
@@ -236,7 +250,13 @@ fn info_describes_every_external_mcap_or_names_the_offset() {
             }
         }
     }
-    assert!(files.len() > 400, "conformance corpus present");
+    assert!(
+        files.len() >= at_least,
+        "{}: {} .mcap files",
+        root.display(),
+        files.len()
+    );
+    let mut truncated = 0;
     for f in &files {
         let o = vpd().args(["info", "--json"]).arg(f).output().unwrap();
         let code = o.status.code();
@@ -247,6 +267,7 @@ fn info_describes_every_external_mcap_or_names_the_offset() {
         );
         let err = String::from_utf8_lossy(&o.stderr);
         if f.ends_with("chunk_not_closed.mcap") {
+            truncated += 1;
             assert_eq!(code, Some(1));
             assert!(err.contains("offset 39") && err.contains("truncated"), "{err}");
         } else {
@@ -255,13 +276,13 @@ fn info_describes_every_external_mcap_or_names_the_offset() {
             assert!(v["message_count"].is_u64());
         }
     }
+    assert_eq!(truncated, 1, "{}: the truncated file is swept", root.display());
     // Spot check against a conformance file's own record list.
     let ten = files
         .iter()
-        .find(|f| f.file_name().unwrap() == "TenMessages-ch-chx-mx-st-sum.mcap");
-    if let Some(ten) = ten {
-        let o = vpd().args(["info", "--json"]).arg(ten).output().unwrap();
-        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-        assert_eq!(v["message_count"], 10);
-    }
+        .find(|f| f.file_name().unwrap() == "TenMessages-ch-chx-mx-st-sum.mcap")
+        .unwrap_or_else(|| panic!("{}: TenMessages-ch-chx-mx-st-sum.mcap", root.display()));
+    let o = vpd().args(["info", "--json"]).arg(ten).output().unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["message_count"], 10);
 }

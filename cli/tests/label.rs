@@ -24,10 +24,10 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-const EXT: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../shared/external/annotations/datumaro/tests/assets"
-);
+#[path = "../../tests/fixtures/paths.rs"]
+mod fixture_paths;
+
+const DATUMARO: &str = "annotations/datumaro/tests/assets";
 
 #[test]
 fn import_export_round_trip_through_every_format() {
@@ -137,9 +137,17 @@ fn import_export_round_trip_through_every_format() {
 
 #[test]
 fn datumaro_fixtures_import_through_the_cli() {
+    datumaro_import(&fixture_paths::fixtures().join(DATUMARO));
+    if let Some(ext) = fixture_paths::external("datumaro annotations") {
+        datumaro_import(&ext.join(DATUMARO));
+    }
+}
+
+fn datumaro_import(root: &Path) {
     assert!(
-        Path::new(EXT).is_dir(),
-        "{EXT}: the datumaro fixtures are missing"
+        root.is_dir(),
+        "{}: the datumaro fixtures are missing",
+        root.display()
     );
     let d = tempfile::tempdir().unwrap();
     for (f, dir, boxes) in [
@@ -153,7 +161,7 @@ fn datumaro_fixtures_import_through_the_cli() {
         let r: serde_json::Value = serde_json::from_str(&ok(&[
             "label",
             "import-annotations",
-            &format!("{EXT}/{dir}"),
+            s(&root.join(dir)),
             "--format",
             f,
             "--store",

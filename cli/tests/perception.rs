@@ -11,6 +11,9 @@ fn vpd() -> Command {
     Command::new(env!("CARGO_BIN_EXE_vpd"))
 }
 
+#[path = "../../tests/fixtures/paths.rs"]
+mod fixture_paths;
+
 fn fixture(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../crates/vpd-perception/tests/fixtures")
@@ -482,19 +485,26 @@ fn classical_segmentation_end_to_end() {
     assert!(e.heading_lines <= 0.05, "heading MAE {}", e.heading_lines);
 }
 
+/// Two of the Udacity highway frames are committed; all six are in the external corpus.
 #[test]
 fn udacity_highway_frames_go_through_ingest_and_infer() {
-    let src = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/external/images/udacity-lanelines/test_images");
+    let rel = "images/udacity-lanelines/test_images";
+    udacity_frames(&fixture_paths::fixtures().join(rel), 2);
+    if let Some(ext) = fixture_paths::external("all six Udacity frames") {
+        udacity_frames(&ext.join(rel), 6);
+    }
+}
+
+fn udacity_frames(src: &Path, n: usize) {
     let dir = tempfile::tempdir().unwrap();
     let frames = dir.path().join("frames");
     std::fs::create_dir(&frames).unwrap();
-    let mut names: Vec<_> = std::fs::read_dir(&src)
+    let mut names: Vec<_> = std::fs::read_dir(src)
         .unwrap()
         .map(|e| e.unwrap().file_name())
         .collect();
     names.sort();
-    assert_eq!(names.len(), 6);
+    assert_eq!(names.len(), n, "{}", src.display());
     let mut index = String::from("file,timestamp_ns\n");
     for (i, n) in names.iter().enumerate() {
         std::fs::copy(src.join(n), frames.join(n)).unwrap();
@@ -521,7 +531,7 @@ fn udacity_highway_frames_go_through_ingest_and_infer() {
     let o = infer(&log, &out, &model, &["--json"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(report["processed"], 6);
+    assert_eq!(report["processed"], n);
     assert_eq!(report["skipped"].as_array().unwrap().len(), 0);
     let r = LogReader::open(&out).unwrap();
     let boxes = r
@@ -533,7 +543,7 @@ fn udacity_highway_frames_go_through_ingest_and_infer() {
     let lanes = r
         .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
         .unwrap();
-    assert_eq!(lanes.len(), 6);
+    assert_eq!(lanes.len(), n);
     for ((name, (_, l)), (_, b)) in names.iter().zip(&lanes).zip(&boxes) {
         eprintln!(
             "udacity {}: valid {} offset {:.2} m width {:.2} m curvature {:.4} heading {:.3} (pose) {:.3} (lines), {} clusters, {} boxes",

@@ -1,4 +1,6 @@
-"""Shared fixtures: the vpd binary (built by scripts/test) and the external test material."""
+"""Shared fixtures: the vpd binary (built by scripts/test) and other projects' test material: the
+small copies committed in tests/fixtures, and the full corpus in ../shared/external beside the clone
+(CI has it, a user's clone does not; VPD_EXTERNAL points elsewhere)."""
 import os
 import pathlib
 import shutil
@@ -7,7 +9,13 @@ import subprocess
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[2]
-EXTERNAL = ROOT.parent / "shared" / "external"
+FIXTURES = ROOT / "tests" / "fixtures"
+EXTERNAL = pathlib.Path(os.environ.get("VPD_EXTERNAL") or ROOT.parent / "shared" / "external")
+EXTERNAL_SKIP = f"external sweep skipped: {EXTERNAL} not found; checked tests/fixtures only"
+
+
+def pytest_report_header(config):
+    return f"external test material: {EXTERNAL}" + ("" if EXTERNAL.is_dir() else " (absent: external sweep skipped)")
 
 
 def vpd_bin() -> str:
@@ -32,7 +40,17 @@ def vpd():
 
 @pytest.fixture(scope="session")
 def external():
+    if not EXTERNAL.is_dir():
+        pytest.skip(EXTERNAL_SKIP)
     return EXTERNAL
+
+
+@pytest.fixture(scope="session", params=["fixtures", "external"])
+def material(request):
+    """A test taking `material` runs on tests/fixtures, then again on ../shared/external when present."""
+    if request.param == "fixtures":
+        return FIXTURES
+    return request.getfixturevalue("external")
 
 
 @pytest.fixture(scope="session")

@@ -20,15 +20,15 @@ def decode_all(path):
     return counts
 
 
-def test_ingested_bag_decodes(vpd, external, tmp_path):
+def test_ingested_bag_decodes(vpd, material, tmp_path):
     out = tmp_path / "bag.mcap"
-    vpd("ingest", "--ros2", external / "mcap" / "ros2-camera-radar-bag", "-o", out)
+    vpd("ingest", "--ros2", material / "mcap" / "ros2-camera-radar-bag", "-o", out)
     counts = decode_all(out)
     assert counts == {"/camera/front": 6, "/camera/front/image_raw/compressed": 6, "/radar/front": 6}
 
 
-def test_image_folder_ingest_decodes(vpd, external, tmp_path):
-    frames = external / "images" / "udacity-lanelines" / "test_images"
+def test_image_folder_ingest_decodes(vpd, material, tmp_path):
+    frames = material / "images" / "udacity-lanelines" / "test_images"
     calib = tmp_path / "calib.json"
     calib.write_text('{"width": 960, "height": 540, "fx": 800, "fy": 800, "cx": 480, "cy": 270, "camera_height_m": 1.3, "pitch_rad": 0.03}')
     # The Udacity frames have descriptive names: give them times through an index.

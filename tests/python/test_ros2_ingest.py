@@ -27,8 +27,8 @@ def read_vpd(path):
     return out
 
 
-def test_ros2_bag_comes_through_exactly(vpd, external, tmp_path):
-    bag = external / "mcap" / "ros2-camera-radar-bag"
+def test_ros2_bag_comes_through_exactly(vpd, material, tmp_path):
+    bag = material / "mcap" / "ros2-camera-radar-bag"
     out = tmp_path / "bag.mcap"
     vpd("ingest", "--ros2", bag, "-o", out)
     src = read_bag(bag)

@@ -976,14 +976,15 @@ fn cvat_read(path: &Path) -> Result<Imported> {
 }
 
 #[cfg(test)]
+#[path = "../../../tests/fixtures/paths.rs"]
+mod fixture_paths;
+
+#[cfg(test)]
 mod tests {
     use super::*;
 
-    // The clone's sibling shared/ folder holds other projects' test material.
-    const EXT: &str = concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../../../shared/external/annotations/datumaro/tests/assets"
-    );
+    // Other projects' test material: committed in tests/fixtures, and in ../shared/external.
+    const DATUMARO: &str = "annotations/datumaro/tests/assets";
 
     fn sample() -> Dataset {
         let mut png = Vec::new();
@@ -1129,11 +1130,19 @@ mod tests {
 
     #[test]
     fn datumaro_fixtures_import() {
+        datumaro_import(&fixture_paths::fixtures().join(DATUMARO));
+        if let Some(ext) = fixture_paths::external("datumaro annotations") {
+            datumaro_import(&ext.join(DATUMARO));
+        }
+    }
+
+    fn datumaro_import(root: &Path) {
         assert!(
-            Path::new(EXT).is_dir(),
-            "{EXT}: the datumaro fixtures are missing"
+            root.is_dir(),
+            "{}: the datumaro fixtures are missing",
+            root.display()
         );
-        let coco = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco_instances"))
+        let coco = read(Format::Coco, &root.join("coco_dataset/coco_instances"))
             .unwrap()
             .dataset;
         assert_eq!(coco.images.len(), 2);
@@ -1151,13 +1160,13 @@ mod tests {
             }
         );
         assert!(a.path.is_some());
-        let coco2 = read(Format::Coco, &Path::new(EXT).join("coco_dataset/coco"))
+        let coco2 = read(Format::Coco, &root.join("coco_dataset/coco"))
             .unwrap()
             .dataset;
         assert!(coco2.images.iter().map(|i| i.boxes.len()).sum::<usize>() >= 2);
 
         for sub in ["strict", "annotations", "labels"] {
-            let y = read(Format::Yolo, &Path::new(EXT).join("yolo_dataset").join(sub))
+            let y = read(Format::Yolo, &root.join("yolo_dataset").join(sub))
                 .unwrap()
                 .dataset;
             assert!(!y.images.is_empty(), "{sub}");
@@ -1170,7 +1179,7 @@ mod tests {
             );
         }
 
-        let v1 = read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset1"))
+        let v1 = read(Format::Voc, &root.join("voc_dataset/voc_dataset1"))
             .unwrap()
             .dataset;
         let im = &v1.images[0];
@@ -1188,19 +1197,16 @@ mod tests {
             }
         );
         assert_eq!(im.boxes.len(), 2, "parts are not boxes of their own");
-        let v2 = read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset2"))
+        let v2 = read(Format::Voc, &root.join("voc_dataset/voc_dataset2"))
             .unwrap()
             .dataset;
         assert_eq!(v2.images.len(), 5);
         assert_eq!(v2.labels[0], "background");
-        read(Format::Voc, &Path::new(EXT).join("voc_dataset/voc_dataset3")).unwrap();
+        read(Format::Voc, &root.join("voc_dataset/voc_dataset3")).unwrap();
 
-        let t = read(
-            Format::Cvat,
-            &Path::new(EXT).join("cvat_dataset/for_images/export_task"),
-        )
-        .unwrap()
-        .dataset;
+        let t = read(Format::Cvat, &root.join("cvat_dataset/for_images/export_task"))
+            .unwrap()
+            .dataset;
         assert_eq!(t.images.len(), 2);
         assert_eq!(
             t.images[0].boxes[0],
@@ -1215,18 +1221,15 @@ mod tests {
             }
         );
         assert!(t.images[0].path.is_some());
-        let p = read(
-            Format::Cvat,
-            &Path::new(EXT).join("cvat_dataset/for_images/export_project"),
-        )
-        .unwrap()
-        .dataset;
+        let p = read(Format::Cvat, &root.join("cvat_dataset/for_images/export_project"))
+            .unwrap()
+            .dataset;
         assert_eq!(p.images.len(), 6);
         assert!(
             p.images.iter().all(|i| i.path.is_some()),
             "subset folders resolve"
         );
-        let v = read(Format::Cvat, &Path::new(EXT).join("cvat_dataset/for_video"))
+        let v = read(Format::Cvat, &root.join("cvat_dataset/for_video"))
             .unwrap()
             .dataset;
         assert_eq!(v.images.len(), 1, "only frame 10 has a box inside");

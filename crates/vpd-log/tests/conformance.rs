@@ -1,20 +1,35 @@
 //! The reader on the foxglove/mcap conformance corpus: every variant of TenMessages (chunked or
 //! not, with or without indexes, statistics and summary) yields the same ten messages, through the
-//! indexes when the file has them and by a linear scan when it does not.
+//! indexes when the file has them and by a linear scan when it does not. The committed fixtures
+//! hold a dozen of the layouts; the external corpus, when present, all of them.
 use std::path::Path;
 use vpd_log::{LogReader, ReadFilter};
 
+#[path = "../../../tests/fixtures/paths.rs"]
+mod fixture_paths;
+
 #[test]
 fn ten_messages_in_every_layout() {
-    let dir =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/external/mcap/conformance/TenMessages");
-    let mut files: Vec<_> = std::fs::read_dir(&dir)
+    let rel = "mcap/conformance/TenMessages";
+    ten_messages_in(&fixture_paths::fixtures().join(rel), 12);
+    if let Some(ext) = fixture_paths::external("TenMessages conformance corpus") {
+        ten_messages_in(&ext.join(rel), 100);
+    }
+}
+
+fn ten_messages_in(dir: &Path, at_least: usize) {
+    let mut files: Vec<_> = std::fs::read_dir(dir)
         .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
         .collect();
     files.sort();
-    assert!(files.len() > 100);
+    assert!(
+        files.len() >= at_least,
+        "{}: {} files",
+        dir.display(),
+        files.len()
+    );
     let (mut indexed, mut linear) = (0, 0);
     let mut reference: Option<Vec<(u64, Vec<u8>)>> = None;
     for f in &files {
@@ -53,6 +68,7 @@ fn ten_messages_in_every_layout() {
     }
     assert!(
         indexed > 0 && linear > 0,
-        "both read paths exercised ({indexed} indexed, {linear} linear)"
+        "{}: both read paths exercised ({indexed} indexed, {linear} linear)",
+        dir.display()
     );
 }
