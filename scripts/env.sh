@@ -22,6 +22,9 @@ export CARGO_TARGET_DIR
 VPD_REQ_HASH="$(sha256sum "$VPD_ROOT/requirements.txt" | cut -c1-12)"
 export VPD_VENV="${VPD_VENV:-$VPD_CACHE/venv-$VPD_REQ_HASH}"
 VPD_PY="$VPD_VENV/bin/python"
+# The training venv (scripts/setup --training), keyed the same way by requirements-train.txt.
+VPD_TRAIN_REQ_HASH="$(sha256sum "$VPD_ROOT/requirements-train.txt" | cut -c1-12)"
+export VPD_TRAIN_VENV="${VPD_TRAIN_VENV:-$VPD_CACHE/venv-train-$VPD_TRAIN_REQ_HASH}"
 # ONNX Runtime's shared library comes from the onnxruntime wheel in the venv (its capi/ folder).
 if [ -z "${ORT_DYLIB_PATH:-}" ] && [ -d "$VPD_VENV" ]; then
   ORT_DYLIB_PATH="$(ls "$VPD_VENV"/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so* 2>/dev/null | head -n1)"

@@ -152,7 +152,7 @@ def check_onnx(net: mtunet.MTUNet, path: str, batch: int = 2, tol: float = 1e-4)
 
 
 def load_checkpoint(path: str) -> tuple[mtunet.MTUNet, dict]:
-    ck = torch.load(path, map_location="cpu")
+    ck = torch.load(path, map_location="cpu", weights_only=False)  # our own checkpoints (config dict)
     cfg = mtunet.MTUNetConfig.from_dict(ck["config"])
     net = mtunet.MTUNet(cfg)
     net.load_state_dict(ck["state_dict"])

@@ -12,7 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/env.sh
-PY="${TRAIN_PY:-$VPD_CACHE/venv-train/bin/python}"
+PY="${TRAIN_PY:-$VPD_TRAIN_VENV/bin/python}"
 [ -x "$PY" ] || { echo "make_model: no training venv at $PY: run scripts/setup --training" >&2; exit 1; }
 DATA="${DATA:-data}"
 RUN="${RUN:-runs/model}"

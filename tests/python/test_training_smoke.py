@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-SKIP_MSG = "PyTorch not installed: training smoke test SKIPPED (scripts/setup --training installs Debian's python3-torch)"
+SKIP_MSG = "PyTorch not installed: training smoke test SKIPPED (scripts/setup --training makes the training venv; scripts/test runs this file there)"
 try:
     import torch
 except ImportError:
@@ -108,3 +108,26 @@ def test_dataset_flip_keeps_labels_consistent(tmp_path):
     assert f.boxes[0, 0] == 228 - s.boxes[0, 0] - s.boxes[0, 2]
     with pytest.raises(dataset.DatasetError, match="manifest.json: not found"):
         dataset.VpdDataset(str(tmp_path), "train")
+
+
+def test_resume_continues_a_run(tmp_path):
+    """A run stopped after its first stage continues from resume.pt: the finished stage is not
+    trained again and the run ends with the same export as one that was not stopped."""
+    data = dataset.write_fake_dataset(str(tmp_path / "data"), frames_per_track=4)
+    run = tmp_path / "run"
+    base = [sys.executable, os.path.join(ROOT, "training", "train.py"), "--data", data, "--out", str(run),
+            "--width", "0.0625", "--epochs", "1", "--bs", "2", "--max-steps", "2", "--fps-frames", "2",
+            "--resume", "--ckpt-minutes", "0", "--pose-grid", "2", "--amp", "off", "--no-eval"]
+    env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
+    r = subprocess.run(base + ["--stages", "1"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    ck = torch.load(str(run / "resume.pt"), map_location="cpu", weights_only=False)
+    assert ck["stage_pos"] == 1 and ck["stage_state"] is None
+    r = subprocess.run(base, capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stdout + r.stderr
+    events = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    assert any(e.get("event") == "resume_start" for e in events)
+    # Stage 1 ran once, in the first sitting; stages 2 and 3 in the second.
+    assert sorted({e["stage"] for e in events if "step" in e and "loss" in e}) == [1, 2, 3]
+    net, ck = export.load_checkpoint(str(run / "model.pt"))
+    assert net.cfg.pose_grid == 2 and [s["stage"] for s in ck["summary"]["stages"]] == [1, 2, 3]

@@ -1,0 +1,81 @@
+//! Re-runs the lane estimators over the per-frame values that `vpd infer` wrote (the raw offset,
+//! the line and pose headings, the raw curvature, with /ego/state), under given Kalman noise
+//! parameters, and prints the heading and offset MAE against /ground_truth/state: how the
+//! defaults of `KalmanParams` were chosen on held-out logs.
+//!
+//!     cargo run --release -p vpd-perception --example kalman_replay -- OUT.mcap... \
+//!         [--set q_offset=0.05,r_offset=0.1,...]
+use std::collections::HashMap;
+use vpd_log::{LogReader, ReadFilter};
+use vpd_msgs::vpd::{EgoState, GroundTruth, LaneEstimate};
+use vpd_perception::lanes::FrameLanes;
+use vpd_perception::perceiver::{EgoMotion, KalmanParams, LaneEstimator, Perceiver};
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut p = KalmanParams::default();
+    let mut logs = Vec::new();
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        if a == "--set" {
+            for kv in it.next().ok_or("--set needs KEY=VALUE,...")?.split(',') {
+                let (k, v) = kv.split_once('=').ok_or("expected KEY=VALUE")?;
+                let v: f64 = v.parse()?;
+                match k {
+                    "q_offset" => p.q_offset = v,
+                    "q_heading" => p.q_heading = v,
+                    "q_curvature" => p.q_curvature = v,
+                    "r_offset" => p.r_offset = v,
+                    "r_heading_pose" => p.r_heading_pose = v,
+                    "r_heading_lines" => p.r_heading_lines = v,
+                    "r_curvature" => p.r_curvature = v,
+                    "gate_sigma" => p.gate_sigma = v,
+                    _ => return Err(format!("unknown parameter {k}").into()),
+                }
+            }
+        } else {
+            logs.push(a.clone());
+        }
+    }
+    let (mut n, mut acc) = (0.0, [[0.0; 2]; 2]);
+    for path in &logs {
+        let r = LogReader::open(path)?;
+        let f = ReadFilter::default();
+        let gt: HashMap<u64, GroundTruth> = r.read::<GroundTruth>("/ground_truth/state", &f)?.into_iter().collect();
+        let ego: HashMap<u64, EgoState> = r.read::<EgoState>("/ego/state", &f)?.into_iter().collect();
+        let mut per = [
+            Perceiver::new(LaneEstimator::Paper, 8, p),
+            Perceiver::new(LaneEstimator::Kalman, 8, p),
+        ];
+        for (t, l) in r.read::<LaneEstimate>("/perception/lanes", &f)? {
+            let (Some(g), Some(e)) = (gt.get(&t), ego.get(&t)) else { continue };
+            let frame = FrameLanes {
+                valid: l.valid,
+                offset_m: l.offset_raw_m,
+                heading_lines_rad: l.heading_lines_rad,
+                curvature_0: l.curvature_0_raw,
+                curvature_10: l.curvature_10_raw,
+                ..Default::default()
+            };
+            let m = EgoMotion {
+                speed_mps: e.speed_mps,
+                yaw_rate_rps: e.yaw_rate_rps,
+                lateral_speed_mps: e.lateral_speed_mps,
+            };
+            n += 1.0;
+            for (q, a) in per.iter_mut().zip(acc.iter_mut()) {
+                let o = q.update(t, &frame, l.heading_pose_rad, Some(&m));
+                a[0] += (o.offset_m - g.offset_m).abs();
+                a[1] += (o.heading_rad - g.heading_rad).abs();
+            }
+        }
+    }
+    println!(
+        "{n} frames; paper: offset {:.4} m heading {:.4} rad; kalman: offset {:.4} m heading {:.4} rad",
+        acc[0][0] / n,
+        acc[0][1] / n,
+        acc[1][0] / n,
+        acc[1][1] / n
+    );
+    Ok(())
+}
