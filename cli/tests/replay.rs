@@ -504,7 +504,16 @@ fn closed_loop_with_the_shipped_model() {
 /// A closed-loop run with every setting at its default but the track, speed and distance.
 fn defaults_run(out: &Path, controller: &str, track: &str, speed: &str, distance: &str) -> Outcome {
     ok(vpd()
-        .args(["-q", "replay", "--mode", "closed", "--controller", controller, "--track", track])
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--controller",
+            controller,
+            "--track",
+            track,
+        ])
         .args(["--speed", speed, "--distance", distance, "-o"])
         .arg(out)
         .output()
@@ -529,8 +538,15 @@ fn the_defaults_drive_each_built_in_track() {
         assert_eq!(o.end, EndReason::DistanceLimit, "{controller} {track}: {o:?}");
         let m = read_metrics(&out).unwrap();
         let mae = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).sum::<f64>() / m.rows.len() as f64;
-        let max = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).fold(0.0, f64::max);
-        assert!(mae < 0.15 && max < 1.2, "{controller} {track}: offset MAE {mae}, max {max}");
+        let max = m
+            .rows
+            .iter()
+            .map(|r| r.true_offset_m.unwrap().abs())
+            .fold(0.0, f64::max);
+        assert!(
+            mae < 0.15 && max < 1.2,
+            "{controller} {track}: offset MAE {mae}, max {max}"
+        );
         let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
         assert_eq!(cfg["timing"], "sync");
         assert!((cfg["steer_lock_rad"].as_f64().unwrap() - 21f64.to_radians()).abs() < 1e-12);
@@ -547,8 +563,18 @@ fn the_defaults_are_deterministic() {
     assert_eq!(ma.rows.len(), mb.rows.len());
     for (x, y) in ma.rows.iter().zip(&mb.rows) {
         assert_eq!(
-            (x.true_offset_m, x.true_heading_rad, x.steer_cmd, x.applied_steer_cmd),
-            (y.true_offset_m, y.true_heading_rad, y.steer_cmd, y.applied_steer_cmd)
+            (
+                x.true_offset_m,
+                x.true_heading_rad,
+                x.steer_cmd,
+                x.applied_steer_cmd
+            ),
+            (
+                y.true_offset_m,
+                y.true_heading_rad,
+                y.steer_cmd,
+                y.applied_steer_cmd
+            )
         );
     }
 }

@@ -394,7 +394,7 @@ pub fn export(
                     continue;
                 };
                 usable += 1;
-                if (usable - 1) % every as u64 != 0 {
+                if !(usable - 1).is_multiple_of(every as u64) {
                     continue;
                 }
                 let split = if test.contains(&gt.track) { "test" } else { "train" };

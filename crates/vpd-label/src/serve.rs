@@ -175,7 +175,7 @@ impl Server {
                 format!("http://[::1]:{port}"),
                 format!("http://{}", self.addr),
             ];
-            if !ok.iter().any(|x| *x == o) {
+            if !ok.contains(&o) {
                 return err_reply(403, format!("origin {o} refused"));
             }
         }

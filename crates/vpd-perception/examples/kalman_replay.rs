@@ -41,14 +41,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for path in &logs {
         let r = LogReader::open(path)?;
         let f = ReadFilter::default();
-        let gt: HashMap<u64, GroundTruth> = r.read::<GroundTruth>("/ground_truth/state", &f)?.into_iter().collect();
+        let gt: HashMap<u64, GroundTruth> = r
+            .read::<GroundTruth>("/ground_truth/state", &f)?
+            .into_iter()
+            .collect();
         let ego: HashMap<u64, EgoState> = r.read::<EgoState>("/ego/state", &f)?.into_iter().collect();
         let mut per = [
             Perceiver::new(LaneEstimator::Paper, 8, p),
             Perceiver::new(LaneEstimator::Kalman, 8, p),
         ];
         for (t, l) in r.read::<LaneEstimate>("/perception/lanes", &f)? {
-            let (Some(g), Some(e)) = (gt.get(&t), ego.get(&t)) else { continue };
+            let (Some(g), Some(e)) = (gt.get(&t), ego.get(&t)) else {
+                continue;
+            };
             let frame = FrameLanes {
                 valid: l.valid,
                 offset_m: l.offset_raw_m,

@@ -373,7 +373,6 @@ pub fn run(
             target_speed_mps: target,
             lead,
             dt_s: dt,
-            ..Default::default()
         };
         let tc = Instant::now();
         let lc = if cfg.steering_disabled {
@@ -490,7 +489,7 @@ pub fn run(
         world.step(dt, &act);
         split.world_s += tw.elapsed().as_secs_f64();
         k += 1;
-        if k % 1500 == 0 {
+        if k.is_multiple_of(1500) {
             progress((travelled / goal_m).clamp(0.0, 1.0));
         }
     }

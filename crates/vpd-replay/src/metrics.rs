@@ -442,9 +442,13 @@ mod tests {
             frame: i,
             t_s: i as f64 / 150.0,
             s_m: i as f64 * 0.1,
-            true_offset_m: if i % 3 == 0 { None } else { Some(0.01 * i as f64) },
+            true_offset_m: if i.is_multiple_of(3) {
+                None
+            } else {
+                Some(0.01 * i as f64)
+            },
             est_offset_m: -0.5,
-            new_frame: i % 5 == 0,
+            new_frame: i.is_multiple_of(5),
             lat_iterations: 7,
             ..Default::default()
         }

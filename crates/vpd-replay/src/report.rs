@@ -393,13 +393,15 @@ impl Report {
                 None => ours.map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into()),
             };
             s.push_str(&format!(
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} / {} | {} | {} / {} | {} | {} | {} | {} |\n",
                 t.controller,
                 t.runs,
                 with(t.lateral_ms, t.paper_lateral_ms),
-                format!("{} / {}", f3(t.lateral_median_ms), f3(t.lateral_p99_ms)),
+                f3(t.lateral_median_ms),
+                f3(t.lateral_p99_ms),
                 with(t.longitudinal_ms, t.paper_longitudinal_ms),
-                format!("{} / {}", f3(t.longitudinal_median_ms), f3(t.longitudinal_p99_ms)),
+                f3(t.longitudinal_median_ms),
+                f3(t.longitudinal_p99_ms),
                 with(t.postprocess_ms, t.paper_vpc_ms),
                 with(t.inference_ms, Some(table_ix::MTUNET_MS)),
                 t.render_ms

@@ -107,10 +107,7 @@ impl Camera {
 
     /// Rotation of camera_front in base_link as a quaternion (x, y, z, w).
     pub fn rotation_quaternion(&self) -> [f64; 4] {
-        let q = self.transform(0).transforms[0]
-            .rotation
-            .clone()
-            .unwrap_or_default();
+        let q = self.transform(0).transforms[0].rotation.unwrap_or_default();
         [q.x, q.y, q.z, q.w]
     }
 

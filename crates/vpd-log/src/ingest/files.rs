@@ -610,7 +610,7 @@ mod tests {
     #[test]
     fn camera_mount_points_the_optical_axis_forward_and_down() {
         let tf = camera_mount(0, "c", 0.0, 1.2, 0.1);
-        let q = tf.transforms[0].rotation.clone().unwrap();
+        let q = tf.transforms[0].rotation.unwrap();
         // Rotate optical z (0,0,1) by q: v' = v + 2w(q x v) + 2 q x (q x v).
         let (x, y, z, w) = (q.x, q.y, q.z, q.w);
         let v = [0.0, 0.0, 1.0];

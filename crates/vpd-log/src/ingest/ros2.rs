@@ -5,7 +5,7 @@ use super::cdr::{self, Value};
 use super::ros2msg::{self, MessageDefs};
 use super::{report, IngestReport, SkipReason, Skips};
 use crate::{ChannelId, Error, LogReader, LogWriter, ReadFilter, Result};
-use std::collections::{BTreeMap, HashMap};
+use std::collections::{hash_map::Entry, BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use vpd_msgs::{foxglove as fg, timestamp, vpd};
 
@@ -124,11 +124,11 @@ pub fn ingest_ros2(
         reader.for_each(&ReadFilter::default(), |m| {
             index += 1;
             done += 1;
-            if done % 256 == 0 {
+            if done.is_multiple_of(256) {
                 progress(done, total);
             }
             let ch = m.channel;
-            if !routes.contains_key(&ch.id) {
+            if let Entry::Vacant(slot) = routes.entry(ch.id) {
                 let route = match ch.schema.as_ref().and_then(|s| Kind::of(&s.name).map(|k| (k, s))) {
                     None => None,
                     Some((kind, schema)) => {
@@ -163,7 +163,7 @@ pub fn ingest_ros2(
                         Some(Route { kind, defs, out, out_topic, last_t: None })
                     }
                 };
-                routes.insert(ch.id, route);
+                slot.insert(route);
             }
             let Some(route) = routes.get_mut(&ch.id).unwrap() else {
                 let ty = ch.schema.as_ref().map(|s| s.name.clone()).unwrap_or_else(|| "(no schema)".into());

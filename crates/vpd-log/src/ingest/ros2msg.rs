@@ -113,10 +113,8 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
             continue;
         }
         if line.starts_with("===") {
-            defs.types.insert(
-                std::mem::replace(&mut current, String::new()),
-                std::mem::take(&mut fields),
-            );
+            defs.types
+                .insert(std::mem::take(&mut current), std::mem::take(&mut fields));
             continue;
         }
         if let Some(name) = line.strip_prefix("MSG:") {
