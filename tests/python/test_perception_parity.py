@@ -61,5 +61,6 @@ def test_outputs_match_python_onnxruntime(vpd, root, log20, tmp_path, model):
     lanes = messages(out, "/perception/lanes")[:20]
     h = np.clip(ref["heading"][:, 0].astype(np.float64), 1e-7, 1 - 1e-7)
     heading = 0.1 * np.log(h / (1 - h))
-    np.testing.assert_allclose([l.heading_rad for _, l in lanes], heading, atol=1e-5)
+    # The pose head's heading of each frame (heading_rad is the lane estimator's, see README).
+    np.testing.assert_allclose([l.heading_pose_rad for _, l in lanes], heading, atol=1e-5)
     np.testing.assert_allclose([list(l.road_type_probs) for _, l in lanes], ref["road_type"], atol=1e-5)

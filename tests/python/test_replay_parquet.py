@@ -21,7 +21,8 @@ def documented_columns(root):
 def run(vpd, tmp_path_factory):
     out = tmp_path_factory.mktemp("replay") / "run.parquet"
     vpd("-q", "replay", "--mode", "closed", "--track", "track-b", "--speed", "50", "--controller", "vpc-cilqr",
-        "--perception", "oracle", "--latency", "paper", "--distance", "200", "--seed", "5", "-o", out)
+        "--perception", "oracle", "--latency", "paper", "--timing", "physical", "--distance", "200", "--seed", "5",
+        "-o", out)
     return out
 
 
@@ -40,6 +41,7 @@ def test_polars_reads_the_documented_schema(run, root):
     assert df["true_offset_m"].null_count() == 0
     assert df["applied_steer_cmd"].null_count() == 0
     assert df.filter(pl.col("new_frame")).height == pytest.approx(df.height / 5, abs=2)
+    # Physical timing: camera frame to actuator is Table IX's MTUNet + VPC + lateral CILQR.
     assert df["lat_latency_ms"].unique().to_list() == [pytest.approx(24.52 + 15.56 + 0.58)]
 
 
