@@ -75,8 +75,13 @@ impl EgoMotion {
     }
 }
 
-/// Noise model of [`LaneKalman`]: standard deviations, so they read in the measurements' units.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+/// Noise model of [`LaneKalman`]: standard deviations, so they read in the measurements' units,
+/// and the gain of each measurement (z = gain x state + noise: a model that has learnt a heading
+/// shrunk towards 0 has a gain below 1). A model may carry its own, measured on its training
+/// roads, as JSON in the ONNX metadata `vpd.lane_estimator` (training/calibrate_estimator.py);
+/// missing keys keep these defaults.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct KalmanParams {
     /// Process noise of the offset, m per sqrt(s) (slip and model error of e' = v psi + v_y).
     pub q_offset: f64,
@@ -92,6 +97,10 @@ pub struct KalmanParams {
     pub r_heading_lines: f64,
     /// One frame's curvature at the car from the lane fit, 1/m.
     pub r_curvature: f64,
+    /// Gains of the offset, pose-heading and line-heading measurements.
+    pub gain_offset: f64,
+    pub gain_heading_pose: f64,
+    pub gain_heading_lines: f64,
     /// A measurement further than this many standard deviations of its innovation is an outlier
     /// (a line fitted to the wrong marking) and is not used...
     pub gate_sigma: f64,
@@ -112,6 +121,9 @@ impl Default for KalmanParams {
             r_heading_pose: 0.015,
             r_heading_lines: 0.02,
             r_curvature: 0.004,
+            gain_offset: 1.0,
+            gain_heading_pose: 1.0,
+            gain_heading_lines: 1.0,
             gate_sigma: 4.0,
             reset_after: 10,
         }
@@ -160,7 +172,8 @@ impl LaneKalman {
 
     fn start(&mut self, t_ns: u64, f: &FrameLanes, heading: f64) {
         let p = &self.params;
-        self.x = Vector3::new(f.offset_m, heading, f.curvature_0);
+        let g = |g: f64| if g.abs() > 1e-3 { g } else { 1.0 };
+        self.x = Vector3::new(f.offset_m / g(p.gain_offset), heading, f.curvature_0);
         self.p = Matrix3::from_diagonal(&Vector3::new(
             p.r_offset.powi(2),
             p.r_heading_lines.min(p.r_heading_pose).powi(2),
@@ -203,15 +216,15 @@ impl LaneKalman {
         self.p = f * self.p * f.transpose() + q;
     }
 
-    /// Scalar update of state component `i` with measurement `z` of standard deviation `sigma`;
-    /// `slot` counts the rejections of that measurement. Returns whether it was used.
-    fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64) -> bool {
-        if !z.is_finite() {
+    /// Scalar update with the measurement `z = gain x state[i] + noise(sigma)`; `slot` counts the
+    /// rejections of that measurement. Returns whether it was used.
+    fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
+        if !z.is_finite() || !(gain.abs() > 1e-3) {
             return false;
         }
         let r = sigma * sigma;
-        let s = self.p[(i, i)] + r;
-        let innov = z - self.x[i];
+        let s = gain * gain * self.p[(i, i)] + r;
+        let innov = z - gain * self.x[i];
         if innov * innov > self.params.gate_sigma.powi(2) * s {
             self.rejected[slot] += 1;
             if self.rejected[slot] < self.params.reset_after {
@@ -220,20 +233,20 @@ impl LaneKalman {
             // The measurement has disagreed for too long to be an outlier (a lane change, a
             // filter that diverged): restart this component from it.
             self.rejected[slot] = 0;
-            self.x[i] = z;
+            self.x[i] = z / gain;
             for j in 0..3 {
                 self.p[(i, j)] = 0.0;
                 self.p[(j, i)] = 0.0;
             }
-            self.p[(i, i)] = r;
+            self.p[(i, i)] = r / (gain * gain);
             return true;
         }
         self.rejected[slot] = 0;
-        let k = self.p.column(i) / s;
+        let k = self.p.column(i) * (gain / s);
         self.x += k * innov;
         // Joseph form would keep P symmetric under round-off; with three states and scalar
         // updates the plain form, symmetrised, is enough.
-        let kp = k * self.p.row(i);
+        let kp = k * (self.p.row(i) * gain);
         self.p -= kp;
         self.p = 0.5 * (self.p + self.p.transpose());
         true
@@ -254,11 +267,11 @@ impl LaneKalman {
         }
         self.predict(t_ns, ego);
         let p = self.params;
-        self.update(1, 1, heading_pose, p.r_heading_pose);
+        self.update(1, 1, heading_pose, p.r_heading_pose, p.gain_heading_pose);
         if f.valid {
-            self.update(0, 0, f.offset_m, p.r_offset);
-            self.update(1, 2, f.heading_lines_rad, p.r_heading_lines);
-            self.update(2, 3, f.curvature_0, p.r_curvature);
+            self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
+            self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
+            self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
         }
     }
 }
@@ -468,6 +481,31 @@ mod tests {
             k.step(t, &ego, &frame(3.5, 0.0, 0.0), 0.0);
         }
         assert!((k.state()[0] - 3.5).abs() < 0.2, "{:?}", k.state());
+    }
+
+    #[test]
+    fn a_shrunk_measurement_with_its_gain_is_unbiased() {
+        // A pose head that reports 0.4 of the heading: with gain 0.4 the filter recovers it.
+        let p = KalmanParams {
+            gain_heading_pose: 0.4,
+            r_heading_lines: 1e3,
+            ..KalmanParams::default()
+        };
+        let mut k = LaneKalman::new(p);
+        let ego = EgoMotion {
+            speed_mps: 20.0,
+            ..Default::default()
+        };
+        // Lines in the first frame only: then the pose head alone measures the heading.
+        k.step(0, &ego, &frame(0.0, 0.0, 0.0), 0.4 * 0.02);
+        let no_lines = FrameLanes::default();
+        for i in 1..100u64 {
+            k.step(i * 50_000_000, &ego, &no_lines, 0.4 * 0.02);
+        }
+        assert!((k.state()[1] - 0.02).abs() < 2e-3, "{:?}", k.state());
+        let json: KalmanParams = serde_json::from_str(r#"{"gain_heading_pose": 0.4, "r_offset": 0.2}"#).unwrap();
+        assert_eq!((json.gain_heading_pose, json.r_offset, json.q_heading), (0.4, 0.2, KalmanParams::default().q_heading));
+        assert!(serde_json::from_str::<KalmanParams>(r#"{"gain": 1}"#).is_err(), "unknown keys are refused");
     }
 
     #[test]

@@ -41,7 +41,8 @@ pub struct InferOptions {
     pub lanes: LaneParams,
     /// The estimate of offset and heading written as LaneEstimate.offset_m / heading_rad.
     pub estimator: LaneEstimator,
-    pub kalman: KalmanParams,
+    /// The Kalman estimator's parameters; None: the model's `vpd.lane_estimator`, else defaults.
+    pub kalman: Option<KalmanParams>,
     pub detect: DetectParams,
     /// Write the model input and raw outputs of the first `usize` frames as .npy files here.
     pub dump_raw: Option<(PathBuf, usize)>,
@@ -57,7 +58,7 @@ impl InferOptions {
             sessions: 0,
             lanes: LaneParams::default(),
             estimator: LaneEstimator::default(),
-            kalman: KalmanParams::default(),
+            kalman: None,
             detect: DetectParams::default(),
             dump_raw: None,
         }
@@ -335,6 +336,10 @@ pub fn infer_log(
     } else {
         opts.estimator.to_string()
     };
+    let kalman = opts
+        .kalman
+        .or(model.conventions().lane_estimator)
+        .unwrap_or_default();
     let sha = model.sha256().to_string();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
     let geom = LaneGeometry::new(&camera, opts.lanes.clone());
@@ -368,7 +373,7 @@ pub fn infer_log(
     if opts.estimator == LaneEstimator::Kalman {
         meta.insert(
             "kalman_params".to_string(),
-            serde_json::to_string(&opts.kalman).unwrap_or_default(),
+            serde_json::to_string(&kalman).unwrap_or_default(),
         );
     }
     meta.insert("batch".to_string(), opts.batch.to_string());
@@ -392,7 +397,7 @@ pub fn infer_log(
         ch_mask,
         ch_boxes,
         ch_overlay,
-        perceiver: Perceiver::new(opts.estimator, opts.lanes.average, opts.kalman),
+        perceiver: Perceiver::new(opts.estimator, opts.lanes.average, kalman),
         last: LaneEstimate::default(),
         radar,
         ego,

@@ -140,6 +140,8 @@ pub struct ModelConventions {
     pub lane_threshold: f32,
     /// `vpd.classes`: comma-separated detection class names.
     pub class_names: Vec<String>,
+    /// `vpd.lane_estimator`: the Kalman estimator's noise and gains measured for this model.
+    pub lane_estimator: Option<crate::perceiver::KalmanParams>,
 }
 
 /// The `heading` output's form.
@@ -186,6 +188,7 @@ impl Default for ModelConventions {
             cell_px: INPUT_SIZE as f64 / GRID as f64,
             lane_threshold: 0.0,
             class_names: vec!["car".into()],
+            lane_estimator: None,
         }
     }
 }
@@ -429,6 +432,19 @@ fn read_conventions(session: &Session, path: &Path) -> Result<ModelConventions> 
     }
     if let Some(v) = meta.custom("vpd.classes") {
         c.class_names = v.split(',').map(|s| s.trim().to_string()).collect();
+    }
+    if let Some(v) = meta.custom("vpd.lane_estimator") {
+        let k: crate::perceiver::KalmanParams = serde_json::from_str(&v).map_err(|e| {
+            bad("vpd.lane_estimator", &v, &format!("JSON of the Kalman estimator's parameters ({e})"))
+        })?;
+        let finite = [k.q_offset, k.q_heading, k.q_curvature, k.r_offset, k.r_heading_pose, k.r_heading_lines]
+            .iter()
+            .chain(&[k.r_curvature, k.gain_offset, k.gain_heading_pose, k.gain_heading_lines, k.gate_sigma])
+            .all(|x| x.is_finite() && *x > 0.0);
+        if !finite {
+            return Err(bad("vpd.lane_estimator", &v, "finite, positive noise levels and gains"));
+        }
+        c.lane_estimator = Some(k);
     }
     Ok(c)
 }

@@ -44,7 +44,8 @@ impl ModelPerception {
         let cam = vpd_perception::camera::Camera::from_msgs(&cal, t)
             .map_err(|e| Error::Config(format!("camera: {e}")))?;
         let params = LaneParams::default();
-        let perceiver = Perceiver::new(estimator, params.average, KalmanParams::default());
+        let kalman: KalmanParams = model.conventions().lane_estimator.unwrap_or_default();
+        let perceiver = Perceiver::new(estimator, params.average, kalman);
         Ok(ModelPerception {
             scratch: LaneScratch::new(&params),
             geom: LaneGeometry::new(&cam, params),
