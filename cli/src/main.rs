@@ -2,15 +2,17 @@
 //! logic lives in the library crates under `crates/`; a subcommand here only turns flags into a
 //! call and a result into output.
 //!
-//! Exit codes: 0 success; 1 error (bad input, I/O, a failed solve); 2 usage error (from clap);
+//! Exit codes: 0 success; 1 error (bad input, I/O, a failed solve); 2 usage error (from clap, and
+//! an output refused by `outputs`: one of the inputs, or an existing file without `--force`);
 //! 3 a check failed (`vpd replay --against` drifted, `vpd infer --strict` skipped a frame).
 //! `vpd ingest --strict` fails (1) on the first bad item and writes nothing.
 
 mod cmd;
+mod outputs;
 mod paths;
 mod progress;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, Parser, Subcommand};
 use std::process::ExitCode;
 
 /// vpd: offline log replay and data engineering for a vision-based driving stack (MTUNet, lane
@@ -19,10 +21,10 @@ use std::process::ExitCode;
 #[command(name = "vpd", version, propagate_version = true, max_term_width = 100)]
 struct Cli {
     /// More log output (-v info, -vv debug, -vvv trace). RUST_LOG overrides.
-    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    #[arg(short, long, action = clap::ArgAction::Count, global = true, help_heading = "Global options")]
     verbose: u8,
     /// No progress bars and no log output below errors.
-    #[arg(short, long, global = true)]
+    #[arg(short, long, global = true, help_heading = "Global options")]
     quiet: bool,
     #[command(subcommand)]
     command: Command,
@@ -54,6 +56,15 @@ enum Command {
     Report(cmd::report::Args),
     /// Label bounding boxes: store, review page, COCO/YOLO/VOC/CVAT, writeback, anchors, eval.
     Label(cmd::label::Args),
+    /// Print a shell completion script (bash, zsh, fish, elvish or powershell).
+    ///
+    /// For example `vpd completions bash > ~/.local/share/bash-completion/completions/vpd`,
+    /// `vpd completions zsh > ~/.zfunc/_vpd` (with ~/.zfunc in $fpath) or
+    /// `vpd completions fish > ~/.config/fish/completions/vpd.fish`.
+    Completions {
+        /// The shell.
+        shell: clap_complete::Shell,
+    },
 }
 
 fn main() -> ExitCode {
@@ -73,14 +84,47 @@ fn main() -> ExitCode {
         Command::Sweep(a) => cmd::sweep::run(a),
         Command::Report(a) => cmd::report::run(a),
         Command::Label(a) => cmd::label::run(a),
+        Command::Completions { shell } => completions(shell),
     };
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
-            ExitCode::from(1)
+            eprintln!("error: {}", message(&e));
+            if e.downcast_ref::<outputs::UsageError>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::from(1)
+            }
         }
     }
+}
+
+fn completions(shell: clap_complete::Shell) -> anyhow::Result<ExitCode> {
+    use std::io::Write;
+    let mut script = Vec::new();
+    clap_complete::generate(shell, &mut Cli::command(), "vpd", &mut script);
+    match std::io::stdout().lock().write_all(&script) {
+        // `vpd completions bash | head` is no error.
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(ExitCode::SUCCESS),
+    }
+}
+
+/// The error and its causes, joined by ": ", each said once: the library errors name their file
+/// and include their source (`"{path}: {source}"`), which anyhow's chain would repeat.
+fn message(e: &anyhow::Error) -> String {
+    let mut s = String::new();
+    for cause in e.chain() {
+        let c = cause.to_string();
+        if s.contains(&c) {
+            continue;
+        }
+        if !s.is_empty() {
+            s.push_str(": ");
+        }
+        s.push_str(&c);
+    }
+    s
 }
 
 fn init_logging(verbose: u8, quiet: bool) {

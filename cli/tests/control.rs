@@ -151,8 +151,8 @@ fn bad_input_is_refused_with_a_reason() {
         "--controller",
         "pid",
     ]);
-    assert_eq!(code, 1);
-    assert!(err.contains("pid"), "{err}");
+    assert_eq!(code, 2, "an unknown controller is a usage error");
+    assert!(err.contains("pid") && err.contains("vpc-sqp"), "{err}");
     let (code, _, _) = vpd(&["control", "solve", "--state", "1,0", "--speed", "20"]);
     assert_eq!(code, 2, "neither --lateral nor --longitudinal is a usage error");
     let (code, _, err) = vpd(&[

@@ -236,7 +236,7 @@ fn writeback_anchors_and_errors() {
         "--store",
         s(&db),
     ]);
-    let t = ok(&["label", "writeback", s(&db), s(&log), "-o", s(&out)]);
+    let t = ok(&["label", "writeback", s(&db), s(&log), "-o", s(&out), "--force"]);
     assert!(t.contains("12 labelled frames"), "{t}");
     let db2 = d.path().join("again.db");
     let t = ok(&["label", "import", s(&out), "--store", s(&db2), "--from", "labels"]);

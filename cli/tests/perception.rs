@@ -575,8 +575,9 @@ fn missing_camera_topic_or_model_file_are_clear_errors() {
         err.contains("nocam.mcap") && err.contains("/camera/front"),
         "{err}"
     );
+    let small = small_log(dir.path());
     let o = infer(
-        &small_log(dir.path()),
+        &small,
         &dir.path().join("o.mcap"),
         &dir.path().join("none.onnx"),
         &[],
@@ -587,7 +588,7 @@ fn missing_camera_topic_or_model_file_are_clear_errors() {
     // Not an ONNX file at all.
     let junk = dir.path().join("junk.onnx");
     std::fs::write(&junk, b"not a model").unwrap();
-    let o = infer(&small_log(dir.path()), &dir.path().join("o.mcap"), &junk, &[]);
+    let o = infer(&small, &dir.path().join("o.mcap"), &junk, &[]);
     assert_eq!(o.status.code(), Some(1));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(

@@ -316,6 +316,40 @@ fn sweep_resumes_and_report_writes_tables_and_figures() {
 }
 
 #[test]
+fn sweep_runs_a_cell_again_when_its_settings_changed() {
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = dir.path().join("sweep");
+    let run = |distance: &str| {
+        ok(vpd()
+            .args(["-q", "sweep", "--controllers", "cilqr", "--tracks", "track-a"])
+            .args(["--speeds", "76", "--latency", "fixed:0", "-j", "1"])
+            .args(["--distance", distance, "-o"])
+            .arg(&sweep)
+            .output()
+            .unwrap())
+    };
+    let cell = sweep
+        .join("controller=cilqr/track=track-a/speed=76/latency=fixed-0/perception=oracle/part-0.parquet");
+    let first = run("40");
+    assert!(String::from_utf8_lossy(&first.stderr).contains("1 cells, 0 already finished, 1 run"));
+    let rows = read_metrics(&cell).unwrap().rows.len();
+    let same = run("40");
+    assert!(String::from_utf8_lossy(&same.stderr).contains("1 cells, 1 already finished, 0 run"));
+    let changed = run("60");
+    let err = String::from_utf8_lossy(&changed.stderr);
+    assert!(
+        err.contains("max_distance_m 40 -> 60") && err.contains("running it again"),
+        "the changed setting is named: {err}"
+    );
+    assert!(err.contains("1 cells, 0 already finished, 1 run"), "{err}");
+    let m = read_metrics(&cell).unwrap();
+    assert!(m.rows.len() > rows, "{} rows, {rows} before", m.rows.len());
+    let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
+    assert_eq!(cfg["max_distance_m"], 60.0);
+    assert_eq!(outcome(&cell).end, EndReason::DistanceLimit);
+}
+
+#[test]
 fn bad_flags_are_named() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("x.parquet");
@@ -323,7 +357,16 @@ fn bad_flags_are_named() {
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("expected measured, paper or fixed:MS"));
     let o = closed(&out, "nope", &[]);
-    assert!(String::from_utf8_lossy(&o.stderr).contains("unknown controller"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(
+        o.status.code(),
+        Some(2),
+        "an unknown controller is a usage error: {err}"
+    );
+    assert!(
+        err.contains("'nope'") && err.contains("vpc-cilqr, cilqr, vpc-sqp, sqp, stanley"),
+        "the valid values are listed: {err}"
+    );
     let o = vpd()
         .args([
             "-q",

@@ -41,9 +41,10 @@ fn synth_is_deterministic() {
     let y = std::fs::read(b.path().join("out.mcap")).unwrap();
     assert!(x.len() > 10_000);
     assert!(x == y, "two runs of the same command differ");
-    // Another seed, another log.
-    let mut other = args;
+    // Another seed, another log (over the first: --force).
+    let mut other = args.to_vec();
     other[9] = "8";
+    other.push("--force");
     let o = vpd(a.path(), &other);
     assert!(o.status.success());
     assert_ne!(std::fs::read(a.path().join("out.mcap")).unwrap(), x);

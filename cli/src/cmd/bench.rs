@@ -38,7 +38,12 @@ pub struct ControlArgs {
 #[derive(ClapArgs)]
 pub struct ReplayBenchArgs {
     /// Controllers, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "vpc-cilqr,cilqr,stanley")]
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "vpc-cilqr,cilqr,stanley",
+        value_parser = crate::cmd::replay::controller_names()
+    )]
     pub controllers: Vec<String>,
     #[arg(long, default_value = "track-a")]
     pub track: String,

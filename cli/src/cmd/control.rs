@@ -47,8 +47,9 @@ pub struct SolveArgs {
     /// Lead acceleration, m/s² (the paper assumes 0).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub lead_accel: f64,
-    /// cilqr, sqp, vpc-cilqr or vpc-sqp (VPC changes only the lateral command, from --curvature).
-    #[arg(long, default_value = "cilqr")]
+    /// The solver; VPC changes only the lateral command, from --curvature (`vpd replay`'s stanley
+    /// is a feedback law and solves no problem).
+    #[arg(long, default_value = "cilqr", value_parser = ["cilqr", "sqp", "vpc-cilqr", "vpc-sqp"])]
     pub controller: String,
     /// Curvature at the car and 10 m ahead, 1/m, for the VPC correction.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
@@ -96,8 +97,7 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         "vpc-cilqr" => (false, true),
         "sqp" => (true, false),
         "vpc-sqp" => (true, true),
-        "stanley" => bail!("stanley is a feedback law and solves no problem: use --controller cilqr, sqp, vpc-cilqr or vpc-sqp"),
-        other => bail!("unknown controller {other:?}: expected cilqr, sqp, vpc-cilqr or vpc-sqp"),
+        other => unreachable!("clap admits no controller {other:?}"),
     };
     let out = if a.lateral {
         let speed = finite("--speed", a.speed.context("--lateral needs --speed (m/s)")?)?;

@@ -21,7 +21,7 @@ pub struct ExportArgs {
     /// Logs with /camera/front, /ground_truth/state, /ground_truth/lane_mask (and /ground_truth/boxes).
     #[arg(required = true)]
     pub logs: Vec<PathBuf>,
-    /// The output folder (built beside it and renamed when complete).
+    /// The output folder (built beside it and renamed when complete; it may not hold a LOG).
     #[arg(long)]
     pub out: PathBuf,
     /// A track whose frames all go to the test split (repeatable). Default: whole tracks holding
@@ -49,6 +49,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
 }
 
 fn export(a: ExportArgs) -> anyhow::Result<ExitCode> {
+    let inputs: Vec<&std::path::Path> = a.logs.iter().map(PathBuf::as_path).collect();
+    crate::outputs::folder(&a.out, &inputs, a.force, crate::outputs::Folder::Replaced)?;
     let total = vpd_dataset::count_frames(&a.logs)?;
     let bar = crate::progress::bar(total, "frames");
     let opts = vpd_dataset::ExportOptions {

@@ -1,4 +1,3 @@
-use anyhow::Context;
 use clap::Args as ClapArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -10,9 +9,12 @@ use vpd_perception::pipeline::{infer_log, InferOptions};
 pub struct Args {
     /// Input MCAP log (with /camera/front; calibration and /tf for the lane geometry).
     pub input: PathBuf,
-    /// Output MCAP file (written beside, renamed when complete).
+    /// Output MCAP file (written beside, renamed when complete; never the input or the model).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Overwrite an existing output (-o, and the files in --dump-raw).
+    #[arg(long)]
+    pub force: bool,
     /// ONNX model following DESIGN.md's contract [default: $VPD_MODEL, else the shipped models/mtunet-compact.onnx, found in
     /// $VPD_ROOT, the working tree or beside the binary].
     #[arg(long)]
@@ -32,9 +34,11 @@ pub struct Args {
     /// Frames decoded and post-processed together (rayon).
     #[arg(long, default_value_t = 64)]
     pub window: usize,
-    /// Write the model input and raw outputs of the first --dump-frames frames as .npy here.
+    /// Write the model input and raw outputs of the first --dump-frames frames as .npy into this
+    /// folder (one that is not empty needs --force).
     #[arg(long)]
     pub dump_raw: Option<PathBuf>,
+    /// Frames written by --dump-raw.
     #[arg(long, default_value_t = 20)]
     pub dump_frames: usize,
     /// The offset and heading written as LaneEstimate.offset_m / heading_rad (what the controllers
@@ -52,6 +56,11 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let model = crate::paths::model(a.model.as_deref())?;
+    let inputs = [a.input.as_path(), model.as_path()];
+    crate::outputs::file(&a.output, &inputs, a.force)?;
+    if let Some(d) = &a.dump_raw {
+        crate::outputs::folder(d, &inputs, a.force, crate::outputs::Folder::FilledUnlessEmpty)?;
+    }
     let mut opts = InferOptions::new(&model);
     opts.batch = a.batch.max(1);
     opts.window = a.window.max(opts.batch);
@@ -59,9 +68,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     opts.sessions = a.sessions;
     opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
     opts.estimator = a.lane_estimator;
-    let total = vpd_log::LogReader::open(&a.input)
-        .and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))
-        .with_context(|| format!("reading {}", a.input.display()))?;
+    // vpd_log's errors name the file.
+    let total = vpd_log::LogReader::open(&a.input).and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))?;
     let pb = crate::progress::bar(total, "infer");
     let report = infer_log(&a.input, &a.output, &opts, &mut |n| pb.inc(n as u64))?;
     pb.finish_and_clear();

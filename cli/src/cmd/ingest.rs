@@ -47,12 +47,21 @@ pub struct Args {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Output MCAP file.
+    /// Output MCAP file (never one of the inputs).
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Overwrite an existing output.
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let inputs: Vec<&std::path::Path> = [&a.images, &a.index, &a.radar, &a.calib, &a.ros2]
+        .into_iter()
+        .flatten()
+        .map(PathBuf::as_path)
+        .collect();
+    crate::outputs::file(&a.output, &inputs, a.force)?;
     let pb = crate::progress::bar(0, "ingest");
     let progress = |done: u64, total: u64| {
         pb.set_length(total);

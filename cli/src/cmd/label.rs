@@ -52,7 +52,8 @@ pub enum Cmd {
         /// (Annotations/, JPEGImages/) or cvat (annotations.xml, images/).
         #[arg(long, value_name = "coco|yolo|voc|cvat")]
         format: String,
-        /// Output folder, created (built beside it and renamed into place).
+        /// Output folder, created (built beside it and renamed into place; it may not hold the
+        /// store or a log of its frames).
         #[arg(long)]
         out: PathBuf,
         /// Which boxes: reviewed (the labels), active, ground-truth, model or person.
@@ -88,11 +89,15 @@ pub enum Cmd {
         store: PathBuf,
         /// The log the frames came from.
         log: PathBuf,
-        /// The new log (never the input).
+        /// The new log (never the input log or the store).
         #[arg(short, long)]
         output: PathBuf,
+        /// Camera topic the boxes belong to.
         #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
         camera: String,
+        /// Overwrite an existing output.
+        #[arg(long)]
+        force: bool,
     },
     /// Anchor boxes by k-means with 1 - IoU distance on box sizes.
     Anchors {
@@ -136,12 +141,18 @@ pub enum Cmd {
     Demo {
         /// The log to write.
         output: PathBuf,
+        /// Frames to write.
         #[arg(long, default_value_t = 8)]
         frames: u32,
+        /// Seed of the scenes and the model's boxes.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// JPEG frames instead of PNG.
         #[arg(long)]
         jpeg: bool,
+        /// Overwrite an existing output.
+        #[arg(long)]
+        force: bool,
     },
 }
 
@@ -170,6 +181,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         } => {
             let f = ImportFrom::parse(&from)
                 .with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
+            crate::outputs::not_an_input(&store, &[&log])?;
             let mut s = Store::open(&store, true)?;
             let r = vpd_label::import_log(&mut s, &log, f, &camera)?;
             if !r.topic_present {
@@ -224,6 +236,12 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             force,
         } => {
             let s = Store::open(&store, false)?;
+            let logs: std::collections::BTreeSet<PathBuf> =
+                s.images()?.into_iter().map(|i| PathBuf::from(i.log)).collect();
+            let inputs: Vec<&std::path::Path> = std::iter::once(store.as_path())
+                .chain(logs.iter().map(PathBuf::as_path))
+                .collect();
+            crate::outputs::folder(&out, &inputs, force, crate::outputs::Folder::ReplacedUnlessEmpty)?;
             let set = box_set("--boxes", &boxes)?;
             let pred = predictions
                 .as_deref()
@@ -252,6 +270,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         } => {
             let src = Source::parse(&source)
                 .with_context(|| format!("--source {source:?}: expected person, model or ground-truth"))?;
+            crate::outputs::not_an_input(&store, &[&dir])?;
             let mut s = Store::open(&store, true)?;
             let r = vpd_label::import_annotations(&mut s, format(&f)?, &dir, src)?;
             if json {
@@ -278,7 +297,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             log,
             output,
             camera,
+            force,
         } => {
+            crate::outputs::file(&output, &[&log, &store], force)?;
             let s = Store::open(&store, false)?;
             let r = writeback::writeback(&s, &log, &output, &camera)?;
             println!(
@@ -366,7 +387,9 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             frames,
             seed,
             jpeg,
+            force,
         } => {
+            crate::outputs::file(&output, &[], force)?;
             vpd_label::write_demo_log(
                 &output,
                 &vpd_label::DemoOptions {

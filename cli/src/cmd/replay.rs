@@ -1,12 +1,13 @@
 use anyhow::Context;
 use clap::Args as ClapArgs;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use vpd_replay::compare::{compare, Tolerances};
 use vpd_replay::{LatencyProfile, Mode, RunConfig};
 
 /// Settings of a closed-loop run, shared by `vpd replay --mode closed` and `vpd sweep`.
 #[derive(ClapArgs, Clone)]
+#[command(next_help_heading = "Run settings")]
 pub struct ClosedArgs {
     /// free (lane keeping) or car-following (the paper's Fig. 14: from 1075 m on track-b behind a
     /// lead car at 63-64 km/h).
@@ -40,16 +41,16 @@ pub struct ClosedArgs {
     /// Oracle noise: standard deviation of the curvatures, 1/m.
     #[arg(long, default_value_t = 0.0005)]
     pub noise_curvature: f64,
-    /// Steering rate limit of the actuator, rad/s (default: TORCS car1-trb1's max steer speed,
-    /// 360 deg/s).
-    #[arg(long, default_value_t = vpd_sim::plant::TORCS_MAX_STEER_RATE_RADPS)]
+    /// Steering rate limit of the actuator, rad/s [default: 2 pi = 6.2832, TORCS car1-trb1's max
+    /// steer speed of 360 deg/s].
+    #[arg(long, default_value_t = vpd_sim::plant::TORCS_MAX_STEER_RATE_RADPS, hide_default_value = true)]
     pub steer_rate: f64,
     /// Steering actuator delay, ms (default vpd-sim's 6.66 ms, the paper's T_act).
     #[arg(long)]
     pub steer_delay: Option<f64>,
-    /// Wheel angle at a full steering command, rad (default: TORCS car1-trb1's steer lock, 21 deg;
-    /// pi/6 = 0.5236 turns the wheels by eq. 22's delta* exactly).
-    #[arg(long, default_value_t = vpd_sim::plant::TORCS_STEER_LOCK_RAD)]
+    /// Wheel angle at a full steering command, rad [default: 0.3665, TORCS car1-trb1's steer lock
+    /// of 21 deg]; pi/6 = 0.5236 turns the wheels by eq. 22's delta* exactly.
+    #[arg(long, default_value_t = vpd_sim::plant::TORCS_STEER_LOCK_RAD, hide_default_value = true)]
     pub steer_lock: f64,
     /// Where the latency's delays sit: physical (a frame's estimate waits for perception and the
     /// lane fit, a command for its solve), chain (the whole chain delays the command, the
@@ -121,16 +122,24 @@ impl ClosedArgs {
 pub struct Args {
     /// The log to replay (open loop).
     pub log: Option<PathBuf>,
+    /// Output metrics file (Parquet; never the log or the --against reference).
+    #[arg(short, long, value_name = "FILE")]
+    pub output: PathBuf,
+    /// Overwrite an existing output (-o, --record).
+    #[arg(long)]
+    pub force: bool,
     /// open: the recorded stream drives the controllers; closed: the synthetic world does.
     #[arg(long, default_value = "open", value_parser = ["open", "closed"])]
     pub mode: String,
-    /// vpc-cilqr, cilqr, vpc-sqp, sqp or stanley.
-    #[arg(long, default_value = "vpc-cilqr")]
+    /// The controllers: vpc-cilqr and cilqr steer by the lateral CILQR with and without VPC,
+    /// vpc-sqp and sqp by the SQP baselines, stanley by the Stanley law; the SQP pairs follow a
+    /// lead car by the longitudinal SQP, the others by the longitudinal CILQR.
+    #[arg(long, default_value = "vpc-cilqr", value_parser = controller_names())]
     pub controller: String,
     /// Track (closed loop): track-a, track-b, torcs:PATH or random:SEED.
     #[arg(long, default_value = "track-a")]
     pub track: String,
-    /// Cruise speed, km/h (open loop: default the log's first ego speed).
+    /// Cruise speed, km/h (open loop: default the log's first ego speed; closed loop: 76).
     #[arg(long)]
     pub speed: Option<f64>,
     /// Perception (closed loop): model (render, MTUNet, lane fit) or oracle (ground truth plus
@@ -140,13 +149,12 @@ pub struct Args {
     /// Delay from camera frame to actuator: measured, paper (Table IX) or fixed:MS.
     #[arg(long, default_value = "paper")]
     pub latency: String,
-    #[command(flatten)]
-    pub closed: ClosedArgs,
-    /// Write the run as MCAP (camera, perception, commands, ground truth, radar) for Foxglove.
-    #[arg(long)]
+    /// Also write the run as MCAP (camera, perception, commands, ground truth, radar) for
+    /// Foxglove (closed loop).
+    #[arg(long, value_name = "FILE")]
     pub record: Option<PathBuf>,
     /// Compare with a reference run frame by frame; exit 3 when a column drifts.
-    #[arg(long)]
+    #[arg(long, value_name = "FILE")]
     pub against: Option<PathBuf>,
     /// Tolerance of one column for --against, COLUMN=ABS (repeatable).
     #[arg(long = "tol", value_name = "COLUMN=ABS")]
@@ -157,9 +165,36 @@ pub struct Args {
     /// Print the run's summary as JSON.
     #[arg(long)]
     pub json: bool,
-    /// Output metrics file (Parquet).
-    #[arg(short, long)]
-    pub output: PathBuf,
+    // Last: clap's help headings carry on past a flattened struct's.
+    #[command(flatten)]
+    pub closed: ClosedArgs,
+}
+
+/// `--controller`'s values: the names `vpd_control::controller::controller_by_name` knows.
+pub fn controller_names() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(vpd_control::controller::CONTROLLER_NAMES)
+}
+
+/// The files closed-loop runs read: the model (when given, or when the perception is the model),
+/// TORCS tracks.
+pub fn run_inputs<'a>(
+    closed: &ClosedArgs,
+    tracks: impl IntoIterator<Item = &'a String>,
+    model_perception: bool,
+) -> Vec<PathBuf> {
+    let mut v = Vec::new();
+    match &closed.model {
+        Some(m) => v.push(m.clone()),
+        None if model_perception => v.extend(crate::paths::model(None).ok()),
+        None => {}
+    }
+    v.extend(
+        tracks
+            .into_iter()
+            .filter_map(|t| crate::outputs::track_file(t))
+            .map(Path::to_path_buf),
+    );
+    v
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
@@ -171,13 +206,26 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     for t in &a.tolerances {
         tol.set(t).map_err(anyhow::Error::msg)?;
     }
-    let pb = crate::progress::bar(1000, "replay");
-    let summary = if a.mode == "open" {
+    let mut inputs = a.against.clone().into_iter().collect::<Vec<_>>();
+    if a.mode == "open" {
         let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
         anyhow::ensure!(
             a.record.is_none(),
             "--record is for closed loop (an open-loop run replays a log that exists)"
         );
+        inputs.push(log.clone());
+    } else {
+        inputs.extend(run_inputs(&a.closed, [&a.track], a.perception == "model"));
+    }
+    let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
+    crate::outputs::file(&a.output, &inputs, a.force)?;
+    if let Some(r) = &a.record {
+        crate::outputs::file(r, &inputs, a.force)?;
+        crate::outputs::distinct(&[&a.output, r])?;
+    }
+    let pb = crate::progress::bar(1000, "replay");
+    let summary = if a.mode == "open" {
+        let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
         let cfg = RunConfig {
             mode: Mode::Open,
             controller: a.controller.clone(),

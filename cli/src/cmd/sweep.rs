@@ -2,17 +2,26 @@ use crate::cmd::replay::ClosedArgs;
 use clap::Args as ClapArgs;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use vpd_replay::sweep::{run_cells, Grid};
+use vpd_replay::sweep::{plan, run_cells, CellState, Grid};
 use vpd_replay::LatencyProfile;
 
 /// Run a grid of closed-loop runs (controllers x tracks x speeds x latency profiles x perception)
 /// in parallel into Hive-partitioned Parquet that Polars reads as one table
-/// (OUT/controller=…/track=…/speed=…/latency=…/perception=…/part-0.parquet). Finished cells are
-/// not run again.
+/// (OUT/controller=…/track=…/speed=…/latency=…/perception=…/part-0.parquet). A finished cell is
+/// not run again while the configuration recorded in its file is the cell's; a cell whose settings
+/// changed runs again, and the sweep says which setting differed.
 #[derive(ClapArgs)]
 pub struct Args {
-    /// Controllers, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "vpc-cilqr,cilqr,vpc-sqp,sqp")]
+    /// Output folder: created, or continued (cells finished with the same settings are kept).
+    #[arg(short, long, value_name = "DIR")]
+    pub output: PathBuf,
+    /// Controllers, comma separated (see `vpd replay --help`).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "vpc-cilqr,cilqr,vpc-sqp,sqp",
+        value_parser = crate::cmd::replay::controller_names()
+    )]
     pub controllers: Vec<String>,
     /// Tracks, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "track-a")]
@@ -23,17 +32,15 @@ pub struct Args {
     /// Latency profiles, comma separated (measured, paper, fixed:MS).
     #[arg(long, value_delimiter = ',', default_value = "paper")]
     pub latency: Vec<String>,
-    /// Perception sources, comma separated (oracle, model).
-    #[arg(long, value_delimiter = ',', default_value = "oracle")]
+    /// Perception sources, comma separated.
+    #[arg(long, value_delimiter = ',', default_value = "oracle", value_parser = ["oracle", "model"])]
     pub perception: Vec<String>,
-    #[command(flatten)]
-    pub closed: ClosedArgs,
     /// Cells run at once (default: the cores).
     #[arg(short = 'j', long)]
     pub jobs: Option<usize>,
-    /// Output folder.
-    #[arg(short, long)]
-    pub output: PathBuf,
+    // Last: clap's help headings carry on past a flattened struct's.
+    #[command(flatten)]
+    pub closed: ClosedArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
@@ -50,15 +57,32 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         perceptions: a.perception.clone(),
         base: a.closed.base_config(),
     };
+    let inputs =
+        crate::cmd::replay::run_inputs(&a.closed, &a.tracks, a.perception.iter().any(|p| p == "model"));
+    let inputs: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
+    crate::outputs::folder(&a.output, &inputs, false, crate::outputs::Folder::Added)?;
     std::fs::create_dir_all(&a.output).map_err(|e| anyhow::anyhow!("{}: {e}", a.output.display()))?;
     let cells = grid.cells(&a.output)?;
+    let states = plan(&cells);
     let jobs = a
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     let pb = crate::progress::bar(cells.len() as u64, "sweep");
-    pb.set_position(cells.iter().filter(|c| c.path.exists()).count() as u64);
+    pb.set_position(states.iter().filter(|s| !s.runs()).count() as u64);
+    for (cell, state) in cells.iter().zip(&states) {
+        if let CellState::Changed(d) = state {
+            pb.suspend(|| {
+                eprintln!(
+                    "{}: changed ({}): running it again",
+                    cell.path.display(),
+                    d.join(", ")
+                )
+            });
+        }
+    }
     let s = run_cells(
         &cells,
+        &states,
         jobs,
         |cell| {
             let model = crate::cmd::replay::model_perception(&cell.config)
@@ -75,11 +99,15 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     )?;
     pb.finish_and_clear();
     eprintln!(
-        "sweep: {} cells, {} already finished, {} run, {} failed: {}",
+        "sweep: {} cells, {} already finished, {} run, {} failed{}: {}",
         s.cells,
         s.skipped,
         s.ran.len(),
         s.failed.len(),
+        match s.changed.len() {
+            0 => String::new(),
+            n => format!(" ({n} of them run again for changed settings)"),
+        },
         a.output.display()
     );
     for (p, e) in &s.failed {

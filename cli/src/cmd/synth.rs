@@ -61,6 +61,9 @@ pub struct Args {
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
+    /// Overwrite an existing output.
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
@@ -83,6 +86,8 @@ pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
+    let inputs: Vec<&std::path::Path> = crate::outputs::track_file(&a.track).into_iter().collect();
+    crate::outputs::file(&a.output, &inputs, a.force)?;
     let track = Track::parse_with(&a.track, a.length, a.max_curvature)?;
     let (w, h) = parse_size(&a.size)?;
     let mut cfg = SynthConfig::new(Arc::new(track));

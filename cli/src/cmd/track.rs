@@ -37,6 +37,9 @@ pub struct ShowArgs {
     /// Size of the PNG, pixels.
     #[arg(long, default_value_t = 1024)]
     pub size: u32,
+    /// Overwrite an existing --png file.
+    #[arg(long)]
+    pub force: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
@@ -46,6 +49,10 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
 }
 
 fn show(a: ShowArgs) -> anyhow::Result<ExitCode> {
+    if let Some(p) = &a.png {
+        let inputs: Vec<&std::path::Path> = crate::outputs::track_file(&a.track).into_iter().collect();
+        crate::outputs::file(p, &inputs, a.force)?;
+    }
     let track = Track::parse_with(&a.track, a.length, a.max_curvature)?;
     let s = track.summary();
     if a.json {

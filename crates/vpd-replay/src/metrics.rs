@@ -386,11 +386,15 @@ pub struct MetricsFile {
     pub metadata: BTreeMap<String, String>,
 }
 
-/// Reads a metrics file written by [`MetricsWriter`].
-pub fn read_metrics(path: impl AsRef<Path>) -> Result<MetricsFile> {
-    let path = path.as_ref().to_path_buf();
-    let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(&path, e))?;
+/// The key-value metadata of a metrics file (its footer alone; no rows are read).
+pub fn read_metadata(path: impl AsRef<Path>) -> Result<BTreeMap<String, String>> {
+    let path = path.as_ref();
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(path, e))?;
+    Ok(key_values(&builder))
+}
+
+fn key_values<T>(builder: &parquet::arrow::arrow_reader::ArrowReaderBuilder<T>) -> BTreeMap<String, String> {
     let mut metadata = BTreeMap::new();
     if let Some(kv) = builder.metadata().file_metadata().key_value_metadata() {
         for e in kv {
@@ -399,6 +403,15 @@ pub fn read_metrics(path: impl AsRef<Path>) -> Result<MetricsFile> {
             }
         }
     }
+    metadata
+}
+
+/// Reads a metrics file written by [`MetricsWriter`].
+pub fn read_metrics(path: impl AsRef<Path>) -> Result<MetricsFile> {
+    let path = path.as_ref().to_path_buf();
+    let file = File::open(&path).map_err(|e| Error::io(&path, e))?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| Error::parquet(&path, e))?;
+    let metadata = key_values(&builder);
     let reader = builder
         .with_batch_size(8192)
         .build()

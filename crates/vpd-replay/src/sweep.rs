@@ -1,13 +1,16 @@
 //! Sweeps: a grid of closed-loop runs (controllers x tracks x speeds x latency profiles x
 //! perception), run in parallel, each written to its own Hive partition
 //! `controller=…/track=…/speed=…/latency=…/perception=…/part-0.parquet`, so Polars, DuckDB and
-//! Spark read the folder as one table. A cell whose file exists is finished (files appear only by
-//! an atomic rename) and is not run again, so an interrupted sweep resumes where it stopped.
+//! Spark read the folder as one table. A cell whose file exists holds a finished run (files appear
+//! only by an atomic rename); it is not run again when the configuration recorded in the file's
+//! metadata (`vpd.config`) is the cell's, so an interrupted sweep resumes where it stopped, and a
+//! cell whose settings changed since (another `--distance`, noise, plant...) runs again.
 //!
 //! Every cell gets the sweep's seed: the controllers then face the same perception noise, which
 //! makes their differences the controllers' own.
 
 use crate::latency::LatencyProfile;
+use crate::metrics::{meta, read_metadata};
 use crate::runs::{fmt_num, sanitize};
 use crate::{Error, Outcome, Result, RunConfig};
 use std::path::{Path, PathBuf};
@@ -80,28 +83,125 @@ impl Grid {
     }
 }
 
+/// Where a cell stands before a sweep.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CellState {
+    /// No file yet.
+    Missing,
+    /// Its file holds a run of the cell's configuration: not run again.
+    Finished,
+    /// Its file holds a run of another configuration, or one whose configuration cannot be read:
+    /// run again. What differs, one entry per setting (`"max_distance_m 800 -> 900"`).
+    Changed(Vec<String>),
+}
+
+impl CellState {
+    /// Whether the cell has to run.
+    pub fn runs(&self) -> bool {
+        !matches!(self, CellState::Finished)
+    }
+}
+
+/// Where `cell` stands: its file's recorded configuration against the cell's.
+pub fn cell_state(cell: &Cell) -> CellState {
+    if !cell.path.exists() {
+        return CellState::Missing;
+    }
+    let recorded = match read_metadata(&cell.path) {
+        Ok(m) => m,
+        Err(e) => return CellState::Changed(vec![format!("its file cannot be read ({e})")]),
+    };
+    let Some(json) = recorded.get(meta::CONFIG) else {
+        return CellState::Changed(vec![format!("no {} in its metadata", meta::CONFIG)]);
+    };
+    match serde_json::from_str::<RunConfig>(json) {
+        Err(e) => CellState::Changed(vec![format!("its {} does not parse ({e})", meta::CONFIG)]),
+        Ok(old) => {
+            let changes = config_changes(&old, &cell.config);
+            if changes.is_empty() {
+                CellState::Finished
+            } else {
+                CellState::Changed(changes)
+            }
+        }
+    }
+}
+
+/// Every cell's state, in order.
+pub fn plan(cells: &[Cell]) -> Vec<CellState> {
+    cells.iter().map(cell_state).collect()
+}
+
+/// The settings in which `new` differs from `old`, as `"name old -> new"`, by name (the JSON keys
+/// of [`RunConfig`], as stored in `vpd.config`).
+pub fn config_changes(old: &RunConfig, new: &RunConfig) -> Vec<String> {
+    let as_map = |c: &RunConfig| match serde_json::to_value(c).expect("config serialises") {
+        serde_json::Value::Object(m) => m,
+        _ => unreachable!("RunConfig serialises to a JSON object"),
+    };
+    let (a, b) = (as_map(old), as_map(new));
+    let null = serde_json::Value::Null;
+    b.iter()
+        .filter(|(k, v)| a.get(*k).unwrap_or(&null) != *v)
+        .map(|(k, v)| format!("{k} {} -> {}", show(a.get(k).unwrap_or(&null)), show(v)))
+        .collect()
+}
+
+fn show(v: &serde_json::Value) -> String {
+    match v {
+        serde_json::Value::Null => "none".into(),
+        serde_json::Value::String(s) => s.clone(),
+        serde_json::Value::Number(n) if n.is_f64() => fmt_num(n.as_f64().expect("an f64")),
+        other => other.to_string(),
+    }
+}
+
 /// What a sweep did.
 #[derive(Debug, Default)]
 pub struct SweepSummary {
     pub cells: usize,
-    /// Already finished before this sweep started.
+    /// Finished before this sweep started, with the configuration they have now.
     pub skipped: usize,
+    /// Cells run again because their file holds another configuration, with what differed.
+    pub changed: Vec<(PathBuf, Vec<String>)>,
     pub ran: Vec<(PathBuf, Outcome)>,
     pub failed: Vec<(PathBuf, String)>,
 }
 
-/// Runs the unfinished cells on `jobs` threads; `run` writes one cell's file, `done` is called
-/// after each (for progress). A failing cell is reported and the others go on.
-pub fn run_cells<R, D>(cells: &[Cell], jobs: usize, run: R, done: D) -> Result<SweepSummary>
+/// Runs the cells that `states` (from [`plan`]) says have to run on `jobs` threads; `run` writes
+/// one cell's file, `done` is called after each (for progress). A failing cell is reported and
+/// the others go on.
+pub fn run_cells<R, D>(
+    cells: &[Cell],
+    states: &[CellState],
+    jobs: usize,
+    run: R,
+    done: D,
+) -> Result<SweepSummary>
 where
     R: Fn(&Cell) -> Result<Outcome> + Sync,
     D: Fn(&Cell, &std::result::Result<Outcome, String>) + Sync,
 {
     use rayon::prelude::*;
-    let todo: Vec<&Cell> = cells.iter().filter(|c| !c.path.exists()).collect();
+    assert_eq!(cells.len(), states.len(), "one state per cell");
+    let todo: Vec<&Cell> = cells
+        .iter()
+        .zip(states)
+        .filter(|(_, s)| s.runs())
+        .map(|(c, _)| c)
+        .collect();
+    let changed = cells
+        .iter()
+        .zip(states)
+        .filter_map(|(c, s)| match s {
+            CellState::Changed(d) => Some((c.path.clone(), d.clone())),
+            _ => None,
+        })
+        .collect();
     let summary = Mutex::new(SweepSummary {
         cells: cells.len(),
         skipped: cells.len() - todo.len(),
+        changed,
         ..Default::default()
     });
     let pool = rayon::ThreadPoolBuilder::new()
@@ -132,6 +232,7 @@ where
 mod tests {
     use super::*;
     use crate::EndReason;
+    use std::collections::BTreeMap;
     use std::sync::atomic::{AtomicUsize, Ordering};
 
     fn grid() -> Grid {
@@ -163,6 +264,14 @@ mod tests {
             .contains("no speeds"));
     }
 
+    /// Writes an empty metrics file recording `config`, as a finished run would.
+    fn finished(path: &Path, config: &RunConfig) {
+        crate::MetricsWriter::create(path, &crate::run_metadata(config, None))
+            .unwrap()
+            .finish(&BTreeMap::new())
+            .unwrap();
+    }
+
     #[test]
     fn finished_cells_are_skipped_and_failures_reported() {
         let dir = tempfile::tempdir().unwrap();
@@ -173,7 +282,7 @@ mod tests {
             if c.config.controller == "sqp" && c.config.speed_kmh > 80.0 {
                 return Err(Error::Config("boom".into()));
             }
-            std::fs::write(&c.path, b"done").unwrap();
+            finished(&c.path, &c.config);
             Ok(Outcome {
                 end: EndReason::Finish,
                 frames: 1,
@@ -182,14 +291,43 @@ mod tests {
                 offset_m: 0.0,
             })
         };
-        let s = run_cells(&cells, 3, run, |_, _| {}).unwrap();
+        let s = run_cells(&cells, &plan(&cells), 3, run, |_, _| {}).unwrap();
         assert_eq!((s.cells, s.skipped, s.ran.len(), s.failed.len()), (16, 0, 12, 4));
         assert_eq!(calls.load(Ordering::Relaxed), 16);
-        let s = run_cells(&cells, 3, run, |_, _| {}).unwrap();
+        let s = run_cells(&cells, &plan(&cells), 3, run, |_, _| {}).unwrap();
         assert_eq!(
             (s.skipped, s.ran.len(), s.failed.len()),
             (12, 0, 4),
             "only the failed cells run again"
         );
+        assert!(s.changed.is_empty());
+    }
+
+    #[test]
+    fn a_cell_of_another_configuration_runs_again() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut g = grid();
+        g.base.max_distance_m = 800.0;
+        let cells = g.cells(dir.path()).unwrap();
+        let c = &cells[0];
+        std::fs::create_dir_all(c.path.parent().unwrap()).unwrap();
+        assert_eq!(cell_state(c), CellState::Missing);
+        finished(&c.path, &c.config);
+        assert_eq!(cell_state(c), CellState::Finished);
+        let mut now = c.clone();
+        now.config.max_distance_m = 900.0;
+        now.config.steer_delay_ms = Some(10.0);
+        assert_eq!(
+            cell_state(&now),
+            CellState::Changed(vec![
+                "max_distance_m 800 -> 900".into(),
+                "steer_delay_ms none -> 10".into()
+            ])
+        );
+        std::fs::write(&c.path, b"not parquet").unwrap();
+        match cell_state(c) {
+            CellState::Changed(d) => assert!(d[0].contains("cannot be read"), "{d:?}"),
+            s => panic!("{s:?}"),
+        }
     }
 }
