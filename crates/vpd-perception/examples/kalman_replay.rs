@@ -30,6 +30,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     "r_heading_lines" => p.r_heading_lines = v,
                     "r_curvature" => p.r_curvature = v,
                     "gate_sigma" => p.gate_sigma = v,
+                    "gain_offset" => p.gain_offset = v,
+                    "gain_heading_pose" => p.gain_heading_pose = v,
+                    "gain_heading_lines" => p.gain_heading_lines = v,
                     _ => return Err(format!("unknown parameter {k}").into()),
                 }
             }

@@ -110,15 +110,18 @@ pub struct KalmanParams {
 
 impl Default for KalmanParams {
     fn default() -> Self {
-        // Measurement noise: the per-frame errors of the shipped model on the held-out tracks
-        // (track-b, random tracks; models/mtunet-compact.md). Process noise: the yaw rate is
-        // measured well, so the heading's is small; the curvature jumps at the start of an arc.
+        // Chosen by a grid search on held-out logs (track-b and random:301-303, `vpd infer` with
+        // the shipped model, crates/vpd-perception/examples/kalman_replay.rs): the model's errors
+        // are biased and correlated from frame to frame, so these are not the per-frame error
+        // spreads (those are in models/mtunet-compact.md) but what filters them best. The yaw rate
+        // is measured well, so the heading's process noise is small; the curvature jumps at the
+        // start of an arc.
         KalmanParams {
-            q_offset: 0.05,
+            q_offset: 0.02,
             q_heading: 0.01,
             q_curvature: 0.01,
             r_offset: 0.10,
-            r_heading_pose: 0.015,
+            r_heading_pose: 0.05,
             r_heading_lines: 0.02,
             r_curvature: 0.004,
             gain_offset: 1.0,
