@@ -52,6 +52,10 @@ pub struct ClosedArgs {
     /// of 21 deg]; pi/6 = 0.5236 turns the wheels by eq. 22's delta* exactly.
     #[arg(long, default_value_t = vpd_sim::plant::TORCS_STEER_LOCK_RAD, hide_default_value = true)]
     pub steer_lock: f64,
+    /// Tyre-road friction coefficient (default: TORCS car1-trb1 on asphalt, its tyres' 1.6 times
+    /// the surface's 1.2).
+    #[arg(long, default_value_t = vpd_sim::plant::TORCS_ASPHALT_MU)]
+    pub tyre_mu: f64,
     /// Where the latency's delays sit: physical (a frame's estimate waits for perception and the
     /// lane fit, a command for its solve), chain (the whole chain delays the command, the
     /// controllers see the latest frame at once) or sync (the world waits: no compute delay).
@@ -109,6 +113,7 @@ impl ClosedArgs {
             steer_rate_radps: Some(self.steer_rate),
             steer_delay_ms: self.steer_delay,
             steer_lock_rad: Some(self.steer_lock),
+            tyre_mu: Some(self.tyre_mu),
             vpc_sign: self.vpc_sign,
             timing: self.timing,
             ..Default::default()

@@ -41,6 +41,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let (mut n, mut acc) = (0.0, [[0.0; 2]; 2]);
+    // Curvature MAE: at the car (8-frame average, the filter's state), 10 m ahead (8-frame
+    // average, this frame's fit).
+    let mut kap = [0.0; 4];
     for path in &logs {
         let r = LogReader::open(path)?;
         let f = ReadFilter::default();
@@ -71,10 +74,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 lateral_speed_mps: e.lateral_speed_mps,
             };
             n += 1.0;
-            for (q, a) in per.iter_mut().zip(acc.iter_mut()) {
+            for (j, (q, a)) in per.iter_mut().zip(acc.iter_mut()).enumerate() {
                 let o = q.update(t, &frame, l.heading_pose_rad, Some(&m));
                 a[0] += (o.offset_m - g.offset_m).abs();
                 a[1] += (o.heading_rad - g.heading_rad).abs();
+                if j == 1 {
+                    kap[0] += (o.curvature_0 - g.curvature_0).abs();
+                    kap[1] += (q.kalman_curvature().unwrap_or(o.curvature_0) - g.curvature_0).abs();
+                    kap[2] += (o.curvature_10 - g.curvature_10).abs();
+                    kap[3] += (l.curvature_10_raw - g.curvature_10).abs();
+                }
             }
         }
     }
@@ -84,6 +93,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         acc[0][1] / n,
         acc[1][0] / n,
         acc[1][1] / n
+    );
+    println!(
+        "curvature MAE: at the car {:.5} (8-frame average) {:.5} (filter); 10 m ahead {:.5} (8-frame average) {:.5} (this frame)",
+        kap[0] / n,
+        kap[1] / n,
+        kap[2] / n,
+        kap[3] / n
     );
     Ok(())
 }

@@ -106,6 +106,11 @@ pub struct KalmanParams {
     pub gate_sigma: f64,
     /// ...unless this many in a row were rejected: then the filter restarts from the frame.
     pub reset_after: u32,
+    /// Innovations smaller than these are never outliers, however sure the filter is: a wrong
+    /// line is a lane width (3.5-4 m) away, while a car sliding on a tight bend moves by tenths
+    /// of a metre between frames, faster than the filter's model expects (offset m, heading rad).
+    pub gate_min_offset_m: f64,
+    pub gate_min_heading_rad: f64,
 }
 
 impl Default for KalmanParams {
@@ -129,6 +134,8 @@ impl Default for KalmanParams {
             gain_heading_lines: 1.0,
             gate_sigma: 4.0,
             reset_after: 10,
+            gate_min_offset_m: 1.5,
+            gate_min_heading_rad: 0.1,
         }
     }
 }
@@ -228,7 +235,12 @@ impl LaneKalman {
         let r = sigma * sigma;
         let s = gain * gain * self.p[(i, i)] + r;
         let innov = z - gain * self.x[i];
-        if innov * innov > self.params.gate_sigma.powi(2) * s {
+        let floor = match i {
+            0 => self.params.gate_min_offset_m,
+            1 => self.params.gate_min_heading_rad,
+            _ => 0.0,
+        };
+        if innov.abs() > floor && innov * innov > self.params.gate_sigma.powi(2) * s {
             self.rejected[slot] += 1;
             if self.rejected[slot] < self.params.reset_after {
                 return false;
@@ -320,6 +332,11 @@ impl Perceiver {
             last: Perceived::default(),
             have_geometry: false,
         }
+    }
+
+    /// The Kalman filter's curvature at the car, once it has started.
+    pub fn kalman_curvature(&self) -> Option<f64> {
+        self.kalman.started().then(|| self.kalman.state()[2])
     }
 
     /// One frame taken at `t_ns` (frames in time order): its lane fit, its pose-head heading and
@@ -506,9 +523,16 @@ mod tests {
             k.step(i * 50_000_000, &ego, &no_lines, 0.4 * 0.02);
         }
         assert!((k.state()[1] - 0.02).abs() < 2e-3, "{:?}", k.state());
-        let json: KalmanParams = serde_json::from_str(r#"{"gain_heading_pose": 0.4, "r_offset": 0.2}"#).unwrap();
-        assert_eq!((json.gain_heading_pose, json.r_offset, json.q_heading), (0.4, 0.2, KalmanParams::default().q_heading));
-        assert!(serde_json::from_str::<KalmanParams>(r#"{"gain": 1}"#).is_err(), "unknown keys are refused");
+        let json: KalmanParams =
+            serde_json::from_str(r#"{"gain_heading_pose": 0.4, "r_offset": 0.2}"#).unwrap();
+        assert_eq!(
+            (json.gain_heading_pose, json.r_offset, json.q_heading),
+            (0.4, 0.2, KalmanParams::default().q_heading)
+        );
+        assert!(
+            serde_json::from_str::<KalmanParams>(r#"{"gain": 1}"#).is_err(),
+            "unknown keys are refused"
+        );
     }
 
     #[test]

@@ -435,14 +435,35 @@ fn read_conventions(session: &Session, path: &Path) -> Result<ModelConventions> 
     }
     if let Some(v) = meta.custom("vpd.lane_estimator") {
         let k: crate::perceiver::KalmanParams = serde_json::from_str(&v).map_err(|e| {
-            bad("vpd.lane_estimator", &v, &format!("JSON of the Kalman estimator's parameters ({e})"))
+            bad(
+                "vpd.lane_estimator",
+                &v,
+                &format!("JSON of the Kalman estimator's parameters ({e})"),
+            )
         })?;
-        let finite = [k.q_offset, k.q_heading, k.q_curvature, k.r_offset, k.r_heading_pose, k.r_heading_lines]
-            .iter()
-            .chain(&[k.r_curvature, k.gain_offset, k.gain_heading_pose, k.gain_heading_lines, k.gate_sigma])
-            .all(|x| x.is_finite() && *x > 0.0);
+        let finite = [
+            k.q_offset,
+            k.q_heading,
+            k.q_curvature,
+            k.r_offset,
+            k.r_heading_pose,
+            k.r_heading_lines,
+        ]
+        .iter()
+        .chain(&[
+            k.r_curvature,
+            k.gain_offset,
+            k.gain_heading_pose,
+            k.gain_heading_lines,
+            k.gate_sigma,
+        ])
+        .all(|x| x.is_finite() && *x > 0.0);
         if !finite {
-            return Err(bad("vpd.lane_estimator", &v, "finite, positive noise levels and gains"));
+            return Err(bad(
+                "vpd.lane_estimator",
+                &v,
+                "finite, positive noise levels and gains",
+            ));
         }
         c.lane_estimator = Some(k);
     }

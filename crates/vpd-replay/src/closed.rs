@@ -138,6 +138,9 @@ pub fn world_for(cfg: &RunConfig) -> Result<World> {
     if let Some(l) = cfg.steer_lock_rad {
         wc.plant.max_steer = l;
     }
+    if let Some(mu) = cfg.tyre_mu {
+        wc.plant.mu = mu;
+    }
     Ok(World::new(sc.track.clone(), &wc))
 }
 
@@ -173,9 +176,11 @@ fn check(cfg: &RunConfig) -> Result<()> {
     if cfg.steer_rate_radps.is_some_and(|r| r.is_nan() || r <= 0.0)
         || cfg.steer_delay_ms.is_some_and(|d| d.is_nan() || d < 0.0)
         || cfg.steer_lock_rad.is_some_and(|l| !(l > 0.0 && l < 1.5))
+        || cfg.tyre_mu.is_some_and(|m| !(m > 0.0 && m <= 5.0))
     {
         return Err(Error::Config(
-            "--steer-rate must be > 0 rad/s, --steer-delay >= 0 ms and --steer-lock in (0, 1.5) rad".into(),
+            "--steer-rate must be > 0 rad/s, --steer-delay >= 0 ms, --steer-lock in (0, 1.5) rad and --tyre-mu in (0, 5]"
+                .into(),
         ));
     }
     if cfg.laps == 0 {

@@ -84,6 +84,8 @@ pub struct RunConfig {
     pub steer_delay_ms: Option<f64>,
     /// VPC's correction sign (eq. 34 as printed, or the curvature change's own sign).
     pub vpc_sign: vpd_control::params::VpcSign,
+    /// Plant override: tyre-road friction coefficient. Default: TORCS car1-trb1 on asphalt.
+    pub tyre_mu: Option<f64>,
     /// Plant override: the wheel angle at a full steering command (TORCS's steer lock), rad.
     /// None: vpd-sim's (pi/6, the normalisation of eq. 22, so the wheels turn by delta*).
     pub steer_lock_rad: Option<f64>,
@@ -124,6 +126,7 @@ impl Default for RunConfig {
             steer_rate_radps: Some(vpd_sim::plant::TORCS_MAX_STEER_RATE_RADPS),
             steer_delay_ms: None,
             steer_lock_rad: Some(vpd_sim::plant::TORCS_STEER_LOCK_RAD),
+            tyre_mu: Some(vpd_sim::plant::TORCS_ASPHALT_MU),
             vpc_sign: Default::default(),
             render: false,
         }

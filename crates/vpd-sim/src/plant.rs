@@ -77,6 +77,10 @@ impl Default for PlantParams {
 /// the wheels turn by 21/30 of delta*. The closed loop's defaults (vpd-replay's RunConfig).
 pub const TORCS_STEER_LOCK_RAD: f64 = 21.0 * std::f64::consts::PI / 180.0;
 pub const TORCS_MAX_STEER_RATE_RADPS: f64 = 2.0 * std::f64::consts::PI;
+/// The grip TORCS gives car1-trb1 on asphalt: its tyres' mu 1.6 times the surface's friction 1.2
+/// (data/tracks/surfaces.xml, "asphalt"; simuv2 wheel.cpp multiplies the two), before TORCS's
+/// load sensitivity, which this plant does not model.
+pub const TORCS_ASPHALT_MU: f64 = 1.6 * 1.2;
 
 const G: f64 = 9.81;
 
