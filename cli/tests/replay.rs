@@ -73,21 +73,21 @@ fn closed_loop_completes_track_a_with_vpc_cilqr_and_oracle() {
 }
 
 #[test]
-fn measured_rates_keep_cilqr_on_track_a_under_the_paper_latency() {
+fn measured_rates_keep_vpc_cilqr_on_track_a_under_the_paper_latency() {
     // With the paper's zero-rate assumption the Table IX delays, when the world does not wait
-    // for them (--timing physical), drive CILQR off Track A; measured offset and heading rates
+    // for them (--timing physical), drive VPC-CILQR off Track A; measured offset and heading rates
     // (v sin(heading), yaw rate - v curvature) keep it on.
     let dir = tempfile::tempdir().unwrap();
     let zero = dir.path().join("zero.parquet");
     let measured = dir.path().join("measured.parquet");
     ok(closed(
         &zero,
-        "cilqr",
+        "vpc-cilqr",
         &["--latency", "paper", "--timing", "physical"],
     ));
     ok(closed(
         &measured,
-        "cilqr",
+        "vpc-cilqr",
         &["--latency", "paper", "--timing", "physical", "--measured-rates"],
     ));
     assert_eq!(outcome(&zero).end, EndReason::Departure, "{:?}", outcome(&zero));
