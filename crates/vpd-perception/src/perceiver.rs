@@ -229,7 +229,8 @@ impl LaneKalman {
     /// Scalar update with the measurement `z = gain x state[i] + noise(sigma)`; `slot` counts the
     /// rejections of that measurement. Returns whether it was used.
     fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
-        if !z.is_finite() || !(gain.abs() > 1e-3) {
+        // A NaN gain fails the comparison too.
+        if !z.is_finite() || gain.is_nan() || gain.abs() <= 1e-3 {
             return false;
         }
         let r = sigma * sigma;
