@@ -229,6 +229,9 @@ fn infer_writes_perception_topics_and_copies_the_input() {
         .find(|m| m.name == "perception")
         .expect("perception metadata");
     assert_eq!(p.metadata["model_sha256"], sha);
+    // No vpd.precision in the file: fp32, in the metadata and the report.
+    assert_eq!(p.metadata["precision"], "fp32");
+    assert_eq!(report["model_precision"], "fp32");
 }
 
 fn image_size(png: &[u8]) -> (u32, u32) {

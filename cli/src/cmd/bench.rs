@@ -14,8 +14,9 @@ pub enum BenchCommand {
     Render(RenderArgs),
     /// Closed-loop replay speed (simulated seconds per wall second) and where the time goes.
     Replay(ReplayBenchArgs),
-    /// Perception FPS end to end (decode + inference + post-processing) at batch 1 and 8, per model,
-    /// beside the paper's Table VI and this machine's fp32 matmul roofline.
+    /// Perception FPS end to end (decode + inference + post-processing) at batch 1 and 8, per model
+    /// (and its int8 sibling STEM.int8.onnx where there is one), beside the paper's Table VI and this
+    /// machine's fp32 and int8 matmul rooflines.
     Perception(PerceptionArgs),
     /// Per-solve p50 and p99 of lateral and longitudinal CILQR, both SQP baselines and VPC, cold and
     /// warm-started, beside the paper's Table IX. p50_us/p99_us are the warm (closed-loop) figures.
@@ -66,7 +67,9 @@ pub struct ReplayBenchArgs {
 #[derive(ClapArgs)]
 pub struct PerceptionArgs {
     /// Models to time as NAME=PATH (repeatable) [default: the shipped model and the full-size
-    /// MTUNet_1x, MTUNet_2x and MTMResUNet graphs in --models-dir].
+    /// MTUNet_1x, MTUNet_2x and MTMResUNet graphs in --models-dir, each followed by its int8
+    /// sibling STEM.int8.onnx (training/quantize.py) where that file exists]. A NAME of the paper's
+    /// Table VI (MTUNet_1x, MTUNet_2x, MTMResUNet, or one of them + "-int8") shows its paper row.
     #[arg(long = "model")]
     pub models: Vec<String>,
     /// Where the full-size graphs (random weights) are kept [default: ~/.cache/vpd/bench-models].
@@ -179,7 +182,9 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
     use vpd_perception::bench;
     let mut models: Vec<(String, std::path::PathBuf, Option<String>)> = Vec::new();
     if a.models.is_empty() {
-        models.push(("shipped".into(), crate::paths::model(None)?, None));
+        let shipped = crate::paths::model(None)?;
+        models.push(("shipped".into(), shipped.clone(), None));
+        push_int8_sibling(&mut models, "shipped", &shipped, None);
         let dir = a.models_dir.clone().unwrap_or_else(|| {
             let cache = std::env::var_os("XDG_CACHE_HOME")
                 .map(std::path::PathBuf::from)
@@ -192,7 +197,8 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
             if !path.exists() && a.export {
                 export_full_size(backbone, &path)?;
             }
-            models.push((paper.to_string(), path, Some(paper.to_string())));
+            models.push((paper.to_string(), path.clone(), Some(paper.to_string())));
+            push_int8_sibling(&mut models, paper, &path, Some(paper.to_string()));
         }
     } else {
         for m in &a.models {
@@ -201,7 +207,7 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
                 .ok_or_else(|| anyhow::anyhow!("--model {m:?}: expected NAME=PATH"))?;
             let paper = bench::PAPER_TABLE_VI
                 .iter()
-                .find(|r| r.0 == name)
+                .find(|r| r.0 == name.trim_end_matches("-int8"))
                 .map(|r| r.0.to_string());
             models.push((name.to_string(), path.into(), paper));
         }
@@ -224,12 +230,13 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     println!(
-        "perception on {} cores: {} session(s) x {} thread(s) (as vpd infer); fp32 matmul {:.1} GFLOP/s (ONNX Runtime, 1024^3, {} threads)",
-        r.cores, r.parallelism.sessions, r.parallelism.threads_per_session, r.matmul_gflops, r.threads
+        "perception on {} cores: {} session(s) x {} thread(s) (as vpd infer); matmul fp32 {:.1} GFLOP/s, int8 {:.1} GOP/s (ONNX Runtime, 1024^3, {} threads)",
+        r.cores, r.parallelism.sessions, r.parallelism.threads_per_session, r.matmul_gflops, r.matmul_int8_gops, r.threads
     );
     println!(
-        "{:<12} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>10} {:>9} {:>10} {:>11}",
+        "{:<17} {:>5} {:>7} {:>8} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10} {:>10} {:>9} {:>10} {:>11}",
         "model",
+        "prec",
         "GMACs",
         "FPS b1",
         "FPS b8",
@@ -246,12 +253,12 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
     for m in &r.models {
         let o = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |v| format!("{v:.p$}"));
         println!(
-            "{:<12} {:>7} {:>8.2} {:>8.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>10.1} {:>10.1} {:>9} {:>10} {:>11}",
-            m.name, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.fps_b1_best, m.fps_b8_best, m.inference_fps_b1, m.inference_fps_b8, m.cpu_ms_b1, m.cpu_ms_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
+            "{:<17} {:>5} {:>7} {:>8.2} {:>8.2} {:>9.2} {:>9.2} {:>9.2} {:>9.2} {:>10.1} {:>10.1} {:>9} {:>10} {:>11}",
+            m.name, m.precision, o(m.macs_g, 2), m.fps_b1, m.fps_b8, m.fps_b1_best, m.fps_b8_best, m.inference_fps_b1, m.inference_fps_b8, m.cpu_ms_b1, m.cpu_ms_b8, o(m.roofline_fps, 1), o(m.paper_fps, 2), o(m.paper_macs_g, 2)
         );
     }
     println!("(paper: RTX 2080 Ti GPU, Det + Seg + Pose; here: this CPU, FPS end to end incl. JPEG decode and post-processing,");
-    println!(" median and best of windows of 8 frames per session; roofline = matmul rate / (2 x MACs))");
+    println!(" median and best of windows of 8 frames per session; roofline = matmul rate of the model's precision / (2 x MACs))");
     println!(
         "lane post-processing alone: {:.3} ms per frame",
         r.lane_postprocess_ms
@@ -266,6 +273,20 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
         println!("skipped: {s}");
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `STEM.int8.onnx` beside `STEM.onnx`, as NAME-int8, when that file exists (training/quantize.py
+/// writes it there).
+fn push_int8_sibling(
+    models: &mut Vec<(String, std::path::PathBuf, Option<String>)>,
+    name: &str,
+    fp32: &std::path::Path,
+    paper: Option<String>,
+) {
+    let sibling = fp32.with_extension("int8.onnx");
+    if sibling != fp32 && sibling.is_file() {
+        models.push((format!("{name}-int8"), sibling, paper));
+    }
 }
 
 fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()> {

@@ -1,6 +1,6 @@
 //! `vpd bench perception`: frames per second end to end (decode + inference + post-processing)
 //! at batch 1 and 8, per model, beside the paper's Table VI and this machine's roofline (its
-//! measured fp32 matrix-multiply rate through the same ONNX Runtime).
+//! measured fp32 and int8 matrix-multiply rates through the same ONNX Runtime, in the same run).
 use crate::camera::Camera;
 use crate::detect::DetectParams;
 use crate::engine::Engine;
@@ -24,6 +24,8 @@ pub struct ModelBench {
     pub name: String,
     pub path: PathBuf,
     pub sha256: String,
+    /// The model's `vpd.precision`: "fp32" or "int8" (training/quantize.py).
+    pub precision: String,
     /// MACs per frame from the model's metadata (`vpd.macs`), when present.
     pub macs_g: Option<f64>,
     /// End to end: decode + inference + post-processing, frames/s (median over windows of 8
@@ -42,7 +44,7 @@ pub struct ModelBench {
     /// Mean per-frame stage times at batch 8, ms.
     pub decode_ms: f64,
     pub postprocess_ms: f64,
-    /// The roofline bound: matmul rate / (2 x MACs).
+    /// The roofline bound: matmul rate of the model's precision / (2 x MACs).
     pub roofline_fps: Option<f64>,
     /// The paper's Table VI for the same architecture (GPU), when it is one of the three.
     pub paper_fps: Option<f64>,
@@ -71,6 +73,8 @@ pub struct BenchReport {
     pub parallelism: Parallelism,
     /// fp32 matrix multiply (1024 x 1024 x 1024) through ONNX Runtime, GFLOP/s.
     pub matmul_gflops: f64,
+    /// int8 matrix multiply (MatMulInteger, uint8 x int8 -> int32, 1024^3), GOP/s.
+    pub matmul_int8_gops: f64,
     pub models: Vec<ModelBench>,
     /// Post-processing alone on rendered ground-truth masks (DBSCAN, BEV, fit), ms per frame.
     pub lane_postprocess_ms: f64,
@@ -149,9 +153,36 @@ pub fn synthetic_frames(n: usize) -> Vec<Vec<u8>> {
         .collect()
 }
 
+/// The size of the roofline's square matrix multiply.
+const MATMUL_N: usize = 1024;
+
 /// fp32 GFLOP/s of a 1024^3 matrix multiply through ONNX Runtime.
 pub fn matmul_gflops(threads: usize) -> Result<f64> {
-    let bytes = include_bytes!("../tests/fixtures/matmul.onnx");
+    let n = MATMUL_N;
+    let a: Vec<f32> = (0..n * n).map(|i| ((i % 97) as f32) * 0.01).collect();
+    matmul_rate(include_bytes!("../tests/fixtures/matmul.onnx"), threads, &a, &a)
+}
+
+/// int8 GOP/s (a multiply-add counted as 2) of a 1024^3 MatMulInteger (uint8 x int8 -> int32)
+/// through ONNX Runtime: the kernel family of a statically quantized model's Conv and MatMul.
+pub fn matmul_int8_gops(threads: usize) -> Result<f64> {
+    let n = MATMUL_N;
+    let a: Vec<u8> = (0..n * n).map(|i| (i % 97) as u8).collect();
+    let b: Vec<i8> = (0..n * n).map(|i| (i % 97) as i8 - 48).collect();
+    matmul_rate(
+        include_bytes!("../tests/fixtures/matmul_int8.onnx"),
+        threads,
+        &a,
+        &b,
+    )
+}
+
+/// Best of 5 runs (after one warm-up) of `c = a @ b`, square `MATMUL_N`, in G(FL)OP/s.
+fn matmul_rate<A, B>(bytes: &[u8], threads: usize, a: &[A], b: &[B]) -> Result<f64>
+where
+    A: ort::value::PrimitiveTensorElementType + Clone + std::fmt::Debug + 'static,
+    B: ort::value::PrimitiveTensorElementType + Clone + std::fmt::Debug + 'static,
+{
     let mut s = open_session(
         bytes,
         &SessionOptions {
@@ -159,13 +190,10 @@ pub fn matmul_gflops(threads: usize) -> Result<f64> {
             optimization: 3,
         },
     )?;
-    let n = 1024usize;
-    let a: Vec<f32> = (0..n * n).map(|i| ((i % 97) as f32) * 0.01).collect();
-    let run = |s: &mut ort::session::Session| -> Result<f64> {
-        let ta = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice()))
-            .map_err(Error::runtime)?;
-        let tb = ort::value::TensorRef::from_array_view(([n as i64, n as i64], a.as_slice()))
-            .map_err(Error::runtime)?;
+    let n = MATMUL_N as i64;
+    let mut run = || -> Result<f64> {
+        let ta = ort::value::TensorRef::from_array_view(([n, n], a)).map_err(Error::runtime)?;
+        let tb = ort::value::TensorRef::from_array_view(([n, n], b)).map_err(Error::runtime)?;
         let t = Instant::now();
         let out = s
             .run(ort::inputs!["a" => ta, "b" => tb])
@@ -174,12 +202,12 @@ pub fn matmul_gflops(threads: usize) -> Result<f64> {
         drop(out);
         Ok(el)
     };
-    run(&mut s)?;
+    run()?;
     let mut best = f64::INFINITY;
     for _ in 0..5 {
-        best = best.min(run(&mut s)?);
+        best = best.min(run()?);
     }
-    Ok(2.0 * (n * n * n) as f64 / best / 1e9)
+    Ok(2.0 * (MATMUL_N as f64).powi(3) / best / 1e9)
 }
 
 struct Measured {
@@ -278,8 +306,9 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
     let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let plan = Parallelism::for_this_machine(opts.threads, 0);
     let threads = plan.sessions * plan.threads_per_session;
-    log("matmul roofline");
+    log("matmul roofline (fp32, int8)");
     let gflops = matmul_gflops(threads)?;
+    let int8_gops = matmul_int8_gops(threads)?;
     let frames = match &opts.log {
         Some(p) => log_frames(p, 64)?,
         None => synthetic_frames(64),
@@ -318,16 +347,7 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
         log(&format!("{name}: batch 1"));
         let m1 = measure_plan(path, plan, &frames, 1, opts.seconds)?;
         log(&format!("{name}: batch 8"));
-        let sha = Model::load(
-            path,
-            &SessionOptions {
-                intra_threads: 1,
-                optimization: 0,
-            },
-        )?
-        .sha256()
-        .to_string();
-        let macs_g = macs_of(path).map(|m| m / 1e9);
+        let (sha, precision, macs_g) = identity(path)?;
         let m8 = measure_plan(path, plan, &frames, 8, opts.seconds)?;
         let row = paper
             .as_deref()
@@ -336,6 +356,7 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
             name: name.clone(),
             path: path.clone(),
             sha256: sha,
+            precision: precision.clone(),
             macs_g,
             fps_b1: m1.fps,
             fps_b8: m8.fps,
@@ -347,7 +368,10 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
             cpu_ms_b8: m8.cpu_ms,
             decode_ms: m8.decode_ms,
             postprocess_ms: m8.post_ms,
-            roofline_fps: macs_g.map(|g| gflops / (2.0 * g)),
+            roofline_fps: macs_g.map(|g| {
+                let rate = if precision == "int8" { int8_gops } else { gflops };
+                rate / (2.0 * g)
+            }),
             paper_fps: row.map(|r| r.3),
             paper_macs_g: row.map(|r| r.2),
             frames: m1.frames + m8.frames,
@@ -402,6 +426,7 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
         threads,
         parallelism: plan,
         matmul_gflops: gflops,
+        matmul_int8_gops: int8_gops,
         models,
         lane_postprocess_ms,
         scaling,
@@ -409,17 +434,21 @@ pub fn run(opts: &BenchOptions, log: &mut dyn FnMut(&str)) -> Result<BenchReport
     })
 }
 
-/// `vpd.macs` from the model's metadata (written by training/export.py).
-fn macs_of(path: &std::path::Path) -> Option<f64> {
+/// The model file's sha256, its precision (`vpd.precision`, default fp32) and its MACs per frame
+/// in G (`vpd.macs`, written by training/export.py and carried over by training/quantize.py).
+fn identity(path: &std::path::Path) -> Result<(String, String, Option<f64>)> {
     let m = Model::load(
         path,
         &SessionOptions {
             intra_threads: 1,
             optimization: 0,
         },
-    )
-    .ok()?;
-    m.metadata("vpd.macs").and_then(|v| v.trim().parse().ok())
+    )?;
+    let macs = m
+        .metadata("vpd.macs")
+        .and_then(|v| v.trim().parse::<f64>().ok())
+        .map(|m| m / 1e9);
+    Ok((m.sha256().to_string(), m.conventions().precision.clone(), macs))
 }
 
 /// CPU time of this process (user + system, all threads), seconds; 0 where /proc is missing.

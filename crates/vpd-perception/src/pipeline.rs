@@ -88,6 +88,8 @@ pub struct InferReport {
     /// Model sessions and intra-op threads each.
     pub parallelism: Parallelism,
     pub model_sha256: String,
+    /// The model's `vpd.precision` ("fp32" unless the file says otherwise).
+    pub model_precision: String,
     /// Where the camera model came from.
     pub camera: String,
     pub output: PathBuf,
@@ -341,6 +343,7 @@ pub fn infer_log(
         .or(model.conventions().lane_estimator)
         .unwrap_or_default();
     let sha = model.sha256().to_string();
+    let precision = model.conventions().precision.clone();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();
     let geom = LaneGeometry::new(&camera, opts.lanes.clone());
     let mut engine = Engine::new(model, geom, opts.detect, opts.batch).with_sessions(extra);
@@ -364,6 +367,7 @@ pub fn infer_log(
     let mut meta = BTreeMap::new();
     meta.insert("model_path".to_string(), opts.model.display().to_string());
     meta.insert("model_sha256".to_string(), sha.clone());
+    meta.insert("precision".to_string(), precision.clone());
     meta.insert("model_conventions".to_string(), conventions);
     meta.insert("camera".to_string(), camera_src.clone());
     meta.insert("input".to_string(), input.display().to_string());
@@ -413,6 +417,7 @@ pub fn infer_log(
             postprocess_ms: 0.0,
             parallelism: plan,
             model_sha256: sha,
+            model_precision: precision,
             camera: camera_src,
             output: output.to_path_buf(),
         },

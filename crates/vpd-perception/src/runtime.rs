@@ -142,6 +142,9 @@ pub struct ModelConventions {
     pub class_names: Vec<String>,
     /// `vpd.lane_estimator`: the Kalman estimator's noise and gains measured for this model.
     pub lane_estimator: Option<crate::perceiver::KalmanParams>,
+    /// `vpd.precision`: the weights' and activations' arithmetic, "fp32" (the default, what
+    /// training/export.py writes) or "int8" (training/quantize.py).
+    pub precision: String,
 }
 
 /// The `heading` output's form.
@@ -189,6 +192,7 @@ impl Default for ModelConventions {
             lane_threshold: 0.0,
             class_names: vec!["car".into()],
             lane_estimator: None,
+            precision: "fp32".into(),
         }
     }
 }
@@ -466,6 +470,13 @@ fn read_conventions(session: &Session, path: &Path) -> Result<ModelConventions> 
             ));
         }
         c.lane_estimator = Some(k);
+    }
+    if let Some(v) = meta.custom("vpd.precision") {
+        let v = v.trim();
+        if v.is_empty() || !v.chars().all(|ch| ch.is_ascii_alphanumeric()) {
+            return Err(bad("vpd.precision", v, "a precision name such as fp32 or int8"));
+        }
+        c.precision = v.to_ascii_lowercase();
     }
     Ok(c)
 }
