@@ -128,6 +128,63 @@ impl Walk {
     }
 }
 
+/// Streams the records inside one Chunk record (`record`: opcode, length and body, at file offset
+/// `pos`), decompressing at most the chunk's declared uncompressed size, which must be under
+/// [`crate::MAX_RECORD_BYTES`]; the chunk CRC is checked. No length read from the chunk can make
+/// it allocate more than that.
+fn chunk_records(
+    path: &Path,
+    pos: usize,
+    record: &[u8],
+    uncompressed_size: u64,
+    mut f: impl FnMut(Record<'_>),
+) -> Result<()> {
+    use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+    if uncompressed_size > crate::MAX_RECORD_BYTES as u64 {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "offset {pos}: Chunk record declares {uncompressed_size} uncompressed bytes, expected at most {} (the limit vpd reads)",
+                crate::MAX_RECORD_BYTES
+            ),
+        ));
+    }
+    let limit = (uncompressed_size as usize).max(record.len());
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(limit),
+    );
+    let mut rest = record;
+    while let Some(ev) = reader.next_event() {
+        let ev =
+            ev.map_err(|e| Error::invalid(path, format!("offset {pos}: inside the Chunk record: {e}")))?;
+        match ev {
+            LinearReadEvent::ReadRequest(need) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            LinearReadEvent::Record { opcode, data } => {
+                let r = mcap::parse_record(opcode, data).map_err(|e| {
+                    Error::invalid(
+                        path,
+                        format!(
+                            "offset {pos}: inside the Chunk record, a {} record (opcode 0x{opcode:02x}) does not parse: {e}",
+                            op_name(opcode)
+                        ),
+                    )
+                })?;
+                f(r);
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Describes the MCAP file at `path`.
 pub fn info(path: &Path) -> Result<McapInfo> {
     let data = std::fs::read(path).map_err(|e| Error::io(path, e))?;
@@ -182,7 +239,7 @@ pub fn info(path: &Path) -> Result<McapInfo> {
             )
         })?;
         match rec {
-            Record::Chunk { header, data: cdata } => {
+            Record::Chunk { header, .. } => {
                 w.info_chunks.count += 1;
                 w.info_chunks.compressed_bytes += header.compressed_size;
                 w.info_chunks.uncompressed_bytes += header.uncompressed_size;
@@ -190,14 +247,10 @@ pub fn info(path: &Path) -> Result<McapInfo> {
                     .compression
                     .entry(header.compression.clone())
                     .or_insert(0) += 1;
-                let reader = mcap::read::ChunkReader::new(header, &cdata)
-                    .map_err(|e| Error::invalid(path, format!("offset {pos}: Chunk record: {e}")))?;
-                for r in reader {
-                    let r = r.map_err(|e| {
-                        Error::invalid(path, format!("offset {pos}: inside the Chunk record: {e}"))
-                    })?;
-                    w.record(r, false);
-                }
+                let record = &data[pos..body_start + rlen as usize];
+                chunk_records(path, pos, record, header.uncompressed_size, |r| {
+                    w.record(r, false)
+                })?;
             }
             Record::DataEnd(_) => in_summary = true,
             Record::Footer(f) => {

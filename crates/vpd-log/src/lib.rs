@@ -23,6 +23,11 @@ pub use writer::{ChannelId, LogWriter, WriteStats, WriterOptions};
 /// The MCAP profile string vpd writes (empty: plain protobuf, no ROS profile).
 pub const PROFILE: &str = "";
 
+/// The largest record, or decompressed chunk, any vpd reader accepts (1 GiB): a length read from
+/// a file is checked against what remains of the file and against this before anything is
+/// allocated. vpd's own chunks are a few MiB.
+pub const MAX_RECORD_BYTES: usize = 1 << 30;
+
 /// The library string in the MCAP header of every file vpd writes.
 pub fn library() -> String {
     format!("vpd {}", env!("CARGO_PKG_VERSION"))

@@ -1,4 +1,4 @@
-use crate::{Error, Result};
+use crate::{Error, Result, MAX_RECORD_BYTES};
 use mcap::sans_io::indexed_reader::{IndexedReadEvent, IndexedReader, IndexedReaderOptions};
 use mcap::{Channel, Summary};
 use memmap2::Mmap;
@@ -118,7 +118,17 @@ impl LogReader {
                 if !complete {
                     tracing::warn!("{}: summary lacks Channel records for indexed messages; falling back to a linear scan", path.display());
                 }
-                complete
+                let bad = s
+                    .chunk_indexes
+                    .iter()
+                    .find_map(|ci| chunk_index_problem(ci, mmap.len() as u64));
+                if let Some(why) = &bad {
+                    tracing::warn!(
+                        "{}: {why}; ignoring the indexes and falling back to a linear scan",
+                        path.display()
+                    );
+                }
+                complete && bad.is_none()
             }
         };
         Ok(LogReader {
@@ -200,7 +210,7 @@ impl LogReader {
     {
         match &self.summary {
             Some(summary) if self.is_indexed() => {
-                let mut opts = IndexedReaderOptions::new();
+                let mut opts = IndexedReaderOptions::new().with_record_length_limit(MAX_RECORD_BYTES);
                 if !filter.topics.is_empty() {
                     opts = opts.include_topics(filter.topics.clone());
                 }
@@ -325,6 +335,48 @@ impl LogReader {
             .map(|idx| mcap::read::metadata(&self.mmap, idx).map_err(|e| Error::mcap(&self.path, e)))
             .collect()
     }
+}
+
+/// Why a chunk index cannot be trusted to size a read of a file of `file_len` bytes (None: it
+/// can): its chunk must lie inside the file, its compressed data inside the chunk, its
+/// uncompressed size under [`MAX_RECORD_BYTES`], and its message indexes inside the file.
+fn chunk_index_problem(ci: &mcap::records::ChunkIndex, file_len: u64) -> Option<String> {
+    let at = ci.chunk_start_offset;
+    let end = at.checked_add(ci.chunk_length);
+    if end.is_none_or(|e| e > file_len) {
+        return Some(format!(
+            "the chunk index for the chunk at offset {at} claims {} bytes, but only {} remain after that offset",
+            ci.chunk_length,
+            file_len.saturating_sub(at)
+        ));
+    }
+    if ci.compressed_size > ci.chunk_length {
+        return Some(format!(
+            "the chunk index for the chunk at offset {at} claims {} compressed bytes, more than the chunk's {} bytes",
+            ci.compressed_size, ci.chunk_length
+        ));
+    }
+    if ci.uncompressed_size > MAX_RECORD_BYTES as u64 {
+        return Some(format!(
+            "the chunk index for the chunk at offset {at} claims {} uncompressed bytes, expected at most {MAX_RECORD_BYTES}",
+            ci.uncompressed_size
+        ));
+    }
+    let mi_end = ci
+        .message_index_offsets
+        .values()
+        .copied()
+        .max()
+        .map(|o| o.checked_add(ci.message_index_length));
+    if let Some(e) = mi_end {
+        if e.is_none_or(|e| e > file_len) {
+            return Some(format!(
+                "the chunk index for the chunk at offset {at} points its message indexes ({} bytes) past the end of the file ({file_len} bytes)",
+                ci.message_index_length
+            ));
+        }
+    }
+    None
 }
 
 /// A message borrowed from the reader's current chunk.

@@ -66,17 +66,23 @@ struct Cursor<'a> {
     buf: &'a [u8],
     pos: usize,
     little: bool,
+    /// Values still allowed in this message: bounds the tree a definition of nested empty
+    /// structs or fixed arrays (which take no bytes) could make.
+    budget: usize,
 }
+
+/// Values one message may decode into beyond one per byte of the message.
+const VALUE_SLACK: usize = 1 << 16;
 
 impl<'a> Cursor<'a> {
     fn align(&mut self, n: usize) {
         // Alignment is relative to the end of the 4-byte encapsulation header.
         let rel = self.pos - 4;
         let pad = (n - rel % n) % n;
-        self.pos += pad;
+        self.pos = self.pos.saturating_add(pad);
     }
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
-        if self.pos + n > self.buf.len() {
+        if n > self.remaining() {
             return Err(format!(
                 "CDR data ends at byte {} but {} more were needed at byte {}",
                 self.buf.len(),
@@ -95,6 +101,20 @@ impl<'a> Cursor<'a> {
             b.reverse();
         }
         Ok(b)
+    }
+    fn remaining(&self) -> usize {
+        self.buf.len().saturating_sub(self.pos)
+    }
+    /// Counts `n` values against the message's budget.
+    fn spend(&mut self, n: usize) -> Result<(), String> {
+        self.budget = self.budget.checked_sub(n).ok_or_else(|| {
+            format!(
+                "the message ({} bytes) decodes into more than {} values: the definition nests too many elements",
+                self.buf.len(),
+                self.buf.len().saturating_add(VALUE_SLACK)
+            )
+        })?;
+        Ok(())
     }
     fn u32(&mut self) -> Result<u32, String> {
         Ok(u32::from_le_bytes(self.read::<4>()?))
@@ -118,6 +138,7 @@ pub fn decode<'a>(defs: &MessageDefs, data: &'a [u8]) -> Result<Value<'a>, Strin
         buf: data,
         pos: 4,
         little,
+        budget: data.len().saturating_add(VALUE_SLACK),
     };
     decode_struct(defs, &defs.root, &mut c, 0)
 }
@@ -135,6 +156,7 @@ fn decode_struct<'a>(
         .types
         .get(ty)
         .ok_or_else(|| format!("no definition for {ty}"))?;
+    c.spend(fields.len().saturating_add(1))?;
     let mut out = Vec::with_capacity(fields.len());
     for f in fields {
         let v = match (&f.arity, &f.ty) {
@@ -150,13 +172,17 @@ fn decode_struct<'a>(
                 ) {
                     Value::Bytes(c.take(n).map_err(|e| format!("field {}: {e}", f.name))?)
                 } else {
-                    // Guard against absurd lengths before allocating.
-                    if n > c.buf.len() {
+                    // Guard against absurd lengths before allocating: every element takes at
+                    // least one byte or one value of the budget.
+                    if n > c.remaining().max(c.budget) {
                         return Err(format!(
-                            "field {}: sequence length {n} exceeds the message size",
-                            f.name
+                            "field {}: sequence length {n} exceeds the {} bytes left in the message (and the {} values it may still decode into)",
+                            f.name,
+                            c.remaining(),
+                            c.budget
                         ));
                     }
+                    c.spend(n).map_err(|e| format!("field {}: {e}", f.name))?;
                     let mut items = Vec::with_capacity(n);
                     for _ in 0..n {
                         items.push(decode_one(defs, t, c, depth)?);
@@ -243,5 +269,26 @@ mod tests {
         // Truncated input is an error, not a panic.
         assert!(decode(&defs, &m[..m.len() - 1]).is_err());
         assert!(decode(&defs, &m[..3]).is_err());
+    }
+
+    #[test]
+    fn lengths_from_the_definition_are_bounded_by_the_message() {
+        // Before: a slice-index panic (pos + n overflowed).
+        let defs = ros2msg::parse("t/msg/T", "uint8[18446744073709551615] data\n").unwrap();
+        let m = [0u8, 1, 0, 0, 1, 2, 3];
+        assert!(decode(&defs, &m).unwrap_err().contains("more were needed"));
+        // Before: 10^6 empty structs from 7 bytes (nested deeper: tens of GB).
+        let defs = ros2msg::parse(
+            "t/msg/T",
+            "t/B[1000] b\n================\nMSG: t/B\nt/C[1000] c\n================\nMSG: t/C\n",
+        )
+        .unwrap();
+        let e = decode(&defs, &m).unwrap_err();
+        assert!(e.contains("values"), "{e}");
+        // A sequence whose length is read from the message, longer than the message.
+        let defs = ros2msg::parse("t/msg/T", "float64[] x\n").unwrap();
+        let mut m = vec![0u8, 1, 0, 0];
+        m.extend(u32::MAX.to_le_bytes());
+        assert!(decode(&defs, &m).is_err());
     }
 }

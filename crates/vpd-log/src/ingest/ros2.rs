@@ -297,10 +297,16 @@ fn raw_to_png(v: &Value, out: &mut Vec<u8>) -> std::result::Result<(), String> {
             ))
         }
     };
+    // Checked: width, height and step come from the message and may be near 2^64.
+    let row = width.checked_mul(channels);
+    let needed = row.and_then(|row| step.checked_mul(height.checked_sub(1)?)?.checked_add(row));
+    let too_big = |n: usize| n > u32::MAX as usize;
     if width == 0
         || height == 0
-        || step < width * channels
-        || data.len() < step * (height - 1) + width * channels
+        || too_big(width)
+        || too_big(height)
+        || row.is_none_or(|row| step < row)
+        || needed.is_none_or(|n| data.len() < n)
     {
         return Err(format!(
             "{width}x{height} {enc} with step {step} needs more than the {} data bytes",

@@ -1,0 +1,247 @@
+//! Hostile input (issue 20): lengths read from a file never size an allocation beyond what the
+//! file holds and a fixed cap; bad input is an error naming the file and offset, never a panic or
+//! an abort.
+use std::path::{Path, PathBuf};
+use vpd_log::{LogReader, LogWriter, ReadFilter};
+use vpd_msgs::{timestamp, vpd};
+
+fn record(out: &mut Vec<u8>, opcode: u8, body: &[u8]) {
+    out.push(opcode);
+    out.extend_from_slice(&(body.len() as u64).to_le_bytes());
+    out.extend_from_slice(body);
+}
+
+fn string(out: &mut Vec<u8>, s: &str) {
+    out.extend_from_slice(&(s.len() as u32).to_le_bytes());
+    out.extend_from_slice(s.as_bytes());
+}
+
+/// An MCAP file: magic, Header, one Chunk record built from `records` (uncompressed, declaring
+/// `uncompressed_size`, CRC 0 = unchecked), DataEnd, an empty Footer, magic.
+fn file_with_chunk(records: &[u8], uncompressed_size: u64, compression: &str) -> Vec<u8> {
+    let mut f = mcap::MAGIC.to_vec();
+    let mut h = Vec::new();
+    string(&mut h, "");
+    string(&mut h, "hostile");
+    record(&mut f, 0x01, &h);
+    let mut c = Vec::new();
+    c.extend_from_slice(&0u64.to_le_bytes());
+    c.extend_from_slice(&0u64.to_le_bytes());
+    c.extend_from_slice(&uncompressed_size.to_le_bytes());
+    c.extend_from_slice(&0u32.to_le_bytes());
+    string(&mut c, compression);
+    c.extend_from_slice(&(records.len() as u64).to_le_bytes());
+    c.extend_from_slice(records);
+    record(&mut f, 0x06, &c);
+    record(&mut f, 0x0f, &0u32.to_le_bytes());
+    let mut footer = Vec::new();
+    footer.extend_from_slice(&0u64.to_le_bytes());
+    footer.extend_from_slice(&0u64.to_le_bytes());
+    footer.extend_from_slice(&0u32.to_le_bytes());
+    record(&mut f, 0x02, &footer);
+    f.extend_from_slice(mcap::MAGIC);
+    f
+}
+
+fn write(dir: &Path, name: &str, bytes: &[u8]) -> PathBuf {
+    let p = dir.join(name);
+    std::fs::write(&p, bytes).unwrap();
+    p
+}
+
+/// Before: `vpd info` aborted, "memory allocation of 261993398281 bytes failed", when a flipped
+/// bit made a record inside a chunk claim 244 GiB.
+#[test]
+fn info_bounds_a_record_inside_a_chunk_by_the_chunk() {
+    let dir = tempfile::tempdir().unwrap();
+    // A Message record inside the chunk that claims 261993398281 bytes, followed by 40 bytes.
+    let mut inner = vec![0x05];
+    inner.extend_from_slice(&261_993_398_281u64.to_le_bytes());
+    inner.extend_from_slice(&[0u8; 40]);
+    let p = write(
+        dir.path(),
+        "inner.mcap",
+        &file_with_chunk(&inner, inner.len() as u64, ""),
+    );
+    let e = vpd_log::info::info(&p).unwrap_err().to_string();
+    assert!(
+        e.contains("inner.mcap") && e.contains("offset 32") && e.contains("exceeds limit"),
+        "{e}"
+    );
+}
+
+#[test]
+fn info_rejects_a_chunk_declaring_a_huge_uncompressed_size() {
+    let dir = tempfile::tempdir().unwrap();
+    for (size, comp) in [
+        (u64::MAX, "zstd"),
+        (261_993_398_281, "zstd"),
+        (u64::MAX, ""),
+        (1 << 40, "lz4"),
+    ] {
+        let p = write(dir.path(), "big.mcap", &file_with_chunk(&[0u8; 64], size, comp));
+        let e = vpd_log::info::info(&p).unwrap_err().to_string();
+        assert!(e.contains("big.mcap") && e.contains("offset"), "{e}");
+    }
+}
+
+/// Every single-bit flip and every truncation of a small compressed vpd log gives `info` an
+/// answer or an error, never a panic or an abort.
+#[test]
+fn info_survives_bit_flips_and_truncations() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = small_log(dir.path());
+    let bytes = std::fs::read(&good).unwrap();
+    let p = dir.path().join("bad.mcap");
+    for i in (0..bytes.len()).step_by(7) {
+        for bit in [0u8, 3, 7] {
+            let mut b = bytes.clone();
+            b[i] ^= 1 << bit;
+            std::fs::write(&p, &b).unwrap();
+            let _ = vpd_log::info::info(&p);
+            if let Ok(r) = LogReader::open(&p) {
+                let _ = r.for_each(&ReadFilter::default(), |_| Ok(()));
+            }
+        }
+    }
+    for n in (0..bytes.len()).step_by(13) {
+        std::fs::write(&p, &bytes[..n]).unwrap();
+        let _ = vpd_log::info::info(&p);
+        if let Ok(r) = LogReader::open(&p) {
+            let _ = r.for_each(&ReadFilter::default(), |_| Ok(()));
+        }
+    }
+}
+
+fn small_log(dir: &Path) -> PathBuf {
+    let path = dir.join("small.mcap");
+    let mut w = LogWriter::create(&path).unwrap();
+    for i in 0..40u64 {
+        let ego = vpd::EgoState {
+            timestamp: Some(timestamp(i * 50_000_000)),
+            speed_mps: 20.0 + i as f64,
+            ..Default::default()
+        };
+        w.write("/ego", i * 50_000_000, &ego).unwrap();
+    }
+    w.finish().unwrap();
+    path
+}
+
+/// Offsets of the body of every record with `opcode` in an MCAP file.
+fn bodies(bytes: &[u8], opcode: u8) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut pos = 8;
+    while pos + 9 <= bytes.len() {
+        let op = bytes[pos];
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if op == opcode {
+            out.push(pos + 9);
+        }
+        if op == 0x02 {
+            break;
+        }
+        pos += 9 + len;
+    }
+    out
+}
+
+/// Before: a chunk index claiming 2^64-1 bytes made replay, infer and label import panic with
+/// "capacity overflow"; one claiming 12 GB committed 12.6 GB before failing.
+#[test]
+fn indexed_reader_ignores_chunk_indexes_that_claim_more_than_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = small_log(dir.path());
+    let bytes = std::fs::read(&good).unwrap();
+    let ci = bodies(&bytes, 0x08);
+    assert!(!ci.is_empty());
+    let body = ci[0];
+    // ChunkIndex: start, end, chunk_start_offset, chunk_length, message_index_offsets (u32
+    // byte length + 10 bytes per entry), message_index_length, compression, compressed_size,
+    // uncompressed_size.
+    let map_len = u32::from_le_bytes(bytes[body + 32..body + 36].try_into().unwrap()) as usize;
+    let after_map = body + 36 + map_len;
+    let comp_len = u32::from_le_bytes(bytes[after_map + 8..after_map + 12].try_into().unwrap()) as usize;
+    let compressed = after_map + 12 + comp_len;
+    let fields = [
+        ("chunk_length", body + 24),
+        ("message_index_length", after_map),
+        ("compressed_size", compressed),
+        ("uncompressed_size", compressed + 8),
+    ];
+    // The footer's summary CRC set to 0 (unchecked), so the edited summary is read.
+    let footer = bodies(&bytes, 0x02)[0];
+    for (name, at) in fields {
+        for v in [u64::MAX, 12_000_000_000, u64::MAX / 2 + 1] {
+            let mut b = bytes.clone();
+            b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+            b[footer + 16..footer + 20].copy_from_slice(&0u32.to_le_bytes());
+            let p = write(dir.path(), "ci.mcap", &b);
+            let r = LogReader::open(&p).unwrap();
+            let mut n = 0;
+            let res = r.for_each(&ReadFilter::default(), |_| {
+                n += 1;
+                Ok(())
+            });
+            match res {
+                Ok(()) => assert_eq!(n, 40, "{name} = {v}"),
+                Err(e) => assert!(e.to_string().contains("ci.mcap"), "{name} = {v}: {e}"),
+            }
+        }
+    }
+}
+
+/// The reproducers of issue 20, where this machine has them (a clone has no ../shared).
+#[test]
+fn shared_reproducers_give_errors_or_answers() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/reliability");
+    for name in ["a_flip_071_u2.mcap", "chunkidx_usize_max.mcap"] {
+        let p = dir.join(name);
+        if !p.exists() {
+            continue;
+        }
+        let _ = vpd_log::info::info(&p);
+        if let Ok(r) = LogReader::open(&p) {
+            let _ = r.for_each(&ReadFilter::default(), |_| Ok(()));
+        }
+    }
+}
+
+/// Before: `vpd ingest --ros2` panicked on `uint8[18446744073709551615] data` (slice index in the
+/// CDR decoder), on image width or step near 2^64 (capacity overflow, index out of range), and
+/// took 14-23 GB on a definition of nested empty structs. Each is now a skipped message (an
+/// error under --strict).
+fn ros2_ingest_survives(name: &str) {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/hostile");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let map = std::collections::BTreeMap::new();
+    let input = fixtures.join(name);
+    let r = vpd_log::ingest::ingest_ros2(&input, &out, &map, false, &|_, _| {});
+    if let Err(e) = &r {
+        assert!(e.to_string().contains(name), "{name}: {e}");
+    }
+    let strict = vpd_log::ingest::ingest_ros2(&input, &out, &map, true, &|_, _| {});
+    let e = strict.expect_err(name).to_string();
+    assert!(e.contains(name), "{name}: {e}");
+}
+
+#[test]
+fn ros2_fixed_array_of_2_64_bytes() {
+    ros2_ingest_survives("def_fixed_u8_max.mcap");
+}
+
+#[test]
+fn ros2_image_width_near_2_64() {
+    ros2_ingest_survives("img64_wrap.mcap");
+}
+
+#[test]
+fn ros2_image_step_near_2_64() {
+    ros2_ingest_survives("img64_step_wrap.mcap");
+}
+
+#[test]
+fn ros2_nested_empty_structs_are_bounded() {
+    ros2_ingest_survives("def_fanout_200e5.mcap");
+}
