@@ -217,3 +217,53 @@ fn bench_control_reports_percentiles_beside_the_paper() {
     assert_eq!(v["lateral_cilqr"]["paper_ms"], 0.58);
     assert_eq!(v["longitudinal_sqp"]["paper_ms"], 14.01);
 }
+
+/// Issue 20: each of these `--params` files made `control solve` panic (horizon 0, steer_max < 0,
+/// jerk min > max), allocate 80 GB (horizon 100000) or never return (t_growth 1); a misspelled
+/// key was ignored. Each is now exit 1 naming the file and the parameter.
+#[test]
+fn hostile_params_are_refused_with_their_names() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/hostile_params");
+    for (file, problem, name) in [
+        ("lat_horizon_0.json", "--lateral", "lateral.horizon"),
+        ("lat_horizon_100000.json", "--lateral", "lateral.horizon"),
+        ("lat_steer_max_-1.json", "--lateral", "lateral.steer_max_rad"),
+        ("lon_horizon_0.json", "--longitudinal", "longitudinal.horizon"),
+        (
+            "lon_jerk_min_above_max.json",
+            "--longitudinal",
+            "longitudinal.jerk_min",
+        ),
+        ("tg.json", "--lateral", "lateral.solver.t_growth"),
+        ("misspelled.json", "--lateral", "horizn"),
+    ] {
+        let path = format!("{dir}/{file}");
+        let state = if problem == "--lateral" {
+            "0.5,0,0,0"
+        } else {
+            "30,22,0"
+        };
+        for controller in ["cilqr", "sqp"] {
+            let (code, _, err) = vpd(&[
+                "control",
+                "solve",
+                problem,
+                "--controller",
+                controller,
+                "--state",
+                state,
+                "--speed",
+                "20",
+                "--lead-speed",
+                "18",
+                "--params",
+                &path,
+            ]);
+            assert_eq!(code, 1, "{file} {controller}: {err}");
+            assert!(
+                err.contains(file) && err.contains(name),
+                "{file} {controller}: {err}"
+            );
+        }
+    }
+}

@@ -89,6 +89,14 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         }
         None => ControlParams::default(),
     };
+    if let Err(e) = params.validate() {
+        bail!(
+            "{}: invalid controller parameters: {e}",
+            a.params
+                .as_deref()
+                .map_or("the defaults".into(), |p| p.display().to_string())
+        );
+    }
     for (i, v) in a.state.iter().enumerate() {
         finite(&format!("--state value {}", i + 1), *v)?;
     }

@@ -6,7 +6,7 @@ use std::f64::consts::PI;
 
 /// The vehicle of eq. 19 (section II-B): the paper's values by default.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct VehicleParams {
     /// Mass, kg.
     pub mass_kg: f64,
@@ -57,7 +57,7 @@ pub enum LateralModelForm {
 
 /// The constants of the log barrier schedule and of the iteration (eqs. 15, 18).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct CilqrSettings {
     /// Barrier parameter t of the first outer iteration of a cold solve (our choice).
     pub t_initial: f64,
@@ -106,7 +106,7 @@ impl Default for CilqrSettings {
 
 /// Lateral CILQR (eqs. 19-22, Table VII).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LateralParams {
     /// Sampling time dt, s (Table VII).
     pub dt_s: f64,
@@ -150,7 +150,7 @@ impl Default for LateralParams {
 
 /// How the acceleration bound of the longitudinal problem enters the cost.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", tag = "form")]
+#[serde(rename_all = "kebab-case", tag = "form", deny_unknown_fields)]
 pub enum AccelBarrier {
     /// Eq. 27c exactly: q1 (exp(q2 (a_min - a)) + exp(q2 (a - a_max))). A soft penalty: a plan that
     /// wants to close a large gap fast goes well past a_max.
@@ -164,7 +164,7 @@ pub enum AccelBarrier {
 
 /// Longitudinal CILQR (eqs. 25-28, Table VII), the PI cruise controller (eqs. 23-24) and the brake.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct LongitudinalParams {
     /// Sampling time dt, s (Table VII).
     pub dt_s: f64,
@@ -228,7 +228,7 @@ impl Default for LongitudinalParams {
 
 /// The PI speed controller of eq. 23 and AccelCmd = tanh(PI) of eq. 24. The paper gives no gains.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PiParams {
     /// Proportional gain on e = v_r - v, 1/(m/s) (our choice). The paper writes e = v - v_r; with
     /// that sign both gains would have to be negative, so we flip e and keep positive gains.
@@ -252,7 +252,7 @@ impl Default for PiParams {
 
 /// When the longitudinal CILQR takes part, and the brake ramp. None of these are in the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct FollowParams {
     /// A lead nearer than this and slower than the cruise speed is followed, m (our choice).
     pub follow_range_m: f64,
@@ -281,7 +281,7 @@ impl Default for FollowParams {
 
 /// VPC (eqs. 31-34).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct VpcParams {
     /// c of eq. 32, m. The paper calls it adjustable and gives no value; our default is the
     /// wheelbase, so that atan(c κ) is the kinematic steering angle for curvature κ.
@@ -331,7 +331,7 @@ impl Default for VpcParams {
 
 /// The Stanley lateral baseline (Hoffmann et al. 2007). Our choices throughout.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct StanleyParams {
     /// Cross-track gain k, 1/s.
     pub gain: f64,
@@ -353,7 +353,7 @@ impl Default for StanleyParams {
 
 /// Everything a controller pair is built from.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ControlParams {
     pub vehicle: VehicleParams,
     pub lateral: LateralParams,
@@ -362,4 +362,264 @@ pub struct ControlParams {
     pub follow: FollowParams,
     pub vpc: VpcParams,
     pub stanley: StanleyParams,
+}
+
+/// The longest prediction horizon accepted (steps). The SQP baselines' QPs grow with the square of
+/// the horizon: 1000 steps is about 8 MB, 100000 would be 80 GB.
+pub const MAX_HORIZON: usize = 1000;
+
+/// The most outer (barrier) iterations the t schedule t_initial, t_initial t_growth, ..., t_final
+/// may take.
+pub const MAX_OUTER_ITERATIONS: f64 = 1000.0;
+
+struct Problems(Vec<String>);
+
+impl Problems {
+    fn check(&mut self, ok: bool, what: impl FnOnce() -> String) {
+        if !ok {
+            self.0.push(what());
+        }
+    }
+    fn positive(&mut self, name: &str, v: f64) {
+        self.check(v.is_finite() && v > 0.0, || {
+            format!("{name} must be a finite number > 0, got {v}")
+        });
+    }
+    fn non_negative(&mut self, name: &str, v: f64) {
+        self.check(v.is_finite() && v >= 0.0, || {
+            format!("{name} must be a finite number >= 0, got {v}")
+        });
+    }
+    fn finite(&mut self, name: &str, v: f64) {
+        self.check(v.is_finite(), || {
+            format!("{name} must be a finite number, got {v}")
+        });
+    }
+    fn horizon(&mut self, name: &str, n: usize) {
+        self.check((1..=MAX_HORIZON).contains(&n), || {
+            format!("{name} must be between 1 and {MAX_HORIZON} steps, got {n}")
+        });
+    }
+    fn below(&mut self, lo_name: &str, lo: f64, hi_name: &str, hi: f64) {
+        self.finite(lo_name, lo);
+        self.finite(hi_name, hi);
+        self.check(!(lo.is_finite() && hi.is_finite()) || lo < hi, || {
+            format!("{lo_name} ({lo}) must be below {hi_name} ({hi})")
+        });
+    }
+    fn solver(&mut self, at: &str, s: &CilqrSettings) {
+        self.positive(&format!("{at}.t_initial"), s.t_initial);
+        self.positive(&format!("{at}.t_final"), s.t_final);
+        self.check(s.t_growth.is_finite() && s.t_growth > 1.0, || {
+            format!(
+                "{at}.t_growth must be a finite number > 1 (t grows by it each outer iteration), got {}",
+                s.t_growth
+            )
+        });
+        self.check(
+            s.t_final.is_nan() || s.t_initial.is_nan() || s.t_final >= s.t_initial,
+            || {
+                format!(
+                    "{at}.t_final ({}) must be at least {at}.t_initial ({})",
+                    s.t_final, s.t_initial
+                )
+            },
+        );
+        if s.t_growth.is_finite() && s.t_growth > 1.0 && s.t_initial > 0.0 && s.t_final > s.t_initial {
+            let outer = (s.t_final / s.t_initial).ln() / s.t_growth.ln();
+            self.check(outer <= MAX_OUTER_ITERATIONS, || {
+                format!(
+                    "{at}: t from {} to {} by a factor {} takes {outer:.0} outer iterations, more than {MAX_OUTER_ITERATIONS}",
+                    s.t_initial, s.t_final, s.t_growth
+                )
+            });
+        }
+        self.check((1..=100_000).contains(&s.max_iterations), || {
+            format!(
+                "{at}.max_iterations must be between 1 and 100000, got {}",
+                s.max_iterations
+            )
+        });
+        self.non_negative(&format!("{at}.tolerance"), s.tolerance);
+        self.non_negative(&format!("{at}.intermediate_tolerance"), s.intermediate_tolerance);
+        self.positive(&format!("{at}.reg_initial"), s.reg_initial);
+        self.check(s.reg_factor.is_finite() && s.reg_factor > 1.0, || {
+            format!(
+                "{at}.reg_factor must be a finite number > 1, got {}",
+                s.reg_factor
+            )
+        });
+        self.check(s.reg_max.is_finite() && s.reg_max >= s.reg_initial, || {
+            format!(
+                "{at}.reg_max ({}) must be finite and at least {at}.reg_initial ({})",
+                s.reg_max, s.reg_initial
+            )
+        });
+        self.check(s.line_search_steps <= 1000, || {
+            format!(
+                "{at}.line_search_steps must be at most 1000, got {}",
+                s.line_search_steps
+            )
+        });
+        self.check(s.armijo.is_finite() && s.armijo > 0.0 && s.armijo < 1.0, || {
+            format!("{at}.armijo must lie in (0, 1), got {}", s.armijo)
+        });
+    }
+}
+
+impl ControlParams {
+    /// Checks every parameter a controller relies on: horizons between 1 and [`MAX_HORIZON`],
+    /// positive steps, bounds and gains, lower bounds below upper ones, a barrier schedule that
+    /// ends. Returns every problem found, each naming its parameter, joined by "; ".
+    pub fn validate(&self) -> Result<(), String> {
+        let mut p = Problems(Vec::new());
+        let v = &self.vehicle;
+        for (n, x) in [
+            ("vehicle.mass_kg", v.mass_kg),
+            ("vehicle.iz_kgm2", v.iz_kgm2),
+            ("vehicle.lf_m", v.lf_m),
+            ("vehicle.lr_m", v.lr_m),
+            ("vehicle.cf_npr", v.cf_npr),
+            ("vehicle.cr_npr", v.cr_npr),
+        ] {
+            p.positive(n, x);
+        }
+        let l = &self.lateral;
+        p.positive("lateral.dt_s", l.dt_s);
+        p.horizon("lateral.horizon", l.horizon);
+        for (i, q) in l.q_diag.iter().enumerate() {
+            p.non_negative(&format!("lateral.q_diag[{i}]"), *q);
+        }
+        p.positive("lateral.r", l.r);
+        p.positive("lateral.steer_max_rad", l.steer_max_rad);
+        p.non_negative("lateral.offset_q1", l.offset_q1);
+        p.finite("lateral.offset_q2", l.offset_q2);
+        p.positive("lateral.min_model_speed_mps", l.min_model_speed_mps);
+        p.solver("lateral.solver", &l.solver);
+        let g = &self.longitudinal;
+        p.positive("longitudinal.dt_s", g.dt_s);
+        p.horizon("longitudinal.horizon", g.horizon);
+        p.finite("longitudinal.ref_gap_m", g.ref_gap_m);
+        for (i, q) in g.q_diag.iter().enumerate() {
+            p.non_negative(&format!("longitudinal.q_diag[{i}]"), *q);
+        }
+        p.positive("longitudinal.r", g.r);
+        p.below(
+            "longitudinal.jerk_min",
+            g.jerk_min,
+            "longitudinal.jerk_max",
+            g.jerk_max,
+        );
+        p.below(
+            "longitudinal.accel_min",
+            g.accel_min,
+            "longitudinal.accel_max",
+            g.accel_max,
+        );
+        p.non_negative("longitudinal.gap_q1", g.gap_q1);
+        p.finite("longitudinal.gap_q2", g.gap_q2);
+        match g.accel_barrier {
+            AccelBarrier::Exponential { q1, q2 } => {
+                p.non_negative("longitudinal.accel_barrier.q1", q1);
+                p.finite("longitudinal.accel_barrier.q2", q2);
+            }
+            AccelBarrier::RelaxedLog { delta } => p.non_negative("longitudinal.accel_barrier.delta", delta),
+        }
+        p.non_negative("longitudinal.gap_window_m", g.gap_window_m);
+        p.finite("longitudinal.min_gap_m", g.min_gap_m);
+        p.solver("longitudinal.solver", &g.solver);
+        p.non_negative("pi.kp", self.pi.kp);
+        p.non_negative("pi.ki", self.pi.ki);
+        p.non_negative("pi.integral_limit", self.pi.integral_limit);
+        let f = &self.follow;
+        p.non_negative("follow.follow_range_m", f.follow_range_m);
+        p.below(
+            "follow.full_brake_gap_m",
+            f.full_brake_gap_m,
+            "follow.brake_gap_m",
+            f.brake_gap_m,
+        );
+        p.finite("vpc.c_m", self.vpc.c_m);
+        p.non_negative("vpc.look_ahead_m", self.vpc.look_ahead_m);
+        p.non_negative("stanley.gain", self.stanley.gain);
+        p.non_negative("stanley.soft_speed_mps", self.stanley.soft_speed_mps);
+        p.positive("stanley.steer_max_rad", self.stanley.steer_max_rad);
+        if p.0.is_empty() {
+            Ok(())
+        } else {
+            Err(p.0.join("; "))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(json: &str) -> Result<ControlParams, String> {
+        let p: ControlParams = serde_json::from_str(json).map_err(|e| e.to_string())?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    #[test]
+    fn defaults_are_valid() {
+        ControlParams::default().validate().unwrap();
+    }
+
+    /// The reproducers of issue 20: each panicked, allocated 80 GB or never returned.
+    #[test]
+    fn hostile_params_are_rejected_with_their_names() {
+        for (json, name) in [
+            (r#"{"lateral": {"horizon": 0}}"#, "lateral.horizon"),
+            (r#"{"longitudinal": {"horizon": 0}}"#, "longitudinal.horizon"),
+            (r#"{"lateral": {"horizon": 100000}}"#, "lateral.horizon"),
+            (r#"{"lateral": {"steer_max_rad": -1}}"#, "lateral.steer_max_rad"),
+            (
+                r#"{"longitudinal": {"jerk_min": 1, "jerk_max": -1}}"#,
+                "longitudinal.jerk_min",
+            ),
+            (
+                r#"{"lateral": {"solver": {"t_growth": 1.0}}}"#,
+                "lateral.solver.t_growth",
+            ),
+            (
+                r#"{"lateral": {"solver": {"t_growth": 0}}}"#,
+                "lateral.solver.t_growth",
+            ),
+            (
+                r#"{"longitudinal": {"solver": {"t_growth": 1.0000001}}}"#,
+                "outer iterations",
+            ),
+            (
+                r#"{"longitudinal": {"accel_min": 2, "accel_max": 2}}"#,
+                "longitudinal.accel_min",
+            ),
+        ] {
+            let e = parse(json).unwrap_err();
+            assert!(e.contains(name), "{json}: {e}");
+        }
+    }
+
+    #[test]
+    fn unknown_keys_are_rejected_with_their_names() {
+        for (json, key) in [
+            (r#"{"lateral": {"horizn": 10}}"#, "horizn"),
+            (r#"{"laterall": {}}"#, "laterall"),
+            (r#"{"lateral": {"solver": {"t_grwth": 2}}}"#, "t_grwth"),
+            (
+                r#"{"longitudinal": {"accel_barrier": {"form": "relaxed-log", "delt": 1}}}"#,
+                "delt",
+            ),
+        ] {
+            let e = parse(json).unwrap_err();
+            assert!(e.contains(key), "{json}: {e}");
+        }
+        let p = parse(r#"{"longitudinal": {"accel_barrier": {"form": "exponential", "q1": 1, "q2": 2}}}"#)
+            .unwrap();
+        assert!(matches!(
+            p.longitudinal.accel_barrier,
+            AccelBarrier::Exponential { .. }
+        ));
+    }
 }
