@@ -245,3 +245,60 @@ fn ros2_image_step_near_2_64() {
 fn ros2_nested_empty_structs_are_bounded() {
     ros2_ingest_survives("def_fanout_200e5.mcap");
 }
+
+/// Before: `vpd ingest --images DIR --start-ns 18446744073709551615` wrapped the timestamps of
+/// every frame after the first and reordered them.
+#[test]
+fn image_folder_start_near_2_64_is_an_error_not_a_wrap() {
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("frames");
+    std::fs::create_dir(&images).unwrap();
+    for n in 0..3 {
+        std::fs::write(images.join(format!("{n}.png")), b"not decoded before timing").unwrap();
+    }
+    let src = vpd_log::ingest::IngestSources {
+        images: Some(vpd_log::ingest::ImageFolder {
+            dir: images,
+            fps: Some(10.0),
+            start_ns: u64::MAX,
+            frame_id: "camera_front".into(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let out = dir.path().join("out.mcap");
+    let e = vpd_log::ingest::ingest_files(&src, &out, &|_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("frames") && e.contains(".png") && e.contains("--start-ns"),
+        "{e}"
+    );
+    assert!(!out.exists());
+}
+
+/// Before: an index.csv naming /dev/zero made `vpd ingest --images` read without end.
+#[cfg(unix)]
+#[test]
+fn image_index_naming_dev_zero_is_skipped_not_read_forever() {
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("frames");
+    std::fs::create_dir(&images).unwrap();
+    std::fs::write(images.join("index.csv"), "file,timestamp_ns\n/dev/zero,1000\n").unwrap();
+    for strict in [false, true] {
+        let src = vpd_log::ingest::IngestSources {
+            images: Some(vpd_log::ingest::ImageFolder {
+                dir: images.clone(),
+                frame_id: "camera_front".into(),
+                ..Default::default()
+            }),
+            strict,
+            ..Default::default()
+        };
+        let out = dir.path().join("out.mcap");
+        match vpd_log::ingest::ingest_files(&src, &out, &|_, _| {}) {
+            Ok(r) => assert!(!strict, "{r:?}"),
+            Err(e) => assert!(e.to_string().contains("regular file"), "{e}"),
+        }
+    }
+}

@@ -115,7 +115,24 @@ impl ImageFolder {
                 ));
             }
             for (f, n) in out.iter_mut().zip(&numbered) {
-                f.t = Some(self.start_ns + (n.unwrap() as f64 * 1e9 / fps).round() as u64);
+                // Checked: a start near 2^64 ns would otherwise wrap and reorder the frames.
+                let offset = (n.unwrap() as f64 * 1e9 / fps).round();
+                let t = (offset < u64::MAX as f64)
+                    .then(|| self.start_ns.checked_add(offset as u64))
+                    .flatten()
+                    .ok_or_else(|| {
+                        Error::invalid(
+                            &self.dir,
+                            format!(
+                                "frame {}: --start-ns {} plus frame number {} at {fps} fps ({offset} ns) exceeds the largest timestamp, {} ns",
+                                f.name,
+                                self.start_ns,
+                                n.unwrap(),
+                                u64::MAX
+                            ),
+                        )
+                    })?;
+                f.t = Some(t);
             }
             out.sort_by_key(|f| (f.t, f.name.clone()));
         } else {
@@ -221,10 +238,38 @@ impl ImageFolder {
     }
 }
 
+/// The largest image file ingest reads, bytes (a 4K PNG is a few tens of MB).
+const MAX_IMAGE_BYTES: u64 = 256 << 20;
+
+/// Reads a regular file of at most [`MAX_IMAGE_BYTES`]: a path such as /dev/zero, a FIFO or an
+/// endless file is refused rather than read without end.
+fn read_bounded(path: &Path) -> std::result::Result<Vec<u8>, String> {
+    use std::io::Read;
+    let file = std::fs::File::open(path).map_err(|e| format!("cannot read: {e}"))?;
+    let meta = file.metadata().map_err(|e| format!("cannot read: {e}"))?;
+    if !meta.is_file() {
+        return Err("not a regular file".into());
+    }
+    if meta.len() > MAX_IMAGE_BYTES {
+        return Err(format!(
+            "{} bytes, more than the {MAX_IMAGE_BYTES} an image may have",
+            meta.len()
+        ));
+    }
+    let mut data = Vec::with_capacity(meta.len() as usize);
+    file.take(MAX_IMAGE_BYTES + 1)
+        .read_to_end(&mut data)
+        .map_err(|e| format!("cannot read: {e}"))?;
+    if data.len() as u64 > MAX_IMAGE_BYTES {
+        return Err(format!("more than the {MAX_IMAGE_BYTES} bytes an image may have"));
+    }
+    Ok(data)
+}
+
 fn check_image(f: &Frame) -> Checked {
-    let data = match std::fs::read(&f.path) {
+    let data = match read_bounded(&f.path) {
         Ok(d) => d,
-        Err(e) => return Checked::Bad(SkipReason::UnreadableImage, format!("cannot read: {e}")),
+        Err(e) => return Checked::Bad(SkipReason::UnreadableImage, e),
     };
     let format = match image::guess_format(&data) {
         Ok(image::ImageFormat::Png) => "png",
