@@ -332,7 +332,20 @@ impl LogReader {
         };
         s.metadata_indexes
             .iter()
-            .map(|idx| mcap::read::metadata(&self.mmap, idx).map_err(|e| Error::mcap(&self.path, e)))
+            .map(|idx| {
+                // Checked here: the mcap crate adds offset + length unchecked and slices.
+                let len = self.mmap.len() as u64;
+                if idx.offset.checked_add(idx.length).is_none_or(|end| end > len) {
+                    return Err(Error::invalid(
+                        &self.path,
+                        format!(
+                            "the metadata index for {:?} points at offset {} and {} bytes, past the end of the file ({len} bytes)",
+                            idx.name, idx.offset, idx.length
+                        ),
+                    ));
+                }
+                mcap::read::metadata(&self.mmap, idx).map_err(|e| Error::mcap(&self.path, e))
+            })
             .collect()
     }
 }

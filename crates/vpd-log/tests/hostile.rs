@@ -101,6 +101,8 @@ fn info_survives_bit_flips_and_truncations() {
             let _ = vpd_log::info::info(&p);
             if let Ok(r) = LogReader::open(&p) {
                 let _ = r.for_each(&ReadFilter::default(), |_| Ok(()));
+                let _ = r.metadata();
+                let _ = r.topics();
             }
         }
     }
@@ -124,6 +126,8 @@ fn small_log(dir: &Path) -> PathBuf {
         };
         w.write("/ego", i * 50_000_000, &ego).unwrap();
     }
+    w.metadata("vpd", [("k".to_string(), "v".to_string())].into())
+        .unwrap();
     w.finish().unwrap();
     path
 }
@@ -299,6 +303,36 @@ fn image_index_naming_dev_zero_is_skipped_not_read_forever() {
         match vpd_log::ingest::ingest_files(&src, &out, &|_, _| {}) {
             Ok(r) => assert!(!strict, "{r:?}"),
             Err(e) => assert!(e.to_string().contains("regular file"), "{e}"),
+        }
+    }
+}
+
+/// Before: a metadata index whose offset + length overflows made `LogReader::metadata` panic
+/// (the mcap crate adds them unchecked and slices).
+#[test]
+fn metadata_index_past_the_end_is_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("meta.mcap");
+    let mut w = LogWriter::create(&path).unwrap();
+    w.metadata("vpd", [("k".to_string(), "v".to_string())].into())
+        .unwrap();
+    w.write("/ego", 1, &vpd::EgoState::default()).unwrap();
+    w.finish().unwrap();
+    let bytes = std::fs::read(&path).unwrap();
+    assert_eq!(LogReader::open(&path).unwrap().metadata().unwrap().len(), 1);
+    let mi = bodies(&bytes, 0x0d);
+    assert_eq!(mi.len(), 1);
+    let footer = bodies(&bytes, 0x02)[0];
+    // MetadataIndex: offset u64, length u64, name.
+    for (at, v) in [(0, u64::MAX), (8, u64::MAX), (0, 1 << 40), (8, 1 << 40)] {
+        let mut b = bytes.clone();
+        b[mi[0] + at..mi[0] + at + 8].copy_from_slice(&v.to_le_bytes());
+        b[footer + 16..footer + 20].copy_from_slice(&0u32.to_le_bytes());
+        let p = write(dir.path(), "meta-bad.mcap", &b);
+        let r = LogReader::open(&p).unwrap();
+        if r.summary().is_some_and(|s| !s.metadata_indexes.is_empty()) {
+            let e = r.metadata().unwrap_err().to_string();
+            assert!(e.contains("meta-bad.mcap"), "{e}");
         }
     }
 }
