@@ -169,6 +169,15 @@ fn chunk_records(
                 rest = &rest[n..];
             }
             LinearReadEvent::Record { opcode, data } => {
+                crate::bounds::check_record_body(opcode, data).map_err(|e| {
+                    Error::invalid(
+                        path,
+                        format!(
+                            "offset {pos}: inside the Chunk record, a {} record (opcode 0x{opcode:02x}): {e}",
+                            op_name(opcode)
+                        ),
+                    )
+                })?;
                 let r = mcap::parse_record(opcode, data).map_err(|e| {
                     Error::invalid(
                         path,
@@ -229,6 +238,15 @@ pub fn info(path: &Path) -> Result<McapInfo> {
             ));
         }
         let body = &data[body_start..body_start + rlen as usize];
+        crate::bounds::check_record_body(opcode, body).map_err(|e| {
+            Error::invalid(
+                path,
+                format!(
+                    "offset {pos}: {} record (opcode 0x{opcode:02x}): {e}",
+                    op_name(opcode)
+                ),
+            )
+        })?;
         let rec = mcap::parse_record(opcode, body).map_err(|e| {
             Error::invalid(
                 path,

@@ -9,6 +9,7 @@
 //! `mcap` readers and Foxglove decode vpd logs with no vpd code.
 
 mod atomic;
+mod bounds;
 mod error;
 pub mod info;
 pub mod ingest;

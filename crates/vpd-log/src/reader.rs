@@ -85,7 +85,10 @@ impl LogReader {
         if mmap.len() < 8 || &mmap[..8] != mcap::MAGIC {
             return Err(Error::invalid(&path, "not an MCAP file (bad magic at offset 0)"));
         }
-        let summary = match Summary::read(&mmap) {
+        let summary = match check_summary_section(&mmap)
+            .map_err(McapOrBounds::Bounds)
+            .and_then(|()| Summary::read(&mmap).map_err(McapOrBounds::Mcap))
+        {
             Ok(s) => s,
             Err(e) => {
                 tracing::warn!("{}: summary unreadable ({e}); reading linearly", path.display());
@@ -253,6 +256,15 @@ impl LogReader {
                 Ok(())
             }
             _ => {
+                // The mcap crate trusts the string lengths inside records: checked first.
+                let len = self.mmap.len();
+                let end = if self.mmap.ends_with(mcap::MAGIC) {
+                    len - 8
+                } else {
+                    len
+                };
+                crate::bounds::check_records(&self.mmap, 8, end.max(8))
+                    .map_err(|e| Error::invalid(&self.path, e))?;
                 let stream = mcap::MessageStream::new(&self.mmap).map_err(|e| Error::mcap(&self.path, e))?;
                 for m in stream {
                     let m = m.map_err(|e| Error::mcap(&self.path, e))?;
@@ -344,10 +356,51 @@ impl LogReader {
                         ),
                     ));
                 }
+                let (at, end) = (idx.offset as usize, (idx.offset + idx.length) as usize);
+                crate::bounds::check_records(&self.mmap, at, end)
+                    .map_err(|e| Error::invalid(&self.path, format!("metadata {:?}: {e}", idx.name)))?;
                 mcap::read::metadata(&self.mmap, idx).map_err(|e| Error::mcap(&self.path, e))
             })
             .collect()
     }
+}
+
+enum McapOrBounds {
+    Mcap(mcap::McapError),
+    Bounds(String),
+}
+
+impl std::fmt::Display for McapOrBounds {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            McapOrBounds::Mcap(e) => write!(f, "{e}"),
+            McapOrBounds::Bounds(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+/// Checks the record lengths and strings of the summary section (between the Footer's
+/// summary_start and the Footer) before the mcap crate parses it. Ok when there is no readable
+/// Footer (the crate reports that itself).
+fn check_summary_section(data: &[u8]) -> std::result::Result<(), String> {
+    const FOOTER: usize = 9 + 20 + 8;
+    if data.len() < 8 + FOOTER || !data.ends_with(mcap::MAGIC) {
+        return Ok(());
+    }
+    let footer = data.len() - FOOTER;
+    if data[footer] != mcap::records::op::FOOTER {
+        return Ok(());
+    }
+    let start = u64::from_le_bytes(data[footer + 9..footer + 17].try_into().unwrap());
+    if start == 0 {
+        return Ok(());
+    }
+    if start < 8 || start > footer as u64 {
+        return Err(format!(
+            "the Footer puts the summary section at offset {start}, outside the file's records (8..{footer})"
+        ));
+    }
+    crate::bounds::check_records(data, start as usize, footer)
 }
 
 /// Why a chunk index cannot be trusted to size a read of a file of `file_len` bytes (None: it

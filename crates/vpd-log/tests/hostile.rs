@@ -336,3 +336,33 @@ fn metadata_index_past_the_end_is_an_error() {
         }
     }
 }
+
+/// Size-field edits: every byte offset of a small log overwritten with a huge little-endian u64
+/// or u32 (as a hand-edited length would be). No panic, no abort, no huge allocation. Before: a
+/// string length of 2^32-1 in the Header, a summary record or a Metadata record made the mcap
+/// crate's parser allocate 4 GiB.
+#[test]
+fn readers_survive_size_field_edits_at_every_offset() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = small_log(dir.path());
+    let bytes = std::fs::read(&good).unwrap();
+    let p = dir.path().join("edit.mcap");
+    for i in 8..bytes.len().saturating_sub(4) {
+        for v in [u64::MAX, 12_000_000_000, u32::MAX as u64] {
+            let mut b = bytes.clone();
+            let n = 8.min(b.len() - i);
+            b[i..i + n].copy_from_slice(&v.to_le_bytes()[..n]);
+            std::fs::write(&p, &b).unwrap();
+            if std::env::var_os("HOSTILE_TRACE").is_some() {
+                eprintln!("offset {i} value {v}");
+            }
+            let _ = vpd_log::info::info(&p);
+            if let Ok(r) = LogReader::open(&p) {
+                let _ = r.for_each(&ReadFilter::default(), |_| Ok(()));
+                let _ = r.for_each(&ReadFilter::topic("/ego").between(Some(10), None), |_| Ok(()));
+                let _ = r.metadata();
+                let _ = r.count("/ego");
+            }
+        }
+    }
+}

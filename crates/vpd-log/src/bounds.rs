@@ -1,0 +1,160 @@
+//! Checks of the length fields inside MCAP record bodies that the mcap crate trusts: its string
+//! parser allocates the u32 length it reads before finding the body too short, so a hand-edited
+//! string length made `parse_record` allocate 4 GiB. Every string (and string map) of a record is
+//! checked against what remains of the record's body before the record is parsed.
+
+use mcap::records::op;
+
+struct Body<'a> {
+    b: &'a [u8],
+    pos: usize,
+}
+
+impl Body<'_> {
+    fn remaining(&self) -> usize {
+        self.b.len() - self.pos
+    }
+    fn skip(&mut self, n: usize, what: &str) -> Result<(), String> {
+        if n > self.remaining() {
+            return Err(format!(
+                "{what}: {n} bytes needed at byte {} of the {}-byte record body, {} remain",
+                self.pos,
+                self.b.len(),
+                self.remaining()
+            ));
+        }
+        self.pos += n;
+        Ok(())
+    }
+    fn u32(&mut self, what: &str) -> Result<usize, String> {
+        let at = self.pos;
+        self.skip(4, what)?;
+        Ok(u32::from_le_bytes(self.b[at..at + 4].try_into().unwrap()) as usize)
+    }
+    fn string(&mut self, what: &str) -> Result<(), String> {
+        let n = self.u32(what)?;
+        self.skip(n, what)
+    }
+    fn string_map(&mut self, what: &str) -> Result<(), String> {
+        let n = self.u32(what)?;
+        let start = self.pos;
+        self.skip(n, what)?;
+        let end = self.pos;
+        self.pos = start;
+        while self.pos < end {
+            self.string(what)?;
+            self.string(what)?;
+            if self.pos > end {
+                return Err(format!("{what}: an entry runs past the map's {n} bytes"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Checks the string lengths of one record body (opcode `opcode`). Err says which field and how
+/// many bytes it claims against what remains.
+pub(crate) fn check_record_body(opcode: u8, body: &[u8]) -> Result<(), String> {
+    let mut b = Body { b: body, pos: 0 };
+    match opcode {
+        op::HEADER => {
+            b.string("profile")?;
+            b.string("library")
+        }
+        op::SCHEMA => {
+            b.skip(2, "id")?;
+            b.string("name")?;
+            b.string("encoding")
+        }
+        op::CHANNEL => {
+            b.skip(4, "id and schema id")?;
+            b.string("topic")?;
+            b.string("message encoding")?;
+            b.string_map("metadata")
+        }
+        op::CHUNK => {
+            b.skip(28, "times, size and CRC")?;
+            b.string("compression")
+        }
+        op::CHUNK_INDEX => {
+            b.skip(32, "times, offset and length")?;
+            let n = b.u32("message index offsets")?;
+            b.skip(n, "message index offsets")?;
+            b.skip(8, "message index length")?;
+            b.string("compression")
+        }
+        op::ATTACHMENT => {
+            b.skip(16, "times")?;
+            b.string("name")?;
+            b.string("media type")
+        }
+        op::ATTACHMENT_INDEX => {
+            b.skip(40, "offset, length, times and size")?;
+            b.string("name")?;
+            b.string("media type")
+        }
+        op::METADATA => {
+            b.string("name")?;
+            b.string_map("metadata")
+        }
+        op::METADATA_INDEX => {
+            b.skip(16, "offset and length")?;
+            b.string("name")
+        }
+        _ => Ok(()),
+    }
+}
+
+/// Walks the records of `data` (no magic) from `start` to `end`, checking each record's length
+/// against what remains and its strings with [`check_record_body`]. Chunk contents are not
+/// opened. Err names the byte offset.
+pub(crate) fn check_records(data: &[u8], start: usize, end: usize) -> Result<(), String> {
+    let mut pos = start;
+    let end = end.min(data.len());
+    while pos < end {
+        if end - pos < 9 {
+            return Err(format!(
+                "offset {pos}: {} bytes left, a record header needs 9",
+                end - pos
+            ));
+        }
+        let opcode = data[pos];
+        let len = u64::from_le_bytes(data[pos + 1..pos + 9].try_into().unwrap());
+        let body = pos + 9;
+        if len > (end - body) as u64 {
+            return Err(format!(
+                "offset {pos}: record (opcode 0x{opcode:02x}) declares {len} bytes but only {} remain",
+                end - body
+            ));
+        }
+        let next = body + len as usize;
+        check_record_body(opcode, &data[body..next])
+            .map_err(|e| format!("offset {pos}: record (opcode 0x{opcode:02x}): {e}"))?;
+        pos = next;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_string_longer_than_the_body_is_refused() {
+        let mut h = u32::MAX.to_le_bytes().to_vec();
+        h.extend(b"abc");
+        let e = check_record_body(op::HEADER, &h).unwrap_err();
+        assert!(e.contains("profile") && e.contains("4294967295"), "{e}");
+        let mut ok = 3u32.to_le_bytes().to_vec();
+        ok.extend(b"abc");
+        ok.extend(0u32.to_le_bytes());
+        check_record_body(op::HEADER, &ok).unwrap();
+        // A metadata map whose entry claims more than the map.
+        let mut m = 0u32.to_le_bytes().to_vec();
+        m.extend(8u32.to_le_bytes());
+        m.extend(1u32.to_le_bytes());
+        m.push(b'k');
+        m.extend(100u32.to_le_bytes());
+        assert!(check_record_body(op::METADATA, &m).is_err());
+    }
+}
