@@ -194,6 +194,25 @@ fn chunk_records(
     Ok(())
 }
 
+/// Opens every Chunk record among the records of `data` from `start` to `end` (whose lengths and
+/// strings [`crate::bounds::check_records`] has checked) and checks the records inside it: the
+/// mcap crate's linear reader trusts their string lengths. Errors name the chunk's offset.
+pub(crate) fn check_chunks(path: &Path, data: &[u8], start: usize, end: usize) -> Result<()> {
+    let mut pos = start;
+    while pos + 9 <= end {
+        let opcode = data[pos];
+        let len = u64::from_le_bytes(data[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        let next = pos + 9 + len;
+        if opcode == op::CHUNK {
+            if let Ok(Record::Chunk { header, .. }) = mcap::parse_record(opcode, &data[pos + 9..next]) {
+                chunk_records(path, pos, &data[pos..next], header.uncompressed_size, |_| {})?;
+            }
+        }
+        pos = next;
+    }
+    Ok(())
+}
+
 /// Describes the MCAP file at `path`.
 pub fn info(path: &Path) -> Result<McapInfo> {
     let data = std::fs::read(path).map_err(|e| Error::io(path, e))?;

@@ -265,6 +265,9 @@ impl LogReader {
                 };
                 crate::bounds::check_records(&self.mmap, 8, end.max(8))
                     .map_err(|e| Error::invalid(&self.path, e))?;
+                // Inside the chunks too (each is decompressed once more, bounded by its declared
+                // size; linear scans are the fallback for files without usable indexes).
+                crate::info::check_chunks(&self.path, &self.mmap, 8, end.max(8))?;
                 let stream = mcap::MessageStream::new(&self.mmap).map_err(|e| Error::mcap(&self.path, e))?;
                 for m in stream {
                     let m = m.map_err(|e| Error::mcap(&self.path, e))?;

@@ -366,3 +366,28 @@ fn readers_survive_size_field_edits_at_every_offset() {
         }
     }
 }
+
+/// A string length of 2^32-1 in a Channel record inside an uncompressed chunk of a file without a
+/// summary: the linear scan (mcap's MessageStream) allocated 4 GiB before.
+#[test]
+fn linear_scan_checks_strings_inside_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut channel = Vec::new();
+    channel.extend_from_slice(&1u16.to_le_bytes());
+    channel.extend_from_slice(&0u16.to_le_bytes());
+    channel.extend_from_slice(&u32::MAX.to_le_bytes()); // topic length
+    channel.extend_from_slice(b"/x");
+    let mut inner = Vec::new();
+    record(&mut inner, 0x04, &channel);
+    let bytes = file_with_chunk(&inner, inner.len() as u64, "");
+    let p = write(dir.path(), "lin.mcap", &bytes);
+    let e = vpd_log::info::info(&p).unwrap_err().to_string();
+    assert!(e.contains("lin.mcap") && e.contains("topic"), "{e}");
+    let r = LogReader::open(&p).unwrap();
+    assert!(!r.is_indexed());
+    let e = r
+        .for_each(&ReadFilter::default(), |_| Ok(()))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("lin.mcap") && e.contains("topic"), "{e}");
+}
