@@ -1,6 +1,7 @@
 # Sourced by the scripts: where vpd keeps what it builds and installs outside the clone, so a fresh
 # clone on the same machine reuses the cargo target directory and the Python venv.
 VPD_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export VPD_ROOT   # vpd finds the shipped model there from any working directory
 VPD_CACHE="${VPD_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/vpd}"
 export VPD_CACHE
 if [ -z "${CARGO_TARGET_DIR:-}" ]; then

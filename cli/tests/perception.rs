@@ -399,7 +399,10 @@ fn a_corrupt_frame_skips_that_frame_only() {
 
 struct E2e {
     valid: f64,
+    /// What the controllers get (LaneEstimate.offset_m / heading_rad, the lane estimator's).
     offset: f64,
+    heading: f64,
+    /// The pose head's own heading, and the fitted lines'.
     heading_pose: f64,
     heading_lines: f64,
 }
@@ -407,7 +410,7 @@ struct E2e {
 /// `vpd infer` with `model` on a held-out synthetic log; MAE against the ground truth.
 fn end_to_end(model: &Path) -> E2e {
     let dir = tempfile::tempdir().unwrap();
-    // Track B is held out of the shipped model's training (training/make_compact.sh).
+    // Track B is held out of the shipped model's training (training/make_model.sh).
     let log = synth(
         dir.path(),
         "e2e.mcap",
@@ -433,10 +436,11 @@ fn end_to_end(model: &Path) -> E2e {
         .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
         .unwrap();
     assert_eq!(gts.len(), lanes.len());
-    let (mut eo, mut ehl, mut eh, mut n) = (0.0, 0.0, 0.0, 0usize);
+    let (mut eo, mut ehl, mut eh, mut ehp, mut n) = (0.0, 0.0, 0.0, 0.0, 0usize);
     for ((tg, g), (tl, l)) in gts.iter().zip(&lanes) {
         assert_eq!(tg, tl);
         eh += (l.heading_rad - g.heading_rad).abs();
+        ehp += (l.heading_pose_rad - g.heading_rad).abs();
         if l.valid {
             eo += (l.offset_m - g.offset_m).abs();
             ehl += (l.heading_lines_rad - g.heading_rad).abs();
@@ -447,14 +451,16 @@ fn end_to_end(model: &Path) -> E2e {
     let e = E2e {
         valid: n as f64 / lanes.len() as f64,
         offset: eo / nn,
-        heading_pose: eh / lanes.len() as f64,
+        heading: eh / lanes.len() as f64,
+        heading_pose: ehp / lanes.len() as f64,
         heading_lines: ehl / nn,
     };
     eprintln!(
-        "{} on track-b: lanes found in {:.1}% of frames; offset MAE {:.3} m (8-frame average), heading MAE {:.4} rad (pose head), {:.4} rad (lines)",
+        "{} on track-b: lanes found in {:.1}% of frames; the controllers' offset MAE {:.3} m and heading MAE {:.4} rad (lane estimator); pose head {:.4} rad, lines {:.4} rad",
         model.file_name().unwrap().to_string_lossy(),
         e.valid * 100.0,
         e.offset,
+        e.heading,
         e.heading_pose,
         e.heading_lines
     );
@@ -472,9 +478,12 @@ fn shipped_model_end_to_end_on_a_synthetic_log() {
         eprintln!("models/mtunet-compact.onnx is not trained (vpd.trained = {trained:?}): accuracy bounds not checked");
         return;
     }
-    assert!(e.valid > 0.8, "lanes found in {}", e.valid);
-    assert!(e.offset <= 0.15, "offset MAE {}", e.offset);
-    assert!(e.heading_pose <= 0.05, "heading MAE {}", e.heading_pose);
+    // The goals are 0.08 m and 0.006 rad over held-out roads (models/mtunet-compact.md:
+    // 0.048 m and 0.0070 rad); this 15 s of track B measured 0.017 m and 0.0043 rad.
+    assert!(e.valid > 0.95, "lanes found in {}", e.valid);
+    assert!(e.offset <= 0.04, "offset MAE {}", e.offset);
+    assert!(e.heading <= 0.007, "heading MAE {}", e.heading);
+    assert!(e.heading_pose <= 0.03, "pose-head heading MAE {}", e.heading_pose);
 }
 
 /// The runtime's own error, end to end on rendered frames, with a segmentation that needs no
