@@ -621,3 +621,52 @@ fn the_defaults_are_deterministic() {
         );
     }
 }
+
+#[test]
+fn the_defaults_drive_with_the_shipped_model() {
+    // Model perception with every default (the shipped model found at run time, the Kalman lane
+    // estimator): the first bends of both built-in tracks, in lane and near its centre.
+    let dir = tempfile::tempdir().unwrap();
+    for (track, speed, distance) in [("track-a", "76", "500"), ("track-b", "60", "500")] {
+        let out = dir.path().join(format!("model-{track}.parquet"));
+        ok(vpd()
+            .args([
+                "-q",
+                "replay",
+                "--mode",
+                "closed",
+                "--controller",
+                "vpc-cilqr",
+                "--track",
+                track,
+            ])
+            .args([
+                "--speed",
+                speed,
+                "--distance",
+                distance,
+                "--perception",
+                "model",
+                "-o",
+            ])
+            .arg(&out)
+            .output()
+            .unwrap());
+        let o = outcome(&out);
+        assert_eq!(o.end, EndReason::DistanceLimit, "{track}: {o:?}");
+        let m = read_metrics(&out).unwrap();
+        let n = m.rows.len() as f64;
+        let mae = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).sum::<f64>() / n;
+        let est = m
+            .rows
+            .iter()
+            .map(|r| (r.est_offset_m - r.true_offset_m.unwrap()).abs())
+            .sum::<f64>()
+            / n;
+        assert!(
+            mae < 0.2 && est < 0.1,
+            "{track}: offset MAE {mae}, estimate error {est}"
+        );
+        assert_eq!(m.metadata[meta::MODEL_SHA256].len(), 64);
+    }
+}
