@@ -544,8 +544,15 @@ fn closed_loop_with_the_shipped_model() {
     );
 }
 
-/// A closed-loop run with every setting at its default but the track, speed and distance.
-fn defaults_run(out: &Path, controller: &str, track: &str, speed: &str, distance: &str) -> Outcome {
+/// A closed-loop run with every setting at its default but the track, speed, distance and `extra`.
+fn defaults_run(
+    out: &Path,
+    controller: &str,
+    track: &str,
+    speed: &str,
+    distance: &str,
+    extra: &[&str],
+) -> Outcome {
     ok(vpd()
         .args([
             "-q",
@@ -559,6 +566,7 @@ fn defaults_run(out: &Path, controller: &str, track: &str, speed: &str, distance
         ])
         .args(["--speed", speed, "--distance", distance, "-o"])
         .arg(out)
+        .args(extra)
         .output()
         .unwrap());
     outcome(out)
@@ -577,7 +585,7 @@ fn the_defaults_drive_each_built_in_track() {
         ("sqp", "track-b", "50", "1500"),
     ] {
         let out = dir.path().join(format!("{controller}-{track}.parquet"));
-        let o = defaults_run(&out, controller, track, speed, distance);
+        let o = defaults_run(&out, controller, track, speed, distance, &[]);
         assert_eq!(o.end, EndReason::DistanceLimit, "{controller} {track}: {o:?}");
         let m = read_metrics(&out).unwrap();
         let mae = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).sum::<f64>() / m.rows.len() as f64;
@@ -600,8 +608,8 @@ fn the_defaults_drive_each_built_in_track() {
 fn the_defaults_are_deterministic() {
     let dir = tempfile::tempdir().unwrap();
     let (a, b) = (dir.path().join("a.parquet"), dir.path().join("b.parquet"));
-    defaults_run(&a, "vpc-cilqr", "track-b", "60", "400");
-    defaults_run(&b, "vpc-cilqr", "track-b", "60", "400");
+    defaults_run(&a, "vpc-cilqr", "track-b", "60", "400", &[]);
+    defaults_run(&b, "vpc-cilqr", "track-b", "60", "400", &[]);
     let (ma, mb) = (read_metrics(&a).unwrap(), read_metrics(&b).unwrap());
     assert_eq!(ma.rows.len(), mb.rows.len());
     for (x, y) in ma.rows.iter().zip(&mb.rows) {
@@ -629,30 +637,14 @@ fn the_defaults_drive_with_the_shipped_model() {
     let dir = tempfile::tempdir().unwrap();
     for (track, speed, distance) in [("track-a", "76", "500"), ("track-b", "60", "500")] {
         let out = dir.path().join(format!("model-{track}.parquet"));
-        ok(vpd()
-            .args([
-                "-q",
-                "replay",
-                "--mode",
-                "closed",
-                "--controller",
-                "vpc-cilqr",
-                "--track",
-                track,
-            ])
-            .args([
-                "--speed",
-                speed,
-                "--distance",
-                distance,
-                "--perception",
-                "model",
-                "-o",
-            ])
-            .arg(&out)
-            .output()
-            .unwrap());
-        let o = outcome(&out);
+        let o = defaults_run(
+            &out,
+            "vpc-cilqr",
+            track,
+            speed,
+            distance,
+            &["--perception", "model"],
+        );
         assert_eq!(o.end, EndReason::DistanceLimit, "{track}: {o:?}");
         let m = read_metrics(&out).unwrap();
         let n = m.rows.len() as f64;

@@ -58,11 +58,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         rng ^= rng << 17;
         let u = (rng >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
         let pose = gt.heading_rad + pose_noise * u * 12f64.sqrt();
-        let motion = EgoMotion {
-            speed_mps: e.speed_mps,
-            yaw_rate_rps: e.yaw_rate_rps,
-            lateral_speed_mps: e.lateral_speed_mps,
-        };
+        let motion = EgoMotion::from(e);
         n += 1.0;
         if f.valid {
             raw_o += (f.offset_m - gt.offset_m).abs();

@@ -18,24 +18,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut it = args.iter();
     while let Some(a) = it.next() {
         if a == "--set" {
-            for kv in it.next().ok_or("--set needs KEY=VALUE,...")?.split(',') {
-                let (k, v) = kv.split_once('=').ok_or("expected KEY=VALUE")?;
-                let v: f64 = v.parse()?;
-                match k {
-                    "q_offset" => p.q_offset = v,
-                    "q_heading" => p.q_heading = v,
-                    "q_curvature" => p.q_curvature = v,
-                    "r_offset" => p.r_offset = v,
-                    "r_heading_pose" => p.r_heading_pose = v,
-                    "r_heading_lines" => p.r_heading_lines = v,
-                    "r_curvature" => p.r_curvature = v,
-                    "gate_sigma" => p.gate_sigma = v,
-                    "gain_offset" => p.gain_offset = v,
-                    "gain_heading_pose" => p.gain_heading_pose = v,
-                    "gain_heading_lines" => p.gain_heading_lines = v,
-                    _ => return Err(format!("unknown parameter {k}").into()),
-                }
+            // KEY=VALUE,... over the defaults, read as KalmanParams' own JSON (unknown keys refused).
+            let kv = it.next().ok_or("--set needs KEY=VALUE,...")?;
+            let mut json = serde_json::to_value(p)?;
+            for pair in kv.split(',') {
+                let (k, v) = pair.split_once('=').ok_or("expected KEY=VALUE")?;
+                json[k] = serde_json::from_str(v)?;
             }
+            p = serde_json::from_value(json)?;
         } else {
             logs.push(a.clone());
         }
@@ -68,11 +58,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 curvature_10: l.curvature_10_raw,
                 ..Default::default()
             };
-            let m = EgoMotion {
-                speed_mps: e.speed_mps,
-                yaw_rate_rps: e.yaw_rate_rps,
-                lateral_speed_mps: e.lateral_speed_mps,
-            };
+            let m = EgoMotion::from(e);
             n += 1.0;
             for (j, (q, a)) in per.iter_mut().zip(acc.iter_mut()).enumerate() {
                 let o = q.update(t, &frame, l.heading_pose_rad, Some(&m));

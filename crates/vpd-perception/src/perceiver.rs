@@ -69,6 +69,16 @@ pub struct EgoMotion {
     pub lateral_speed_mps: f64,
 }
 
+impl From<&vpd_msgs::vpd::EgoState> for EgoMotion {
+    fn from(e: &vpd_msgs::vpd::EgoState) -> Self {
+        EgoMotion {
+            speed_mps: e.speed_mps,
+            yaw_rate_rps: e.yaw_rate_rps,
+            lateral_speed_mps: e.lateral_speed_mps,
+        }
+    }
+}
+
 impl EgoMotion {
     fn is_finite(&self) -> bool {
         self.speed_mps.is_finite() && self.yaw_rate_rps.is_finite() && self.lateral_speed_mps.is_finite()
@@ -140,6 +150,11 @@ impl Default for KalmanParams {
     }
 }
 
+/// A measurement gain the filter can divide by (not NaN, not about 0).
+fn usable_gain(g: f64) -> Option<f64> {
+    (g.abs() > 1e-3).then_some(g)
+}
+
 /// Kalman filter over x = [offset e (m), heading psi (rad), curvature kappa (1/m)].
 #[derive(Debug, Clone)]
 pub struct LaneKalman {
@@ -180,10 +195,16 @@ impl LaneKalman {
         ]
     }
 
-    fn start(&mut self, t_ns: u64, f: &FrameLanes, heading: f64) {
+    /// Starts from the frame's measurements, each divided by its gain (the heading: the pose
+    /// head's when it has one, else the lines').
+    fn start(&mut self, t_ns: u64, f: &FrameLanes, heading_pose: f64) {
         let p = &self.params;
-        let g = |g: f64| if g.abs() > 1e-3 { g } else { 1.0 };
-        self.x = Vector3::new(f.offset_m / g(p.gain_offset), heading, f.curvature_0);
+        let heading = match (usable_gain(p.gain_heading_pose), heading_pose.is_finite()) {
+            (Some(g), true) => heading_pose / g,
+            _ => f.heading_lines_rad / usable_gain(p.gain_heading_lines).unwrap_or(1.0),
+        };
+        let offset = f.offset_m / usable_gain(p.gain_offset).unwrap_or(1.0);
+        self.x = Vector3::new(offset, heading, f.curvature_0);
         self.p = Matrix3::from_diagonal(&Vector3::new(
             p.r_offset.powi(2),
             p.r_heading_lines.min(p.r_heading_pose).powi(2),
@@ -229,10 +250,9 @@ impl LaneKalman {
     /// Scalar update with the measurement `z = gain x state[i] + noise(sigma)`; `slot` counts the
     /// rejections of that measurement. Returns whether it was used.
     fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
-        // A NaN gain fails the comparison too.
-        if !z.is_finite() || gain.is_nan() || gain.abs() <= 1e-3 {
+        let Some(gain) = usable_gain(gain).filter(|_| z.is_finite()) else {
             return false;
-        }
+        };
         let r = sigma * sigma;
         let s = gain * gain * self.p[(i, i)] + r;
         let innov = z - gain * self.x[i];
@@ -272,12 +292,7 @@ impl LaneKalman {
     pub fn step(&mut self, t_ns: u64, ego: &EgoMotion, f: &FrameLanes, heading_pose: f64) {
         if !self.started() {
             if f.valid {
-                let h = if heading_pose.is_finite() {
-                    heading_pose
-                } else {
-                    f.heading_lines_rad
-                };
-                self.start(t_ns, f, h);
+                self.start(t_ns, f, heading_pose);
             }
             return;
         }

@@ -313,16 +313,7 @@ pub fn infer_log(
     let mut ego: Vec<(u64, EgoMotion)> = if topic_list.iter().any(|(t, _)| t == topics::EGO_STATE) {
         r.read::<EgoState>(topics::EGO_STATE, &ReadFilter::default())?
             .into_iter()
-            .map(|(t, e)| {
-                (
-                    t,
-                    EgoMotion {
-                        speed_mps: e.speed_mps,
-                        yaw_rate_rps: e.yaw_rate_rps,
-                        lateral_speed_mps: e.lateral_speed_mps,
-                    },
-                )
-            })
+            .map(|(t, e)| (t, EgoMotion::from(&e)))
             .collect()
     } else {
         Vec::new()

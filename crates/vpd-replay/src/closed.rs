@@ -146,12 +146,7 @@ pub fn world_for(cfg: &RunConfig) -> Result<World> {
 
 /// The ego motion the perceiver predicts with: the plant's, as /ego/state records it.
 fn ego_motion(world: &World, t_ns: u64) -> EgoMotion {
-    let e = world.ego_state(t_ns);
-    EgoMotion {
-        speed_mps: e.speed_mps,
-        yaw_rate_rps: e.yaw_rate_rps,
-        lateral_speed_mps: e.lateral_speed_mps,
-    }
+    EgoMotion::from(&world.ego_state(t_ns))
 }
 
 fn check(cfg: &RunConfig) -> Result<()> {

@@ -219,6 +219,7 @@ impl LatencyModel {
                 let (lat, lon) = match self.family {
                     SolverFamily::Cilqr => (paper::CILQR_LATERAL_MS, paper::CILQR_LONGITUDINAL_MS),
                     SolverFamily::Sqp => (paper::SQP_LATERAL_MS, paper::SQP_LONGITUDINAL_MS),
+                    // Stanley steers in closed form; its longitudinal side is the CILQR.
                     SolverFamily::Closed => (0.0, paper::CILQR_LONGITUDINAL_MS),
                 };
                 let vpc = if self.vpc { paper::VPC_MS } else { 0.0 };
@@ -239,26 +240,8 @@ impl LatencyModel {
     /// (steering delay, longitudinal delay), milliseconds, with the whole chain on the command
     /// (`LatencyTiming::Chain`).
     pub fn delays_ms(&self, measured: &StepTimes) -> (f64, f64) {
-        match self.profile {
-            LatencyProfile::Fixed { ms } => (ms, ms),
-            LatencyProfile::Paper => {
-                let (lat, lon) = match self.family {
-                    SolverFamily::Cilqr => (paper::CILQR_LATERAL_MS, paper::CILQR_LONGITUDINAL_MS),
-                    SolverFamily::Sqp => (paper::SQP_LATERAL_MS, paper::SQP_LONGITUDINAL_MS),
-                    // Stanley steers in closed form; its longitudinal side is the CILQR.
-                    SolverFamily::Closed => (0.0, paper::CILQR_LONGITUDINAL_MS),
-                };
-                let vpc = if self.vpc { paper::VPC_MS } else { 0.0 };
-                (paper::MTUNET_MS + vpc + lat, lon)
-            }
-            LatencyProfile::Measured => {
-                let vpc = if self.vpc { measured.vpc_ms } else { 0.0 };
-                (
-                    measured.perception_ms + vpc + measured.lateral_ms,
-                    measured.longitudinal_ms,
-                )
-            }
-        }
+        let d = self.delays(measured, LatencyTiming::Chain);
+        (d.steer_ms, d.lon_ms)
     }
 }
 
