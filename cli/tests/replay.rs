@@ -604,6 +604,54 @@ fn the_defaults_drive_each_built_in_track() {
     }
 }
 
+/// Two 22 m hairpins joined by 200 m straights (TORCS's format): 76 km/h asks 20 m/s^2 of a
+/// grip of 18.8.
+const HAIRPINS: &str = r#"<?xml version="1.0" encoding="UTF-8"?>
+<params name="hairpins" type="trackdef" mode="mw">
+  <section name="Main Track">
+    <attnum name="width" unit="m" val="12.0"/>
+    <section name="Track Segments">
+      <section name="s1"><attstr name="type" val="str"/><attnum name="lg" unit="m" val="200"/></section>
+      <section name="h1"><attstr name="type" val="lft"/><attnum name="radius" unit="m" val="22"/><attnum name="arc" unit="deg" val="180"/></section>
+      <section name="s2"><attstr name="type" val="str"/><attnum name="lg" unit="m" val="200"/></section>
+      <section name="h2"><attstr name="type" val="lft"/><attnum name="radius" unit="m" val="22"/><attnum name="arc" unit="deg" val="180"/></section>
+    </section>
+  </section>
+</params>"#;
+
+#[test]
+fn the_curve_speed_limit_brakes_for_a_corner_beyond_grip() {
+    let dir = tempfile::tempdir().unwrap();
+    let xml = dir.path().join("hairpins.xml");
+    std::fs::write(&xml, HAIRPINS).unwrap();
+    let track = format!("torcs:{}", xml.display());
+    // One cruise speed throughout (the limit off) cannot hold the first hairpin ...
+    let off = dir.path().join("off.parquet");
+    let o = defaults_run(&off, "vpc-cilqr", &track, "76", "0", &["--curve-accel", "0"]);
+    assert_eq!(o.end, EndReason::Departure, "{o:?}");
+    assert!(o.s_m > 200.0 && o.s_m < 270.0, "left in the first hairpin: {o:?}");
+    // ... the default limit slows the car to about sqrt(17 * 22) = 19.3 m/s there and the lap ends.
+    let on = dir.path().join("on.parquet");
+    let o = defaults_run(&on, "vpc-cilqr", &track, "76", "0", &[]);
+    assert_eq!(o.end, EndReason::Finish, "{o:?}");
+    let m = read_metrics(&on).unwrap();
+    let min_target = m
+        .rows
+        .iter()
+        .map(|r| r.target_speed_mps)
+        .fold(f64::INFINITY, f64::min);
+    let min_speed = m.rows.iter().map(|r| r.speed_mps).fold(f64::INFINITY, f64::min);
+    assert!(
+        min_target < 20.0 && min_speed < 19.5,
+        "target {min_target}, speed {min_speed}"
+    );
+    // Straights run at the cruise speed.
+    assert!(m
+        .rows
+        .iter()
+        .any(|r| (r.target_speed_mps - 76.0 / 3.6).abs() < 1e-9));
+}
+
 #[test]
 fn the_defaults_are_deterministic() {
     let dir = tempfile::tempdir().unwrap();

@@ -65,6 +65,11 @@ pub struct ClosedArgs {
     /// (Δδ's own sign: less steering where the road straightens).
     #[arg(long, default_value = "as-printed")]
     pub vpc_sign: vpd_control::params::VpcSign,
+    /// Curve-speed limit: in a perceived curve of curvature kappa the cruise speed is held to
+    /// sqrt(A / |kappa|), A in m/s^2 (0: off, one speed throughout as in the paper's laps). The
+    /// default, 0.9 of TORCS's grip, never acts on Tracks A and B at the paper's speeds.
+    #[arg(long, value_name = "A", default_value_t = vpd_control::params::CurveSpeedParams::default().max_lateral_accel_mps2)]
+    pub curve_accel: f64,
     /// Hold the steering at 0 (checks lane-departure detection).
     #[arg(long, hide = true)]
     pub disable_steering: bool,
@@ -115,6 +120,7 @@ impl ClosedArgs {
             steer_lock_rad: Some(self.steer_lock),
             tyre_mu: Some(self.tyre_mu),
             vpc_sign: self.vpc_sign,
+            curve_accel_mps2: self.curve_accel,
             timing: self.timing,
             ..Default::default()
         }

@@ -5,7 +5,9 @@ use crate::barrier::{exp_barrier, log_box, relaxed_log_box, EXP_CAP};
 use crate::cilqr::{Cilqr, CilqrProblem, SolveReport, StageExpansion};
 use crate::controller::{ControlInput, LeadObservation, LongitudinalCommand, LongitudinalController};
 use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec};
-use crate::params::{AccelBarrier, ControlParams, FollowParams, LongitudinalParams, PiParams};
+use crate::params::{
+    AccelBarrier, ControlParams, CurveSpeedParams, FollowParams, LongitudinalParams, PiParams,
+};
 use crate::sqp::SqpPlanner;
 use nalgebra::{SMatrix, SVector, Vector1, Vector3};
 
@@ -318,6 +320,7 @@ impl PiController {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CruiseLogic {
     pub follow: FollowParams,
+    pub curve_speed: CurveSpeedParams,
     pub pi: PiController,
 }
 
@@ -325,8 +328,16 @@ impl CruiseLogic {
     pub fn new(params: &ControlParams) -> Self {
         Self {
             follow: params.follow,
+            curve_speed: params.curve_speed,
             pi: PiController::new(params.pi),
         }
+    }
+
+    /// The cruise speed this tick: the target, held to the curve-speed limit of the perceived
+    /// curvature (at the car and at the look-ahead, whichever is sharper).
+    pub fn cruise_speed(&self, input: &ControlInput) -> f64 {
+        self.curve_speed
+            .cruise_speed(input.target_speed_mps, input.curvature_0, input.curvature_10)
     }
 
     /// The lead to follow: within range and slower than the cruise speed (our reading of "a slower
@@ -360,9 +371,10 @@ impl CruiseLogic {
         let lead = self.lead_to_follow(input);
         // While following, the PI tracks the lead's speed and j0* regulates the gap (our reading of
         // eq. 28, which leaves the PI's reference open).
+        let cruise = self.cruise_speed(input);
         let v_ref = match lead {
-            Some(l) => input.target_speed_mps.min(l.speed_mps),
-            None => input.target_speed_mps,
+            Some(l) => cruise.min(l.speed_mps),
+            None => cruise,
         };
         let mut accel = self.pi.update(input.speed_mps, v_ref, input.dt_s);
         let (jerk, report) = match lead {

@@ -250,6 +250,49 @@ impl Default for PiParams {
     }
 }
 
+/// The curve-speed limit: the cruise speed is lowered to what a perceived curve allows,
+/// v <= sqrt(a_max / |kappa|), with kappa the larger of the estimate's curvatures at the car and at
+/// the 10 m look-ahead. Not in the paper: its laps hold one cruise speed on Tracks A and B, whose
+/// curves this limit never touches at the paper's speeds (Track A's curviest part at 80 km/h
+/// asks 16.4 m/s^2, Track B's hairpin at 60 km/h 13.9). Other TORCS road tracks have 12-20 m corners that no tyre holds at 76 km/h
+/// (22-37 m/s^2 against TORCS's mu g = 18.8), where a driver, or TORCS's own robots, brakes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CurveSpeedParams {
+    /// Lateral acceleration the cruise speed is held to in curves, m/s^2; 0 turns the limit off.
+    /// Default 17: 0.9 of TORCS car1-trb1's grip on asphalt (mu 1.92 times g = 18.8), a tenth of
+    /// the tyres' force left for the steering's corrections. Chosen so that the limit stays off on
+    /// Tracks A and B at the paper's speeds (Track A at 80 km/h asks at most 16.4 m/s^2), not on
+    /// any other track.
+    pub max_lateral_accel_mps2: f64,
+}
+
+impl Default for CurveSpeedParams {
+    fn default() -> Self {
+        Self {
+            max_lateral_accel_mps2: 17.0,
+        }
+    }
+}
+
+impl CurveSpeedParams {
+    /// The speed limit of a curve of curvature `kappa` (1/m): infinite on a straight or when off.
+    pub fn limit_mps(&self, kappa: f64) -> f64 {
+        let k = kappa.abs();
+        if self.max_lateral_accel_mps2 > 0.0 && k.is_finite() && k > 0.0 {
+            (self.max_lateral_accel_mps2 / k).sqrt()
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    /// The cruise speed `target_mps` held to the limit of the sharper of the curvatures at the
+    /// car and at the look-ahead.
+    pub fn cruise_speed(&self, target_mps: f64, curvature_0: f64, curvature_10: f64) -> f64 {
+        target_mps.min(self.limit_mps(curvature_0.abs().max(curvature_10.abs())))
+    }
+}
+
 /// When the longitudinal CILQR takes part, and the brake ramp. None of these are in the paper.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -359,6 +402,7 @@ pub struct ControlParams {
     pub lateral: LateralParams,
     pub longitudinal: LongitudinalParams,
     pub pi: PiParams,
+    pub curve_speed: CurveSpeedParams,
     pub follow: FollowParams,
     pub vpc: VpcParams,
     pub stanley: StanleyParams,
@@ -531,6 +575,10 @@ impl ControlParams {
         p.non_negative("pi.kp", self.pi.kp);
         p.non_negative("pi.ki", self.pi.ki);
         p.non_negative("pi.integral_limit", self.pi.integral_limit);
+        p.non_negative(
+            "curve_speed.max_lateral_accel_mps2",
+            self.curve_speed.max_lateral_accel_mps2,
+        );
         let f = &self.follow;
         p.non_negative("follow.follow_range_m", f.follow_range_m);
         p.below(
@@ -555,6 +603,29 @@ impl ControlParams {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_curve_speed_limit_holds_the_lateral_acceleration() {
+        let c = CurveSpeedParams::default();
+        // A 20 m corner at 17 m/s^2: sqrt(340) = 18.4 m/s, whichever side it turns.
+        assert!((c.limit_mps(0.05) - 340f64.sqrt()).abs() < 1e-12);
+        assert_eq!(c.limit_mps(-0.05), c.limit_mps(0.05));
+        assert_eq!(c.limit_mps(0.0), f64::INFINITY);
+        assert_eq!(c.limit_mps(f64::NAN), f64::INFINITY);
+        // The sharper of the two curvatures counts; a gentle curve leaves the cruise speed alone.
+        assert_eq!(c.cruise_speed(21.1, 0.001, -0.05), c.limit_mps(0.05));
+        assert_eq!(c.cruise_speed(21.1, 0.01, 0.0), 21.1);
+        let off = CurveSpeedParams {
+            max_lateral_accel_mps2: 0.0,
+        };
+        assert_eq!(off.cruise_speed(21.1, 0.5, 0.5), 21.1);
+        let mut p = ControlParams::default();
+        p.curve_speed.max_lateral_accel_mps2 = -1.0;
+        assert!(p
+            .validate()
+            .unwrap_err()
+            .contains("curve_speed.max_lateral_accel_mps2"));
+    }
 
     fn parse(json: &str) -> Result<ControlParams, String> {
         let p: ControlParams = serde_json::from_str(json).map_err(|e| e.to_string())?;

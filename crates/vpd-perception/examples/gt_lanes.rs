@@ -4,7 +4,9 @@
 //! each estimator (the pose heading is taken as the true heading plus `--pose-noise` rad of
 //! seeded noise, 0 by default: the estimators then see only the lines).
 //!
-//!     cargo run --release -p vpd-perception --example gt_lanes -- LOG.mcap [POSE_NOISE_RAD]
+//!     cargo run --release -p vpd-perception --example gt_lanes -- LOG.mcap [POSE_NOISE_RAD] [--frames]
+//!
+//! `--frames` also prints each frame: the truth, the fit and the Kalman estimate.
 use vpd_log::{LogReader, ReadFilter};
 use vpd_msgs::foxglove::RawImage;
 use vpd_msgs::vpd::{EgoState, GroundTruth};
@@ -15,9 +17,11 @@ use vpd_perception::pipeline::log_camera;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let path = std::env::args()
         .nth(1)
-        .ok_or("usage: gt_lanes LOG.mcap [POSE_NOISE_RAD]")?;
+        .ok_or("usage: gt_lanes LOG.mcap [POSE_NOISE_RAD] [--frames]")?;
+    let frames = std::env::args().any(|a| a == "--frames");
     let pose_noise: f64 = std::env::args()
         .nth(2)
+        .filter(|a| a != "--frames")
         .map(|s| s.parse())
         .transpose()?
         .unwrap_or(f64::NAN);
@@ -64,10 +68,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             raw_o += (f.offset_m - gt.offset_m).abs();
             raw_h += (f.heading_lines_rad - gt.heading_rad).abs();
         }
+        let mut last = None;
         for (p, acc) in per.iter_mut().zip(est.iter_mut()) {
             let o = p.update(t, &f, pose, Some(&motion));
             acc[0] += (o.offset_m - gt.offset_m).abs();
             acc[1] += (o.heading_rad - gt.heading_rad).abs();
+            last = Some(o);
+        }
+        if let (true, Some(o)) = (frames, last) {
+            println!(
+                "s {:7.1} | true k0 {:+.4} k10 {:+.4} heading {:+.4} offset {:+.3} | fit {} k0 {:+.4} k10 {:+.4} heading {:+.4} offset {:+.3} width {:.2} | kalman heading {:+.4} offset {:+.3}",
+                gt.s_m, gt.curvature_0, gt.curvature_10, gt.heading_rad, gt.offset_m,
+                u8::from(f.valid), f.curvature_0, f.curvature_10, f.heading_lines_rad, f.offset_m, f.lane_width_m,
+                o.heading_rad, o.offset_m
+            );
         }
     }
     println!(

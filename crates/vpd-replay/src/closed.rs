@@ -178,6 +178,12 @@ fn check(cfg: &RunConfig) -> Result<()> {
                 .into(),
         ));
     }
+    if !(cfg.curve_accel_mps2.is_finite() && cfg.curve_accel_mps2 >= 0.0) {
+        return Err(Error::Config(format!(
+            "--curve-accel: expected a lateral acceleration >= 0 m/s^2 (0: off), got {}",
+            cfg.curve_accel_mps2
+        )));
+    }
     if cfg.laps == 0 {
         return Err(Error::Config("--laps: expected at least 1".into()));
     }
@@ -224,6 +230,7 @@ pub fn run(
     };
     let mut params = ControlParams::default();
     params.vpc.sign = cfg.vpc_sign;
+    params.curve_speed.max_lateral_accel_mps2 = cfg.curve_accel_mps2;
     let (mut lat, mut lon) = vpd_control::controller::controller_by_name(&cfg.controller, &params)
         .map_err(|e| Error::Config(e.to_string()))?;
     let latency = LatencyModel::new(cfg.latency, &cfg.controller);
@@ -417,7 +424,9 @@ pub fn run(
         row.est_curvature_10 = est.curvature_10;
         row.speed_mps = gt.speed;
         row.accel_mps2 = world.plant.accel;
-        row.target_speed_mps = target;
+        row.target_speed_mps = params
+            .curve_speed
+            .cruise_speed(target, est.curvature_0, est.curvature_10);
         row.lead_present = gt.lead_present;
         row.lead_gap_m = gt.lead_present.then_some(gt.lead_distance);
         row.lead_speed_mps = gt.lead_present.then_some(gt.lead_speed);

@@ -89,6 +89,9 @@ pub struct RunConfig {
     /// Plant override: the wheel angle at a full steering command (TORCS's steer lock), rad.
     /// None: vpd-sim's (pi/6, the normalisation of eq. 22, so the wheels turn by delta*).
     pub steer_lock_rad: Option<f64>,
+    /// Lateral acceleration the cruise speed is held to in perceived curves, m/s^2 (0: off; see
+    /// vpd_control::params::CurveSpeedParams).
+    pub curve_accel_mps2: f64,
     /// Render camera frames even when nothing needs them (oracle perception, no recording): for
     /// measuring the renderer's share of a run.
     pub render: bool,
@@ -128,6 +131,7 @@ impl Default for RunConfig {
             steer_lock_rad: Some(vpd_sim::plant::TORCS_STEER_LOCK_RAD),
             tyre_mu: Some(vpd_sim::plant::TORCS_ASPHALT_MU),
             vpc_sign: Default::default(),
+            curve_accel_mps2: vpd_control::params::CurveSpeedParams::default().max_lateral_accel_mps2,
             render: false,
         }
     }

@@ -205,7 +205,7 @@ frame_columns! {
     est_curvature_10: F64, "1/m", false, "Curvature 10 m ahead the controllers were given (VPC's input).";
     speed_mps: F64, "m/s", false, "Ego speed (closed loop: true; open loop: /ego/state).";
     accel_mps2: F64, "m/s^2", false, "Ego longitudinal acceleration.";
-    target_speed_mps: F64, "m/s", false, "Cruise speed the PI controller tracks.";
+    target_speed_mps: F64, "m/s", false, "Cruise speed the PI controller tracks: the set speed held to the curve-speed limit of the perceived curvature (closed loop).";
     lead_present: Bool, "", false, "Whether a lead car is in the ego lane ahead (ground truth, else radar).";
     lead_gap_m: OptF64, "m", false, "True bumper-to-bumper gap to the lead car (null without one).";
     lead_speed_mps: OptF64, "m/s", false, "True lead-car speed (null without one).";
