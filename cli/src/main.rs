@@ -68,6 +68,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    default_sigpipe();
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);
     progress::set_quiet(cli.quiet);
@@ -96,6 +97,17 @@ fn main() -> ExitCode {
                 ExitCode::from(1)
             }
         }
+    }
+}
+
+/// Rust ignores SIGPIPE, so a write to a closed pipe (`vpd info LOG | head -1`) is an error, and
+/// in `println!` a panic. A command-line tool should end quietly there, as `cat` does: the signal's
+/// default action. Sockets are unaffected (the standard library sends with MSG_NOSIGNAL).
+fn default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: called first in main, before any other thread exists; SIG_DFL is a valid disposition.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
 }
 

@@ -1,7 +1,7 @@
 //! Outputs that never destroy an input (issue 17), on the binary: an output that is one of the
 //! command's inputs (the same path, or a hard link to it) is a usage error (exit 2) that leaves the
 //! input's bytes as they were; an existing output is overwritten only with --force. Also: a missing
-//! input says its OS error once, and `vpd completions`.
+//! input says its OS error once, `vpd completions`, and a closed pipe on stdout.
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -307,4 +307,39 @@ fn completions_are_printed_for_bash_zsh_and_fish() {
     }
     let o = vpd().args(["completions", "tcsh"]).output().unwrap();
     assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn a_closed_pipe_ends_the_command_quietly() {
+    // `vpd replay ... --json | true`: the reader is gone before the summary is printed. Like any
+    // Unix tool, vpd then ends by SIGPIPE, without a panic message, and its output is complete.
+    let d = tempfile::tempdir().unwrap();
+    let out = d.path().join("run.parquet");
+    let mut child = vpd()
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--distance",
+            "200",
+            "--json",
+            "-o",
+        ])
+        .arg(&out)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let o = child.wait_with_output().unwrap();
+    let e = stderr(&o);
+    assert!(!e.contains("panicked"), "{e}");
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        // 13: SIGPIPE on Linux and the BSDs.
+        assert_eq!(o.status.signal(), Some(13), "{:?}: {e}", o.status);
+    }
+    assert!(std::fs::read(&out).unwrap().starts_with(b"PAR1"));
 }
