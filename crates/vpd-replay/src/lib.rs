@@ -5,6 +5,7 @@
 //! over grids of runs in Hive-partitioned folders, and the paper-style report (Tables VIII and IX,
 //! figures of heading and offset against distance).
 
+pub mod claims;
 pub mod closed;
 pub mod compare;
 mod error;

@@ -124,6 +124,8 @@ pub struct TimingRow {
 pub struct Report {
     pub accuracy: Vec<AccuracyRow>,
     pub timing: Vec<TimingRow>,
+    /// The paper's claims these runs test, each marked agree, disagree or untested.
+    pub claims: Vec<crate::claims::Claim>,
 }
 
 fn mean(it: impl Iterator<Item = f64>) -> Option<f64> {
@@ -307,9 +309,12 @@ pub fn build(runs: &[Run]) -> Report {
             .then(a.speed_kmh.total_cmp(&b.speed_kmh))
             .then(order(&a.controller).cmp(&order(&b.controller)))
     });
+    let timing = timing_rows(runs);
+    let claims = crate::claims::check(&accuracy, &timing);
     Report {
         accuracy,
-        timing: timing_rows(runs),
+        timing,
+        claims,
     }
 }
 
@@ -412,6 +417,22 @@ impl Report {
                     .unwrap_or_else(|| "-".into()),
             ));
         }
+        s.push_str("\n## The paper's claims against these runs\n\n");
+        s.push_str("Each claim compares controllers on the same track, speed, latency and perception; untested: no runs here that hold the controllers it names.\n\n");
+        s.push_str("| claim | verdict | evidence |\n|---|---|---|\n");
+        for c in &self.claims {
+            let ev = if c.evidence.is_empty() {
+                "-".to_string()
+            } else {
+                c.evidence.join("; ")
+            };
+            s.push_str(&format!(
+                "| {} | **{}** | {} |\n",
+                c.claim,
+                c.verdict.as_str(),
+                ev
+            ));
+        }
         s
     }
 
@@ -485,6 +506,48 @@ mod tests {
         assert_eq!(t.len(), 2);
         assert!((t[0].lateral_ms.unwrap() - 0.5).abs() < 1e-12);
         assert!(r.to_json().contains("\"paper_lateral_ms\": 9.7"));
+    }
+
+    #[test]
+    fn claims_are_marked_from_the_runs() {
+        use crate::claims::Verdict;
+        let verdict = |r: &Report, id: &str| r.claims.iter().find(|c| c.id == id).unwrap().verdict;
+        // VPC-CILQR below SQP on offset: agree; CILQR absent: its heading claim is untested.
+        let r = build(&[run("vpc-cilqr", &[0.1, -0.3, 0.2]), run("sqp", &[0.5, 0.5, 0.5])]);
+        assert_eq!(verdict(&r, "vpc-cilqr-lowest-offset"), Verdict::Agree);
+        assert_eq!(
+            verdict(&r, "cilqr-lower-heading-than-vpc-cilqr"),
+            Verdict::Untested
+        );
+        assert_eq!(verdict(&r, "vpc-improves-sqp"), Verdict::Untested);
+        let md = r.to_markdown();
+        assert!(md.contains("| **agree** | track-a 76 km/h"), "{md}");
+        // ... and the other way round: disagree, with the numbers.
+        let r = build(&[run("vpc-cilqr", &[0.5, 0.5, 0.5]), run("cilqr", &[0.1, 0.1, 0.1])]);
+        let c = r
+            .claims
+            .iter()
+            .find(|c| c.id == "vpc-cilqr-lowest-offset")
+            .unwrap();
+        assert_eq!(c.verdict, Verdict::Disagree);
+        assert!(
+            c.evidence[0].contains("vpc-cilqr 0.5000 m vs cilqr 0.1000"),
+            "{:?}",
+            c.evidence
+        );
+        // A controller that left the lane loses to one that finished, whatever its MAE so far.
+        let left = |c: &str| {
+            let mut r = run(c, &[0.0, 0.0, 0.0]);
+            r.outcome.as_mut().unwrap().end = EndReason::Departure;
+            r
+        };
+        let r = build(&[left("vpc-cilqr"), run("cilqr", &[0.1, 0.1, 0.1])]);
+        assert_eq!(verdict(&r, "vpc-cilqr-lowest-offset"), Verdict::Disagree);
+        let r = build(&[run("vpc-cilqr", &[0.5, 0.5, 0.5]), left("cilqr")]);
+        assert_eq!(verdict(&r, "vpc-cilqr-lowest-offset"), Verdict::Agree);
+        let r = build(&[left("vpc-cilqr"), left("cilqr")]);
+        assert_eq!(verdict(&r, "vpc-cilqr-lowest-offset"), Verdict::Untested);
+        assert!(r.to_json().contains("\"verdict\": \"untested\""));
     }
 
     #[test]

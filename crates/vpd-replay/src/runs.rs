@@ -42,10 +42,15 @@ impl Run {
             .map(|c| c.scenario.clone())
             .unwrap_or_else(|| "free".into())
     }
+    /// The latency profile, and in closed loop where its delays sit (`paper sync`: Table IX's
+    /// profile with the world waiting, so no compute delay).
     pub fn latency(&self) -> String {
         self.config
             .as_ref()
-            .map(|c| c.latency.to_string())
+            .map(|c| match c.mode {
+                crate::Mode::Closed => format!("{} {}", c.latency, c.timing),
+                crate::Mode::Open => c.latency.to_string(),
+            })
             .unwrap_or_else(|| "?".into())
     }
     pub fn perception(&self) -> String {
