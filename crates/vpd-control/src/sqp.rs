@@ -84,6 +84,11 @@ pub struct SqpPlanner<const NX: usize> {
     /// Try the active-set iteration first (see [`SqpPlanner::solve_active_set`]); off, every
     /// solve goes through Clarabel (`vpd bench control` times both).
     pub active_set_first: bool,
+    /// Clarabel's duality-gap tolerance (absolute and relative), read when a solver for a new
+    /// sparsity pattern is set up. 1e-10, tighter than Clarabel's 1e-8, so that each
+    /// complementarity product is small beside the KKT terms, not only beside the objective
+    /// (tests/optimality.rs checks the KKT conditions to 1e-6).
+    pub gap_tolerance: f64,
     guess: Vec<i8>,
     grad: Vec<f64>,
     dense: DMatrix<f64>,
@@ -130,6 +135,7 @@ impl<const NX: usize> SqpPlanner<NX> {
             f: Vec::new(),
             prefix: Vec::new(),
             active_set_first: true,
+            gap_tolerance: 1e-10,
             guess: Vec::new(),
             grad: Vec::new(),
             dense: DMatrix::zeros(0, 0),
@@ -261,20 +267,13 @@ impl<const NX: usize> SqpPlanner<NX> {
                     qp.a_rowval.clone(),
                     qp.a_nzval.clone(),
                 );
-                // Iterative refinement off: it doubles the solve time. The gap tolerance is tightened
-                // from 1e-8 so each complementarity product is small beside the KKT terms, not only
-                // beside the objective (tests/optimality.rs checks the KKT conditions to 1e-6).
+                // Iterative refinement off: it doubles the solve time.
                 let settings = DefaultSettings::<f64> {
                     verbose: false,
                     presolve_enable: false,
                     iterative_refinement_enable: false,
-                    tol_gap_abs: std::env::var("VPD_TOL")
-                        .map(|v| v.parse().unwrap())
-                        .unwrap_or(1e-10),
-                    tol_gap_rel: std::env::var("VPD_TOL")
-                        .map(|v| v.parse().unwrap())
-                        .unwrap_or(1e-10),
-                    equilibrate_enable: std::env::var("VPD_NOEQ").is_err(),
+                    tol_gap_abs: self.gap_tolerance,
+                    tol_gap_rel: self.gap_tolerance,
                     ..DefaultSettings::default()
                 };
                 let mut cones = Vec::with_capacity(2);
