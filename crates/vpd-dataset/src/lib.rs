@@ -11,6 +11,7 @@ use serde::Serialize;
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::io::BufWriter;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use vpd_log::{LogReader, ReadFilter};
 use vpd_msgs::foxglove::{CompressedImage, RawImage};
@@ -498,8 +499,7 @@ pub fn export(
             Ok(())
         };
 
-        let mut err: Option<Error> = None;
-        r.for_each(&ReadFilter::topics(wanted), |m| {
+        let flow = r.visit(&ReadFilter::topics(wanted), |m| {
             let t = m.log_time;
             if pending.keys().next().is_some_and(|&first| first < t) {
                 flush(&mut pending, Some(t), &mut jobs, &mut frames);
@@ -525,17 +525,12 @@ pub fn export(
                 }
             });
             if let Err(e) = res {
-                err = Some(e);
-                return Err(vpd_log::Error::Invalid {
-                    path: path.clone(),
-                    message: "stopped".into(),
-                });
+                return ControlFlow::Break(e);
             }
             progress(handled);
-            Ok(())
-        })
-        .or_else(|e| if err.is_some() { Ok(()) } else { Err(e) })?;
-        if let Some(e) = err {
+            ControlFlow::Continue(())
+        })?;
+        if let ControlFlow::Break(e) = flow {
             return Err(e);
         }
         flush(&mut pending, None, &mut jobs, &mut frames);

@@ -4,6 +4,7 @@ use mcap::{Channel, Summary};
 use memmap2::Mmap;
 use std::collections::BTreeSet;
 use std::fs::File;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use vpd_msgs::Schema;
@@ -211,6 +212,23 @@ impl LogReader {
     where
         F: FnMut(MessageRef<'_>) -> Result<()>,
     {
+        match self.visit(filter, |m| match f(m) {
+            Ok(()) => ControlFlow::Continue(()),
+            Err(e) => ControlFlow::Break(e),
+        })? {
+            ControlFlow::Continue(()) => Ok(()),
+            ControlFlow::Break(e) => Err(e),
+        }
+    }
+
+    /// Like [`LogReader::for_each`], but `f` decides whether to go on: the read stops at the first
+    /// `Break(b)` and returns it (`Continue` when every message was seen). The file's own errors
+    /// are the `Err`; a caller's reason to stop (its own error, a closed channel) is a value, of
+    /// the caller's type.
+    pub fn visit<B, F>(&self, filter: &ReadFilter, mut f: F) -> Result<ControlFlow<B>>
+    where
+        F: FnMut(MessageRef<'_>) -> ControlFlow<B>,
+    {
         match &self.summary {
             Some(summary) if self.is_indexed() => {
                 let mut opts = IndexedReaderOptions::new().with_record_length_limit(MAX_RECORD_BYTES);
@@ -243,17 +261,19 @@ impl LogReader {
                                     format!("message references unknown channel {}", header.channel_id),
                                 )
                             })?;
-                            f(MessageRef {
+                            if let ControlFlow::Break(b) = f(MessageRef {
                                 channel,
                                 sequence: header.sequence,
                                 log_time: header.log_time,
                                 publish_time: header.publish_time,
                                 data,
-                            })?;
+                            }) {
+                                return Ok(ControlFlow::Break(b));
+                            }
                         }
                     }
                 }
-                Ok(())
+                Ok(ControlFlow::Continue(()))
             }
             _ => {
                 // The mcap crate trusts the string lengths inside records: checked first.
@@ -275,15 +295,17 @@ impl LogReader {
                         continue;
                     }
                     let channel = to_static(&m.channel);
-                    f(MessageRef {
+                    if let ControlFlow::Break(b) = f(MessageRef {
                         channel: &channel,
                         sequence: m.sequence,
                         log_time: m.log_time,
                         publish_time: m.publish_time,
                         data: &m.data,
-                    })?;
+                    }) {
+                        return Ok(ControlFlow::Break(b));
+                    }
                 }
-                Ok(())
+                Ok(ControlFlow::Continue(()))
             }
         }
     }

@@ -15,6 +15,7 @@ use crate::perceiver::{EgoMotion, KalmanParams, LaneEstimator, Perceiver};
 use crate::runtime::{Model, ModelConventions, SessionOptions, INPUT_SIZE};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
@@ -432,7 +433,6 @@ pub fn infer_log(
         });
         let mut pending: Vec<Pending> = Vec::new();
         let mut frames: Vec<Frame> = Vec::new();
-        let mut failure: Option<Error> = None;
         let mut run_window = |pending: &mut Vec<Pending>, frames: &mut Vec<Frame>| -> Result<bool> {
             let data: Vec<&[u8]> = frames.iter().map(|f| f.msg.data.as_slice()).collect();
             let results = if data.is_empty() {
@@ -453,7 +453,7 @@ pub fn infer_log(
             Ok(tx.send(w).is_ok())
         };
         let read = r
-            .for_each(&ReadFilter::default(), |m| {
+            .visit(&ReadFilter::default(), |m| {
                 if let Some(Some(ch)) = channels.get(m.topic()) {
                     pending.push(Pending {
                         log_time: m.log_time,
@@ -488,26 +488,20 @@ pub fn infer_log(
                     if frames.len() >= window {
                         match run_window(&mut pending, &mut frames) {
                             Ok(true) => {}
-                            Ok(false) => {
-                                return Err(vpd_log::Error::Invalid {
-                                    path: input.to_path_buf(),
-                                    message: "stopped".into(),
-                                })
-                            }
-                            Err(e) => {
-                                failure = Some(e);
-                                return Err(vpd_log::Error::Invalid {
-                                    path: input.to_path_buf(),
-                                    message: "stopped".into(),
-                                });
-                            }
+                            // The sink has stopped: its join below says why.
+                            Ok(false) => return ControlFlow::Break(None),
+                            Err(e) => return ControlFlow::Break(Some(e)),
                         }
                     }
                 }
-                Ok(())
+                ControlFlow::Continue(())
             })
-            .map_err(|e| failure.take().unwrap_or(Error::Log(e)))
-            .and_then(|()| run_window(&mut pending, &mut frames).map(|_| ()));
+            .map_err(Error::Log)
+            .and_then(|flow| match flow {
+                ControlFlow::Continue(()) => run_window(&mut pending, &mut frames).map(|_| ()),
+                ControlFlow::Break(None) => Ok(()),
+                ControlFlow::Break(Some(e)) => Err(e),
+            });
         drop(tx);
         let sink = writer_thread
             .join()
