@@ -38,6 +38,96 @@ pub fn labels(store: &Store) -> Result<Vec<String>> {
     Ok(out)
 }
 
+/// How an export splits its images into train and val.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Split {
+    /// Share of the images in val, in [0, 1].
+    pub val_fraction: f64,
+    pub by: SplitBy,
+    /// The same seed and store give the same split; a frame keeps its subset when others are added
+    /// (its place in the order is a hash of the seed and the frame, not a shuffle).
+    pub seed: u64,
+}
+
+impl Default for Split {
+    fn default() -> Self {
+        Split {
+            val_fraction: 0.2,
+            by: SplitBy::Frame,
+            seed: 0,
+        }
+    }
+}
+
+/// What a split keeps together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SplitBy {
+    /// Any frame may go either way (neighbouring frames of one log then sit on both sides).
+    Frame,
+    /// Every frame of a log goes to the same subset (an image file: every image of its folder).
+    Log,
+}
+
+fn rank(seed: u64, key: &str) -> String {
+    sha256_hex(format!("{seed}:{key}").as_bytes())
+}
+
+/// For each image, whether it goes to val.
+pub fn split_images(images: &[Image], split: &Split) -> Result<Vec<bool>> {
+    let f = split.val_fraction;
+    if !(0.0..=1.0).contains(&f) {
+        return Err(Error::Usage(format!("val fraction {f}: expected a number in [0, 1]")));
+    }
+    let n = images.len();
+    let target = (n as f64 * f).round() as usize;
+    let mut val = vec![false; n];
+    match split.by {
+        SplitBy::Frame => {
+            let key = |im: &Image| {
+                if im.sha256.is_empty() {
+                    format!("{}\0{}\0{}", im.log, im.topic, im.log_time)
+                } else {
+                    im.sha256.clone()
+                }
+            };
+            let mut order: Vec<(String, usize)> =
+                images.iter().enumerate().map(|(i, im)| (rank(split.seed, &key(im)), i)).collect();
+            order.sort();
+            for (_, i) in order.into_iter().take(target) {
+                val[i] = true;
+            }
+        }
+        SplitBy::Log => {
+            let group = |im: &Image| {
+                let p = Path::new(&im.log);
+                let g = if im.topic.is_empty() { p.parent().unwrap_or(p) } else { p };
+                // The log's name, not its folder: the split is the same on another machine.
+                g.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+            };
+            let mut groups: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+            for (i, im) in images.iter().enumerate() {
+                groups.entry(group(im)).or_default().push(i);
+            }
+            let mut order: Vec<(String, Vec<usize>)> =
+                groups.into_iter().map(|(g, v)| (rank(split.seed, &g), v)).collect();
+            order.sort();
+            let mut count = 0usize;
+            for (_, members) in order {
+                let with = count + members.len();
+                if with.abs_diff(target) < count.abs_diff(target) {
+                    count = with;
+                    for i in members {
+                        val[i] = true;
+                    }
+                }
+            }
+        }
+    }
+    Ok(val)
+}
+
+#[allow(clippy::too_many_arguments)]
 fn to_dataset(
     store: &Store,
     images: &[Image],
@@ -45,6 +135,7 @@ fn to_dataset(
     labels: &[String],
     with_data: bool,
     scores: bool,
+    val: &[bool],
 ) -> Result<Dataset> {
     let mut by_image: HashMap<i64, Vec<&LabelBox>> = HashMap::new();
     for b in boxes {
@@ -54,8 +145,9 @@ fn to_dataset(
     let mut ds = Dataset {
         labels: labels.to_vec(),
         images: Vec::new(),
+        subsets: vec!["train".into(), "val".into()],
     };
-    for im in images {
+    for (im, &is_val) in images.iter().zip(val) {
         let data = if with_data { Some(src.bytes(im)?.0) } else { None };
         let mut extra = BTreeMap::new();
         extra.insert("sha256".to_string(), json!(im.sha256));
@@ -67,6 +159,7 @@ fn to_dataset(
         ds.images.push(DsImage {
             id: im.id,
             file: export_name(im),
+            subset: if is_val { "val" } else { "train" }.into(),
             path: None,
             data,
             width: im.width,
@@ -82,7 +175,11 @@ fn to_dataset(
                             w: b.w,
                             h: b.h,
                             label: b.class_name.clone(),
-                            score: scores.then_some(b.score),
+                            // A label's score only says something for the model's boxes.
+                            score: (scores || b.source == Source::Model).then_some(b.score),
+                            occluded: b.occluded,
+                            truncated: b.truncated,
+                            source: Some(b.source),
                         })
                         .collect()
                 })
@@ -94,19 +191,20 @@ fn to_dataset(
     Ok(ds)
 }
 
-/// Writes each image's encoded bytes to `folder`/[`export_name`], reading every log once.
-fn write_image_files(images: &[Image], folder: &Path) -> Result<()> {
-    std::fs::create_dir_all(folder).map_err(|e| Error::io(folder, e))?;
-    let mut by_log: BTreeMap<(&str, &str), HashMap<u64, String>> = BTreeMap::new();
-    for im in images {
+/// Writes each image's encoded bytes to its target path, reading every log once.
+fn write_image_files(images: &[(&Image, PathBuf)]) -> Result<()> {
+    let mut by_log: BTreeMap<(&str, &str), HashMap<u64, PathBuf>> = BTreeMap::new();
+    for (im, target) in images {
+        if let Some(d) = target.parent() {
+            std::fs::create_dir_all(d).map_err(|e| Error::io(d, e))?;
+        }
         if im.topic.is_empty() {
-            let target = folder.join(export_name(im));
-            std::fs::copy(&im.log, &target).map_err(|e| Error::io(&im.log, e))?;
+            std::fs::copy(&im.log, target).map_err(|e| Error::io(&im.log, e))?;
         } else {
             by_log
                 .entry((im.log.as_str(), im.topic.as_str()))
                 .or_default()
-                .insert(im.log_time, export_name(im));
+                .insert(im.log_time, target.clone());
         }
     }
     for ((log, topic), want) in by_log {
@@ -117,11 +215,10 @@ fn write_image_files(images: &[Image], folder: &Path) -> Result<()> {
             &vpd_log::ReadFilter::topic(topic),
             |t, m| {
                 if err.is_none() {
-                    if let Some(name) = want.get(&t) {
-                        let p = folder.join(name);
-                        match std::fs::write(&p, &m.data) {
+                    if let Some(p) = want.get(&t) {
+                        match std::fs::write(p, &m.data) {
                             Ok(()) => found += 1,
-                            Err(e) => err = Some(Error::io(p, e)),
+                            Err(e) => err = Some(Error::io(p.clone(), e)),
                         }
                     }
                 }
@@ -148,19 +245,39 @@ pub struct ExportReport {
     pub images: usize,
     pub boxes: usize,
     pub predictions: Option<usize>,
+    /// Images in train and in val (CVAT: all in train, one task).
+    pub train: usize,
+    pub val: usize,
 }
 
-/// Writes `set` in `format` to the folder `out`, with the images beside the labels. The folder is
-/// built beside `out` and renamed into place; an existing non-empty `out` is replaced only with
-/// `force`. `predictions` (COCO only) adds predictions.json, a results file of that set.
-pub fn export(
-    store: &Store,
-    format: Format,
-    out: &Path,
-    set: BoxSet,
-    predictions: Option<BoxSet>,
-    force: bool,
-) -> Result<ExportReport> {
+/// What `export` writes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ExportOptions {
+    /// Which boxes are the labels.
+    pub boxes: BoxSet,
+    /// COCO only: also a results file of this set per subset (predictions_<subset>.json).
+    pub predictions: Option<BoxSet>,
+    pub split: Split,
+    /// Replace a non-empty `out`.
+    pub force: bool,
+}
+
+impl Default for ExportOptions {
+    fn default() -> Self {
+        ExportOptions {
+            boxes: BoxSet::Reviewed,
+            predictions: None,
+            split: Split::default(),
+            force: false,
+        }
+    }
+}
+
+/// Writes the boxes of `opt.boxes` in `format` to the folder `out`, with the images beside the
+/// labels, split into train and val. The folder is built beside `out` and renamed into place; an
+/// existing non-empty `out` is replaced only with `force`.
+pub fn export(store: &Store, format: Format, out: &Path, opt: &ExportOptions) -> Result<ExportReport> {
+    let (set, predictions, force) = (opt.boxes, opt.predictions, opt.force);
     if predictions.is_some() && format != Format::Coco {
         return Err(Error::Usage(
             "--predictions is for --format coco (a COCO results file)".into(),
@@ -187,8 +304,13 @@ pub fn export(
         .filter(|b| keep.contains(&b.image_id))
         .collect();
     let labels = labels(store)?;
+    let val = if format.has_subsets() {
+        split_images(&images, &opt.split)?
+    } else {
+        vec![false; images.len()]
+    };
     // Images are written after the labels, one pass per log, not kept in memory.
-    let ds = to_dataset(store, &images, &boxes, &labels, false, false)?;
+    let ds = to_dataset(store, &images, &boxes, &labels, false, false, &val)?;
     let pred = match predictions {
         Some(p) => {
             let pb: Vec<LabelBox> = store
@@ -196,7 +318,7 @@ pub fn export(
                 .into_iter()
                 .filter(|b| keep.contains(&b.image_id))
                 .collect();
-            Some((pb.len(), to_dataset(store, &images, &pb, &labels, false, true)?))
+            Some((pb.len(), to_dataset(store, &images, &pb, &labels, false, true, &val)?))
         }
         None => None,
     };
@@ -214,11 +336,19 @@ pub fn export(
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "export".into());
+    let final_dir = std::fs::canonicalize(parent)
+        .map_err(|e| Error::io(parent, e))?
+        .join(&name);
     let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let written = formats::write(format, &ds, &tmp, pred.as_ref().map(|p| &p.1))
-        .and_then(|_| write_image_files(&images, &tmp.join(format.image_folder())));
+    let targets: Vec<(&Image, PathBuf)> = images
+        .iter()
+        .zip(&ds.images)
+        .map(|(im, d)| (im, tmp.join(formats::image_rel_path(format, d))))
+        .collect();
+    let written = formats::write(format, &ds, &tmp, &final_dir, pred.as_ref().map(|p| &p.1))
+        .and_then(|_| write_image_files(&targets));
     if let Err(e) = written {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
@@ -240,6 +370,8 @@ pub fn export(
         images: ds.images.len(),
         boxes: boxes.len(),
         predictions: pred.map(|p| p.0),
+        train: val.iter().filter(|v| !**v).count(),
+        val: val.iter().filter(|v| **v).count(),
     })
 }
 
@@ -256,15 +388,18 @@ pub struct AnnotationImportReport {
     pub missing_image_files: usize,
 }
 
-/// Imports annotations in `format` from `path` into the store, as boxes of `source` (a person's
-/// are marked reviewed). An image whose file has the sha256 of a stored log frame is that frame;
-/// any other becomes a file image.
+/// Imports annotations in `format` from `path` into the store. `source` None: labels, reviewed,
+/// each box of the source its file records (COCO attributes, CVAT `source`), else a person's;
+/// `Some(person)`: a person's, reviewed; `Some(model | ground-truth)`: that source's boxes, to be
+/// reviewed. An image whose file has the sha256 of a stored log frame is that frame; any other
+/// becomes a file image. Boxes of an annotation file already imported onto an image are skipped.
 pub fn import_annotations(
     store: &mut Store,
     format: Format,
     path: &Path,
-    source: Source,
+    source: Option<Source>,
 ) -> Result<AnnotationImportReport> {
+    let reviewed = matches!(source, None | Some(Source::Person));
     let imported = formats::read(format, path)?;
     let ds = imported.dataset;
     let mut rep = AnnotationImportReport {
@@ -362,7 +497,7 @@ pub fn import_annotations(
                 (None, None) => unreachable!("every image resolves to a frame or a new image"),
             };
             let origin_s = origin.to_string_lossy().into_owned();
-            if tx.has_boxes_from(image_id, source, &origin_s)? {
+            if tx.has_boxes_from_origin(image_id, &origin_s)? {
                 rep.already_imported += 1;
                 continue;
             }
@@ -374,12 +509,14 @@ pub fn import_annotations(
                     h: b.h,
                     class_id: class_ids.get(&b.label).copied(),
                     class_name: b.label.clone(),
-                    source,
+                    source: source.or(b.source).unwrap_or(Source::Person),
                     score: b.score.unwrap_or(1.0),
                     model_sha256: String::new(),
                     track_id: 0,
-                    reviewed: source == Source::Person,
+                    reviewed,
                     origin: origin_s.clone(),
+                    occluded: b.occluded,
+                    truncated: b.truncated,
                 };
                 tx.add_box(image_id, &nb, "import-annotations")
                     .map_err(|e| match e {
@@ -390,7 +527,7 @@ pub fn import_annotations(
                     })?;
                 rep.boxes += 1;
             }
-            if source == Source::Person {
+            if reviewed {
                 tx.set_image_reviewed(image_id, true)?;
             }
         }
@@ -429,27 +566,34 @@ mod tests {
             vpd_msgs::topics::CAMERA_FRONT,
         )
         .unwrap();
-        // Review: accept ground truth on 4 frames, nudge one box by a fraction of a pixel.
+        // Review: nudge one box by a fraction of a pixel and mark it occluded, mark another
+        // truncated, accept 4 frames (which merges the model's boxes into the ground truth's).
         let imgs = s.images().unwrap();
-        for im in &imgs[..4] {
-            for b in s.boxes(im.id).unwrap() {
-                if b.source == Source::Model {
-                    s.delete_box(b.id, "t").unwrap();
-                }
-            }
-            s.accept_image(im.id, "t").unwrap();
-        }
         let b = s.boxes(imgs[0].id).unwrap()[0].clone();
         s.update_box(
             b.id,
             &crate::BoxPatch {
                 x: Some(b.x + 0.37),
                 w: Some(b.w + 0.25),
+                occluded: Some(true),
                 ..Default::default()
             },
             "t",
         )
         .unwrap();
+        let b = s.boxes(imgs[1].id).unwrap()[0].clone();
+        s.update_box(
+            b.id,
+            &crate::BoxPatch {
+                truncated: Some(true),
+                ..Default::default()
+            },
+            "t",
+        )
+        .unwrap();
+        for im in &imgs[..4] {
+            s.accept_image(im.id, "t").unwrap();
+        }
         s
     }
 
@@ -460,12 +604,23 @@ mod tests {
             let s = reviewed_store(dir.path());
             let want = s.box_set(BoxSet::Reviewed).unwrap();
             assert!(want.len() >= 4);
+            assert!(want.iter().any(|b| b.occluded) && want.iter().any(|b| b.truncated));
+            assert!(want.iter().any(|b| b.source == Source::GroundTruth));
             let out = dir.path().join(format!("out-{}", f.name()));
-            let r = export(&s, f, &out, BoxSet::Reviewed, None, false).unwrap();
+            let opt = ExportOptions {
+                split: Split {
+                    val_fraction: 0.25,
+                    ..Default::default()
+                },
+                ..Default::default()
+            };
+            let r = export(&s, f, &out, &opt).unwrap();
             assert_eq!((r.images, r.boxes), (4, want.len()));
+            let split = if f.has_subsets() { (3, 1) } else { (4, 0) };
+            assert_eq!((r.train, r.val), split, "{f:?}");
             // Into a fresh store: images come back as files, matched by sha256.
             let mut t = Store::open(dir.path().join(format!("t-{}.db", f.name())), true).unwrap();
-            let rep = import_annotations(&mut t, f, &out, Source::Person).unwrap();
+            let rep = import_annotations(&mut t, f, &out, None).unwrap();
             assert_eq!(
                 (rep.images, rep.new_images, rep.boxes, rep.missing_image_files),
                 (4, 4, want.len(), 0),
@@ -485,23 +640,34 @@ mod tests {
                 .map(|i| (i.id, i.sha256))
                 .collect();
             for w in &want {
+                // Corners: exact in COCO and CVAT, whole pixels in VOC, 1e-6 of the size in YOLO.
+                let tol = if matches!(f, Format::Coco | Format::Cvat) { 1e-9 } else { 0.5 };
                 let m = got.iter().find(|g| {
                     tsha[&g.image_id] == sha_of[&w.image_id]
                         && g.class_name == w.class_name
-                        && (g.x - w.x).abs() <= 0.5
-                        && (g.y - w.y).abs() <= 0.5
-                        && (g.w - w.w).abs() <= 0.5
-                        && (g.h - w.h).abs() <= 0.5
+                        && (g.x - w.x).abs() <= tol
+                        && (g.y - w.y).abs() <= tol
+                        && (g.x + g.w - w.x - w.w).abs() <= tol
+                        && (g.y + g.h - w.y - w.h).abs() <= tol
                 });
-                assert!(m.is_some(), "{f:?}: {w:?} lost");
+                let Some(g) = m else { panic!("{f:?}: {w:?} lost") };
+                assert!(g.reviewed, "{f:?}");
+                if f != Format::Yolo {
+                    assert_eq!((g.occluded, g.truncated), (w.occluded, w.truncated), "{f:?}");
+                }
+                let source = if matches!(f, Format::Coco | Format::Cvat) { w.source } else { Source::Person };
+                assert_eq!(g.source, source, "{f:?}");
+                if f == Format::Coco && w.source == Source::Model {
+                    assert_eq!(g.score, w.score);
+                }
             }
             assert_eq!(labels(&t).unwrap(), labels(&s).unwrap(), "{f:?}: class ids kept");
             // Into the source store: boxes land on the log frames; a second import adds nothing.
             let mut s2 = Store::open(s.path(), false).unwrap();
             let n0 = s2.all_boxes().unwrap().len();
-            let rep = import_annotations(&mut s2, f, &out, Source::Person).unwrap();
+            let rep = import_annotations(&mut s2, f, &out, Some(Source::Person)).unwrap();
             assert_eq!(rep.matched_frames, 4);
-            let rep2 = import_annotations(&mut s2, f, &out, Source::Person).unwrap();
+            let rep2 = import_annotations(&mut s2, f, &out, Some(Source::Person)).unwrap();
             assert_eq!((rep2.boxes, rep2.already_imported), (0, 4));
             assert_eq!(s2.all_boxes().unwrap().len(), n0 + want.len());
         }
@@ -514,27 +680,96 @@ mod tests {
         let out = dir.path().join("out");
         std::fs::create_dir(&out).unwrap();
         std::fs::write(out.join("keep.txt"), "x").unwrap();
-        assert!(export(&s, Format::Coco, &out, BoxSet::Reviewed, None, false)
+        assert!(export(&s, Format::Coco, &out, &ExportOptions::default())
             .unwrap_err()
             .to_string()
             .contains("--force"));
         assert!(out.join("keep.txt").exists());
-        export(
-            &s,
-            Format::Coco,
-            &out,
-            BoxSet::Reviewed,
-            Some(BoxSet::Source(Source::Model)),
-            true,
-        )
-        .unwrap();
+        let opt = ExportOptions {
+            predictions: Some(BoxSet::Source(Source::Model)),
+            force: true,
+            ..Default::default()
+        };
+        export(&s, Format::Coco, &out, &opt).unwrap();
         assert!(!out.join("keep.txt").exists());
-        assert!(out.join("annotations.json").exists() && out.join("predictions.json").exists());
+        for f in [
+            "annotations/instances_train.json",
+            "annotations/instances_val.json",
+            "predictions_train.json",
+            "predictions_val.json",
+        ] {
+            assert!(out.join(f).is_file(), "{f}");
+        }
         let leftovers: Vec<_> = std::fs::read_dir(dir.path())
             .unwrap()
             .filter_map(|e| e.ok())
             .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
             .collect();
         assert!(leftovers.is_empty());
+    }
+
+    #[test]
+    fn accepted_frames_export_one_box_per_object() {
+        let dir = tempfile::tempdir().unwrap();
+        let s = reviewed_store(dir.path());
+        let out = dir.path().join("coco");
+        export(&s, Format::Coco, &out, &ExportOptions::default()).unwrap();
+        let back = formats::read(Format::Coco, &out).unwrap().dataset;
+        let mut n = 0;
+        for im in &back.images {
+            for (i, a) in im.boxes.iter().enumerate() {
+                n += 1;
+                for b in &im.boxes[i + 1..] {
+                    let iou = crate::store::iou_xywh([a.x, a.y, a.w, a.h], [b.x, b.y, b.w, b.h]);
+                    assert!(a.label != b.label || iou <= 0.5, "{a:?} {b:?}");
+                }
+            }
+        }
+        // The demo's model finds most cars the ground truth has: merged, not exported twice.
+        let merged = s.all_boxes().unwrap().iter().filter(|b| b.merged_into.is_some()).count();
+        assert!(merged > 0 && n == s.box_set(BoxSet::Reviewed).unwrap().len());
+    }
+
+    #[test]
+    fn split_is_seeded_stable_and_keeps_logs_together() {
+        let img = |log: &str, t: u64| Image {
+            id: t as i64,
+            log: format!("/data/{log}.mcap"),
+            topic: "/camera/front".into(),
+            log_time: t,
+            sha256: sha256_hex(format!("{log}{t}").as_bytes()),
+            width: 8,
+            height: 8,
+            bytes: 1,
+            format: "png".into(),
+            reviewed: true,
+        };
+        let imgs: Vec<Image> = (0..100).map(|t| img(["a", "b", "c", "d", "e"][t as usize % 5], t)).collect();
+        let by_frame = |seed| Split {
+            val_fraction: 0.2,
+            by: SplitBy::Frame,
+            seed,
+        };
+        let v = split_images(&imgs, &by_frame(1)).unwrap();
+        assert_eq!(v.iter().filter(|x| **x).count(), 20);
+        assert_eq!(v, split_images(&imgs, &by_frame(1)).unwrap(), "same seed, same split");
+        assert_ne!(v, split_images(&imgs, &by_frame(2)).unwrap());
+        // A frame keeps its subset when frames are added.
+        let more: Vec<Image> = imgs.iter().cloned().chain((100..110).map(|t| img("f", t))).collect();
+        let v2 = split_images(&more, &by_frame(1)).unwrap();
+        let moved = v.iter().zip(&v2).filter(|(a, b)| a != b).count();
+        assert!(moved <= 3, "{moved} frames changed subset");
+        let by_log = Split {
+            by: SplitBy::Log,
+            ..by_frame(1)
+        };
+        let v = split_images(&imgs, &by_log).unwrap();
+        assert_eq!(v.iter().filter(|x| **x).count(), 20, "one log of five");
+        for l in ["a", "b", "c", "d", "e"] {
+            let sub: Vec<bool> = imgs.iter().zip(&v).filter(|(i, _)| i.log.ends_with(&format!("/{l}.mcap"))).map(|(_, v)| *v).collect();
+            assert!(sub.iter().all(|x| *x == sub[0]), "log {l} is split");
+        }
+        assert!(split_images(&imgs, &Split { val_fraction: 1.5, ..by_log }).is_err());
+        assert!(split_images(&imgs, &Split { val_fraction: 0.0, ..by_log }).unwrap().iter().all(|v| !v));
     }
 }

@@ -1,13 +1,24 @@
-//! Annotation formats: COCO JSON, YOLO txt (darknet layout), Pascal VOC XML and CVAT XML.
-//!
-//! Each reads and writes a [`Dataset`], whose boxes are in the store's convention (pixels, x, y,
-//! w, h from the top-left corner); the conversion to and from each format's own convention lives
-//! in that format's two functions:
-//! - COCO: `bbox` [x, y, w, h], pixels from the top-left (the store's convention).
-//! - YOLO: `class cx cy w h`, centre and size divided by the image's width and height.
-//! - VOC: `xmin ymin xmax ymax`, 1-based inclusive pixel corners: xmin = x + 1, xmax = x + w.
-//! - CVAT: `xtl ytl xbr ybr`, 0-based continuous corners: xbr = x + w.
+//! Annotation formats: COCO JSON, Ultralytics YOLO, Pascal VOC XML and CVAT 1.1 XML, each written in
+//! the layout its tools read as is (and Datumaro imports):
+//! - COCO: `annotations/instances_<subset>.json` beside `images/<subset>/`; `bbox` [x, y, w, h],
+//!   pixels from the top-left (the store's convention); `attributes` {occluded, truncated, source}
+//!   and, for model boxes, `score`.
+//! - YOLO (Ultralytics): `data.yaml` (path, train, val, names), `images/<subset>/`,
+//!   `labels/<subset>/<stem>.txt` (one per image, empty without boxes) with `class cx cy w h`,
+//!   centre and size divided by the image's width and height, boxes clipped to the image
+//!   (Ultralytics drops a label file with a coordinate outside [0, 1]). Darknet layouts
+//!   (obj.names, obj.data) are still read.
+//! - VOC: `Annotations/<stem>.xml`, `ImageSets/Main/<subset>.txt`, `JPEGImages/` with each image in
+//!   its own format (a PNG stays a PNG: Datumaro and the VOC layout find images by stem, and
+//!   `<filename>` names the file); `xmin ymin xmax ymax` are integer 1-based inclusive pixel
+//!   corners: xmin = round(x) + 1, xmax = round(x + w), clipped to the image (a clipped box is
+//!   truncated); `<occluded>`, `<truncated>`.
+//! - CVAT 1.1 (for images): one task, `annotations.xml` and `images/`; `xtl ytl xbr ybr`, 0-based
+//!   continuous corners: xbr = x + w; `occluded`, `source` (a person's box `manual`, the model's
+//!   `auto`, ground truth `file`: it came from a log, not from CVAT) and a `truncated` checkbox
+//!   attribute declared on every label.
 
+use crate::store::Source;
 use crate::{Error, Result};
 use serde_json::{json, Value};
 use std::collections::{BTreeMap, HashMap};
@@ -27,19 +38,23 @@ impl Format {
     pub fn parse(s: &str) -> Option<Format> {
         match s.to_ascii_lowercase().as_str() {
             "coco" => Some(Format::Coco),
-            "yolo" => Some(Format::Yolo),
+            "yolo" | "ultralytics" => Some(Format::Yolo),
             "voc" | "pascal-voc" => Some(Format::Voc),
             "cvat" => Some(Format::Cvat),
             _ => None,
         }
     }
-    /// The folder, inside an export, that holds the images.
-    pub fn image_folder(self) -> &'static str {
+    /// The folder, inside an export, that holds the images of `subset`.
+    pub fn image_folder(self, subset: &str) -> PathBuf {
         match self {
-            Format::Coco | Format::Cvat => "images",
-            Format::Yolo => "obj_train_data",
-            Format::Voc => "JPEGImages",
+            Format::Coco | Format::Yolo => Path::new("images").join(subset),
+            Format::Voc => PathBuf::from("JPEGImages"),
+            Format::Cvat => PathBuf::from("images"),
         }
+    }
+    /// Whether the layout has subsets (train, val); a CVAT task has one.
+    pub fn has_subsets(self) -> bool {
+        self != Format::Cvat
     }
     pub fn name(self) -> &'static str {
         match self {
@@ -57,14 +72,18 @@ pub struct Dataset {
     /// Class names; a box's class id is its label's index here.
     pub labels: Vec<String>,
     pub images: Vec<DsImage>,
+    /// Subsets written even when empty (e.g. train and val), in this order; images name theirs.
+    pub subsets: Vec<String>,
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct DsImage {
     /// Numeric id where the format has one (COCO image id); else 0.
     pub id: i64,
-    /// File name relative to the format's image folder (may include a subset folder).
+    /// File name relative to the format's image folder of its subset.
     pub file: String,
+    /// Subset (train, val; "" when the layout has none): from the layout on import.
+    pub subset: String,
     /// Where the image file is: written to on export, found on import (None when absent).
     pub path: Option<PathBuf>,
     /// Image bytes to write on export.
@@ -76,7 +95,7 @@ pub struct DsImage {
     pub extra: BTreeMap<String, Value>,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct DsBox {
     pub id: i64,
     pub x: f64,
@@ -85,6 +104,10 @@ pub struct DsBox {
     pub h: f64,
     pub label: String,
     pub score: Option<f64>,
+    pub occluded: bool,
+    pub truncated: bool,
+    /// Who made the box, where the format records it (COCO attributes, CVAT `source`).
+    pub source: Option<Source>,
 }
 
 /// The file an import read and the annotation files it found.
@@ -135,14 +158,22 @@ fn label_index(labels: &[String]) -> HashMap<&str, usize> {
 }
 
 /// Writes the dataset into the folder `dir` (which must exist and be empty: the caller builds the
-/// export in a temporary folder and renames it). `predictions`: COCO only, a results file.
-pub fn write(format: Format, ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result<()> {
+/// export in a temporary folder and renames it to `final_dir`, which YOLO's data.yaml names as its
+/// `path`). `predictions`: COCO only, a results file per subset.
+pub fn write(
+    format: Format,
+    ds: &Dataset,
+    dir: &Path,
+    final_dir: &Path,
+    predictions: Option<&Dataset>,
+) -> Result<()> {
     match format {
         Format::Coco => coco_write(ds, dir, predictions),
-        Format::Yolo => yolo_write(ds, dir),
+        Format::Yolo => yolo_write(ds, dir, final_dir),
         Format::Voc => voc_write(ds, dir),
         Format::Cvat => cvat_write(ds, dir),
-    }
+    }?;
+    write_images(format, ds, dir)
 }
 
 /// Reads annotations from `path` (a folder in the format's layout, or its annotation file).
@@ -158,13 +189,62 @@ pub fn read(format: Format, path: &Path) -> Result<Imported> {
     }
 }
 
-fn write_images(ds: &Dataset, dir: &Path, folder: &str) -> Result<()> {
+/// The subset an image is written to: its own, or train.
+fn subset_of(im: &DsImage) -> &str {
+    if im.subset.is_empty() {
+        "train"
+    } else {
+        &im.subset
+    }
+}
+
+/// Every subset to write: the dataset's list, then any other an image names.
+fn subsets(ds: &Dataset) -> Vec<String> {
+    let mut out = ds.subsets.clone();
+    for im in &ds.images {
+        if !out.iter().any(|s| s == subset_of(im)) {
+            out.push(subset_of(im).to_string());
+        }
+    }
+    out
+}
+
+/// Where image `im` goes inside an export in `format`.
+pub fn image_rel_path(format: Format, im: &DsImage) -> PathBuf {
+    format.image_folder(subset_of(im)).join(&im.file)
+}
+
+fn write_images(format: Format, ds: &Dataset, dir: &Path) -> Result<()> {
+    // Every subset's folder exists, empty or not: Ultralytics and Datumaro look for it.
+    for s in subsets(ds) {
+        let d = dir.join(format.image_folder(&s));
+        std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
+    }
     for im in &ds.images {
         if let Some(d) = &im.data {
-            write_file(&dir.join(folder).join(&im.file), d)?;
+            write_file(&dir.join(image_rel_path(format, im)), d)?;
         }
     }
     Ok(())
+}
+
+/// The part of a box inside a `w` x `h` image as corners (x0, y0, x1, y1), and whether any was
+/// cut; None when nothing is left.
+fn clip(b: &DsBox, w: u32, h: u32) -> Option<([f64; 4], bool)> {
+    let (iw, ih) = (w as f64, h as f64);
+    let c = [
+        b.x.clamp(0.0, iw),
+        b.y.clamp(0.0, ih),
+        (b.x + b.w).clamp(0.0, iw),
+        (b.y + b.h).clamp(0.0, ih),
+    ];
+    let cut = c != [b.x, b.y, b.x + b.w, b.y + b.h];
+    (c[2] > c[0] && c[3] > c[1]).then_some((c, cut))
+}
+
+/// A YAML scalar that reads back as `s` whatever it holds.
+fn yaml_str(s: &str) -> String {
+    format!("'{}'", s.replace('\'', "''"))
 }
 
 /// The image file for `name` among candidate folders, if one exists.
@@ -181,60 +261,70 @@ fn with_image_exts(stem: &Path) -> Vec<PathBuf> {
 // ---------------------------------------------------------------- COCO
 
 fn coco_write(ds: &Dataset, dir: &Path, predictions: Option<&Dataset>) -> Result<()> {
-    let cat = |l: &str| label_index(&ds.labels)[l] as i64 + 1;
+    let idx = label_index(&ds.labels);
+    let cat = |l: &str| idx[l] as i64 + 1;
     let categories: Vec<Value> = ds
         .labels
         .iter()
         .enumerate()
         .map(|(i, n)| json!({"id": i + 1, "name": n, "supercategory": ""}))
         .collect();
-    let mut images = Vec::new();
-    let mut anns = Vec::new();
-    for im in &ds.images {
-        let mut j = json!({"id": im.id, "file_name": im.file, "width": im.width, "height": im.height});
-        for (k, v) in &im.extra {
-            j[k] = v.clone();
-        }
-        images.push(j);
-        for b in &im.boxes {
-            let mut a = json!({
-                "id": b.id, "image_id": im.id, "category_id": cat(&b.label),
-                "bbox": [b.x, b.y, b.w, b.h], "area": b.w * b.h, "iscrowd": 0, "segmentation": [],
-            });
-            if let Some(s) = b.score {
-                a["score"] = json!(s);
+    for subset in subsets(ds) {
+        let mut images = Vec::new();
+        let mut anns = Vec::new();
+        for im in ds.images.iter().filter(|i| subset_of(i) == subset) {
+            let mut j = json!({"id": im.id, "file_name": im.file, "width": im.width, "height": im.height});
+            for (k, v) in &im.extra {
+                j[k] = v.clone();
             }
-            anns.push(a);
+            images.push(j);
+            for b in &im.boxes {
+                let mut attrs = json!({"occluded": b.occluded, "truncated": b.truncated});
+                if let Some(s) = b.source {
+                    attrs["source"] = json!(s.as_str());
+                }
+                let mut a = json!({
+                    "id": b.id, "image_id": im.id, "category_id": cat(&b.label),
+                    "bbox": [b.x, b.y, b.w, b.h], "area": b.w * b.h, "iscrowd": 0, "segmentation": [],
+                    "attributes": attrs,
+                });
+                if let Some(s) = b.score {
+                    a["score"] = json!(s);
+                }
+                anns.push(a);
+            }
+        }
+        let doc = json!({
+            "info": {"description": "exported by vpd label", "version": env!("CARGO_PKG_VERSION")},
+            "licenses": [],
+            "categories": categories,
+            "images": images,
+            "annotations": anns,
+        });
+        write_file(
+            &dir.join("annotations").join(format!("instances_{subset}.json")),
+            serde_json::to_string_pretty(&doc).expect("json").as_bytes(),
+        )?;
+        if let Some(p) = predictions {
+            // One results file per subset: pycocotools' loadRes takes only images of its ground truth.
+            let res: Vec<Value> = p
+                .images
+                .iter()
+                .filter(|i| subset_of(i) == subset)
+                .flat_map(|im| {
+                    im.boxes.iter().map(|b| {
+                        json!({"image_id": im.id, "category_id": idx.get(b.label.as_str()).map(|i| *i as i64 + 1).unwrap_or(0),
+                               "bbox": [b.x, b.y, b.w, b.h], "score": b.score.unwrap_or(1.0)})
+                    })
+                })
+                .collect();
+            write_file(
+                &dir.join(format!("predictions_{subset}.json")),
+                serde_json::to_string_pretty(&res).expect("json").as_bytes(),
+            )?;
         }
     }
-    let doc = json!({
-        "info": {"description": "exported by vpd label", "version": env!("CARGO_PKG_VERSION")},
-        "licenses": [],
-        "categories": categories,
-        "images": images,
-        "annotations": anns,
-    });
-    write_file(
-        &dir.join("annotations.json"),
-        serde_json::to_string_pretty(&doc).expect("json").as_bytes(),
-    )?;
-    if let Some(p) = predictions {
-        let res: Vec<Value> = p
-            .images
-            .iter()
-            .flat_map(|im| {
-                im.boxes.iter().map(move |b| {
-                    json!({"image_id": im.id, "category_id": label_index(&ds.labels).get(b.label.as_str()).map(|i| *i as i64 + 1).unwrap_or(0),
-                           "bbox": [b.x, b.y, b.w, b.h], "score": b.score.unwrap_or(1.0)})
-                })
-            })
-            .collect();
-        write_file(
-            &dir.join("predictions.json"),
-            serde_json::to_string_pretty(&res).expect("json").as_bytes(),
-        )?;
-    }
-    write_images(ds, dir, Format::Coco.image_folder())
+    Ok(())
 }
 
 fn coco_read(path: &Path) -> Result<Imported> {
@@ -253,7 +343,9 @@ fn coco_read(path: &Path) -> Result<Imported> {
             })
             .unwrap_or(Path::new("."))
             .to_path_buf();
-        files.push((path.to_path_buf(), String::new()));
+        let stem = path.file_stem().unwrap_or_default().to_string_lossy();
+        let subset = stem.strip_prefix("instances_").unwrap_or("").to_string();
+        files.push((path.to_path_buf(), subset));
     } else if path.join("annotations.json").is_file() {
         root = path.to_path_buf();
         files.push((path.join("annotations.json"), String::new()));
@@ -349,6 +441,7 @@ fn coco_read(path: &Path) -> Result<Imported> {
             ds.images.push(DsImage {
                 id,
                 file: file.to_string(),
+                subset: subset.clone(),
                 path,
                 width: dim("width"),
                 height: dim("height"),
@@ -387,6 +480,23 @@ fn coco_read(path: &Path) -> Result<Imported> {
                 Error::invalid(&f, &pos, format!("category_id {cid} is not among \"categories\""))
             })?;
             let score = a.get("score").and_then(Value::as_f64);
+            // Datumaro's and vpd's attributes: booleans (or 0/1) and vpd's source names.
+            let attrs = a.get("attributes");
+            let flag = |k: &str| {
+                attrs
+                    .and_then(|t| t.get(k))
+                    .is_some_and(|v| v.as_bool().unwrap_or(v.as_f64().is_some_and(|x| x != 0.0)))
+            };
+            let source = match attrs.and_then(|t| t.get("source")) {
+                None => None,
+                Some(v) => Some(v.as_str().and_then(Source::parse).ok_or_else(|| {
+                    Error::invalid(
+                        &f,
+                        &pos,
+                        format!("attributes.source {v}: expected \"person\", \"model\" or \"ground-truth\""),
+                    )
+                })?),
+            };
             ds.images[ii].boxes.push(DsBox {
                 id,
                 x: v[0],
@@ -395,6 +505,9 @@ fn coco_read(path: &Path) -> Result<Imported> {
                 h: v[3],
                 label,
                 score,
+                occluded: flag("occluded"),
+                truncated: flag("truncated"),
+                source,
             });
         }
     }
@@ -403,20 +516,28 @@ fn coco_read(path: &Path) -> Result<Imported> {
 
 // ---------------------------------------------------------------- YOLO
 
-fn yolo_write(ds: &Dataset, dir: &Path) -> Result<()> {
+fn yolo_write(ds: &Dataset, dir: &Path, final_dir: &Path) -> Result<()> {
     let idx = label_index(&ds.labels);
-    let mut names = String::new();
-    for l in &ds.labels {
-        names.push_str(l);
-        names.push('\n');
+    let subs = subsets(ds);
+    let mut y = String::from("# Ultralytics YOLO dataset written by vpd label export. `path` is where it was\n# written: after a move, change it or delete the line (the folder of this file is then used).\n");
+    let _ = writeln!(y, "path: {}", yaml_str(&final_dir.to_string_lossy()));
+    for s in ["train", "val"] {
+        if subs.iter().any(|x| x == s) {
+            let _ = writeln!(y, "{s}: images/{s}");
+        }
     }
-    write_file(&dir.join("obj.names"), names.as_bytes())?;
-    let data = format!(
-        "classes = {}\ntrain = data/train.txt\nnames = data/obj.names\nbackup = backup/\n",
-        ds.labels.len()
-    );
-    write_file(&dir.join("obj.data"), data.as_bytes())?;
-    let mut list = String::new();
+    for s in subs.iter().filter(|s| !matches!(s.as_str(), "train" | "val")) {
+        let _ = writeln!(y, "{}: {}", yaml_str(s), yaml_str(&format!("images/{s}")));
+    }
+    let _ = writeln!(y, "nc: {}\nnames:", ds.labels.len());
+    for (i, l) in ds.labels.iter().enumerate() {
+        let _ = writeln!(y, "  {i}: {}", yaml_str(l));
+    }
+    write_file(&dir.join("data.yaml"), y.as_bytes())?;
+    for s in &subs {
+        let d = dir.join("labels").join(s);
+        std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
+    }
     for im in &ds.images {
         if im.width == 0 || im.height == 0 {
             return Err(Error::Usage(format!(
@@ -427,22 +548,24 @@ fn yolo_write(ds: &Dataset, dir: &Path) -> Result<()> {
         let (iw, ih) = (im.width as f64, im.height as f64);
         let mut txt = String::new();
         for b in &im.boxes {
+            let Some((c, _)) = clip(b, im.width, im.height) else {
+                tracing::warn!("{}: box {} lies outside the image, not written", im.file, b.id);
+                continue;
+            };
             let _ = writeln!(
                 txt,
                 "{} {:.6} {:.6} {:.6} {:.6}",
                 idx[b.label.as_str()],
-                (b.x + b.w / 2.0) / iw,
-                (b.y + b.h / 2.0) / ih,
-                b.w / iw,
-                b.h / ih
+                (c[0] + c[2]) / 2.0 / iw,
+                (c[1] + c[3]) / 2.0 / ih,
+                (c[2] - c[0]) / iw,
+                (c[3] - c[1]) / ih
             );
         }
         let stem = Path::new(&im.file).with_extension("txt");
-        write_file(&dir.join("obj_train_data").join(stem), txt.as_bytes())?;
-        let _ = writeln!(list, "data/obj_train_data/{}", im.file);
+        write_file(&dir.join("labels").join(subset_of(im)).join(stem), txt.as_bytes())?;
     }
-    write_file(&dir.join("train.txt"), list.as_bytes())?;
-    write_images(ds, dir, Format::Yolo.image_folder())
+    Ok(())
 }
 
 fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
@@ -495,14 +618,104 @@ fn parse_yolo_line(line: &str) -> Option<(usize, [f64; 4])> {
     Some((c, v))
 }
 
+/// A YAML scalar: quoted ('' escapes a quote; "..." with backslash escapes) or plain.
+fn yaml_scalar(s: &str) -> String {
+    let s = s.trim();
+    if let Some(q) = s.strip_prefix('\'').and_then(|q| q.strip_suffix('\'')) {
+        q.replace("''", "'")
+    } else if let Some(q) = s.strip_prefix('"').and_then(|q| q.strip_suffix('"')) {
+        q.replace("\\\"", "\"").replace("\\\\", "\\")
+    } else {
+        // A plain scalar ends at a comment.
+        s.split(" #").next().unwrap_or(s).trim().to_string()
+    }
+}
+
+/// Splits a flow collection's body at top-level commas (not inside quotes).
+fn yaml_flow_items(body: &str) -> Vec<String> {
+    let (mut out, mut cur, mut quote) = (Vec::new(), String::new(), None);
+    for c in body.chars() {
+        match (quote, c) {
+            (None, '\'' | '"') => {
+                quote = Some(c);
+                cur.push(c);
+            }
+            (Some(q), c) if c == q => {
+                quote = None;
+                cur.push(c);
+            }
+            (None, ',') => out.push(std::mem::take(&mut cur)),
+            _ => cur.push(c),
+        }
+    }
+    out.push(cur);
+    out.into_iter().filter(|s| !s.trim().is_empty()).collect()
+}
+
+/// The class names of an Ultralytics data.yaml: `names` as a list (block `- a` or flow `[a, b]`)
+/// or as a map from class id (block `0: a` or flow `{0: a}`), ids 0..n-1.
+fn yaml_names(path: &Path, text: &str) -> Result<Vec<String>> {
+    let lines: Vec<&str> = text.lines().collect();
+    let Some(at) = lines.iter().position(|l| l.starts_with("names:")) else {
+        return Err(Error::invalid(path, "top level", "expected a `names:` key (the class names)"));
+    };
+    let pos = |i: usize| format!("line {}", i + 1);
+    let inline = lines[at]["names:".len()..].trim();
+    let mut entries: Vec<(usize, String)> = Vec::new();
+    if inline.starts_with('[') || inline.starts_with('{') {
+        let close = if inline.starts_with('[') { ']' } else { '}' };
+        let body = inline[1..].trim_end();
+        let Some(body) = body.strip_suffix(close) else {
+            return Err(Error::invalid(path, pos(at), format!("expected `{close}` closing the names on one line")));
+        };
+        entries = yaml_flow_items(body).into_iter().map(|e| (at, e)).collect();
+        if close == ']' {
+            return Ok(entries.iter().map(|(_, e)| yaml_scalar(e)).collect());
+        }
+    } else if !inline.is_empty() && !inline.starts_with('#') {
+        return Err(Error::invalid(path, pos(at), "expected `names:` followed by a list or a map"));
+    } else {
+        for (i, l) in lines.iter().enumerate().skip(at + 1) {
+            let t = l.trim();
+            if t.is_empty() || t.starts_with('#') {
+                continue;
+            }
+            if !l.starts_with(' ') && !l.starts_with('-') {
+                break;
+            }
+            entries.push((i, t.to_string()));
+        }
+        if entries.iter().all(|(_, e)| e.starts_with("- ") || e == "-") {
+            return Ok(entries.iter().map(|(_, e)| yaml_scalar(&e[1..])).collect());
+        }
+    }
+    let mut by_id: BTreeMap<usize, String> = BTreeMap::new();
+    for (i, e) in &entries {
+        let parsed = e.split_once(':').and_then(|(k, v)| Some((k.trim().parse::<usize>().ok()?, yaml_scalar(v))));
+        let Some((k, v)) = parsed else {
+            return Err(Error::invalid(path, pos(*i), format!("expected `ID: name` under names, got {e:?}")));
+        };
+        by_id.insert(k, v);
+    }
+    if by_id.keys().copied().ne(0..by_id.len()) {
+        return Err(Error::invalid(path, pos(at), "expected class ids 0..n-1 under names"));
+    }
+    Ok(by_id.into_values().collect())
+}
+
 fn yolo_read(path: &Path) -> Result<Imported> {
     let root = if path.is_file() {
         path.parent().unwrap_or(Path::new(".")).to_path_buf()
     } else {
         path.to_path_buf()
     };
+    // Ultralytics (data.yaml) or Darknet (obj.names) class names.
+    let yaml_path = root.join("data.yaml");
     let names_path = root.join("obj.names");
-    let labels: Vec<String> = if names_path.is_file() {
+    let names_file = if yaml_path.is_file() { "data.yaml" } else { "obj.names" };
+    let labels: Vec<String> = if yaml_path.is_file() {
+        yaml_names(&yaml_path, &read_text(&yaml_path)?)?
+    } else if names_path.is_file() {
         read_text(&names_path)?
             .lines()
             .map(str::trim)
@@ -511,7 +724,7 @@ fn yolo_read(path: &Path) -> Result<Imported> {
             .collect()
     } else {
         return Err(Error::NotFound(format!(
-            "{}: no obj.names (the class names, one a line)",
+            "{}: no data.yaml (Ultralytics) or obj.names (Darknet) with the class names",
             root.display()
         )));
     };
@@ -520,7 +733,7 @@ fn yolo_read(path: &Path) -> Result<Imported> {
     let lists = ["obj.names", "train.txt", "valid.txt", "val.txt", "test.txt"];
     let mut ds = Dataset {
         labels: labels.clone(),
-        images: Vec::new(),
+        ..Default::default()
     };
     let mut origins = Vec::new();
     for f in files {
@@ -547,12 +760,23 @@ fn yolo_read(path: &Path) -> Result<Imported> {
         };
         let data = std::fs::read(&image).map_err(|e| Error::io(&image, e))?;
         let (w, h, _) = crate::logs::probe(&data, &|| image.display().to_string())?;
+        // labels/<subset>/x.txt (Ultralytics) names its subset.
+        let rel: Vec<String> = f
+            .strip_prefix(&root)
+            .unwrap_or(&f)
+            .components()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect();
+        let subset = match rel.iter().position(|c| c == "labels") {
+            Some(i) if i + 2 < rel.len() => rel[i + 1].clone(),
+            _ => String::new(),
+        };
         let mut im = DsImage {
             file: image
-                .strip_prefix(&root)
-                .unwrap_or(&image)
-                .to_string_lossy()
-                .into_owned(),
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            subset,
             path: Some(image.clone()),
             width: w,
             height: h,
@@ -573,7 +797,7 @@ fn yolo_read(path: &Path) -> Result<Imported> {
                 Error::invalid(
                     &f,
                     format!("line {}", ln + 1),
-                    format!("class {c} is not in obj.names ({} names)", labels.len()),
+                    format!("class {c} is not in {names_file} ({} names)", labels.len()),
                 )
             })?;
             let (iw, ih) = (w as f64, h as f64);
@@ -584,7 +808,7 @@ fn yolo_read(path: &Path) -> Result<Imported> {
                 w: v[2] * iw,
                 h: v[3] * ih,
                 label,
-                score: None,
+                ..Default::default()
             });
         }
         ds.images.push(im);
@@ -596,7 +820,7 @@ fn yolo_read(path: &Path) -> Result<Imported> {
 // ---------------------------------------------------------------- VOC
 
 fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
-    let mut list = String::new();
+    let mut lists: BTreeMap<String, String> = subsets(ds).into_iter().map(|s| (s, String::new())).collect();
     for im in &ds.images {
         let mut x = String::new();
         let _ = writeln!(x, "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<annotation>");
@@ -612,14 +836,27 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
         );
         let _ = writeln!(x, "  <segmented>0</segmented>");
         for b in &im.boxes {
-            let _ = writeln!(x, "  <object>\n    <name>{}</name>\n    <pose>Unspecified</pose>\n    <truncated>0</truncated>\n    <difficult>0</difficult>", esc(&b.label));
+            // Integer pixels, 1-based, inclusive: the pixels the box covers.
+            let (x0, y0) = ((b.x.round() + 1.0).max(1.0), (b.y.round() + 1.0).max(1.0));
+            let (mut x1, mut y1) = ((b.x + b.w).round(), (b.y + b.h).round());
+            let mut cut = x0 > b.x.round() + 1.0 || y0 > b.y.round() + 1.0;
+            if im.width > 0 && im.height > 0 {
+                cut |= x1 > im.width as f64 || y1 > im.height as f64;
+                x1 = x1.min(im.width as f64);
+                y1 = y1.min(im.height as f64);
+            }
+            // A box thinner than a pixel still covers one.
+            let (x1, y1) = (x1.max(x0), y1.max(y0));
             let _ = writeln!(
                 x,
-                "    <bndbox>\n      <xmin>{}</xmin>\n      <ymin>{}</ymin>\n      <xmax>{}</xmax>\n      <ymax>{}</ymax>\n    </bndbox>\n  </object>",
-                num(b.x + 1.0),
-                num(b.y + 1.0),
-                num(b.x + b.w),
-                num(b.y + b.h)
+                "  <object>\n    <name>{}</name>\n    <pose>Unspecified</pose>\n    <truncated>{}</truncated>\n    <occluded>{}</occluded>\n    <difficult>0</difficult>",
+                esc(&b.label),
+                (b.truncated || cut) as u8,
+                b.occluded as u8
+            );
+            let _ = writeln!(
+                x,
+                "    <bndbox>\n      <xmin>{x0}</xmin>\n      <ymin>{y0}</ymin>\n      <xmax>{x1}</xmax>\n      <ymax>{y1}</ymax>\n    </bndbox>\n  </object>"
             );
         }
         x.push_str("</annotation>\n");
@@ -628,15 +865,16 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
             &dir.join("Annotations").join(stem.with_extension("xml")),
             x.as_bytes(),
         )?;
-        let _ = writeln!(list, "{}", stem.display());
+        let _ = writeln!(lists.entry(subset_of(im).to_string()).or_default(), "{}", stem.display());
     }
-    write_file(&dir.join("ImageSets/Main/default.txt"), list.as_bytes())?;
+    for (s, list) in lists {
+        write_file(&dir.join("ImageSets/Main").join(format!("{s}.txt")), list.as_bytes())?;
+    }
     let mut lm = String::from("# label:color_rgb:parts:actions\n");
     for l in &ds.labels {
         let _ = writeln!(lm, "{l}:::");
     }
-    write_file(&dir.join("labelmap.txt"), lm.as_bytes())?;
-    write_images(ds, dir, Format::Voc.image_folder())
+    write_file(&dir.join("labelmap.txt"), lm.as_bytes())
 }
 
 fn child<'a>(n: roxmltree::Node<'a, 'a>, name: &str) -> Option<roxmltree::Node<'a, 'a>> {
@@ -693,6 +931,23 @@ fn voc_read(path: &Path) -> Result<Imported> {
             ds.labels.push(l.split(':').next().unwrap_or(l).to_string());
         }
     }
+    // ImageSets/Main/<subset>.txt: the stems of each subset's images.
+    let mut subset_of_stem: HashMap<String, String> = HashMap::new();
+    let sets = root.join("ImageSets/Main");
+    if sets.is_dir() {
+        let mut lists = Vec::new();
+        walk(&sets, &mut lists)?;
+        for l in lists.iter().filter(|p| p.extension().is_some_and(|e| e == "txt")) {
+            let subset = l.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+            // Per-class lists (car_train.txt) hold "stem 1"; a subset's list holds stems alone.
+            for line in read_text(l)?.lines() {
+                let mut it = line.split_whitespace();
+                if let (Some(stem), None) = (it.next(), it.next()) {
+                    subset_of_stem.entry(stem.to_string()).or_insert(subset.clone());
+                }
+            }
+        }
+    }
     let mut origins = Vec::new();
     for f in files {
         let text = read_text(&f)?;
@@ -717,8 +972,10 @@ fn voc_read(path: &Path) -> Result<Imported> {
         let jp = root.join("JPEGImages");
         let mut cands = vec![jp.join(&file)];
         cands.extend(with_image_exts(&jp.join(Path::new(&file).with_extension(""))));
+        let stem = f.file_stem().unwrap_or_default().to_string_lossy().into_owned();
         let mut im = DsImage {
             file: file.clone(),
+            subset: subset_of_stem.get(&stem).cloned().unwrap_or_default(),
             path: find_image(&cands),
             width: dim("width"),
             height: dim("height"),
@@ -743,6 +1000,15 @@ fn voc_read(path: &Path) -> Result<Imported> {
             if !ds.labels.contains(&name) {
                 ds.labels.push(name.clone());
             }
+            let flag = |tag: &str| -> Result<bool> {
+                match child_text(obj, tag) {
+                    None | Some("") => Ok(false),
+                    Some(t) => match t.parse::<f64>() {
+                        Ok(v) if v == 0.0 || v == 1.0 => Ok(v == 1.0),
+                        _ => Err(Error::invalid(&f, &pos, format!("<{tag}> {t:?}: expected 0 or 1"))),
+                    },
+                }
+            };
             // 1-based inclusive corners.
             im.boxes.push(DsBox {
                 id: k as i64 + 1,
@@ -751,7 +1017,9 @@ fn voc_read(path: &Path) -> Result<Imported> {
                 w: c[2] - c[0] + 1.0,
                 h: c[3] - c[1] + 1.0,
                 label: name,
-                score: None,
+                occluded: flag("occluded")?,
+                truncated: flag("truncated")?,
+                ..Default::default()
             });
         }
         ds.images.push(im);
@@ -762,6 +1030,15 @@ fn voc_read(path: &Path) -> Result<Imported> {
 
 // ---------------------------------------------------------------- CVAT
 
+/// CVAT's name for who made a box.
+fn cvat_source(s: Option<Source>) -> &'static str {
+    match s {
+        Some(Source::Model) => "auto",
+        Some(Source::GroundTruth) => "file",
+        Some(Source::Person) | None => "manual",
+    }
+}
+
 fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
     let mut x = String::from("<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<annotations>\n  <version>1.1</version>\n  <meta>\n    <task>\n");
     let _ = writeln!(
@@ -770,7 +1047,11 @@ fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
         ds.images.len()
     );
     for l in &ds.labels {
-        let _ = writeln!(x, "        <label>\n          <name>{}</name>\n          <attributes>\n          </attributes>\n        </label>", esc(l));
+        let _ = writeln!(
+            x,
+            "        <label>\n          <name>{}</name>\n          <type>rectangle</type>\n          <attributes>\n            <attribute>\n              <name>truncated</name>\n              <mutable>True</mutable>\n              <input_type>checkbox</input_type>\n              <default_value>false</default_value>\n              <values>false\ntrue</values>\n            </attribute>\n          </attributes>\n        </label>",
+            esc(l)
+        );
     }
     x.push_str("      </labels>\n    </task>\n  </meta>\n");
     for (i, im) in ds.images.iter().enumerate() {
@@ -784,19 +1065,21 @@ fn cvat_write(ds: &Dataset, dir: &Path) -> Result<()> {
         for b in &im.boxes {
             let _ = writeln!(
                 x,
-                "    <box label=\"{}\" occluded=\"0\" source=\"manual\" xtl=\"{}\" ytl=\"{}\" xbr=\"{}\" ybr=\"{}\" z_order=\"0\">\n    </box>",
+                "    <box label=\"{}\" source=\"{}\" occluded=\"{}\" xtl=\"{}\" ytl=\"{}\" xbr=\"{}\" ybr=\"{}\" z_order=\"0\">\n      <attribute name=\"truncated\">{}</attribute>\n    </box>",
                 esc(&b.label),
+                cvat_source(b.source),
+                b.occluded as u8,
                 num(b.x),
                 num(b.y),
                 num(b.x + b.w),
-                num(b.y + b.h)
+                num(b.y + b.h),
+                b.truncated
             );
         }
         x.push_str("  </image>\n");
     }
     x.push_str("</annotations>\n");
-    write_file(&dir.join("annotations.xml"), x.as_bytes())?;
-    write_images(ds, dir, Format::Cvat.image_folder())
+    write_file(&dir.join("annotations.xml"), x.as_bytes())
 }
 
 fn attr_f64(f: &Path, doc: &roxmltree::Document, n: roxmltree::Node, k: &str, pos: &str) -> Result<f64> {
@@ -881,6 +1164,19 @@ fn cvat_read(path: &Path) -> Result<Imported> {
             let ytl = attr_f64(&f, &doc, b, "ytl", pos)?;
             let xbr = attr_f64(&f, &doc, b, "xbr", pos)?;
             let ybr = attr_f64(&f, &doc, b, "ybr", pos)?;
+            let source = match b.attribute("source") {
+                None => None,
+                Some("manual") => Some(Source::Person),
+                Some("auto" | "semi-auto") => Some(Source::Model),
+                Some("file") => Some(Source::GroundTruth),
+                // CVAT's other kinds (consensus, ...) are a person's work as far as vpd goes.
+                Some(_) => Some(Source::Person),
+            };
+            let truncated = b
+                .children()
+                .find(|c| c.has_tag_name("attribute") && c.attribute("name") == Some("truncated"))
+                .and_then(|c| c.text())
+                .is_some_and(|t| matches!(t.trim(), "true" | "True" | "1"));
             Ok(DsBox {
                 id,
                 x: xtl,
@@ -888,7 +1184,10 @@ fn cvat_read(path: &Path) -> Result<Imported> {
                 w: xbr - xtl,
                 h: ybr - ytl,
                 label,
-                score: None,
+                occluded: b.attribute("occluded") == Some("1"),
+                truncated,
+                source,
+                ..Default::default()
             })
         };
         for (i, im) in top.children().filter(|c| c.has_tag_name("image")).enumerate() {
@@ -1008,7 +1307,10 @@ mod tests {
                             w: 10.25,
                             h: 7.5,
                             label: "car".into(),
-                            score: None,
+                            score: Some(0.75),
+                            occluded: true,
+                            source: Some(Source::Model),
+                            ..Default::default()
                         },
                         DsBox {
                             id: 2,
@@ -1017,7 +1319,9 @@ mod tests {
                             w: 30.7,
                             h: 35.3,
                             label: "truck & bus".into(),
-                            score: None,
+                            truncated: true,
+                            source: Some(Source::GroundTruth),
+                            ..Default::default()
                         },
                     ],
                     ..Default::default()
@@ -1025,12 +1329,14 @@ mod tests {
                 DsImage {
                     id: 4,
                     file: "b.png".into(),
+                    subset: "val".into(),
                     data: Some(png),
                     width: 64,
                     height: 48,
                     ..Default::default()
                 },
             ],
+            subsets: vec!["train".into(), "val".into()],
         }
     }
 
@@ -1039,7 +1345,7 @@ mod tests {
         for f in [Format::Coco, Format::Yolo, Format::Voc, Format::Cvat] {
             let dir = tempfile::tempdir().unwrap();
             let ds = sample();
-            write(f, &ds, dir.path(), None).unwrap();
+            write(f, &ds, dir.path(), dir.path(), None).unwrap();
             let back = read(f, dir.path()).unwrap().dataset;
             assert_eq!(back.labels, ds.labels, "{f:?}");
             assert_eq!(back.images.len(), 2, "{f:?}");
@@ -1052,13 +1358,37 @@ mod tests {
                 assert!(b.path.is_some(), "{f:?}: image file found");
                 assert_eq!((b.width, b.height), (im.width, im.height));
                 assert_eq!(b.boxes.len(), im.boxes.len(), "{f:?}");
+                if f.has_subsets() {
+                    assert_eq!(b.subset, subset_of(im), "{f:?}: {}", im.file);
+                }
                 for (x, y) in im.boxes.iter().zip(&b.boxes) {
                     assert_eq!(x.label, y.label);
-                    for (p, q) in [(x.x, y.x), (x.y, y.y), (x.w, y.w), (x.h, y.h)] {
+                    // Corners: VOC holds whole pixels, YOLO 6 decimals of the image size.
+                    let corners = |b: &DsBox| [b.x, b.y, b.x + b.w, b.y + b.h];
+                    for (p, q) in corners(x).into_iter().zip(corners(y)) {
                         assert!((p - q).abs() <= 0.5, "{f:?}: {x:?} vs {y:?}");
-                        if f != Format::Yolo {
+                        if matches!(f, Format::Coco | Format::Cvat) {
                             assert!((p - q).abs() < 1e-9, "{f:?} is exact: {x:?} vs {y:?}");
                         }
+                    }
+                    // What each format holds besides the box.
+                    let (occ, trunc, source, score) = match f {
+                        Format::Coco => (true, true, true, true),
+                        Format::Cvat => (true, true, true, false),
+                        Format::Voc => (true, true, false, false),
+                        Format::Yolo => (false, false, false, false),
+                    };
+                    if occ {
+                        assert_eq!(x.occluded, y.occluded, "{f:?}");
+                    }
+                    if trunc {
+                        assert_eq!(x.truncated, y.truncated, "{f:?}");
+                    }
+                    if source {
+                        assert_eq!(x.source, y.source, "{f:?}");
+                    }
+                    if score {
+                        assert_eq!(x.score, y.score, "{f:?}");
                     }
                 }
             }
@@ -1075,7 +1405,8 @@ mod tests {
             let ds = Dataset {
                 labels: vec!["car".into()],
                 images: vec![DsImage { id: 1, file: "a.png".into(), width: iw, height: ih,
-                    boxes: vec![DsBox { id: 1, x, y, w, h, label: "car".into(), score: None }], ..Default::default() }],
+                    boxes: vec![DsBox { id: 1, x, y, w, h, label: "car".into(), ..Default::default() }], ..Default::default() }],
+                ..Default::default()
             };
             for f in [Format::Coco, Format::Yolo, Format::Voc, Format::Cvat] {
                 let dir = tempfile::tempdir().unwrap();
@@ -1083,10 +1414,11 @@ mod tests {
                 image::RgbImage::new(iw, ih).write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
                 let mut d2 = ds.clone();
                 d2.images[0].data = Some(png);
-                write(f, &d2, dir.path(), None).unwrap();
+                write(f, &d2, dir.path(), dir.path(), None).unwrap();
                 let back = read(f, dir.path()).unwrap().dataset;
                 let b = &back.images[0].boxes[0];
-                for (p, q) in [(x, b.x), (y, b.y), (w, b.w), (h, b.h)] {
+                // Corners within half a pixel (VOC's whole pixels, YOLO clipped to the image).
+                for (p, q) in [(x, b.x), (y, b.y), ((x + w).min(iw as f64), b.x + b.w), ((y + h).min(ih as f64), b.y + b.h)] {
                     proptest::prop_assert!((p - q).abs() <= 0.5, "{:?}: {} vs {}", f, p, q);
                 }
             }
@@ -1106,16 +1438,30 @@ mod tests {
             w: 16.0,
             h: 24.0,
             label: "car".into(),
-            score: None,
+            ..Default::default()
         };
         for f in [Format::Coco, Format::Yolo, Format::Voc, Format::Cvat] {
-            write(f, &ds, &dir.path().join(f.name()), None).unwrap();
+            let d = dir.path().join(f.name());
+            write(f, &ds, &d, &d, None).unwrap();
         }
-        let coco: Value =
-            serde_json::from_str(&read_text(&dir.path().join("coco/annotations.json")).unwrap()).unwrap();
+        let coco: Value = serde_json::from_str(
+            &read_text(&dir.path().join("coco/annotations/instances_train.json")).unwrap(),
+        )
+        .unwrap();
         assert_eq!(coco["annotations"][0]["bbox"], json!([4.0, 8.0, 16.0, 24.0]));
-        let yolo = read_text(&dir.path().join("yolo/obj_train_data/a.txt")).unwrap();
+        assert!(dir.path().join("coco/images/train/a.png").is_file());
+        let yolo = read_text(&dir.path().join("yolo/labels/train/a.txt")).unwrap();
         assert_eq!(yolo.trim(), "0 0.187500 0.416667 0.250000 0.500000");
+        assert!(dir.path().join("yolo/images/train/a.png").is_file());
+        let yaml = read_text(&dir.path().join("yolo/data.yaml")).unwrap();
+        assert!(
+            yaml.contains("train: images/train\n") && yaml.contains("  1: 'truck & bus'\n"),
+            "{yaml}"
+        );
+        assert_eq!(
+            yaml_names(Path::new("data.yaml"), &yaml).unwrap(),
+            vec!["car".to_string(), "truck & bus".into()]
+        );
         let voc = read_text(&dir.path().join("voc/Annotations/a.xml")).unwrap();
         assert!(
             voc.contains("<xmin>5</xmin>")
@@ -1126,6 +1472,73 @@ mod tests {
         );
         let cvat = read_text(&dir.path().join("cvat/annotations.xml")).unwrap();
         assert!(cvat.contains(r#"xtl="4" ytl="8" xbr="20" ybr="32""#), "{cvat}");
+    }
+
+    #[test]
+    fn ultralytics_names_in_each_yaml_form() {
+        let p = Path::new("data.yaml");
+        let want = vec!["car".to_string(), "it's".into(), "a: b".into()];
+        for y in [
+            "path: x\nnames: [car, \"it's\", 'a: b']\n",
+            "names: {0: car, 1: \"it's\", 2: 'a: b'}\n",
+            "names:\n  - car\n  - \"it's\"\n  - 'a: b'\nnc: 3\n",
+            "names:\n  2: 'a: b'\n  0: car # the lead car\n  1: 'it''s'\ntrain: images/train\n",
+        ] {
+            assert_eq!(yaml_names(p, y).unwrap(), want, "{y}");
+        }
+        let e = yaml_names(p, "names:\n  0: car\n  2: bus\n").unwrap_err().to_string();
+        assert!(e.contains("data.yaml: line 1") && e.contains("0..n-1"), "{e}");
+        let e = yaml_names(p, "train: a\n").unwrap_err().to_string();
+        assert!(e.contains("`names:`"), "{e}");
+    }
+
+    #[test]
+    fn voc_writes_whole_pixels_inside_the_image() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = Dataset {
+            labels: vec!["car".into()],
+            images: vec![DsImage {
+                id: 1,
+                file: "a.png".into(),
+                width: 64,
+                height: 48,
+                boxes: vec![
+                    DsBox {
+                        x: 10.4,
+                        y: 5.6,
+                        w: 20.3,
+                        h: 10.0,
+                        label: "car".into(),
+                        occluded: true,
+                        ..Default::default()
+                    },
+                    DsBox {
+                        x: -3.0,
+                        y: 40.0,
+                        w: 20.0,
+                        h: 20.0,
+                        label: "car".into(),
+                        ..Default::default()
+                    },
+                ],
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        write(Format::Voc, &ds, dir.path(), dir.path(), None).unwrap();
+        let x = read_text(&dir.path().join("Annotations/a.xml")).unwrap();
+        let tags = |t: &str| -> Vec<String> {
+            x.match_indices(&format!("<{t}>"))
+                .map(|(i, _)| x[i + t.len() + 2..].split('<').next().unwrap().to_string())
+                .collect()
+        };
+        assert_eq!(tags("xmin"), ["11", "1"]);
+        assert_eq!(tags("ymin"), ["7", "41"]);
+        assert_eq!(tags("xmax"), ["31", "17"]);
+        assert_eq!(tags("ymax"), ["16", "48"]);
+        assert_eq!(tags("occluded"), ["1", "0"]);
+        assert_eq!(tags("truncated"), ["0", "1"], "the clipped box is truncated");
+        assert!(read_text(&dir.path().join("ImageSets/Main/train.txt")).unwrap() == "a\n");
     }
 
     #[test]
@@ -1156,7 +1569,7 @@ mod tests {
                 w: 3.0,
                 h: 1.0,
                 label: "b".into(),
-                score: None
+                ..Default::default()
             }
         );
         assert!(a.path.is_some());
@@ -1193,7 +1606,8 @@ mod tests {
                 w: 3.0,
                 h: 3.0,
                 label: "cat".into(),
-                score: None
+                truncated: true,
+                ..Default::default()
             }
         );
         assert_eq!(im.boxes.len(), 2, "parts are not boxes of their own");
@@ -1217,7 +1631,8 @@ mod tests {
                 w: 4.0,
                 h: 2.0,
                 label: "label1".into(),
-                score: None
+                occluded: true,
+                ..Default::default()
             }
         );
         assert!(t.images[0].path.is_some());

@@ -9,7 +9,7 @@
 //! ```text
 //! vpd label import LOG --store S --from ground-truth|perception|labels   frames + boxes -> store
 //! vpd label serve S                                                      review on 127.0.0.1
-//! vpd label export S --format coco|yolo|voc|cvat --out DIR               labels + images out
+//! vpd label export S --format coco|yolo|voc|cvat --out DIR [--val-fraction 0.2 --split-by frame|log]
 //! vpd label import-annotations DIR --format F --store S                  and back in
 //! vpd label writeback S LOG -o OUT                                       /labels/boxes, /labels/overlay
 //! vpd label anchors S --k 3                                              anchor sizes, mean IoU
@@ -31,7 +31,7 @@ pub mod store;
 pub mod writeback;
 
 pub use error::{Error, Result};
-pub use exchange::{export, import_annotations};
+pub use exchange::{export, import_annotations, ExportOptions, Split, SplitBy};
 pub use formats::Format;
 pub use logs::{import_log, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport};
 pub use store::{BoxPatch, BoxSet, Image, ImageFilter, LabelBox, NewBox, Progress, Source, Store};

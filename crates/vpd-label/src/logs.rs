@@ -203,6 +203,8 @@ pub fn import_log(
                     track_id: b.track_id,
                     reviewed,
                     origin: topic.to_string(),
+                    occluded: false,
+                    truncated: false,
                 };
                 tx.add_box(image_id, &nb, "import").map_err(|e| match e {
                     Error::Usage(m) => Error::invalid(log, format!("{topic} at log_time {t}"), m),

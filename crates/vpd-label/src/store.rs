@@ -7,7 +7,9 @@
 //!
 //! Boxes that came from ground truth or the model are never edited in place: an edit forks them
 //! into a person's box and retires the original (`deleted`, `replaced_by`), so what the model said
-//! stays available for evaluation.
+//! stays available for evaluation. Accepting a frame merges boxes of one object (same class, IoU
+//! above [`MERGE_IOU`]): the reviewed or ground-truth box stays, the other is retired with
+//! `merged_into` naming it.
 
 use crate::{Error, Result};
 use rusqlite::{params, Connection, OptionalExtension, Row, TransactionBehavior};
@@ -91,6 +93,15 @@ pub struct LabelBox {
     pub origin: String,
     pub created_at: String,
     pub updated_at: String,
+    /// The object is partly hidden by another (VOC `occluded`, CVAT `occluded`).
+    #[serde(default)]
+    pub occluded: bool,
+    /// The object extends past the image border (VOC `truncated`).
+    #[serde(default)]
+    pub truncated: bool,
+    /// Retired on a frame's accept as a duplicate of this box (one object, two sources).
+    #[serde(default)]
+    pub merged_into: Option<i64>,
 }
 
 /// A box to add.
@@ -115,6 +126,10 @@ pub struct NewBox {
     pub reviewed: bool,
     #[serde(default)]
     pub origin: String,
+    #[serde(default)]
+    pub occluded: bool,
+    #[serde(default)]
+    pub truncated: bool,
 }
 
 fn person() -> Source {
@@ -133,6 +148,8 @@ pub struct BoxPatch {
     pub h: Option<f64>,
     pub class_name: Option<String>,
     pub class_id: Option<u32>,
+    pub occluded: Option<bool>,
+    pub truncated: Option<bool>,
 }
 
 /// One row of the history.
@@ -249,7 +266,10 @@ CREATE TABLE IF NOT EXISTS boxes (
     replaced_by  INTEGER REFERENCES boxes (id),
     origin       TEXT NOT NULL DEFAULT '',
     created_at   TEXT NOT NULL,
-    updated_at   TEXT NOT NULL
+    updated_at   TEXT NOT NULL,
+    occluded     INTEGER NOT NULL DEFAULT 0,
+    truncated    INTEGER NOT NULL DEFAULT 0,
+    merged_into  INTEGER REFERENCES boxes (id)
 );
 CREATE INDEX IF NOT EXISTS boxes_image ON boxes (image_id);
 CREATE TABLE IF NOT EXISTS history (
@@ -268,11 +288,20 @@ CREATE TABLE IF NOT EXISTS history (
 CREATE INDEX IF NOT EXISTS history_image ON history (image_id, batch);
 "#;
 
-/// Version of the tables below, kept in SQLite's user_version.
-const SCHEMA_VERSION: i64 = 1;
+/// Version of the tables below, kept in SQLite's user_version. 2 added boxes.occluded, truncated
+/// and merged_into; a version 1 store gains them (defaults 0 and NULL) when opened.
+const SCHEMA_VERSION: i64 = 2;
+/// Columns added after version 1, with their definitions for ALTER TABLE.
+const ADDED_BOX_COLUMNS: &[(&str, &str)] = &[
+    ("occluded", "INTEGER NOT NULL DEFAULT 0"),
+    ("truncated", "INTEGER NOT NULL DEFAULT 0"),
+    ("merged_into", "INTEGER REFERENCES boxes (id)"),
+];
+/// Two boxes of one class overlapping by more than this are one object when a frame is accepted.
+pub const MERGE_IOU: f64 = 0.5;
 const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
 const BOX_COLS: &str = "id, image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
-     track_id, reviewed, deleted, replaced_by, origin, created_at, updated_at";
+     track_id, reviewed, deleted, replaced_by, origin, created_at, updated_at, occluded, truncated, merged_into";
 const IMAGE_COLS: &str = "id, log, topic, log_time, sha256, width, height, bytes, format, reviewed";
 
 /// A connection to a label store.
@@ -317,8 +346,9 @@ impl Store {
             )));
         }
         conn.execute_batch(SCHEMA).map_err(sql)?;
-        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
-            .map_err(sql)?;
+        if version < SCHEMA_VERSION {
+            migrate(&conn).map_err(sql)?;
+        }
         Ok(Store { conn, path })
     }
 
@@ -450,10 +480,23 @@ impl Store {
     }
 
     /// Marks the image reviewed and every active box on it accepted.
+    ///
+    /// Boxes of one object are merged first ([`merge_plan`]): the reviewed or ground-truth box is
+    /// kept and accepted, the duplicate is retired (`deleted`, `merged_into`) so it is not a label,
+    /// and a model box stays among the model's predictions for evaluation. One undo reverts all.
     pub fn accept_image(&mut self, image_id: i64, actor: &str) -> Result<Image> {
         self.image(image_id)?;
         self.edit(|t| {
             let before = t.image(image_id)?;
+            let active = t.boxes_where("image_id = ?1 AND deleted = 0", params![image_id])?;
+            for (dup, keep) in merge_plan(&active) {
+                let cur = t.box_(dup)?;
+                let mut m = cur.clone();
+                m.deleted = true;
+                m.merged_into = Some(keep);
+                t.write_box(&m)?;
+                t.history("box", dup, image_id, "merge", Some(&cur), Some(&t.box_(dup)?), actor)?;
+            }
             let boxes = t.boxes_where(
                 "image_id = ?1 AND deleted = 0 AND reviewed = 0",
                 params![image_id],
@@ -555,6 +598,8 @@ impl Store {
             n.h = p.h.unwrap_or(cur.h);
             n.class_name = p.class_name.clone().unwrap_or(cur.class_name.clone());
             n.class_id = class_id;
+            n.occluded = p.occluded.unwrap_or(cur.occluded);
+            n.truncated = p.truncated.unwrap_or(cur.truncated);
             if cur.source == Source::Person {
                 n.reviewed = true;
                 t.write_box(&n)?;
@@ -582,6 +627,8 @@ impl Store {
                     track_id: cur.track_id,
                     reviewed: true,
                     origin: String::new(),
+                    occluded: n.occluded,
+                    truncated: n.truncated,
                 };
                 let created = t.add_box(cur.image_id, &nb, actor)?;
                 let mut old = cur.clone();
@@ -764,6 +811,34 @@ impl Store {
     }
 }
 
+/// Brings an older store to [`SCHEMA_VERSION`] in one transaction: the tables exist (SCHEMA ran),
+/// so only the columns added since are missing.
+fn migrate(conn: &Connection) -> rusqlite::Result<()> {
+    conn.execute_batch("BEGIN IMMEDIATE")?;
+    let run = || -> rusqlite::Result<()> {
+        let mut have = Vec::new();
+        {
+            let mut st = conn.prepare("SELECT name FROM pragma_table_info('boxes')")?;
+            for n in st.query_map([], |r| r.get::<_, String>(0))? {
+                have.push(n?);
+            }
+        }
+        for (col, def) in ADDED_BOX_COLUMNS {
+            if !have.iter().any(|h| h == col) {
+                conn.execute_batch(&format!("ALTER TABLE boxes ADD COLUMN {col} {def}"))?;
+            }
+        }
+        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
+    };
+    match run() {
+        Ok(()) => conn.execute_batch("COMMIT"),
+        Err(e) => {
+            let _ = conn.execute_batch("ROLLBACK");
+            Err(e)
+        }
+    }
+}
+
 fn check_patch(p: &BoxPatch) -> Result<()> {
     for (name, v) in [("x", p.x), ("y", p.y), ("w", p.w), ("h", p.h)] {
         if let Some(v) = v {
@@ -790,6 +865,41 @@ pub(crate) fn check_new(b: &NewBox) -> Result<()> {
         return Err(Error::Usage("a box needs a class name".into()));
     }
     Ok(())
+}
+
+/// Which boxes of one image are duplicates of another, as (duplicate, kept) pairs: same class, IoU
+/// above [`MERGE_IOU`]. The kept box is the first in the order reviewed, then ground truth, then
+/// model (by score); only unreviewed boxes are retired, and two reviewed or two ground-truth boxes
+/// are never merged with each other: a person or the world said they are two objects.
+pub fn merge_plan(boxes: &[LabelBox]) -> Vec<(i64, i64)> {
+    let rank = |b: &LabelBox| match (b.reviewed, b.source) {
+        (true, _) => 0,
+        (false, Source::GroundTruth | Source::Person) => 1,
+        (false, Source::Model) => 2,
+    };
+    let mut order: Vec<&LabelBox> = boxes.iter().filter(|b| !b.deleted).collect();
+    order.sort_by(|a, b| {
+        rank(a)
+            .cmp(&rank(b))
+            .then(b.score.total_cmp(&a.score))
+            .then(a.id.cmp(&b.id))
+    });
+    let mut gone = std::collections::HashSet::new();
+    let mut plan = Vec::new();
+    for (i, k) in order.iter().enumerate() {
+        if gone.contains(&k.id) {
+            continue;
+        }
+        for d in &order[i + 1..] {
+            let (rk, rd) = (rank(k), rank(d));
+            let mergeable = !d.reviewed && (rd > rk || rd == 2);
+            if mergeable && !gone.contains(&d.id) && d.class_name == k.class_name && iou(k, d) > MERGE_IOU {
+                gone.insert(d.id);
+                plan.push((d.id, k.id));
+            }
+        }
+    }
+    plan
 }
 
 /// IoU of two boxes (continuous coordinates, as pycocotools).
@@ -854,6 +964,9 @@ fn box_row(r: &Row) -> rusqlite::Result<LabelBox> {
         origin: r.get(15)?,
         created_at: r.get(16)?,
         updated_at: r.get(17)?,
+        occluded: r.get(18)?,
+        truncated: r.get(19)?,
+        merged_into: r.get(20)?,
     })
 }
 
@@ -955,6 +1068,17 @@ impl Tx<'_> {
             .map_err(|e| self.sql(e))
     }
 
+    /// Whether the image already holds boxes imported from `origin`, of any source.
+    pub fn has_boxes_from_origin(&self, image_id: i64, origin: &str) -> Result<bool> {
+        self.tx
+            .query_row(
+                "SELECT EXISTS (SELECT 1 FROM boxes WHERE image_id = ?1 AND origin = ?2)",
+                params![image_id, origin],
+                |r| r.get(0),
+            )
+            .map_err(|e| self.sql(e))
+    }
+
     /// The id of a class name: the one in use, else the next free one.
     pub fn class_id_for(&self, name: &str) -> Result<u32> {
         let found: Option<u32> = self
@@ -986,8 +1110,8 @@ impl Tx<'_> {
         self.exec(
             &format!(
                 "INSERT INTO boxes (image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
-                 track_id, reviewed, origin, created_at, updated_at) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, {NOW}, {NOW})"
+                 track_id, reviewed, origin, occluded, truncated, created_at, updated_at) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, {NOW}, {NOW})"
             ),
             params![
                 image_id,
@@ -1002,7 +1126,9 @@ impl Tx<'_> {
                 b.model_sha256,
                 b.track_id,
                 b.reviewed,
-                b.origin
+                b.origin,
+                b.occluded,
+                b.truncated
             ],
         )?;
         let id = self.tx.last_insert_rowid();
@@ -1024,9 +1150,24 @@ impl Tx<'_> {
         self.exec(
             &format!(
                 "UPDATE boxes SET x = ?2, y = ?3, w = ?4, h = ?5, class_id = ?6, class_name = ?7, reviewed = ?8, \
-                 deleted = ?9, replaced_by = ?10, updated_at = {NOW} WHERE id = ?1"
+                 deleted = ?9, replaced_by = ?10, occluded = ?11, truncated = ?12, merged_into = ?13, \
+                 updated_at = {NOW} WHERE id = ?1"
             ),
-            params![b.id, b.x, b.y, b.w, b.h, b.class_id, b.class_name, b.reviewed, b.deleted, b.replaced_by],
+            params![
+                b.id,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                b.class_id,
+                b.class_name,
+                b.reviewed,
+                b.deleted,
+                b.replaced_by,
+                b.occluded,
+                b.truncated,
+                b.merged_into
+            ],
         )
         .map(|_| ())
     }
@@ -1096,6 +1237,8 @@ mod tests {
             track_id: 0,
             reviewed: false,
             origin: String::new(),
+            occluded: false,
+            truncated: false,
         }
     }
 
@@ -1205,18 +1348,155 @@ mod tests {
         assert!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().is_empty());
         s.accept_image(a, "t").unwrap();
         let p = s.progress().unwrap();
+        // The model's box of the ground truth's object is merged into it: one label.
         assert_eq!(
             p,
             Progress {
                 images: 2,
                 reviewed_images: 1,
-                active_boxes: 2,
-                reviewed_boxes: 2
+                active_boxes: 1,
+                reviewed_boxes: 1
             }
         );
         assert_eq!(s.filtered_images(ImageFilter::Unreviewed, 0.5).unwrap().len(), 1);
         s.undo(Some(a), "t").unwrap();
         assert_eq!(s.progress().unwrap().reviewed_boxes, 0);
+    }
+
+    fn at(x: f64, y: f64, w: f64, h: f64, class: &str, source: Source, score: f64) -> NewBox {
+        NewBox {
+            y,
+            w,
+            h,
+            class_name: class.into(),
+            score,
+            ..nb(x, source)
+        }
+    }
+
+    #[test]
+    fn accept_merges_boxes_of_one_object_and_keeps_the_reviewed_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let gt = s
+            .add_box(im, &at(10.0, 10.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0), "t")
+            .unwrap();
+        // The model's box of the same car (IoU 0.68), and a second, weaker one (IoU 0.6).
+        let m1 = s
+            .add_box(im, &at(12.0, 11.0, 20.0, 20.0, "car", Source::Model, 0.9), "t")
+            .unwrap();
+        let m2 = s
+            .add_box(im, &at(8.0, 13.0, 21.0, 19.0, "car", Source::Model, 0.4), "t")
+            .unwrap();
+        // Same place, another class: another object as far as the labels go.
+        let truck = s
+            .add_box(im, &at(11.0, 10.0, 20.0, 20.0, "truck", Source::Model, 0.8), "t")
+            .unwrap();
+        // A model box a person corrected (reviewed) and the ground truth box under it.
+        let gt2 = s
+            .add_box(im, &at(60.0, 40.0, 20.0, 30.0, "car", Source::GroundTruth, 1.0), "t")
+            .unwrap();
+        let m3 = s
+            .add_box(im, &at(61.0, 41.0, 20.0, 30.0, "car", Source::Model, 0.7), "t")
+            .unwrap();
+        let fixed = s
+            .update_box(
+                m3.id,
+                &BoxPatch {
+                    x: Some(60.5),
+                    occluded: Some(true),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
+        // Two ground-truth boxes overlapping are two objects.
+        let gt3 = s
+            .add_box(im, &at(0.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0), "t")
+            .unwrap();
+        let gt4 = s
+            .add_box(im, &at(2.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0), "t")
+            .unwrap();
+        s.accept_image(im, "t").unwrap();
+        let kept: Vec<i64> = s.boxes(im).unwrap().iter().map(|b| b.id).collect();
+        assert_eq!(kept, vec![gt.id, truck.id, fixed.id, gt3.id, gt4.id]);
+        assert!(s.boxes(im).unwrap().iter().all(|b| b.reviewed));
+        assert!(s.get_box(fixed.id).unwrap().occluded);
+        for (dup, into) in [(m1.id, gt.id), (m2.id, gt.id), (gt2.id, fixed.id)] {
+            let b = s.get_box(dup).unwrap();
+            assert!(b.deleted && !b.reviewed, "{b:?}");
+            assert_eq!(b.merged_into, Some(into));
+        }
+        // Labels hold one box per object; the model's predictions keep every box it gave.
+        let labels = s.box_set(BoxSet::Reviewed).unwrap();
+        assert_eq!(labels.len(), 5);
+        for (i, a) in labels.iter().enumerate() {
+            for b in &labels[i + 1..] {
+                let pair = [a.id, b.id];
+                if a.class_name == b.class_name && pair != [gt3.id, gt4.id] {
+                    assert!(iou(a, b) <= MERGE_IOU, "{a:?} {b:?}");
+                }
+            }
+        }
+        assert_eq!(s.box_set(BoxSet::Source(Source::Model)).unwrap().len(), 4);
+        let merges = s.history(Some(im)).unwrap();
+        assert_eq!(merges.iter().filter(|c| c.action == "merge").count(), 3);
+        // One undo reverts the accept and its merges.
+        s.undo(Some(im), "t").unwrap();
+        assert_eq!(s.boxes(im).unwrap().len(), 8);
+        assert!(s.get_box(m1.id).unwrap().merged_into.is_none());
+        // Accepting again merges again.
+        s.accept_image(im, "t").unwrap();
+        assert_eq!(s.boxes(im).unwrap().len(), 5);
+    }
+
+    #[test]
+    fn a_version_1_store_opens_and_gains_the_attribute_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v1.db");
+        {
+            let c = Connection::open(&path).unwrap();
+            // The version 1 tables as vpd 1 created them (history and images are unchanged).
+            let v1 = SCHEMA
+                .replace(
+                    ",\n    occluded     INTEGER NOT NULL DEFAULT 0,\n    truncated    INTEGER NOT NULL DEFAULT 0,\n    merged_into  INTEGER REFERENCES boxes (id)",
+                    "",
+                );
+            assert!(!v1.contains("occluded"));
+            c.execute_batch(&v1).unwrap();
+            c.execute_batch(
+                "INSERT INTO images (log, topic, log_time, sha256, width, height, bytes, format) \
+                 VALUES ('a.mcap', '/camera/front', 1, 'ab', 100, 80, 10, 'png');
+                 INSERT INTO boxes (image_id, x, y, w, h, class_id, class_name, source, score, created_at, updated_at) \
+                 VALUES (1, 1, 2, 3, 4, 0, 'car', 'model', 0.5, 'then', 'then');
+                 INSERT INTO history (batch, entity, entity_id, image_id, action, before, after, actor, at) \
+                 VALUES (1, 'box', 1, 1, 'create', NULL, '{}', 't', 'then');
+                 PRAGMA user_version = 1;",
+            )
+            .unwrap();
+        }
+        let mut s = Store::open(&path, false).unwrap();
+        let b = s.get_box(1).unwrap();
+        assert_eq!((b.x, b.occluded, b.truncated, b.merged_into), (1.0, false, false, None));
+        let v: i64 = s.conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(v, SCHEMA_VERSION);
+        let p = s
+            .update_box(
+                1,
+                &BoxPatch {
+                    truncated: Some(true),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
+        assert!(p.truncated && p.source == Source::Person);
+        // History written before the columns existed still undoes.
+        s.undo(None, "t").unwrap();
+        assert!(!s.get_box(1).unwrap().deleted);
+        drop(s);
+        Store::open(&path, false).unwrap();
     }
 
     #[test]
