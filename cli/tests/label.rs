@@ -90,8 +90,8 @@ fn import_export_round_trip_through_every_format() {
             r["missing_image_files"], 0,
             "{f}: JPEG images written beside the labels"
         );
-        // The imported (person, reviewed) boxes against the original ground truth: same images
-        // by content, so evaluate in a store holding both.
+        // The imported boxes, as a person's (reviewed), against the original ground truth: same
+        // images by content, so evaluate in a store holding both.
         let r: serde_json::Value = serde_json::from_str(&ok(&[
             "label",
             "import-annotations",
@@ -100,6 +100,8 @@ fn import_export_round_trip_through_every_format() {
             f,
             "--store",
             s(&db),
+            "--source",
+            "person",
             "--json",
         ]))
         .unwrap();
@@ -235,6 +237,8 @@ fn writeback_anchors_and_errors() {
         "cvat",
         "--store",
         s(&db),
+        "--source",
+        "person",
     ]);
     let t = ok(&["label", "writeback", s(&db), s(&log), "-o", s(&out), "--force"]);
     assert!(t.contains("12 labelled frames"), "{t}");
@@ -263,8 +267,22 @@ fn writeback_anchors_and_errors() {
         "--out",
         s(&d.path().join("k")),
     ]);
-    assert_eq!(bad.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("expected coco, yolo, voc or cvat"));
+    assert_eq!(bad.status.code(), Some(2), "an unknown format is a usage error");
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("[possible values: coco, yolo, voc, cvat]"));
+    let bad = vpd(&[
+        "label",
+        "export",
+        s(&db),
+        "--format",
+        "coco",
+        "--val-fraction",
+        "1.5",
+        "--out",
+        s(&d.path().join("k")),
+    ]);
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--val-fraction 1.5"));
+    assert!(!d.path().join("k").exists());
     let missing = vpd(&["label", "eval", s(&d.path().join("nope.db"))]);
     assert_eq!(missing.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&missing.stderr).contains("does not exist"));

@@ -112,12 +112,16 @@ def test_pycocotools_reads_the_coco_export_and_agrees_with_vpd_eval(store, tmp_p
     review(db)
     boxes = "reviewed" if truth == "person" else "ground-truth"
     out = tmp_path / f"coco-{truth}"
-    vpd("label", "export", db, "--format", "coco", "--out", out, "--boxes", boxes, "--predictions", "model")
-    doc = json.loads((out / "annotations.json").read_text())
+    # Everything in train: one ground truth file and one results file for pycocotools.
+    vpd("label", "export", db, "--format", "coco", "--out", out, "--boxes", boxes, "--predictions", "model",
+        "--val-fraction", "0")
+    ann = out / "annotations" / "instances_train.json"
+    doc = json.loads(ann.read_text())
     assert doc["annotations"] and doc["images"]
+    assert json.loads((out / "annotations" / "instances_val.json").read_text())["images"] == []
     for im in doc["images"]:
-        assert (out / "images" / im["file_name"]).is_file()
-    ap, recall = coco_ap50(out / "annotations.json", out / "predictions.json")
+        assert (out / "images" / "train" / im["file_name"]).is_file()
+    ap, recall = coco_ap50(ann, out / "predictions_train.json")
     ev = json.loads(vpd("label", "eval", db, "--pred", "model", "--truth", truth, "--json").stdout)
     assert 0.2 < ap < 1.0, "the demo model is imperfect, not useless"
     assert abs(ev["ap50"] - ap) < 1e-3, (ev["ap50"], ap)

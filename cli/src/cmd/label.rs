@@ -1,9 +1,58 @@
 use anyhow::{bail, Context};
-use clap::{Args as ClapArgs, Subcommand};
+use clap::{Args as ClapArgs, Subcommand, ValueEnum};
 use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use vpd_label::{anchors, eval, writeback, BoxSet, Format, ImportFrom, Source, Store};
+
+/// An annotation format, in the layout its tools read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    /// annotations/instances_{train,val}.json beside images/{train,val}/ (Datumaro, pycocotools).
+    Coco,
+    /// Ultralytics: data.yaml (path, train, val, names), images/{train,val}/, labels/{train,val}/.
+    /// Darknet layouts (obj.names) are read too.
+    Yolo,
+    /// Pascal VOC: Annotations/, ImageSets/Main/{train,val}.txt, JPEGImages/ (each image in its
+    /// own format), integer pixel corners.
+    Voc,
+    /// CVAT 1.1 for images: one task, annotations.xml and images/; each box's source.
+    Cvat,
+}
+
+impl From<FormatArg> for Format {
+    fn from(f: FormatArg) -> Format {
+        match f {
+            FormatArg::Coco => Format::Coco,
+            FormatArg::Yolo => Format::Yolo,
+            FormatArg::Voc => Format::Voc,
+            FormatArg::Cvat => Format::Cvat,
+        }
+    }
+}
+
+/// What a train/val split keeps together.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum SplitByArg {
+    /// Frames go either way (neighbouring frames of a log then sit in both subsets).
+    Frame,
+    /// All frames of a log go to one subset (no near-duplicate frames across the split).
+    Log,
+}
+
+/// Who made imported boxes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ImportSourceArg {
+    /// Labels (reviewed), each box of the source its file records (COCO attributes, CVAT
+    /// source: manual, auto, file), a person's where the format has none.
+    Recorded,
+    /// A person's labels, reviewed.
+    Person,
+    /// The model's boxes, to review.
+    Model,
+    /// Ground truth, to review.
+    GroundTruth,
+}
 
 /// Label bounding boxes: fill a store from logs, review in the browser, export and import COCO,
 /// YOLO, VOC and CVAT, write labels back into logs, choose anchors, evaluate the model.
@@ -44,14 +93,12 @@ pub enum Cmd {
         #[arg(long, default_value = "127.0.0.1")]
         host: String,
     },
-    /// Write boxes and their images in an annotation format to a folder.
+    /// Write boxes and their images in an annotation format to a folder, split into train and val.
     Export {
         /// The label store.
         store: PathBuf,
-        /// coco (annotations.json, images/), yolo (obj.names, obj_train_data/), voc
-        /// (Annotations/, JPEGImages/) or cvat (annotations.xml, images/).
-        #[arg(long, value_name = "coco|yolo|voc|cvat")]
-        format: String,
+        #[arg(long, value_enum)]
+        format: FormatArg,
         /// Output folder, created (built beside it and renamed into place; it may not hold the
         /// store or a log of its frames).
         #[arg(long)]
@@ -59,26 +106,40 @@ pub enum Cmd {
         /// Which boxes: reviewed (the labels), active, ground-truth, model or person.
         #[arg(long, default_value = "reviewed")]
         boxes: String,
-        /// COCO only: also write predictions.json, a results file of this set (e.g. model).
+        /// COCO only: also write predictions_{train,val}.json, results files of this set (e.g.
+        /// model).
         #[arg(long)]
         predictions: Option<String>,
+        /// Share of the images in val (0 puts all in train). CVAT writes one task, unsplit.
+        #[arg(long, default_value_t = 0.2)]
+        val_fraction: f64,
+        /// What the split keeps together.
+        #[arg(long, value_enum, default_value = "frame")]
+        split_by: SplitByArg,
+        /// Seed of the split: the same seed and store give the same split, and a frame keeps its
+        /// subset as frames are added.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         /// Replace OUT if it exists and is not empty.
         #[arg(long)]
         force: bool,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Read annotations in a format into the store; images matching a stored frame (sha256) are
     /// that frame.
     ImportAnnotations {
         /// The annotations: a folder in the format's layout, or its annotation file.
         dir: PathBuf,
-        #[arg(long, value_name = "coco|yolo|voc|cvat")]
-        format: String,
+        #[arg(long, value_enum)]
+        format: FormatArg,
         /// The label store (created when missing).
         #[arg(long)]
         store: PathBuf,
-        /// Who made the boxes: person (reviewed), model or ground-truth.
-        #[arg(long, default_value = "person")]
-        source: String,
+        /// Who made the boxes.
+        #[arg(long, value_enum, default_value = "recorded")]
+        source: ImportSourceArg,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
@@ -156,10 +217,6 @@ pub enum Cmd {
     },
 }
 
-fn format(s: &str) -> anyhow::Result<Format> {
-    Format::parse(s).with_context(|| format!("--format {s:?}: expected coco, yolo, voc or cvat"))
-}
-
 fn box_set(flag: &str, s: &str) -> anyhow::Result<BoxSet> {
     BoxSet::parse(s)
         .with_context(|| format!("{flag} {s:?}: expected reviewed, active, ground-truth, model or person"))
@@ -233,8 +290,17 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             out,
             boxes,
             predictions,
+            val_fraction,
+            split_by,
+            seed,
             force,
+            json,
         } => {
+            if !(0.0..=1.0).contains(&val_fraction) {
+                return Err(crate::outputs::usage(format!(
+                    "--val-fraction {val_fraction}: expected a number in [0, 1]"
+                )));
+            }
             let s = Store::open(&store, false)?;
             let logs: std::collections::BTreeSet<PathBuf> =
                 s.images()?.into_iter().map(|i| PathBuf::from(i.log)).collect();
@@ -247,19 +313,48 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                 .as_deref()
                 .map(|p| box_set("--predictions", p))
                 .transpose()?;
-            let r = vpd_label::export(&s, format(&f)?, &out, set, pred, force)?;
+            let opt = vpd_label::ExportOptions {
+                boxes: set,
+                predictions: pred,
+                split: vpd_label::Split {
+                    val_fraction,
+                    by: match split_by {
+                        SplitByArg::Frame => vpd_label::SplitBy::Frame,
+                        SplitByArg::Log => vpd_label::SplitBy::Log,
+                    },
+                    seed,
+                },
+                force,
+            };
+            let r = vpd_label::export(&s, f.into(), &out, &opt)?;
             if r.images == 0 {
                 eprintln!("warning: no images for --boxes {boxes} (nothing reviewed yet?)");
+            } else if r.val == 0 && val_fraction > 0.0 && f != FormatArg::Cvat {
+                eprintln!(
+                    "warning: val is empty ({} images{})",
+                    r.images,
+                    if split_by == SplitByArg::Log {
+                        ", too few logs to split by log"
+                    } else {
+                        ""
+                    }
+                );
             }
-            println!(
-                "{}: {} images, {} boxes{}",
-                r.dir.display(),
-                r.images,
-                r.boxes,
-                r.predictions
-                    .map(|n| format!(", {n} predictions"))
-                    .unwrap_or_default()
-            );
+            if json {
+                print_json(&r)?;
+            } else {
+                println!(
+                    "{}: {} images ({} train, {} val), {} boxes{}",
+                    r.dir.display(),
+                    r.images,
+                    r.train,
+                    r.val,
+                    r.boxes,
+                    r.predictions
+                        .map(|n| format!(", {n} predictions"))
+                        .unwrap_or_default()
+                );
+            }
         }
         Cmd::ImportAnnotations {
             dir,
@@ -268,11 +363,15 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             source,
             json,
         } => {
-            let src = Source::parse(&source)
-                .with_context(|| format!("--source {source:?}: expected person, model or ground-truth"))?;
+            let src = match source {
+                ImportSourceArg::Recorded => None,
+                ImportSourceArg::Person => Some(Source::Person),
+                ImportSourceArg::Model => Some(Source::Model),
+                ImportSourceArg::GroundTruth => Some(Source::GroundTruth),
+            };
             crate::outputs::not_an_input(&store, &[&dir])?;
             let mut s = Store::open(&store, true)?;
-            let r = vpd_label::import_annotations(&mut s, format(&f)?, &dir, src)?;
+            let r = vpd_label::import_annotations(&mut s, f.into(), &dir, src)?;
             if json {
                 print_json(&r)?;
             } else {

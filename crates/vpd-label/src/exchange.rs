@@ -77,7 +77,9 @@ fn rank(seed: u64, key: &str) -> String {
 pub fn split_images(images: &[Image], split: &Split) -> Result<Vec<bool>> {
     let f = split.val_fraction;
     if !(0.0..=1.0).contains(&f) {
-        return Err(Error::Usage(format!("val fraction {f}: expected a number in [0, 1]")));
+        return Err(Error::Usage(format!(
+            "val fraction {f}: expected a number in [0, 1]"
+        )));
     }
     let n = images.len();
     let target = (n as f64 * f).round() as usize;
@@ -91,8 +93,11 @@ pub fn split_images(images: &[Image], split: &Split) -> Result<Vec<bool>> {
                     im.sha256.clone()
                 }
             };
-            let mut order: Vec<(String, usize)> =
-                images.iter().enumerate().map(|(i, im)| (rank(split.seed, &key(im)), i)).collect();
+            let mut order: Vec<(String, usize)> = images
+                .iter()
+                .enumerate()
+                .map(|(i, im)| (rank(split.seed, &key(im)), i))
+                .collect();
             order.sort();
             for (_, i) in order.into_iter().take(target) {
                 val[i] = true;
@@ -101,16 +106,24 @@ pub fn split_images(images: &[Image], split: &Split) -> Result<Vec<bool>> {
         SplitBy::Log => {
             let group = |im: &Image| {
                 let p = Path::new(&im.log);
-                let g = if im.topic.is_empty() { p.parent().unwrap_or(p) } else { p };
+                let g = if im.topic.is_empty() {
+                    p.parent().unwrap_or(p)
+                } else {
+                    p
+                };
                 // The log's name, not its folder: the split is the same on another machine.
-                g.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
+                g.file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default()
             };
             let mut groups: BTreeMap<String, Vec<usize>> = BTreeMap::new();
             for (i, im) in images.iter().enumerate() {
                 groups.entry(group(im)).or_default().push(i);
             }
-            let mut order: Vec<(String, Vec<usize>)> =
-                groups.into_iter().map(|(g, v)| (rank(split.seed, &g), v)).collect();
+            let mut order: Vec<(String, Vec<usize>)> = groups
+                .into_iter()
+                .map(|(g, v)| (rank(split.seed, &g), v))
+                .collect();
             order.sort();
             let mut count = 0usize;
             for (_, members) in order {
@@ -318,7 +331,10 @@ pub fn export(store: &Store, format: Format, out: &Path, opt: &ExportOptions) ->
                 .into_iter()
                 .filter(|b| keep.contains(&b.image_id))
                 .collect();
-            Some((pb.len(), to_dataset(store, &images, &pb, &labels, false, true, &val)?))
+            Some((
+                pb.len(),
+                to_dataset(store, &images, &pb, &labels, false, true, &val)?,
+            ))
         }
         None => None,
     };
@@ -641,7 +657,11 @@ mod tests {
                 .collect();
             for w in &want {
                 // Corners: exact in COCO and CVAT, whole pixels in VOC, 1e-6 of the size in YOLO.
-                let tol = if matches!(f, Format::Coco | Format::Cvat) { 1e-9 } else { 0.5 };
+                let tol = if matches!(f, Format::Coco | Format::Cvat) {
+                    1e-9
+                } else {
+                    0.5
+                };
                 let m = got.iter().find(|g| {
                     tsha[&g.image_id] == sha_of[&w.image_id]
                         && g.class_name == w.class_name
@@ -655,7 +675,11 @@ mod tests {
                 if f != Format::Yolo {
                     assert_eq!((g.occluded, g.truncated), (w.occluded, w.truncated), "{f:?}");
                 }
-                let source = if matches!(f, Format::Coco | Format::Cvat) { w.source } else { Source::Person };
+                let source = if matches!(f, Format::Coco | Format::Cvat) {
+                    w.source
+                } else {
+                    Source::Person
+                };
                 assert_eq!(g.source, source, "{f:?}");
                 if f == Format::Coco && w.source == Source::Model {
                     assert_eq!(g.score, w.score);
@@ -726,7 +750,12 @@ mod tests {
             }
         }
         // The demo's model finds most cars the ground truth has: merged, not exported twice.
-        let merged = s.all_boxes().unwrap().iter().filter(|b| b.merged_into.is_some()).count();
+        let merged = s
+            .all_boxes()
+            .unwrap()
+            .iter()
+            .filter(|b| b.merged_into.is_some())
+            .count();
         assert!(merged > 0 && n == s.box_set(BoxSet::Reviewed).unwrap().len());
     }
 
@@ -744,7 +773,9 @@ mod tests {
             format: "png".into(),
             reviewed: true,
         };
-        let imgs: Vec<Image> = (0..100).map(|t| img(["a", "b", "c", "d", "e"][t as usize % 5], t)).collect();
+        let imgs: Vec<Image> = (0..100)
+            .map(|t| img(["a", "b", "c", "d", "e"][t as usize % 5], t))
+            .collect();
         let by_frame = |seed| Split {
             val_fraction: 0.2,
             by: SplitBy::Frame,
@@ -752,10 +783,18 @@ mod tests {
         };
         let v = split_images(&imgs, &by_frame(1)).unwrap();
         assert_eq!(v.iter().filter(|x| **x).count(), 20);
-        assert_eq!(v, split_images(&imgs, &by_frame(1)).unwrap(), "same seed, same split");
+        assert_eq!(
+            v,
+            split_images(&imgs, &by_frame(1)).unwrap(),
+            "same seed, same split"
+        );
         assert_ne!(v, split_images(&imgs, &by_frame(2)).unwrap());
         // A frame keeps its subset when frames are added.
-        let more: Vec<Image> = imgs.iter().cloned().chain((100..110).map(|t| img("f", t))).collect();
+        let more: Vec<Image> = imgs
+            .iter()
+            .cloned()
+            .chain((100..110).map(|t| img("f", t)))
+            .collect();
         let v2 = split_images(&more, &by_frame(1)).unwrap();
         let moved = v.iter().zip(&v2).filter(|(a, b)| a != b).count();
         assert!(moved <= 3, "{moved} frames changed subset");
@@ -766,10 +805,31 @@ mod tests {
         let v = split_images(&imgs, &by_log).unwrap();
         assert_eq!(v.iter().filter(|x| **x).count(), 20, "one log of five");
         for l in ["a", "b", "c", "d", "e"] {
-            let sub: Vec<bool> = imgs.iter().zip(&v).filter(|(i, _)| i.log.ends_with(&format!("/{l}.mcap"))).map(|(_, v)| *v).collect();
+            let sub: Vec<bool> = imgs
+                .iter()
+                .zip(&v)
+                .filter(|(i, _)| i.log.ends_with(&format!("/{l}.mcap")))
+                .map(|(_, v)| *v)
+                .collect();
             assert!(sub.iter().all(|x| *x == sub[0]), "log {l} is split");
         }
-        assert!(split_images(&imgs, &Split { val_fraction: 1.5, ..by_log }).is_err());
-        assert!(split_images(&imgs, &Split { val_fraction: 0.0, ..by_log }).unwrap().iter().all(|v| !v));
+        assert!(split_images(
+            &imgs,
+            &Split {
+                val_fraction: 1.5,
+                ..by_log
+            }
+        )
+        .is_err());
+        assert!(split_images(
+            &imgs,
+            &Split {
+                val_fraction: 0.0,
+                ..by_log
+            }
+        )
+        .unwrap()
+        .iter()
+        .all(|v| !v));
     }
 }

@@ -657,7 +657,11 @@ fn yaml_flow_items(body: &str) -> Vec<String> {
 fn yaml_names(path: &Path, text: &str) -> Result<Vec<String>> {
     let lines: Vec<&str> = text.lines().collect();
     let Some(at) = lines.iter().position(|l| l.starts_with("names:")) else {
-        return Err(Error::invalid(path, "top level", "expected a `names:` key (the class names)"));
+        return Err(Error::invalid(
+            path,
+            "top level",
+            "expected a `names:` key (the class names)",
+        ));
     };
     let pos = |i: usize| format!("line {}", i + 1);
     let inline = lines[at]["names:".len()..].trim();
@@ -666,14 +670,22 @@ fn yaml_names(path: &Path, text: &str) -> Result<Vec<String>> {
         let close = if inline.starts_with('[') { ']' } else { '}' };
         let body = inline[1..].trim_end();
         let Some(body) = body.strip_suffix(close) else {
-            return Err(Error::invalid(path, pos(at), format!("expected `{close}` closing the names on one line")));
+            return Err(Error::invalid(
+                path,
+                pos(at),
+                format!("expected `{close}` closing the names on one line"),
+            ));
         };
         entries = yaml_flow_items(body).into_iter().map(|e| (at, e)).collect();
         if close == ']' {
             return Ok(entries.iter().map(|(_, e)| yaml_scalar(e)).collect());
         }
     } else if !inline.is_empty() && !inline.starts_with('#') {
-        return Err(Error::invalid(path, pos(at), "expected `names:` followed by a list or a map"));
+        return Err(Error::invalid(
+            path,
+            pos(at),
+            "expected `names:` followed by a list or a map",
+        ));
     } else {
         for (i, l) in lines.iter().enumerate().skip(at + 1) {
             let t = l.trim();
@@ -691,14 +703,24 @@ fn yaml_names(path: &Path, text: &str) -> Result<Vec<String>> {
     }
     let mut by_id: BTreeMap<usize, String> = BTreeMap::new();
     for (i, e) in &entries {
-        let parsed = e.split_once(':').and_then(|(k, v)| Some((k.trim().parse::<usize>().ok()?, yaml_scalar(v))));
+        let parsed = e
+            .split_once(':')
+            .and_then(|(k, v)| Some((k.trim().parse::<usize>().ok()?, yaml_scalar(v))));
         let Some((k, v)) = parsed else {
-            return Err(Error::invalid(path, pos(*i), format!("expected `ID: name` under names, got {e:?}")));
+            return Err(Error::invalid(
+                path,
+                pos(*i),
+                format!("expected `ID: name` under names, got {e:?}"),
+            ));
         };
         by_id.insert(k, v);
     }
     if by_id.keys().copied().ne(0..by_id.len()) {
-        return Err(Error::invalid(path, pos(at), "expected class ids 0..n-1 under names"));
+        return Err(Error::invalid(
+            path,
+            pos(at),
+            "expected class ids 0..n-1 under names",
+        ));
     }
     Ok(by_id.into_values().collect())
 }
@@ -712,7 +734,11 @@ fn yolo_read(path: &Path) -> Result<Imported> {
     // Ultralytics (data.yaml) or Darknet (obj.names) class names.
     let yaml_path = root.join("data.yaml");
     let names_path = root.join("obj.names");
-    let names_file = if yaml_path.is_file() { "data.yaml" } else { "obj.names" };
+    let names_file = if yaml_path.is_file() {
+        "data.yaml"
+    } else {
+        "obj.names"
+    };
     let labels: Vec<String> = if yaml_path.is_file() {
         yaml_names(&yaml_path, &read_text(&yaml_path)?)?
     } else if names_path.is_file() {
@@ -865,10 +891,17 @@ fn voc_write(ds: &Dataset, dir: &Path) -> Result<()> {
             &dir.join("Annotations").join(stem.with_extension("xml")),
             x.as_bytes(),
         )?;
-        let _ = writeln!(lists.entry(subset_of(im).to_string()).or_default(), "{}", stem.display());
+        let _ = writeln!(
+            lists.entry(subset_of(im).to_string()).or_default(),
+            "{}",
+            stem.display()
+        );
     }
     for (s, list) in lists {
-        write_file(&dir.join("ImageSets/Main").join(format!("{s}.txt")), list.as_bytes())?;
+        write_file(
+            &dir.join("ImageSets/Main").join(format!("{s}.txt")),
+            list.as_bytes(),
+        )?;
     }
     let mut lm = String::from("# label:color_rgb:parts:actions\n");
     for l in &ds.labels {
@@ -1005,7 +1038,11 @@ fn voc_read(path: &Path) -> Result<Imported> {
                     None | Some("") => Ok(false),
                     Some(t) => match t.parse::<f64>() {
                         Ok(v) if v == 0.0 || v == 1.0 => Ok(v == 1.0),
-                        _ => Err(Error::invalid(&f, &pos, format!("<{tag}> {t:?}: expected 0 or 1"))),
+                        _ => Err(Error::invalid(
+                            &f,
+                            &pos,
+                            format!("<{tag}> {t:?}: expected 0 or 1"),
+                        )),
                     },
                 }
             };
@@ -1486,7 +1523,9 @@ mod tests {
         ] {
             assert_eq!(yaml_names(p, y).unwrap(), want, "{y}");
         }
-        let e = yaml_names(p, "names:\n  0: car\n  2: bus\n").unwrap_err().to_string();
+        let e = yaml_names(p, "names:\n  0: car\n  2: bus\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("data.yaml: line 1") && e.contains("0..n-1"), "{e}");
         let e = yaml_names(p, "train: a\n").unwrap_err().to_string();
         assert!(e.contains("`names:`"), "{e}");

@@ -495,7 +495,15 @@ impl Store {
                 m.deleted = true;
                 m.merged_into = Some(keep);
                 t.write_box(&m)?;
-                t.history("box", dup, image_id, "merge", Some(&cur), Some(&t.box_(dup)?), actor)?;
+                t.history(
+                    "box",
+                    dup,
+                    image_id,
+                    "merge",
+                    Some(&cur),
+                    Some(&t.box_(dup)?),
+                    actor,
+                )?;
             }
             let boxes = t.boxes_where(
                 "image_id = ?1 AND deleted = 0 AND reviewed = 0",
@@ -1380,7 +1388,11 @@ mod tests {
         let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
         let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
         let gt = s
-            .add_box(im, &at(10.0, 10.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0), "t")
+            .add_box(
+                im,
+                &at(10.0, 10.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
             .unwrap();
         // The model's box of the same car (IoU 0.68), and a second, weaker one (IoU 0.6).
         let m1 = s
@@ -1395,7 +1407,11 @@ mod tests {
             .unwrap();
         // A model box a person corrected (reviewed) and the ground truth box under it.
         let gt2 = s
-            .add_box(im, &at(60.0, 40.0, 20.0, 30.0, "car", Source::GroundTruth, 1.0), "t")
+            .add_box(
+                im,
+                &at(60.0, 40.0, 20.0, 30.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
             .unwrap();
         let m3 = s
             .add_box(im, &at(61.0, 41.0, 20.0, 30.0, "car", Source::Model, 0.7), "t")
@@ -1413,10 +1429,18 @@ mod tests {
             .unwrap();
         // Two ground-truth boxes overlapping are two objects.
         let gt3 = s
-            .add_box(im, &at(0.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0), "t")
+            .add_box(
+                im,
+                &at(0.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
             .unwrap();
         let gt4 = s
-            .add_box(im, &at(2.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0), "t")
+            .add_box(
+                im,
+                &at(2.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
             .unwrap();
         s.accept_image(im, "t").unwrap();
         let kept: Vec<i64> = s.boxes(im).unwrap().iter().map(|b| b.id).collect();
@@ -1478,7 +1502,10 @@ mod tests {
         }
         let mut s = Store::open(&path, false).unwrap();
         let b = s.get_box(1).unwrap();
-        assert_eq!((b.x, b.occluded, b.truncated, b.merged_into), (1.0, false, false, None));
+        assert_eq!(
+            (b.x, b.occluded, b.truncated, b.merged_into),
+            (1.0, false, false, None)
+        );
         let v: i64 = s.conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
         assert_eq!(v, SCHEMA_VERSION);
         let p = s
