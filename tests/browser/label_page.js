@@ -1,6 +1,6 @@
 // Drives the `vpd label serve` page in headless Chromium (Playwright, Debian's browser; nothing
 // downloaded): draws a box with the mouse, reloads, finds it; moves it, deletes it with the
-// keyboard, undoes, accepts the frame, navigates with n/p. Prints one JSON line of what it saw.
+// keyboard, undoes, accepts the frame (merging one object's boxes), navigates with n/p. Prints one JSON line of what it saw.
 // Usage: node label_page.js URL   (NODE_PATH must reach playwright-core)
 "use strict";
 const { chromium } = require("playwright-core");
@@ -99,12 +99,24 @@ async function main() {
     await idle();
     out.final_text = await page.locator(`#boxlist li[data-id='${out.drawn_id}']`).innerText();
 
-    // Accept the frame with a, then n goes to the next frame and p comes back.
+    // Accept the frame with a: the model's boxes of the ground truth's objects are merged into
+    // them, so the list loses them and no two boxes of one class overlap by IoU > 0.5 any more.
+    const iou = (a, b) => {
+      const iw = Math.min(a.x + a.w, b.x + b.w) - Math.max(a.x, b.x), ih = Math.min(a.y + a.h, b.y + b.h) - Math.max(a.y, b.y);
+      return iw <= 0 || ih <= 0 ? 0 : (iw * ih) / (a.w * a.h + b.w * b.h - iw * ih);
+    };
+    const pairs = (bs) => bs.reduce((n, a, i) => n + bs.slice(i + 1).filter((b) => b.class_name === a.class_name && iou(a, b) > 0.5).length, 0);
+    const boxesNow = async () => (await page.evaluate(async (id) => (await fetch(`/api/images/${id}`)).json(), out.image)).boxes;
+    const pre = await boxesNow();
+    out.pairs_before_accept = pairs(pre);
+    out.boxes_before_accept = await page.locator("#boxlist li").count();
     await page.keyboard.press("a");
     await page.waitForFunction(() => /frame \d+ accepted/.test(document.getElementById("status").textContent));
     await page.waitForFunction(() => /frames reviewed [1-9]/.test(document.getElementById("progress").textContent));
     await idle();
     out.progress = await page.locator("#progress").innerText();
+    out.boxes_after_accept = await page.locator("#boxlist li").count();
+    out.pairs_after_accept = pairs(await boxesNow());
     await page.keyboard.press("n");
     await page.waitForFunction((id) => Number(document.body.dataset.image) !== id, out.image);
     out.next_image = Number(await page.getAttribute("body", "data-image"));

@@ -265,6 +265,12 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     # Drawn at (fx, fy, bw, bh), moved 10 px right, resized 6 px at its bottom-right corner.
     assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - (bw + 6)) <= 1 and abs(h - (bh + 6)) <= 1, (x, y, w, h)
     assert con.execute("SELECT reviewed FROM images WHERE id = ?", (out["image"],)).fetchone()[0] == 1
+    # Accept merged the model's boxes of one object into the ground truth's: none left twice.
+    merged = con.execute("SELECT COUNT(*) FROM boxes WHERE image_id = ? AND merged_into IS NOT NULL AND deleted = 1",
+                         (out["image"],)).fetchone()[0]
+    assert out["pairs_before_accept"] > 0 and merged > 0, (out["pairs_before_accept"], merged)
+    assert out["pairs_after_accept"] == 0
+    assert out["boxes_after_accept"] == out["boxes_before_accept"] - merged
     actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
     # The frame accept adds nothing here: a box a person drew is reviewed already.
     assert actions == ["create", "update", "delete", "undo", "update", "update"], actions

@@ -1,7 +1,8 @@
 //! vpd-label owns vpd's bounding-box labels: a SQLite label store (images from logs, boxes from
 //! ground truth, the model or a person, and the history of every edit); filling it from a log's
 //! box topics; the review page and its HTTP server on localhost; export to and import from COCO
-//! JSON, YOLO txt, Pascal VOC XML and CVAT XML, each with its own coordinate convention; writing
+//! JSON, Ultralytics YOLO, Pascal VOC XML and CVAT XML, each in the layout its tools read and with
+//! its own coordinate convention, split into train and val; writing
 //! reviewed boxes back into a log; anchor boxes by k-means with IoU distance; and recall and AP@0.5
 //! of the model against the labels, computed as pycocotools does.
 //!
