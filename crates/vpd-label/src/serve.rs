@@ -330,6 +330,18 @@ impl Server {
                 let image = v.get("image_id").and_then(Value::as_i64);
                 json_reply(200, json!({"undone": self.store.undo(image, actor)?}))
             }
+            (Method::Post, ["api", "redo"]) => {
+                let v: Value = if body.is_empty() {
+                    json!({})
+                } else {
+                    Self::parse(body)?
+                };
+                let image = v.get("image_id").and_then(Value::as_i64);
+                json_reply(200, json!({"redone": self.store.redo(image, actor)?}))
+            }
+            (Method::Post, ["api", "boxes", id, "propagate"]) => {
+                json_reply(201, json!(self.store.propagate(Self::id(id)?, actor)?))
+            }
             (Method::Get, ["api", "history"]) => {
                 let image = query(q, "image").and_then(|v| v.parse().ok());
                 json_reply(200, json!(self.store.history(image)?))

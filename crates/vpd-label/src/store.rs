@@ -283,19 +283,22 @@ CREATE TABLE IF NOT EXISTS history (
     after     TEXT,
     actor     TEXT NOT NULL,
     at        TEXT NOT NULL,
-    undone    INTEGER NOT NULL DEFAULT 0
+    undone    INTEGER NOT NULL DEFAULT 0,
+    undoes    INTEGER
 );
 CREATE INDEX IF NOT EXISTS history_image ON history (image_id, batch);
 "#;
 
 /// Version of the tables below, kept in SQLite's user_version. 2 added boxes.occluded, truncated
-/// and merged_into; a version 1 store gains them (defaults 0 and NULL) when opened.
+/// and merged_into, and history.undoes (the batch an undo undid, for redo); a version 1 store
+/// gains them (defaults 0 and NULL) when opened.
 const SCHEMA_VERSION: i64 = 2;
-/// Columns added after version 1, with their definitions for ALTER TABLE.
-const ADDED_BOX_COLUMNS: &[(&str, &str)] = &[
-    ("occluded", "INTEGER NOT NULL DEFAULT 0"),
-    ("truncated", "INTEGER NOT NULL DEFAULT 0"),
-    ("merged_into", "INTEGER REFERENCES boxes (id)"),
+/// Columns added after version 1: table, column and its definition for ALTER TABLE.
+const ADDED_COLUMNS: &[(&str, &str, &str)] = &[
+    ("boxes", "occluded", "INTEGER NOT NULL DEFAULT 0"),
+    ("boxes", "truncated", "INTEGER NOT NULL DEFAULT 0"),
+    ("boxes", "merged_into", "INTEGER REFERENCES boxes (id)"),
+    ("history", "undoes", "INTEGER"),
 ];
 /// Two boxes of one class overlapping by more than this are one object when a frame is accepted.
 pub const MERGE_IOU: f64 = 0.5;
@@ -701,7 +704,7 @@ impl Store {
                 .tx
                 .query_row(
                     &format!(
-                        "SELECT MAX(batch) FROM history WHERE undone = 0 AND action NOT IN ('import', 'undo') {cond}"
+                        "SELECT MAX(batch) FROM history WHERE undone = 0 AND action NOT IN ('import', 'undo', 'redo') {cond}"
                     ),
                     params![image_id],
                     |r| r.get(0),
@@ -749,7 +752,140 @@ impl Store {
                 }
             }
             t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![batch])?;
+            t.exec("UPDATE history SET undoes = ?1 WHERE batch = ?2", params![batch, t.batch])?;
             Ok(touched)
+        })
+    }
+
+    /// Redoes the latest undo (on `image_id` when given) while no edit came after it: restores
+    /// every row to its state before that undo, and the undone edit can be undone again. Returns
+    /// the image id it touched.
+    pub fn redo(&mut self, image_id: Option<i64>, actor: &str) -> Result<Option<i64>> {
+        self.edit(|t| {
+            let cond = if image_id.is_some() { "AND image_id = ?1" } else { "AND ?1 IS NULL" };
+            let found: Option<(i64, i64)> = t
+                .tx
+                .query_row(
+                    &format!(
+                        "SELECT batch, undoes FROM history WHERE action = 'undo' AND undone = 0 \
+                         AND undoes IS NOT NULL {cond} ORDER BY batch DESC LIMIT 1"
+                    ),
+                    params![image_id],
+                    |r| Ok((r.get(0)?, r.get(1)?)),
+                )
+                .optional()
+                .map_err(|e| t.sql(e))?;
+            let Some((ub, orig)) = found else { return Ok(None) };
+            // A new edit after the undo ends what can be redone (as in any editor).
+            let newer: bool = t
+                .tx
+                .query_row(
+                    &format!(
+                        "SELECT EXISTS (SELECT 1 FROM history WHERE batch > ?2 AND undone = 0 \
+                         AND action NOT IN ('import', 'undo', 'redo') {cond})"
+                    ),
+                    params![image_id, ub],
+                    |r| r.get(0),
+                )
+                .map_err(|e| t.sql(e))?;
+            if newer {
+                return Ok(None);
+            }
+            let mut st = t
+                .tx
+                .prepare("SELECT id, entity, entity_id, image_id, before FROM history WHERE batch = ?1 ORDER BY id DESC")
+                .map_err(|e| t.sql(e))?;
+            let rows: Vec<(i64, String, i64, i64, Option<String>)> = st
+                .query_map([ub], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+                .map_err(|e| t.sql(e))?
+                .collect::<Result<_, _>>()
+                .map_err(|e| t.sql(e))?;
+            let mut touched = None;
+            for (hid, entity, eid, img, before) in rows {
+                touched = Some(img);
+                let bad = |e: serde_json::Error| {
+                    Error::invalid(t.path, format!("history row {hid}"), format!("bad JSON: {e}"))
+                };
+                match (entity.as_str(), before) {
+                    ("box", Some(b)) => {
+                        let b: LabelBox = serde_json::from_str(&b).map_err(bad)?;
+                        let now = t.box_(eid)?;
+                        t.write_box(&b)?;
+                        t.history("box", eid, img, "redo", Some(&now), Some(&t.box_(eid)?), actor)?;
+                    }
+                    ("image", Some(b)) => {
+                        let b: Image = serde_json::from_str(&b).map_err(bad)?;
+                        let now = t.image(eid)?;
+                        t.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![b.reviewed, eid])?;
+                        t.history("image", eid, img, "redo", Some(&now), Some(&t.image(eid)?), actor)?;
+                    }
+                    _ => {}
+                }
+            }
+            t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![ub])?;
+            t.exec("UPDATE history SET undone = 0 WHERE batch = ?1", params![orig])?;
+            Ok(touched)
+        })
+    }
+
+    /// Copies box `id` onto the next frame of its log and topic (by log time) as a person's
+    /// unreviewed box of the same track, for the reviewer to adjust: a simple track. Both boxes get
+    /// the track id (a new one when the box had none). Returns the new box.
+    pub fn propagate(&mut self, id: i64, actor: &str) -> Result<LabelBox> {
+        let b = self.get_box(id)?;
+        let im = self.image(b.image_id)?;
+        if im.topic.is_empty() {
+            return Err(Error::Usage(format!(
+                "box {id} is on an image file: it has no next frame"
+            )));
+        }
+        let next: Option<i64> = self
+            .conn
+            .query_row(
+                "SELECT id FROM images WHERE log = ?1 AND topic = ?2 AND log_time > ?3 ORDER BY log_time LIMIT 1",
+                params![im.log, im.topic, im.log_time as i64],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(|e| self.sql(e))?;
+        let Some(next) = next else {
+            return Err(Error::NotFound(format!(
+                "box {id} is on the last frame of its log"
+            )));
+        };
+        self.edit(|t| {
+            let cur = t.box_(id)?;
+            let track = if cur.track_id != 0 {
+                cur.track_id
+            } else {
+                let n: u32 =
+                    t.tx.query_row("SELECT COALESCE(MAX(track_id), 0) + 1 FROM boxes", [], |r| {
+                        r.get(0)
+                    })
+                    .map_err(|e| t.sql(e))?;
+                let mut c = cur.clone();
+                c.track_id = n;
+                t.exec("UPDATE boxes SET track_id = ?1 WHERE id = ?2", params![n, id])?;
+                t.history("box", id, cur.image_id, "track", Some(&cur), Some(&c), actor)?;
+                n
+            };
+            let nb = NewBox {
+                x: cur.x,
+                y: cur.y,
+                w: cur.w,
+                h: cur.h,
+                class_id: Some(cur.class_id),
+                class_name: cur.class_name.clone(),
+                source: Source::Person,
+                score: 1.0,
+                model_sha256: String::new(),
+                track_id: track,
+                reviewed: false,
+                origin: String::new(),
+                occluded: cur.occluded,
+                truncated: cur.truncated,
+            };
+            t.add_box(next, &nb, actor)
         })
     }
 
@@ -824,16 +960,14 @@ impl Store {
 fn migrate(conn: &Connection) -> rusqlite::Result<()> {
     conn.execute_batch("BEGIN IMMEDIATE")?;
     let run = || -> rusqlite::Result<()> {
-        let mut have = Vec::new();
-        {
-            let mut st = conn.prepare("SELECT name FROM pragma_table_info('boxes')")?;
-            for n in st.query_map([], |r| r.get::<_, String>(0))? {
-                have.push(n?);
-            }
-        }
-        for (col, def) in ADDED_BOX_COLUMNS {
-            if !have.iter().any(|h| h == col) {
-                conn.execute_batch(&format!("ALTER TABLE boxes ADD COLUMN {col} {def}"))?;
+        for (table, col, def) in ADDED_COLUMNS {
+            let have: bool = conn.query_row(
+                &format!("SELECT EXISTS (SELECT 1 FROM pragma_table_info('{table}') WHERE name = ?1)"),
+                [col],
+                |r| r.get(0),
+            )?;
+            if !have {
+                conn.execute_batch(&format!("ALTER TABLE {table} ADD COLUMN {col} {def}"))?;
             }
         }
         conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
@@ -877,13 +1011,14 @@ pub(crate) fn check_new(b: &NewBox) -> Result<()> {
 
 /// Which boxes of one image are duplicates of another, as (duplicate, kept) pairs: same class, IoU
 /// above [`MERGE_IOU`]. The kept box is the first in the order reviewed, then ground truth, then
-/// model (by score); only unreviewed boxes are retired, and two reviewed or two ground-truth boxes
+/// model or proposal (by score); only unreviewed boxes are retired, and two reviewed or two ground-truth boxes
 /// are never merged with each other: a person or the world said they are two objects.
 pub fn merge_plan(boxes: &[LabelBox]) -> Vec<(i64, i64)> {
+    // An unreviewed person's box is a proposal (propagated from another frame), as the model's.
     let rank = |b: &LabelBox| match (b.reviewed, b.source) {
         (true, _) => 0,
-        (false, Source::GroundTruth | Source::Person) => 1,
-        (false, Source::Model) => 2,
+        (false, Source::GroundTruth) => 1,
+        (false, Source::Model | Source::Person) => 2,
     };
     let mut order: Vec<&LabelBox> = boxes.iter().filter(|b| !b.deleted).collect();
     order.sort_by(|a, b| {
@@ -1159,7 +1294,7 @@ impl Tx<'_> {
             &format!(
                 "UPDATE boxes SET x = ?2, y = ?3, w = ?4, h = ?5, class_id = ?6, class_name = ?7, reviewed = ?8, \
                  deleted = ?9, replaced_by = ?10, occluded = ?11, truncated = ?12, merged_into = ?13, \
-                 updated_at = {NOW} WHERE id = ?1"
+                 track_id = ?14, updated_at = {NOW} WHERE id = ?1"
             ),
             params![
                 b.id,
@@ -1174,7 +1309,8 @@ impl Tx<'_> {
                 b.replaced_by,
                 b.occluded,
                 b.truncated,
-                b.merged_into
+                b.merged_into,
+                b.track_id
             ],
         )
         .map(|_| ())
@@ -1473,6 +1609,86 @@ mod tests {
         // Accepting again merges again.
         s.accept_image(im, "t").unwrap();
         assert_eq!(s.boxes(im).unwrap().len(), 5);
+    }
+
+    #[test]
+    fn redo_after_undo_and_not_after_a_new_edit() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let b = s.add_box(im, &nb(1.0, Source::Person), "t").unwrap();
+        let mv = |x| BoxPatch {
+            x: Some(x),
+            ..Default::default()
+        };
+        s.update_box(b.id, &mv(2.0), "t").unwrap();
+        s.update_box(b.id, &mv(3.0), "t").unwrap();
+        assert_eq!(s.redo(Some(im), "t").unwrap(), None, "nothing undone yet");
+        s.undo(Some(im), "t").unwrap();
+        s.undo(Some(im), "t").unwrap();
+        assert_eq!(s.get_box(b.id).unwrap().x, 1.0);
+        assert_eq!(s.redo(Some(im), "t").unwrap(), Some(im));
+        assert_eq!(s.get_box(b.id).unwrap().x, 2.0);
+        assert_eq!(s.redo(Some(im), "t").unwrap(), Some(im));
+        assert_eq!(s.get_box(b.id).unwrap().x, 3.0);
+        assert_eq!(s.redo(Some(im), "t").unwrap(), None);
+        // A redone edit undoes again; a new edit after an undo ends the redo.
+        s.undo(Some(im), "t").unwrap();
+        assert_eq!(s.get_box(b.id).unwrap().x, 2.0);
+        s.update_box(b.id, &mv(9.0), "t").unwrap();
+        assert_eq!(s.redo(Some(im), "t").unwrap(), None);
+        assert_eq!(s.get_box(b.id).unwrap().x, 9.0);
+        // Undo and redo of a frame's accept with its merges.
+        let (im2, _) = s.add_image(&img("a.mcap", 2)).unwrap();
+        s.add_box(im2, &nb(1.0, Source::GroundTruth), "t").unwrap();
+        s.add_box(im2, &nb(1.5, Source::Model), "t").unwrap();
+        s.accept_image(im2, "t").unwrap();
+        assert_eq!(s.boxes(im2).unwrap().len(), 1);
+        s.undo(Some(im2), "t").unwrap();
+        assert_eq!(s.boxes(im2).unwrap().len(), 2);
+        s.redo(Some(im2), "t").unwrap();
+        assert_eq!(s.boxes(im2).unwrap().len(), 1);
+        assert!(s.image(im2).unwrap().reviewed);
+    }
+
+    #[test]
+    fn propagate_copies_a_box_to_the_next_frame_of_its_track() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (a, _) = s.add_image(&img("a.mcap", 10)).unwrap();
+        let (c, _) = s.add_image(&img("a.mcap", 30)).unwrap();
+        let (b, _) = s.add_image(&img("a.mcap", 20)).unwrap();
+        let (_other, _) = s.add_image(&img("b.mcap", 15)).unwrap();
+        let src = s.add_box(a, &nb(4.0, Source::GroundTruth), "t").unwrap();
+        let p = s.propagate(src.id, "t").unwrap();
+        assert_eq!(p.image_id, b, "the next frame by log time, of the same log");
+        assert_eq!(
+            (p.x, p.class_name.as_str(), p.source, p.reviewed),
+            (4.0, "car", Source::Person, false)
+        );
+        let track = s.get_box(src.id).unwrap().track_id;
+        assert!(track > 0 && p.track_id == track);
+        let p2 = s.propagate(p.id, "t").unwrap();
+        assert_eq!((p2.image_id, p2.track_id), (c, track));
+        assert!(s
+            .propagate(p2.id, "t")
+            .unwrap_err()
+            .to_string()
+            .contains("last frame"));
+        // On the next frame the model's box of the same object merges into the proposal on accept.
+        s.add_box(b, &nb(4.5, Source::Model), "t").unwrap();
+        s.accept_image(b, "t").unwrap();
+        let kept = s.boxes(b).unwrap();
+        assert_eq!(kept.len(), 1);
+        assert_eq!((kept[0].id, kept[0].reviewed), (p.id, true));
+        // Undo of a propagate removes the copy and gives the box back its track id.
+        let (d, _) = s.add_image(&img("c.mcap", 1)).unwrap();
+        let (_e, _) = s.add_image(&img("c.mcap", 2)).unwrap();
+        let q = s.add_box(d, &nb(1.0, Source::Person), "t").unwrap();
+        let copy = s.propagate(q.id, "t").unwrap();
+        s.undo(None, "t").unwrap();
+        assert!(s.get_box(copy.id).unwrap().deleted);
+        assert_eq!(s.get_box(q.id).unwrap().track_id, 0);
     }
 
     #[test]
