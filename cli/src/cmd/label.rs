@@ -211,6 +211,12 @@ pub enum Cmd {
         /// JPEG frames instead of PNG.
         #[arg(long)]
         jpeg: bool,
+        /// Frame width, pixels (e.g. 1920 for a real camera's size).
+        #[arg(long, default_value_t = 228)]
+        width: u32,
+        /// Frame height, pixels.
+        #[arg(long, default_value_t = 228)]
+        height: u32,
         /// Overwrite an existing output.
         #[arg(long)]
         force: bool,
@@ -486,8 +492,15 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             frames,
             seed,
             jpeg,
+            width,
+            height,
             force,
         } => {
+            if width < 64 || height < 64 || width > 8192 || height > 8192 {
+                return Err(crate::outputs::usage(format!(
+                    "--width {width} --height {height}: expected 64 to 8192 pixels each"
+                )));
+            }
             crate::outputs::file(&output, &[], force)?;
             vpd_label::write_demo_log(
                 &output,
@@ -495,7 +508,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                     frames,
                     seed,
                     jpeg,
-                    ..Default::default()
+                    width,
+                    height,
                 },
             )?;
             println!(
