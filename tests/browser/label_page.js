@@ -27,6 +27,11 @@ async function main() {
     const idle = () => page.waitForFunction(() => document.body.dataset.busy === "0" || document.body.dataset.busy === undefined);
     out.image = Number(await page.getAttribute("body", "data-image"));
     out.before = await page.locator("#boxlist li").count();
+    // Where the page put each box's label (checked against the boxes by the caller).
+    out.labels = await page.evaluate(() => window.vpdLabels);
+    const first = await page.evaluate(async (id) => (await fetch(`/api/images/${id}`)).json(), out.image);
+    out.boxes = first.boxes;
+    out.scale = (await page.locator("#cv").boundingBox()).width / first.image.width;
 
     // Draw: drag over a free part of the frame (no box within 4 px, room to move it right).
     const info = await page.evaluate(async (id) => (await fetch(`/api/images/${id}`)).json(), out.image);

@@ -255,6 +255,7 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     assert out["unreviewed_first"] != out["image"]
     assert re.search(r"frames reviewed 1/30", out["progress"]), out["progress"]
     assert out["errors"] == [] and out["foreign_requests"] == []
+    check_labels(out)
     # What the page did is in the store.
     con = sqlite3.connect(db)
     x, y, w, h, cls, src, deleted, reviewed = con.execute(
@@ -274,6 +275,77 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
     # The frame accept adds nothing here: a box a person drew is reviewed already.
     assert actions == ["create", "update", "delete", "undo", "update", "update"], actions
+
+
+def check_labels(out):
+    """The page's labels (canvas pixels): off their own box, off each other, and off any box
+    smaller than the label, so a small box is never hidden."""
+    sc = out["scale"]
+    boxes = {b["id"]: {k: b[k] * sc for k in "xywh"} for b in out["boxes"]}
+    labels = out["labels"]
+    assert len(labels) == len(boxes)
+
+    def over(a, b):
+        return a["x"] < b["x"] + b["w"] - 0.5 and b["x"] < a["x"] + a["w"] - 0.5 and a["y"] < b["y"] + b["h"] - 0.5 and b["y"] < a["y"] + a["h"] - 0.5
+
+    for i, lab in enumerate(labels):
+        assert not over(lab, boxes[lab["id"]]), lab
+        assert not any(over(lab, o) for o in labels[i + 1:]), lab
+        for bid, b in boxes.items():
+            if b["w"] * b["h"] < lab["w"] * lab["h"]:
+                assert not over(lab, b), (lab, bid, b)
+
+
+def test_review_page_at_a_real_camera_size(tmp_path):
+    """A 1920x1080 frame in a 1400x900 window: fit without scrolling, zoom, pan, labels off the
+    boxes, class hotkeys, attributes, undo and redo, merge on accept, propagate."""
+    chromium = os.environ.get("CHROMIUM") or shutil.which("chromium")
+    if not chromium:
+        pytest.skip("chromium is not installed (scripts/setup installs Debian's chromium)")
+    nm = node_modules()
+    log, db = tmp_path / "hd.mcap", tmp_path / "hd.db"
+    vpd("label", "demo", log, "--frames", "4", "--seed", "3", "--width", "1920", "--height", "1080")
+    vpd("label", "import", log, "--store", db, "--from", "ground-truth")
+    vpd("label", "import", log, "--store", db, "--from", "perception")
+    s = Server(db)
+    try:
+        env = dict(os.environ, NODE_PATH=str(nm), CHROMIUM=chromium)
+        r = subprocess.run(["node", str(ROOT / "tests/browser/label_page_tools.js"), s.url, str(tmp_path / "profile")],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr + r.stdout
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+    finally:
+        s.stop()
+    assert out["errors"] == []
+    assert out["frame"] == [1920, 1080]
+    fit = out["fit"]
+    left, top, w, h = fit["canvas"]
+    assert not fit["page_scrolls"] and not fit["wrap_scrolls"], fit
+    assert left >= 0 and top >= 0 and left + w <= 1400 and top + h <= 900, fit
+    assert abs(w / h - 1920 / 1080) < 0.01 and w > 900, "the whole frame, as large as the window allows"
+    assert fit["header_h"] < 40, "the header stays on one line"
+    assert fit["zoom"].startswith("fit")
+    check_labels(out)
+    # Zoom and pan.
+    assert out["zoomed_width"] > w * 1.2 and out["zoomed_width2"] > out["zoomed_width"] * 1.2
+    assert out["pan"][0] >= 100 and out["pan"][1] > 0, out["pan"]
+    assert abs(out["refit_width"] - w) <= 2
+    # Class hotkeys, attributes, undo and redo.
+    assert out["class_list"][:2] == ["car", "truck"], out["class_list"]
+    assert out["cls_value"] == "truck"
+    fork = next(b for b in out["hotkey_box"] if b["id"] == out["hotkey_id"])
+    assert (fork["class_name"], fork["source"]) == ("truck", "person")
+    assert out["attr_box"]["occluded"] and out["attr_box"]["truncated"]
+    assert out["after_undo"]["occluded"] and not out["after_undo"]["truncated"]
+    assert out["after_redo"]["occluded"] and out["after_redo"]["truncated"]
+    assert out["pairs_after_accept"] == 0
+    # Propagate: the copy on the next frame, same geometry and class, one track, to be reviewed.
+    p = out["propagated"]
+    assert out["next_image"] != out["image"] and p["image_id"] == out["next_image"]
+    assert (p["class_name"], p["source"], p["reviewed"], p["occluded"]) == ("truck", "person", False, True)
+    assert abs(p["x"] - out["attr_box"]["x"]) < 1e-9 and p["track_id"] > 0
+    con = sqlite3.connect(db)
+    assert con.execute("SELECT track_id FROM boxes WHERE id = ?", (out["hotkey_id"],)).fetchone()[0] == p["track_id"]
 
 
 def test_synth_ground_truth_to_labels_that_the_mcap_library_decodes(tmp_path):
