@@ -116,6 +116,7 @@ async function main() {
     out.pairs_after_accept = pairs((await api(`/api/images/${out.image}`)).boxes);
 
     // Propagate: N copies the selected box onto the next frame and shows it there, selected.
+    out.boxes_next_before = (await api(`/api/images/${out.image + 1}`)).boxes;
     await page.locator(`#boxlist li[data-id='${fork}']`).click();
     await page.keyboard.press("N");
     await page.waitForFunction((id) => Number(document.body.dataset.image) !== id, out.image);
@@ -123,6 +124,27 @@ async function main() {
     out.next_image = Number(await page.getAttribute("body", "data-image"));
     out.propagated_id = Number(await page.locator("#boxlist li.sel").getAttribute("data-id"));
     out.propagated = (await api(`/api/images/${out.next_image}`)).boxes.find((b) => b.id === out.propagated_id);
+
+    // Interpolate: propagate once more, move that copy 30 px right and accept it (a keyframe),
+    // then I fills the frame between with the box half-way.
+    await page.keyboard.press("N");
+    await page.waitForFunction((id) => Number(document.body.dataset.image) !== id, out.next_image);
+    await idle();
+    out.third_image = Number(await page.getAttribute("body", "data-image"));
+    const third = Number(await page.locator("#boxlist li.sel").getAttribute("data-id"));
+    const moved = await page.evaluate(async ([id, x]) => (await fetch(`/api/boxes/${id}`, {
+      method: "PATCH", headers: { "Content-Type": "application/json" }, body: JSON.stringify({ x: x + 30 }) })).json(), [third, out.propagated.x]);
+    await page.keyboard.press("p");
+    await page.waitForFunction((id) => Number(document.body.dataset.image) !== id, out.third_image);
+    await page.keyboard.press("n");
+    await page.waitForFunction((id) => Number(document.body.dataset.image) === id, out.third_image);
+    await idle();
+    await page.locator(`#boxlist li[data-id='${moved.id}']`).click();
+    await page.keyboard.press("I");
+    await status("1 boxes interpolated");
+    await idle();
+    out.interpolated = (await api(`/api/images/${out.next_image}`)).boxes.find((b) => b.id === out.propagated_id);
+    out.next_image_boxes = (await api(`/api/images/${out.next_image}`)).boxes;
     out.errors = errors;
   } finally {
     await ctx.close();

@@ -346,6 +346,15 @@ def test_review_page_at_a_real_camera_size(tmp_path):
     assert abs(p["x"] - out["attr_box"]["x"]) < 1e-9 and p["track_id"] > 0
     con = sqlite3.connect(db)
     assert con.execute("SELECT track_id FROM boxes WHERE id = ?", (out["hotkey_id"],)).fetchone()[0] == p["track_id"]
+    # Interpolated half-way between the keyframes (the demo's frames are evenly spaced).
+    q = out["interpolated"]
+    assert out["third_image"] not in (out["image"], out["next_image"])
+    assert abs(q["x"] - (p["x"] + 15)) < 1e-6 and not q["reviewed"], (q, p)
+    # Ground truth and model boxes of the same track stay as they were.
+    orig = {b["id"]: b for b in out["boxes_next_before"]}
+    for b in out["next_image_boxes"]:
+        if b["source"] != "person":
+            assert (b["x"], b["y"], b["w"], b["h"]) == tuple(orig[b["id"]][k] for k in "xywh"), b
 
 
 def test_synth_ground_truth_to_labels_that_the_mcap_library_decodes(tmp_path):

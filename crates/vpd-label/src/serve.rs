@@ -339,6 +339,9 @@ impl Server {
                 let image = v.get("image_id").and_then(Value::as_i64);
                 json_reply(200, json!({"redone": self.store.redo(image, actor)?}))
             }
+            (Method::Post, ["api", "boxes", id, "interpolate"]) => {
+                json_reply(200, json!(self.store.interpolate(Self::id(id)?, actor)?))
+            }
             (Method::Post, ["api", "boxes", id, "propagate"]) => {
                 json_reply(201, json!(self.store.propagate(Self::id(id)?, actor)?))
             }

@@ -828,6 +828,97 @@ impl Store {
         })
     }
 
+    /// Fills the frames between box `id` and the nearest earlier keyframe of its track (a reviewed
+    /// box of the same track id, same log and topic) with boxes interpolated linearly in log time:
+    /// a proposal of the track (a person's unreviewed box) on such a frame is moved, a frame
+    /// without one gets one (accept merges it into a ground-truth box of the object). One edit (one
+    /// undo). Returns the boxes it placed, in frame order.
+    pub fn interpolate(&mut self, id: i64, actor: &str) -> Result<Vec<LabelBox>> {
+        let b = self.get_box(id)?;
+        if b.track_id == 0 {
+            return Err(Error::Usage(format!(
+                "box {id} has no track: propagate a box to make one"
+            )));
+        }
+        let im = self.image(b.image_id)?;
+        let frames: Vec<(i64, u64)> = {
+            let mut st = self
+                .conn
+                .prepare(
+                    "SELECT id, log_time FROM images WHERE log = ?1 AND topic = ?2 AND log_time < ?3 \
+                     ORDER BY log_time DESC",
+                )
+                .map_err(|e| self.sql(e))?;
+            let rows = st
+                .query_map(params![im.log, im.topic, im.log_time as i64], |r| {
+                    Ok((r.get(0)?, r.get::<_, i64>(1)? as u64))
+                })
+                .map_err(|e| self.sql(e))?;
+            rows.collect::<Result<_, _>>().map_err(|e| self.sql(e))?
+        };
+        let mut between = Vec::new();
+        let mut key = None;
+        for (fid, t) in frames {
+            let on: Vec<LabelBox> = self
+                .boxes(fid)?
+                .into_iter()
+                .filter(|x| x.track_id == b.track_id)
+                .collect();
+            if let Some(k) = on.iter().find(|x| x.reviewed) {
+                key = Some((k.clone(), t));
+                break;
+            }
+            // Only a proposal is moved: ground truth and the model's boxes are never edited.
+            let proposal = on.into_iter().find(|x| x.source == Source::Person);
+            between.push((fid, t, proposal));
+        }
+        let Some((k, t0)) = key else {
+            return Err(Error::NotFound(format!(
+                "track {} has no reviewed box on an earlier frame of {} to interpolate from",
+                b.track_id, im.log
+            )));
+        };
+        let t1 = im.log_time;
+        self.edit(|t| {
+            let mut out = Vec::new();
+            for (fid, ft, existing) in between.into_iter().rev() {
+                let a = (ft - t0) as f64 / (t1 - t0) as f64;
+                let lerp = |p: f64, q: f64| p + (q - p) * a;
+                let (x, y, w, h) = (lerp(k.x, b.x), lerp(k.y, b.y), lerp(k.w, b.w), lerp(k.h, b.h));
+                match existing {
+                    Some(cur) => {
+                        let mut n = cur.clone();
+                        (n.x, n.y, n.w, n.h) = (x, y, w, h);
+                        t.write_box(&n)?;
+                        let after = t.box_(cur.id)?;
+                        t.history("box", cur.id, fid, "interpolate", Some(&cur), Some(&after), actor)?;
+                        out.push(after);
+                    }
+                    None => {
+                        let nb = NewBox {
+                            x,
+                            y,
+                            w,
+                            h,
+                            class_id: Some(b.class_id),
+                            class_name: b.class_name.clone(),
+                            source: Source::Person,
+                            score: 1.0,
+                            model_sha256: String::new(),
+                            track_id: b.track_id,
+                            reviewed: false,
+                            origin: String::new(),
+                            occluded: b.occluded,
+                            truncated: b.truncated,
+                        };
+                        out.push(t.add_box(fid, &nb, actor)?);
+                    }
+                }
+            }
+            Ok(out)
+        })
+    }
+
     /// Copies box `id` onto the next frame of its log and topic (by log time) as a person's
     /// unreviewed box of the same track, for the reviewer to adjust: a simple track. Both boxes get
     /// the track id (a new one when the box had none). Returns the new box.
@@ -1689,6 +1780,63 @@ mod tests {
         s.undo(None, "t").unwrap();
         assert!(s.get_box(copy.id).unwrap().deleted);
         assert_eq!(s.get_box(q.id).unwrap().track_id, 0);
+    }
+
+    #[test]
+    fn interpolate_fills_the_frames_between_two_keyframes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let ids: Vec<i64> = (0..5)
+            .map(|k| s.add_image(&img("a.mcap", 100 + 10 * k)).unwrap().0)
+            .collect();
+        let k0 = s.add_box(ids[0], &nb(0.0, Source::Person), "t").unwrap();
+        let k0 = s.accept_box(k0.id, "t").unwrap();
+        // Track: propagate to frame 1, then to 2, 3, 4; move the last one and review it.
+        let mut last = k0.clone();
+        for _ in 0..4 {
+            last = s.propagate(last.id, "t").unwrap();
+        }
+        assert_eq!(last.image_id, ids[4]);
+        let k1 = s
+            .update_box(
+                last.id,
+                &BoxPatch {
+                    x: Some(40.0),
+                    w: Some(30.0),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
+        assert!(k1.reviewed);
+        // Frame 2 has no box of the track (deleted): it gets a new one.
+        let on2 = s.boxes(ids[2]).unwrap()[0].clone();
+        s.delete_box(on2.id, "t").unwrap();
+        let placed = s.interpolate(k1.id, "t").unwrap();
+        assert_eq!(
+            placed.iter().map(|b| b.image_id).collect::<Vec<_>>(),
+            ids[1..4].to_vec()
+        );
+        for (i, b) in placed.iter().enumerate() {
+            let a = (i + 1) as f64 / 4.0;
+            assert!(
+                (b.x - 40.0 * a).abs() < 1e-9 && (b.w - (10.0 + 20.0 * a)).abs() < 1e-9,
+                "{b:?}"
+            );
+            assert!(!b.reviewed && b.track_id == k1.track_id);
+        }
+        assert_eq!(s.boxes(ids[2]).unwrap().len(), 1);
+        // One undo takes all of it back.
+        s.undo(None, "t").unwrap();
+        assert!(s.boxes(ids[2]).unwrap().is_empty());
+        assert_eq!(s.boxes(ids[1]).unwrap()[0].x, 0.0);
+        // Without an earlier keyframe: a clear error.
+        let lone = s.add_box(ids[0], &nb(5.0, Source::Person), "t").unwrap();
+        assert!(s
+            .interpolate(lone.id, "t")
+            .unwrap_err()
+            .to_string()
+            .contains("no track"));
     }
 
     #[test]
