@@ -160,7 +160,16 @@ fn to_dataset(
         images: Vec::new(),
         subsets: vec!["train".into(), "val".into()],
     };
+    // Two logs of one name (run1/log.mcap, run2/log.mcap) would give their frames one file name:
+    // the second gets its log's path hash in its name instead of overwriting the first's image.
+    let mut names: HashSet<String> = HashSet::new();
     for (im, &is_val) in images.iter().zip(val) {
+        let mut file = export_name(im);
+        if !names.insert(file.clone()) {
+            let (stem, ext) = file.rsplit_once('.').unwrap_or((&file, "png"));
+            file = format!("{stem}_{}.{ext}", &sha256_hex(im.log.as_bytes())[..8]);
+            names.insert(file.clone());
+        }
         let data = if with_data { Some(src.bytes(im)?.0) } else { None };
         let mut extra = BTreeMap::new();
         extra.insert("sha256".to_string(), json!(im.sha256));
@@ -171,7 +180,7 @@ fn to_dataset(
         }
         ds.images.push(DsImage {
             id: im.id,
-            file: export_name(im),
+            file,
             subset: if is_val { "val" } else { "train" }.into(),
             path: None,
             data,
@@ -757,6 +766,52 @@ mod tests {
             .filter(|b| b.merged_into.is_some())
             .count();
         assert!(merged > 0 && n == s.box_set(BoxSet::Reviewed).unwrap().len());
+    }
+
+    #[test]
+    fn two_logs_of_one_name_export_every_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        for run in ["run1", "run2"] {
+            let d = dir.path().join(run);
+            std::fs::create_dir(&d).unwrap();
+            let log = d.join("log.mcap");
+            // Different seeds: different pixels at the same log times.
+            let seed = if run == "run1" { 1 } else { 2 };
+            write_demo_log(
+                &log,
+                &DemoOptions {
+                    frames: 3,
+                    seed,
+                    ..Default::default()
+                },
+            )
+            .unwrap();
+            import_log(
+                &mut s,
+                &log,
+                ImportFrom::GroundTruth,
+                vpd_msgs::topics::CAMERA_FRONT,
+            )
+            .unwrap();
+        }
+        let out = dir.path().join("yolo");
+        let opt = ExportOptions {
+            boxes: BoxSet::Active,
+            split: Split {
+                val_fraction: 0.0,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let r = export(&s, Format::Yolo, &out, &opt).unwrap();
+        assert_eq!(r.images, 6);
+        let files = std::fs::read_dir(out.join("images/train")).unwrap().count();
+        let labels = std::fs::read_dir(out.join("labels/train")).unwrap().count();
+        assert_eq!((files, labels), (6, 6));
+        let mut t = Store::open(dir.path().join("t.db"), true).unwrap();
+        let rep = import_annotations(&mut t, Format::Yolo, &out, None).unwrap();
+        assert_eq!((rep.images, rep.new_images, rep.boxes), (6, 6, r.boxes));
     }
 
     #[test]

@@ -437,6 +437,46 @@ mod tests {
         assert_eq!(st, 200);
         let (st, e) = http(addr, "PATCH", &format!("/api/boxes/{bid}"), Some(r#"{"w":-3}"#));
         assert_eq!(st, 400, "{}", String::from_utf8_lossy(&e));
+        // Attributes, undo and redo, propagate and interpolate over HTTP.
+        let (st, _) = http(
+            addr,
+            "PATCH",
+            &format!("/api/boxes/{bid}"),
+            Some(r#"{"occluded":true}"#),
+        );
+        assert_eq!(st, 200);
+        let (st, u) = http(
+            addr,
+            "POST",
+            "/api/undo",
+            Some(&format!(r#"{{"image_id":{id}}}"#)),
+        );
+        assert_eq!((st, js(&u)["undone"].as_i64()), (200, Some(id)));
+        let (st, r) = http(
+            addr,
+            "POST",
+            "/api/redo",
+            Some(&format!(r#"{{"image_id":{id}}}"#)),
+        );
+        assert_eq!((st, js(&r)["redone"].as_i64()), (200, Some(id)));
+        let (st, p1) = http(addr, "POST", &format!("/api/boxes/{bid}/propagate"), None);
+        assert_eq!(st, 201, "{}", String::from_utf8_lossy(&p1));
+        let p1 = js(&p1);
+        assert_eq!(
+            (p1["occluded"].as_bool(), p1["reviewed"].as_bool()),
+            (Some(true), Some(false))
+        );
+        let (_, p2) = http(addr, "POST", &format!("/api/boxes/{}/propagate", p1["id"]), None);
+        let p2 = js(&p2)["id"].as_i64().unwrap();
+        let (st, _) = http(addr, "PATCH", &format!("/api/boxes/{p2}"), Some(r#"{"x":27.5}"#));
+        assert_eq!(st, 200);
+        let (st, placed) = http(addr, "POST", &format!("/api/boxes/{p2}/interpolate"), None);
+        assert_eq!(st, 200, "{}", String::from_utf8_lossy(&placed));
+        let placed = js(&placed);
+        assert_eq!(placed.as_array().unwrap().len(), 1);
+        assert!((placed[0]["x"].as_f64().unwrap() - 17.5).abs() < 1e-9, "{placed}");
+        let (st, _) = http(addr, "POST", "/api/boxes/999999/propagate", None);
+        assert_eq!(st, 404);
         let (st, _) = http(addr, "POST", &format!("/api/images/{id}/accept"), None);
         assert_eq!(st, 200);
 
