@@ -112,12 +112,16 @@ def test_pycocotools_reads_the_coco_export_and_agrees_with_vpd_eval(store, tmp_p
     review(db)
     boxes = "reviewed" if truth == "person" else "ground-truth"
     out = tmp_path / f"coco-{truth}"
-    vpd("label", "export", db, "--format", "coco", "--out", out, "--boxes", boxes, "--predictions", "model")
-    doc = json.loads((out / "annotations.json").read_text())
+    # Everything in train: one ground truth file and one results file for pycocotools.
+    vpd("label", "export", db, "--format", "coco", "--out", out, "--boxes", boxes, "--predictions", "model",
+        "--val-fraction", "0")
+    ann = out / "annotations" / "instances_train.json"
+    doc = json.loads(ann.read_text())
     assert doc["annotations"] and doc["images"]
+    assert json.loads((out / "annotations" / "instances_val.json").read_text())["images"] == []
     for im in doc["images"]:
-        assert (out / "images" / im["file_name"]).is_file()
-    ap, recall = coco_ap50(out / "annotations.json", out / "predictions.json")
+        assert (out / "images" / "train" / im["file_name"]).is_file()
+    ap, recall = coco_ap50(ann, out / "predictions_train.json")
     ev = json.loads(vpd("label", "eval", db, "--pred", "model", "--truth", truth, "--json").stdout)
     assert 0.2 < ap < 1.0, "the demo model is imperfect, not useless"
     assert abs(ev["ap50"] - ap) < 1e-3, (ev["ap50"], ap)
@@ -251,6 +255,7 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     assert out["unreviewed_first"] != out["image"]
     assert re.search(r"frames reviewed 1/30", out["progress"]), out["progress"]
     assert out["errors"] == [] and out["foreign_requests"] == []
+    check_labels(out)
     # What the page did is in the store.
     con = sqlite3.connect(db)
     x, y, w, h, cls, src, deleted, reviewed = con.execute(
@@ -261,9 +266,95 @@ def test_review_page_in_headless_chromium(store, tmp_path):
     # Drawn at (fx, fy, bw, bh), moved 10 px right, resized 6 px at its bottom-right corner.
     assert abs(x - (fx + 10)) <= 1 and abs(y - fy) <= 1 and abs(w - (bw + 6)) <= 1 and abs(h - (bh + 6)) <= 1, (x, y, w, h)
     assert con.execute("SELECT reviewed FROM images WHERE id = ?", (out["image"],)).fetchone()[0] == 1
+    # Accept merged the model's boxes of one object into the ground truth's: none left twice.
+    merged = con.execute("SELECT COUNT(*) FROM boxes WHERE image_id = ? AND merged_into IS NOT NULL AND deleted = 1",
+                         (out["image"],)).fetchone()[0]
+    assert out["pairs_before_accept"] > 0 and merged > 0, (out["pairs_before_accept"], merged)
+    assert out["pairs_after_accept"] == 0
+    assert out["boxes_after_accept"] == out["boxes_before_accept"] - merged
     actions = [a for (a,) in con.execute("SELECT action FROM history WHERE entity = 'box' AND entity_id = ? ORDER BY id", (out["drawn_id"],))]
     # The frame accept adds nothing here: a box a person drew is reviewed already.
     assert actions == ["create", "update", "delete", "undo", "update", "update"], actions
+
+
+def check_labels(out):
+    """The page's labels (canvas pixels): off their own box, off each other, and off any box
+    smaller than the label, so a small box is never hidden."""
+    sc = out["scale"]
+    boxes = {b["id"]: {k: b[k] * sc for k in "xywh"} for b in out["boxes"]}
+    labels = out["labels"]
+    assert len(labels) == len(boxes)
+
+    def over(a, b):
+        return a["x"] < b["x"] + b["w"] - 0.5 and b["x"] < a["x"] + a["w"] - 0.5 and a["y"] < b["y"] + b["h"] - 0.5 and b["y"] < a["y"] + a["h"] - 0.5
+
+    for i, lab in enumerate(labels):
+        assert not over(lab, boxes[lab["id"]]), lab
+        assert not any(over(lab, o) for o in labels[i + 1:]), lab
+        for bid, b in boxes.items():
+            if b["w"] * b["h"] < lab["w"] * lab["h"]:
+                assert not over(lab, b), (lab, bid, b)
+
+
+def test_review_page_at_a_real_camera_size(tmp_path):
+    """A 1920x1080 frame in a 1400x900 window: fit without scrolling, zoom, pan, labels off the
+    boxes, class hotkeys, attributes, undo and redo, merge on accept, propagate."""
+    chromium = os.environ.get("CHROMIUM") or shutil.which("chromium")
+    if not chromium:
+        pytest.skip("chromium is not installed (scripts/setup installs Debian's chromium)")
+    nm = node_modules()
+    log, db = tmp_path / "hd.mcap", tmp_path / "hd.db"
+    vpd("label", "demo", log, "--frames", "4", "--seed", "3", "--width", "1920", "--height", "1080")
+    vpd("label", "import", log, "--store", db, "--from", "ground-truth")
+    vpd("label", "import", log, "--store", db, "--from", "perception")
+    s = Server(db)
+    try:
+        env = dict(os.environ, NODE_PATH=str(nm), CHROMIUM=chromium)
+        r = subprocess.run(["node", str(ROOT / "tests/browser/label_page_tools.js"), s.url, str(tmp_path / "profile")],
+                           capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr + r.stdout
+        out = json.loads(r.stdout.strip().splitlines()[-1])
+    finally:
+        s.stop()
+    assert out["errors"] == []
+    assert out["frame"] == [1920, 1080]
+    fit = out["fit"]
+    left, top, w, h = fit["canvas"]
+    assert not fit["page_scrolls"] and not fit["wrap_scrolls"], fit
+    assert left >= 0 and top >= 0 and left + w <= 1400 and top + h <= 900, fit
+    assert abs(w / h - 1920 / 1080) < 0.01 and w > 900, "the whole frame, as large as the window allows"
+    assert fit["header_h"] < 40, "the header stays on one line"
+    assert fit["zoom"].startswith("fit")
+    check_labels(out)
+    # Zoom and pan.
+    assert out["zoomed_width"] > w * 1.2 and out["zoomed_width2"] > out["zoomed_width"] * 1.2
+    assert out["pan"][0] >= 100 and out["pan"][1] > 0, out["pan"]
+    assert abs(out["refit_width"] - w) <= 2
+    # Class hotkeys, attributes, undo and redo.
+    assert out["class_list"][:2] == ["car", "truck"], out["class_list"]
+    assert out["cls_value"] == "truck"
+    fork = next(b for b in out["hotkey_box"] if b["id"] == out["hotkey_id"])
+    assert (fork["class_name"], fork["source"]) == ("truck", "person")
+    assert out["attr_box"]["occluded"] and out["attr_box"]["truncated"]
+    assert out["after_undo"]["occluded"] and not out["after_undo"]["truncated"]
+    assert out["after_redo"]["occluded"] and out["after_redo"]["truncated"]
+    assert out["pairs_after_accept"] == 0
+    # Propagate: the copy on the next frame, same geometry and class, one track, to be reviewed.
+    p = out["propagated"]
+    assert out["next_image"] != out["image"] and p["image_id"] == out["next_image"]
+    assert (p["class_name"], p["source"], p["reviewed"], p["occluded"]) == ("truck", "person", False, True)
+    assert abs(p["x"] - out["attr_box"]["x"]) < 1e-9 and p["track_id"] > 0
+    con = sqlite3.connect(db)
+    assert con.execute("SELECT track_id FROM boxes WHERE id = ?", (out["hotkey_id"],)).fetchone()[0] == p["track_id"]
+    # Interpolated half-way between the keyframes (the demo's frames are evenly spaced).
+    q = out["interpolated"]
+    assert out["third_image"] not in (out["image"], out["next_image"])
+    assert abs(q["x"] - (p["x"] + 15)) < 1e-6 and not q["reviewed"], (q, p)
+    # Ground truth and model boxes of the same track stay as they were.
+    orig = {b["id"]: b for b in out["boxes_next_before"]}
+    for b in out["next_image_boxes"]:
+        if b["source"] != "person":
+            assert (b["x"], b["y"], b["w"], b["h"]) == tuple(orig[b["id"]][k] for k in "xywh"), b
 
 
 def test_synth_ground_truth_to_labels_that_the_mcap_library_decodes(tmp_path):

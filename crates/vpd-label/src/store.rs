@@ -7,7 +7,9 @@
 //!
 //! Boxes that came from ground truth or the model are never edited in place: an edit forks them
 //! into a person's box and retires the original (`deleted`, `replaced_by`), so what the model said
-//! stays available for evaluation.
+//! stays available for evaluation. Accepting a frame merges boxes of one object (same class, IoU
+//! above [`MERGE_IOU`]): the reviewed or ground-truth box stays, the other is retired with
+//! `merged_into` naming it.
 
 use crate::{Error, Result};
 use rusqlite::{params, Connection, OptionalExtension, Row, TransactionBehavior};
@@ -91,6 +93,15 @@ pub struct LabelBox {
     pub origin: String,
     pub created_at: String,
     pub updated_at: String,
+    /// The object is partly hidden by another (VOC `occluded`, CVAT `occluded`).
+    #[serde(default)]
+    pub occluded: bool,
+    /// The object extends past the image border (VOC `truncated`).
+    #[serde(default)]
+    pub truncated: bool,
+    /// Retired on a frame's accept as a duplicate of this box (one object, two sources).
+    #[serde(default)]
+    pub merged_into: Option<i64>,
 }
 
 /// A box to add.
@@ -115,6 +126,10 @@ pub struct NewBox {
     pub reviewed: bool,
     #[serde(default)]
     pub origin: String,
+    #[serde(default)]
+    pub occluded: bool,
+    #[serde(default)]
+    pub truncated: bool,
 }
 
 fn person() -> Source {
@@ -133,6 +148,8 @@ pub struct BoxPatch {
     pub h: Option<f64>,
     pub class_name: Option<String>,
     pub class_id: Option<u32>,
+    pub occluded: Option<bool>,
+    pub truncated: Option<bool>,
 }
 
 /// One row of the history.
@@ -249,7 +266,10 @@ CREATE TABLE IF NOT EXISTS boxes (
     replaced_by  INTEGER REFERENCES boxes (id),
     origin       TEXT NOT NULL DEFAULT '',
     created_at   TEXT NOT NULL,
-    updated_at   TEXT NOT NULL
+    updated_at   TEXT NOT NULL,
+    occluded     INTEGER NOT NULL DEFAULT 0,
+    truncated    INTEGER NOT NULL DEFAULT 0,
+    merged_into  INTEGER REFERENCES boxes (id)
 );
 CREATE INDEX IF NOT EXISTS boxes_image ON boxes (image_id);
 CREATE TABLE IF NOT EXISTS history (
@@ -263,16 +283,28 @@ CREATE TABLE IF NOT EXISTS history (
     after     TEXT,
     actor     TEXT NOT NULL,
     at        TEXT NOT NULL,
-    undone    INTEGER NOT NULL DEFAULT 0
+    undone    INTEGER NOT NULL DEFAULT 0,
+    undoes    INTEGER
 );
 CREATE INDEX IF NOT EXISTS history_image ON history (image_id, batch);
 "#;
 
-/// Version of the tables below, kept in SQLite's user_version.
-const SCHEMA_VERSION: i64 = 1;
+/// Version of the tables below, kept in SQLite's user_version. 2 added boxes.occluded, truncated
+/// and merged_into, and history.undoes (the batch an undo undid, for redo); a version 1 store
+/// gains them (defaults 0 and NULL) when opened.
+const SCHEMA_VERSION: i64 = 2;
+/// Columns added after version 1: table, column and its definition for ALTER TABLE.
+const ADDED_COLUMNS: &[(&str, &str, &str)] = &[
+    ("boxes", "occluded", "INTEGER NOT NULL DEFAULT 0"),
+    ("boxes", "truncated", "INTEGER NOT NULL DEFAULT 0"),
+    ("boxes", "merged_into", "INTEGER REFERENCES boxes (id)"),
+    ("history", "undoes", "INTEGER"),
+];
+/// Two boxes of one class overlapping by more than this are one object when a frame is accepted.
+pub const MERGE_IOU: f64 = 0.5;
 const NOW: &str = "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')";
 const BOX_COLS: &str = "id, image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
-     track_id, reviewed, deleted, replaced_by, origin, created_at, updated_at";
+     track_id, reviewed, deleted, replaced_by, origin, created_at, updated_at, occluded, truncated, merged_into";
 const IMAGE_COLS: &str = "id, log, topic, log_time, sha256, width, height, bytes, format, reviewed";
 
 /// A connection to a label store.
@@ -317,8 +349,9 @@ impl Store {
             )));
         }
         conn.execute_batch(SCHEMA).map_err(sql)?;
-        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
-            .map_err(sql)?;
+        if version < SCHEMA_VERSION {
+            migrate(&conn).map_err(sql)?;
+        }
         Ok(Store { conn, path })
     }
 
@@ -450,10 +483,31 @@ impl Store {
     }
 
     /// Marks the image reviewed and every active box on it accepted.
+    ///
+    /// Boxes of one object are merged first ([`merge_plan`]): the reviewed or ground-truth box is
+    /// kept and accepted, the duplicate is retired (`deleted`, `merged_into`) so it is not a label,
+    /// and a model box stays among the model's predictions for evaluation. One undo reverts all.
     pub fn accept_image(&mut self, image_id: i64, actor: &str) -> Result<Image> {
         self.image(image_id)?;
         self.edit(|t| {
             let before = t.image(image_id)?;
+            let active = t.boxes_where("image_id = ?1 AND deleted = 0", params![image_id])?;
+            for (dup, keep) in merge_plan(&active) {
+                let cur = t.box_(dup)?;
+                let mut m = cur.clone();
+                m.deleted = true;
+                m.merged_into = Some(keep);
+                t.write_box(&m)?;
+                t.history(
+                    "box",
+                    dup,
+                    image_id,
+                    "merge",
+                    Some(&cur),
+                    Some(&t.box_(dup)?),
+                    actor,
+                )?;
+            }
             let boxes = t.boxes_where(
                 "image_id = ?1 AND deleted = 0 AND reviewed = 0",
                 params![image_id],
@@ -555,6 +609,8 @@ impl Store {
             n.h = p.h.unwrap_or(cur.h);
             n.class_name = p.class_name.clone().unwrap_or(cur.class_name.clone());
             n.class_id = class_id;
+            n.occluded = p.occluded.unwrap_or(cur.occluded);
+            n.truncated = p.truncated.unwrap_or(cur.truncated);
             if cur.source == Source::Person {
                 n.reviewed = true;
                 t.write_box(&n)?;
@@ -582,6 +638,8 @@ impl Store {
                     track_id: cur.track_id,
                     reviewed: true,
                     origin: String::new(),
+                    occluded: n.occluded,
+                    truncated: n.truncated,
                 };
                 let created = t.add_box(cur.image_id, &nb, actor)?;
                 let mut old = cur.clone();
@@ -646,7 +704,7 @@ impl Store {
                 .tx
                 .query_row(
                     &format!(
-                        "SELECT MAX(batch) FROM history WHERE undone = 0 AND action NOT IN ('import', 'undo') {cond}"
+                        "SELECT MAX(batch) FROM history WHERE undone = 0 AND action NOT IN ('import', 'undo', 'redo') {cond}"
                     ),
                     params![image_id],
                     |r| r.get(0),
@@ -694,7 +752,231 @@ impl Store {
                 }
             }
             t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![batch])?;
+            t.exec("UPDATE history SET undoes = ?1 WHERE batch = ?2", params![batch, t.batch])?;
             Ok(touched)
+        })
+    }
+
+    /// Redoes the latest undo (on `image_id` when given) while no edit came after it: restores
+    /// every row to its state before that undo, and the undone edit can be undone again. Returns
+    /// the image id it touched.
+    pub fn redo(&mut self, image_id: Option<i64>, actor: &str) -> Result<Option<i64>> {
+        self.edit(|t| {
+            let cond = if image_id.is_some() { "AND image_id = ?1" } else { "AND ?1 IS NULL" };
+            let found: Option<(i64, i64)> = t
+                .tx
+                .query_row(
+                    &format!(
+                        "SELECT batch, undoes FROM history WHERE action = 'undo' AND undone = 0 \
+                         AND undoes IS NOT NULL {cond} ORDER BY batch DESC LIMIT 1"
+                    ),
+                    params![image_id],
+                    |r| Ok((r.get(0)?, r.get(1)?)),
+                )
+                .optional()
+                .map_err(|e| t.sql(e))?;
+            let Some((ub, orig)) = found else { return Ok(None) };
+            // A new edit after the undo ends what can be redone (as in any editor).
+            let newer: bool = t
+                .tx
+                .query_row(
+                    &format!(
+                        "SELECT EXISTS (SELECT 1 FROM history WHERE batch > ?2 AND undone = 0 \
+                         AND action NOT IN ('import', 'undo', 'redo') {cond})"
+                    ),
+                    params![image_id, ub],
+                    |r| r.get(0),
+                )
+                .map_err(|e| t.sql(e))?;
+            if newer {
+                return Ok(None);
+            }
+            let mut st = t
+                .tx
+                .prepare("SELECT id, entity, entity_id, image_id, before FROM history WHERE batch = ?1 ORDER BY id DESC")
+                .map_err(|e| t.sql(e))?;
+            let rows: Vec<(i64, String, i64, i64, Option<String>)> = st
+                .query_map([ub], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
+                .map_err(|e| t.sql(e))?
+                .collect::<Result<_, _>>()
+                .map_err(|e| t.sql(e))?;
+            let mut touched = None;
+            for (hid, entity, eid, img, before) in rows {
+                touched = Some(img);
+                let bad = |e: serde_json::Error| {
+                    Error::invalid(t.path, format!("history row {hid}"), format!("bad JSON: {e}"))
+                };
+                match (entity.as_str(), before) {
+                    ("box", Some(b)) => {
+                        let b: LabelBox = serde_json::from_str(&b).map_err(bad)?;
+                        let now = t.box_(eid)?;
+                        t.write_box(&b)?;
+                        t.history("box", eid, img, "redo", Some(&now), Some(&t.box_(eid)?), actor)?;
+                    }
+                    ("image", Some(b)) => {
+                        let b: Image = serde_json::from_str(&b).map_err(bad)?;
+                        let now = t.image(eid)?;
+                        t.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![b.reviewed, eid])?;
+                        t.history("image", eid, img, "redo", Some(&now), Some(&t.image(eid)?), actor)?;
+                    }
+                    _ => {}
+                }
+            }
+            t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![ub])?;
+            t.exec("UPDATE history SET undone = 0 WHERE batch = ?1", params![orig])?;
+            Ok(touched)
+        })
+    }
+
+    /// Fills the frames between box `id` and the nearest earlier keyframe of its track (a reviewed
+    /// box of the same track id, same log and topic) with boxes interpolated linearly in log time:
+    /// a proposal of the track (a person's unreviewed box) on such a frame is moved, a frame
+    /// without one gets one (accept merges it into a ground-truth box of the object). One edit (one
+    /// undo). Returns the boxes it placed, in frame order.
+    pub fn interpolate(&mut self, id: i64, actor: &str) -> Result<Vec<LabelBox>> {
+        let b = self.get_box(id)?;
+        if b.track_id == 0 {
+            return Err(Error::Usage(format!(
+                "box {id} has no track: propagate a box to make one"
+            )));
+        }
+        let im = self.image(b.image_id)?;
+        let frames: Vec<(i64, u64)> = {
+            let mut st = self
+                .conn
+                .prepare(
+                    "SELECT id, log_time FROM images WHERE log = ?1 AND topic = ?2 AND log_time < ?3 \
+                     ORDER BY log_time DESC",
+                )
+                .map_err(|e| self.sql(e))?;
+            let rows = st
+                .query_map(params![im.log, im.topic, im.log_time as i64], |r| {
+                    Ok((r.get(0)?, r.get::<_, i64>(1)? as u64))
+                })
+                .map_err(|e| self.sql(e))?;
+            rows.collect::<Result<_, _>>().map_err(|e| self.sql(e))?
+        };
+        let mut between = Vec::new();
+        let mut key = None;
+        for (fid, t) in frames {
+            let on: Vec<LabelBox> = self
+                .boxes(fid)?
+                .into_iter()
+                .filter(|x| x.track_id == b.track_id)
+                .collect();
+            if let Some(k) = on.iter().find(|x| x.reviewed) {
+                key = Some((k.clone(), t));
+                break;
+            }
+            // Only a proposal is moved: ground truth and the model's boxes are never edited.
+            let proposal = on.into_iter().find(|x| x.source == Source::Person);
+            between.push((fid, t, proposal));
+        }
+        let Some((k, t0)) = key else {
+            return Err(Error::NotFound(format!(
+                "track {} has no reviewed box on an earlier frame of {} to interpolate from",
+                b.track_id, im.log
+            )));
+        };
+        let t1 = im.log_time;
+        self.edit(|t| {
+            let mut out = Vec::new();
+            for (fid, ft, existing) in between.into_iter().rev() {
+                let a = (ft - t0) as f64 / (t1 - t0) as f64;
+                let lerp = |p: f64, q: f64| p + (q - p) * a;
+                let (x, y, w, h) = (lerp(k.x, b.x), lerp(k.y, b.y), lerp(k.w, b.w), lerp(k.h, b.h));
+                match existing {
+                    Some(cur) => {
+                        let mut n = cur.clone();
+                        (n.x, n.y, n.w, n.h) = (x, y, w, h);
+                        t.write_box(&n)?;
+                        let after = t.box_(cur.id)?;
+                        t.history("box", cur.id, fid, "interpolate", Some(&cur), Some(&after), actor)?;
+                        out.push(after);
+                    }
+                    None => {
+                        let nb = NewBox {
+                            x,
+                            y,
+                            w,
+                            h,
+                            class_id: Some(b.class_id),
+                            class_name: b.class_name.clone(),
+                            source: Source::Person,
+                            score: 1.0,
+                            model_sha256: String::new(),
+                            track_id: b.track_id,
+                            reviewed: false,
+                            origin: String::new(),
+                            occluded: b.occluded,
+                            truncated: b.truncated,
+                        };
+                        out.push(t.add_box(fid, &nb, actor)?);
+                    }
+                }
+            }
+            Ok(out)
+        })
+    }
+
+    /// Copies box `id` onto the next frame of its log and topic (by log time) as a person's
+    /// unreviewed box of the same track, for the reviewer to adjust: a simple track. Both boxes get
+    /// the track id (a new one when the box had none). Returns the new box.
+    pub fn propagate(&mut self, id: i64, actor: &str) -> Result<LabelBox> {
+        let b = self.get_box(id)?;
+        let im = self.image(b.image_id)?;
+        if im.topic.is_empty() {
+            return Err(Error::Usage(format!(
+                "box {id} is on an image file: it has no next frame"
+            )));
+        }
+        let next: Option<i64> = self
+            .conn
+            .query_row(
+                "SELECT id FROM images WHERE log = ?1 AND topic = ?2 AND log_time > ?3 ORDER BY log_time LIMIT 1",
+                params![im.log, im.topic, im.log_time as i64],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(|e| self.sql(e))?;
+        let Some(next) = next else {
+            return Err(Error::NotFound(format!(
+                "box {id} is on the last frame of its log"
+            )));
+        };
+        self.edit(|t| {
+            let cur = t.box_(id)?;
+            let track = if cur.track_id != 0 {
+                cur.track_id
+            } else {
+                let n: u32 =
+                    t.tx.query_row("SELECT COALESCE(MAX(track_id), 0) + 1 FROM boxes", [], |r| {
+                        r.get(0)
+                    })
+                    .map_err(|e| t.sql(e))?;
+                let mut c = cur.clone();
+                c.track_id = n;
+                t.exec("UPDATE boxes SET track_id = ?1 WHERE id = ?2", params![n, id])?;
+                t.history("box", id, cur.image_id, "track", Some(&cur), Some(&c), actor)?;
+                n
+            };
+            let nb = NewBox {
+                x: cur.x,
+                y: cur.y,
+                w: cur.w,
+                h: cur.h,
+                class_id: Some(cur.class_id),
+                class_name: cur.class_name.clone(),
+                source: Source::Person,
+                score: 1.0,
+                model_sha256: String::new(),
+                track_id: track,
+                reviewed: false,
+                origin: String::new(),
+                occluded: cur.occluded,
+                truncated: cur.truncated,
+            };
+            t.add_box(next, &nb, actor)
         })
     }
 
@@ -764,6 +1046,32 @@ impl Store {
     }
 }
 
+/// Brings an older store to [`SCHEMA_VERSION`] in one transaction: the tables exist (SCHEMA ran),
+/// so only the columns added since are missing.
+fn migrate(conn: &Connection) -> rusqlite::Result<()> {
+    conn.execute_batch("BEGIN IMMEDIATE")?;
+    let run = || -> rusqlite::Result<()> {
+        for (table, col, def) in ADDED_COLUMNS {
+            let have: bool = conn.query_row(
+                &format!("SELECT EXISTS (SELECT 1 FROM pragma_table_info('{table}') WHERE name = ?1)"),
+                [col],
+                |r| r.get(0),
+            )?;
+            if !have {
+                conn.execute_batch(&format!("ALTER TABLE {table} ADD COLUMN {col} {def}"))?;
+            }
+        }
+        conn.execute_batch(&format!("PRAGMA user_version = {SCHEMA_VERSION}"))
+    };
+    match run() {
+        Ok(()) => conn.execute_batch("COMMIT"),
+        Err(e) => {
+            let _ = conn.execute_batch("ROLLBACK");
+            Err(e)
+        }
+    }
+}
+
 fn check_patch(p: &BoxPatch) -> Result<()> {
     for (name, v) in [("x", p.x), ("y", p.y), ("w", p.w), ("h", p.h)] {
         if let Some(v) = v {
@@ -790,6 +1098,42 @@ pub(crate) fn check_new(b: &NewBox) -> Result<()> {
         return Err(Error::Usage("a box needs a class name".into()));
     }
     Ok(())
+}
+
+/// Which boxes of one image are duplicates of another, as (duplicate, kept) pairs: same class, IoU
+/// above [`MERGE_IOU`]. The kept box is the first in the order reviewed, then ground truth, then
+/// model or proposal (by score); only unreviewed boxes are retired, and two reviewed or two ground-truth boxes
+/// are never merged with each other: a person or the world said they are two objects.
+pub fn merge_plan(boxes: &[LabelBox]) -> Vec<(i64, i64)> {
+    // An unreviewed person's box is a proposal (propagated from another frame), as the model's.
+    let rank = |b: &LabelBox| match (b.reviewed, b.source) {
+        (true, _) => 0,
+        (false, Source::GroundTruth) => 1,
+        (false, Source::Model | Source::Person) => 2,
+    };
+    let mut order: Vec<&LabelBox> = boxes.iter().filter(|b| !b.deleted).collect();
+    order.sort_by(|a, b| {
+        rank(a)
+            .cmp(&rank(b))
+            .then(b.score.total_cmp(&a.score))
+            .then(a.id.cmp(&b.id))
+    });
+    let mut gone = std::collections::HashSet::new();
+    let mut plan = Vec::new();
+    for (i, k) in order.iter().enumerate() {
+        if gone.contains(&k.id) {
+            continue;
+        }
+        for d in &order[i + 1..] {
+            let (rk, rd) = (rank(k), rank(d));
+            let mergeable = !d.reviewed && (rd > rk || rd == 2);
+            if mergeable && !gone.contains(&d.id) && d.class_name == k.class_name && iou(k, d) > MERGE_IOU {
+                gone.insert(d.id);
+                plan.push((d.id, k.id));
+            }
+        }
+    }
+    plan
 }
 
 /// IoU of two boxes (continuous coordinates, as pycocotools).
@@ -854,6 +1198,9 @@ fn box_row(r: &Row) -> rusqlite::Result<LabelBox> {
         origin: r.get(15)?,
         created_at: r.get(16)?,
         updated_at: r.get(17)?,
+        occluded: r.get(18)?,
+        truncated: r.get(19)?,
+        merged_into: r.get(20)?,
     })
 }
 
@@ -955,6 +1302,17 @@ impl Tx<'_> {
             .map_err(|e| self.sql(e))
     }
 
+    /// Whether the image already holds boxes imported from `origin`, of any source.
+    pub fn has_boxes_from_origin(&self, image_id: i64, origin: &str) -> Result<bool> {
+        self.tx
+            .query_row(
+                "SELECT EXISTS (SELECT 1 FROM boxes WHERE image_id = ?1 AND origin = ?2)",
+                params![image_id, origin],
+                |r| r.get(0),
+            )
+            .map_err(|e| self.sql(e))
+    }
+
     /// The id of a class name: the one in use, else the next free one.
     pub fn class_id_for(&self, name: &str) -> Result<u32> {
         let found: Option<u32> = self
@@ -986,8 +1344,8 @@ impl Tx<'_> {
         self.exec(
             &format!(
                 "INSERT INTO boxes (image_id, x, y, w, h, class_id, class_name, source, score, model_sha256, \
-                 track_id, reviewed, origin, created_at, updated_at) \
-                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, {NOW}, {NOW})"
+                 track_id, reviewed, origin, occluded, truncated, created_at, updated_at) \
+                 VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14, ?15, {NOW}, {NOW})"
             ),
             params![
                 image_id,
@@ -1002,7 +1360,9 @@ impl Tx<'_> {
                 b.model_sha256,
                 b.track_id,
                 b.reviewed,
-                b.origin
+                b.origin,
+                b.occluded,
+                b.truncated
             ],
         )?;
         let id = self.tx.last_insert_rowid();
@@ -1024,9 +1384,25 @@ impl Tx<'_> {
         self.exec(
             &format!(
                 "UPDATE boxes SET x = ?2, y = ?3, w = ?4, h = ?5, class_id = ?6, class_name = ?7, reviewed = ?8, \
-                 deleted = ?9, replaced_by = ?10, updated_at = {NOW} WHERE id = ?1"
+                 deleted = ?9, replaced_by = ?10, occluded = ?11, truncated = ?12, merged_into = ?13, \
+                 track_id = ?14, updated_at = {NOW} WHERE id = ?1"
             ),
-            params![b.id, b.x, b.y, b.w, b.h, b.class_id, b.class_name, b.reviewed, b.deleted, b.replaced_by],
+            params![
+                b.id,
+                b.x,
+                b.y,
+                b.w,
+                b.h,
+                b.class_id,
+                b.class_name,
+                b.reviewed,
+                b.deleted,
+                b.replaced_by,
+                b.occluded,
+                b.truncated,
+                b.merged_into,
+                b.track_id
+            ],
         )
         .map(|_| ())
     }
@@ -1096,6 +1472,8 @@ mod tests {
             track_id: 0,
             reviewed: false,
             origin: String::new(),
+            occluded: false,
+            truncated: false,
         }
     }
 
@@ -1205,18 +1583,311 @@ mod tests {
         assert!(s.filtered_images(ImageFilter::Disagree, 0.5).unwrap().is_empty());
         s.accept_image(a, "t").unwrap();
         let p = s.progress().unwrap();
+        // The model's box of the ground truth's object is merged into it: one label.
         assert_eq!(
             p,
             Progress {
                 images: 2,
                 reviewed_images: 1,
-                active_boxes: 2,
-                reviewed_boxes: 2
+                active_boxes: 1,
+                reviewed_boxes: 1
             }
         );
         assert_eq!(s.filtered_images(ImageFilter::Unreviewed, 0.5).unwrap().len(), 1);
         s.undo(Some(a), "t").unwrap();
         assert_eq!(s.progress().unwrap().reviewed_boxes, 0);
+    }
+
+    fn at(x: f64, y: f64, w: f64, h: f64, class: &str, source: Source, score: f64) -> NewBox {
+        NewBox {
+            y,
+            w,
+            h,
+            class_name: class.into(),
+            score,
+            ..nb(x, source)
+        }
+    }
+
+    #[test]
+    fn accept_merges_boxes_of_one_object_and_keeps_the_reviewed_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let gt = s
+            .add_box(
+                im,
+                &at(10.0, 10.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
+            .unwrap();
+        // The model's box of the same car (IoU 0.68), and a second, weaker one (IoU 0.6).
+        let m1 = s
+            .add_box(im, &at(12.0, 11.0, 20.0, 20.0, "car", Source::Model, 0.9), "t")
+            .unwrap();
+        let m2 = s
+            .add_box(im, &at(8.0, 13.0, 21.0, 19.0, "car", Source::Model, 0.4), "t")
+            .unwrap();
+        // Same place, another class: another object as far as the labels go.
+        let truck = s
+            .add_box(im, &at(11.0, 10.0, 20.0, 20.0, "truck", Source::Model, 0.8), "t")
+            .unwrap();
+        // A model box a person corrected (reviewed) and the ground truth box under it.
+        let gt2 = s
+            .add_box(
+                im,
+                &at(60.0, 40.0, 20.0, 30.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
+            .unwrap();
+        let m3 = s
+            .add_box(im, &at(61.0, 41.0, 20.0, 30.0, "car", Source::Model, 0.7), "t")
+            .unwrap();
+        let fixed = s
+            .update_box(
+                m3.id,
+                &BoxPatch {
+                    x: Some(60.5),
+                    occluded: Some(true),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
+        // Two ground-truth boxes overlapping are two objects.
+        let gt3 = s
+            .add_box(
+                im,
+                &at(0.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
+            .unwrap();
+        let gt4 = s
+            .add_box(
+                im,
+                &at(2.0, 50.0, 20.0, 20.0, "car", Source::GroundTruth, 1.0),
+                "t",
+            )
+            .unwrap();
+        s.accept_image(im, "t").unwrap();
+        let kept: Vec<i64> = s.boxes(im).unwrap().iter().map(|b| b.id).collect();
+        assert_eq!(kept, vec![gt.id, truck.id, fixed.id, gt3.id, gt4.id]);
+        assert!(s.boxes(im).unwrap().iter().all(|b| b.reviewed));
+        assert!(s.get_box(fixed.id).unwrap().occluded);
+        for (dup, into) in [(m1.id, gt.id), (m2.id, gt.id), (gt2.id, fixed.id)] {
+            let b = s.get_box(dup).unwrap();
+            assert!(b.deleted && !b.reviewed, "{b:?}");
+            assert_eq!(b.merged_into, Some(into));
+        }
+        // Labels hold one box per object; the model's predictions keep every box it gave.
+        let labels = s.box_set(BoxSet::Reviewed).unwrap();
+        assert_eq!(labels.len(), 5);
+        for (i, a) in labels.iter().enumerate() {
+            for b in &labels[i + 1..] {
+                let pair = [a.id, b.id];
+                if a.class_name == b.class_name && pair != [gt3.id, gt4.id] {
+                    assert!(iou(a, b) <= MERGE_IOU, "{a:?} {b:?}");
+                }
+            }
+        }
+        assert_eq!(s.box_set(BoxSet::Source(Source::Model)).unwrap().len(), 4);
+        let merges = s.history(Some(im)).unwrap();
+        assert_eq!(merges.iter().filter(|c| c.action == "merge").count(), 3);
+        // One undo reverts the accept and its merges.
+        s.undo(Some(im), "t").unwrap();
+        assert_eq!(s.boxes(im).unwrap().len(), 8);
+        assert!(s.get_box(m1.id).unwrap().merged_into.is_none());
+        // Accepting again merges again.
+        s.accept_image(im, "t").unwrap();
+        assert_eq!(s.boxes(im).unwrap().len(), 5);
+    }
+
+    #[test]
+    fn redo_after_undo_and_not_after_a_new_edit() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (im, _) = s.add_image(&img("a.mcap", 1)).unwrap();
+        let b = s.add_box(im, &nb(1.0, Source::Person), "t").unwrap();
+        let mv = |x| BoxPatch {
+            x: Some(x),
+            ..Default::default()
+        };
+        s.update_box(b.id, &mv(2.0), "t").unwrap();
+        s.update_box(b.id, &mv(3.0), "t").unwrap();
+        assert_eq!(s.redo(Some(im), "t").unwrap(), None, "nothing undone yet");
+        s.undo(Some(im), "t").unwrap();
+        s.undo(Some(im), "t").unwrap();
+        assert_eq!(s.get_box(b.id).unwrap().x, 1.0);
+        assert_eq!(s.redo(Some(im), "t").unwrap(), Some(im));
+        assert_eq!(s.get_box(b.id).unwrap().x, 2.0);
+        assert_eq!(s.redo(Some(im), "t").unwrap(), Some(im));
+        assert_eq!(s.get_box(b.id).unwrap().x, 3.0);
+        assert_eq!(s.redo(Some(im), "t").unwrap(), None);
+        // A redone edit undoes again; a new edit after an undo ends the redo.
+        s.undo(Some(im), "t").unwrap();
+        assert_eq!(s.get_box(b.id).unwrap().x, 2.0);
+        s.update_box(b.id, &mv(9.0), "t").unwrap();
+        assert_eq!(s.redo(Some(im), "t").unwrap(), None);
+        assert_eq!(s.get_box(b.id).unwrap().x, 9.0);
+        // Undo and redo of a frame's accept with its merges.
+        let (im2, _) = s.add_image(&img("a.mcap", 2)).unwrap();
+        s.add_box(im2, &nb(1.0, Source::GroundTruth), "t").unwrap();
+        s.add_box(im2, &nb(1.5, Source::Model), "t").unwrap();
+        s.accept_image(im2, "t").unwrap();
+        assert_eq!(s.boxes(im2).unwrap().len(), 1);
+        s.undo(Some(im2), "t").unwrap();
+        assert_eq!(s.boxes(im2).unwrap().len(), 2);
+        s.redo(Some(im2), "t").unwrap();
+        assert_eq!(s.boxes(im2).unwrap().len(), 1);
+        assert!(s.image(im2).unwrap().reviewed);
+    }
+
+    #[test]
+    fn propagate_copies_a_box_to_the_next_frame_of_its_track() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let (a, _) = s.add_image(&img("a.mcap", 10)).unwrap();
+        let (c, _) = s.add_image(&img("a.mcap", 30)).unwrap();
+        let (b, _) = s.add_image(&img("a.mcap", 20)).unwrap();
+        let (_other, _) = s.add_image(&img("b.mcap", 15)).unwrap();
+        let src = s.add_box(a, &nb(4.0, Source::GroundTruth), "t").unwrap();
+        let p = s.propagate(src.id, "t").unwrap();
+        assert_eq!(p.image_id, b, "the next frame by log time, of the same log");
+        assert_eq!(
+            (p.x, p.class_name.as_str(), p.source, p.reviewed),
+            (4.0, "car", Source::Person, false)
+        );
+        let track = s.get_box(src.id).unwrap().track_id;
+        assert!(track > 0 && p.track_id == track);
+        let p2 = s.propagate(p.id, "t").unwrap();
+        assert_eq!((p2.image_id, p2.track_id), (c, track));
+        assert!(s
+            .propagate(p2.id, "t")
+            .unwrap_err()
+            .to_string()
+            .contains("last frame"));
+        // On the next frame the model's box of the same object merges into the proposal on accept.
+        s.add_box(b, &nb(4.5, Source::Model), "t").unwrap();
+        s.accept_image(b, "t").unwrap();
+        let kept = s.boxes(b).unwrap();
+        assert_eq!(kept.len(), 1);
+        assert_eq!((kept[0].id, kept[0].reviewed), (p.id, true));
+        // Undo of a propagate removes the copy and gives the box back its track id.
+        let (d, _) = s.add_image(&img("c.mcap", 1)).unwrap();
+        let (_e, _) = s.add_image(&img("c.mcap", 2)).unwrap();
+        let q = s.add_box(d, &nb(1.0, Source::Person), "t").unwrap();
+        let copy = s.propagate(q.id, "t").unwrap();
+        s.undo(None, "t").unwrap();
+        assert!(s.get_box(copy.id).unwrap().deleted);
+        assert_eq!(s.get_box(q.id).unwrap().track_id, 0);
+    }
+
+    #[test]
+    fn interpolate_fills_the_frames_between_two_keyframes() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let ids: Vec<i64> = (0..5)
+            .map(|k| s.add_image(&img("a.mcap", 100 + 10 * k)).unwrap().0)
+            .collect();
+        let k0 = s.add_box(ids[0], &nb(0.0, Source::Person), "t").unwrap();
+        let k0 = s.accept_box(k0.id, "t").unwrap();
+        // Track: propagate to frame 1, then to 2, 3, 4; move the last one and review it.
+        let mut last = k0.clone();
+        for _ in 0..4 {
+            last = s.propagate(last.id, "t").unwrap();
+        }
+        assert_eq!(last.image_id, ids[4]);
+        let k1 = s
+            .update_box(
+                last.id,
+                &BoxPatch {
+                    x: Some(40.0),
+                    w: Some(30.0),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
+        assert!(k1.reviewed);
+        // Frame 2 has no box of the track (deleted): it gets a new one.
+        let on2 = s.boxes(ids[2]).unwrap()[0].clone();
+        s.delete_box(on2.id, "t").unwrap();
+        let placed = s.interpolate(k1.id, "t").unwrap();
+        assert_eq!(
+            placed.iter().map(|b| b.image_id).collect::<Vec<_>>(),
+            ids[1..4].to_vec()
+        );
+        for (i, b) in placed.iter().enumerate() {
+            let a = (i + 1) as f64 / 4.0;
+            assert!(
+                (b.x - 40.0 * a).abs() < 1e-9 && (b.w - (10.0 + 20.0 * a)).abs() < 1e-9,
+                "{b:?}"
+            );
+            assert!(!b.reviewed && b.track_id == k1.track_id);
+        }
+        assert_eq!(s.boxes(ids[2]).unwrap().len(), 1);
+        // One undo takes all of it back.
+        s.undo(None, "t").unwrap();
+        assert!(s.boxes(ids[2]).unwrap().is_empty());
+        assert_eq!(s.boxes(ids[1]).unwrap()[0].x, 0.0);
+        // Without an earlier keyframe: a clear error.
+        let lone = s.add_box(ids[0], &nb(5.0, Source::Person), "t").unwrap();
+        assert!(s
+            .interpolate(lone.id, "t")
+            .unwrap_err()
+            .to_string()
+            .contains("no track"));
+    }
+
+    #[test]
+    fn a_version_1_store_opens_and_gains_the_attribute_columns() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v1.db");
+        {
+            let c = Connection::open(&path).unwrap();
+            // The version 1 tables as vpd 1 created them (history and images are unchanged).
+            let v1 = SCHEMA
+                .replace(
+                    ",\n    occluded     INTEGER NOT NULL DEFAULT 0,\n    truncated    INTEGER NOT NULL DEFAULT 0,\n    merged_into  INTEGER REFERENCES boxes (id)",
+                    "",
+                );
+            assert!(!v1.contains("occluded"));
+            c.execute_batch(&v1).unwrap();
+            c.execute_batch(
+                "INSERT INTO images (log, topic, log_time, sha256, width, height, bytes, format) \
+                 VALUES ('a.mcap', '/camera/front', 1, 'ab', 100, 80, 10, 'png');
+                 INSERT INTO boxes (image_id, x, y, w, h, class_id, class_name, source, score, created_at, updated_at) \
+                 VALUES (1, 1, 2, 3, 4, 0, 'car', 'model', 0.5, 'then', 'then');
+                 INSERT INTO history (batch, entity, entity_id, image_id, action, before, after, actor, at) \
+                 VALUES (1, 'box', 1, 1, 'create', NULL, '{}', 't', 'then');
+                 PRAGMA user_version = 1;",
+            )
+            .unwrap();
+        }
+        let mut s = Store::open(&path, false).unwrap();
+        let b = s.get_box(1).unwrap();
+        assert_eq!(
+            (b.x, b.occluded, b.truncated, b.merged_into),
+            (1.0, false, false, None)
+        );
+        let v: i64 = s.conn.query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(v, SCHEMA_VERSION);
+        let p = s
+            .update_box(
+                1,
+                &BoxPatch {
+                    truncated: Some(true),
+                    ..Default::default()
+                },
+                "t",
+            )
+            .unwrap();
+        assert!(p.truncated && p.source == Source::Person);
+        // History written before the columns existed still undoes.
+        s.undo(None, "t").unwrap();
+        assert!(!s.get_box(1).unwrap().deleted);
+        drop(s);
+        Store::open(&path, false).unwrap();
     }
 
     #[test]
