@@ -45,7 +45,7 @@ pub struct ReplayBenchArgs {
         default_value = "vpc-cilqr,cilqr,stanley",
         value_parser = crate::cmd::replay::controller_names()
     )]
-    pub controllers: Vec<String>,
+    pub controllers: Vec<vpd_control::Controller>,
     #[arg(long, default_value = "track-a")]
     pub track: String,
     #[arg(long, default_value_t = 76.0)]
@@ -122,7 +122,7 @@ fn replay(a: ReplayBenchArgs) -> anyhow::Result<ExitCode> {
     let mut all = Vec::new();
     for c in &a.controllers {
         let cfg = vpd_replay::RunConfig {
-            controller: c.clone(),
+            controller: *c,
             track: a.track.clone(),
             speed_kmh: a.speed,
             latency: a.latency.parse()?,

@@ -11,8 +11,8 @@ use vpd_replay::{LatencyProfile, Mode, RunConfig};
 pub struct ClosedArgs {
     /// free (lane keeping) or car-following (the paper's Fig. 14: from 1075 m on track-b behind a
     /// lead car at 63-64 km/h).
-    #[arg(long, default_value = "free")]
-    pub scenario: String,
+    #[arg(long, default_value = "free", value_parser = scenario_names())]
+    pub scenario: vpd_sim::synth::Scenario,
     /// ONNX model for --perception model [default: $VPD_MODEL, else the shipped
     /// models/mtunet-compact.onnx].
     #[arg(long)]
@@ -94,14 +94,16 @@ pub fn parse_estimator(s: &str) -> Result<vpd_perception::perceiver::LaneEstimat
 
 impl ClosedArgs {
     pub fn base_config(&self) -> RunConfig {
-        let distance = self.distance.unwrap_or(if self.scenario == "car-following" {
-            600.0
-        } else {
-            0.0
-        });
+        let distance = self
+            .distance
+            .unwrap_or(if self.scenario == vpd_sim::synth::Scenario::CarFollowing {
+                600.0
+            } else {
+                0.0
+            });
         RunConfig {
             mode: Mode::Closed,
-            scenario: self.scenario.clone(),
+            scenario: self.scenario,
             seed: self.seed,
             model: self.model.as_ref().map(|p| p.display().to_string()),
             control_hz: self.control_hz,
@@ -146,7 +148,7 @@ pub struct Args {
     /// vpc-sqp and sqp by the SQP baselines, stanley by the Stanley law; the SQP pairs follow a
     /// lead car by the longitudinal SQP, the others by the longitudinal CILQR.
     #[arg(long, default_value = "vpc-cilqr", value_parser = controller_names())]
-    pub controller: String,
+    pub controller: vpd_control::Controller,
     /// Track (closed loop): track-a, track-b, torcs:PATH or random:SEED.
     #[arg(long, default_value = "track-a")]
     pub track: String,
@@ -155,8 +157,8 @@ pub struct Args {
     pub speed: Option<f64>,
     /// Perception (closed loop): model (render, MTUNet, lane fit) or oracle (ground truth plus
     /// seeded noise; nothing rendered).
-    #[arg(long, default_value = "oracle", value_parser = ["model", "oracle"])]
-    pub perception: String,
+    #[arg(long, default_value = "oracle", value_parser = perception_names())]
+    pub perception: vpd_replay::Perception,
     /// Delay from camera frame to actuator: measured, paper (Table IX) or fixed:MS.
     #[arg(long, default_value = "paper")]
     pub latency: String,
@@ -181,9 +183,25 @@ pub struct Args {
     pub closed: ClosedArgs,
 }
 
-/// `--controller`'s values: the names `vpd_control::controller::controller_by_name` knows.
-pub fn controller_names() -> clap::builder::PossibleValuesParser {
+/// `--controller`'s values: the names of [`vpd_control::Controller`].
+pub fn controller_names() -> impl clap::builder::TypedValueParser<Value = vpd_control::Controller> {
+    use clap::builder::TypedValueParser;
     clap::builder::PossibleValuesParser::new(vpd_control::controller::CONTROLLER_NAMES)
+        .try_map(|s| s.parse::<vpd_control::Controller>())
+}
+
+/// `--scenario`'s values.
+pub fn scenario_names() -> impl clap::builder::TypedValueParser<Value = vpd_sim::synth::Scenario> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(["free", "car-following"])
+        .try_map(|s| s.parse::<vpd_sim::synth::Scenario>())
+}
+
+/// `--perception`'s values in closed loop (`log` is the open loop's own).
+pub fn perception_names() -> impl clap::builder::TypedValueParser<Value = vpd_replay::Perception> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(["model", "oracle"])
+        .try_map(|s| s.parse::<vpd_replay::Perception>())
 }
 
 /// The files closed-loop runs read: the model (when given, or when the perception is the model),
@@ -226,7 +244,11 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         );
         inputs.push(log.clone());
     } else {
-        inputs.extend(run_inputs(&a.closed, [&a.track], a.perception == "model"));
+        inputs.extend(run_inputs(
+            &a.closed,
+            [&a.track],
+            a.perception == vpd_replay::Perception::Model,
+        ));
     }
     let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
     crate::outputs::file(&a.output, &inputs, a.force)?;
@@ -239,10 +261,10 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
         let cfg = RunConfig {
             mode: Mode::Open,
-            controller: a.controller.clone(),
+            controller: a.controller,
             track: String::new(),
             speed_kmh: a.speed.unwrap_or(0.0),
-            perception: "log".into(),
+            perception: vpd_replay::Perception::Log,
             latency,
             log: Some(log.display().to_string()),
             seed: a.closed.seed,
@@ -270,10 +292,10 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             "--mode closed drives the synthetic world: give --track, not a log"
         );
         let mut cfg = a.closed.base_config();
-        cfg.controller = a.controller.clone();
+        cfg.controller = a.controller;
         cfg.track = a.track.clone();
         cfg.speed_kmh = a.speed.unwrap_or(76.0);
-        cfg.perception = a.perception.clone();
+        cfg.perception = a.perception;
         cfg.latency = latency;
         let model = crate::cmd::replay::model_perception(&cfg)?;
         let record = match &a.record {
@@ -323,7 +345,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
 pub fn model_perception(
     cfg: &RunConfig,
 ) -> anyhow::Result<Option<Box<dyn vpd_replay::closed::FramePerception>>> {
-    if cfg.perception != "model" {
+    if cfg.perception != vpd_replay::Perception::Model {
         return Ok(None);
     }
     let path = crate::paths::model(cfg.model.as_deref().map(std::path::Path::new))?;

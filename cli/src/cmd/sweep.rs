@@ -22,7 +22,7 @@ pub struct Args {
         default_value = "vpc-cilqr,cilqr,vpc-sqp,sqp",
         value_parser = crate::cmd::replay::controller_names()
     )]
-    pub controllers: Vec<String>,
+    pub controllers: Vec<vpd_control::Controller>,
     /// Tracks, comma separated.
     #[arg(long, value_delimiter = ',', default_value = "track-a")]
     pub tracks: Vec<String>,
@@ -33,8 +33,8 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "paper")]
     pub latency: Vec<String>,
     /// Perception sources, comma separated.
-    #[arg(long, value_delimiter = ',', default_value = "oracle", value_parser = ["oracle", "model"])]
-    pub perception: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "oracle", value_parser = crate::cmd::replay::perception_names())]
+    pub perception: Vec<vpd_replay::Perception>,
     /// Cells run at once (default: the cores).
     #[arg(short = 'j', long)]
     pub jobs: Option<usize>,
@@ -57,8 +57,11 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         perceptions: a.perception.clone(),
         base: a.closed.base_config(),
     };
-    let inputs =
-        crate::cmd::replay::run_inputs(&a.closed, &a.tracks, a.perception.iter().any(|p| p == "model"));
+    let inputs = crate::cmd::replay::run_inputs(
+        &a.closed,
+        &a.tracks,
+        a.perception.contains(&vpd_replay::Perception::Model),
+    );
     let inputs: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
     crate::outputs::folder(&a.output, &inputs, false, crate::outputs::Folder::Added)?;
     std::fs::create_dir_all(&a.output).map_err(|e| anyhow::anyhow!("{}: {e}", a.output.display()))?;

@@ -29,8 +29,8 @@ pub struct Args {
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// free (lane keeping) or car-following (the paper's Fig. 14: a lead car at 63-64 km/h).
-    #[arg(long, default_value = "free")]
-    pub scenario: String,
+    #[arg(long, default_value = "free", value_parser = crate::cmd::replay::scenario_names())]
+    pub scenario: Scenario,
     /// Start arc length, m (default 0; 1075 on track-b in car following).
     #[arg(long)]
     pub start: Option<f64>,
@@ -91,7 +91,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let track = Track::parse_with(&a.track, a.length, a.max_curvature)?;
     let (w, h) = parse_size(&a.size)?;
     let mut cfg = SynthConfig::new(Arc::new(track));
-    cfg.scenario = a.scenario.parse::<Scenario>()?;
+    cfg.scenario = a.scenario;
     cfg.speed_kmh = a.speed;
     cfg.duration_s = a.duration;
     cfg.seed = a.seed;

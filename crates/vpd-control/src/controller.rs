@@ -95,7 +95,15 @@ pub trait LongitudinalController: Send {
 }
 
 /// The controller names replay accepts.
-pub const CONTROLLER_NAMES: [&str; 5] = ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp", "stanley"];
+pub const CONTROLLER_NAMES: [&str; 5] = {
+    let mut names = [""; 5];
+    let mut i = 0;
+    while i < names.len() {
+        names[i] = Controller::ALL[i].name();
+        i += 1;
+    }
+    names
+};
 
 #[derive(Debug, thiserror::Error)]
 #[error("unknown controller {0:?}: expected one of vpc-cilqr, cilqr, vpc-sqp, sqp, stanley")]
@@ -104,31 +112,99 @@ pub struct UnknownController(pub String);
 /// A controller pair.
 pub type ControllerPair = (Box<dyn LateralController>, Box<dyn LongitudinalController>);
 
-/// The lateral and longitudinal controllers for a name: `vpc-cilqr` and `cilqr` pair the lateral
-/// CILQR (with or without VPC) with the longitudinal CILQR; `vpc-sqp` and `sqp` the SQP
-/// baselines; `stanley` pairs Stanley steering with the longitudinal CILQR.
+/// The controller pairs of the paper's Table VIII, and Stanley steering as a classical reference.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Controller {
+    /// Lateral CILQR with VPC's look-ahead correction; longitudinal CILQR.
+    #[default]
+    VpcCilqr,
+    /// Lateral CILQR; longitudinal CILQR.
+    Cilqr,
+    /// The SQP baselines (Clarabel QPs), lateral with VPC.
+    VpcSqp,
+    /// The SQP baselines.
+    Sqp,
+    /// Stanley steering; longitudinal CILQR.
+    Stanley,
+}
+
+impl Controller {
+    pub const ALL: [Controller; 5] = [
+        Controller::VpcCilqr,
+        Controller::Cilqr,
+        Controller::VpcSqp,
+        Controller::Sqp,
+        Controller::Stanley,
+    ];
+
+    /// The name on the command line and in the metadata.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Controller::VpcCilqr => "vpc-cilqr",
+            Controller::Cilqr => "cilqr",
+            Controller::VpcSqp => "vpc-sqp",
+            Controller::Sqp => "sqp",
+            Controller::Stanley => "stanley",
+        }
+    }
+
+    /// VPC corrects the lateral command (its lane fit is on the latency chain).
+    pub fn uses_vpc(self) -> bool {
+        matches!(self, Controller::VpcCilqr | Controller::VpcSqp)
+    }
+
+    /// The SQP baselines (Table IX's SQP solve times).
+    pub fn is_sqp(self) -> bool {
+        matches!(self, Controller::VpcSqp | Controller::Sqp)
+    }
+
+    /// The lateral and longitudinal controllers: `vpc-cilqr` and `cilqr` pair the lateral CILQR
+    /// (with or without VPC) with the longitudinal CILQR; `vpc-sqp` and `sqp` the SQP baselines;
+    /// `stanley` pairs Stanley steering with the longitudinal CILQR.
+    pub fn pair(self, params: &ControlParams) -> ControllerPair {
+        match self {
+            Controller::VpcCilqr => (
+                Box::new(LateralCilqr::new(params, true)),
+                Box::new(LongitudinalCilqr::new(params)),
+            ),
+            Controller::Cilqr => (
+                Box::new(LateralCilqr::new(params, false)),
+                Box::new(LongitudinalCilqr::new(params)),
+            ),
+            Controller::VpcSqp => (
+                Box::new(LateralSqp::new(params, true)),
+                Box::new(LongitudinalSqp::new(params)),
+            ),
+            Controller::Sqp => (
+                Box::new(LateralSqp::new(params, false)),
+                Box::new(LongitudinalSqp::new(params)),
+            ),
+            Controller::Stanley => (
+                Box::new(Stanley::new(params)),
+                Box::new(LongitudinalCilqr::new(params)),
+            ),
+        }
+    }
+}
+
+impl std::fmt::Display for Controller {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Controller {
+    type Err = UnknownController;
+    fn from_str(s: &str) -> Result<Self, UnknownController> {
+        Controller::ALL
+            .into_iter()
+            .find(|c| c.name() == s)
+            .ok_or_else(|| UnknownController(s.to_string()))
+    }
+}
+
+/// The controller pair of a name (see [`Controller::pair`]).
 pub fn controller_by_name(name: &str, params: &ControlParams) -> Result<ControllerPair, UnknownController> {
-    Ok(match name {
-        "vpc-cilqr" => (
-            Box::new(LateralCilqr::new(params, true)),
-            Box::new(LongitudinalCilqr::new(params)),
-        ),
-        "cilqr" => (
-            Box::new(LateralCilqr::new(params, false)),
-            Box::new(LongitudinalCilqr::new(params)),
-        ),
-        "vpc-sqp" => (
-            Box::new(LateralSqp::new(params, true)),
-            Box::new(LongitudinalSqp::new(params)),
-        ),
-        "sqp" => (
-            Box::new(LateralSqp::new(params, false)),
-            Box::new(LongitudinalSqp::new(params)),
-        ),
-        "stanley" => (
-            Box::new(Stanley::new(params)),
-            Box::new(LongitudinalCilqr::new(params)),
-        ),
-        _ => return Err(UnknownController(name.to_string())),
-    })
+    Ok(name.parse::<Controller>()?.pair(params))
 }

@@ -42,8 +42,8 @@ pub mod vpc;
 
 pub use cilqr::{Cilqr, CilqrProblem, SolveReport, StageExpansion};
 pub use controller::{
-    controller_by_name, ControlInput, ControllerPair, LateralCommand, LateralController, LeadObservation,
-    LongitudinalCommand, LongitudinalController, UnknownController, CONTROLLER_NAMES,
+    controller_by_name, ControlInput, Controller, ControllerPair, LateralCommand, LateralController,
+    LeadObservation, LongitudinalCommand, LongitudinalController, UnknownController, CONTROLLER_NAMES,
 };
 pub use lateral::{lateral_model, LateralCilqr, LateralProblem};
 pub use longitudinal::{

@@ -27,7 +27,7 @@ use vpd_control::params::ControlParams;
 use vpd_perception::perceiver::EgoMotion;
 use vpd_sim::render::Frame;
 use vpd_sim::rng::Rng;
-use vpd_sim::synth::{Scenario, SynthConfig};
+use vpd_sim::synth::SynthConfig;
 use vpd_sim::{ActuatorCommand, Track, World};
 
 /// One perception estimate of the ego lane.
@@ -122,10 +122,7 @@ pub struct ClosedLoopStats {
 pub fn world_for(cfg: &RunConfig) -> Result<World> {
     let track = Track::parse(&cfg.track).map_err(|e| Error::Config(format!("--track {}: {e}", cfg.track)))?;
     let mut sc = SynthConfig::new(Arc::new(track));
-    sc.scenario = cfg
-        .scenario
-        .parse::<Scenario>()
-        .map_err(|e| Error::Config(format!("--scenario: {e}")))?;
+    sc.scenario = cfg.scenario;
     sc.speed_kmh = cfg.speed_kmh;
     sc.seed = cfg.seed;
     let mut wc = sc.world_config();
@@ -214,7 +211,7 @@ pub fn run(
     mut progress: impl FnMut(f64),
 ) -> Result<ClosedLoopStats> {
     check(cfg)?;
-    if cfg.perception == "model" && model.is_none() {
+    if cfg.perception == crate::Perception::Model && model.is_none() {
         return Err(Error::Config(
             "--perception model needs --model MODEL.onnx".into(),
         ));
@@ -231,9 +228,8 @@ pub fn run(
     let mut params = ControlParams::default();
     params.vpc.sign = cfg.vpc_sign;
     params.curve_speed.max_lateral_accel_mps2 = cfg.curve_accel_mps2;
-    let (mut lat, mut lon) = vpd_control::controller::controller_by_name(&cfg.controller, &params)
-        .map_err(|e| Error::Config(e.to_string()))?;
-    let latency = LatencyModel::new(cfg.latency, &cfg.controller);
+    let (mut lat, mut lon) = cfg.controller.pair(&params);
+    let latency = LatencyModel::new(cfg.latency, cfg.controller);
     let model_sha = model.as_ref().and_then(|m| m.model_sha256());
     let mut writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
 
@@ -465,7 +461,7 @@ pub fn run(
 
         if let Some(r) = record.as_mut() {
             let trc = Instant::now();
-            record_tick(r, &world, &lc, &gc, &cfg.controller, t_ns)?;
+            record_tick(r, &world, &lc, &gc, cfg.controller, t_ns)?;
             split.record_s += trc.elapsed().as_secs_f64();
         }
         let tm = Instant::now();
@@ -576,7 +572,7 @@ fn record_tick(
     world: &World,
     lc: &vpd_control::controller::LateralCommand,
     gc: &vpd_control::controller::LongitudinalCommand,
-    controller: &str,
+    controller: vpd_control::Controller,
     t_ns: u64,
 ) -> Result<()> {
     use vpd_msgs::topics;

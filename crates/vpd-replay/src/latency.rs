@@ -17,6 +17,7 @@ use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
+use vpd_control::Controller;
 
 /// Table IX of the paper, milliseconds.
 pub mod paper {
@@ -152,15 +153,14 @@ pub enum SolverFamily {
     Closed,
 }
 
-/// The family and VPC use of a controller name.
-pub fn controller_family(name: &str) -> (SolverFamily, bool) {
-    match name {
-        "vpc-cilqr" => (SolverFamily::Cilqr, true),
-        "cilqr" => (SolverFamily::Cilqr, false),
-        "vpc-sqp" => (SolverFamily::Sqp, true),
-        "sqp" => (SolverFamily::Sqp, false),
-        _ => (SolverFamily::Closed, false),
-    }
+/// The family and VPC use of a controller.
+pub fn controller_family(c: Controller) -> (SolverFamily, bool) {
+    let family = match c {
+        Controller::VpcCilqr | Controller::Cilqr => SolverFamily::Cilqr,
+        Controller::VpcSqp | Controller::Sqp => SolverFamily::Sqp,
+        Controller::Stanley => SolverFamily::Closed,
+    };
+    (family, c.uses_vpc())
 }
 
 /// The compute times of one tick, milliseconds, as measured.
@@ -183,7 +183,7 @@ pub struct LatencyModel {
 }
 
 impl LatencyModel {
-    pub fn new(profile: LatencyProfile, controller: &str) -> Self {
+    pub fn new(profile: LatencyProfile, controller: Controller) -> Self {
         let (family, vpc) = controller_family(controller);
         LatencyModel { profile, family, vpc }
     }
@@ -338,20 +338,20 @@ mod tests {
     #[test]
     fn paper_delays_are_table_ix() {
         let z = StepTimes::default();
-        let (lat, lon) = LatencyModel::new(LatencyProfile::Paper, "vpc-cilqr").delays_ms(&z);
+        let (lat, lon) = LatencyModel::new(LatencyProfile::Paper, Controller::VpcCilqr).delays_ms(&z);
         assert!((lat - (24.52 + 15.56 + 0.58)).abs() < 1e-12);
         assert!((lon - 0.65).abs() < 1e-12);
-        let (lat, lon) = LatencyModel::new(LatencyProfile::Paper, "sqp").delays_ms(&z);
+        let (lat, lon) = LatencyModel::new(LatencyProfile::Paper, Controller::Sqp).delays_ms(&z);
         assert!((lat - (24.52 + 9.70)).abs() < 1e-12);
         assert!((lon - 14.01).abs() < 1e-12);
-        let (lat, _) = LatencyModel::new(LatencyProfile::Paper, "vpc-sqp").delays_ms(&z);
+        let (lat, _) = LatencyModel::new(LatencyProfile::Paper, Controller::VpcSqp).delays_ms(&z);
         assert!((lat - (24.52 + 15.56 + 9.70)).abs() < 1e-12);
     }
 
     #[test]
     fn timings_split_the_same_chain() {
         let z = StepTimes::default();
-        let m = LatencyModel::new(LatencyProfile::Paper, "vpc-cilqr");
+        let m = LatencyModel::new(LatencyProfile::Paper, Controller::VpcCilqr);
         let p = m.delays(&z, LatencyTiming::Physical);
         let c = m.delays(&z, LatencyTiming::Chain);
         assert!((p.estimate_ms - (24.52 + 15.56)).abs() < 1e-12 && (p.steer_ms - 0.58).abs() < 1e-12);
@@ -372,11 +372,11 @@ mod tests {
             longitudinal_ms: 0.25,
         };
         assert_eq!(
-            LatencyModel::new(LatencyProfile::Measured, "vpc-cilqr").delays_ms(&t),
+            LatencyModel::new(LatencyProfile::Measured, Controller::VpcCilqr).delays_ms(&t),
             (3.5, 0.25)
         );
         assert_eq!(
-            LatencyModel::new(LatencyProfile::Measured, "cilqr").delays_ms(&t),
+            LatencyModel::new(LatencyProfile::Measured, Controller::Cilqr).delays_ms(&t),
             (2.5, 0.25)
         );
     }

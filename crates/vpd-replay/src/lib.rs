@@ -36,20 +36,70 @@ pub enum Mode {
     Closed,
 }
 
+/// Where the controllers' lane estimate comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Perception {
+    /// Ground truth plus seeded noise (closed loop; nothing rendered).
+    #[default]
+    Oracle,
+    /// Rendered frames through MTUNet and the lane post-processing (closed loop).
+    Model,
+    /// The log's own /perception/lanes (open loop).
+    Log,
+    /// The log's /ground_truth/state, for a log without perception (open loop).
+    #[serde(rename = "ground_truth")]
+    GroundTruth,
+}
+
+impl Perception {
+    pub fn name(self) -> &'static str {
+        match self {
+            Perception::Oracle => "oracle",
+            Perception::Model => "model",
+            Perception::Log => "log",
+            Perception::GroundTruth => "ground_truth",
+        }
+    }
+}
+
+impl std::fmt::Display for Perception {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Perception {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        [
+            Perception::Oracle,
+            Perception::Model,
+            Perception::Log,
+            Perception::GroundTruth,
+        ]
+        .into_iter()
+        .find(|p| p.name() == s)
+        .ok_or_else(|| {
+            Error::Config(format!(
+                "perception {s:?}: expected oracle, model, log or ground_truth"
+            ))
+        })
+    }
+}
+
 /// Everything that defines a run; stored as JSON in the metrics file's metadata.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct RunConfig {
     pub mode: Mode,
-    pub controller: String,
+    pub controller: vpd_control::Controller,
     /// Track spec (`track-a`, `track-b`, `torcs:PATH`, `random:SEED`); open loop: from the log.
     pub track: String,
     /// Cruise speed, km/h.
     pub speed_kmh: f64,
-    /// `free` or `car-following`.
-    pub scenario: String,
-    /// `oracle`, `model` or (open loop) `log`.
-    pub perception: String,
+    pub scenario: vpd_sim::synth::Scenario,
+    pub perception: Perception,
     pub latency: LatencyProfile,
     /// Where the latency's delays sit: on the estimate and the command (physical), all on the
     /// command (chain) or nowhere (sync: the world waits).
@@ -102,11 +152,11 @@ impl Default for RunConfig {
     fn default() -> Self {
         RunConfig {
             mode: Mode::Closed,
-            controller: "vpc-cilqr".into(),
+            controller: vpd_control::Controller::VpcCilqr,
             track: "track-a".into(),
             speed_kmh: 76.0,
-            scenario: "free".into(),
-            perception: "oracle".into(),
+            scenario: vpd_sim::synth::Scenario::Free,
+            perception: Perception::Oracle,
             latency: LatencyProfile::Paper,
             // TORCS steps the world and calls its drivers in turn: the world waits for them (see
             // crates/vpd-replay/results/latency-study.md for what the other timings do).

@@ -82,10 +82,13 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
     } else {
         Vec::new()
     };
-    let (source, frame_times): (&str, Vec<u64>) = if !lanes.is_empty() {
-        ("log", lanes.iter().map(|(t, _)| *t).collect())
+    let (source, frame_times): (crate::Perception, Vec<u64>) = if !lanes.is_empty() {
+        (crate::Perception::Log, lanes.iter().map(|(t, _)| *t).collect())
     } else if !gts.is_empty() {
-        ("ground_truth", gts.iter().map(|(t, _)| *t).collect())
+        (
+            crate::Perception::GroundTruth,
+            gts.iter().map(|(t, _)| *t).collect(),
+        )
     } else {
         return Err(Error::invalid(
             log,
@@ -97,23 +100,22 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
         ));
     };
     let mut cfg = cfg.clone();
-    cfg.perception = source.to_string();
+    cfg.perception = source;
     if let Some((_, g)) = gts.first() {
         if !g.track.is_empty() {
             cfg.track = g.track.clone();
         }
     }
     let params = ControlParams::default();
-    let (mut lat, mut lon) = vpd_control::controller::controller_by_name(&cfg.controller, &params)
-        .map_err(|e| Error::Config(e.to_string()))?;
+    let (mut lat, mut lon) = cfg.controller.pair(&params);
     let metas = reader.metadata()?;
     let model_sha = metas.iter().find_map(|m| m.metadata.get("model_sha256").cloned());
     // vpd synth records its scenario (`Free`, `CarFollowing`); the report needs it.
     if let Some(sc) = metas.iter().find_map(|m| m.metadata.get("scenario")) {
         cfg.scenario = if sc.to_ascii_lowercase().replace(['-', '_'], "") == "carfollowing" {
-            "car-following".into()
+            vpd_sim::synth::Scenario::CarFollowing
         } else {
-            "free".into()
+            vpd_sim::synth::Scenario::Free
         };
     }
     let mut writer = MetricsWriter::create(out, &run_metadata(&cfg, model_sha.as_deref()))?;
@@ -131,7 +133,7 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             .filter(|&i| gts[i].0.abs_diff(t) <= 50_000_000)
             .map(|i| &gts[i].1);
         let (est, valid, p_ms) = match source {
-            "log" => {
+            crate::Perception::Log => {
                 let l = &lanes[k].1;
                 (
                     (l.heading_rad, l.offset_m, l.curvature_0, l.curvature_10),
@@ -266,7 +268,7 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
     writer.finish(&outcome_metadata(&outcome))?;
     Ok(OpenLoopStats {
         outcome,
-        perception_source: source.into(),
+        perception_source: source.to_string(),
         recorded_commands: cmds.len(),
         steer_diff_mae: (diff_n > 0).then(|| diff_sum / diff_n as f64),
         wall_s: wall0.elapsed().as_secs_f64(),

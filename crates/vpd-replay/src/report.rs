@@ -250,7 +250,10 @@ pub fn timing_rows(runs: &[Run]) -> Vec<TimingRow> {
                 .map(|r| r.lon_solve_time_us / 1e3)
                 .collect();
             let frames = || all().filter(|r| r.new_frame);
-            let (family, vpc) = crate::latency::controller_family(&name);
+            let (family, vpc) = name
+                .parse()
+                .map(crate::latency::controller_family)
+                .unwrap_or((crate::latency::SolverFamily::Closed, false));
             use crate::latency::SolverFamily;
             let (pl, plo) = match family {
                 SolverFamily::Cilqr => (
@@ -473,7 +476,7 @@ mod tests {
             },
             config: Some(RunConfig {
                 mode: Mode::Closed,
-                controller: controller.into(),
+                controller: controller.parse().unwrap(),
                 track: "track-a".into(),
                 speed_kmh: 76.0,
                 ..Default::default()

@@ -23,7 +23,7 @@ impl Run {
         self.partition
             .get("controller")
             .cloned()
-            .or_else(|| self.config.as_ref().map(|c| c.controller.clone()))
+            .or_else(|| self.config.as_ref().map(|c| c.controller.to_string()))
             .unwrap_or_else(|| "?".into())
     }
     pub fn track(&self) -> String {
@@ -39,7 +39,7 @@ impl Run {
     pub fn scenario(&self) -> String {
         self.config
             .as_ref()
-            .map(|c| c.scenario.clone())
+            .map(|c| c.scenario.to_string())
             .unwrap_or_else(|| "free".into())
     }
     /// The latency profile, and in closed loop where its delays sit (`paper sync`: Table IX's
@@ -56,7 +56,7 @@ impl Run {
     pub fn perception(&self) -> String {
         self.config
             .as_ref()
-            .map(|c| c.perception.clone())
+            .map(|c| c.perception.to_string())
             .unwrap_or_else(|| "?".into())
     }
     /// A short label for file names and legends.

@@ -19,11 +19,11 @@ use std::sync::Mutex;
 /// The axes of a sweep; the other settings come from `base`.
 #[derive(Debug, Clone)]
 pub struct Grid {
-    pub controllers: Vec<String>,
+    pub controllers: Vec<vpd_control::Controller>,
     pub tracks: Vec<String>,
     pub speeds_kmh: Vec<f64>,
     pub latencies: Vec<LatencyProfile>,
-    pub perceptions: Vec<String>,
+    pub perceptions: Vec<crate::Perception>,
     pub base: RunConfig,
 }
 
@@ -37,11 +37,11 @@ pub struct Cell {
 
 /// The partition folder of a configuration below `root`.
 pub fn cell_dir(root: &Path, c: &RunConfig) -> PathBuf {
-    root.join(format!("controller={}", sanitize(&c.controller)))
+    root.join(format!("controller={}", c.controller))
         .join(format!("track={}", sanitize(&c.track)))
         .join(format!("speed={}", fmt_num(c.speed_kmh)))
         .join(format!("latency={}", c.latency.label()))
-        .join(format!("perception={}", sanitize(&c.perception)))
+        .join(format!("perception={}", c.perception))
 }
 
 impl Grid {
@@ -65,11 +65,11 @@ impl Grid {
                     for &lat in &self.latencies {
                         for per in &self.perceptions {
                             let config = RunConfig {
-                                controller: ctl.clone(),
+                                controller: *ctl,
                                 track: track.clone(),
                                 speed_kmh: speed,
                                 latency: lat,
-                                perception: per.clone(),
+                                perception: *per,
                                 ..self.base.clone()
                             };
                             let path = cell_dir(root, &config).join("part-0.parquet");
@@ -237,11 +237,11 @@ mod tests {
 
     fn grid() -> Grid {
         Grid {
-            controllers: vec!["vpc-cilqr".into(), "sqp".into()],
+            controllers: vec![vpd_control::Controller::VpcCilqr, vpd_control::Controller::Sqp],
             tracks: vec!["track-a".into(), "torcs:/x/y/g-track-3.xml".into()],
             speeds_kmh: vec![76.0, 80.5],
             latencies: vec![LatencyProfile::Paper, LatencyProfile::Fixed { ms: 20.0 }],
-            perceptions: vec!["oracle".into()],
+            perceptions: vec![crate::Perception::Oracle],
             base: RunConfig::default(),
         }
     }
@@ -279,7 +279,7 @@ mod tests {
         let calls = AtomicUsize::new(0);
         let run = |c: &Cell| {
             calls.fetch_add(1, Ordering::Relaxed);
-            if c.config.controller == "sqp" && c.config.speed_kmh > 80.0 {
+            if c.config.controller == vpd_control::Controller::Sqp && c.config.speed_kmh > 80.0 {
                 return Err(Error::Config("boom".into()));
             }
             finished(&c.path, &c.config);

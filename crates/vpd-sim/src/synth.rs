@@ -18,12 +18,30 @@ use vpd_msgs::foxglove::{CompressedImage, RawImage};
 use vpd_msgs::topics;
 use vpd_msgs::vpd::{Box2D, BoxSource, Boxes2D, EgoState, GroundTruth};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Scenario {
     /// Lane keeping on an empty road.
+    #[default]
     Free,
     /// The paper's Fig. 14: a slower lead car (63-64 km/h) ahead of the ego car (76 km/h).
     CarFollowing,
+}
+
+impl Scenario {
+    /// The name on the command line and in the metadata.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scenario::Free => "free",
+            Scenario::CarFollowing => "car-following",
+        }
+    }
+}
+
+impl std::fmt::Display for Scenario {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
 }
 
 impl std::str::FromStr for Scenario {
