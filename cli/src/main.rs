@@ -42,6 +42,8 @@ enum Command {
     Infer(cmd::infer::Args),
     /// Training datasets: `vpd dataset export LOG... --out DIR`.
     Dataset(cmd::dataset::Args),
+    /// Decode topics of MCAP logs into Parquet tables (Hive-partitioned by log).
+    Export(cmd::export::Args),
     /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
     Synth(cmd::synth::Args),
     /// Inspect tracks of the synthetic world.
@@ -77,6 +79,7 @@ fn main() -> ExitCode {
         Command::Control(a) => cmd::control::run(a),
         Command::Infer(a) => cmd::infer::run(a),
         Command::Dataset(a) => cmd::dataset::run(a),
+        Command::Export(a) => cmd::export::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::Track(a) => cmd::track::run(a),
         Command::Bench(a) => cmd::bench::run(a),

@@ -2,6 +2,7 @@
 pub mod bench;
 pub mod control;
 pub mod dataset;
+pub mod export;
 pub mod infer;
 pub mod info;
 pub mod ingest;

@@ -1,0 +1,616 @@
+//! Logs to Parquet: one file per topic, Hive-partitioned by log when there are several.
+use crate::table::{LeftOut, TableOptions, TopicTable};
+use crate::{Error, Result};
+use mcap::Channel;
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, ZstdLevel};
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use prost_reflect::{DescriptorPool, MessageDescriptor};
+use rayon::prelude::*;
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use vpd_log::{LogReader, ReadFilter};
+
+/// What to export.
+#[derive(Debug, Clone, Default)]
+pub struct ExportOptions {
+    /// Topics to export; empty: every topic with a protobuf schema.
+    pub topics: Vec<String>,
+    /// Log-time range `[start, end)`, ns.
+    pub start: Option<u64>,
+    pub end: Option<u64>,
+    pub table: TableOptions,
+}
+
+/// Rows per row group, at most.
+pub const ROW_GROUP_ROWS: usize = 16 * 1024;
+/// Encoded message bytes buffered per topic before a row group is written (images with
+/// `--with-bytes` would otherwise hold a whole log in memory).
+pub const ROW_GROUP_BYTES: usize = 64 << 20;
+
+/// What an export wrote.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ExportSummary {
+    pub out: PathBuf,
+    /// `file` (one log: `OUT/<topic>.parquet`) or `hive` (`OUT/topic=<topic>/log=<log>/part.parquet`).
+    pub layout: Layout,
+    pub logs: Vec<LogSummary>,
+    pub topics: Vec<TopicSummary>,
+    /// Topics of the logs that were not exported, and why.
+    pub skipped: Vec<Skipped>,
+    /// Messages decoded and their encoded bytes, over all logs.
+    pub messages: u64,
+    pub message_bytes: u64,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Layout {
+    File,
+    Hive,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct LogSummary {
+    pub path: PathBuf,
+    /// The `log` column's value (and the Hive partition's).
+    pub name: String,
+    pub messages: u64,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TopicSummary {
+    pub topic: String,
+    pub schema: String,
+    /// The file, or the Hive folder, relative to the output folder.
+    pub path: PathBuf,
+    pub rows: u64,
+    /// Logs holding the topic.
+    pub logs: usize,
+    pub columns: Vec<String>,
+    pub left_out: Vec<LeftOut>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Skipped {
+    pub log: PathBuf,
+    pub topic: String,
+    pub reason: String,
+}
+
+/// Messages of `opts.topics` (all topics when empty) in `logs`, from their statistics, for a
+/// progress bar (the time range is not counted).
+pub fn count_messages(logs: &[PathBuf], opts: &ExportOptions) -> Result<u64> {
+    let mut n = 0;
+    for p in logs {
+        let r = LogReader::open(p)?;
+        let topics: Vec<String> = if opts.topics.is_empty() {
+            r.topics()?.into_iter().map(|(t, _)| t).collect()
+        } else {
+            opts.topics.clone()
+        };
+        for t in topics {
+            n += r.count(&t)?;
+        }
+    }
+    Ok(n)
+}
+
+/// A file or folder name for `s`: kept as is where it is plain (`[A-Za-z0-9_.-]`), '/' as '.',
+/// anything else percent-encoded, which Polars, pyarrow and DuckDB decode in Hive values.
+fn path_part(s: &str, slash: bool) -> String {
+    let mut out = String::with_capacity(s.len());
+    let body = if slash { s.trim_start_matches('/') } else { s };
+    for b in body.bytes() {
+        match b {
+            b'a'..=b'z' | b'A'..=b'Z' | b'0'..=b'9' | b'_' | b'-' => out.push(b as char),
+            b'.' if !out.is_empty() => out.push('.'),
+            b'/' if slash => out.push('.'),
+            _ => out.push_str(&format!("%{b:02X}")),
+        }
+    }
+    if out.is_empty() {
+        out.push('_');
+    }
+    out
+}
+
+/// The file-system name of a topic (`/camera/front` -> `camera.front`).
+pub fn topic_dir_name(topic: &str) -> String {
+    path_part(topic, true)
+}
+
+/// One topic of one log, ready to decode.
+struct Job {
+    topic: String,
+    schema: String,
+    descriptor: MessageDescriptor,
+    channels: Vec<u16>,
+}
+
+/// The channels of a log: from the summary, else from a scan of the messages.
+fn channels(r: &LogReader) -> Result<Vec<Arc<Channel<'static>>>> {
+    if let Some(s) = r.summary() {
+        if !s.channels.is_empty() {
+            return Ok(s.channels.values().cloned().collect());
+        }
+    }
+    let mut seen: BTreeMap<u16, Arc<Channel<'static>>> = BTreeMap::new();
+    r.for_each(&ReadFilter::default(), |m| {
+        seen.entry(m.channel.id).or_insert_with(|| m.channel.clone());
+        Ok(())
+    })?;
+    Ok(seen.into_values().collect())
+}
+
+/// The message descriptor of a protobuf channel, from the FileDescriptorSet in its schema.
+fn descriptor(ch: &Channel<'_>) -> std::result::Result<MessageDescriptor, String> {
+    let Some(schema) = &ch.schema else {
+        return Err("no schema".into());
+    };
+    if schema.encoding != "protobuf" || ch.message_encoding != "protobuf" {
+        return Err(format!(
+            "schema encoding {:?}, message encoding {:?}: expected protobuf",
+            schema.encoding, ch.message_encoding
+        ));
+    }
+    let pool = DescriptorPool::decode(schema.data.as_ref()).map_err(|e| {
+        format!(
+            "schema {} (id {}): expected a FileDescriptorSet ({} bytes): {e}",
+            schema.name,
+            schema.id,
+            schema.data.len()
+        )
+    })?;
+    pool.get_message_by_name(&schema.name).ok_or_else(|| {
+        format!(
+            "schema {} (id {}): its FileDescriptorSet does not define the message {}",
+            schema.name, schema.id, schema.name
+        )
+    })
+}
+
+/// What to export from one log: the jobs, and the topics skipped.
+fn plan_log(path: &Path, r: &LogReader, opts: &ExportOptions) -> Result<(Vec<Job>, Vec<Skipped>)> {
+    let mut by_topic: BTreeMap<String, Vec<Arc<Channel<'static>>>> = BTreeMap::new();
+    for ch in channels(r)? {
+        by_topic.entry(ch.topic.clone()).or_default().push(ch);
+    }
+    let mut jobs = Vec::new();
+    let mut skipped = Vec::new();
+    for (topic, chans) in by_topic {
+        if !opts.topics.is_empty() && !opts.topics.contains(&topic) {
+            continue;
+        }
+        let first = &chans[0];
+        let d = match descriptor(first) {
+            Ok(d) => d,
+            Err(why) if opts.topics.is_empty() => {
+                skipped.push(Skipped {
+                    log: path.to_path_buf(),
+                    topic,
+                    reason: why,
+                });
+                continue;
+            }
+            Err(why) => {
+                return Err(Error::Topic {
+                    path: path.to_path_buf(),
+                    topic,
+                    message: why,
+                })
+            }
+        };
+        // Several channels of one topic share a table when they carry the same schema.
+        if let Some(other) = chans.iter().find(|c| !same_schema(c, first)) {
+            return Err(Error::Topic {
+                path: path.to_path_buf(),
+                topic,
+                message: format!(
+                    "channels {} and {} carry different schemas: expected one schema per topic",
+                    first.id, other.id
+                ),
+            });
+        }
+        jobs.push(Job {
+            topic,
+            schema: d.full_name().to_string(),
+            descriptor: d,
+            channels: chans.iter().map(|c| c.id).collect(),
+        });
+    }
+    Ok((jobs, skipped))
+}
+
+fn same_schema(a: &Channel<'_>, b: &Channel<'_>) -> bool {
+    match (&a.schema, &b.schema) {
+        (Some(x), Some(y)) => x.name == y.name && x.data == y.data,
+        (None, None) => true,
+        _ => false,
+    }
+}
+
+fn writer_props(log: &Path, topic: &str, schema: &str) -> WriterProperties {
+    WriterProperties::builder()
+        .set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(1).expect("valid zstd level"),
+        ))
+        .set_max_row_group_size(ROW_GROUP_ROWS)
+        .set_statistics_enabled(EnabledStatistics::Chunk)
+        .set_created_by(format!("vpd {}", env!("CARGO_PKG_VERSION")))
+        .set_key_value_metadata(Some(vec![
+            KeyValue::new("vpd.source_log".into(), log.display().to_string()),
+            KeyValue::new("vpd.topic".into(), topic.to_string()),
+            KeyValue::new("vpd.schema".into(), schema.to_string()),
+        ]))
+        .build()
+}
+
+/// One topic of one log being written.
+struct Sink {
+    table: TopicTable,
+    writer: ArrowWriter<File>,
+    path: PathBuf,
+    rows: u64,
+}
+
+impl Sink {
+    fn flush(&mut self) -> Result<()> {
+        if self.table.rows() == 0 {
+            return Ok(());
+        }
+        let batch = self.table.finish();
+        self.writer
+            .write(&batch)
+            .map_err(|e| Error::parquet(&self.path, e))
+    }
+}
+
+struct LogResult {
+    name: String,
+    messages: u64,
+    bytes: u64,
+    /// Per topic: schema, rows, columns, left out.
+    topics: Vec<(String, String, u64, Vec<String>, Vec<LeftOut>)>,
+}
+
+/// Decodes the jobs of one log in one pass over its messages, writing each topic's file under
+/// `root` (the temporary output folder).
+#[allow(clippy::too_many_arguments)]
+fn export_log(
+    path: &Path,
+    reader: &LogReader,
+    name: &str,
+    jobs: Vec<Job>,
+    root: &Path,
+    layout: Layout,
+    opts: &ExportOptions,
+    done: &AtomicU64,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<LogResult> {
+    let mut sinks = Vec::with_capacity(jobs.len());
+    let mut by_channel: HashMap<u16, usize> = HashMap::new();
+    for job in jobs {
+        let table = TopicTable::new(job.descriptor, name, opts.table);
+        let file = match layout {
+            Layout::File => root.join(format!("{}.parquet", topic_dir_name(&job.topic))),
+            Layout::Hive => {
+                let dir = root
+                    .join(format!("topic={}", topic_dir_name(&job.topic)))
+                    .join(format!("log={}", path_part(name, false)));
+                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+                dir.join("part.parquet")
+            }
+        };
+        let f = File::create(&file).map_err(|e| Error::io(&file, e))?;
+        let writer = ArrowWriter::try_new(
+            f,
+            table.schema(),
+            Some(writer_props(path, &job.topic, &job.schema)),
+        )
+        .map_err(|e| Error::parquet(&file, e))?;
+        for c in &job.channels {
+            by_channel.insert(*c, sinks.len());
+        }
+        sinks.push((
+            job.topic,
+            job.schema,
+            Sink {
+                table,
+                writer,
+                path: file,
+                rows: 0,
+            },
+        ));
+    }
+    let topics: Vec<String> = sinks.iter().map(|(t, ..)| t.clone()).collect();
+    let filter = ReadFilter::topics(topics).between(opts.start, opts.end);
+    let (mut messages, mut bytes) = (0u64, 0u64);
+    let mut failure: Option<Error> = None;
+    let read = reader.for_each(&filter, |m| {
+        let Some(&i) = by_channel.get(&m.channel.id) else {
+            return Ok(());
+        };
+        let (topic, _, sink) = &mut sinks[i];
+        if let Err(e) = sink.table.push(m.log_time, m.data) {
+            failure = Some(Error::Message {
+                path: path.to_path_buf(),
+                topic: topic.clone(),
+                index: sink.rows,
+                log_time: m.log_time,
+                message: e.0,
+            });
+            return Err(vpd_log::Error::Invalid {
+                path: path.to_path_buf(),
+                message: "stopped".into(),
+            });
+        }
+        sink.rows += 1;
+        messages += 1;
+        bytes += m.data.len() as u64;
+        if sink.table.rows() >= ROW_GROUP_ROWS || sink.table.bytes() >= ROW_GROUP_BYTES {
+            if let Err(e) = sink.flush() {
+                failure = Some(e);
+                return Err(vpd_log::Error::Invalid {
+                    path: path.to_path_buf(),
+                    message: "stopped".into(),
+                });
+            }
+        }
+        if messages.is_multiple_of(1024) {
+            progress(done.fetch_add(1024, Ordering::Relaxed) + 1024);
+        }
+        Ok(())
+    });
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    read?;
+    progress(done.fetch_add(messages % 1024, Ordering::Relaxed) + messages % 1024);
+    let mut out = Vec::with_capacity(sinks.len());
+    for (topic, schema, mut sink) in sinks {
+        sink.flush()?;
+        let columns = sink
+            .table
+            .schema()
+            .fields()
+            .iter()
+            .map(|f| f.name().clone())
+            .collect();
+        let left_out = sink.table.left_out().to_vec();
+        let f = sink
+            .writer
+            .into_inner()
+            .map_err(|e| Error::parquet(&sink.path, e))?;
+        f.sync_all().map_err(|e| Error::io(&sink.path, e))?;
+        out.push((topic, schema, sink.rows, columns, left_out));
+    }
+    Ok(LogResult {
+        name: name.to_string(),
+        messages,
+        bytes,
+        topics: out,
+    })
+}
+
+/// The `log` column's value of each log: its file stem. Two logs of one name are refused.
+fn log_names(logs: &[PathBuf]) -> Result<Vec<String>> {
+    let mut names: Vec<String> = Vec::with_capacity(logs.len());
+    for (i, p) in logs.iter().enumerate() {
+        let name = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .filter(|s| !s.is_empty())
+            .ok_or_else(|| Error::Usage(format!("{}: expected a log file name", p.display())))?;
+        if let Some(j) = names.iter().position(|n| *n == name) {
+            return Err(Error::Usage(format!(
+                "{} and {} are both named {name:?}: the `log` column and its Hive partition need one name per log; rename or link one",
+                logs[j].display(),
+                logs[i].display()
+            )));
+        }
+        names.push(name);
+    }
+    Ok(names)
+}
+
+/// Exports `logs` into the folder `out`, which is built beside itself under a temporary name and
+/// renamed into place when complete (an existing `out` is replaced: the caller checks `--force`).
+/// One log: `out/<topic>.parquet`; several: `out/topic=<topic>/log=<log>/part.parquet`. Logs are
+/// decoded in parallel, each in one pass over its messages. `progress` gets the number of messages
+/// done so far.
+pub fn export(
+    logs: &[PathBuf],
+    out: &Path,
+    opts: &ExportOptions,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<ExportSummary> {
+    let started = std::time::Instant::now();
+    if logs.is_empty() {
+        return Err(Error::Usage("no log to export".into()));
+    }
+    let names = log_names(logs)?;
+    let layout = if logs.len() == 1 {
+        Layout::File
+    } else {
+        Layout::Hive
+    };
+    let readers: Vec<LogReader> = logs.iter().map(LogReader::open).collect::<vpd_log::Result<_>>()?;
+    let mut plans = Vec::with_capacity(logs.len());
+    let mut skipped = Vec::new();
+    for (p, r) in logs.iter().zip(&readers) {
+        let (jobs, s) = plan_log(p, r, opts)?;
+        skipped.extend(s);
+        plans.push(jobs);
+    }
+    // Every asked-for topic must be somewhere; each topic must map to its own file name.
+    let found: BTreeMap<&str, &str> = plans
+        .iter()
+        .flatten()
+        .map(|j| (j.topic.as_str(), j.schema.as_str()))
+        .collect();
+    if let Some(t) = opts.topics.iter().find(|t| !found.contains_key(t.as_str())) {
+        let mut all: Vec<String> = Vec::new();
+        for r in &readers {
+            all.extend(r.topics()?.into_iter().map(|(t, _)| t));
+        }
+        all.sort();
+        all.dedup();
+        return Err(Error::Usage(format!(
+            "topic {t} is in none of the logs ({}); their topics: {}",
+            logs.iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            all.join(", ")
+        )));
+    }
+    if found.is_empty() {
+        return Err(Error::Usage(format!(
+            "no topic with a protobuf schema in {}{}",
+            logs.iter()
+                .map(|p| p.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", "),
+            skipped
+                .first()
+                .map(|s| format!(" ({}: {})", s.topic, s.reason))
+                .unwrap_or_default()
+        )));
+    }
+    let mut dirs: BTreeMap<String, &str> = BTreeMap::new();
+    for t in found.keys() {
+        if let Some(other) = dirs.insert(topic_dir_name(t), t) {
+            return Err(Error::Usage(format!(
+                "topics {other} and {t} have the same file name {}: export them separately",
+                topic_dir_name(t)
+            )));
+        }
+    }
+
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::Usage(format!(
+            "the folder of the output {} does not exist",
+            out.display()
+        )));
+    }
+    let base = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .ok_or_else(|| Error::Usage(format!("{}: expected a folder name", out.display())))?;
+    // Removed when dropped: an error anywhere leaves no partial output behind.
+    let tmp = tempfile::Builder::new()
+        .prefix(&format!(".{base}."))
+        .suffix(".tmp")
+        .tempdir_in(&parent)
+        .map_err(|e| Error::io(&parent, e))?;
+
+    let done = AtomicU64::new(0);
+    let results: Vec<LogResult> = plans
+        .into_par_iter()
+        .enumerate()
+        .map(|(i, jobs)| {
+            export_log(
+                &logs[i],
+                &readers[i],
+                &names[i],
+                jobs,
+                tmp.path(),
+                layout,
+                opts,
+                &done,
+                progress,
+            )
+        })
+        .collect::<Result<_>>()?;
+
+    let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
+    for r in &results {
+        for (topic, schema, rows, columns, left_out) in &r.topics {
+            let path = match layout {
+                Layout::File => PathBuf::from(format!("{}.parquet", topic_dir_name(topic))),
+                Layout::Hive => PathBuf::from(format!("topic={}", topic_dir_name(topic))),
+            };
+            let e = topics.entry(topic.clone()).or_insert_with(|| TopicSummary {
+                topic: topic.clone(),
+                schema: schema.clone(),
+                path,
+                rows: 0,
+                logs: 0,
+                columns: columns.clone(),
+                left_out: left_out.clone(),
+            });
+            e.rows += rows;
+            e.logs += 1;
+        }
+    }
+
+    replace_folder(tmp, out)?;
+    Ok(ExportSummary {
+        out: out.to_path_buf(),
+        layout,
+        logs: logs
+            .iter()
+            .zip(&results)
+            .map(|(p, r)| LogSummary {
+                path: p.clone(),
+                name: r.name.clone(),
+                messages: r.messages,
+            })
+            .collect(),
+        topics: topics.into_values().collect(),
+        skipped,
+        messages: results.iter().map(|r| r.messages).sum(),
+        message_bytes: results.iter().map(|r| r.bytes).sum(),
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Renames the finished temporary folder onto `out`, moving an existing `out` aside first and
+/// removing it after.
+fn replace_folder(tmp: tempfile::TempDir, out: &Path) -> Result<()> {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        // tempdir creates 0700; an output folder is as readable as any the user makes.
+        std::fs::set_permissions(tmp.path(), std::fs::Permissions::from_mode(0o755))
+            .map_err(|e| Error::io(tmp.path(), e))?;
+    }
+    if std::fs::symlink_metadata(out).is_ok() {
+        let old = out.with_file_name(format!(
+            ".{}.old-{}",
+            out.file_name().map(|n| n.to_string_lossy()).unwrap_or_default(),
+            std::process::id()
+        ));
+        std::fs::rename(out, &old).map_err(|e| Error::io(out, e))?;
+        let kept = tmp.keep();
+        if let Err(e) = std::fs::rename(&kept, out) {
+            // Put the old output back and drop the new one.
+            let _ = std::fs::rename(&old, out);
+            let _ = std::fs::remove_dir_all(&kept);
+            return Err(Error::io(out, e));
+        }
+        let removed = if old.is_dir() {
+            std::fs::remove_dir_all(&old)
+        } else {
+            std::fs::remove_file(&old)
+        };
+        removed.map_err(|e| Error::io(&old, e))?;
+    } else {
+        let kept = tmp.keep();
+        if let Err(e) = std::fs::rename(&kept, out) {
+            let _ = std::fs::remove_dir_all(&kept);
+            return Err(Error::io(out, e));
+        }
+    }
+    Ok(())
+}
