@@ -210,7 +210,7 @@ fn plan(
     left_out: &mut Vec<LeftOut>,
 ) -> Vec<Node> {
     let mut nodes = Vec::new();
-    for field in m.fields() {
+    for field in declared(m) {
         let name = format!("{prefix}{}", field.name());
         if let (Kind::Message(sub), false, false) = (field.kind(), field.is_list(), field.is_map()) {
             if !is_scalar_message(&sub) {
@@ -244,6 +244,21 @@ fn plan(
         }
     }
     nodes
+}
+
+/// The fields of `m` in the order the .proto declares them (columns read as the schema does).
+fn declared(m: &MessageDescriptor) -> Vec<FieldDescriptor> {
+    let by_order: Vec<FieldDescriptor> = m
+        .descriptor_proto()
+        .field
+        .iter()
+        .filter_map(|f| u32::try_from(f.number()).ok().and_then(|n| m.get_field(n)))
+        .collect();
+    if by_order.len() == m.fields().len() {
+        by_order
+    } else {
+        m.fields().collect()
+    }
 }
 
 /// The value of `field` in `m`: None when the field has presence and is unset.
@@ -366,7 +381,7 @@ fn value_column(
             let mut fields = Vec::new();
             let mut arrow = Vec::new();
             let mut children = Vec::new();
-            for f in m.fields() {
+            for f in declared(m) {
                 let sub = format!("{name}.{}", f.name());
                 if let Some((c, t)) = field_column(&f, &sub, stack, opts, left_out) {
                     arrow.push(Field::new(f.name(), t, true));
