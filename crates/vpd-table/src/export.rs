@@ -275,8 +275,16 @@ struct LogResult {
     name: String,
     messages: u64,
     bytes: u64,
-    /// Per topic: schema, rows, columns, left out.
-    topics: Vec<(String, String, u64, Vec<String>, Vec<LeftOut>)>,
+    topics: Vec<TopicResult>,
+}
+
+/// One topic of one log, written.
+struct TopicResult {
+    topic: String,
+    schema: String,
+    rows: u64,
+    columns: Vec<String>,
+    left_out: Vec<LeftOut>,
 }
 
 /// Decodes the jobs of one log in one pass over its messages, writing each topic's file under
@@ -388,7 +396,13 @@ fn export_log(
             .into_inner()
             .map_err(|e| Error::parquet(&sink.path, e))?;
         f.sync_all().map_err(|e| Error::io(&sink.path, e))?;
-        out.push((topic, schema, sink.rows, columns, left_out));
+        out.push(TopicResult {
+            topic,
+            schema,
+            rows: sink.rows,
+            columns,
+            left_out,
+        });
     }
     Ok(LogResult {
         name: name.to_string(),
@@ -535,7 +549,14 @@ pub fn export(
 
     let mut topics: BTreeMap<String, TopicSummary> = BTreeMap::new();
     for r in &results {
-        for (topic, schema, rows, columns, left_out) in &r.topics {
+        for TopicResult {
+            topic,
+            schema,
+            rows,
+            columns,
+            left_out,
+        } in &r.topics
+        {
             let path = match layout {
                 Layout::File => PathBuf::from(format!("{}.parquet", topic_dir_name(topic))),
                 Layout::Hive => PathBuf::from(format!("topic={}", topic_dir_name(topic))),

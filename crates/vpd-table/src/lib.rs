@@ -63,3 +63,6 @@ impl Error {
         }
     }
 }
+
+#[cfg(test)]
+mod tests;
