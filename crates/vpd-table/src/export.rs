@@ -1,6 +1,7 @@
 //! Logs to Parquet: one file per topic, Hive-partitioned by log when there are several.
 use crate::table::{LeftOut, TableOptions, TopicTable};
 use crate::{Error, Result};
+use arrow_array::RecordBatch;
 use mcap::Channel;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
@@ -253,21 +254,27 @@ fn writer_props(log: &Path, topic: &str, schema: &str) -> WriterProperties {
 
 /// One topic of one log being written.
 struct Sink {
-    table: TopicTable,
+    topic: String,
+    schema: String,
+    descriptor: MessageDescriptor,
     writer: ArrowWriter<File>,
     path: PathBuf,
     rows: u64,
+    columns: Vec<String>,
+    left_out: Vec<LeftOut>,
 }
 
 impl Sink {
-    fn flush(&mut self) -> Result<()> {
-        if self.table.rows() == 0 {
-            return Ok(());
-        }
-        let batch = self.table.finish();
+    fn write(&mut self, batch: &RecordBatch) -> Result<()> {
+        self.rows += batch.num_rows() as u64;
         self.writer
-            .write(&batch)
-            .map_err(|e| Error::parquet(&self.path, e))
+            .write(batch)
+            .map_err(|e| Error::parquet(&self.path, e))?;
+        // The writer closes a row group at ROW_GROUP_ROWS; large rows (images) close it earlier.
+        if self.writer.in_progress_size() >= ROW_GROUP_BYTES {
+            self.writer.flush().map_err(|e| Error::parquet(&self.path, e))?;
+        }
+        Ok(())
     }
 }
 
@@ -287,8 +294,121 @@ struct TopicResult {
     left_out: Vec<LeftOut>,
 }
 
-/// Decodes the jobs of one log in one pass over its messages, writing each topic's file under
-/// `root` (the temporary output folder).
+/// Log-time windows `[start, end)` that together cover the requested range, a few chunks each,
+/// decoded in parallel. One window when the file has no usable chunk index.
+fn windows(reader: &LogReader, opts: &ExportOptions) -> Vec<(Option<u64>, Option<u64>)> {
+    let Some(summary) = reader.summary().filter(|_| reader.is_indexed()) else {
+        return vec![(opts.start, opts.end)];
+    };
+    let mut starts: Vec<u64> = summary
+        .chunk_indexes
+        .iter()
+        .map(|c| c.message_start_time)
+        .collect();
+    starts.sort_unstable();
+    starts.dedup();
+    let threads = rayon::current_num_threads().max(1);
+    // About 8 windows per thread: enough to balance, few enough that each covers several chunks.
+    let per = starts.len().div_ceil(threads * 8).max(1);
+    let mut bounds: Vec<u64> = starts
+        .iter()
+        .step_by(per)
+        .skip(1)
+        .copied()
+        .filter(|&b| opts.start.is_none_or(|s| b > s) && opts.end.is_none_or(|e| b < e))
+        .collect();
+    bounds.dedup();
+    let mut out = Vec::with_capacity(bounds.len() + 1);
+    let mut from = opts.start;
+    for b in bounds {
+        out.push((from, Some(b)));
+        from = Some(b);
+    }
+    out.push((from, opts.end));
+    out
+}
+
+/// What one window decoded: per sink, its batches; the messages and their bytes.
+struct Window {
+    batches: Vec<Vec<RecordBatch>>,
+    messages: u64,
+    bytes: u64,
+}
+
+/// Decodes the messages of one time window into batches per sink. A message's index in an error
+/// counts from the window's start (the caller adds the rows before it).
+#[allow(clippy::too_many_arguments)]
+fn decode_window(
+    path: &Path,
+    reader: &LogReader,
+    name: &str,
+    sinks: &[(String, MessageDescriptor)],
+    by_channel: &HashMap<u16, usize>,
+    (start, end): (Option<u64>, Option<u64>),
+    opts: &ExportOptions,
+    done: &AtomicU64,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Window> {
+    let mut tables: Vec<TopicTable> = sinks
+        .iter()
+        .map(|(_, d)| TopicTable::new(d.clone(), name, opts.table))
+        .collect();
+    let mut batches: Vec<Vec<RecordBatch>> = vec![Vec::new(); sinks.len()];
+    let mut rows = vec![0u64; sinks.len()];
+    let topics: Vec<String> = sinks.iter().map(|(t, _)| t.clone()).collect();
+    let filter = ReadFilter::topics(topics).between(start, end);
+    let (mut messages, mut bytes) = (0u64, 0u64);
+    let mut failure: Option<Error> = None;
+    let read = reader.for_each(&filter, |m| {
+        let Some(&i) = by_channel.get(&m.channel.id) else {
+            return Ok(());
+        };
+        let table = &mut tables[i];
+        if let Err(e) = table.push(m.log_time, m.data) {
+            failure = Some(Error::Message {
+                path: path.to_path_buf(),
+                topic: sinks[i].0.clone(),
+                index: rows[i],
+                log_time: m.log_time,
+                message: e.0,
+            });
+            // Stops the read; `failure` is the error reported.
+            return Err(vpd_log::Error::Invalid {
+                path: path.to_path_buf(),
+                message: "stopped".into(),
+            });
+        }
+        rows[i] += 1;
+        messages += 1;
+        bytes += m.data.len() as u64;
+        if table.rows() >= ROW_GROUP_ROWS || table.bytes() >= ROW_GROUP_BYTES {
+            batches[i].push(table.finish());
+        }
+        if messages.is_multiple_of(1024) {
+            progress(done.fetch_add(1024, Ordering::Relaxed) + 1024);
+        }
+        Ok(())
+    });
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    read?;
+    progress(done.fetch_add(messages % 1024, Ordering::Relaxed) + messages % 1024);
+    for (i, t) in tables.iter_mut().enumerate() {
+        if t.rows() > 0 {
+            batches[i].push(t.finish());
+        }
+    }
+    Ok(Window {
+        batches,
+        messages,
+        bytes,
+    })
+}
+
+/// Decodes the jobs of one log, writing each topic's file under `root` (the temporary output
+/// folder). The log is cut into time windows decoded in parallel and written in order, so rows keep
+/// the log's order.
 #[allow(clippy::too_many_arguments)]
 fn export_log(
     path: &Path,
@@ -304,7 +424,7 @@ fn export_log(
     let mut sinks = Vec::with_capacity(jobs.len());
     let mut by_channel: HashMap<u16, usize> = HashMap::new();
     for job in jobs {
-        let table = TopicTable::new(job.descriptor, name, opts.table);
+        let table = TopicTable::new(job.descriptor.clone(), name, opts.table);
         let file = match layout {
             Layout::File => root.join(format!("{}.parquet", topic_dir_name(&job.topic))),
             Layout::Hive => {
@@ -325,83 +445,85 @@ fn export_log(
         for c in &job.channels {
             by_channel.insert(*c, sinks.len());
         }
-        sinks.push((
-            job.topic,
-            job.schema,
-            Sink {
-                table,
-                writer,
-                path: file,
-                rows: 0,
-            },
-        ));
+        sinks.push(Sink {
+            topic: job.topic,
+            schema: job.schema,
+            descriptor: job.descriptor,
+            writer,
+            path: file,
+            rows: 0,
+            columns: table.schema().fields().iter().map(|f| f.name().clone()).collect(),
+            left_out: table.left_out().to_vec(),
+        });
     }
-    let topics: Vec<String> = sinks.iter().map(|(t, ..)| t.clone()).collect();
-    let filter = ReadFilter::topics(topics).between(opts.start, opts.end);
+    let windows = windows(reader, opts);
+    // What the windows decode with (the writers stay on this thread).
+    let decoders: Vec<(String, MessageDescriptor)> = sinks
+        .iter()
+        .map(|s| (s.topic.clone(), s.descriptor.clone()))
+        .collect();
     let (mut messages, mut bytes) = (0u64, 0u64);
-    let mut failure: Option<Error> = None;
-    let read = reader.for_each(&filter, |m| {
-        let Some(&i) = by_channel.get(&m.channel.id) else {
-            return Ok(());
-        };
-        let (topic, _, sink) = &mut sinks[i];
-        if let Err(e) = sink.table.push(m.log_time, m.data) {
-            failure = Some(Error::Message {
-                path: path.to_path_buf(),
-                topic: topic.clone(),
-                index: sink.rows,
-                log_time: m.log_time,
-                message: e.0,
-            });
-            return Err(vpd_log::Error::Invalid {
-                path: path.to_path_buf(),
-                message: "stopped".into(),
-            });
-        }
-        sink.rows += 1;
-        messages += 1;
-        bytes += m.data.len() as u64;
-        if sink.table.rows() >= ROW_GROUP_ROWS || sink.table.bytes() >= ROW_GROUP_BYTES {
-            if let Err(e) = sink.flush() {
-                failure = Some(e);
-                return Err(vpd_log::Error::Invalid {
-                    path: path.to_path_buf(),
-                    message: "stopped".into(),
-                });
-            }
-        }
-        if messages.is_multiple_of(1024) {
-            progress(done.fetch_add(1024, Ordering::Relaxed) + 1024);
-        }
-        Ok(())
-    });
-    if let Some(e) = failure {
-        return Err(e);
-    }
-    read?;
-    progress(done.fetch_add(messages % 1024, Ordering::Relaxed) + messages % 1024);
-    let mut out = Vec::with_capacity(sinks.len());
-    for (topic, schema, mut sink) in sinks {
-        sink.flush()?;
-        let columns = sink
-            .table
-            .schema()
-            .fields()
-            .iter()
-            .map(|f| f.name().clone())
+    // A few windows per thread in flight: memory stays bounded by what they hold.
+    for group in windows.chunks(rayon::current_num_threads().max(1) * 2) {
+        let decoded: Vec<Result<Window>> = group
+            .par_iter()
+            .map(|w| {
+                decode_window(
+                    path,
+                    reader,
+                    name,
+                    &decoders,
+                    &by_channel,
+                    *w,
+                    opts,
+                    done,
+                    progress,
+                )
+            })
             .collect();
-        let left_out = sink.table.left_out().to_vec();
+        for w in decoded {
+            let w = match w {
+                Ok(w) => w,
+                Err(Error::Message {
+                    path,
+                    topic,
+                    index,
+                    log_time,
+                    message,
+                }) => {
+                    let before = sinks.iter().find(|s| s.topic == topic).map_or(0, |s| s.rows);
+                    return Err(Error::Message {
+                        path,
+                        topic,
+                        index: before + index,
+                        log_time,
+                        message,
+                    });
+                }
+                Err(e) => return Err(e),
+            };
+            for (sink, batches) in sinks.iter_mut().zip(&w.batches) {
+                for b in batches {
+                    sink.write(b)?;
+                }
+            }
+            messages += w.messages;
+            bytes += w.bytes;
+        }
+    }
+    let mut out = Vec::with_capacity(sinks.len());
+    for sink in sinks {
         let f = sink
             .writer
             .into_inner()
             .map_err(|e| Error::parquet(&sink.path, e))?;
         f.sync_all().map_err(|e| Error::io(&sink.path, e))?;
         out.push(TopicResult {
-            topic,
-            schema,
+            topic: sink.topic,
+            schema: sink.schema,
             rows: sink.rows,
-            columns,
-            left_out,
+            columns: sink.columns,
+            left_out: sink.left_out,
         });
     }
     Ok(LogResult {

@@ -63,6 +63,10 @@ pub struct TopicTable {
     left_out: Vec<LeftOut>,
     rows: usize,
     bytes: usize,
+    /// Numbers of the top-level bytes fields left out: skipped on the wire before decoding, so an
+    /// image is never copied only to be dropped.
+    skip: Vec<u32>,
+    scratch: Vec<u8>,
 }
 
 /// A decoding failure of one message; the caller adds file and position.
@@ -90,6 +94,15 @@ impl TopicTable {
         let mut left_out = Vec::new();
         let mut stack = vec![descriptor.full_name().to_string()];
         let nodes = plan(&descriptor, "", &mut stack, opts, &mut cols, &mut left_out);
+        let skip = descriptor
+            .fields()
+            .filter(|f| {
+                left_out
+                    .iter()
+                    .any(|l| l.reason == LeftOutReason::Bytes && l.field == f.name())
+            })
+            .map(|f| f.number())
+            .collect();
         let mut fields = vec![
             Field::new(LOG_COLUMN, DataType::Utf8, false),
             Field::new(LOG_TIME_COLUMN, timestamp_type(), false),
@@ -114,6 +127,8 @@ impl TopicTable {
             left_out,
             rows: 0,
             bytes: 0,
+            skip,
+            scratch: Vec::new(),
         }
     }
 
@@ -145,13 +160,20 @@ impl TopicTable {
                 "log_time {log_time} ns is past what an Arrow timestamp holds"
             ))
         })?;
-        let msg = DynamicMessage::decode(self.descriptor.clone(), data).map_err(|e| {
+        let bad = |e: prost::DecodeError| {
             RowError(format!(
                 "expected a {} message ({} bytes): {e}",
                 self.descriptor.full_name(),
                 data.len()
             ))
-        })?;
+        };
+        let wire = if self.skip.is_empty() {
+            data
+        } else {
+            strip_fields(data, &self.skip, &mut self.scratch).map_err(bad)?;
+            &self.scratch
+        };
+        let msg = DynamicMessage::decode(self.descriptor.clone(), wire).map_err(bad)?;
         push_nodes(&self.nodes, Some(&msg), &mut self.columns)?;
         self.log_time.append_value(t);
         self.rows += 1;
@@ -174,6 +196,27 @@ impl TopicTable {
         // The arrays were built from this schema's own types, one value per row each.
         RecordBatch::try_new(self.schema.clone(), arrays).expect("columns match the schema")
     }
+}
+
+/// Copies the encoded message `data` into `out` without the top-level fields numbered in `skip`.
+/// Field boundaries come from prost's own key and skip functions (which check every length
+/// against what remains), so a malformed message fails here as it would in the decoder.
+fn strip_fields(mut data: &[u8], skip: &[u32], out: &mut Vec<u8>) -> Result<(), prost::DecodeError> {
+    out.clear();
+    while !data.is_empty() {
+        let field = data;
+        let (tag, wire_type) = prost::encoding::decode_key(&mut data)?;
+        prost::encoding::skip_field(
+            wire_type,
+            tag,
+            &mut data,
+            prost::encoding::DecodeContext::default(),
+        )?;
+        if !skip.contains(&tag) {
+            out.extend_from_slice(&field[..field.len() - data.len()]);
+        }
+    }
+    Ok(())
 }
 
 fn timestamp_type() -> DataType {

@@ -251,3 +251,26 @@ fn recursion_maps_wrappers_and_durations() {
     let age = col(&b, "age").as_primitive::<arrow_array::types::DurationNanosecondType>();
     assert_eq!(age.value(0), -1_500_000_000);
 }
+
+#[test]
+fn left_out_bytes_are_skipped_on_the_wire_and_checked() {
+    let d = vpd_descriptor("foxglove.CompressedImage");
+    let img = vpd_msgs::foxglove::CompressedImage {
+        data: vec![7; 1000],
+        format: "jpeg".into(),
+        frame_id: "cam".into(),
+        ..Default::default()
+    };
+    let mut t = TopicTable::new(d, "run", TableOptions::default());
+    let enc = img.encode_to_vec();
+    t.push(0, &enc).unwrap();
+    let b = t.finish();
+    assert_eq!(col(&b, "format").as_string::<i32>().value(0), "jpeg");
+    assert_eq!(col(&b, "frame_id").as_string::<i32>().value(0), "cam");
+    // Cut inside the image bytes: the skipped field's length runs past the end.
+    let e = t.push(0, &enc[..500]).unwrap_err().to_string();
+    assert!(
+        e.contains("expected a foxglove.CompressedImage message (500 bytes)"),
+        "{e}"
+    );
+}

@@ -1,0 +1,106 @@
+"""`vpd export` against the Python loop it replaces, on the same log in one run: every protobuf
+topic into Polars DataFrames, bytes fields left out, nested messages flattened.
+Usage: export_python.py LOG [VPD_BIN]. Prints one JSON line."""
+import json
+import os
+import pathlib
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import polars as pl
+from google.protobuf.descriptor import FieldDescriptor as FD
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+ONE_COLUMN = {"google.protobuf.Timestamp", "google.protobuf.Duration"}
+
+
+def value(v, fd):
+    if fd.type == FD.TYPE_ENUM:
+        ev = fd.enum_type.values_by_number.get(v)
+        return ev.name if ev is not None else str(v)
+    if fd.type == FD.TYPE_MESSAGE:
+        if fd.message_type.full_name in ONE_COLUMN:
+            return v.seconds * 1_000_000_000 + v.nanos
+        return {f.name: field(v, f) for f in fd.message_type.fields if f.type != FD.TYPE_BYTES}
+    return v
+
+
+def field(m, fd):
+    if fd.is_repeated:
+        return [value(x, fd) for x in getattr(m, fd.name)]
+    if fd.has_presence and not m.HasField(fd.name):
+        return None
+    return value(getattr(m, fd.name), fd)
+
+
+def flatten(m, desc, prefix, row):
+    for fd in desc.fields:
+        if fd.type == FD.TYPE_BYTES:
+            continue
+        name = prefix + fd.name
+        if fd.type == FD.TYPE_MESSAGE and not fd.is_repeated and fd.message_type.full_name not in ONE_COLUMN:
+            flatten(getattr(m, fd.name) if m is not None and m.HasField(fd.name) else None, fd.message_type, name + ".", row)
+        else:
+            row[name] = None if m is None else field(m, fd)
+
+
+def python_loop(log):
+    rows = {}
+    with open(log, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for schema, channel, message, m in reader.iter_decoded_messages(log_time_order=True):
+            if schema is None or schema.encoding != "protobuf":
+                continue
+            row = {"log_time": message.log_time}
+            flatten(m, m.DESCRIPTOR, "", row)
+            rows.setdefault(channel.topic, []).append(row)
+    return {t: pl.DataFrame(r, infer_schema_length=None) for t, r in rows.items()}
+
+
+def cpu_children():
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def vpd_export(log, vpd, threads):
+    env = {**os.environ, **({"RAYON_NUM_THREADS": str(threads)} if threads else {})}
+    with tempfile.TemporaryDirectory() as d:
+        out = pathlib.Path(d) / "t"
+        c = cpu_children()
+        s = json.loads(subprocess.run([vpd, "-q", "export", log, "-o", out, "--json"], check=True, capture_output=True, text=True, env=env).stdout)
+        cpu = cpu_children() - c
+        t = time.perf_counter()
+        frames = {p.name: pl.read_parquet(p) for p in out.iterdir()}
+        return s, cpu, time.perf_counter() - t, frames
+
+
+def main():
+    log = sys.argv[1]
+    vpd = sys.argv[2] if len(sys.argv) > 2 else os.environ["VPD_BIN"]
+    out = {"log_mb": round(os.path.getsize(log) / 1e6, 1)}
+    # Wall time (vpd: its own, then with Polars reading every file back) and CPU time, which a
+    # machine shared with other work disturbs less.
+    for threads in (1, 0):
+        t = time.perf_counter()
+        s, cpu, read_s, frames = vpd_export(log, vpd, threads)
+        key = "vpd_1thread" if threads == 1 else "vpd"
+        out[key] = {"export_s": round(s["seconds"], 3), "export_msgs_per_s": round(s["messages"] / s["seconds"]),
+                    "with_polars_read_s": round(time.perf_counter() - t, 3), "cpu_s": round(cpu, 3)}
+    out["messages"] = s["messages"]
+    t, c = time.perf_counter(), time.process_time()
+    py = python_loop(log)
+    py_s, py_cpu = time.perf_counter() - t, time.process_time() - c
+    rows = sum(len(df) for df in frames.values())
+    assert rows == sum(len(df) for df in py.values()) == s["messages"], (rows, s["messages"])
+    out["python"] = {"s": round(py_s, 3), "msgs_per_s": round(s["messages"] / py_s), "cpu_s": round(py_cpu, 3)}
+    out["ratio_wall"] = round(py_s / out["vpd"]["with_polars_read_s"], 1)
+    out["ratio_cpu"] = round(py_cpu / out["vpd"]["cpu_s"], 1)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
