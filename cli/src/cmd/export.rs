@@ -56,9 +56,12 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             with_bytes: a.with_bytes,
         },
     };
-    let total = vpd_table::count_messages(&a.logs, &opts)?;
-    let bar = crate::progress::bar(total, "messages");
-    let s = match vpd_table::export(&a.logs, &a.out, &opts, &|n| bar.set_position(n)) {
+    let bar = crate::progress::bar(0, "messages");
+    let progress = |done: u64, total: u64| {
+        bar.set_length(total.max(done));
+        bar.set_position(done);
+    };
+    let s = match vpd_table::export(&a.logs, &a.out, &opts, &progress) {
         Ok(s) => s,
         Err(vpd_table::Error::Usage(m)) => return Err(crate::outputs::usage(m)),
         Err(e) => return Err(e.into()),

@@ -84,22 +84,26 @@ pub struct Skipped {
     pub reason: String,
 }
 
-/// Messages of `opts.topics` (all topics when empty) in `logs`, from their statistics, for a
-/// progress bar (the time range is not counted).
-pub fn count_messages(logs: &[PathBuf], opts: &ExportOptions) -> Result<u64> {
+/// Messages of `opts.topics` (all topics when empty) in the logs, from their statistics, for a
+/// progress bar (the time range is not counted; a log without statistics counts 0 rather than
+/// being read an extra time).
+fn count_messages(readers: &[LogReader], opts: &ExportOptions) -> u64 {
     let mut n = 0;
-    for p in logs {
-        let r = LogReader::open(p)?;
-        let topics: Vec<String> = if opts.topics.is_empty() {
-            r.topics()?.into_iter().map(|(t, _)| t).collect()
-        } else {
-            opts.topics.clone()
+    for r in readers {
+        let Some(summary) = r.summary() else {
+            continue;
         };
-        for t in topics {
-            n += r.count(&t)?;
-        }
+        let Some(stats) = &summary.stats else {
+            continue;
+        };
+        n += summary
+            .channels
+            .values()
+            .filter(|c| opts.topics.is_empty() || opts.topics.contains(&c.topic))
+            .map(|c| stats.channel_message_counts.get(&c.id).copied().unwrap_or(0))
+            .sum::<u64>();
     }
-    Ok(n)
+    n
 }
 
 /// A file or folder name for `s`: kept as is where it is plain (`[A-Za-z0-9_.-]`), '/' as '.',
@@ -558,17 +562,23 @@ fn log_names(logs: &[PathBuf]) -> Result<Vec<String>> {
 /// Exports `logs` into the folder `out`, which is built beside itself under a temporary name and
 /// renamed into place when complete (an existing `out` is replaced: the caller checks `--force`).
 /// One log: `out/<topic>.parquet`; several: `out/topic=<topic>/log=<log>/part.parquet`. Logs are
-/// decoded in parallel, each in one pass over its messages. `progress` gets the number of messages
-/// done so far.
+/// decoded in parallel, each cut into time windows decoded in parallel. `progress` gets the number
+/// of messages done so far and the number expected (from the logs' statistics; 0 without them).
 pub fn export(
     logs: &[PathBuf],
     out: &Path,
     opts: &ExportOptions,
-    progress: &(dyn Fn(u64) + Sync),
+    progress: &(dyn Fn(u64, u64) + Sync),
 ) -> Result<ExportSummary> {
     let started = std::time::Instant::now();
     if logs.is_empty() {
         return Err(Error::Usage("no log to export".into()));
+    }
+    if let Some(d) = logs.iter().find(|p| p.is_dir()) {
+        return Err(Error::Usage(format!(
+            "{} is a folder: expected an MCAP file",
+            d.display()
+        )));
     }
     let names = log_names(logs)?;
     let layout = if logs.len() == 1 {
@@ -651,6 +661,9 @@ pub fn export(
         .map_err(|e| Error::io(&parent, e))?;
 
     let done = AtomicU64::new(0);
+    let total = count_messages(&readers, opts);
+    progress(0, total);
+    let progress = &|n| progress(n, total);
     let results: Vec<LogResult> = plans
         .into_par_iter()
         .enumerate()
