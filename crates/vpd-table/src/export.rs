@@ -410,6 +410,68 @@ fn decode_window(
     })
 }
 
+/// Decodes the topics `decoders` of one log (`by_channel`: channel id to index in `decoders`),
+/// handing each batch to `sink` with its topic's index, in the log's order. The log is cut into
+/// time windows decoded in parallel, a few per thread at a time, so memory stays bounded by what
+/// they hold. Returns the messages decoded and their bytes.
+#[allow(clippy::too_many_arguments)]
+fn decode_log(
+    path: &Path,
+    reader: &LogReader,
+    name: &str,
+    decoders: &[(String, MessageDescriptor)],
+    by_channel: &HashMap<u16, usize>,
+    opts: &ExportOptions,
+    done: &AtomicU64,
+    progress: &(dyn Fn(u64) + Sync),
+    mut sink: impl FnMut(usize, &RecordBatch) -> Result<()>,
+) -> Result<(u64, u64)> {
+    let windows = windows(reader, opts);
+    let (mut messages, mut bytes) = (0u64, 0u64);
+    let mut rows = vec![0u64; decoders.len()];
+    for group in windows.chunks(rayon::current_num_threads().max(1) * 2) {
+        let decoded: Vec<Result<Window>> = group
+            .par_iter()
+            .map(|w| decode_window(path, reader, name, decoders, by_channel, *w, opts, done, progress))
+            .collect();
+        for w in decoded {
+            let w = match w {
+                Ok(w) => w,
+                // The window counted from its own start: add the rows before it.
+                Err(Error::Message {
+                    path,
+                    topic,
+                    index,
+                    log_time,
+                    message,
+                }) => {
+                    let before = decoders
+                        .iter()
+                        .position(|(t, _)| *t == topic)
+                        .map_or(0, |i| rows[i]);
+                    return Err(Error::Message {
+                        path,
+                        topic,
+                        index: before + index,
+                        log_time,
+                        message,
+                    });
+                }
+                Err(e) => return Err(e),
+            };
+            for (i, batches) in w.batches.iter().enumerate() {
+                for b in batches {
+                    rows[i] += b.num_rows() as u64;
+                    sink(i, b)?;
+                }
+            }
+            messages += w.messages;
+            bytes += w.bytes;
+        }
+    }
+    Ok((messages, bytes))
+}
+
 /// Decodes the jobs of one log, writing each topic's file under `root` (the temporary output
 /// folder). The log is cut into time windows decoded in parallel and written in order, so rows keep
 /// the log's order.
@@ -460,61 +522,21 @@ fn export_log(
             left_out: table.left_out().to_vec(),
         });
     }
-    let windows = windows(reader, opts);
-    // What the windows decode with (the writers stay on this thread).
     let decoders: Vec<(String, MessageDescriptor)> = sinks
         .iter()
         .map(|s| (s.topic.clone(), s.descriptor.clone()))
         .collect();
-    let (mut messages, mut bytes) = (0u64, 0u64);
-    // A few windows per thread in flight: memory stays bounded by what they hold.
-    for group in windows.chunks(rayon::current_num_threads().max(1) * 2) {
-        let decoded: Vec<Result<Window>> = group
-            .par_iter()
-            .map(|w| {
-                decode_window(
-                    path,
-                    reader,
-                    name,
-                    &decoders,
-                    &by_channel,
-                    *w,
-                    opts,
-                    done,
-                    progress,
-                )
-            })
-            .collect();
-        for w in decoded {
-            let w = match w {
-                Ok(w) => w,
-                Err(Error::Message {
-                    path,
-                    topic,
-                    index,
-                    log_time,
-                    message,
-                }) => {
-                    let before = sinks.iter().find(|s| s.topic == topic).map_or(0, |s| s.rows);
-                    return Err(Error::Message {
-                        path,
-                        topic,
-                        index: before + index,
-                        log_time,
-                        message,
-                    });
-                }
-                Err(e) => return Err(e),
-            };
-            for (sink, batches) in sinks.iter_mut().zip(&w.batches) {
-                for b in batches {
-                    sink.write(b)?;
-                }
-            }
-            messages += w.messages;
-            bytes += w.bytes;
-        }
-    }
+    let (messages, bytes) = decode_log(
+        path,
+        reader,
+        name,
+        &decoders,
+        &by_channel,
+        opts,
+        done,
+        progress,
+        |i, b| sinks[i].write(b),
+    )?;
     let mut out = Vec::with_capacity(sinks.len());
     for sink in sinks {
         let f = sink
@@ -769,4 +791,68 @@ fn replace_folder(tmp: tempfile::TempDir, out: &Path) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// One topic of a log read into memory by [`read`].
+pub struct TopicBatches {
+    pub topic: String,
+    pub schema_name: String,
+    pub schema: arrow_schema::SchemaRef,
+    pub batches: Vec<RecordBatch>,
+    pub left_out: Vec<LeftOut>,
+}
+
+/// Decodes the topics of one log into memory, as [`export()`] would write them (the same columns
+/// and rows), for callers that hand the batches on (the Python package). Topics in name order.
+pub fn read(log: &Path, opts: &ExportOptions) -> Result<Vec<TopicBatches>> {
+    if log.is_dir() {
+        return Err(Error::Usage(format!(
+            "{} is a folder: expected an MCAP file",
+            log.display()
+        )));
+    }
+    let name = log_names(std::slice::from_ref(&log.to_path_buf()))?.remove(0);
+    let reader = LogReader::open(log)?;
+    let (jobs, _skipped) = plan_log(log, &reader, opts)?;
+    if let Some(t) = opts.topics.iter().find(|t| !jobs.iter().any(|j| j.topic == **t)) {
+        let all: Vec<String> = reader.topics()?.into_iter().map(|(t, _)| t).collect();
+        return Err(Error::Usage(format!(
+            "topic {t} is not in {}; its topics: {}",
+            log.display(),
+            all.join(", ")
+        )));
+    }
+    let mut by_channel = HashMap::new();
+    let mut out = Vec::with_capacity(jobs.len());
+    let mut decoders = Vec::with_capacity(jobs.len());
+    for (i, job) in jobs.into_iter().enumerate() {
+        let table = TopicTable::new(job.descriptor.clone(), &name, opts.table);
+        for c in &job.channels {
+            by_channel.insert(*c, i);
+        }
+        out.push(TopicBatches {
+            topic: job.topic.clone(),
+            schema_name: job.schema,
+            schema: table.schema(),
+            batches: Vec::new(),
+            left_out: table.left_out().to_vec(),
+        });
+        decoders.push((job.topic, job.descriptor));
+    }
+    let done = AtomicU64::new(0);
+    decode_log(
+        log,
+        &reader,
+        &name,
+        &decoders,
+        &by_channel,
+        opts,
+        &done,
+        &|_| {},
+        |i, b| {
+            out[i].batches.push(b.clone());
+            Ok(())
+        },
+    )?;
+    Ok(out)
 }

@@ -9,8 +9,8 @@ mod export;
 mod table;
 
 pub use export::{
-    export, topic_dir_name, ExportOptions, ExportSummary, Layout, LogSummary, Skipped, TopicSummary,
-    ROW_GROUP_BYTES, ROW_GROUP_ROWS,
+    export, read, topic_dir_name, ExportOptions, ExportSummary, Layout, LogSummary, Skipped, TopicBatches,
+    TopicSummary, ROW_GROUP_BYTES, ROW_GROUP_ROWS,
 };
 pub use table::{LeftOut, LeftOutReason, RowError, TableOptions, TopicTable, LOG_COLUMN, LOG_TIME_COLUMN};
 
