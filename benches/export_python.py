@@ -96,9 +96,28 @@ def main():
     py_s, py_cpu = time.perf_counter() - t, time.process_time() - c
     rows = sum(len(df) for df in frames.values())
     assert rows == sum(len(df) for df in py.values()) == s["messages"], (rows, s["messages"])
+    module = os.environ.get("VPD_PY_MODULE")
+    if module:
+        # The Python package, staged as tests/python/test_python_package.py does.
+        import shutil
+
+        site = tempfile.mkdtemp()
+        os.mkdir(os.path.join(site, "vpd"))
+        root = pathlib.Path(__file__).resolve().parents[1]
+        shutil.copy(root / "python" / "vpd" / "vpd" / "__init__.py", os.path.join(site, "vpd", "__init__.py"))
+        shutil.copy(module, os.path.join(site, "vpd", "_vpd.abi3.so"))
+        sys.path.insert(0, site)
+        import vpd
+
+        t, c = time.perf_counter(), time.process_time()
+        frames = vpd.read(log)
+        out["vpd_read"] = {"s": round(time.perf_counter() - t, 3), "cpu_s": round(time.process_time() - c, 3)}
+        assert sum(len(df) for df in frames.values()) == s["messages"]
     out["python"] = {"s": round(py_s, 3), "msgs_per_s": round(s["messages"] / py_s), "cpu_s": round(py_cpu, 3)}
     out["ratio_wall"] = round(py_s / out["vpd"]["with_polars_read_s"], 1)
     out["ratio_cpu"] = round(py_cpu / out["vpd"]["cpu_s"], 1)
+    if "vpd_read" in out:
+        out["ratio_read_wall"] = round(py_s / out["vpd_read"]["s"], 1)
     print(json.dumps(out))
 
 
