@@ -102,9 +102,8 @@ def main():
         import shutil
 
         site = tempfile.mkdtemp()
-        os.mkdir(os.path.join(site, "vpd"))
         root = pathlib.Path(__file__).resolve().parents[1]
-        shutil.copy(root / "python" / "vpd" / "vpd" / "__init__.py", os.path.join(site, "vpd", "__init__.py"))
+        shutil.copytree(root / "python" / "vpd" / "vpd", os.path.join(site, "vpd"), ignore=shutil.ignore_patterns("__pycache__"))
         shutil.copy(module, os.path.join(site, "vpd", "_vpd.abi3.so"))
         sys.path.insert(0, site)
         import vpd

@@ -26,8 +26,7 @@ def vpd_py(tmp_path_factory):
     if not so.is_file():
         pytest.fail(f"{so} not built: run `cargo build --release -p vpd-py --features extension-module` (scripts/test does)")
     pkg = tmp_path_factory.mktemp("site") / "vpd"
-    pkg.mkdir()
-    shutil.copy(ROOT / "python" / "vpd" / "vpd" / "__init__.py", pkg / "__init__.py")
+    shutil.copytree(ROOT / "python" / "vpd" / "vpd", pkg, ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(so, pkg / "_vpd.abi3.so")
     sys.path.insert(0, str(pkg.parent))
     try:
@@ -36,7 +35,8 @@ def vpd_py(tmp_path_factory):
     finally:
         sys.path.remove(str(pkg.parent))
         sys.modules.pop("vpd", None)
-        sys.modules.pop("vpd._vpd", None)
+        for m in [m for m in sys.modules if m.startswith("vpd.")]:
+            sys.modules.pop(m)
 
 
 def sample(root):
@@ -88,3 +88,21 @@ def test_info_is_vpd_info_json(vpd_py, vpd, root):
     want = json.loads(vpd("info", sample(root), "--json").stdout)
     assert got == want
     assert got["message_count"] == 3200
+
+
+@pytest.mark.parametrize("controller,curvature", [("cilqr", None), ("vpc-cilqr", (0.004, 0.006))])
+def test_lateral_cilqr_solves_as_vpd_control_solve(vpd_py, vpd, controller, curvature):
+    args = ["control", "solve", "--lateral", "--state", "1.0,0.05", "--speed", "20", "--controller", controller, "--json"]
+    if curvature:
+        args += ["--curvature", ",".join(map(str, curvature))]
+    want = json.loads(vpd(*args).stdout)
+    c = vpd_py.control.LateralCilqr(vpc=controller.startswith("vpc"))
+    got = c.solve((1.0, 0.05), 20.0, curvature or (0.0, 0.0))
+    assert got["cost"] == want["cost"]
+    assert got["plan"]["controls"] == want["plan"]["controls"]
+    assert got["command"] == want["command"]
+    assert got["report"]["converged"] and got["report"]["iterations"] == want["report"]["iterations"]
+    with pytest.raises(ValueError, match="speed must be positive"):
+        c.solve((1.0, 0.05), 0.0)
+    with pytest.raises(ValueError, match="ControlParams"):
+        vpd_py.control.LateralCilqr({"lateral": {"no_such_field": 1}})

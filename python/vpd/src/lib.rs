@@ -1,7 +1,8 @@
 //! vpd-py owns vpd's Python bindings (the `vpd._vpd` module under the `vpd` package): a log's
 //! protobuf topics decoded by vpd-table into Arrow batches and handed to Python through the Arrow
 //! C stream interface (`__arrow_c_stream__`), which Polars and pyarrow import without copying;
-//! and `vpd info`'s summary of any MCAP file. The Python side (vpd/__init__.py) turns the tables
+//! `vpd info`'s summary of any MCAP file; and the paper's lateral CILQR (with VPC), as `vpd control
+//! solve --lateral --json` states it. The Python side (vpd/__init__.py) turns the tables
 //! into Polars DataFrames.
 use arrow_array::ffi_stream::FFI_ArrowArrayStream;
 use arrow_array::{RecordBatch, RecordBatchIterator};
@@ -119,10 +120,91 @@ fn info_json(py: Python<'_>, log: PathBuf) -> PyResult<String> {
     serde_json::to_string(&i).map_err(|e| PyValueError::new_err(e.to_string()))
 }
 
+/// The lateral CILQR of the paper (eqs. 19-24), with the VPC correction when `vpc`: one solver
+/// kept between solves, so `warm` starts from the previous plan as `vpd replay` does.
+#[pyclass(module = "vpd._vpd")]
+struct LateralCilqr {
+    params: vpd_control::ControlParams,
+    solver: vpd_control::LateralCilqr,
+    vpc: bool,
+}
+
+#[pymethods]
+impl LateralCilqr {
+    /// `params_json`: any subset of vpd_control::ControlParams as JSON (the rest the paper's).
+    #[new]
+    #[pyo3(signature = (params_json=None, vpc=false))]
+    fn new(params_json: Option<&str>, vpc: bool) -> PyResult<Self> {
+        let params: vpd_control::ControlParams = match params_json {
+            Some(j) => serde_json::from_str(j).map_err(|e| {
+                PyValueError::new_err(format!(
+                    "expected controller parameters (vpd_control::ControlParams) as JSON: {e}"
+                ))
+            })?,
+            None => vpd_control::ControlParams::default(),
+        };
+        params
+            .validate()
+            .map_err(|e| PyValueError::new_err(format!("invalid controller parameters: {e}")))?;
+        Ok(LateralCilqr {
+            solver: vpd_control::LateralCilqr::new(&params, vpc),
+            params,
+            vpc,
+        })
+    }
+
+    /// Solves from `state` (offset, offset_rate, heading, heading_rate: m, m/s, rad, rad/s; left
+    /// positive) at `speed` m/s; `curvature` (at the car, 10 m ahead) drives the VPC correction.
+    /// Returns JSON: the plan, the cost, the solver's report and the command.
+    #[pyo3(signature = (state, speed, curvature=(0.0, 0.0), warm=false))]
+    fn solve_json(
+        &mut self,
+        state: [f64; 4],
+        speed: f64,
+        curvature: (f64, f64),
+        warm: bool,
+    ) -> PyResult<String> {
+        if !state
+            .iter()
+            .chain([speed, curvature.0, curvature.1].iter())
+            .all(|v| v.is_finite())
+        {
+            return Err(PyValueError::new_err(
+                "state, speed and curvature must be finite numbers",
+            ));
+        }
+        if speed <= 0.0 {
+            return Err(PyValueError::new_err(format!(
+                "speed must be positive, got {speed}"
+            )));
+        }
+        let x0 = nalgebra::Vector4::from(state);
+        let report = self.solver.solve(x0, speed, warm);
+        let steer_cmd = self.solver.first_steer_rad() / self.params.lateral.steer_max_rad;
+        let (cmd, correction) = if self.vpc {
+            vpd_control::Vpc::new(self.params.vpc).apply(steer_cmd, curvature.0, curvature.1)
+        } else {
+            (steer_cmd, 0.0)
+        };
+        let out = serde_json::json!({
+            "plan": self.solver.plan_spec(),
+            "cost": report.cost,
+            "report": report,
+            "command": {
+                "steer_cmd": cmd,
+                "steer_rad": cmd * self.params.lateral.steer_max_rad,
+                "vpc_correction": correction,
+            },
+        });
+        serde_json::to_string(&out).map_err(|e| PyValueError::new_err(e.to_string()))
+    }
+}
+
 #[pymodule]
 fn _vpd(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<Table>()?;
+    m.add_class::<LateralCilqr>()?;
     m.add_function(wrap_pyfunction!(read, m)?)?;
     m.add_function(wrap_pyfunction!(info_json, m)?)?;
     Ok(())
