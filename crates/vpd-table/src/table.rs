@@ -96,6 +96,8 @@ impl TopicTable {
         let nodes = plan(&descriptor, "", &mut stack, opts, &mut cols, &mut left_out);
         let skip = descriptor
             .fields()
+            // A oneof member stays: skipping it could leave set a member it overrode on the wire.
+            .filter(|f| f.containing_oneof().is_none())
             .filter(|f| {
                 left_out
                     .iter()
