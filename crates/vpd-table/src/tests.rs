@@ -274,3 +274,15 @@ fn left_out_bytes_are_skipped_on_the_wire_and_checked() {
         "{e}"
     );
 }
+
+#[test]
+fn topic_file_names_are_plain_and_reversible_enough() {
+    use crate::topic_dir_name as n;
+    assert_eq!(n("/camera/front"), "camera.front");
+    assert_eq!(n("/ground_truth/lane_mask"), "ground_truth.lane_mask");
+    // Characters a path or a Hive value would misread are percent-encoded; a leading dot would
+    // hide the file from Hive readers.
+    assert_eq!(n("/a b=c"), "a%20b%3Dc");
+    assert_eq!(n("/.x"), "%2Ex");
+    assert_eq!(n("/"), "_");
+}
