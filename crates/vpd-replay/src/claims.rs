@@ -52,7 +52,7 @@ pub struct Claim {
 /// MAEs differ in the fourth digit.
 const TIE: f64 = 0.005;
 
-type Key<'a> = (&'a str, &'a str, u64, &'a str, &'a str);
+type Key<'a> = (&'a str, &'a str, u64, &'a str, &'a str, &'a str);
 
 /// Runs of the same work, by (maneuver, track, speed, latency, perception).
 fn groups(rows: &[AccuracyRow]) -> Vec<(Key<'_>, Vec<&AccuracyRow>)> {
@@ -63,6 +63,7 @@ fn groups(rows: &[AccuracyRow]) -> Vec<(Key<'_>, Vec<&AccuracyRow>)> {
             r.track.as_str(),
             r.speed_kmh.to_bits(),
             r.latency.as_str(),
+            r.timing.as_str(),
             r.perception.as_str(),
         );
         match out.iter_mut().find(|(g, _)| *g == k) {
@@ -78,7 +79,7 @@ fn label(r: &AccuracyRow) -> String {
         "{} {} km/h ({}, {})",
         r.track,
         crate::runs::fmt_num(r.speed_kmh),
-        r.latency,
+        r.latency_label(),
         r.perception
     )
 }

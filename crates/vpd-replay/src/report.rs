@@ -76,6 +76,8 @@ pub struct AccuracyRow {
     pub speed_kmh: f64,
     pub controller: String,
     pub latency: String,
+    /// Closed loop: where the latency's delays sit (sync, physical, chain); empty for open loop.
+    pub timing: String,
     pub perception: String,
     pub frames: usize,
     /// Lane keeping: heading MAE (rad) and offset MAE (m). Car following: speed MAE (m/s) and
@@ -96,6 +98,17 @@ pub struct AccuracyRow {
     pub paper_b: Option<f64>,
     /// True where the paper reports that the car left the lane ("-").
     pub paper_departed: bool,
+}
+
+impl AccuracyRow {
+    /// The latency profile with the timing in closed loop ("paper sync").
+    pub fn latency_label(&self) -> String {
+        if self.timing.is_empty() {
+            self.latency.clone()
+        } else {
+            format!("{} {}", self.latency, self.timing)
+        }
+    }
 }
 
 /// One controller's row of Table IX, milliseconds.
@@ -208,6 +221,7 @@ pub fn accuracy_row(run: &Run) -> AccuracyRow {
         speed_kmh: speed,
         controller,
         latency: run.latency(),
+        timing: run.timing(),
         perception: run.perception(),
         frames: rows.len(),
         mae_a,
@@ -300,12 +314,14 @@ pub fn build(runs: &[Run]) -> Report {
         (
             a.maneuver.as_str(),
             a.latency.as_str(),
+            a.timing.as_str(),
             a.perception.as_str(),
             a.track.as_str(),
         )
             .cmp(&(
                 b.maneuver.as_str(),
                 b.latency.as_str(),
+                b.timing.as_str(),
                 b.perception.as_str(),
                 b.track.as_str(),
             ))
@@ -372,7 +388,7 @@ impl Report {
                 r.track,
                 fmt_num(r.speed_kmh),
                 r.controller,
-                r.latency,
+                r.latency_label(),
                 r.perception,
                 paper(r.mae_a, r.paper_a),
                 paper(r.mae_b, r.paper_b),

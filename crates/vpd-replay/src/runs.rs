@@ -42,16 +42,20 @@ impl Run {
             .map(|c| c.scenario.to_string())
             .unwrap_or_else(|| "free".into())
     }
-    /// The latency profile, and in closed loop where its delays sit (`paper sync`: Table IX's
-    /// profile with the world waiting, so no compute delay).
     pub fn latency(&self) -> String {
         self.config
             .as_ref()
-            .map(|c| match c.mode {
-                crate::Mode::Closed => format!("{} {}", c.latency, c.timing),
-                crate::Mode::Open => c.latency.to_string(),
-            })
+            .map(|c| c.latency.to_string())
             .unwrap_or_else(|| "?".into())
+    }
+    /// Where the latency's delays sit in closed loop (`sync`: the world waits, so Table IX's
+    /// profile adds no compute delay); empty for open loop.
+    pub fn timing(&self) -> String {
+        self.config
+            .as_ref()
+            .filter(|c| c.mode == crate::Mode::Closed)
+            .map(|c| c.timing.to_string())
+            .unwrap_or_default()
     }
     pub fn perception(&self) -> String {
         self.config
