@@ -268,7 +268,13 @@ pub fn export_name(img: &Image) -> String {
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
-        format!("{stem}_{}.{ext}", &img.sha256[..8])
+        // An image imported without its file (a VOC or COCO set that lacks it) has no sha256:
+        // its source path names it instead.
+        let id = match img.sha256.get(..8) {
+            Some(h) => h.to_string(),
+            None => sha256_hex(img.log.as_bytes())[..8].to_string(),
+        };
+        format!("{stem}_{id}.{ext}")
     } else {
         let stem = Path::new(&img.log)
             .file_stem()
@@ -418,6 +424,28 @@ pub fn write_demo_log(path: &Path, o: &DemoOptions) -> Result<PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_image_imported_without_its_file_still_has_an_export_name() {
+        // A VOC set whose JPEGImages lacks the file: stored with no pixels and no sha256.
+        let mut img = Image {
+            id: 1,
+            log: "voc/Annotations/a.jpg".into(),
+            topic: String::new(),
+            log_time: 0,
+            sha256: String::new(),
+            width: 100,
+            height: 80,
+            bytes: 0,
+            format: "jpeg".into(),
+            reviewed: false,
+        };
+        let name = export_name(&img);
+        assert!(name.starts_with("a_") && name.ends_with(".jpg"), "{name}");
+        assert_eq!(name, export_name(&img), "stable");
+        img.sha256 = "0123456789abcdef".into();
+        assert_eq!(export_name(&img), "a_01234567.jpg");
+    }
 
     #[test]
     fn import_joins_boxes_to_frames_once() {
