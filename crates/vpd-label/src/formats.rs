@@ -1434,11 +1434,13 @@ mod tests {
 
     proptest::proptest! {
         #![proptest_config(proptest::prelude::ProptestConfig { cases: 24, ..Default::default() })]
-        /// Any box inside any image size survives every format within half a pixel.
+        /// Any box of at least a pixel inside any image size survives every format within half a
+        /// pixel. (VOC holds whole pixels and a box of at least one: a narrower box comes back a
+        /// pixel wide, up to a pixel off.)
         #[test]
         fn any_box_round_trips(iw in 8u32..4000, ih in 8u32..3000, fx in 0.0f64..0.9, fy in 0.0f64..0.9, fw in 0.01f64..0.1, fh in 0.01f64..0.1) {
             let (x, y) = (fx * iw as f64, fy * ih as f64);
-            let (w, h) = ((fw * iw as f64).max(0.5), (fh * ih as f64).max(0.5));
+            let (w, h) = ((fw * iw as f64).max(1.0), (fh * ih as f64).max(1.0));
             let ds = Dataset {
                 labels: vec!["car".into()],
                 images: vec![DsImage { id: 1, file: "a.png".into(), width: iw, height: ih,
