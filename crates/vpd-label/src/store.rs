@@ -711,46 +711,7 @@ impl Store {
                 )
                 .map_err(|e| t.sql(e))?;
             let Some(batch) = batch else { return Ok(None) };
-            let mut st = t
-                .tx
-                .prepare("SELECT id, entity, entity_id, image_id, before FROM history WHERE batch = ?1 ORDER BY id DESC")
-                .map_err(|e| t.sql(e))?;
-            let rows: Vec<(i64, String, i64, i64, Option<String>)> = st
-                .query_map([batch], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
-                .map_err(|e| t.sql(e))?
-                .collect::<Result<_, _>>()
-                .map_err(|e| t.sql(e))?;
-            let mut touched = None;
-            for (hid, entity, eid, img, before) in rows {
-                touched = Some(img);
-                match (entity.as_str(), before) {
-                    ("box", Some(b)) => {
-                        let b: LabelBox = serde_json::from_str(&b).map_err(|e| {
-                            Error::invalid(t.path, format!("history row {hid}"), format!("bad box JSON: {e}"))
-                        })?;
-                        let now = t.box_(eid)?;
-                        t.write_box(&b)?;
-                        t.history("box", eid, img, "undo", Some(&now), Some(&t.box_(eid)?), actor)?;
-                    }
-                    ("box", None) => {
-                        // Undo of a creation: retire the box (rows stay, the history refers to them).
-                        let now = t.box_(eid)?;
-                        let mut d = now.clone();
-                        d.deleted = true;
-                        t.write_box(&d)?;
-                        t.history("box", eid, img, "undo", Some(&now), Some(&t.box_(eid)?), actor)?;
-                    }
-                    ("image", Some(b)) => {
-                        let b: Image = serde_json::from_str(&b).map_err(|e| {
-                            Error::invalid(t.path, format!("history row {hid}"), format!("bad image JSON: {e}"))
-                        })?;
-                        let now = t.image(eid)?;
-                        t.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![b.reviewed, eid])?;
-                        t.history("image", eid, img, "undo", Some(&now), Some(&t.image(eid)?), actor)?;
-                    }
-                    _ => {}
-                }
-            }
+            let touched = t.restore_batch(batch, "undo", actor)?;
             t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![batch])?;
             t.exec("UPDATE history SET undoes = ?1 WHERE batch = ?2", params![batch, t.batch])?;
             Ok(touched)
@@ -762,10 +723,13 @@ impl Store {
     /// the image id it touched.
     pub fn redo(&mut self, image_id: Option<i64>, actor: &str) -> Result<Option<i64>> {
         self.edit(|t| {
-            let cond = if image_id.is_some() { "AND image_id = ?1" } else { "AND ?1 IS NULL" };
-            let found: Option<(i64, i64)> = t
-                .tx
-                .query_row(
+            let cond = if image_id.is_some() {
+                "AND image_id = ?1"
+            } else {
+                "AND ?1 IS NULL"
+            };
+            let found: Option<(i64, i64)> =
+                t.tx.query_row(
                     &format!(
                         "SELECT batch, undoes FROM history WHERE action = 'undo' AND undone = 0 \
                          AND undoes IS NOT NULL {cond} ORDER BY batch DESC LIMIT 1"
@@ -777,9 +741,8 @@ impl Store {
                 .map_err(|e| t.sql(e))?;
             let Some((ub, orig)) = found else { return Ok(None) };
             // A new edit after the undo ends what can be redone (as in any editor).
-            let newer: bool = t
-                .tx
-                .query_row(
+            let newer: bool =
+                t.tx.query_row(
                     &format!(
                         "SELECT EXISTS (SELECT 1 FROM history WHERE batch > ?2 AND undone = 0 \
                          AND action NOT IN ('import', 'undo', 'redo') {cond})"
@@ -791,37 +754,7 @@ impl Store {
             if newer {
                 return Ok(None);
             }
-            let mut st = t
-                .tx
-                .prepare("SELECT id, entity, entity_id, image_id, before FROM history WHERE batch = ?1 ORDER BY id DESC")
-                .map_err(|e| t.sql(e))?;
-            let rows: Vec<(i64, String, i64, i64, Option<String>)> = st
-                .query_map([ub], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?)))
-                .map_err(|e| t.sql(e))?
-                .collect::<Result<_, _>>()
-                .map_err(|e| t.sql(e))?;
-            let mut touched = None;
-            for (hid, entity, eid, img, before) in rows {
-                touched = Some(img);
-                let bad = |e: serde_json::Error| {
-                    Error::invalid(t.path, format!("history row {hid}"), format!("bad JSON: {e}"))
-                };
-                match (entity.as_str(), before) {
-                    ("box", Some(b)) => {
-                        let b: LabelBox = serde_json::from_str(&b).map_err(bad)?;
-                        let now = t.box_(eid)?;
-                        t.write_box(&b)?;
-                        t.history("box", eid, img, "redo", Some(&now), Some(&t.box_(eid)?), actor)?;
-                    }
-                    ("image", Some(b)) => {
-                        let b: Image = serde_json::from_str(&b).map_err(bad)?;
-                        let now = t.image(eid)?;
-                        t.exec("UPDATE images SET reviewed = ?1 WHERE id = ?2", params![b.reviewed, eid])?;
-                        t.history("image", eid, img, "redo", Some(&now), Some(&t.image(eid)?), actor)?;
-                    }
-                    _ => {}
-                }
-            }
+            let touched = t.restore_batch(ub, "redo", actor)?;
             t.exec("UPDATE history SET undone = 1 WHERE batch = ?1", params![ub])?;
             t.exec("UPDATE history SET undone = 0 WHERE batch = ?1", params![orig])?;
             Ok(touched)
@@ -1220,6 +1153,73 @@ impl Tx<'_> {
     }
     fn exec(&self, s: &str, p: impl rusqlite::Params) -> Result<usize> {
         self.tx.execute(s, p).map_err(|e| self.sql(e))
+    }
+
+    /// Puts every row that history batch `batch` changed back to its state before the batch
+    /// (newest change first), recording each as `action` ("undo" or "redo"). A box the batch
+    /// created is retired: its rows stay, the history refers to them. Returns the image touched.
+    fn restore_batch(&self, batch: i64, action: &str, actor: &str) -> Result<Option<i64>> {
+        let mut st = self
+            .tx
+            .prepare("SELECT id, entity, entity_id, image_id, before FROM history WHERE batch = ?1 ORDER BY id DESC")
+            .map_err(|e| self.sql(e))?;
+        let rows: Vec<(i64, String, i64, i64, Option<String>)> = st
+            .query_map([batch], |r| {
+                Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?, r.get(4)?))
+            })
+            .map_err(|e| self.sql(e))?
+            .collect::<Result<_, _>>()
+            .map_err(|e| self.sql(e))?;
+        let mut touched = None;
+        for (hid, entity, eid, img, before) in rows {
+            touched = Some(img);
+            match (entity.as_str(), before) {
+                ("box", Some(b)) => {
+                    let b: LabelBox = serde_json::from_str(&b).map_err(|e| {
+                        Error::invalid(
+                            self.path,
+                            format!("history row {hid}"),
+                            format!("bad box JSON: {e}"),
+                        )
+                    })?;
+                    let now = self.box_(eid)?;
+                    self.write_box(&b)?;
+                    self.history("box", eid, img, action, Some(&now), Some(&self.box_(eid)?), actor)?;
+                }
+                ("box", None) => {
+                    let now = self.box_(eid)?;
+                    let mut d = now.clone();
+                    d.deleted = true;
+                    self.write_box(&d)?;
+                    self.history("box", eid, img, action, Some(&now), Some(&self.box_(eid)?), actor)?;
+                }
+                ("image", Some(b)) => {
+                    let b: Image = serde_json::from_str(&b).map_err(|e| {
+                        Error::invalid(
+                            self.path,
+                            format!("history row {hid}"),
+                            format!("bad image JSON: {e}"),
+                        )
+                    })?;
+                    let now = self.image(eid)?;
+                    self.exec(
+                        "UPDATE images SET reviewed = ?1 WHERE id = ?2",
+                        params![b.reviewed, eid],
+                    )?;
+                    self.history(
+                        "image",
+                        eid,
+                        img,
+                        action,
+                        Some(&now),
+                        Some(&self.image(eid)?),
+                        actor,
+                    )?;
+                }
+                _ => {}
+            }
+        }
+        Ok(touched)
     }
 
     /// Adds an image unless (log, topic, log_time) is stored; returns its id and whether it is new.
