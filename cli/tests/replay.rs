@@ -489,10 +489,32 @@ fn closed_loop_with_the_shipped_model() {
         .arg(&model)
         .arg("-o")
         .arg(&out)
+        .arg("--record")
+        .arg(dir.path().join("rec.mcap"))
         .output()
         .unwrap());
     let m = read_metrics(&out).unwrap();
     assert_eq!(m.metadata[meta::MODEL_SHA256].len(), 64);
+    // The recording's perception messages are vpd infer's: the frame's own fit beside the
+    // estimate the controllers got.
+    let rec = vpd_log::LogReader::open(dir.path().join("rec.mcap")).unwrap();
+    let lanes: Vec<(u64, vpd_msgs::vpd::LaneEstimate)> = rec
+        .read(vpd_msgs::topics::PERCEPTION_LANES, &Default::default())
+        .unwrap();
+    assert!(!lanes.is_empty());
+    let fitted: Vec<_> = lanes.iter().map(|(_, l)| l).filter(|l| l.valid).collect();
+    assert!(!fitted.is_empty(), "two lines found on a straight");
+    for l in &fitted {
+        assert_eq!(l.estimator, "kalman");
+        assert!(l.left.is_some() && l.right.is_some());
+        assert!((3.0..5.0).contains(&l.lane_width_m), "{l:?}");
+        assert_eq!(l.road_type_probs.len(), 3);
+    }
+    assert!(
+        fitted.iter().any(|l| l.offset_raw_m != l.offset_m)
+            && fitted.iter().any(|l| l.heading_pose_rad != l.heading_rad),
+        "the raw fit and the pose head are recorded, not copies of the estimate"
+    );
     let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
     assert!(!frames.is_empty());
     assert!(frames

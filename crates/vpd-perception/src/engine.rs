@@ -4,7 +4,7 @@
 use crate::detect::{self, DetectParams, Detection};
 use crate::lanes::{self, FrameLanes, LaneGeometry, LaneScratch};
 use crate::preprocess::{self, FrameInfo};
-use crate::runtime::{Model, Outputs, RoadTypeActivation, INPUT_SIZE, ROAD_TYPES};
+use crate::runtime::{Model, Outputs, INPUT_SIZE, ROAD_TYPES};
 use crate::Result;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -191,18 +191,7 @@ impl Engine {
                     let lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
                     let heading_rad = conv.heading_rad(all.heading[k]);
                     let rt = &all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES];
-                    let mut road_type = [0.0; ROAD_TYPES];
-                    if conv.road_type_activation == RoadTypeActivation::Softmax {
-                        let mx = rt.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
-                        let z: f64 = rt.iter().map(|&v| (v as f64 - mx).exp()).sum();
-                        for (o, &v) in road_type.iter_mut().zip(rt) {
-                            *o = (v as f64 - mx).exp() / z;
-                        }
-                    } else {
-                        for (o, &v) in road_type.iter_mut().zip(rt) {
-                            *o = v as f64;
-                        }
-                    }
+                    let road_type = conv.road_type_probs(rt);
                     let mut boxes = Vec::new();
                     detect::decode(all.det(k), &conv, &detect, &mut boxes);
                     let mask_png = if encode {

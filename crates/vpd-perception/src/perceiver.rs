@@ -409,6 +409,77 @@ impl Perceiver {
     }
 }
 
+/// Timings of one frame's stages, milliseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FrameTiming {
+    pub decode_ms: f64,
+    pub inference_ms: f64,
+    pub postprocess_ms: f64,
+}
+
+/// The `/perception/lanes` message of each frame: the one home of its fields for `vpd infer`
+/// and the closed loop's `--record`, so a recorded run and an inferred log read alike. It holds
+/// the frame's own fit (polynomials, raw offset and curvatures, line heading, lane width) and the
+/// estimator's output; a frame without two lines repeats the geometric fields of the last that had
+/// them (LaneEstimate.proto).
+#[derive(Debug, Clone, Default)]
+pub struct LaneMessages {
+    last: vpd_msgs::vpd::LaneEstimate,
+}
+
+impl LaneMessages {
+    pub fn message(
+        &mut self,
+        t_ns: u64,
+        lanes: &FrameLanes,
+        p: &Perceived,
+        road_type_probs: &[f64],
+        timing: FrameTiming,
+    ) -> vpd_msgs::vpd::LaneEstimate {
+        use vpd_msgs::vpd::{LaneEstimate, LanePolynomial};
+        let poly = |l: &crate::lanes::Line| LanePolynomial {
+            c0: l.c0,
+            c1: l.c1,
+            c2: l.c2,
+            points: l.points,
+            x_min_m: l.x_min,
+            x_max_m: l.x_max,
+        };
+        let mut est = if p.valid {
+            LaneEstimate {
+                heading_lines_rad: lanes.heading_lines_rad,
+                left: Some(poly(&lanes.left)),
+                right: Some(poly(&lanes.right)),
+                lane_width_m: lanes.lane_width_m,
+                offset_raw_m: lanes.offset_m,
+                curvature_0_raw: lanes.curvature_0,
+                curvature_10_raw: lanes.curvature_10,
+                ..Default::default()
+            }
+        } else {
+            self.last.clone()
+        };
+        est.timestamp = Some(vpd_msgs::timestamp(t_ns));
+        est.valid = p.valid;
+        est.heading_rad = p.heading_rad;
+        est.heading_pose_rad = p.heading_pose_rad;
+        est.offset_m = p.offset_m;
+        est.offset_avg_m = p.offset_avg_m;
+        est.curvature_0 = p.curvature_0;
+        est.curvature_10 = p.curvature_10;
+        est.estimator = p.estimator.to_string();
+        est.road_type_probs = road_type_probs.to_vec();
+        est.clusters = lanes.clusters;
+        est.decode_ms = timing.decode_ms;
+        est.inference_ms = timing.inference_ms;
+        est.postprocess_ms = timing.postprocess_ms;
+        if p.valid {
+            self.last = est.clone();
+        }
+        est
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

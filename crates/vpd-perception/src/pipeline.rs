@@ -10,8 +10,8 @@
 use crate::camera::Camera;
 use crate::detect::{self, DetectParams};
 use crate::engine::{Engine, FrameOut};
-use crate::lanes::{LaneGeometry, LaneParams, Line};
-use crate::perceiver::{EgoMotion, KalmanParams, LaneEstimator, Perceiver};
+use crate::lanes::{LaneGeometry, LaneParams};
+use crate::perceiver::{EgoMotion, FrameTiming, KalmanParams, LaneEstimator, LaneMessages, Perceiver};
 use crate::runtime::{Model, ModelConventions, SessionOptions, INPUT_SIZE};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
@@ -25,7 +25,7 @@ use vpd_msgs::foxglove::{
     PointsAnnotation,
 };
 use vpd_msgs::topics;
-use vpd_msgs::vpd::{Box2D, BoxSource, Boxes2D, EgoState, LaneEstimate, LanePolynomial, RadarScan};
+use vpd_msgs::vpd::{Box2D, BoxSource, Boxes2D, EgoState, LaneEstimate, RadarScan};
 use vpd_msgs::{timestamp, Schema};
 
 #[derive(Debug, Clone)]
@@ -203,7 +203,7 @@ struct Sink {
     ch_boxes: ChannelId,
     ch_overlay: ChannelId,
     perceiver: Perceiver,
-    last: LaneEstimate,
+    messages: LaneMessages,
     radar: Vec<(u64, RadarScan)>,
     /// /ego/state, in log-time order (the Kalman estimator predicts with it).
     ego: Vec<(u64, EgoMotion)>,
@@ -394,7 +394,7 @@ pub fn infer_log(
         ch_boxes,
         ch_overlay,
         perceiver: Perceiver::new(opts.estimator, opts.lanes.average, kalman),
-        last: LaneEstimate::default(),
+        messages: LaneMessages::default(),
         radar,
         ego,
         report: InferReport {
@@ -605,47 +605,15 @@ impl Sink {
         self.report.postprocess_ms += out.postprocess_ms;
         let ego = latest_before(&self.ego, t);
         let p = self.perceiver.update(t, l, out.heading_rad, ego);
-        let poly = |p: &Line| LanePolynomial {
-            c0: p.c0,
-            c1: p.c1,
-            c2: p.c2,
-            points: p.points,
-            x_min_m: p.x_min,
-            x_max_m: p.x_max,
-        };
-        let mut est = if p.valid {
-            self.report.lanes_valid += 1;
-            LaneEstimate {
-                heading_lines_rad: l.heading_lines_rad,
-                left: Some(poly(&l.left)),
-                right: Some(poly(&l.right)),
-                lane_width_m: l.lane_width_m,
-                offset_raw_m: l.offset_m,
-                curvature_0_raw: l.curvature_0,
-                curvature_10_raw: l.curvature_10,
-                ..Default::default()
-            }
-        } else {
-            // The geometric fields hold the last valid values (LaneEstimate.proto).
-            self.last.clone()
-        };
-        est.offset_m = p.offset_m;
-        est.offset_avg_m = p.offset_avg_m;
-        est.curvature_0 = p.curvature_0;
-        est.curvature_10 = p.curvature_10;
-        est.timestamp = ts;
-        est.valid = p.valid;
-        est.heading_rad = p.heading_rad;
-        est.heading_pose_rad = p.heading_pose_rad;
-        est.estimator = p.estimator.to_string();
-        est.road_type_probs = out.road_type.to_vec();
-        est.clusters = l.clusters;
-        est.decode_ms = out.decode_ms;
-        est.inference_ms = out.inference_ms;
-        est.postprocess_ms = out.postprocess_ms;
         if p.valid {
-            self.last = est.clone();
+            self.report.lanes_valid += 1;
         }
+        let timing = FrameTiming {
+            decode_ms: out.decode_ms,
+            inference_ms: out.inference_ms,
+            postprocess_ms: out.postprocess_ms,
+        };
+        let est = self.messages.message(t, l, &p, &out.road_type, timing);
         self.writer.write_to(self.ch_lanes, t, &est)?;
 
         let frame_id = f.msg.frame_id.clone();

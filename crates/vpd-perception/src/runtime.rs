@@ -179,6 +179,25 @@ impl ModelConventions {
             HeadingActivation::None => self.heading_scale * h as f64,
         }
     }
+
+    /// Probabilities (left, straight, right) from one frame's `road_type` output (its first
+    /// ROAD_TYPES values; missing ones read 0).
+    pub fn road_type_probs(&self, raw: &[f32]) -> [f64; ROAD_TYPES] {
+        let rt = &raw[..raw.len().min(ROAD_TYPES)];
+        let mut out = [0.0; ROAD_TYPES];
+        if self.road_type_activation == RoadTypeActivation::Softmax {
+            let mx = rt.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
+            let z: f64 = rt.iter().map(|&v| (v as f64 - mx).exp()).sum();
+            for (o, &v) in out.iter_mut().zip(rt) {
+                *o = (v as f64 - mx).exp() / z;
+            }
+        } else {
+            for (o, &v) in out.iter_mut().zip(rt) {
+                *o = v as f64;
+            }
+        }
+        out
+    }
 }
 
 impl Default for ModelConventions {

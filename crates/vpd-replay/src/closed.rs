@@ -54,6 +54,9 @@ pub trait FramePerception: Send {
     ) -> std::result::Result<Estimate, String>;
     /// sha256 of the model, for the metadata.
     fn model_sha256(&self) -> Option<String>;
+    /// The `/perception/lanes` message of the last perceived frame for `--record`, as `vpd
+    /// infer` writes it (the frame's own fit beside the estimate). Asked once per frame, in order.
+    fn lane_message(&mut self, t_ns: u64) -> Option<vpd_msgs::vpd::LaneEstimate>;
 }
 
 /// Ground truth plus seeded white Gaussian noise, one draw per camera frame.
@@ -319,7 +322,8 @@ pub fn run(
             est_q.push(t_ns + ms_to_ns(est_ms), new);
             if let Some(r) = record.as_mut() {
                 let trc = Instant::now();
-                record_frame(r, &world, &frame, &new, t_ns)?;
+                let lanes = model.as_mut().and_then(|m| m.lane_message(t_ns));
+                record_frame(r, &world, &frame, &new, lanes, t_ns)?;
                 split.record_s += trc.elapsed().as_secs_f64();
             }
         }
@@ -527,7 +531,16 @@ pub fn run(
     })
 }
 
-fn record_frame(r: &mut Recorder, world: &World, frame: &Frame, est: &Estimate, t_ns: u64) -> Result<()> {
+/// `lanes`: the perception's own message (model perception); without one (the oracle) the
+/// estimate alone, its raw fields equal to the estimate.
+fn record_frame(
+    r: &mut Recorder,
+    world: &World,
+    frame: &Frame,
+    est: &Estimate,
+    lanes: Option<vpd_msgs::vpd::LaneEstimate>,
+    t_ns: u64,
+) -> Result<()> {
     use vpd_msgs::topics;
     r.jpeg.clear();
     let fmt = vpd_sim::synth::encode_image(frame, vpd_sim::synth::ImageFormat::Jpeg, 90, &mut r.jpeg)
@@ -545,25 +558,23 @@ fn record_frame(r: &mut Recorder, world: &World, frame: &Frame, est: &Estimate, 
     )?;
     r.writer
         .write(topics::GROUND_TRUTH_STATE, t_ns, &world.ground_truth_msg(t_ns))?;
-    r.writer.write(
-        topics::PERCEPTION_LANES,
-        t_ns,
-        &vpd_msgs::vpd::LaneEstimate {
-            timestamp: ts,
-            valid: est.valid,
-            heading_rad: est.heading_rad,
-            heading_lines_rad: est.heading_rad,
-            offset_m: est.offset_m,
-            curvature_0: est.curvature_0,
-            curvature_10: est.curvature_10,
-            offset_raw_m: est.offset_m,
-            curvature_0_raw: est.curvature_0,
-            curvature_10_raw: est.curvature_10,
-            inference_ms: est.inference_ms,
-            postprocess_ms: est.postprocess_ms,
-            ..Default::default()
-        },
-    )?;
+    let lanes = lanes.unwrap_or_else(|| vpd_msgs::vpd::LaneEstimate {
+        timestamp: ts,
+        valid: est.valid,
+        heading_rad: est.heading_rad,
+        heading_lines_rad: est.heading_rad,
+        offset_m: est.offset_m,
+        curvature_0: est.curvature_0,
+        curvature_10: est.curvature_10,
+        offset_raw_m: est.offset_m,
+        curvature_0_raw: est.curvature_0,
+        curvature_10_raw: est.curvature_10,
+        inference_ms: est.inference_ms,
+        postprocess_ms: est.postprocess_ms,
+        estimator: "oracle".into(),
+        ..Default::default()
+    });
+    r.writer.write(topics::PERCEPTION_LANES, t_ns, &lanes)?;
     Ok(())
 }
 

@@ -8,7 +8,9 @@ use crate::{Error, Result};
 use std::path::Path;
 use std::time::Instant;
 use vpd_perception::lanes::{self, LaneGeometry, LaneParams, LaneScratch};
-use vpd_perception::perceiver::{EgoMotion, KalmanParams, LaneEstimator, Perceiver};
+use vpd_perception::perceiver::{
+    EgoMotion, FrameTiming, KalmanParams, LaneEstimator, LaneMessages, Perceived, Perceiver,
+};
 use vpd_perception::runtime::{Model, Outputs, SessionOptions, INPUT_SIZE};
 use vpd_sim::render::Frame;
 
@@ -19,6 +21,9 @@ pub struct ModelPerception {
     perceiver: Perceiver,
     input: Vec<f32>,
     out: Outputs,
+    /// The last frame, for `lane_message`.
+    last: (lanes::FrameLanes, Perceived, FrameTiming),
+    messages: LaneMessages,
     /// Give the controllers the heading of the fitted lane lines (when two lines were found)
     /// instead of the pose head's: for models whose pose head is weak.
     pub line_heading: bool,
@@ -53,6 +58,8 @@ impl ModelPerception {
             perceiver,
             input: vec![0.0; 3 * INPUT_SIZE * INPUT_SIZE],
             out: Outputs::default(),
+            last: Default::default(),
+            messages: LaneMessages::default(),
             line_heading: false,
         })
     }
@@ -90,6 +97,17 @@ impl FramePerception for ModelPerception {
             p.heading_rad
         };
         let postprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let timing = FrameTiming {
+            decode_ms: 0.0,
+            inference_ms,
+            postprocess_ms,
+        };
+        // The message says what the controllers got.
+        let got = Perceived {
+            heading_rad: heading,
+            ..p
+        };
+        self.last = (l, got, timing);
         Ok(Estimate {
             valid: p.valid,
             heading_rad: heading,
@@ -103,5 +121,11 @@ impl FramePerception for ModelPerception {
 
     fn model_sha256(&self) -> Option<String> {
         Some(self.model.sha256().to_string())
+    }
+
+    fn lane_message(&mut self, t_ns: u64) -> Option<vpd_msgs::vpd::LaneEstimate> {
+        let (l, p, timing) = &self.last;
+        let road_type = self.model.conventions().road_type_probs(&self.out.road_type);
+        Some(self.messages.message(t_ns, l, p, &road_type, *timing))
     }
 }
