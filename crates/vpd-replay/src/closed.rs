@@ -257,7 +257,6 @@ pub fn run(
     let target = cfg.speed_kmh / 3.6;
 
     let mut est = Estimate::default();
-    let mut est_valid_once = false;
     let mut lead: Option<LeadObservation> = None;
     let mut lead_seen_ns = 0u64;
     let mut act = ActuatorCommand::default();
@@ -348,15 +347,13 @@ pub fn run(
         let t1 = Instant::now();
         split.world_s += (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
 
-        // The estimate that has reached the controllers by now. An invalid one keeps the last
-        // valid geometry (as LaneEstimate documents).
+        // The estimate that has reached the controllers by now, whether or not its frame showed
+        // two lines: the perceiver's estimate of a frame without them is still its best (the
+        // Kalman filter predicts with the ego's motion; the paper's keeps the last average and
+        // reads the pose head). Holding the last valid estimate instead froze the steering
+        // where a hairpin took the lines out of view (Track B, 2743 m) and the car ran wide.
         if let Some(new) = est_q.pop_due(t_ns) {
-            if new.valid || !est_valid_once {
-                est = new;
-                est_valid_once |= new.valid;
-            } else {
-                est.valid = false;
-            }
+            est = new;
         }
 
         // Control.
@@ -622,4 +619,53 @@ fn record_tick(
 /// The latency profile of a configuration is deterministic unless measured.
 pub fn deterministic(cfg: &RunConfig) -> bool {
     cfg.latency != LatencyProfile::Measured
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sees two lines in its first frame only; afterwards its estimate moves on (as the Kalman
+    /// filter's prediction does) while `valid` says no lines were found.
+    struct LinesLost {
+        frames: u32,
+    }
+
+    impl FramePerception for LinesLost {
+        fn perceive(&mut self, _: &Frame, _: u64, _: &EgoMotion) -> std::result::Result<Estimate, String> {
+            self.frames += 1;
+            Ok(Estimate {
+                valid: self.frames == 1,
+                offset_m: 0.01 * self.frames as f64,
+                ..Default::default()
+            })
+        }
+
+        fn model_sha256(&self) -> Option<String> {
+            None
+        }
+
+        fn lane_message(&mut self, _: u64) -> Option<vpd_msgs::vpd::LaneEstimate> {
+            None
+        }
+    }
+
+    #[test]
+    fn the_controllers_get_the_estimate_of_a_frame_without_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run.parquet");
+        let cfg = RunConfig {
+            perception: crate::Perception::Model,
+            max_distance_m: 15.0,
+            ..Default::default()
+        };
+        run(&cfg, &out, Some(Box::new(LinesLost { frames: 0 })), None, |_| {}).unwrap();
+        let m = crate::metrics::read_metrics(&out).unwrap();
+        let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
+        assert!(frames.len() > 10);
+        assert!(frames.iter().skip(1).all(|r| !r.perception_valid));
+        // Not held at the first frame's 0.01 m: the last estimate reached the controllers.
+        let last = m.rows.last().unwrap().est_offset_m;
+        assert!(last > 0.05, "offset given to the controllers at the end: {last}");
+    }
 }
