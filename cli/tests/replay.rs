@@ -710,3 +710,63 @@ fn the_defaults_drive_with_the_shipped_model() {
         assert_eq!(m.metadata[meta::MODEL_SHA256].len(), 64);
     }
 }
+
+#[test]
+fn sweep_plans_and_runs_one_cell() {
+    // What `python -m vpd_fleet sweep` builds on: --plan lists the cells with their state, --cell
+    // runs one of them with the sweep's own naming and resume rules.
+    let dir = tempfile::tempdir().unwrap();
+    let sweep = dir.path().join("sweep");
+    let run = |extra: &[&str]| {
+        vpd()
+            .args([
+                "-q",
+                "sweep",
+                "--controllers",
+                "vpc-cilqr,cilqr",
+                "--tracks",
+                "track-a",
+            ])
+            .args(["--speeds", "76", "--latency", "fixed:0", "--distance", "40", "-o"])
+            .arg(&sweep)
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let states = |o: Output| -> Vec<(u64, String)> {
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        v["cells"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| {
+                (
+                    c["index"].as_u64().unwrap(),
+                    c["state"].as_str().unwrap().to_string(),
+                )
+            })
+            .collect()
+    };
+    let plan = ok(run(&["--plan"]));
+    assert_eq!(states(plan), [(0, "missing".into()), (1, "missing".into())]);
+    assert!(!sweep.exists(), "--plan writes nothing");
+    let o = ok(run(&["--cell", "1", "--json"]));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(
+        (v["cells"].as_u64(), v["ran"].as_array().unwrap().len()),
+        (Some(1), 1)
+    );
+    let cell = sweep
+        .join("controller=cilqr/track=track-a/speed=76/latency=fixed-0/perception=oracle/part-0.parquet");
+    assert!(cell.exists());
+    assert_eq!(outcome(&cell).end, EndReason::DistanceLimit);
+    assert_eq!(
+        states(ok(run(&["--plan"]))),
+        [(0, "missing".into()), (1, "finished".into())]
+    );
+    let again = ok(run(&["--cell", "1"]));
+    assert!(String::from_utf8_lossy(&again.stderr).contains("1 cells, 1 already finished, 0 run"));
+    let o = run(&["--cell", "2"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--cell 2: the grid has 2 cells"));
+}

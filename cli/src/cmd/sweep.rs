@@ -1,6 +1,6 @@
 use crate::cmd::replay::ClosedArgs;
 use clap::Args as ClapArgs;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use vpd_replay::sweep::{plan, run_cells, CellState, Grid};
 use vpd_replay::LatencyProfile;
@@ -10,6 +10,10 @@ use vpd_replay::LatencyProfile;
 /// (OUT/controller=…/track=…/speed=…/latency=…/perception=…/part-0.parquet). A finished cell is
 /// not run again while the configuration recorded in its file is the cell's; a cell whose settings
 /// changed runs again, and the sweep says which setting differed.
+///
+/// `--plan` lists the cells (index, partition, state) and runs nothing; `--cell` runs only the
+/// cells of those indices, with the same resume rules: how `python -m vpd_fleet sweep` runs one
+/// cell per Ray task with this binary's own naming and resume.
 #[derive(ClapArgs)]
 pub struct Args {
     /// Output folder: created, or continued (cells finished with the same settings are kept).
@@ -38,6 +42,17 @@ pub struct Args {
     /// Cells run at once (default: the cores).
     #[arg(short = 'j', long)]
     pub jobs: Option<usize>,
+    /// Print the grid's cells as JSON on stdout (index, file, state and what changed) and run
+    /// nothing.
+    #[arg(long)]
+    pub plan: bool,
+    /// Run only the cells of these indices (comma separated, as `--plan` numbers them: grid order,
+    /// controllers outermost); the other cells are neither read nor run.
+    #[arg(long, value_delimiter = ',', value_name = "INDEX")]
+    pub cell: Vec<usize>,
+    /// Print what the sweep did as JSON on stdout (cells, skipped, ran with outcomes, failed).
+    #[arg(long)]
+    pub json: bool,
     // Last: clap's help headings carry on past a flattened struct's.
     #[command(flatten)]
     pub closed: ClosedArgs,
@@ -62,11 +77,57 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         &a.tracks,
         a.perception.contains(&vpd_replay::Perception::Model),
     );
-    let inputs: Vec<&std::path::Path> = inputs.iter().map(PathBuf::as_path).collect();
+    let inputs: Vec<&Path> = inputs.iter().map(PathBuf::as_path).collect();
     crate::outputs::folder(&a.output, &inputs, false, crate::outputs::Folder::Added)?;
-    std::fs::create_dir_all(&a.output).map_err(|e| anyhow::anyhow!("{}: {e}", a.output.display()))?;
-    let cells = grid.cells(&a.output)?;
+    let mut cells = grid.cells(&a.output)?;
+    let mut index: Vec<usize> = (0..cells.len()).collect();
+    if !a.cell.is_empty() {
+        if let Some(i) = a.cell.iter().find(|&&i| i >= cells.len()) {
+            return Err(crate::outputs::usage(format!(
+                "--cell {i}: the grid has {} cells (0 to {})",
+                cells.len(),
+                cells.len() - 1
+            )));
+        }
+        index = a.cell.clone();
+        index.sort_unstable();
+        index.dedup();
+        cells = index.iter().map(|&i| cells[i].clone()).collect();
+    }
     let states = plan(&cells);
+    if a.plan {
+        let listed: Vec<serde_json::Value> = cells
+            .iter()
+            .zip(&states)
+            .zip(&index)
+            .map(|((c, s), i)| {
+                let (state, changes) = match s {
+                    CellState::Missing => ("missing", vec![]),
+                    CellState::Finished => ("finished", vec![]),
+                    CellState::Changed(d) => ("changed", d.clone()),
+                };
+                serde_json::json!({
+                    "index": i,
+                    "path": c.path,
+                    "partition": c.path.parent().and_then(|p| p.strip_prefix(&a.output).ok()),
+                    "state": state,
+                    "changes": changes,
+                    "config": c.config,
+                })
+            })
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "output": a.output,
+                "version": env!("CARGO_PKG_VERSION"),
+                "inputs": inputs,
+                "cells": listed,
+            }))?
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    std::fs::create_dir_all(&a.output).map_err(|e| anyhow::anyhow!("{}: {e}", a.output.display()))?;
     let jobs = a
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
@@ -115,6 +176,33 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     );
     for (p, e) in &s.failed {
         eprintln!("failed: {}: {e}", p.display());
+    }
+    if a.json {
+        let ran: Vec<serde_json::Value> = s
+            .ran
+            .iter()
+            .map(|(p, o)| serde_json::json!({"path": p, "outcome": o}))
+            .collect();
+        let failed: Vec<serde_json::Value> = s
+            .failed
+            .iter()
+            .map(|(p, e)| serde_json::json!({"path": p, "error": e}))
+            .collect();
+        let changed: Vec<serde_json::Value> = s
+            .changed
+            .iter()
+            .map(|(p, d)| serde_json::json!({"path": p, "changes": d}))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "cells": s.cells,
+                "skipped": s.skipped,
+                "ran": ran,
+                "failed": failed,
+                "changed": changed,
+            }))?
+        );
     }
     Ok(if s.failed.is_empty() {
         ExitCode::SUCCESS
