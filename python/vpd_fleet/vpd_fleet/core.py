@@ -79,11 +79,37 @@ def connect(address=None, num_cpus=None):
     address = address or os.environ.get("RAY_ADDRESS") or "local"
     kw = dict(include_dashboard=False, log_to_driver=False, logging_level=logging.WARNING)
     if address == "local":
-        ray.init(num_cpus=num_cpus, object_store_memory=128 << 20, _node_ip_address="127.0.0.1", **kw)
+        # A cluster of this machine alone talks over the loopback: Ray would otherwise advertise
+        # the machine's outward address (it turns a given 127.0.0.1 into that address unless
+        # clusters are off, as on macOS; ray_constants is read when the address is looked up).
+        from ray._private import ray_constants
+
+        ray_constants.ENABLE_RAY_CLUSTER = False
+        ray.init(address="local", num_cpus=num_cpus, object_store_memory=128 << 20, _node_ip_address="127.0.0.1", **kw)
     else:
         kw.pop("include_dashboard")
+        target = address
+        if address == "auto":
+            try:  # the address `ray start` recorded on this node
+                from ray._private.services import canonicalize_bootstrap_address
+
+                target = canonicalize_bootstrap_address(address) or address
+            except Exception:
+                pass
+        if not address.startswith("ray://") and _loopback(target):
+            # A cluster on the loopback: this driver is on its node and must say so by that
+            # address too, or it waits for a raylet at the machine's outward address.
+            from ray._private import ray_constants
+
+            ray_constants.ENABLE_RAY_CLUSTER = False
+            kw["_node_ip_address"] = "127.0.0.1"
         ray.init(address=address, **kw)
     return True
+
+
+def _loopback(address):
+    host = address.rsplit(":", 1)[0].strip("[]")
+    return host in ("localhost", "::1") or host.startswith("127.")
 
 
 def now():
@@ -215,10 +241,7 @@ def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="f
                     e[k] = res[k]
         if job.get("parse"):
             e.update(job["parse"](res, status) or {})
-        if error:
-            e["error"] = error
-        else:
-            e.pop("error", None)
+        e["error"] = error  # None when it finished: every entry has the same keys
         manifest.runs[job["key"]] = e
         manifest.save(force=False)
         (ran if status == "ok" else failed).append(job["key"])
