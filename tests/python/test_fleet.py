@@ -134,16 +134,10 @@ def kill_when_running(needle, timeout=60.0):
     returns its pid."""
     end = time.time() + timeout
     while time.time() < end:
-        for d in pathlib.Path("/proc").iterdir():
-            if not d.name.isdigit():
-                continue
-            try:
-                argv = (d / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
+        for pid, argv in cmdlines():
             if b"infer" in argv and needle.encode() in argv:
-                os.kill(int(d.name), signal.SIGKILL)
-                return int(d.name)
+                os.kill(pid, signal.SIGKILL)
+                return pid
         time.sleep(0.005)
     raise AssertionError(f"no process running {needle} within {timeout} s")
 
@@ -227,3 +221,45 @@ def test_sweep_cli_equals_local_sweep_and_resumes(fleet, vpd, tmp_path):
     s = fleet.sweep(SWEEP, out, quiet=True)
     assert len(s["ran"]) == 1 and len(s["skipped"]) == 3, s
     assert pl.read_parquet(out / want[0]).drop(TIMING).equals(pl.read_parquet(local / want[0]).drop(TIMING))
+
+
+def test_a_killed_driver_resumes(fleet, logs, tmp_path):
+    """The driver SIGKILLed while a task runs: what finished is in the manifest (its journal),
+    the running vpd dies with its worker, and the next run does only the rest."""
+    import ray
+
+    out = tmp_path / "fleet"
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "python" / "vpd_fleet"))
+    cmd = [sys.executable, "-m", "vpd_fleet", "infer", str(logs / "a.mcap"), str(logs / "long.mcap"), "--out", str(out),
+           "--address", ray.get_runtime_context().gcs_address, "-q", "--json"]
+    driver = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        end = time.time() + 60
+        while not ((out / "a.mcap").exists() and (out / ".manifest.journal").exists() or (out / "manifest.json").exists()):
+            assert time.time() < end and driver.poll() is None, driver.poll()
+            time.sleep(0.01)
+        driver.kill()
+        driver.wait()
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    end = time.time() + 30
+    while any(b"infer" in argv and str(logs / "long.mcap").encode() in argv for _, argv in cmdlines()):
+        assert time.time() < end, "the orphaned vpd infer did not end with its worker"
+        time.sleep(0.05)
+    assert not (out / "long.mcap").exists()
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    s = json.loads(p.stdout)
+    assert s["skipped"] == ["a.mcap"] and s["ran"] == ["long.mcap"], s
+    assert not (out / ".manifest.journal").exists()
+
+
+def cmdlines():
+    """(pid, argv) of every process of this machine."""
+    for d in pathlib.Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                yield int(d.name), (d / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                pass

@@ -118,11 +118,15 @@ def now():
 
 class Manifest:
     """DIR/manifest.json: what the fleet ran, per log or cell, with its inputs' sha256s, settings,
-    status, attempts and timings. Written beside and renamed (never half a file); entries of
-    runs not in this invocation are kept, so a folder can be filled by several invocations."""
+    status, attempts and timings. Each finished log is appended to DIR/.manifest.journal at once
+    and the manifest rewritten (beside, then renamed) at most once a second and at the end, so a
+    killed driver loses nothing and a fleet of many logs does not rewrite a large file per log;
+    the next run folds the journal in. Entries of runs not in this invocation are kept, so a
+    folder can be filled by several invocations."""
 
     def __init__(self, out_dir, command):
         self.path = pathlib.Path(out_dir) / MANIFEST
+        self.journal = self.path.with_name(".manifest.journal")
         self.data = {"vpd_fleet": FLEET_VERSION, "command": command, "runs": {}}
         if self.path.exists():
             try:
@@ -132,20 +136,33 @@ class Manifest:
             if old.get("command") != command:
                 raise UsageError(f"{self.path} is a manifest of `{old.get('command')}`, not `{command}`: choose another --out")
             self.data.update(old)
+        if self.journal.exists():
+            for line in self.journal.read_text().splitlines():
+                try:
+                    e = json.loads(line)
+                except ValueError:  # the last line of a driver killed while writing it
+                    continue
+                self.data["runs"][e["key"]] = e
         self._saved = 0.0
 
     @property
     def runs(self):
         return self.data["runs"]
 
-    def save(self, force=True):
-        if not force and time.time() - self._saved < 1.0:
-            return
+    def record(self, entry):
+        self.runs[entry["key"]] = entry
+        with open(self.journal, "a") as f:
+            f.write(json.dumps(entry, sort_keys=True) + "\n")
+        if time.time() - self._saved >= 1.0:
+            self.save()
+
+    def save(self):
         self.data["updated"] = now()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         tmp.write_text(json.dumps(self.data, indent=1, sort_keys=True) + "\n")
         os.replace(tmp, self.path)
+        self.journal.unlink(missing_ok=True)  # everything in it is in the manifest now
         self._saved = time.time()
 
 
@@ -184,7 +201,8 @@ def progress(total, initial, desc, quiet):
         tqdm = None
     if tqdm is None or quiet:
         return None
-    return tqdm(total=total, initial=initial, desc=desc, unit="task", file=sys.stderr, dynamic_ncols=True)
+    # disable=None: no bar where stderr is not a terminal (CI logs); failures are printed anyway.
+    return tqdm(total=total, initial=initial, desc=desc, unit="task", file=sys.stderr, dynamic_ncols=True, disable=None)
 
 
 def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="fleet"):
@@ -224,6 +242,14 @@ def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="f
     attempts = {j["key"]: [] for j in todo}
     failed, ran = [], []
 
+    def say(msg):
+        if quiet:
+            return
+        if bar is not None and not bar.disable:
+            bar.write(msg, file=sys.stderr)
+        else:
+            print(msg, file=sys.stderr, flush=True)
+
     def submit(job):
         # Only what the worker needs travels (not the driver's parse/check functions).
         spec = {k: job[k] for k in ("argv", "input", "output", "env", "hash_input", "cwd") if k in job}
@@ -242,13 +268,12 @@ def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="f
         if job.get("parse"):
             e.update(job["parse"](res, status) or {})
         e["error"] = error  # None when it finished: every entry has the same keys
-        manifest.runs[job["key"]] = e
-        manifest.save(force=False)
+        manifest.record(e)
         (ran if status == "ok" else failed).append(job["key"])
         if bar is not None:
             bar.update(1)
-            if status != "ok":
-                bar.write(f"{job['key']}: FAILED: {error}")
+        if status != "ok":
+            say(f"{job['key']}: FAILED: {error}")
 
     while queue or pending:
         while queue and len(pending) < limit:
@@ -277,8 +302,7 @@ def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="f
             elif (rc is not None and rc > 0) or len(attempts[job["key"]]) > retries:
                 finish(job, "failed", res, err)
             else:
-                if bar is not None:
-                    bar.write(f"{job['key']}: {err}: trying again ({len(attempts[job['key']])} of {retries} retries)")
+                say(f"{job['key']}: {err}: trying again ({len(attempts[job['key']])} of {retries} retries)")
                 submit(job)
     if bar is not None:
         bar.close()

@@ -12,6 +12,20 @@ from .task import sha256_file
 PERF_FLAGS = ("--sessions", "--threads")
 
 
+def _without_perf(flags):
+    """The flags that make an output what it is: without --sessions / --threads (and their values),
+    which change only how fast it is made."""
+    out, skip = [], False
+    for f in flags:
+        if skip:
+            skip = False
+        elif f in PERF_FLAGS:
+            skip = True
+        elif not f.startswith(tuple(p + "=" for p in PERF_FLAGS)):
+            out.append(f)
+    return out
+
+
 def _task_env(cpus_per_task):
     # rayon (decode, post-processing, sweeps) and ONNX Runtime sized to the task's CPUs, not the
     # node's: Ray runs several tasks on a node at once.
@@ -68,9 +82,8 @@ def infer(logs, out, *, model=None, vpd_args=(), retries=2, cpus_per_task=1, for
     _refuse_foreign(manifest, pairs, force)
     model_sha = sha256_file(model)
     flags = list(vpd_args)
-    perf = [] if any(f in flags for f in PERF_FLAGS) else ["--sessions", str(cpus_per_task), "--threads", "1"]
-    settings = {"vpd": version, "model": str(model), "model_sha256": model_sha,
-                "flags": [f for f in flags if f not in PERF_FLAGS]}
+    perf = [] if _without_perf(flags) != flags else ["--sessions", str(cpus_per_task), "--threads", "1"]
+    settings = {"vpd": version, "model": str(model), "model_sha256": model_sha, "flags": _without_perf(flags)}
     manifest.data.update(vpd={"path": exe, "version": version}, model={"path": str(model), "sha256": model_sha},
                          out=str(out))
 

@@ -8,6 +8,7 @@ import hashlib
 import os
 import socket
 import subprocess
+import sys
 import time
 
 
@@ -30,6 +31,18 @@ def stat_of(path):
     return [st.st_size, st.st_mtime_ns]
 
 
+def _die_with_parent():
+    """Linux: vpd gets SIGKILL when the worker that started it dies (a killed driver's job, a
+    cancelled task), so no orphan finishes an output that no manifest knows."""
+    try:
+        import ctypes
+        import signal
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def run_job(job):
     """Runs `job["argv"]` (a vpd command line) and reports what happened; never raises for a
     failing vpd (the driver decides about retries), only for a worker that cannot run it at all."""
@@ -49,7 +62,8 @@ def run_job(job):
     env.update(job.get("env") or {})
     t1 = time.time()
     try:
-        p = subprocess.run(job["argv"], capture_output=True, text=True, env=env, cwd=job.get("cwd"))
+        p = subprocess.run(job["argv"], capture_output=True, text=True, env=env, cwd=job.get("cwd"),
+                           preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
     except OSError as e:
         out.update(rc=None, error=f"{job['argv'][0]}: {e.strerror or e}", wall_s=time.time() - t0)
         return out
