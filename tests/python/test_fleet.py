@@ -225,7 +225,7 @@ def test_sweep_cli_equals_local_sweep_and_resumes(fleet, vpd, tmp_path):
 
 def test_a_killed_driver_resumes(fleet, logs, tmp_path):
     """The driver SIGKILLed while a task runs: what finished is in the manifest (its journal),
-    the running vpd dies with its worker, and the next run does only the rest."""
+    the running vpd is ended with its worker (by Ray), and the next run does only the rest."""
     import ray
 
     out = tmp_path / "fleet"

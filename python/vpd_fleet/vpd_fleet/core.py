@@ -208,9 +208,9 @@ def progress(total, initial, desc, quiet):
 def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="fleet"):
     """Runs the jobs that are not finished as Ray tasks (one each, `cpus_per_task` CPUs) and
     records each in the manifest as it ends (a job recorded as finished, with the same inputs and
-    settings, is skipped: input_changes). A failure is tried
-    again up to `retries` times (not vpd's usage and check exits) and then recorded as failed;
-    the other jobs go on. Returns the summary."""
+    settings, is skipped: input_changes). A task killed, lost or not started is tried again up to
+    `retries` times; vpd's own exit code is its verdict, recorded at once. A failed job is
+    recorded as failed and the other jobs go on. Returns the summary."""
     import ray
 
     todo, skipped, changed = [], [], []

@@ -8,7 +8,6 @@ import hashlib
 import os
 import socket
 import subprocess
-import sys
 import time
 
 
@@ -31,18 +30,6 @@ def stat_of(path):
     return [st.st_size, st.st_mtime_ns]
 
 
-def _die_with_parent():
-    """Linux: vpd gets SIGKILL when the worker that started it dies (a killed driver's job, a
-    cancelled task), so no orphan finishes an output that no manifest knows."""
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
 def run_job(job):
     """Runs `job["argv"]` (a vpd command line) and reports what happened; never raises for a
     failing vpd (the driver decides about retries), only for a worker that cannot run it at all."""
@@ -62,8 +49,10 @@ def run_job(job):
     env.update(job.get("env") or {})
     t1 = time.time()
     try:
-        p = subprocess.run(job["argv"], capture_output=True, text=True, env=env, cwd=job.get("cwd"),
-                           preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None)
+        # No preexec_fn (a death signal for vpd): it makes every spawn fork the worker, 8 ms a
+        # task; Ray itself ends a dead worker's children (tests/python/test_fleet.py, the killed
+        # driver).
+        p = subprocess.run(job["argv"], capture_output=True, text=True, env=env, cwd=job.get("cwd"))
     except OSError as e:
         out.update(rc=None, error=f"{job['argv'][0]}: {e.strerror or e}", wall_s=time.time() - t0)
         return out
