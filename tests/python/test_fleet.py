@@ -212,8 +212,10 @@ def test_sweep_cli_equals_local_sweep_and_resumes(fleet, vpd, tmp_path):
 
     r = vpd("-q", "report", out)
     assert "Table VIII" in r.stdout and "| lane-keeping | track-a | 60 | cilqr |" in r.stdout
-    # Resume: every cell kept; a local vpd sweep on the fleet's folder agrees.
-    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=120)
+    # Resume: every cell kept, without joining Ray at all (the address leads nowhere); a local
+    # vpd sweep on the fleet's folder agrees.
+    nowhere = cmd[:cmd.index("--address") + 1] + ["127.0.0.1:1"] + cmd[cmd.index("--address") + 2:]
+    p = subprocess.run(nowhere, capture_output=True, text=True, env=env, timeout=60)
     assert p.returncode == 0 and len(json.loads(p.stdout)["skipped"]) == 4, p.stderr
     assert "4 cells, 4 already finished, 0 run" in vpd("-q", "sweep", *SWEEP, "-o", out).stderr
     # One cell removed (as if its task had been killed before the rename): only it runs.

@@ -5,11 +5,11 @@ DIR/manifest.json (inputs and their sha256s, model, vpd version, status, attempt
 log or cell), which is also what a second run resumes from.
 
     import vpd_fleet
-    vpd_fleet.connect("local", num_cpus=2)          # or "auto", "ray://head:10001"
-    vpd_fleet.infer(["a.mcap", "b.mcap"], "out/")  # the summary: ran, skipped, failed
+    vpd_fleet.infer(["a.mcap", "b.mcap"], "out/")  # a local cluster for the call; the summary
+    vpd_fleet.connect("auto")                       # or join one for several calls ("ray://head:10001")
     vpd_fleet.sweep(["--controllers", "vpc-cilqr,cilqr", "--speeds", "50,60"], "out/sweep")
 """
-from .core import FLEET_VERSION as __version__, UsageError, connect
+from .core import FLEET_VERSION as __version__, ClusterError, UsageError, connect
 from .passes import infer, replay, sweep
 
-__all__ = ["connect", "infer", "replay", "sweep", "UsageError", "__version__"]
+__all__ = ["connect", "infer", "replay", "sweep", "ClusterError", "UsageError", "__version__"]

@@ -4,8 +4,8 @@
     python -m vpd_fleet replay LOG... --out DIR [--controller C] [--speed KMH] [-- VPD_REPLAY_FLAGS]
     python -m vpd_fleet sweep [the flags of vpd sweep] --out DIR [--address ...]
 
-Exit codes: 0 every log or cell finished, 1 some failed (each named, the others finished),
-2 usage (a bad flag, a missing log, a refused output; nothing run).
+Exit codes: 0 every log or cell finished, 1 some failed (each named, the others finished) or
+no cluster at --address, 2 usage (a bad flag, a missing log, a refused output; nothing run).
 """
 import argparse
 import json
@@ -72,27 +72,24 @@ def main(argv=None):
     else:
         a = ap.parse_args(argv)
     try:
-        started = core.connect(a.address, a.num_cpus)
-        try:
-            common = dict(retries=a.retries, cpus_per_task=a.cpus_per_task, quiet=a.quiet, vpd_bin=a.vpd)
-            if a.command == "infer":
-                s = passes.infer(a.logs, a.out, model=a.model, vpd_args=extra, force=a.force, **common)
-            elif a.command == "replay":
-                flags = []
-                for name in ("controller", "speed", "latency", "seed"):
-                    if getattr(a, name) is not None:
-                        flags += [f"--{name}", str(getattr(a, name))]
-                s = passes.replay(a.logs, a.out, vpd_args=flags + extra, force=a.force, **common)
-            else:
-                s = passes.sweep(extra, a.out, **common)
-        finally:
-            if started:
-                import ray
-
-                ray.shutdown()
+        common = dict(retries=a.retries, cpus_per_task=a.cpus_per_task, quiet=a.quiet, vpd_bin=a.vpd,
+                      address=a.address, num_cpus=a.num_cpus)
+        if a.command == "infer":
+            s = passes.infer(a.logs, a.out, model=a.model, vpd_args=extra, force=a.force, **common)
+        elif a.command == "replay":
+            flags = []
+            for name in ("controller", "speed", "latency", "seed"):
+                if getattr(a, name) is not None:
+                    flags += [f"--{name}", str(getattr(a, name))]
+            s = passes.replay(a.logs, a.out, vpd_args=flags + extra, force=a.force, **common)
+        else:
+            s = passes.sweep(extra, a.out, **common)
     except core.UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except core.ClusterError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     print(
         f"{a.command}: {s['jobs']} {'cells' if a.command == 'sweep' else 'logs'}, {len(s['skipped'])} already finished, "
         f"{len(s['ran'])} run, {len(s['failed'])} failed in {s['wall_s']:.1f} s: {a.out} (manifest {s['manifest']})",

@@ -23,6 +23,10 @@ class UsageError(Exception):
     """A bad command line or input list: exit 2, nothing run."""
 
 
+class ClusterError(Exception):
+    """No Ray cluster at the address given (or none could be started): exit 1, nothing run."""
+
+
 def find_vpd(explicit=None):
     """The vpd binary: `explicit`, else $VPD_BIN, else `vpd` on PATH (absolute: every task runs
     the same file, which on a cluster must exist at this path on every node)."""
@@ -103,7 +107,10 @@ def connect(address=None, num_cpus=None):
 
             ray_constants.ENABLE_RAY_CLUSTER = False
             kw["_node_ip_address"] = "127.0.0.1"
-        ray.init(address=address, **kw)
+        try:
+            ray.init(address=address, **kw)
+        except Exception as e:  # Ray raises ConnectionError, ValueError... by case
+            raise ClusterError(f"cannot join the Ray cluster at {address}: {e}") from e
     return True
 
 
@@ -205,13 +212,14 @@ def progress(total, initial, desc, quiet):
     return tqdm(total=total, initial=initial, desc=desc, unit="task", file=sys.stderr, dynamic_ncols=True, disable=None)
 
 
-def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="fleet"):
+def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="fleet", address=None, num_cpus=None):
     """Runs the jobs that are not finished as Ray tasks (one each, `cpus_per_task` CPUs) and
     records each in the manifest as it ends (a job recorded as finished, with the same inputs and
     settings, is skipped: input_changes). A task killed, lost or not started is tried again up to
     `retries` times; vpd's own exit code is its verdict, recorded at once. A failed job is
-    recorded as failed and the other jobs go on. Returns the summary."""
-    import ray
+    recorded as failed and the other jobs go on. Ray is joined (connect: `address`, `num_cpus`)
+    only when there is something to run, and shut down after if this call started it. Returns the
+    summary."""
 
     todo, skipped, changed = [], [], []
     for job in jobs:
@@ -229,9 +237,38 @@ def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="f
         todo.append(job)
     for key, why in changed:
         print(f"{key}: running it again ({', '.join(why)})", file=sys.stderr)
+    t0 = time.time()
+    if not todo:
+        return _summary(jobs, skipped, [], [], changed, t0, manifest, None, cpus_per_task, retries)
+    started = connect(address, num_cpus)
+    import ray
+
+    try:
+        return _run(todo, jobs, skipped, changed, manifest, retries, cpus_per_task, quiet, desc, t0)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _summary(jobs, skipped, ran, failed, changed, t0, manifest, cpus, cpus_per_task, retries):
+    manifest.data["last_run"] = {
+        "finished_at": now(), "wall_s": round(time.time() - t0, 3), "jobs": len(jobs),
+        "skipped": len(skipped), "ran": len(ran), "failed": len(failed),
+        "cluster_cpus": cpus, "cpus_per_task": cpus_per_task, "retries": retries,
+    }
+    manifest.save()
+    return {
+        "jobs": len(jobs), "skipped": sorted(skipped), "ran": sorted(ran), "failed": sorted(failed),
+        "changed": [{"key": k, "changes": w} for k, w in changed], "wall_s": time.time() - t0,
+        "manifest": str(manifest.path),
+    }
+
+
+def _run(todo, jobs, skipped, changed, manifest, retries, cpus_per_task, quiet, desc, t0):
+    import ray
+
     remote = ray.remote(_task.run_job).options(num_cpus=cpus_per_task, max_retries=0)
     bar = progress(len(jobs), len(skipped), desc, quiet)
-    t0 = time.time()
     # A bounded number of tasks in flight, so that a fleet of 100,000 logs does not sit in the
     # driver's memory as futures at once; enough to keep every CPU of the cluster busy.
     cpus = int(ray.cluster_resources().get("CPU", 1))
@@ -306,17 +343,7 @@ def run_jobs(jobs, manifest, *, retries=2, cpus_per_task=1, quiet=False, desc="f
                 submit(job)
     if bar is not None:
         bar.close()
-    manifest.data["last_run"] = {
-        "finished_at": now(), "wall_s": round(time.time() - t0, 3), "jobs": len(jobs),
-        "skipped": len(skipped), "ran": len(ran), "failed": len(failed),
-        "cluster_cpus": cpus, "cpus_per_task": cpus_per_task, "retries": retries,
-    }
-    manifest.save()
-    return {
-        "jobs": len(jobs), "skipped": sorted(skipped), "ran": sorted(ran), "failed": sorted(failed),
-        "changed": [{"key": k, "changes": w} for k, w in changed], "wall_s": time.time() - t0,
-        "manifest": str(manifest.path),
-    }
+    return _summary(jobs, skipped, ran, failed, changed, t0, manifest, cpus, cpus_per_task, retries)
 
 
 def last_lines(text, n=3):

@@ -70,7 +70,7 @@ def _json_stdout(res):
         return None
 
 
-def infer(logs, out, *, model=None, vpd_args=(), retries=2, cpus_per_task=1, force=False, quiet=False, vpd_bin=None):
+def infer(logs, out, *, model=None, vpd_args=(), retries=2, cpus_per_task=1, force=False, quiet=False, vpd_bin=None, address=None, num_cpus=None):
     """`vpd infer` on every log, one task each: DIR/<the log's file name>."""
     exe = core.find_vpd(vpd_bin)
     version = core.vpd_version(exe)
@@ -103,10 +103,10 @@ def infer(logs, out, *, model=None, vpd_args=(), retries=2, cpus_per_task=1, for
         "argv": [exe, "-q", "infer", str(p), "-o", str(o), "--force", "--model", str(model), "--json", *perf, *flags],
         "env": _task_env(cpus_per_task), "parse": parse, "check": check,
     } for key, p, o in pairs]
-    return core.run_jobs(jobs, manifest, retries=retries, cpus_per_task=cpus_per_task, quiet=quiet, desc="infer")
+    return core.run_jobs(jobs, manifest, retries=retries, cpus_per_task=cpus_per_task, quiet=quiet, address=address, num_cpus=num_cpus, desc="infer")
 
 
-def replay(logs, out, *, vpd_args=(), retries=2, cpus_per_task=1, force=False, quiet=False, vpd_bin=None):
+def replay(logs, out, *, vpd_args=(), retries=2, cpus_per_task=1, force=False, quiet=False, vpd_bin=None, address=None, num_cpus=None):
     """Open-loop `vpd replay` of every log, one task each, into one Hive table:
     DIR/log=<the log's stem>/part-0.parquet."""
     exe = core.find_vpd(vpd_bin)
@@ -136,7 +136,7 @@ def replay(logs, out, *, vpd_args=(), retries=2, cpus_per_task=1, force=False, q
         "argv": [exe, "-q", "replay", str(p), "-o", str(o), "--force", "--json", *flags],
         "env": _task_env(cpus_per_task), "parse": parse,
     } for key, p, o in pairs]
-    return core.run_jobs(jobs, manifest, retries=retries, cpus_per_task=cpus_per_task, quiet=quiet, desc="replay")
+    return core.run_jobs(jobs, manifest, retries=retries, cpus_per_task=cpus_per_task, quiet=quiet, address=address, num_cpus=num_cpus, desc="replay")
 
 
 def plan_sweep(exe, sweep_args, out):
@@ -148,7 +148,7 @@ def plan_sweep(exe, sweep_args, out):
     return json.loads(p.stdout)
 
 
-def sweep(sweep_args, out, *, retries=2, cpus_per_task=1, quiet=False, vpd_bin=None):
+def sweep(sweep_args, out, *, retries=2, cpus_per_task=1, quiet=False, vpd_bin=None, address=None, num_cpus=None):
     """`vpd sweep` with one task per cell (`vpd sweep ... --cell I`): the same Hive layout and
     resume rules as the local sweep, so `vpd report DIR` reads the result."""
     exe = core.find_vpd(vpd_bin)
@@ -185,4 +185,4 @@ def sweep(sweep_args, out, *, retries=2, cpus_per_task=1, quiet=False, vpd_bin=N
             "argv": [exe, "-q", "sweep", *sweep_args, "-o", str(out), "--cell", str(c["index"]), "-j", "1", "--json"],
             "env": _task_env(cpus_per_task), "parse": parse, "check": check,
         })
-    return core.run_jobs(jobs, manifest, retries=retries, cpus_per_task=cpus_per_task, quiet=quiet, desc="sweep")
+    return core.run_jobs(jobs, manifest, retries=retries, cpus_per_task=cpus_per_task, quiet=quiet, address=address, num_cpus=num_cpus, desc="sweep")
