@@ -87,6 +87,7 @@ def test_infer_equals_local_and_a_corrupt_log_is_reported(fleet, logs, vpd, tmp_
         assert e["status"] == "ok" and e["settings"]["model_sha256"] == model_sha
         assert e["report"]["frames"] == 40 and e["report"]["model_sha256"] == model_sha
         assert len(e["input_sha256"]) == 64 and e["vpd_s"] > 0
+        assert e["nice"] == os.nice(0), "a local cluster runs vpd at the driver's priority, not Ray's nice 15"
     assert m["vpd"]["version"].startswith("vpd ")
 
     # Open-loop replays of the inferred logs: one Hive table, rows equal to local vpd replay's.

@@ -89,7 +89,11 @@ def connect(address=None, num_cpus=None):
         from ray._private import ray_constants
 
         ray_constants.ENABLE_RAY_CLUSTER = False
-        ray.init(address="local", num_cpus=num_cpus, object_store_memory=128 << 20, _node_ip_address="127.0.0.1", **kw)
+        # Ray starts its workers at nice 15 (and vpd inherits it): on a machine that does other
+        # work too, the tasks then get a fraction of the CPU that plain vpd gets. A cluster of
+        # our own runs them at the driver's priority.
+        ray.init(address="local", num_cpus=num_cpus, object_store_memory=128 << 20, _node_ip_address="127.0.0.1",
+                 _system_config={"worker_niceness": 0}, **kw)
     else:
         kw.pop("include_dashboard")
         target = address
@@ -299,7 +303,7 @@ def _run(todo, jobs, skipped, changed, manifest, retries, cpus_per_task, quiet, 
             status=status, attempts=attempts[job["key"]], finished_at=now(),
         )
         if res:
-            for k in ("input_sha256", "input_stat", "output_stat", "host", "wall_s", "vpd_s", "hash_s"):
+            for k in ("input_sha256", "input_stat", "output_stat", "host", "nice", "wall_s", "vpd_s", "hash_s"):
                 if k in res:
                     e[k] = res[k]
         if job.get("parse"):

@@ -34,7 +34,7 @@ def run_job(job):
     """Runs `job["argv"]` (a vpd command line) and reports what happened; never raises for a
     failing vpd (the driver decides about retries), only for a worker that cannot run it at all."""
     t0 = time.time()
-    out = {"host": socket.gethostname(), "pid": os.getpid(), "started": t0}
+    out = {"host": socket.gethostname(), "pid": os.getpid(), "nice": os.nice(0), "started": t0}
     if job.get("input") and job.get("hash_input", True):
         try:
             out["input_sha256"] = sha256_file(job["input"])
