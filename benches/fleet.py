@@ -100,26 +100,31 @@ def main():
         print(f"run {r + 1}: " + ", ".join(f"{k} {v[-1]:.2f} s" for k, v in res.items()), file=sys.stderr, flush=True)
     ray.shutdown()
     med = {k: statistics.median(v) for k, v in res.items()}
+    # The best run of each is the cost without the interference of a shared machine (other work
+    # comes and goes between runs); the median is shown beside it.
+    best = {k: min(v) for k, v in res.items()}
     cells = 8
-    print(f"\nvpd_fleet vs plain vpd, {a.cpus} CPUs, {a.runs} runs (median; each run's values in brackets); Ray start-up (cluster and first workers) {ray_start:.1f} s\n")
-    print("| work | plain vpd | fleet | fleet / plain |")
+    print(f"\nvpd_fleet vs plain vpd, {a.cpus} CPUs, {a.runs} runs interleaved: best / median (each run); "
+          f"Ray start-up (cluster and first workers) {ray_start:.1f} s\n")
+    print("| work | plain vpd | fleet | fleet / plain, best (median) |")
     print("|---|---|---|---|")
 
     def row(name, base, fleet, unit):
         b = ", ".join(f"{x:.2f}" for x in res[base])
         f = ", ".join(f"{x:.2f}" for x in res[fleet])
-        print(f"| {name} | {med[base]:.2f} s ({b}) | {med[fleet]:.2f} s ({f}) | {med[fleet] / med[base]:.3f} |")
+        print(f"| {name} | {best[base]:.2f} / {med[base]:.2f} s ({b}) | {best[fleet]:.2f} / {med[fleet]:.2f} s ({f}) | "
+              f"{best[fleet] / best[base]:.3f} ({med[fleet] / med[base]:.3f}) |")
 
     row(f"infer {a.logs} logs x {int(a.seconds * 20)} frames ({frames} frames), 2 processes with the task's flags", "infer_procs_task_flags", "infer_fleet", "s")
     row(f"infer, the same, 2 processes with vpd's defaults (2 sessions each)", "infer_procs_defaults", "infer_fleet", "s")
     row(f"sweep {cells} cells (4 controllers x 76, 80 km/h, a lap of track-a), vpd sweep -j 2", "sweep_j2", "sweep_fleet", "s")
     row(f"{a.tasks} x `vpd --version` (2 at a time)", "spawn_pool", "spawn_fleet", "s")
-    per_task = (med["spawn_fleet"] - med["spawn_pool"]) / a.tasks * a.cpus
+    per_task = (best["spawn_fleet"] - best["spawn_pool"]) / a.tasks * a.cpus
     print(f"\nper-task overhead of the fleet (Ray's scheduling and the task function, CPU-time per task on {a.cpus} CPUs): "
-          f"{1000 * per_task:.1f} ms; infer throughput {frames / med['infer_fleet']:.0f} frames/s fleet, "
-          f"{frames / med['infer_procs_task_flags']:.0f} with 2 processes")
+          f"{1000 * per_task:.1f} ms; infer throughput {frames / best['infer_fleet']:.0f} frames/s fleet, "
+          f"{frames / best['infer_procs_task_flags']:.0f} with 2 processes (best runs)")
     if a.json:
-        pathlib.Path(a.json).write_text(json.dumps({"runs": res, "median": med, "ray_start_s": ray_start,
+        pathlib.Path(a.json).write_text(json.dumps({"runs": res, "median": med, "best": best, "ray_start_s": ray_start,
                                                     "per_task_overhead_s": per_task, "frames": frames}, indent=1))
     shutil.rmtree(work, ignore_errors=True)
 
