@@ -121,6 +121,14 @@ pub struct KalmanParams {
     /// of a metre between frames, faster than the filter's model expects (offset m, heading rad).
     pub gate_min_offset_m: f64,
     pub gate_min_heading_rad: f64,
+    /// The same for the curvature, 1/m (0: gated by its innovation alone; best on the held-out
+    /// logs, where a fit reads a step of curvature ahead as a ramp over some metres).
+    pub gate_min_curvature: f64,
+    /// Use each frame's curvature 10 m ahead as a measurement of the curvature at the car once
+    /// the car has driven those 10 m (a road previews its own curvature; the random walk alone
+    /// lags a step from straight to arc, and the heading prediction r - v kappa drifts by v times
+    /// the lag's error where the lines are out of view).
+    pub curvature_preview: bool,
 }
 
 impl Default for KalmanParams {
@@ -146,6 +154,8 @@ impl Default for KalmanParams {
             reset_after: 10,
             gate_min_offset_m: 1.5,
             gate_min_heading_rad: 0.1,
+            gate_min_curvature: 0.0,
+            curvature_preview: true,
         }
     }
 }
@@ -163,7 +173,14 @@ pub struct LaneKalman {
     p: Matrix3<f64>,
     t_ns: Option<u64>,
     rejected: [u32; 4],
+    /// Distance driven since the start, m (speed integrated over the predictions).
+    s_m: f64,
+    /// (distance at which it applies, curvature) of the previews not yet reached, in order.
+    preview: std::collections::VecDeque<(f64, f64)>,
 }
+
+/// How far ahead a frame's second curvature is, m (FrameLanes::curvature_10).
+const PREVIEW_M: f64 = 10.0;
 
 impl LaneKalman {
     pub fn new(params: KalmanParams) -> LaneKalman {
@@ -173,6 +190,8 @@ impl LaneKalman {
             p: Matrix3::zeros(),
             t_ns: None,
             rejected: [0; 4],
+            s_m: 0.0,
+            preview: std::collections::VecDeque::with_capacity(64),
         }
     }
 
@@ -212,6 +231,7 @@ impl LaneKalman {
         ));
         self.t_ns = Some(t_ns);
         self.rejected = [0; 4];
+        self.preview.clear();
     }
 
     /// Moves the state to `t_ns` with the ego's motion.
@@ -225,6 +245,7 @@ impl LaneKalman {
         }
         let v = ego.speed_mps;
         let r = ego.yaw_rate_rps;
+        self.s_m += v.max(0.0) * dt;
         let (e, psi, k) = (self.x[0], self.x[1], self.x[2]);
         let psi_rate = r - v * k;
         self.x = Vector3::new(
@@ -259,7 +280,7 @@ impl LaneKalman {
         let floor = match i {
             0 => self.params.gate_min_offset_m,
             1 => self.params.gate_min_heading_rad,
-            _ => 0.0,
+            _ => self.params.gate_min_curvature,
         };
         if innov.abs() > floor && innov * innov > self.params.gate_sigma.powi(2) * s {
             self.rejected[slot] += 1;
@@ -298,11 +319,26 @@ impl LaneKalman {
         }
         self.predict(t_ns, ego);
         let p = self.params;
+        // The preview that the car has now reached (the latest of those passed).
+        let mut reached = None;
+        while self.preview.front().is_some_and(|q| q.0 <= self.s_m) {
+            reached = self.preview.pop_front().map(|q| q.1);
+        }
+        if let Some(k) = reached {
+            self.update(2, 3, k, p.r_curvature, 1.0);
+        }
         self.update(1, 1, heading_pose, p.r_heading_pose, p.gain_heading_pose);
         if f.valid {
             self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
             self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
             self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
+            if p.curvature_preview && f.curvature_10.is_finite() {
+                // Bounded: a car standing still adds previews that it never reaches.
+                if self.preview.len() == self.preview.capacity() {
+                    self.preview.pop_front();
+                }
+                self.preview.push_back((self.s_m + PREVIEW_M, f.curvature_10));
+            }
         }
     }
 }
@@ -544,6 +580,43 @@ mod tests {
         assert!(ek < 0.6 * ep, "offset MAE kalman {ek} vs average {ep}");
         assert!(hk < 0.6 * hp, "heading MAE kalman {hk} vs pose {hp}");
         assert!(hk < 0.006, "heading MAE {hk}");
+    }
+
+    /// A straight into a 20 m arc (Track B's hairpin) at 14 m/s, the car following the road: the
+    /// fit reads the curvature 10 m ahead (as a ramp over the 10 m it sees, as on Track B) but
+    /// none yet at the car, and the lines are lost once the car is in the arc. With the preview
+    /// the heading predicted through the arc stays right.
+    #[test]
+    fn the_curvature_preview_carries_the_heading_into_an_arc() {
+        let run = |preview: bool| {
+            let params = KalmanParams {
+                curvature_preview: preview,
+                ..Default::default()
+            };
+            let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, params);
+            let (v, dt, arc_at) = (14.0, 1.0 / 30.0, 50.0);
+            let kappa = |s: f64| if s >= arc_at { -0.05 } else { 0.0 };
+            let mut worst: f64 = 0.0;
+            for i in 0..150 {
+                let s = v * dt * i as f64;
+                let ego = EgoMotion {
+                    speed_mps: v,
+                    yaw_rate_rps: v * kappa(s),
+                    lateral_speed_mps: 0.0,
+                };
+                let mut f = frame(0.0, 0.0, 0.0);
+                f.curvature_10 = (0..10).map(|d| kappa(s + 5.0 + d as f64)).sum::<f64>() / 10.0;
+                f.valid = s < arc_at;
+                let k = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
+                worst = worst.max(k.heading_rad.abs());
+            }
+            worst
+        };
+        let (with, without) = (run(true), run(false));
+        // Measured: 0.089 rad at the worst frame (the gate holds the first previews of the
+        // step back) against 0.98 rad without (the curvature state stays at the straight's 0).
+        assert!(with < 0.12, "heading error with the preview: {with}");
+        assert!(without > 0.5, "without it the filter's curvature lags: {without}");
     }
 
     #[test]
