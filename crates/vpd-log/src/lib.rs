@@ -3,17 +3,23 @@
 //! renamed on success); a typed reader ([`LogReader`]) that reads by topic and time range through
 //! the indexes with memory bounded by one chunk, and falls back to a linear scan on files without
 //! a summary; the ingest adapters that turn image folders, radar CSV and ROS 2 bags into vpd logs
-//! ([`ingest`]); and a summary of any MCAP file ([`info`]).
+//! ([`ingest`]); a summary of any MCAP file ([`info`]); and the log tools: [`recover`] (every
+//! readable message of a damaged file into a valid one), [`doctor`] (the structural checks of the
+//! mcap CLI's doctor) and [`copy`] (filter by topic and time, merge).
 //!
 //! Every message is protobuf with its schema stored as a `FileDescriptorSet`, so the official
 //! `mcap` readers and Foxglove decode vpd logs with no vpd code.
 
 mod atomic;
 mod bounds;
+pub mod copy;
+pub mod doctor;
 mod error;
 pub mod info;
 pub mod ingest;
 mod reader;
+pub mod recover;
+mod scan;
 mod writer;
 
 pub use atomic::AtomicFile;

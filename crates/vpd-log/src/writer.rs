@@ -17,6 +17,11 @@ pub struct WriterOptions {
     /// zstd worker threads; 0 compresses on the writing thread. Set explicitly rather than left to
     /// the library's default (all physical cores), which fights with rayon for the same cores.
     pub compression_threads: u32,
+    /// The Header's profile (vpd's own logs: [`PROFILE`]; a copied log keeps its input's).
+    pub profile: String,
+    /// Chunk compression: zstd (vpd's default) or none (tests that need message records at
+    /// known file offsets).
+    pub compress: bool,
 }
 
 impl Default for WriterOptions {
@@ -25,6 +30,8 @@ impl Default for WriterOptions {
             chunk_size: 2 << 20,
             compression_level: 0,
             compression_threads: 0,
+            profile: PROFILE.to_string(),
+            compress: true,
         }
     }
 }
@@ -53,6 +60,8 @@ pub struct LogWriter {
     channels: HashMap<String, (u16, &'static str)>,
     sequences: HashMap<u16, u32>,
     counts: HashMap<u16, u64>,
+    /// Topics of the channels registered as given ([`LogWriter::add_channel`]).
+    raw_topics: HashMap<u16, String>,
     buf: Vec<u8>,
 }
 
@@ -66,11 +75,11 @@ impl LogWriter {
         let path = path.as_ref().to_path_buf();
         let (atomic, file) = AtomicFile::create(&path)?;
         let options = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
+            .compression(opts.compress.then_some(mcap::Compression::Zstd))
             .compression_level(opts.compression_level)
             .compression_threads(opts.compression_threads)
             .chunk_size(Some(opts.chunk_size))
-            .profile(PROFILE)
+            .profile(opts.profile.as_str())
             .library(library());
         let inner = options
             .create(BufWriter::with_capacity(1 << 20, file))
@@ -83,6 +92,7 @@ impl LogWriter {
             channels: HashMap::new(),
             sequences: HashMap::new(),
             counts: HashMap::new(),
+            raw_topics: HashMap::new(),
             buf: Vec::with_capacity(64 << 10),
         })
     }
@@ -165,6 +175,63 @@ impl LogWriter {
         Ok(())
     }
 
+    /// Registers a schema as given (any encoding, as read from another file); a schema of the
+    /// same name, encoding and data as one registered before gets that one's id.
+    pub fn add_schema(&mut self, name: &str, encoding: &str, data: &[u8]) -> Result<u16> {
+        let path = self.path.clone();
+        self.inner()
+            .add_schema(name, encoding, data)
+            .map_err(|e| Error::mcap(&path, e))
+    }
+
+    /// Registers a channel as given (`schema_id` from [`LogWriter::add_schema`], 0 for none); a
+    /// channel of the same topic, schema, encoding and metadata as one registered before is that
+    /// one.
+    pub fn add_channel(
+        &mut self,
+        schema_id: u16,
+        topic: &str,
+        message_encoding: &str,
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<ChannelId> {
+        let path = self.path.clone();
+        let id = self
+            .inner()
+            .add_channel(schema_id, topic, message_encoding, metadata)
+            .map_err(|e| Error::mcap(&path, e))?;
+        self.raw_topics.entry(id).or_insert_with(|| topic.to_string());
+        Ok(ChannelId(id))
+    }
+
+    /// Writes a message as read from another file: its own sequence number and times.
+    pub fn write_message(
+        &mut self,
+        ch: ChannelId,
+        sequence: u32,
+        log_time: u64,
+        publish_time: u64,
+        data: &[u8],
+    ) -> Result<()> {
+        let header = MessageHeader {
+            channel_id: ch.0,
+            sequence,
+            log_time,
+            publish_time,
+        };
+        let path = self.path.clone();
+        self.inner()
+            .write_to_known_channel(&header, data)
+            .map_err(|e| Error::mcap(&path, e))?;
+        *self.counts.entry(ch.0).or_insert(0) += 1;
+        Ok(())
+    }
+
+    /// Writes an attachment record.
+    pub fn attach(&mut self, attachment: &mcap::Attachment<'_>) -> Result<()> {
+        let path = self.path.clone();
+        self.inner().attach(attachment).map_err(|e| Error::mcap(&path, e))
+    }
+
     /// Writes a metadata record (where the log came from: sources, version, seed, model sha256).
     pub fn metadata(&mut self, name: &str, entries: BTreeMap<String, String>) -> Result<()> {
         let path = self.path.clone();
@@ -185,11 +252,14 @@ impl LogWriter {
         let file = bufw.into_inner().map_err(|e| Error::io(&path, e.into_error()))?;
         let bytes = file.metadata().map(|m| m.len()).unwrap_or(0);
         self.atomic.take().expect("atomic present").commit(file)?;
-        let messages = self
+        let mut messages: BTreeMap<String, u64> = self
             .channels
             .iter()
             .map(|(topic, (id, _))| (topic.clone(), self.counts.get(id).copied().unwrap_or(0)))
             .collect();
+        for (id, topic) in &self.raw_topics {
+            *messages.entry(topic.clone()).or_insert(0) += self.counts.get(id).copied().unwrap_or(0);
+        }
         Ok(WriteStats { messages, bytes })
     }
 }
