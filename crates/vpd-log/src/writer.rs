@@ -46,6 +46,8 @@ pub struct WriteStats {
     /// Messages per topic.
     pub messages: BTreeMap<String, u64>,
     pub bytes: u64,
+    /// Distinct schemas written.
+    pub schemas: u64,
 }
 
 /// Writes a vpd MCAP log: protobuf messages with their schemas, zstd chunks, message and chunk
@@ -62,6 +64,8 @@ pub struct LogWriter {
     counts: HashMap<u16, u64>,
     /// Topics of the channels registered as given ([`LogWriter::add_channel`]).
     raw_topics: HashMap<u16, String>,
+    /// Ids of the schemas registered as given.
+    raw_schemas: std::collections::HashSet<u16>,
     buf: Vec<u8>,
 }
 
@@ -93,6 +97,7 @@ impl LogWriter {
             sequences: HashMap::new(),
             counts: HashMap::new(),
             raw_topics: HashMap::new(),
+            raw_schemas: Default::default(),
             buf: Vec::with_capacity(64 << 10),
         })
     }
@@ -179,9 +184,12 @@ impl LogWriter {
     /// same name, encoding and data as one registered before gets that one's id.
     pub fn add_schema(&mut self, name: &str, encoding: &str, data: &[u8]) -> Result<u16> {
         let path = self.path.clone();
-        self.inner()
+        let id = self
+            .inner()
             .add_schema(name, encoding, data)
-            .map_err(|e| Error::mcap(&path, e))
+            .map_err(|e| Error::mcap(&path, e))?;
+        self.raw_schemas.insert(id);
+        Ok(id)
     }
 
     /// Registers a channel as given (`schema_id` from [`LogWriter::add_schema`], 0 for none); a
@@ -260,6 +268,12 @@ impl LogWriter {
         for (id, topic) in &self.raw_topics {
             *messages.entry(topic.clone()).or_insert(0) += self.counts.get(id).copied().unwrap_or(0);
         }
-        Ok(WriteStats { messages, bytes })
+        let mut schemas: std::collections::HashSet<u16> = self.schemas.values().copied().collect();
+        schemas.extend(&self.raw_schemas);
+        Ok(WriteStats {
+            messages,
+            bytes,
+            schemas: schemas.len() as u64,
+        })
     }
 }
