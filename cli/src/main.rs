@@ -4,7 +4,9 @@
 //!
 //! Exit codes: 0 success; 1 error (bad input, I/O, a failed solve); 2 usage error (from clap, and
 //! an output refused by `outputs`: one of the inputs, or an existing file without `--force`);
-//! 3 a check failed (`vpd replay --against` drifted, `vpd infer --strict` skipped a frame).
+//! 3 a check failed (`vpd replay --against` drifted, `vpd infer --strict` skipped a frame,
+//! `vpd doctor` found errors, `vpd recover` lost part of its input); 4 `vpd doctor` found
+//! warnings only.
 //! `vpd ingest --strict` fails (1) on the first bad item and writes nothing.
 
 mod cmd;
@@ -42,6 +44,14 @@ enum Command {
     Infer(cmd::infer::Args),
     /// Training datasets: `vpd dataset export LOG... --out DIR`.
     Dataset(cmd::dataset::Args),
+    /// Check MCAP files: CRCs, indexes, statistics, time order (exit 0 clean, 4 warnings, 3 errors).
+    Doctor(cmd::logtools::DoctorArgs),
+    /// Recover every readable message of a damaged or truncated MCAP file into a valid one.
+    Recover(cmd::logtools::RecoverArgs),
+    /// Copy chosen topics and a time range of an MCAP file into a new one.
+    Filter(cmd::logtools::FilterArgs),
+    /// Merge MCAP files into one by log time, identical channels once.
+    Merge(cmd::logtools::MergeArgs),
     /// Decode topics of MCAP logs into Parquet tables (Hive-partitioned by log).
     Export(cmd::export::Args),
     /// Drive the synthetic world and write a log (camera, radar, ego, ground truth).
@@ -80,6 +90,10 @@ fn main() -> ExitCode {
         Command::Control(a) => cmd::control::run(a),
         Command::Infer(a) => cmd::infer::run(a),
         Command::Dataset(a) => cmd::dataset::run(a),
+        Command::Doctor(a) => cmd::logtools::doctor(a),
+        Command::Recover(a) => cmd::logtools::recover(a),
+        Command::Filter(a) => cmd::logtools::filter(a),
+        Command::Merge(a) => cmd::logtools::merge(a),
         Command::Export(a) => cmd::export::run(a),
         Command::Synth(a) => cmd::synth::run(a),
         Command::Track(a) => cmd::track::run(a),

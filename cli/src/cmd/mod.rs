@@ -7,6 +7,7 @@ pub mod infer;
 pub mod info;
 pub mod ingest;
 pub mod label;
+pub mod logtools;
 pub mod replay;
 pub mod report;
 pub mod sweep;

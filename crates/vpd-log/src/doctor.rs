@@ -82,6 +82,9 @@ struct Chunk {
     indexes: BTreeMap<u16, (u64, u64)>,
 }
 
+/// Messages out of log-time order reported one by one; the rest are counted in one finding.
+const SHOWN_OUT_OF_ORDER: u64 = 5;
+
 #[derive(Default)]
 struct Doctor {
     errors: Vec<Finding>,
@@ -105,6 +108,8 @@ struct Doctor {
     min_time: Option<u64>,
     max_time: u64,
     messages_outside_chunks: bool,
+    /// Messages before the latest log time so far (the first few are findings of their own).
+    out_of_order: u64,
     /// Offsets of the summary section's records, by opcode (for the SummaryOffset check).
     summary_groups: BTreeMap<u8, (u64, u64)>,
 }
@@ -214,6 +219,9 @@ impl Doctor {
             self.messages_outside_chunks = true;
         }
         if h.log_time < self.max_time {
+            self.out_of_order += 1;
+        }
+        if h.log_time < self.max_time && self.out_of_order <= SHOWN_OUT_OF_ORDER {
             let m = format!(
                 "Message log_time {} on {topic:?} is before the latest log time so far, {}",
                 h.log_time, self.max_time
@@ -361,6 +369,18 @@ impl Doctor {
     }
 
     fn finish(&mut self, data: &[u8]) {
+        if self.out_of_order > SHOWN_OUT_OF_ORDER {
+            let m = format!(
+                "{} messages in all come before the latest log time read before them ({} more than shown): the file is not in log-time order",
+                self.out_of_order,
+                self.out_of_order - SHOWN_OUT_OF_ORDER
+            );
+            if self.strict {
+                self.error(None, m);
+            } else {
+                self.warn(None, m);
+            }
+        }
         // Chunks without message indexes for channels they hold (only when the file indexes some).
         let any_index = self.chunks.values().any(|c| !c.indexes.is_empty());
         let mut missing = Vec::new();
