@@ -48,6 +48,8 @@ enum Command {
     Doctor(cmd::logtools::DoctorArgs),
     /// Recover every readable message of a damaged or truncated MCAP file into a valid one.
     Recover(cmd::logtools::RecoverArgs),
+    /// Print messages as JSON lines, decoded from the schemas in the log.
+    Cat(cmd::logtools::CatArgs),
     /// Copy chosen topics and a time range of an MCAP file into a new one.
     Filter(cmd::logtools::FilterArgs),
     /// Merge MCAP files into one by log time, identical channels once.
@@ -92,6 +94,7 @@ fn main() -> ExitCode {
         Command::Dataset(a) => cmd::dataset::run(a),
         Command::Doctor(a) => cmd::logtools::doctor(a),
         Command::Recover(a) => cmd::logtools::recover(a),
+        Command::Cat(a) => cmd::logtools::cat(a),
         Command::Filter(a) => cmd::logtools::filter(a),
         Command::Merge(a) => cmd::logtools::merge(a),
         Command::Export(a) => cmd::export::run(a),

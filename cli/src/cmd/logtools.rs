@@ -1,5 +1,5 @@
-//! The log tools: `vpd recover`, `vpd doctor`, `vpd filter`, `vpd merge` (and `vpd cat` in its own
-//! module). Each parses its flags, checks its output with `outputs`, and calls `vpd_log`.
+//! The log tools: `vpd recover`, `vpd doctor`, `vpd cat`, `vpd filter`, `vpd merge`. Each parses
+//! its flags, checks its output with `outputs`, and calls `vpd_log` (`vpd_table` for cat).
 use clap::Args as ClapArgs;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -253,4 +253,49 @@ pub fn merge(a: MergeArgs) -> anyhow::Result<ExitCode> {
     )?;
     bar.finish_and_clear();
     report(&r, a.json)
+}
+
+/// How `vpd cat` shows bytes fields.
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum BytesArg {
+    /// `{"bytes": N}` in place of the data.
+    Elide,
+    /// The data in standard base64.
+    Base64,
+}
+
+/// Print the messages of an MCAP log as JSON lines, decoded from the schemas stored in it.
+///
+/// One object per line: topic, log_time, publish_time (ns), sequence, schema, and message (the
+/// decoded fields; enums by name; bytes fields elided to their length unless --bytes base64).
+/// Protobuf channels are decoded from the FileDescriptorSet of their schema (any writer's); a
+/// message that does not decode, or another encoding, gives `error` and its `data` instead. In
+/// log-time order for an indexed log.
+#[derive(ClapArgs)]
+pub struct CatArgs {
+    /// The MCAP log.
+    pub log: PathBuf,
+    #[command(flatten)]
+    pub select: SelectArgs,
+    /// How bytes fields (image data, masks) are shown.
+    #[arg(long, value_enum, default_value = "elide")]
+    pub bytes: BytesArg,
+}
+
+pub fn cat(a: CatArgs) -> anyhow::Result<ExitCode> {
+    let sel = a.select.selection()?;
+    let mode = match a.bytes {
+        BytesArg::Elide => vpd_table::json::BytesMode::Elide,
+        BytesArg::Base64 => vpd_table::json::BytesMode::Base64,
+    };
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::with_capacity(1 << 16, stdout.lock());
+    match vpd_table::json::cat(&a.log, &sel, mode, &mut out) {
+        Ok(_) => Ok(ExitCode::SUCCESS),
+        // `vpd cat LOG | head` is no error.
+        Err(vpd_table::Error::Io { source, .. }) if source.kind() == std::io::ErrorKind::BrokenPipe => {
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => Err(e.into()),
+    }
 }

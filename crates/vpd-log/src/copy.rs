@@ -343,6 +343,37 @@ fn read_filter(
     Ok((Some(f), topics))
 }
 
+/// The read filter of `sel` on the log `r` (read from `path`): the topics it selects and its
+/// time range resolved against the log's first message. Err, naming the log's topics, when the
+/// selection names topics and none of the log's matches, or when the range ends before it starts.
+pub fn resolve(path: &Path, r: &LogReader, sel: &Selection) -> Result<ReadFilter> {
+    let start = if sel.start.is_some() || sel.end.is_some() {
+        log_start(r)?
+    } else {
+        None
+    };
+    let (f, topics) = read_filter(r, sel, start)?;
+    let Some(f) = f else {
+        return Err(Error::invalid(
+            path,
+            format!(
+                "no topic matches {}: the log's topics are {}",
+                sel.topics.join(", "),
+                topics.join(", ")
+            ),
+        ));
+    };
+    if let (Some(s), Some(e)) = (f.start, f.end) {
+        if e < s {
+            return Err(Error::invalid(
+                path,
+                format!("the end {e} ns is before the start {s} ns: expected a range"),
+            ));
+        }
+    }
+    Ok(f)
+}
+
 /// How many of the input's indexed chunks a read with `f` opens (the same test as the indexed
 /// reader's: the time range overlaps, and a selected channel is in the chunk's message indexes,
 /// or it has none).
@@ -382,30 +413,7 @@ pub fn filter(
 ) -> Result<CopyReport> {
     let t0 = std::time::Instant::now();
     let r = LogReader::open(input)?;
-    let start = if sel.start.is_some() || sel.end.is_some() {
-        log_start(&r)?
-    } else {
-        None
-    };
-    let (f, topics) = read_filter(&r, sel, start)?;
-    let Some(f) = f else {
-        return Err(Error::invalid(
-            input,
-            format!(
-                "no topic matches {}: the log's topics are {}",
-                sel.topics.join(", "),
-                topics.join(", ")
-            ),
-        ));
-    };
-    if let (Some(s), Some(e)) = (f.start, f.end) {
-        if e < s {
-            return Err(Error::invalid(
-                input,
-                format!("the end {e} ns is before the start {s} ns: expected a range"),
-            ));
-        }
-    }
+    let f = resolve(input, &r, sel)?;
     let mut report = empty_report(&[input.to_path_buf()], output);
     report.input_bytes = r.bytes().len() as u64;
     (report.start_ns, report.end_ns) = (f.start, f.end);

@@ -154,7 +154,7 @@ fn channels(r: &LogReader) -> Result<Vec<Arc<Channel<'static>>>> {
 }
 
 /// The message descriptor of a protobuf channel, from the FileDescriptorSet in its schema.
-fn descriptor(ch: &Channel<'_>) -> std::result::Result<MessageDescriptor, String> {
+pub fn descriptor(ch: &Channel<'_>) -> std::result::Result<MessageDescriptor, String> {
     let Some(schema) = &ch.schema else {
         return Err("no schema".into());
     };

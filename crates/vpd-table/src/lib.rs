@@ -3,9 +3,11 @@
 //! vpd's, work), laid out for dataframe tools ([`TopicTable`]: nested messages flattened into
 //! dotted names, repeated fields as lists, protobuf timestamps as Arrow timestamps, `log` and
 //! `log_time` columns), and their export to zstd Parquet, one file per topic, Hive-partitioned by
-//! log when there are several ([`export()`]), written into a temporary folder renamed into place.
+//! log when there are several ([`export()`]), written into a temporary folder renamed into place;
+//! and messages as JSON lines from the same descriptors ([`json`], for `vpd cat`).
 
 mod export;
+pub mod json;
 mod table;
 
 pub use export::{

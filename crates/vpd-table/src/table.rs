@@ -292,7 +292,7 @@ fn plan(
 }
 
 /// The fields of `m` in the order the .proto declares them (columns read as the schema does).
-fn declared(m: &MessageDescriptor) -> Vec<FieldDescriptor> {
+pub(crate) fn declared(m: &MessageDescriptor) -> Vec<FieldDescriptor> {
     let by_order: Vec<FieldDescriptor> = m
         .descriptor_proto()
         .field
@@ -307,7 +307,7 @@ fn declared(m: &MessageDescriptor) -> Vec<FieldDescriptor> {
 }
 
 /// The value of `field` in `m`: None when the field has presence and is unset.
-fn field_value<'a>(m: &'a DynamicMessage, field: &FieldDescriptor) -> Option<Cow<'a, Value>> {
+pub(crate) fn field_value<'a>(m: &'a DynamicMessage, field: &FieldDescriptor) -> Option<Cow<'a, Value>> {
     if field.supports_presence() && !m.has_field(field) {
         None
     } else {
