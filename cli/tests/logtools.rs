@@ -65,7 +65,11 @@ fn recover_keeps_what_a_truncation_left_and_says_what_was_lost() {
         }
         // The recovered file is clean of errors.
         let o = run(&["doctor", s(&out)]);
-        assert!(matches!(o.status.code(), Some(0 | 4)), "{}", String::from_utf8_lossy(&o.stdout));
+        assert!(
+            matches!(o.status.code(), Some(0 | 4)),
+            "{}",
+            String::from_utf8_lossy(&o.stdout)
+        );
     }
 }
 
@@ -84,7 +88,10 @@ fn doctor_exit_codes() {
     assert_eq!(o.status.code(), Some(3));
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     assert!(!j["errors"].as_array().unwrap().is_empty());
-    assert_eq!(run(&["doctor", s(&d.path().join("missing.mcap"))]).status.code(), Some(1));
+    assert_eq!(
+        run(&["doctor", s(&d.path().join("missing.mcap"))]).status.code(),
+        Some(1)
+    );
     assert_eq!(run(&["doctor"]).status.code(), Some(2));
     // Several files: errors win over clean.
     assert_eq!(run(&["doctor", s(&sorted), s(&cut)]).status.code(), Some(3));
@@ -94,7 +101,16 @@ fn doctor_exit_codes() {
 fn cat_prints_one_decoded_line_per_message() {
     let d = tempfile::tempdir().unwrap();
     let log = synth(d.path(), "s.mcap", "1");
-    let o = run(&["cat", s(&log), "--topic", "/ego/state", "--topic", "/camera/front", "--start", "0.5"]);
+    let o = run(&[
+        "cat",
+        s(&log),
+        "--topic",
+        "/ego/state",
+        "--topic",
+        "/camera/front",
+        "--start",
+        "0.5",
+    ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let lines: Vec<serde_json::Value> = String::from_utf8(o.stdout)
         .unwrap()
@@ -107,9 +123,21 @@ fn cat_prints_one_decoded_line_per_message() {
     assert!(ego["log_time"].as_u64().unwrap() >= 500_000_000);
     let cam = lines.iter().find(|l| l["topic"] == "/camera/front").unwrap();
     assert!(cam["message"]["data"]["bytes"].as_u64().unwrap() > 100, "{cam}");
-    let o = run(&["cat", s(&log), "--topic", "/camera/front", "--bytes", "base64", "--end", "0.01"]);
+    let o = run(&[
+        "cat",
+        s(&log),
+        "--topic",
+        "/camera/front",
+        "--bytes",
+        "base64",
+        "--end",
+        "0.01",
+    ]);
     let line: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert!(line["message"]["data"].as_str().unwrap().starts_with("/9j/"), "a JPEG in base64");
+    assert!(
+        line["message"]["data"].as_str().unwrap().starts_with("/9j/"),
+        "a JPEG in base64"
+    );
     assert_eq!(run(&["cat", s(&log), "--start", "soon"]).status.code(), Some(2));
 }
 

@@ -449,7 +449,7 @@ pub fn filter(
             return ControlFlow::Break(e);
         }
         n += 1;
-        if n % 4096 == 0 {
+        if n.is_multiple_of(4096) {
             progress(n, total.max(n));
         }
         ControlFlow::Continue(())
@@ -618,7 +618,7 @@ pub fn merge(
                 break;
             }
             n += 1;
-            if n % 4096 == 0 {
+            if n.is_multiple_of(4096) {
                 progress(n, total.max(n));
             }
             if let Ok(next) = rxs[input].recv() {

@@ -141,7 +141,7 @@ fn conformance(dir: &Path, out: &Path) -> usize {
             )
             .unwrap_or_else(|e| panic!("{}: {e}", f.display()));
             assert_eq!(
-                msgs(&out.to_path_buf(), &ReadFilter::default()),
+                msgs(out, &ReadFilter::default()),
                 msgs(&f, &ReadFilter::default()),
                 "{}",
                 f.display()
