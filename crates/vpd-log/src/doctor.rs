@@ -76,8 +76,12 @@ pub struct DoctorOptions {
 struct Chunk {
     length: u64,
     header: mcap::records::ChunkHeader,
-    /// Per channel, the (log_time, offset in the uncompressed data) of its messages.
+    /// Per channel, the (log_time, offset in the uncompressed data) of its messages; emptied
+    /// (the channels kept) once the message indexes after the chunk have been checked, so that
+    /// memory holds one chunk's messages, not the file's.
     messages: BTreeMap<u16, Vec<(u64, u64)>>,
+    /// Messages in the chunk.
+    count: u64,
     /// Message index records after the chunk: channel -> (offset, record length).
     indexes: BTreeMap<u16, (u64, u64)>,
 }
@@ -254,7 +258,7 @@ impl Doctor {
             let p = &prev.header;
             if header.message_start_time <= p.message_end_time
                 && p.message_start_time <= header.message_end_time
-                && prev.messages.values().any(|v| !v.is_empty())
+                && prev.count > 0
                 && header.message_end_time >= header.message_start_time
             {
                 let m = format!(
@@ -333,16 +337,29 @@ impl Doctor {
                 );
             }
         }
+        self.close_chunk();
         self.chunks.insert(
             pos as u64,
             Chunk {
                 length: record.len() as u64,
                 header,
                 messages,
+                count,
                 indexes: BTreeMap::new(),
             },
         );
         self.last_chunk = Some(pos as u64);
+    }
+
+    /// Done with the chunk whose message indexes were being read: its messages' positions go.
+    fn close_chunk(&mut self) {
+        if let Some(at) = self.last_chunk.take() {
+            if let Some(c) = self.chunks.get_mut(&at) {
+                for v in c.messages.values_mut() {
+                    *v = Vec::new();
+                }
+            }
+        }
     }
 
     fn message_index(&mut self, pos: usize, len: usize, mi: mcap::records::MessageIndex) {
@@ -681,7 +698,7 @@ pub fn doctor_with(path: &Path, opts: DoctorOptions) -> Result<Diagnosis> {
             continue;
         }
         if opcode != op::MESSAGE_INDEX {
-            d.last_chunk = d.last_chunk.filter(|_| false);
+            d.close_chunk();
         }
         let rec = match crate::bounds::check_record_body(opcode, b)
             .and_then(|()| mcap::parse_record(opcode, b).map_err(|e| e.to_string()))
@@ -848,6 +865,12 @@ pub fn doctor_with(path: &Path, opts: DoctorOptions) -> Result<Diagnosis> {
             _ => {}
         }
         pos = body.end;
+    }
+    if footer && pos >= len {
+        d.error(
+            len,
+            "the file ends after the Footer without the closing magic bytes: truncated".into(),
+        );
     }
     if !dataend {
         d.error(

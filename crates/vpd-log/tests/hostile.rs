@@ -391,3 +391,54 @@ fn linear_scan_checks_strings_inside_chunks() {
         .to_string();
     assert!(e.contains("lin.mcap") && e.contains("topic"), "{e}");
 }
+
+/// The log tools on the same edits (issue 17): doctor, recover and filter give an answer or an
+/// error naming the file, never a panic, an abort or a huge allocation; a recovered file is
+/// always one the reader opens.
+#[test]
+fn log_tools_survive_size_field_edits_and_truncations() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = small_log(dir.path());
+    let bytes = std::fs::read(&good).unwrap();
+    let p = dir.path().join("edit.mcap");
+    let out = dir.path().join("out.mcap");
+    let opts = vpd_log::WriterOptions::default();
+    let sel = vpd_log::copy::Selection {
+        topics: vec!["/e*".into()],
+        start: Some(vpd_log::copy::TimeArg::FromStart(0.1)),
+        ..Default::default()
+    };
+    let check = |e: &vpd_log::Error| assert!(e.to_string().contains("edit.mcap"), "{e}");
+    for i in (8..bytes.len().saturating_sub(4)).step_by(11) {
+        for v in [u64::MAX, 12_000_000_000, u32::MAX as u64] {
+            let mut b = bytes.clone();
+            let n = 8.min(b.len() - i);
+            b[i..i + n].copy_from_slice(&v.to_le_bytes()[..n]);
+            std::fs::write(&p, &b).unwrap();
+            if let Err(e) = vpd_log::doctor::doctor(&p) {
+                check(&e);
+            }
+            // Each recover and filter writes (and syncs) a file: at a few offsets in each 97.
+            if i % 97 < 11 {
+                match vpd_log::recover::recover(&p, &out, &opts, &|_, _| {}) {
+                    Ok(r) => {
+                        assert!(r.messages <= 40);
+                        LogReader::open(&out).unwrap();
+                    }
+                    Err(e) => check(&e),
+                }
+                if let Err(e) = vpd_log::copy::filter(&p, &out, &sel, &opts, &|_, _| {}) {
+                    check(&e);
+                }
+            }
+        }
+    }
+    for n in (0..bytes.len()).step_by(97).chain(bytes.len() - 8..bytes.len()) {
+        std::fs::write(&p, &bytes[..n]).unwrap();
+        let d = vpd_log::doctor::doctor(&p).unwrap();
+        assert!(!d.errors.is_empty(), "cut at {n}");
+        let r = vpd_log::recover::recover(&p, &out, &opts, &|_, _| {}).unwrap();
+        // Only the closing magic cut: every record was read, but the input was not closed.
+        assert!(!r.complete() || !r.input_had_footer, "cut at {n}");
+    }
+}
