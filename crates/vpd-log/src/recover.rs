@@ -86,8 +86,16 @@ impl RecoverReport {
         for (t, n) in &self.topics {
             let _ = writeln!(s, "  {t:<32} {n:>8} messages");
         }
-        if self.complete() && self.warnings.is_empty() {
-            let _ = writeln!(s, "nothing lost: every record of the input was read");
+        if self.complete() {
+            let _ = writeln!(
+                s,
+                "nothing lost: every record of the input was read{}",
+                if self.input_had_footer {
+                    ""
+                } else {
+                    " (it has no Footer: it was not closed, but ends at a record boundary)"
+                }
+            );
         } else {
             let _ = writeln!(
                 s,

@@ -193,3 +193,55 @@ fn vpd_logs_are_clean_and_damaged_ones_are_flagged() {
     let e = errors_of(d.path(), "text.mcap", b"hello, world, this is not mcap");
     assert!(has(&e, "magic"), "{e:?}");
 }
+
+/// Every conformance file, damaged: cut short (always an error: no closing magic or Footer), a
+/// byte of its first chunk's data changed where the chunk has a CRC, and its first chunk index
+/// pointed one byte off (with the summary CRC zeroed, so the index itself is what is wrong).
+fn conformance_damaged(dir: &Path) -> (usize, usize, usize) {
+    let mut files = Vec::new();
+    mcap_files(dir, &mut files);
+    let tmp = tempfile::tempdir().unwrap();
+    let (mut cuts, mut crcs, mut idx) = (0, 0, 0);
+    for f in &files {
+        let bytes = std::fs::read(f).unwrap();
+        let name = f.file_name().unwrap().to_string_lossy().into_owned();
+        for n in [bytes.len() - 1, bytes.len() - 8, bytes.len() / 2, 9] {
+            let e = errors_of(tmp.path(), "cut.mcap", &bytes[..n]);
+            assert!(!e.is_empty(), "{name} cut at {n}");
+            cuts += 1;
+        }
+        if let Some(&(c, len)) = bodies(&bytes, 0x06).first() {
+            let crc = u32::from_le_bytes(bytes[c + 24..c + 28].try_into().unwrap());
+            let clen = u32::from_le_bytes(bytes[c + 28..c + 32].try_into().unwrap()) as usize;
+            let data = c + 32 + clen + 8;
+            if crc != 0 && data < c + len {
+                let mut b = bytes.clone();
+                b[(data + c + len) / 2] ^= 0x08;
+                let e = errors_of(tmp.path(), "crc.mcap", &b);
+                assert!(!e.is_empty(), "{name}: a changed chunk byte");
+                crcs += 1;
+            }
+        }
+        let footer = bodies(&bytes, 0x02);
+        if let (Some(&(ci, _)), Some(&(ft, _))) = (bodies(&bytes, 0x08).first(), footer.first()) {
+            let mut b = bytes.clone();
+            let at = u64::from_le_bytes(b[ci + 16..ci + 24].try_into().unwrap());
+            b[ci + 16..ci + 24].copy_from_slice(&(at + 1).to_le_bytes());
+            b[ft + 16..ft + 20].copy_from_slice(&0u32.to_le_bytes());
+            let e = errors_of(tmp.path(), "idx.mcap", &b);
+            assert!(e.iter().any(|x| x.contains("ChunkIndex")), "{name}: {e:?}");
+            idx += 1;
+        }
+    }
+    (cuts, crcs, idx)
+}
+
+#[test]
+fn every_damaged_conformance_file_is_flagged() {
+    let (c, k, i) = conformance_damaged(&fixture_paths::fixtures().join("mcap/conformance"));
+    assert!(c >= 18 * 4 && k > 0 && i > 0, "{c} {k} {i}");
+    if let Some(ext) = fixture_paths::external("MCAP conformance corpus, damaged, for doctor") {
+        let (c, k, i) = conformance_damaged(&ext.join("mcap/conformance"));
+        assert!(c >= 400 * 4 && k >= 50 && i >= 50, "{c} {k} {i}");
+    }
+}
