@@ -231,6 +231,16 @@ impl LogReader {
     {
         match &self.summary {
             Some(summary) if self.is_indexed() => {
+                // The mcap crate's reader takes an include list that names no channel as "every
+                // channel": a topic the log lacks would read the whole log.
+                if !filter.topics.is_empty()
+                    && !summary
+                        .channels
+                        .values()
+                        .any(|c| filter.topics.contains(&c.topic))
+                {
+                    return Ok(ControlFlow::Continue(()));
+                }
                 let mut opts = IndexedReaderOptions::new().with_record_length_limit(MAX_RECORD_BYTES);
                 if !filter.topics.is_empty() {
                     opts = opts.include_topics(filter.topics.clone());

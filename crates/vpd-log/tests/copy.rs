@@ -211,3 +211,20 @@ fn merge_interleaves_by_log_time_and_deduplicates_channels() {
         diag.to_text()
     );
 }
+
+/// Before: a topic the log lacks read every message of an indexed log (the mcap crate's reader
+/// takes an include list naming no channel as every channel).
+#[test]
+fn a_topic_the_log_lacks_reads_nothing() {
+    let d = tempfile::tempdir().unwrap();
+    let src = log(d.path(), "in.mcap", 1_000_000_000);
+    let r = LogReader::open(&src).unwrap();
+    assert!(r.is_indexed());
+    assert!(r.messages(&ReadFilter::topic("/missing")).unwrap().is_empty());
+    assert_eq!(
+        r.messages(&ReadFilter::topics(["/missing", "/ego/state"]))
+            .unwrap()
+            .len(),
+        100
+    );
+}
