@@ -64,11 +64,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 let o = q.update(t, &frame, l.heading_pose_rad, Some(&m));
                 a[0] += (o.offset_m - g.offset_m).abs();
                 a[1] += (o.heading_rad - g.heading_rad).abs();
-                if j == 1 {
+                // The paper's estimator gives the 8-frame averages; the Kalman one the filter's
+                // curvature at the car.
+                if j == 0 {
                     kap[0] += (o.curvature_0 - g.curvature_0).abs();
-                    kap[1] += (q.kalman_curvature().unwrap_or(o.curvature_0) - g.curvature_0).abs();
                     kap[2] += (o.curvature_10 - g.curvature_10).abs();
                     kap[3] += (l.curvature_10_raw - g.curvature_10).abs();
+                } else {
+                    kap[1] += (o.curvature_0 - g.curvature_0).abs();
                 }
             }
         }
