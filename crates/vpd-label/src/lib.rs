@@ -26,6 +26,7 @@ mod error;
 pub mod eval;
 pub mod exchange;
 pub mod formats;
+mod http;
 pub mod logs;
 pub mod serve;
 pub mod store;

@@ -1,29 +1,38 @@
 //! `vpd label serve`: the review page and its JSON API, on 127.0.0.1 unless told otherwise.
 //!
-//! One thread answers requests in turn with one store connection; every edit the page makes is
-//! one committed transaction before the reply, so a killed server loses nothing the page was told
+//! Each connection is read on its own thread (up to [`Limits::max_connections`], each request
+//! and reply within [`Limits::timeout`]; see [`crate::http`]), so a client that stalls delays no
+//! other. Requests then take turns on one store connection; every edit the page makes is one
+//! committed transaction before the reply, so a killed server loses nothing the page was told
 //! was saved. Images are read from the logs (or files) the store's images name and from nowhere
 //! else: a request for any other path is refused.
 
+pub use crate::http::Limits;
+use crate::http::{self, Method, ReadError, Reply, Request};
 use crate::logs::ImageSource;
 use crate::store::{BoxPatch, ImageFilter, NewBox, Store};
 use crate::{Error, Result};
 use serde_json::{json, Value};
 use std::collections::HashSet;
-use std::io::Read;
-use std::net::SocketAddr;
+use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::Path;
-use std::sync::Arc;
-use tiny_http::{Header, Method, Request, Response};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
 
 /// The page: one self-contained file, no build step, nothing fetched from the network.
 pub const PAGE: &str = include_str!("page.html");
 
-/// Largest request body accepted (a box is a few hundred bytes).
-const MAX_BODY: usize = 1 << 20;
-
 pub struct Server {
-    http: Arc<tiny_http::Server>,
+    listener: TcpListener,
+    api: Mutex<Api>,
+    addr: SocketAddr,
+    limits: Limits,
+    stop: Arc<AtomicBool>,
+}
+
+/// What answers a request once it is read: the store and the image readers.
+struct Api {
     store: Store,
     images: ImageSource,
     addr: SocketAddr,
@@ -31,20 +40,19 @@ pub struct Server {
     allowed: HashSet<String>,
 }
 
-/// Stops a running [`Server`] from another thread.
+/// Stops a running [`Server`] from another thread; requests in flight are finished first.
 #[derive(Clone)]
-pub struct StopHandle(Arc<tiny_http::Server>);
+pub struct StopHandle {
+    stop: Arc<AtomicBool>,
+    addr: SocketAddr,
+}
 
 impl StopHandle {
     pub fn stop(&self) {
-        self.0.unblock();
+        self.stop.store(true, Ordering::SeqCst);
+        // Wakes the blocked accept.
+        let _ = TcpStream::connect_timeout(&http::wake_addr(self.addr), Duration::from_secs(1));
     }
-}
-
-struct Reply {
-    status: u16,
-    body: Vec<u8>,
-    mime: &'static str,
 }
 
 fn json_reply(status: u16, v: Value) -> Reply {
@@ -91,15 +99,18 @@ fn query(q: &str, key: &str) -> Option<String> {
 }
 
 impl Server {
-    /// Binds `addr` (port 0 picks a free one) and opens the store.
+    /// Binds `addr` (port 0 picks a free one) and opens the store, with the default [`Limits`].
     pub fn bind(store_path: &Path, addr: &str) -> Result<Server> {
+        Self::bind_with(store_path, addr, Limits::default())
+    }
+
+    pub fn bind_with(store_path: &Path, addr: &str, limits: Limits) -> Result<Server> {
         let store = Store::open(store_path, false)?;
-        let http = tiny_http::Server::http(addr)
+        let listener =
+            TcpListener::bind(addr).map_err(|e| Error::Usage(format!("cannot listen on {addr}: {e}")))?;
+        let addr = listener
+            .local_addr()
             .map_err(|e| Error::Usage(format!("cannot listen on {addr}: {e}")))?;
-        let addr = http
-            .server_addr()
-            .to_ip()
-            .ok_or_else(|| Error::Usage(format!("{addr} is not an IP address")))?;
         let mut allowed = HashSet::new();
         for s in store.sources()? {
             allowed.insert(
@@ -109,11 +120,19 @@ impl Server {
             );
         }
         Ok(Server {
-            http: Arc::new(http),
-            store,
-            images: ImageSource::new(),
+            listener,
+            api: Mutex::new(Api {
+                store,
+                images: ImageSource::new(),
+                addr,
+                allowed,
+            }),
             addr,
-            allowed,
+            limits: Limits {
+                max_connections: limits.max_connections.max(1),
+                ..limits
+            },
+            stop: Arc::new(AtomicBool::new(false)),
         })
     }
 
@@ -122,33 +141,86 @@ impl Server {
     }
 
     pub fn stop_handle(&self) -> StopHandle {
-        StopHandle(self.http.clone())
+        StopHandle {
+            stop: self.stop.clone(),
+            addr: self.addr,
+        }
     }
 
-    /// Answers requests until stopped.
-    pub fn run(mut self) -> Result<()> {
-        let http = self.http.clone();
-        for mut req in http.incoming_requests() {
-            let reply = self.handle(&mut req);
-            let mut resp = Response::from_data(reply.body).with_status_code(reply.status);
-            resp.add_header(Header::from_bytes("Content-Type", reply.mime).expect("ascii header"));
-            resp.add_header(Header::from_bytes("Cache-Control", "no-store").expect("ascii header"));
-            resp.add_header(Header::from_bytes("X-Content-Type-Options", "nosniff").expect("ascii header"));
-            if let Err(e) = req.respond(resp) {
-                tracing::debug!("client went away: {e}");
+    /// Answers requests until stopped, then waits for those in flight (at most the timeout).
+    pub fn run(self) -> Result<()> {
+        let active = AtomicUsize::new(0);
+        std::thread::scope(|sc| {
+            for conn in self.listener.incoming() {
+                if self.stop.load(Ordering::SeqCst) {
+                    break;
+                }
+                let s = match conn {
+                    Ok(s) => s,
+                    Err(e) => {
+                        // Out of file descriptors, say: wait for connections to close.
+                        tracing::warn!("accepting a connection: {e}");
+                        std::thread::sleep(Duration::from_millis(50));
+                        continue;
+                    }
+                };
+                if active.fetch_add(1, Ordering::SeqCst) >= self.limits.max_connections {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                    let busy = err_reply(
+                        503,
+                        format!("{} connections already open; retry", self.limits.max_connections),
+                    );
+                    let _ = http::write_reply(&s, &busy, Duration::from_millis(200));
+                    continue;
+                }
+                let active = &active;
+                let this = &self;
+                let spawned = std::thread::Builder::new()
+                    .name("vpd-label-conn".into())
+                    .spawn_scoped(sc, move || {
+                        this.connection(s);
+                        active.fetch_sub(1, Ordering::SeqCst);
+                    });
+                if let Err(e) = spawned {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                    tracing::warn!("no thread for a connection: {e}");
+                }
             }
-        }
+        });
         Ok(())
     }
 
-    fn handle(&mut self, req: &mut Request) -> Reply {
+    /// One connection: one request read within the limits, answered, closed.
+    fn connection(&self, s: TcpStream) {
+        let _ = s.set_nodelay(true);
+        let req = match http::read_request(&s, &self.limits) {
+            Ok(r) => r,
+            Err(e) => {
+                if !matches!(e, ReadError::Closed) {
+                    tracing::debug!("bad request: {e}");
+                }
+                http::write_read_error(&s, &e, &self.limits);
+                return;
+            }
+        };
+        // A bug in one request's handling answers 500 and leaves the server running.
+        let reply = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            self.api
+                .lock()
+                .unwrap_or_else(PoisonError::into_inner)
+                .handle(&req)
+        }))
+        .unwrap_or_else(|_| err_reply(500, "internal error"));
+        if let Err(e) = http::write_reply(&s, &reply, self.limits.timeout) {
+            tracing::debug!("client went away: {e}");
+        }
+    }
+}
+
+impl Api {
+    fn handle(&mut self, req: &Request) -> Reply {
         // A page from another site must not drive the API through the browser (DNS rebinding).
-        let host = req
-            .headers()
-            .iter()
-            .find(|h| h.field.equiv("Host"))
-            .map(|h| h.value.as_str().to_string());
-        if let Some(h) = &host {
+        if let Some(h) = req.header("Host") {
             let port = self.addr.port();
             let ok = [
                 format!("127.0.0.1:{port}"),
@@ -162,12 +234,7 @@ impl Server {
         }
         // Another site's page may POST here (a simple cross-origin request needs no preflight):
         // browsers name the page's origin, and only the page's own is let through.
-        if let Some(o) = req
-            .headers()
-            .iter()
-            .find(|h| h.field.equiv("Origin"))
-            .map(|h| h.value.as_str().to_string())
-        {
+        if let Some(o) = req.header("Origin") {
             let port = self.addr.port();
             let ok = [
                 format!("http://127.0.0.1:{port}"),
@@ -175,27 +242,15 @@ impl Server {
                 format!("http://[::1]:{port}"),
                 format!("http://{}", self.addr),
             ];
-            if !ok.contains(&o) {
+            if !ok.iter().any(|x| x == o) {
                 return err_reply(403, format!("origin {o} refused"));
             }
         }
-        let url = req.url().to_string();
-        let (path, q) = url.split_once('?').unwrap_or((&url, ""));
-        let method = req.method().clone();
-        let body = if matches!(method, Method::Post | Method::Patch | Method::Put) {
-            let mut b = Vec::new();
-            if let Err(e) = req.as_reader().take(MAX_BODY as u64 + 1).read_to_end(&mut b) {
-                return err_reply(400, format!("reading the request: {e}"));
-            }
-            if b.len() > MAX_BODY {
-                return err_reply(413, "request body too large");
-            }
-            b
-        } else {
-            Vec::new()
-        };
+        let url = req.url.as_str();
+        let (path, q) = url.split_once('?').unwrap_or((url, ""));
+        let method = &req.method;
         let parts: Vec<&str> = path.trim_start_matches('/').split('/').collect();
-        let r = self.route(&method, &parts, q, &body);
+        let r = self.route(method, &parts, q, &req.body);
         match r {
             Ok(reply) => reply,
             Err(Error::NotFound(m)) => err_reply(404, m),
@@ -358,7 +413,7 @@ impl Server {
 mod tests {
     use super::*;
     use crate::logs::{import_log, write_demo_log, DemoOptions, ImportFrom};
-    use std::io::Write;
+    use std::io::{Read, Write};
     use std::net::TcpStream;
 
     /// A minimal HTTP/1.1 client: status and body.
@@ -374,6 +429,8 @@ mod tests {
         extra: &str,
     ) -> (u16, Vec<u8>) {
         let mut s = TcpStream::connect(addr).unwrap();
+        // A server that stops answering fails the test instead of hanging it.
+        s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
         let b = body.unwrap_or("");
         write!(s, "{method} {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n{extra}Content-Type: application/json\r\nContent-Length: {}\r\n\r\n{b}", b.len()).unwrap();
         let mut out = Vec::new();
@@ -532,6 +589,249 @@ mod tests {
         assert_eq!(st, 404);
         stop.stop();
         th.join().unwrap();
+    }
+
+    /// A store with a 3-frame demo log imported, and a server on it running on its own thread.
+    struct Running {
+        _dir: tempfile::TempDir,
+        addr: SocketAddr,
+        stop: StopHandle,
+        th: Option<std::thread::JoinHandle<()>>,
+    }
+
+    impl Drop for Running {
+        fn drop(&mut self) {
+            self.stop.stop();
+            if let Some(t) = self.th.take() {
+                let _ = t.join();
+            }
+        }
+    }
+
+    fn running(limits: Limits) -> Running {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("demo.mcap");
+        write_demo_log(
+            &log,
+            &DemoOptions {
+                frames: 3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let db = dir.path().join("s.db");
+        let mut s = Store::open(&db, true).unwrap();
+        import_log(
+            &mut s,
+            &log,
+            ImportFrom::GroundTruth,
+            vpd_msgs::topics::CAMERA_FRONT,
+        )
+        .unwrap();
+        drop(s);
+        let server = Server::bind_with(&db, "127.0.0.1:0", limits).unwrap();
+        let addr = server.addr();
+        let stop = server.stop_handle();
+        let th = std::thread::spawn(move || server.run().unwrap());
+        Running {
+            _dir: dir,
+            addr,
+            stop,
+            th: Some(th),
+        }
+    }
+
+    /// Sends `raw` as is and reads the whole reply (the client gives up after 20 s).
+    fn raw(addr: SocketAddr, raw: &[u8]) -> String {
+        let mut s = TcpStream::connect(addr).unwrap();
+        s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        s.write_all(raw).unwrap();
+        let mut out = Vec::new();
+        let _ = s.read_to_end(&mut out);
+        String::from_utf8_lossy(&out).into_owned()
+    }
+
+    #[test]
+    fn a_stalled_client_delays_no_other() {
+        let limits = Limits {
+            timeout: Duration::from_secs(3),
+            ..Limits::default()
+        };
+        let srv = running(limits);
+        let addr = srv.addr;
+        // One announces a body and sends a byte of it; one trickles half a head; one sends nothing.
+        let mut body_stall = TcpStream::connect(addr).unwrap();
+        write!(
+            body_stall,
+            "POST /api/images/1/boxes HTTP/1.1\r\nHost: {addr}\r\nContent-Length: 100\r\n\r\n{{"
+        )
+        .unwrap();
+        let mut head_stall = TcpStream::connect(addr).unwrap();
+        head_stall.write_all(b"GET /api/stats HTTP/1.1\r\nHo").unwrap();
+        let silent = TcpStream::connect(addr).unwrap();
+        // Another client is answered while all three are still held open.
+        for _ in 0..3 {
+            let (st, b) = http(addr, "GET", "/api/stats", None);
+            assert_eq!(st, 200, "{}", String::from_utf8_lossy(&b));
+            let (st, _) = http(addr, "GET", "/api/images", None);
+            assert_eq!(st, 200);
+        }
+        let mut peek = [0u8; 1];
+        for s in [&body_stall, &head_stall, &silent] {
+            s.set_nonblocking(true).unwrap();
+            let r = s.peek(&mut peek);
+            assert!(
+                matches!(&r, Err(e) if e.kind() == std::io::ErrorKind::WouldBlock),
+                "the stalled connection was answered before the others: {r:?}"
+            );
+            s.set_nonblocking(false).unwrap();
+        }
+        // Each stalled one is then answered 408 (or closed) once the timeout passes.
+        for mut s in [body_stall, head_stall] {
+            s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+            let mut out = String::new();
+            s.read_to_string(&mut out).unwrap();
+            assert!(out.starts_with("HTTP/1.1 408"), "{out}");
+        }
+        let mut silent = silent;
+        silent.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        let mut out = Vec::new();
+        silent.read_to_end(&mut out).unwrap();
+        let (st, _) = http(addr, "GET", "/api/stats", None);
+        assert_eq!(st, 200);
+    }
+
+    #[test]
+    fn connections_over_the_cap_are_refused_until_one_closes() {
+        let limits = Limits {
+            timeout: Duration::from_secs(3),
+            max_connections: 3,
+            ..Limits::default()
+        };
+        let srv = running(limits);
+        let addr = srv.addr;
+        let idle: Vec<TcpStream> = (0..3).map(|_| TcpStream::connect(addr).unwrap()).collect();
+        // The server may take a moment to accept them; each probe is answered, 200 or 503.
+        let t0 = std::time::Instant::now();
+        let mut seen = Vec::new();
+        loop {
+            let r = raw(
+                addr,
+                format!("GET /api/stats HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes(),
+            );
+            let st = r.split_whitespace().nth(1).unwrap_or("none").to_string();
+            seen.push(st.clone());
+            if st == "503" {
+                break;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(3), "never refused: {seen:?}");
+        }
+        drop(idle);
+        let t0 = std::time::Instant::now();
+        loop {
+            let (st, _) = http(addr, "GET", "/api/stats", None);
+            if st == 200 {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "still refused after the idle ones closed"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+
+    #[test]
+    fn oversized_chunked_and_malformed_requests_are_refused() {
+        let srv = running(Limits::default());
+        let addr = srv.addr;
+        let h = format!("Host: {addr}\r\n");
+        // A body over the limit is refused from its Content-Length, before any of it is read.
+        let r = raw(
+            addr,
+            format!("POST /api/undo HTTP/1.1\r\n{h}Content-Length: 18446744073709551615\r\n\r\n").as_bytes(),
+        );
+        assert!(r.starts_with("HTTP/1.1 413"), "{r}");
+        let r = raw(
+            addr,
+            format!("POST /api/undo HTTP/1.1\r\n{h}Content-Length: 2000000\r\n\r\n").as_bytes(),
+        );
+        assert!(r.starts_with("HTTP/1.1 413"), "{r}");
+        let r = raw(
+            addr,
+            format!("POST /api/undo HTTP/1.1\r\n{h}Transfer-Encoding: chunked\r\n\r\n0\r\n\r\n").as_bytes(),
+        );
+        assert!(r.starts_with("HTTP/1.1 501"), "{r}");
+        let r = raw(
+            addr,
+            format!("POST /api/undo HTTP/1.1\r\n{h}Content-Length: x\r\n\r\n").as_bytes(),
+        );
+        assert!(r.starts_with("HTTP/1.1 400"), "{r}");
+        let r = raw(addr, b"GARBAGE\r\n\r\n");
+        assert!(r.starts_with("HTTP/1.1 400"), "{r}");
+        let r = raw(
+            addr,
+            format!("GET / HTTP/1.1\r\nX: {}\r\n\r\n", "a".repeat(40_000)).as_bytes(),
+        );
+        assert!(r.starts_with("HTTP/1.1 431"), "{r}");
+        // Expect: 100-continue (curl's way with bodies) is honoured.
+        let body = r#"{"x":1,"y":1,"w":4,"h":4,"class_name":"car"}"#;
+        let r = raw(
+            addr,
+            format!(
+                "POST /api/images/1/boxes HTTP/1.1\r\n{h}Expect: 100-continue\r\nContent-Length: {}\r\n\r\n{body}",
+                body.len()
+            )
+            .as_bytes(),
+        );
+        assert!(r.starts_with("HTTP/1.1 100 Continue\r\n\r\nHTTP/1.1 201"), "{r}");
+        let (st, _) = http(addr, "GET", "/api/stats", None);
+        assert_eq!(st, 200);
+    }
+
+    #[test]
+    fn class_ids_are_validated_and_allocation_never_overflows() {
+        let srv = running(Limits::default());
+        let addr = srv.addr;
+        let post = |b: &str| {
+            let (st, r) = http(addr, "POST", "/api/images/1/boxes", Some(b));
+            (st, String::from_utf8_lossy(&r).into_owned())
+        };
+        let (st, r) = post(r#"{"x":1,"y":1,"w":4,"h":4,"class_name":"top","class_id":4294967295}"#);
+        assert_eq!(st, 201, "{r}");
+        // New classes still get an id: the lowest free one.
+        let mut ids = HashSet::new();
+        for n in ["new1", "new2", "new3"] {
+            let (st, r) = post(&format!(r#"{{"x":1,"y":1,"w":4,"h":4,"class_name":"{n}"}}"#));
+            assert_eq!(st, 201, "{r}");
+            let id = js(r.as_bytes())["class_id"].as_u64().unwrap();
+            assert!(id < 4294967295 && ids.insert(id), "{r}");
+        }
+        // Out of range, or an id that names another class: 400, naming the id.
+        let (st, r) = post(r#"{"x":1,"y":1,"w":4,"h":4,"class_name":"a","class_id":4294967296}"#);
+        assert_eq!(st, 400, "{r}");
+        let (st, r) = post(r#"{"x":1,"y":1,"w":4,"h":4,"class_name":"a","class_id":-1}"#);
+        assert_eq!(st, 400, "{r}");
+        let (st, r) = post(r#"{"x":1,"y":1,"w":4,"h":4,"class_name":"other","class_id":4294967295}"#);
+        assert_eq!(st, 400, "{r}");
+        assert!(r.contains("4294967295") && r.contains("top"), "{r}");
+        let (_, list) = http(addr, "GET", "/api/images/1", None);
+        let bid = js(&list)["boxes"][0]["id"].as_i64().unwrap();
+        let (st, r) = http(
+            addr,
+            "PATCH",
+            &format!("/api/boxes/{bid}"),
+            Some(r#"{"class_id":77}"#),
+        );
+        assert_eq!(st, 400, "{}", String::from_utf8_lossy(&r));
+        let (st, r) = http(
+            addr,
+            "PATCH",
+            &format!("/api/boxes/{bid}"),
+            Some(r#"{"class_id":4294967295}"#),
+        );
+        assert_eq!(st, 200, "{}", String::from_utf8_lossy(&r));
+        assert_eq!(js(&r)["class_name"], "top");
     }
 
     #[test]

@@ -583,7 +583,12 @@ impl Store {
     /// Adds a box to an image.
     pub fn add_box(&mut self, image_id: i64, b: &NewBox, actor: &str) -> Result<LabelBox> {
         self.image(image_id)?;
-        self.edit(|t| t.add_box(image_id, b, actor))
+        self.edit(|t| {
+            if let Some(c) = b.class_id {
+                t.check_class(c, &b.class_name)?;
+            }
+            t.add_box(image_id, b, actor)
+        })
     }
 
     /// Changes a box's geometry or class. A ground-truth or model box is forked into a reviewed
@@ -597,17 +602,21 @@ impl Store {
             if cur.deleted {
                 return Err(Error::NotFound(format!("box {id} was deleted")));
             }
-            let class_id = match (&p.class_name, p.class_id) {
-                (_, Some(c)) => c,
-                (Some(n), None) if *n != cur.class_name => t.class_id_for(n)?,
-                _ => cur.class_id,
+            let (class_id, class_name) = match (&p.class_name, p.class_id) {
+                (Some(n), Some(c)) => {
+                    t.check_class(c, n)?;
+                    (c, n.clone())
+                }
+                (None, Some(c)) if c != cur.class_id => (c, t.class_name_of(c)?),
+                (Some(n), None) if *n != cur.class_name => (t.class_id_for(n)?, n.clone()),
+                _ => (cur.class_id, cur.class_name.clone()),
             };
             let mut n = cur.clone();
             n.x = p.x.unwrap_or(cur.x);
             n.y = p.y.unwrap_or(cur.y);
             n.w = p.w.unwrap_or(cur.w);
             n.h = p.h.unwrap_or(cur.h);
-            n.class_name = p.class_name.clone().unwrap_or(cur.class_name.clone());
+            n.class_name = class_name;
             n.class_id = class_id;
             n.occluded = p.occluded.unwrap_or(cur.occluded);
             n.truncated = p.truncated.unwrap_or(cur.truncated);
@@ -1323,15 +1332,57 @@ impl Tx<'_> {
                 |r| r.get(0),
             )
             .map_err(|e| self.sql(e))?;
-        match found {
-            Some(c) => Ok(c),
-            None => self
-                .tx
-                .query_row("SELECT COALESCE(MAX(class_id) + 1, 0) FROM boxes", [], |r| {
-                    r.get(0)
-                })
-                .map_err(|e| self.sql(e)),
+        if let Some(c) = found {
+            return Ok(c);
         }
+        // The lowest id not in use. Not MAX + 1: a box given id u32::MAX would leave no room
+        // above it, and every later new class would fail.
+        let free: Option<i64> = self
+            .tx
+            .query_row(
+                "SELECT MIN(c) FROM (SELECT 0 AS c UNION ALL SELECT class_id + 1 FROM boxes) \
+                 WHERE c <= 4294967295 AND c NOT IN (SELECT class_id FROM boxes)",
+                [],
+                |r| r.get(0),
+            )
+            .map_err(|e| self.sql(e))?;
+        free.and_then(|c| u32::try_from(c).ok()).ok_or_else(|| {
+            Error::Usage(format!(
+                "class {name:?}: every class id 0..=4294967295 is in use in {}",
+                self.path.display()
+            ))
+        })
+    }
+
+    /// An id given with a class name must not already name another class.
+    pub fn check_class(&self, id: u32, name: &str) -> Result<()> {
+        let other: Option<String> = self
+            .tx
+            .query_row(
+                "SELECT class_name FROM boxes WHERE class_id = ?1 AND class_name != ?2 LIMIT 1",
+                params![id, name],
+                |r| r.get(0),
+            )
+            .optional()
+            .map_err(|e| self.sql(e))?;
+        match other {
+            Some(o) => Err(Error::Usage(format!(
+                "class id {id} is {o:?} in this store, not {name:?}; give another id or none"
+            ))),
+            None => Ok(()),
+        }
+    }
+
+    /// The name of a class id in use.
+    fn class_name_of(&self, id: u32) -> Result<String> {
+        self.tx
+            .query_row(
+                "SELECT MIN(class_name) FROM boxes WHERE class_id = ?1",
+                [id],
+                |r| r.get::<_, Option<String>>(0),
+            )
+            .map_err(|e| self.sql(e))?
+            .ok_or_else(|| Error::Usage(format!("class id {id} is not in use: give its class_name too")))
     }
 
     /// Adds a box (with a history row; action `import` when it has an origin).
