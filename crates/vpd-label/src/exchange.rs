@@ -706,6 +706,119 @@ mod tests {
         }
     }
 
+    fn png(path: &Path, v: u8) {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        image::RgbImage::from_pixel(8, 6, image::Rgb([v, v, v]))
+            .save(path)
+            .unwrap();
+    }
+
+    fn coco_set(dir: &Path, files: &[&str]) {
+        let images: Vec<_> = files
+            .iter()
+            .enumerate()
+            .map(|(i, f)| serde_json::json!({"id": i + 1, "file_name": f, "width": 8, "height": 6}))
+            .collect();
+        let anns: Vec<_> = (0..files.len())
+            .map(|i| serde_json::json!({"id": i + 1, "image_id": i + 1, "category_id": 1, "bbox": [1, 1, 3, 2]}))
+            .collect();
+        std::fs::create_dir_all(dir).unwrap();
+        std::fs::write(
+            dir.join("annotations.json"),
+            serde_json::to_vec(&serde_json::json!({"images": images, "annotations": anns, "categories": [{"id": 1, "name": "car"}]}))
+                .unwrap(),
+        )
+        .unwrap();
+    }
+
+    #[test]
+    fn image_names_outside_the_import_folder_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        png(&d.join("secret.png"), 9);
+        let secret = d.join("secret.png").display().to_string();
+        let mut s = Store::open(d.join("s.db"), true).unwrap();
+        for (k, name) in ["../secret.png", "images/../../secret.png", secret.as_str(), ""]
+            .iter()
+            .enumerate()
+        {
+            let set = d.join(format!("coco{k}"));
+            png(&set.join("images/ok.png"), 1);
+            coco_set(&set, &["ok.png", name]);
+            let e = import_annotations(&mut s, Format::Coco, &set, None)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("image id 2") && e.contains("leaves the import folder"),
+                "{e}"
+            );
+        }
+        let voc = d.join("voc");
+        std::fs::create_dir_all(voc.join("Annotations")).unwrap();
+        std::fs::write(
+            voc.join("Annotations/a.xml"),
+            "<annotation>\n<filename>../../secret.png</filename><size><width>8</width><height>6</height></size>\n\
+             <object><name>car</name><bndbox><xmin>1</xmin><ymin>1</ymin><xmax>3</xmax><ymax>3</ymax></bndbox></object></annotation>",
+        )
+        .unwrap();
+        let e = import_annotations(&mut s, Format::Voc, &voc, None)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("a.xml") && e.contains("<filename> (line 2") && e.contains("../../secret.png"),
+            "{e}"
+        );
+        for (name, subset) in [(secret.as_str(), ""), ("x.png", " subset=\"../..\"")] {
+            let cvat = d.join("cvat");
+            std::fs::create_dir_all(&cvat).unwrap();
+            std::fs::write(
+                cvat.join("annotations.xml"),
+                format!(
+                    "<annotations>\n<image id=\"0\" name=\"{name}\" width=\"8\" height=\"6\"{subset}>\
+                         <box label=\"car\" xtl=\"1\" ytl=\"1\" xbr=\"3\" ybr=\"3\"/></image></annotations>"
+                ),
+            )
+            .unwrap();
+            let e = import_annotations(&mut s, Format::Cvat, &cvat, None)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("<image> 1 (line 2") && e.contains("leaves the import folder"),
+                "{e}"
+            );
+        }
+        // Nothing was stored by any of them.
+        assert!(s.images().unwrap().is_empty());
+        assert!(s.all_boxes().unwrap().is_empty());
+    }
+
+    #[test]
+    fn only_the_imported_file_is_served() {
+        let dir = tempfile::tempdir().unwrap();
+        let set = dir.path().join("set");
+        png(&set.join("images/a.png"), 1);
+        coco_set(&set, &["a.png", "missing.png"]);
+        let mut s = Store::open(dir.path().join("s.db"), true).unwrap();
+        let r = import_annotations(&mut s, Format::Coco, &set, None).unwrap();
+        assert_eq!((r.new_images, r.missing_image_files), (2, 1));
+        let imgs = s.images().unwrap();
+        let (a, missing) = (&imgs[0], &imgs[1]);
+        let mut src = ImageSource::new();
+        assert_eq!(
+            src.bytes(a).unwrap().0,
+            std::fs::read(set.join("images/a.png")).unwrap()
+        );
+        // Another file put where the imported one was, or where a missing one would have been.
+        png(&set.join("images/a.png"), 200);
+        let e = src.bytes(a).unwrap_err().to_string();
+        assert!(e.contains("changed since it was imported"), "{e}");
+        let e = src.bytes(missing).unwrap_err().to_string();
+        assert!(e.contains("missing.png"), "{e}");
+        png(Path::new(&missing.log), 3);
+        let e = src.bytes(missing).unwrap_err().to_string();
+        assert!(e.contains("imported without its file"), "{e}");
+    }
+
     #[test]
     fn export_refuses_a_non_empty_folder_and_replaces_with_force() {
         let dir = tempfile::tempdir().unwrap();

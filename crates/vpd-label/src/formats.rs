@@ -247,6 +247,29 @@ fn yaml_str(s: &str) -> String {
     format!("'{}'", s.replace('\'', "''"))
 }
 
+/// Refuses an image name from an annotation file that would resolve outside the import folder
+/// (absolute, `..`, a drive or root prefix): the store would keep that path and the review
+/// server would later serve whatever file appears there.
+fn confined(f: &Path, position: impl Into<String>, name: &str) -> Result<()> {
+    use std::path::Component;
+    let ok = !name.is_empty()
+        && !name.contains('\0')
+        && Path::new(name)
+            .components()
+            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::invalid(
+            f,
+            position,
+            format!(
+                "image file name {name:?} is absolute or leaves the import folder; expected a path inside it"
+            ),
+        ))
+    }
+}
+
 /// The image file for `name` among candidate folders, if one exists.
 fn find_image(cands: &[PathBuf]) -> Option<PathBuf> {
     cands.iter().find(|p| p.is_file()).cloned()
@@ -426,6 +449,7 @@ fn coco_read(path: &Path) -> Result<Imported> {
             let file = im.get("file_name").and_then(Value::as_str).ok_or_else(|| {
                 Error::invalid(&f, format!("image id {id}"), "expected a string \"file_name\"")
             })?;
+            confined(&f, format!("image id {id}"), file)?;
             let dim = |k: &str| im.get(k).and_then(Value::as_u64).unwrap_or(0) as u32;
             let rel = if subset.is_empty() {
                 file.to_string()
@@ -996,6 +1020,8 @@ fn voc_read(path: &Path) -> Result<Imported> {
         let file = child_text(ann, "filename")
             .map(String::from)
             .unwrap_or_else(|| f.file_stem().unwrap().to_string_lossy().into_owned() + ".jpg");
+        let fnode = child(ann, "filename").unwrap_or(ann);
+        confined(&f, format!("<filename> ({})", line_of(&doc, fnode)), &file)?;
         let size = child(ann, "size");
         let dim = |k: &str| {
             size.and_then(|s| child_text(s, k))
@@ -1236,6 +1262,11 @@ fn cvat_read(path: &Path) -> Result<Imported> {
                 )
             })?;
             let subset = im.attribute("subset");
+            let at = format!("<image> {} ({})", i + 1, line_of(&doc, im));
+            confined(&f, &at, name)?;
+            if let Some(s) = subset {
+                confined(&f, &at, s)?;
+            }
             let dim = |k| im.attribute(k).and_then(|v| v.parse::<u32>().ok()).unwrap_or(0);
             let file = match subset {
                 Some(s) => format!("{s}/{name}"),

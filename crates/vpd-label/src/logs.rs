@@ -240,7 +240,23 @@ impl ImageSource {
             "image/png"
         };
         if img.topic.is_empty() {
-            let data = std::fs::read(&img.log).map_err(|e| Error::io(&img.log, e))?;
+            // Only the file that was imported: a file that appears at that path later (another
+            // file put there, or one imported without its file) is refused.
+            let data = read_image_file(Path::new(&img.log), img.bytes)?;
+            if img.sha256.is_empty() {
+                return Err(Error::NotFound(format!(
+                    "{}: imported without its file, so there is nothing to check it against",
+                    img.log
+                )));
+            }
+            if sha256_hex(&data) != img.sha256 {
+                return Err(Error::NotFound(format!(
+                    "{}: changed since it was imported (sha256 {}, imported {})",
+                    img.log,
+                    &sha256_hex(&data)[..12],
+                    img.sha256.get(..12).unwrap_or(&img.sha256)
+                )));
+            }
             return Ok((data, mime));
         }
         if !self.readers.contains_key(&img.log) {
@@ -258,6 +274,23 @@ impl ImageSource {
         })?;
         Ok((m.data, mime))
     }
+}
+
+/// Reads a stored file image, at most its imported size plus one byte (a larger file is not the
+/// one imported) and only from a regular file (not a FIFO or a device).
+fn read_image_file(path: &Path, imported_bytes: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let meta = f.metadata().map_err(|e| Error::io(path, e))?;
+    if !meta.is_file() {
+        return Err(Error::NotFound(format!("{}: not a regular file", path.display())));
+    }
+    let cap = imported_bytes.max(1).saturating_add(1);
+    let mut data = Vec::with_capacity(meta.len().min(cap) as usize);
+    f.take(cap)
+        .read_to_end(&mut data)
+        .map_err(|e| Error::io(path, e))?;
+    Ok(data)
 }
 
 /// File name of an image when exported: unique per image, stable across exports.
