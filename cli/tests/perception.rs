@@ -234,6 +234,78 @@ fn infer_writes_perception_topics_and_copies_the_input() {
     assert_eq!(report["model_precision"], "fp32");
 }
 
+#[test]
+fn non_finite_model_outputs_are_counted_replaced_and_fail_strict() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_log(dir.path());
+    for (model, outputs, any_lanes) in [
+        ("nan.onnx", "lane_logits, heading, road_type, detections", false),
+        ("nan_heading.onnx", "heading", true),
+    ] {
+        let out = dir.path().join(format!("{model}.mcap"));
+        let o = infer(&log, &out, &fixture(model), &["--json"]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        let nf = report["non_finite"].as_array().unwrap();
+        assert_eq!(nf.len(), 40, "{model}: every frame counted");
+        assert_eq!(
+            (nf[0]["frame"].as_u64(), nf[0]["outputs"].as_str()),
+            (Some(0), Some(outputs))
+        );
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            stderr.contains("40 of 40 frames had non-finite model outputs"),
+            "{stderr}"
+        );
+        // Nothing non-finite is written: the controllers downstream never see a NaN.
+        let r = LogReader::open(&out).unwrap();
+        let lanes = r
+            .read::<LaneEstimate>(topics::PERCEPTION_LANES, &ReadFilter::default())
+            .unwrap();
+        assert_eq!(lanes.len(), 40);
+        for (t, l) in &lanes {
+            let v = [
+                l.heading_rad,
+                l.heading_pose_rad,
+                l.offset_m,
+                l.offset_avg_m,
+                l.curvature_0,
+                l.curvature_10,
+                l.heading_lines_rad,
+                l.offset_raw_m,
+            ];
+            assert!(
+                v.iter().chain(&l.road_type_probs).all(|x| x.is_finite()),
+                "{model}: log_time {t}: {l:?}"
+            );
+        }
+        assert_eq!(lanes.iter().any(|(_, l)| l.valid), any_lanes, "{model}");
+        let boxes = r
+            .read::<vpd_msgs::vpd::Boxes2D>(topics::PERCEPTION_BOXES, &ReadFilter::default())
+            .unwrap();
+        assert!(boxes
+            .iter()
+            .flat_map(|(_, b)| &b.boxes)
+            .all(|b| [b.x, b.y, b.w, b.h, b.score].iter().all(|v| v.is_finite())));
+        // --strict: exit 3, naming the first frame, its log time and the outputs.
+        let o = infer(&log, &out, &fixture(model), &["--strict", "--force"]);
+        assert_eq!(o.status.code(), Some(3), "{model}");
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            stderr.contains(&format!(
+                "frame 0 (log_time 0): model output {outputs} is not finite"
+            )),
+            "{stderr}"
+        );
+    }
+    // A model with finite outputs reports none.
+    let out = dir.path().join("classical.mcap");
+    let o = infer(&log, &out, &fixture("classical.onnx"), &["--json", "--strict"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["non_finite"].as_array().unwrap().len(), 0);
+}
+
 fn image_size(png: &[u8]) -> (u32, u32) {
     // PNG IHDR: width and height big-endian at bytes 16..24.
     assert_eq!(&png[1..4], b"PNG");

@@ -45,6 +45,104 @@ fn outcome(path: &Path) -> Outcome {
     serde_json::from_str(&m.metadata[meta::OUTCOME]).unwrap()
 }
 
+/// A log whose /perception/lanes hold NaN (heading on frames 10..20, every field on 30..35) and
+/// whose /ego/state holds an infinite speed on frame 25, as a diverged model or a broken
+/// recorder writes them.
+fn non_finite_log(path: &Path) {
+    use vpd_msgs::vpd::{EgoState, LaneEstimate};
+    let mut w = vpd_log::LogWriter::create(path).unwrap();
+    for k in 0..40u64 {
+        let t = k * 50_000_000;
+        let mut l = LaneEstimate {
+            valid: true,
+            heading_rad: 0.01,
+            offset_m: 0.2,
+            curvature_0: 0.001,
+            curvature_10: 0.001,
+            ..Default::default()
+        };
+        if (10..20).contains(&k) {
+            l.heading_rad = f64::NAN;
+        }
+        if (30..35).contains(&k) {
+            (l.heading_rad, l.offset_m, l.curvature_0, l.curvature_10) =
+                (f64::NAN, f64::INFINITY, f64::NAN, f64::NEG_INFINITY);
+        }
+        w.write(vpd_msgs::topics::PERCEPTION_LANES, t, &l).unwrap();
+        let speed = if k == 25 { f64::INFINITY } else { 20.0 };
+        w.write(
+            vpd_msgs::topics::EGO_STATE,
+            t,
+            &EgoState {
+                speed_mps: speed,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn open_loop_gives_the_controllers_no_nan_and_counts_what_it_replaced() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("nan.mcap");
+    non_finite_log(&log);
+    for controller in ["vpc-cilqr", "sqp", "stanley"] {
+        let out = dir.path().join(format!("{controller}.parquet"));
+        let o = ok(vpd()
+            .args(["-q", "replay"])
+            .arg(&log)
+            .args(["--mode", "open", "--controller", controller, "--json", "-o"])
+            .arg(&out)
+            .output()
+            .unwrap());
+        let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(
+            v["non_finite_inputs"], 16,
+            "{controller}: 10 + 5 estimates, 1 ego state"
+        );
+        assert_eq!(v["non_finite_commands"], 0, "{controller}");
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert!(stderr.contains("16 frames had a non-finite estimate"), "{stderr}");
+        let m = read_metrics(&out).unwrap();
+        assert_eq!(m.metadata[meta::NON_FINITE_INPUTS], "16");
+        assert_eq!(m.rows.len(), 40);
+        for r in &m.rows {
+            let held = (10..20).contains(&r.frame) || (30..35).contains(&r.frame);
+            assert_eq!(r.perception_valid, !held, "{controller}: frame {}", r.frame);
+            let v = [
+                r.est_heading_rad,
+                r.est_offset_m,
+                r.est_curvature_0,
+                r.est_curvature_10,
+                r.speed_mps,
+                r.steer_cmd,
+                r.accel_cmd,
+                r.brake_cmd,
+            ];
+            assert!(
+                v.iter()
+                    .chain(r.lat_cost.iter())
+                    .chain(r.lon_cost.iter())
+                    .all(|x| x.is_finite()),
+                "{controller}: frame {}: {r:?}",
+                r.frame
+            );
+            if held {
+                // The last finite estimate: frame 9's (or 29's), not 0.
+                assert_eq!(
+                    (r.est_heading_rad, r.est_offset_m),
+                    (0.01, 0.2),
+                    "frame {}",
+                    r.frame
+                );
+            }
+        }
+        assert_eq!(m.rows[25].speed_mps, 20.0, "the last finite speed");
+    }
+}
+
 #[test]
 fn closed_loop_completes_track_a_with_vpc_cilqr_and_oracle() {
     let dir = tempfile::tempdir().unwrap();

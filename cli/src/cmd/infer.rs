@@ -46,7 +46,8 @@ pub struct Args {
     /// rate) or paper (pose head, 8-frame average offset). Both are written beside it.
     #[arg(long, default_value = "kalman", value_parser = crate::cmd::replay::parse_estimator)]
     pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
-    /// Exit with 3 when a frame had to be skipped.
+    /// Exit with 3 when a frame had to be skipped or a model output held NaN or infinity (named
+    /// with its frame and log time; the output is still written, with those values replaced).
     #[arg(long)]
     pub strict: bool,
     /// Print the run's report as JSON on stdout.
@@ -94,7 +95,35 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         &report.model_sha256[..12],
         report.camera
     );
-    if a.strict && !report.skipped.is_empty() {
+    if let Some(first) = report.non_finite.first() {
+        eprintln!(
+            "{} of {} frames had non-finite model outputs (first: frame {}, log_time {}: {}); none was written: the last finite heading and road type were kept, lanes from non-finite logits marked invalid, such boxes dropped",
+            report.non_finite.len(),
+            report.processed,
+            first.frame,
+            first.log_time,
+            first.outputs
+        );
+    }
+    if a.strict && (!report.skipped.is_empty() || !report.non_finite.is_empty()) {
+        if let Some(s) = report.skipped.first() {
+            eprintln!(
+                "error: --strict: {}: frame {} (log_time {}) skipped: {}",
+                a.input.display(),
+                s.frame,
+                s.log_time,
+                s.error
+            );
+        }
+        if let Some(n) = report.non_finite.first() {
+            eprintln!(
+                "error: --strict: {}: frame {} (log_time {}): model output {} is not finite",
+                a.input.display(),
+                n.frame,
+                n.log_time,
+                n.outputs
+            );
+        }
         return Ok(ExitCode::from(3));
     }
     Ok(ExitCode::SUCCESS)

@@ -285,6 +285,15 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                     .unwrap_or_default()
             );
         }
+        if st.non_finite_inputs > 0 || st.non_finite_commands > 0 {
+            eprintln!(
+                "warning: {} frames had a non-finite estimate, ego state or radar target and {} a non-finite command: the last finite values were used (perception_valid is false on those estimates; counts in the Parquet metadata {} and {})",
+                st.non_finite_inputs,
+                st.non_finite_commands,
+                vpd_replay::metrics::meta::NON_FINITE_INPUTS,
+                vpd_replay::metrics::meta::NON_FINITE_COMMANDS
+            );
+        }
         serde_json::to_value(&st)?
     } else {
         anyhow::ensure!(

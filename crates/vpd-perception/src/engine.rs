@@ -29,6 +29,49 @@ pub struct FrameOut {
     pub decode_ms: f64,
     pub inference_ms: f64,
     pub postprocess_ms: f64,
+    /// The model outputs of this frame that held a NaN or an infinity (what was done with each:
+    /// [`NonFinite`]).
+    pub non_finite: NonFinite,
+}
+
+/// Which of a frame's model outputs held a non-finite value. Such an output is never passed on:
+/// a non-finite lane logit makes the frame's lane fit invalid, a non-finite heading is replaced
+/// by the last finite one (the perceiver), non-finite road-type probabilities by the last finite
+/// ones (the pipeline), and boxes with a non-finite value are dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct NonFinite(u8);
+
+impl NonFinite {
+    pub const LANE_LOGITS: NonFinite = NonFinite(1);
+    pub const HEADING: NonFinite = NonFinite(2);
+    pub const ROAD_TYPE: NonFinite = NonFinite(4);
+    pub const DETECTIONS: NonFinite = NonFinite(8);
+
+    pub fn any(self) -> bool {
+        self.0 != 0
+    }
+    pub fn contains(self, o: NonFinite) -> bool {
+        self.0 & o.0 == o.0 && o.0 != 0
+    }
+    fn set(&mut self, o: NonFinite, on: bool) {
+        if on {
+            self.0 |= o.0;
+        }
+    }
+    /// The outputs' names, comma-separated ("heading, road_type").
+    pub fn names(self) -> String {
+        [
+            (Self::LANE_LOGITS, "lane_logits"),
+            (Self::HEADING, "heading"),
+            (Self::ROAD_TYPE, "road_type"),
+            (Self::DETECTIONS, "detections"),
+        ]
+        .iter()
+        .filter(|(f, _)| self.contains(*f))
+        .map(|(_, n)| *n)
+        .collect::<Vec<_>>()
+        .join(", ")
+    }
 }
 
 pub struct Engine {
@@ -188,9 +231,23 @@ impl Engine {
                 |scratch, k| {
                     let t = Instant::now();
                     let logits = all.lane(k);
-                    let lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
-                    let heading_rad = conv.heading_rad(all.heading[k]);
                     let rt = &all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES];
+                    let mut non_finite = NonFinite::default();
+                    non_finite.set(NonFinite::LANE_LOGITS, logits.iter().any(|v| !v.is_finite()));
+                    non_finite.set(NonFinite::HEADING, !all.heading[k].is_finite());
+                    non_finite.set(NonFinite::ROAD_TYPE, rt.iter().any(|v| !v.is_finite()));
+                    non_finite.set(NonFinite::DETECTIONS, all.det(k).iter().any(|v| !v.is_finite()));
+                    let mut lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
+                    // NaN logits read as background, so a fit from the rest would be of a part
+                    // of the mask only.
+                    lanes.valid &= !non_finite.contains(NonFinite::LANE_LOGITS);
+                    // NaN, never a finite stand-in: an infinite sigmoid output would clamp to a
+                    // large finite angle, which the perceiver could not tell from a real one.
+                    let heading_rad = if non_finite.contains(NonFinite::HEADING) {
+                        f64::NAN
+                    } else {
+                        conv.heading_rad(all.heading[k])
+                    };
                     let mut road_type = [0.0; ROAD_TYPES];
                     if conv.road_type_activation == RoadTypeActivation::Softmax {
                         let mx = rt.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) as f64;
@@ -205,6 +262,11 @@ impl Engine {
                     }
                     let mut boxes = Vec::new();
                     detect::decode(all.det(k), &conv, &detect, &mut boxes);
+                    if non_finite.contains(NonFinite::DETECTIONS) {
+                        boxes.retain(|b: &Detection| {
+                            [b.x, b.y, b.w, b.h, b.score].iter().all(|v| v.is_finite())
+                        });
+                    }
                     let mask_png = if encode {
                         mask_png(logits, conv.lane_threshold)
                     } else {
@@ -220,6 +282,7 @@ impl Engine {
                         decode_ms: 0.0,
                         inference_ms: 0.0,
                         postprocess_ms: t.elapsed().as_secs_f64() * 1e3,
+                        non_finite,
                     }
                 },
             )

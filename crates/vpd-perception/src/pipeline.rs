@@ -73,11 +73,24 @@ pub struct SkippedFrame {
     pub error: String,
 }
 
+/// A frame whose model outputs held a NaN or an infinity (see [`crate::engine::NonFinite`] for
+/// what replaced them).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct NonFiniteFrame {
+    pub frame: usize,
+    pub log_time: u64,
+    /// The outputs, comma-separated: lane_logits, heading, road_type, detections.
+    pub outputs: String,
+}
+
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct InferReport {
     pub frames: usize,
     pub processed: usize,
     pub skipped: Vec<SkippedFrame>,
+    /// Frames with non-finite model outputs: processed, with those outputs replaced (the last
+    /// finite heading and road type held, the lane fit invalid, such boxes dropped).
+    pub non_finite: Vec<NonFiniteFrame>,
     /// Frames where two ego-lane lines were found.
     pub lanes_valid: usize,
     pub seconds: f64,
@@ -204,6 +217,8 @@ struct Sink {
     ch_overlay: ChannelId,
     perceiver: Perceiver,
     last: LaneEstimate,
+    /// The last finite road-type probabilities (uniform before the first).
+    last_road_type: [f64; crate::runtime::ROAD_TYPES],
     radar: Vec<(u64, RadarScan)>,
     /// /ego/state, in log-time order (the Kalman estimator predicts with it).
     ego: Vec<(u64, EgoMotion)>,
@@ -395,12 +410,14 @@ pub fn infer_log(
         ch_overlay,
         perceiver: Perceiver::new(opts.estimator, opts.lanes.average, kalman),
         last: LaneEstimate::default(),
+        last_road_type: [1.0 / crate::runtime::ROAD_TYPES as f64; crate::runtime::ROAD_TYPES],
         radar,
         ego,
         report: InferReport {
             frames: 0,
             processed: 0,
             skipped: Vec::new(),
+            non_finite: Vec::new(),
             lanes_valid: 0,
             seconds: 0.0,
             fps: 0.0,
@@ -603,6 +620,24 @@ impl Sink {
         self.report.decode_ms += out.decode_ms;
         self.report.inference_ms += out.inference_ms;
         self.report.postprocess_ms += out.postprocess_ms;
+        if out.non_finite.any() {
+            if self.report.non_finite.is_empty() {
+                tracing::warn!(
+                    "{}: frame {} (log_time {t}): the model's {} held NaN or infinity; not written (the last finite heading and road type are kept, lanes from such logits are invalid, such boxes dropped)",
+                    self.input.display(),
+                    f.index,
+                    out.non_finite.names()
+                );
+            }
+            self.report.non_finite.push(NonFiniteFrame {
+                frame: f.index,
+                log_time: t,
+                outputs: out.non_finite.names(),
+            });
+        }
+        if out.road_type.iter().all(|v| v.is_finite()) {
+            self.last_road_type = out.road_type;
+        }
         let ego = latest_before(&self.ego, t);
         let p = self.perceiver.update(t, l, out.heading_rad, ego);
         let poly = |p: &Line| LanePolynomial {
@@ -638,7 +673,7 @@ impl Sink {
         est.heading_rad = p.heading_rad;
         est.heading_pose_rad = p.heading_pose_rad;
         est.estimator = p.estimator.to_string();
-        est.road_type_probs = out.road_type.to_vec();
+        est.road_type_probs = self.last_road_type.to_vec();
         est.clusters = l.clusters;
         est.decode_ms = out.decode_ms;
         est.inference_ms = out.inference_ms;

@@ -194,7 +194,7 @@ frame_columns! {
     s_m: F64, "m", false, "Distance driven along the track since the start (closed loop: centreline arc length, unwrapped; open loop: ground truth s, else the odometer).";
     camera_frame: U64, "", false, "Index of the camera frame whose perception estimate the controllers used.";
     new_frame: Bool, "", false, "Whether a new perception estimate arrived at this tick.";
-    perception_valid: Bool, "", false, "Whether the estimate was valid (two ego-lane lines found; always true for oracle perception).";
+    perception_valid: Bool, "", false, "Whether the estimate was valid (two ego-lane lines found; always true for oracle perception; false where it held NaN or infinity and the last finite estimate was given instead).";
     true_heading_rad: OptF64, "rad", false, "True heading relative to the road tangent (null without ground truth).";
     true_offset_m: OptF64, "m", false, "True offset from the ego-lane centre (null without ground truth).";
     true_curvature_0: OptF64, "1/m", false, "True road curvature at the car.";
@@ -271,6 +271,11 @@ pub mod meta {
     pub const SEED: &str = "vpd.seed";
     /// How the run ended, JSON ([`crate::Outcome`]); written last.
     pub const OUTCOME: &str = "vpd.outcome";
+    /// Open loop: frames whose estimate, ego state or radar held NaN or infinity, where the
+    /// controllers got the last finite values (the estimate's frames: perception_valid false).
+    pub const NON_FINITE_INPUTS: &str = "vpd.non_finite_inputs";
+    /// Open loop: frames whose command came back non-finite (the last finite one is written).
+    pub const NON_FINITE_COMMANDS: &str = "vpd.non_finite_commands";
     /// The metrics schema version (bumped when columns change meaning).
     pub const SCHEMA_VERSION: &str = "vpd.metrics_schema";
 }

@@ -25,7 +25,25 @@ pub struct OpenLoopStats {
     pub recorded_commands: usize,
     /// Mean |steer_cmd - recorded| over frames with a recorded command.
     pub steer_diff_mae: Option<f64>,
+    /// Frames whose estimate, ego state or radar target held a NaN or an infinity: the
+    /// controllers got the last finite value instead (the estimate's frames have
+    /// perception_valid false), and the count is in the file's metadata.
+    pub non_finite_inputs: usize,
+    /// Frames whose command came back non-finite: the last finite command was written instead.
+    pub non_finite_commands: usize,
     pub wall_s: f64,
+}
+
+/// The last finite inputs and commands, given in place of non-finite ones, and how often.
+#[derive(Default)]
+struct Held {
+    est: (f64, f64, f64, f64),
+    speed: f64,
+    accel: f64,
+    lat: Option<vpd_control::controller::LateralCommand>,
+    lon: Option<vpd_control::controller::LongitudinalCommand>,
+    inputs: usize,
+    commands: usize,
 }
 
 /// Index of the last element with time <= t in a time-sorted list.
@@ -128,11 +146,12 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
     let n = frame_times.len();
     let (mut diff_sum, mut diff_n) = (0.0, 0usize);
     let mut last = FrameRow::default();
+    let mut held = Held::default();
     for (k, &t) in frame_times.iter().enumerate() {
         let gt = nearest(&gts, t)
             .filter(|&i| gts[i].0.abs_diff(t) <= 50_000_000)
             .map(|i| &gts[i].1);
-        let (est, valid, p_ms) = match source {
+        let (mut est, mut valid, p_ms) = match source {
             crate::Perception::Log => {
                 let l = &lanes[k].1;
                 (
@@ -151,16 +170,53 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             }
         };
         let ego = at_or_before(&egos, t).map(|i| &egos[i].1);
-        let speed = ego
+        let mut speed = ego
             .map(|e| e.speed_mps)
             .or(gt.map(|g| g.speed_mps))
             .unwrap_or(0.0);
+        let mut accel = ego.map(|e| e.accel_mps2).unwrap_or(0.0);
+        // The controllers never get a NaN: a non-finite value is replaced by the last finite one.
+        let mut bad = Vec::new();
+        if [est.0, est.1, est.2, est.3].iter().all(|v| v.is_finite()) {
+            held.est = est;
+        } else {
+            est = held.est;
+            valid = false;
+            bad.push("lane estimate");
+        }
+        if speed.is_finite() && accel.is_finite() {
+            (held.speed, held.accel) = (speed, accel);
+        } else {
+            (speed, accel) = (held.speed, held.accel);
+            bad.push("ego state");
+        }
+        let radar_bad = at_or_before(&radars, t).is_some_and(|i| {
+            radars[i]
+                .1
+                .targets
+                .iter()
+                .any(|tg| !(tg.range_m.is_finite() && tg.range_rate_mps.is_finite()))
+        });
+        if radar_bad {
+            bad.push("radar target (ignored)");
+        }
+        if !bad.is_empty() {
+            if held.inputs == 0 {
+                tracing::warn!(
+                    "{}: frame {k} (log_time {t}): non-finite {}; the controllers get the last finite values",
+                    log,
+                    bad.join(", ")
+                );
+            }
+            held.inputs += 1;
+        }
         let lead = at_or_before(&radars, t)
             .and_then(|i| {
                 radars[i]
                     .1
                     .targets
                     .iter()
+                    .filter(|tg| tg.range_m.is_finite() && tg.range_rate_mps.is_finite())
                     .min_by(|a, b| a.range_m.total_cmp(&b.range_m))
             })
             .map(|tg| LeadObservation {
@@ -179,16 +235,46 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             curvature_0: est.2,
             curvature_10: est.3,
             speed_mps: speed,
-            accel_mps2: ego.map(|e| e.accel_mps2).unwrap_or(0.0),
+            accel_mps2: accel,
             target_speed_mps: target,
             lead,
             dt_s: dt,
             ..Default::default()
         };
         let tc = Instant::now();
-        let lc = lat.step(&input);
-        let gc = lon.step(&input);
+        let mut lc = lat.step(&input);
+        let mut gc = lon.step(&input);
         let control_us = tc.elapsed().as_secs_f64() * 1e6;
+        let lat_ok = [lc.steer_cmd, lc.steer_rad, lc.vpc_correction]
+            .iter()
+            .all(|v| v.is_finite());
+        let lon_ok = [gc.accel_cmd, gc.brake_cmd, gc.jerk_mps3]
+            .iter()
+            .all(|v| v.is_finite());
+        if !(lat_ok && lon_ok) {
+            if held.commands == 0 {
+                tracing::warn!(
+                    "{}: frame {k} (log_time {t}): the {} controller returned a non-finite command; the last finite one is written",
+                    log,
+                    if lat_ok { "longitudinal" } else { "lateral" }
+                );
+            }
+            held.commands += 1;
+        }
+        if lat_ok {
+            held.lat = Some(lc);
+        } else if let Some(h) = &held.lat {
+            lc = *h;
+        } else {
+            (lc.steer_cmd, lc.steer_rad, lc.vpc_correction) = (0.0, 0.0, 0.0);
+        }
+        if lon_ok {
+            held.lon = Some(gc);
+        } else if let Some(h) = &held.lon {
+            gc = *h;
+        } else {
+            (gc.accel_cmd, gc.brake_cmd, gc.jerk_mps3) = (0.0, 0.0, 0.0);
+        }
         let rec = nearest(&cmds, t).map(|i| &cmds[i].1);
         let mut row = FrameRow {
             frame: k as u64,
@@ -265,12 +351,23 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
         s_m: last.s_m,
         offset_m: last.true_offset_m.unwrap_or(last.est_offset_m),
     };
-    writer.finish(&outcome_metadata(&outcome))?;
+    let mut meta = outcome_metadata(&outcome);
+    meta.insert(
+        crate::metrics::meta::NON_FINITE_INPUTS.into(),
+        held.inputs.to_string(),
+    );
+    meta.insert(
+        crate::metrics::meta::NON_FINITE_COMMANDS.into(),
+        held.commands.to_string(),
+    );
+    writer.finish(&meta)?;
     Ok(OpenLoopStats {
         outcome,
         perception_source: source.to_string(),
         recorded_commands: cmds.len(),
         steer_diff_mae: (diff_n > 0).then(|| diff_sum / diff_n as f64),
+        non_finite_inputs: held.inputs,
+        non_finite_commands: held.commands,
         wall_s: wall0.elapsed().as_secs_f64(),
     })
 }
