@@ -10,6 +10,7 @@
 
 mod atomic;
 mod bounds;
+mod crc;
 mod error;
 pub mod info;
 pub mod ingest;

@@ -243,6 +243,15 @@ impl LogReader {
                 }
                 let mut reader =
                     IndexedReader::new_with_options(summary, opts).map_err(|e| Error::mcap(&self.path, e))?;
+                // Each chunk's CRC is checked as it is decompressed (crc.rs), as `vpd info` does.
+                let crc = crate::crc::ChunkCrc::default();
+                crc.register(&mut reader)
+                    .map_err(|e| Error::mcap(&self.path, e))?;
+                let by_offset: std::collections::HashMap<u64, &mcap::records::ChunkIndex> = summary
+                    .chunk_indexes
+                    .iter()
+                    .filter_map(|ci| Some((ci.compressed_data_offset().ok()?, ci)))
+                    .collect();
                 while let Some(ev) = reader.next_event() {
                     match ev.map_err(|e| Error::mcap(&self.path, e))? {
                         IndexedReadEvent::ReadChunkRequest { offset, length } => {
@@ -250,9 +259,22 @@ impl LogReader {
                             let end = start.checked_add(length).filter(|&e| e <= self.mmap.len()).ok_or_else(|| {
                                 Error::invalid(&self.path, format!("chunk at offset {offset} runs past the end of the file ({} bytes)", self.mmap.len()))
                             })?;
-                            reader
-                                .insert_chunk_record_data(offset, &self.mmap[start..end])
-                                .map_err(|e| Error::mcap(&self.path, e))?;
+                            let chunk = by_offset.get(&offset).and_then(|ci| self.chunk_crc(ci));
+                            let data = &self.mmap[start..end];
+                            if let Some((at, want, len, compressed)) = chunk {
+                                if !compressed && want != 0 && crc32fast::hash(data) != want {
+                                    return Err(self.crc_error(at, len, crc32fast::hash(data), want));
+                                }
+                                crc.expect(want, len);
+                            }
+                            reader.insert_chunk_record_data(offset, data).map_err(|e| {
+                                match (crc.mismatch(), chunk) {
+                                    (Some(got), Some((at, want, len, _))) => {
+                                        self.crc_error(at, len, got, want)
+                                    }
+                                    _ => Error::mcap(&self.path, e),
+                                }
+                            })?;
                         }
                         IndexedReadEvent::Message { header, data } => {
                             let channel = summary.channels.get(&header.channel_id).ok_or_else(|| {
@@ -308,6 +330,29 @@ impl LogReader {
                 Ok(ControlFlow::Continue(()))
             }
         }
+    }
+
+    /// For the chunk of `ci`: its record's offset, its recorded CRC of the uncompressed data (0: none), the uncompressed size and whether it is
+    /// compressed.
+    fn chunk_crc(&self, ci: &mcap::records::ChunkIndex) -> Option<(u64, u32, u64, bool)> {
+        // Chunk record: opcode, length, message start and end time, uncompressed size, CRC.
+        let at = usize::try_from(ci.chunk_start_offset).ok()?.checked_add(33)?;
+        let crc = u32::from_le_bytes(self.mmap.get(at..at.checked_add(4)?)?.try_into().ok()?);
+        Some((
+            ci.chunk_start_offset,
+            crc,
+            ci.uncompressed_size,
+            !ci.compression.is_empty(),
+        ))
+    }
+
+    fn crc_error(&self, chunk_offset: u64, len: u64, got: u32, want: u32) -> Error {
+        Error::invalid(
+            &self.path,
+            format!(
+                "chunk at offset {chunk_offset}: its {len} decompressed bytes have CRC {got:#010x}, the chunk records {want:#010x} (the file is damaged)"
+            ),
+        )
     }
 
     /// Every message matching `filter`, copied out.

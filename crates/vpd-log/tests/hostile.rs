@@ -391,3 +391,92 @@ fn linear_scan_checks_strings_inside_chunks() {
         .to_string();
     assert!(e.contains("lin.mcap") && e.contains("topic"), "{e}");
 }
+
+/// A log of 60 messages on /x in chunks of about 1 KiB, compressed or not.
+fn chunked_log(path: &Path, compression: Option<mcap::Compression>) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new()
+        .compression(compression)
+        .chunk_size(Some(1024))
+        .create(file)
+        .unwrap();
+    let ch = w
+        .add_channel(0, "/x", "application/octet-stream", &Default::default())
+        .unwrap();
+    for i in 0..60u64 {
+        let data = format!("PAYLOAD-{i:04}-{}", "abcdefgh".repeat(8));
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: i as u32,
+            log_time: i * 1000,
+            publish_time: i * 1000,
+        };
+        w.write_to_known_channel(&header, data.as_bytes()).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// Before: indexed reads returned a damaged chunk's bytes as they were (only `vpd info`
+/// checked chunk CRCs). Now a byte flipped in an uncompressed chunk, or a compressed chunk whose
+/// data no longer hashes to its recorded CRC, is an error naming the file and the chunk's offset.
+#[test]
+fn indexed_reads_check_chunk_crcs() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, compression) in [
+        ("none", None),
+        ("zstd", Some(mcap::Compression::Zstd)),
+        ("lz4", Some(mcap::Compression::Lz4)),
+    ] {
+        let good = dir.path().join(format!("{name}.mcap"));
+        chunked_log(&good, compression);
+        let bytes = std::fs::read(&good).unwrap();
+        let chunks = bodies(&bytes, 0x06);
+        assert!(chunks.len() >= 3, "{name}: {} chunks", chunks.len());
+        let r = LogReader::open(&good).unwrap();
+        assert!(r.is_indexed(), "{name}");
+        let mut n = 0;
+        r.for_each(&ReadFilter::default(), |m| {
+            assert!(m.data.starts_with(format!("PAYLOAD-{n:04}").as_bytes()));
+            n += 1;
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(n, 60, "{name}");
+        // The second chunk damaged: its data (uncompressed) or its recorded CRC (compressed).
+        let body = chunks[1];
+        let mut b = bytes.clone();
+        if compression.is_none() {
+            let at = body + b[body..].windows(7).position(|w| w == b"PAYLOAD").unwrap() + 9;
+            b[at] ^= 0x01;
+        } else {
+            b[body + 24] ^= 0x01;
+        }
+        let p = write(dir.path(), &format!("bad-{name}.mcap"), &b);
+        let r = LogReader::open(&p).unwrap();
+        assert!(r.is_indexed(), "{name}");
+        let mut seen = 0;
+        let e = r
+            .for_each(&ReadFilter::default(), |_| {
+                seen += 1;
+                Ok(())
+            })
+            .unwrap_err()
+            .to_string();
+        let chunk_offset = body - 9;
+        assert!(
+            e.contains(&format!("bad-{name}.mcap"))
+                && e.contains(&format!("chunk at offset {chunk_offset}:"))
+                && e.contains("CRC"),
+            "{name}: {e}"
+        );
+        assert!(seen < 60, "{name}: stopped at the damaged chunk");
+        // A read that does not need the damaged chunk is not stopped by it.
+        let last = r
+            .messages(&ReadFilter::default().between(Some(59_000), None))
+            .unwrap();
+        assert_eq!(last.len(), 1, "{name}");
+        // vpd info says the same chunk is damaged.
+        let e = vpd_log::info::info(&p).unwrap_err().to_string();
+        assert!(e.contains("CRC") || e.contains("crc"), "{name}: {e}");
+    }
+}
