@@ -128,7 +128,7 @@ fn print_report(r: &IngestReport) {
     for (t, n) in &r.messages {
         println!("  {t:32} {n:>7} messages");
     }
-    if r.skipped.is_empty() {
+    if r.skipped_total == 0 {
         println!("skipped: none");
     } else {
         println!("skipped:");
@@ -138,8 +138,13 @@ fn print_report(r: &IngestReport) {
         for s in r.skipped.iter().take(20) {
             println!("    {} {}: {}", s.source.display(), s.position, s.detail);
         }
-        if r.skipped.len() > 20 {
-            println!("    ... and {} more (--json lists all)", r.skipped.len() - 20);
+        let shown = r.skipped.len().min(20) as u64;
+        if r.skipped_total > shown {
+            println!(
+                "    ... and {} more (--json lists the first {})",
+                r.skipped_total - shown,
+                vpd_log::ingest::MAX_LISTED_SKIPS
+            );
         }
     }
 }

@@ -480,3 +480,120 @@ fn indexed_reads_check_chunk_crcs() {
         assert!(e.contains("CRC") || e.contains("crc"), "{name}: {e}");
     }
 }
+
+fn ingest_radar(csv: &Path, out: &Path) -> vpd_log::Result<vpd_log::ingest::IngestReport> {
+    let src = vpd_log::ingest::IngestSources {
+        radar: Some(csv.to_path_buf()),
+        ..Default::default()
+    };
+    vpd_log::ingest::ingest_files(&src, out, &|_, _| {})
+}
+
+const RADAR_HEADER: &str = "timestamp_ns,target_id,range_m,range_rate_mps,azimuth_rad,strength\n";
+
+/// Before: a 100 MB radar CSV of bad rows took 716 MB (every skipped row was kept, with its
+/// position and detail strings). Now the first 1000 are listed and all are counted.
+#[test]
+fn radar_csv_of_many_bad_rows_lists_the_first_and_counts_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut text = String::from(RADAR_HEADER);
+    for i in 0..200_000u64 {
+        text.push_str(&format!("{},1,-{}.5,0,0,1\n", i + 1, i % 100));
+    }
+    text.push_str("300000,1,12.5,0,0,1\n");
+    let csv = write(dir.path(), "bad.csv", text.as_bytes());
+    let r = ingest_radar(&csv, &dir.path().join("bad.mcap")).unwrap();
+    assert_eq!(r.skipped.len(), vpd_log::ingest::MAX_LISTED_SKIPS);
+    assert_eq!(r.skipped_total, 200_000);
+    assert_eq!(
+        r.skipped_by_reason["NaN, infinite or negative radar value"],
+        200_000
+    );
+    assert_eq!(r.skipped[0].position, "line 2");
+    assert_eq!(r.messages["/radar/front"], 1);
+}
+
+/// A CSV of one endless line is an error naming the file and line, not a row held in memory.
+#[test]
+fn csv_lines_longer_than_the_cap_are_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut text = String::from(RADAR_HEADER);
+    text.push_str("1,1,5,0,0,1\n2,1,");
+    text.push_str(&"9".repeat(vpd_log::ingest::MAX_CSV_LINE + 10));
+    text.push_str(",0,0,1\n");
+    let csv = write(dir.path(), "long.csv", text.as_bytes());
+    let out = dir.path().join("long.mcap");
+    let e = ingest_radar(&csv, &out).unwrap_err().to_string();
+    assert!(
+        e.contains("long.csv") && e.contains("line 3 is longer than"),
+        "{e}"
+    );
+    assert!(!out.exists(), "no partial output");
+    // The image index CSV too.
+    let imgs = dir.path().join("frames");
+    std::fs::create_dir(&imgs).unwrap();
+    std::fs::write(
+        imgs.join("index.csv"),
+        format!("file,timestamp_ns\n{}\n", "a".repeat(3 << 20)),
+    )
+    .unwrap();
+    let src = vpd_log::ingest::IngestSources {
+        images: Some(vpd_log::ingest::ImageFolder {
+            dir: imgs.clone(),
+            frame_id: "camera_front".into(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let e = vpd_log::ingest::ingest_files(&src, &out, &|_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("index.csv") && e.contains("line 2 is longer than"),
+        "{e}"
+    );
+}
+
+/// A large-ish radar CSV (50,000 scans of 4 targets, 6 MB) read back exactly, scan by scan.
+#[test]
+fn a_large_radar_csv_is_ingested_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let scans = 50_000u64;
+    let mut text = String::from(RADAR_HEADER);
+    let value = |t: u64, k: u64| {
+        (
+            t as f64 * 0.001 + k as f64,
+            k as f64 * -0.25,
+            (k as f64 - 1.5) * 0.01,
+            t as f64 % 7.0,
+        )
+    };
+    for t in 0..scans {
+        for k in 0..4 {
+            let (r, rr, az, st) = value(t, k);
+            text.push_str(&format!("{},{k},{r},{rr},{az},{st}\n", 1_000 + t * 50_000_000));
+        }
+    }
+    let csv = write(dir.path(), "radar.csv", text.as_bytes());
+    let out = dir.path().join("radar.mcap");
+    let r = ingest_radar(&csv, &out).unwrap();
+    assert_eq!((r.skipped_total, r.messages["/radar/front"]), (0, scans));
+    let log = LogReader::open(&out).unwrap();
+    let mut n = 0u64;
+    log.for_each_decoded::<vpd::RadarScan, _>(&ReadFilter::topic("/radar/front"), |t, s| {
+        assert_eq!(t, 1_000 + n * 50_000_000);
+        assert_eq!(s.targets.len(), 4);
+        for (k, tg) in s.targets.iter().enumerate() {
+            let (r, rr, az, st) = value(n, k as u64);
+            assert_eq!(
+                (tg.id, tg.range_m, tg.range_rate_mps, tg.azimuth_rad, tg.strength),
+                (k as u32, r, rr, az, st),
+                "scan {n}"
+            );
+        }
+        n += 1;
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(n, scans);
+}

@@ -45,10 +45,7 @@ impl ImageFolder {
             p.is_file().then_some(p)
         });
         if let Some(index) = index {
-            let mut rdr = csv::ReaderBuilder::new()
-                .trim(csv::Trim::All)
-                .from_path(&index)
-                .map_err(|e| csv_err(&index, e))?;
+            let mut rdr = csv_reader(&index, csv::ReaderBuilder::new().trim(csv::Trim::All))?;
             let headers = rdr.headers().map_err(|e| csv_err(&index, e))?.clone();
             let col = |n: &str| {
                 headers.iter().position(|h| h == n).ok_or_else(|| {
@@ -299,6 +296,54 @@ fn check_image(f: &Frame) -> Checked {
     }
 }
 
+/// Longest CSV line read (index and radar rows are under 200 bytes): the csv reader holds a whole
+/// row in memory, so a file of one endless line would take memory in proportion to the file.
+pub const MAX_CSV_LINE: usize = 1 << 20;
+
+/// Fails a read once a line runs past `max` bytes.
+struct LineCap<R> {
+    inner: R,
+    max: usize,
+    run: usize,
+    line: u64,
+}
+
+impl<R: std::io::Read> std::io::Read for LineCap<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = self.inner.read(buf)?;
+        let max = self.max;
+        let too_long = |line: u64| {
+            std::io::Error::new(
+                std::io::ErrorKind::InvalidData,
+                format!("line {line} is longer than {max} bytes; expected CSV rows"),
+            )
+        };
+        let mut start = 0;
+        for (i, _) in buf[..n].iter().enumerate().filter(|(_, &b)| b == b'\n') {
+            if self.run + (i - start) > self.max {
+                return Err(too_long(self.line + 1));
+            }
+            (self.run, self.line, start) = (0, self.line + 1, i + 1);
+        }
+        self.run += n - start;
+        if self.run > self.max {
+            return Err(too_long(self.line + 1));
+        }
+        Ok(n)
+    }
+}
+
+/// A CSV reader of `path` whose lines are at most [`MAX_CSV_LINE`] bytes.
+fn csv_reader(path: &Path, b: &mut csv::ReaderBuilder) -> Result<csv::Reader<LineCap<std::fs::File>>> {
+    let f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    Ok(b.from_reader(LineCap {
+        inner: f,
+        max: MAX_CSV_LINE,
+        run: 0,
+        line: 0,
+    }))
+}
+
 fn csv_err(path: &Path, e: csv::Error) -> Error {
     let pos = e
         .position()
@@ -323,11 +368,10 @@ impl RadarCsv {
 
     pub(super) fn ingest(path: &Path, w: &mut LogWriter, skips: &mut Skips) -> Result<u64> {
         let bytes = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
-        let mut rdr = csv::ReaderBuilder::new()
-            .trim(csv::Trim::All)
-            .flexible(true)
-            .from_path(path)
-            .map_err(|e| csv_err(path, e))?;
+        let mut rdr = csv_reader(
+            path,
+            csv::ReaderBuilder::new().trim(csv::Trim::All).flexible(true),
+        )?;
         let headers = rdr.headers().map_err(|e| csv_err(path, e))?.clone();
         let mut cols = [0usize; 6];
         for (i, name) in Self::COLUMNS.iter().enumerate() {
@@ -353,6 +397,8 @@ impl RadarCsv {
         for rec in rdr.records() {
             let rec = match rec {
                 Ok(r) => r,
+                // The file itself (unreadable, or a line without end): no row to skip to.
+                Err(e) if matches!(e.kind(), csv::ErrorKind::Io(_)) => return Err(csv_err(path, e)),
                 Err(e) => {
                     let line = e.position().map(|p| p.line()).unwrap_or(0);
                     skips.skip(path, format!("line {line}"), SkipReason::BadCsvRow, e.to_string())?;

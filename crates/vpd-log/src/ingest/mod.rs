@@ -10,7 +10,7 @@ mod files;
 mod ros2;
 pub mod ros2msg;
 
-pub use files::{camera_calibration, camera_mount, CalibrationFile, ImageFolder, RadarCsv};
+pub use files::{camera_calibration, camera_mount, CalibrationFile, ImageFolder, RadarCsv, MAX_CSV_LINE};
 pub use ros2::ingest_ros2;
 
 use crate::{Error, LogWriter, Result};
@@ -64,9 +64,12 @@ pub struct Skipped {
 pub struct IngestReport {
     pub output: PathBuf,
     pub messages: BTreeMap<String, u64>,
+    /// The first [`MAX_LISTED_SKIPS`] skipped items (all are counted in `skipped_by_reason`).
     pub skipped: Vec<Skipped>,
     /// Skipped items per reason.
     pub skipped_by_reason: BTreeMap<String, u64>,
+    /// Every skipped item, listed or not.
+    pub skipped_total: u64,
     /// Source topics mapped to output topics (ROS 2 bags).
     pub topic_map: BTreeMap<String, String>,
     pub input_bytes: u64,
@@ -74,10 +77,16 @@ pub struct IngestReport {
     pub seconds: f64,
 }
 
+/// Skipped items listed one by one in a report (and logged); the rest are only counted, so that
+/// an input of millions of bad rows takes no more memory than a good one.
+pub const MAX_LISTED_SKIPS: usize = 1000;
+
 /// Collects skipped items; in strict mode the first one is an error.
 pub struct Skips {
     strict: bool,
     items: Vec<Skipped>,
+    by_reason: BTreeMap<SkipReason, u64>,
+    total: u64,
 }
 
 impl Skips {
@@ -85,8 +94,21 @@ impl Skips {
         Skips {
             strict,
             items: Vec::new(),
+            by_reason: BTreeMap::new(),
+            total: 0,
         }
     }
+
+    /// Counts `s` as `count` skipped items (a topic of unknown type: its messages), listed while
+    /// the list is short.
+    pub(crate) fn record(&mut self, s: Skipped, count: u64) {
+        *self.by_reason.entry(s.reason).or_insert(0) += count;
+        self.total += count;
+        if self.items.len() < MAX_LISTED_SKIPS {
+            self.items.push(s);
+        }
+    }
+
     pub fn skip(
         &mut self,
         source: &Path,
@@ -106,18 +128,22 @@ impl Skips {
                 format!("{}: {}: {} (--strict)", s.position, s.reason.describe(), s.detail),
             ));
         }
-        tracing::warn!(
-            "skipping {} {}: {}: {}",
-            s.source.display(),
-            s.position,
-            s.reason.describe(),
-            s.detail
-        );
-        self.items.push(s);
+        if self.items.len() < MAX_LISTED_SKIPS {
+            tracing::warn!(
+                "skipping {} {}: {}: {}",
+                s.source.display(),
+                s.position,
+                s.reason.describe(),
+                s.detail
+            );
+        } else if self.items.len() == MAX_LISTED_SKIPS && self.total == MAX_LISTED_SKIPS as u64 {
+            tracing::warn!(
+                "{}: more than {MAX_LISTED_SKIPS} items skipped; the rest are only counted",
+                s.source.display()
+            );
+        }
+        self.record(s, 1);
         Ok(())
-    }
-    pub fn into_items(self) -> Vec<Skipped> {
-        self.items
     }
 }
 
@@ -164,11 +190,10 @@ pub fn ingest_files(
     sources.insert("vpd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     w.metadata("vpd.source", sources)?;
     let stats = w.finish()?;
-    let skipped = skips.into_items();
     Ok(report(
         output,
         stats,
-        skipped,
+        skips,
         BTreeMap::new(),
         input_bytes,
         started,
@@ -178,20 +203,21 @@ pub fn ingest_files(
 pub(crate) fn report(
     output: &Path,
     stats: crate::WriteStats,
-    skipped: Vec<Skipped>,
+    skips: Skips,
     topic_map: BTreeMap<String, String>,
     input_bytes: u64,
     started: std::time::Instant,
 ) -> IngestReport {
-    let mut by_reason = BTreeMap::new();
-    for s in &skipped {
-        *by_reason.entry(s.reason.describe().to_string()).or_insert(0) += 1;
-    }
     IngestReport {
         output: output.to_path_buf(),
         messages: stats.messages,
-        skipped,
-        skipped_by_reason: by_reason,
+        skipped: skips.items,
+        skipped_by_reason: skips
+            .by_reason
+            .into_iter()
+            .map(|(r, n)| (r.describe().to_string(), n))
+            .collect(),
+        skipped_total: skips.total,
         topic_map,
         input_bytes,
         output_bytes: stats.bytes,

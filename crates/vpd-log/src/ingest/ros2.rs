@@ -211,31 +211,19 @@ pub fn ingest_ros2(
     }
     w.metadata("vpd.source", meta)?;
     let stats = w.finish()?;
-    let mut skipped = skips.into_items();
     for ((topic, ty), n) in unknown {
-        skipped.push(super::Skipped {
-            source: bag.to_path_buf(),
-            position: format!("topic {topic}"),
-            reason: SkipReason::UnknownType,
-            detail: format!("{n} messages of type {ty}"),
-        });
+        // Counted as its messages, listed once per topic.
+        skips.record(
+            super::Skipped {
+                source: bag.to_path_buf(),
+                position: format!("topic {topic}"),
+                reason: SkipReason::UnknownType,
+                detail: format!("{n} messages of type {ty}"),
+            },
+            n,
+        );
     }
-    let mut rep = report(output, stats, skipped, mapping, input_bytes, started);
-    // Count unknown-type messages, not topics.
-    if let Some(v) = rep.skipped_by_reason.get_mut(SkipReason::UnknownType.describe()) {
-        *v = rep
-            .skipped
-            .iter()
-            .filter(|s| s.reason == SkipReason::UnknownType)
-            .map(|s| {
-                s.detail
-                    .split(' ')
-                    .next()
-                    .and_then(|n| n.parse::<u64>().ok())
-                    .unwrap_or(1)
-            })
-            .sum();
-    }
+    let rep = report(output, stats, skips, mapping, input_bytes, started);
     Ok(rep)
 }
 
