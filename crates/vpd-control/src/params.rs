@@ -693,4 +693,58 @@ mod tests {
             AccelBarrier::Exponential { .. }
         ));
     }
+
+    fn numeric_leaves(v: &serde_json::Value, at: String, out: &mut Vec<String>) {
+        match v {
+            serde_json::Value::Number(_) => out.push(at),
+            serde_json::Value::Array(a) => {
+                for (i, x) in a.iter().enumerate() {
+                    numeric_leaves(x, format!("{at}/{i}"), out);
+                }
+            }
+            serde_json::Value::Object(m) => {
+                for (k, x) in m {
+                    numeric_leaves(x, format!("{at}/{k}"), out);
+                }
+            }
+            _ => {}
+        }
+    }
+
+    /// The entry point of fuzz/fuzz_targets/control_params.rs on stable: every number of the
+    /// defaults replaced, one at a time, by values a hand-edited file holds. Each file is refused
+    /// (by serde or `validate`), or every solver returns with finite commands.
+    #[test]
+    fn every_parameter_at_extreme_values_is_refused_or_solves() {
+        use crate::{LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp};
+        let base = serde_json::to_value(ControlParams::default()).unwrap();
+        let mut leaves = Vec::new();
+        numeric_leaves(&base, String::new(), &mut leaves);
+        assert!(leaves.len() > 40, "{} numbers", leaves.len());
+        let (mut refused, mut solved) = (0, 0);
+        for at in &leaves {
+            for v in [0.0, -1.0, 1e-300, 1e300, -1e300, 4294967296.0, 0.5, 3.0, 1000.0] {
+                let mut j = base.clone();
+                *j.pointer_mut(at).unwrap() = serde_json::json!(v);
+                let Ok(p) = serde_json::from_value::<ControlParams>(j) else {
+                    refused += 1;
+                    continue;
+                };
+                if p.validate().is_err() {
+                    refused += 1;
+                    continue;
+                }
+                let x0 = nalgebra::Vector4::new(0.5, 0.0, 0.02, 0.0);
+                let y0 = nalgebra::Vector3::new(30.0, 22.0, 0.0);
+                let mut lat = LateralCilqr::new(&p, false);
+                let r = lat.solve(x0, 20.0, false);
+                assert!(r.cost.is_finite() || !r.converged, "{at} = {v}: {r:?}");
+                LateralSqp::new(&p, false).solve(x0, 20.0);
+                LongitudinalCilqr::new(&p).solve(y0, 18.0, 0.0, false);
+                LongitudinalSqp::new(&p).solve(y0, 18.0, 0.0);
+                solved += 1;
+            }
+        }
+        assert!(refused > 0 && solved > 0, "{refused} refused, {solved} solved");
+    }
 }

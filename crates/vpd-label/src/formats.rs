@@ -1613,6 +1613,117 @@ mod tests {
         assert!(read_text(&dir.path().join("ImageSets/Main/train.txt")).unwrap() == "a\n");
     }
 
+    fn copy_dir(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for e in std::fs::read_dir(from).unwrap() {
+            let e = e.unwrap();
+            let t = to.join(e.file_name());
+            if e.file_type().unwrap().is_dir() {
+                copy_dir(&e.path(), &t);
+            } else {
+                std::fs::copy(e.path(), &t).unwrap();
+            }
+        }
+    }
+
+    /// Variants of a file as a hostile user makes them: truncated at about 40 points, a byte
+    /// replaced by a delimiter or garbage at as many, and each of its first numbers replaced by
+    /// ones that do not fit (overflow, negative, infinite, not a number).
+    fn hostile_variants(bytes: &[u8]) -> Vec<Vec<u8>> {
+        let step = (bytes.len() / 40).max(1);
+        let mut out: Vec<Vec<u8>> = (0..bytes.len())
+            .step_by(step)
+            .map(|n| bytes[..n].to_vec())
+            .collect();
+        for i in (0..bytes.len()).step_by(step) {
+            for v in [b'"', b'<', b'9', b'-', b'\n', 0xff] {
+                let mut b = bytes.to_vec();
+                b[i] = v;
+                out.push(b);
+            }
+        }
+        let mut numbers = Vec::new();
+        let mut i = 0;
+        while i < bytes.len() && numbers.len() < 25 {
+            if bytes[i].is_ascii_digit() {
+                let j = i + bytes[i..]
+                    .iter()
+                    .take_while(|c| c.is_ascii_digit() || **c == b'.')
+                    .count();
+                numbers.push((i, j));
+                i = j;
+            } else {
+                i += 1;
+            }
+        }
+        for (a, b) in numbers {
+            for v in [
+                "18446744073709551616",
+                "4294967296",
+                "-1",
+                "1e309",
+                "nan",
+                "-0",
+                "99999999999",
+            ] {
+                let mut x = bytes[..a].to_vec();
+                x.extend_from_slice(v.as_bytes());
+                x.extend_from_slice(&bytes[b..]);
+                out.push(x);
+            }
+        }
+        out
+    }
+
+    /// Hostile input (issue 20), the entry point of fuzz/fuzz_targets/label_import.rs on stable:
+    /// every format's fixture with its annotation file in hostile variants. Each import is an
+    /// answer or an error; never a panic, and no image path outside the import folder.
+    #[test]
+    fn importers_survive_truncations_and_edits() {
+        let root = fixture_paths::fixtures().join(DATUMARO);
+        let cases = [
+            (
+                Format::Coco,
+                "coco_dataset/coco_instances",
+                "annotations/instances_train.json",
+            ),
+            (Format::Voc, "voc_dataset/voc_dataset2", "Annotations/b.xml"),
+            (
+                Format::Cvat,
+                "cvat_dataset/for_images/export_project",
+                "annotations.xml",
+            ),
+            (Format::Cvat, "cvat_dataset/for_video", "annotations.xml"),
+            (Format::Yolo, "yolo_dataset/strict", "obj_train_data/1.txt"),
+            (Format::Yolo, "yolo_dataset/strict", "obj.names"),
+        ];
+        let (mut ok, mut err) = (0, 0);
+        for (format, set, file) in cases {
+            let tmp = tempfile::tempdir().unwrap();
+            let dir = tmp.path().join("set");
+            copy_dir(&root.join(set), &dir);
+            let bytes = std::fs::read(dir.join(file)).unwrap();
+            for v in hostile_variants(&bytes) {
+                std::fs::write(dir.join(file), &v).unwrap();
+                match read(format, &dir) {
+                    Ok(imp) => {
+                        ok += 1;
+                        for im in &imp.dataset.images {
+                            if let Some(p) = &im.path {
+                                assert!(p.starts_with(&dir), "{set}: {} outside", p.display());
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        err += 1;
+                        assert!(!e.to_string().is_empty());
+                    }
+                }
+            }
+        }
+        assert!(ok > 0 && err > 0, "{ok} imported, {err} refused");
+    }
+
     #[test]
     fn datumaro_fixtures_import() {
         datumaro_import(&fixture_paths::fixtures().join(DATUMARO));

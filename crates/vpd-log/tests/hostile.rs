@@ -597,3 +597,115 @@ fn a_large_radar_csv_is_ingested_exactly() {
     .unwrap();
     assert_eq!(n, scans);
 }
+
+/// Truncations, replaced bytes and numbers that do not fit, as in vpd-label's importer sweep.
+fn hostile_variants(bytes: &[u8]) -> Vec<Vec<u8>> {
+    let step = (bytes.len() / 40).max(1);
+    let mut out: Vec<Vec<u8>> = (0..bytes.len())
+        .step_by(step)
+        .map(|n| bytes[..n].to_vec())
+        .collect();
+    for i in (0..bytes.len()).step_by(step) {
+        for v in [b'"', b',', b'9', b'-', b'\n', 0xff] {
+            let mut b = bytes.to_vec();
+            b[i] = v;
+            out.push(b);
+        }
+    }
+    let mut i = 0;
+    let mut numbers = Vec::new();
+    while i < bytes.len() && numbers.len() < 25 {
+        if bytes[i].is_ascii_digit() {
+            let j = i + bytes[i..]
+                .iter()
+                .take_while(|c| c.is_ascii_digit() || **c == b'.')
+                .count();
+            numbers.push((i, j));
+            i = j;
+        } else {
+            i += 1;
+        }
+    }
+    for (a, b) in numbers {
+        for v in [
+            "18446744073709551616",
+            "18446744073709551615",
+            "-1",
+            "1e309",
+            "NaN",
+            "inf",
+            "4294967296",
+        ] {
+            let mut x = bytes[..a].to_vec();
+            x.extend_from_slice(v.as_bytes());
+            x.extend_from_slice(&bytes[b..]);
+            out.push(x);
+        }
+    }
+    out
+}
+
+/// The entry point of fuzz/fuzz_targets/ingest_files.rs on stable: a radar CSV, an image index
+/// CSV and a calibration JSON, each in hostile variants, through `ingest_files`. Each ingest
+/// writes a log or fails and leaves no output; never a panic.
+#[test]
+fn ingest_parsers_survive_truncations_and_edits() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let frames = d.join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(8, 6, image::Rgb([9, 9, 9]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    for n in ["0.png", "1.png"] {
+        std::fs::write(frames.join(n), &png).unwrap();
+    }
+    let radar =
+        format!("{RADAR_HEADER}1000,1,25.5,-1.2,0.01,12\n1000,2,40,0.5,-0.1,8\n2000,1,25.4,-1.2,0.01,12\n");
+    let index = "file,timestamp_ns\n0.png,1000\n1.png,2000\n";
+    let calib = r#"{"width": 8, "height": 6, "fx": 7.5, "fy": 7.5, "cx": 4, "cy": 3, "camera_height_m": 1.2, "pitch_rad": 0.05}"#;
+    let (mut ok, mut err) = (0, 0);
+    for (what, text) in [("radar", radar.as_str()), ("index", index), ("calib", calib)] {
+        for v in hostile_variants(text.as_bytes()) {
+            let out = d.join("out.mcap");
+            let _ = std::fs::remove_file(&out);
+            let mut src = vpd_log::ingest::IngestSources::default();
+            match what {
+                "radar" => src.radar = Some(write(d, "radar.csv", &v)),
+                "index" => {
+                    std::fs::write(frames.join("index.csv"), &v).unwrap();
+                    src.images = Some(vpd_log::ingest::ImageFolder {
+                        dir: frames.clone(),
+                        frame_id: "camera_front".into(),
+                        ..Default::default()
+                    });
+                }
+                _ => {
+                    std::fs::write(frames.join("index.csv"), index).unwrap();
+                    src.images = Some(vpd_log::ingest::ImageFolder {
+                        dir: frames.clone(),
+                        frame_id: "camera_front".into(),
+                        ..Default::default()
+                    });
+                    src.calib = Some(write(d, "calib.json", &v));
+                }
+            }
+            match vpd_log::ingest::ingest_files(&src, &out, &|_, _| {}) {
+                Ok(_) => {
+                    ok += 1;
+                    assert!(
+                        LogReader::open(&out).is_ok(),
+                        "{what}: {}",
+                        String::from_utf8_lossy(&v)
+                    );
+                }
+                Err(e) => {
+                    err += 1;
+                    assert!(!out.exists(), "{what}: a failed ingest left {e}");
+                }
+            }
+        }
+    }
+    assert!(ok > 0 && err > 0, "{ok} written, {err} refused");
+}
