@@ -261,12 +261,13 @@ impl LogReader {
                             })?;
                             let chunk = by_offset.get(&offset).and_then(|ci| self.chunk_crc(ci));
                             let data = &self.mmap[start..end];
-                            if let Some((at, want, len, compressed)) = chunk {
-                                if !compressed && want != 0 && crc32fast::hash(data) != want {
+                            if let Some((at, want, len, false)) = chunk {
+                                if want != 0 && crc32fast::hash(data) != want {
                                     return Err(self.crc_error(at, len, crc32fast::hash(data), want));
                                 }
-                                crc.expect(want, len);
                             }
+                            // (0, 0): no recorded CRC to compare with.
+                            crc.expect(chunk.map_or(0, |c| c.1), chunk.map_or(0, |c| c.2));
                             reader.insert_chunk_record_data(offset, data).map_err(|e| {
                                 match (crc.mismatch(), chunk) {
                                     (Some(got), Some((at, want, len, _))) => {
