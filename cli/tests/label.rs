@@ -293,3 +293,76 @@ fn writeback_anchors_and_errors() {
     let usage = vpd(&["label", "import", s(&log), "--store", s(&db)]);
     assert_eq!(usage.status.code(), Some(2), "missing --from is a usage error");
 }
+
+/// Issue 20: a failed first import left an empty store behind. Now the store it created is
+/// removed; a store that existed before is kept as it was.
+#[test]
+fn a_failed_import_leaves_no_store_it_created() {
+    let d = tempfile::tempdir().unwrap();
+    let bad = d.path().join("bad.mcap");
+    std::fs::write(&bad, b"not an mcap").unwrap();
+    let db = d.path().join("new.db");
+    let o = vpd(&[
+        "label",
+        "import",
+        s(&bad),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("bad.mcap"));
+    let coco = d.path().join("coco");
+    std::fs::create_dir(&coco).unwrap();
+    std::fs::write(coco.join("annotations.json"), b"{\"images\": [").unwrap();
+    let o = vpd(&[
+        "label",
+        "import-annotations",
+        s(&coco),
+        "--format",
+        "coco",
+        "--store",
+        s(&db),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
+    let left: Vec<_> = std::fs::read_dir(d.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("new.db"))
+        .collect();
+    assert!(left.is_empty(), "{left:?}");
+    // An existing store survives a failed import with its images.
+    let log = d.path().join("demo.mcap");
+    ok(&["label", "demo", s(&log), "--frames", "2"]);
+    ok(&[
+        "label",
+        "import",
+        s(&log),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+    ]);
+    let o = vpd(&[
+        "label",
+        "import",
+        s(&bad),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(db.is_file());
+    let out = ok(&[
+        "label",
+        "import",
+        s(&log),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+    ]);
+    assert!(out.contains("2 frames imported before"), "{out}");
+}

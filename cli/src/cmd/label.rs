@@ -228,6 +228,25 @@ fn box_set(flag: &str, s: &str) -> anyhow::Result<BoxSet> {
         .with_context(|| format!("{flag} {s:?}: expected reviewed, active, ground-truth, model or person"))
 }
 
+/// Opens the store for an import (creating it), runs `f`, and removes a store this import created
+/// when the import fails: a failed first import leaves no empty store behind.
+fn importing<T>(
+    store: &std::path::Path,
+    f: impl FnOnce(&mut Store) -> vpd_label::Result<T>,
+) -> anyhow::Result<T> {
+    let existed = store.exists();
+    // The store is closed (the closure's end) before it is removed.
+    let r = Store::open(store, true).and_then(|mut s| f(&mut s));
+    if r.is_err() && !existed {
+        for suffix in ["", "-wal", "-shm", "-journal"] {
+            let mut p = store.as_os_str().to_owned();
+            p.push(suffix);
+            let _ = std::fs::remove_file(p);
+        }
+    }
+    Ok(r?)
+}
+
 fn print_json(v: &impl serde::Serialize) -> anyhow::Result<()> {
     println!("{}", serde_json::to_string_pretty(v)?);
     Ok(())
@@ -245,8 +264,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             let f = ImportFrom::parse(&from)
                 .with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
             crate::outputs::not_an_input(&store, &[&log])?;
-            let mut s = Store::open(&store, true)?;
-            let r = vpd_label::import_log(&mut s, &log, f, &camera)?;
+            let r = importing(&store, |s| vpd_label::import_log(s, &log, f, &camera))?;
             if !r.topic_present {
                 eprintln!(
                     "warning: {} has no {} topic: frames imported, no boxes",
@@ -376,8 +394,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                 ImportSourceArg::GroundTruth => Some(Source::GroundTruth),
             };
             crate::outputs::not_an_input(&store, &[&dir])?;
-            let mut s = Store::open(&store, true)?;
-            let r = vpd_label::import_annotations(&mut s, f.into(), &dir, src)?;
+            let r = importing(&store, |s| vpd_label::import_annotations(s, f.into(), &dir, src))?;
             if json {
                 print_json(&r)?;
             } else {
