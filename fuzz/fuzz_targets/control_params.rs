@@ -1,0 +1,20 @@
+//! `vpd control solve --params`: any JSON as controller parameters. Parameters that validate must
+//! give a solve that returns (bounded iterations and memory); the others an error.
+#![no_main]
+use libfuzzer_sys::fuzz_target;
+use vpd_control::{ControlParams, LateralCilqr, LateralSqp, LongitudinalCilqr, LongitudinalSqp};
+
+fuzz_target!(|data: &[u8]| {
+    let Ok(params) = serde_json::from_slice::<ControlParams>(data) else {
+        return;
+    };
+    if params.validate().is_err() {
+        return;
+    }
+    let x0 = nalgebra::Vector4::new(0.5, 0.0, 0.02, 0.0);
+    let _ = LateralCilqr::new(&params, false).solve(x0, 20.0, false);
+    let _ = LateralSqp::new(&params, false).solve(x0, 20.0);
+    let y0 = nalgebra::Vector3::new(30.0, 22.0, 0.0);
+    let _ = LongitudinalCilqr::new(&params).solve(y0, 18.0, 0.0, false);
+    let _ = LongitudinalSqp::new(&params).solve(y0, 18.0, 0.0);
+});
