@@ -54,6 +54,9 @@ pub trait FramePerception: Send {
     ) -> std::result::Result<Estimate, String>;
     /// sha256 of the model, for the metadata.
     fn model_sha256(&self) -> Option<String>;
+    /// The `/perception/lanes` message of the last perceived frame for `--record`, as `vpd
+    /// infer` writes it (the frame's own fit beside the estimate). Asked once per frame, in order.
+    fn lane_message(&mut self, t_ns: u64) -> Option<vpd_msgs::vpd::LaneEstimate>;
 }
 
 /// Ground truth plus seeded white Gaussian noise, one draw per camera frame.
@@ -254,7 +257,6 @@ pub fn run(
     let target = cfg.speed_kmh / 3.6;
 
     let mut est = Estimate::default();
-    let mut est_valid_once = false;
     let mut lead: Option<LeadObservation> = None;
     let mut lead_seen_ns = 0u64;
     let mut act = ActuatorCommand::default();
@@ -319,7 +321,8 @@ pub fn run(
             est_q.push(t_ns + ms_to_ns(est_ms), new);
             if let Some(r) = record.as_mut() {
                 let trc = Instant::now();
-                record_frame(r, &world, &frame, &new, t_ns)?;
+                let lanes = model.as_mut().and_then(|m| m.lane_message(t_ns));
+                record_frame(r, &world, &frame, &new, lanes, t_ns)?;
                 split.record_s += trc.elapsed().as_secs_f64();
             }
         }
@@ -344,15 +347,13 @@ pub fn run(
         let t1 = Instant::now();
         split.world_s += (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
 
-        // The estimate that has reached the controllers by now. An invalid one keeps the last
-        // valid geometry (as LaneEstimate documents).
+        // The estimate that has reached the controllers by now, whether or not its frame showed
+        // two lines: the perceiver's estimate of a frame without them is still its best (the
+        // Kalman filter predicts with the ego's motion; the paper's keeps the last average and
+        // reads the pose head). Holding the last valid estimate instead froze the steering
+        // where a hairpin took the lines out of view (Track B, 2743 m) and the car ran wide.
         if let Some(new) = est_q.pop_due(t_ns) {
-            if new.valid || !est_valid_once {
-                est = new;
-                est_valid_once |= new.valid;
-            } else {
-                est.valid = false;
-            }
+            est = new;
         }
 
         // Control.
@@ -527,7 +528,16 @@ pub fn run(
     })
 }
 
-fn record_frame(r: &mut Recorder, world: &World, frame: &Frame, est: &Estimate, t_ns: u64) -> Result<()> {
+/// `lanes`: the perception's own message (model perception); without one (the oracle) the
+/// estimate alone, its raw fields equal to the estimate.
+fn record_frame(
+    r: &mut Recorder,
+    world: &World,
+    frame: &Frame,
+    est: &Estimate,
+    lanes: Option<vpd_msgs::vpd::LaneEstimate>,
+    t_ns: u64,
+) -> Result<()> {
     use vpd_msgs::topics;
     r.jpeg.clear();
     let fmt = vpd_sim::synth::encode_image(frame, vpd_sim::synth::ImageFormat::Jpeg, 90, &mut r.jpeg)
@@ -545,25 +555,23 @@ fn record_frame(r: &mut Recorder, world: &World, frame: &Frame, est: &Estimate, 
     )?;
     r.writer
         .write(topics::GROUND_TRUTH_STATE, t_ns, &world.ground_truth_msg(t_ns))?;
-    r.writer.write(
-        topics::PERCEPTION_LANES,
-        t_ns,
-        &vpd_msgs::vpd::LaneEstimate {
-            timestamp: ts,
-            valid: est.valid,
-            heading_rad: est.heading_rad,
-            heading_lines_rad: est.heading_rad,
-            offset_m: est.offset_m,
-            curvature_0: est.curvature_0,
-            curvature_10: est.curvature_10,
-            offset_raw_m: est.offset_m,
-            curvature_0_raw: est.curvature_0,
-            curvature_10_raw: est.curvature_10,
-            inference_ms: est.inference_ms,
-            postprocess_ms: est.postprocess_ms,
-            ..Default::default()
-        },
-    )?;
+    let lanes = lanes.unwrap_or_else(|| vpd_msgs::vpd::LaneEstimate {
+        timestamp: ts,
+        valid: est.valid,
+        heading_rad: est.heading_rad,
+        heading_lines_rad: est.heading_rad,
+        offset_m: est.offset_m,
+        curvature_0: est.curvature_0,
+        curvature_10: est.curvature_10,
+        offset_raw_m: est.offset_m,
+        curvature_0_raw: est.curvature_0,
+        curvature_10_raw: est.curvature_10,
+        inference_ms: est.inference_ms,
+        postprocess_ms: est.postprocess_ms,
+        estimator: "oracle".into(),
+        ..Default::default()
+    });
+    r.writer.write(topics::PERCEPTION_LANES, t_ns, &lanes)?;
     Ok(())
 }
 
@@ -611,4 +619,53 @@ fn record_tick(
 /// The latency profile of a configuration is deterministic unless measured.
 pub fn deterministic(cfg: &RunConfig) -> bool {
     cfg.latency != LatencyProfile::Measured
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Sees two lines in its first frame only; afterwards its estimate moves on (as the Kalman
+    /// filter's prediction does) while `valid` says no lines were found.
+    struct LinesLost {
+        frames: u32,
+    }
+
+    impl FramePerception for LinesLost {
+        fn perceive(&mut self, _: &Frame, _: u64, _: &EgoMotion) -> std::result::Result<Estimate, String> {
+            self.frames += 1;
+            Ok(Estimate {
+                valid: self.frames == 1,
+                offset_m: 0.01 * self.frames as f64,
+                ..Default::default()
+            })
+        }
+
+        fn model_sha256(&self) -> Option<String> {
+            None
+        }
+
+        fn lane_message(&mut self, _: u64) -> Option<vpd_msgs::vpd::LaneEstimate> {
+            None
+        }
+    }
+
+    #[test]
+    fn the_controllers_get_the_estimate_of_a_frame_without_lines() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("run.parquet");
+        let cfg = RunConfig {
+            perception: crate::Perception::Model,
+            max_distance_m: 15.0,
+            ..Default::default()
+        };
+        run(&cfg, &out, Some(Box::new(LinesLost { frames: 0 })), None, |_| {}).unwrap();
+        let m = crate::metrics::read_metrics(&out).unwrap();
+        let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
+        assert!(frames.len() > 10);
+        assert!(frames.iter().skip(1).all(|r| !r.perception_valid));
+        // Not held at the first frame's 0.01 m: the last estimate reached the controllers.
+        let last = m.rows.last().unwrap().est_offset_m;
+        assert!(last > 0.05, "offset given to the controllers at the end: {last}");
+    }
 }
