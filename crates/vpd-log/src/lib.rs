@@ -13,6 +13,7 @@
 mod atomic;
 mod bounds;
 pub mod copy;
+mod crc;
 pub mod doctor;
 mod error;
 pub mod info;

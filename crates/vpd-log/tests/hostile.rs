@@ -442,3 +442,321 @@ fn log_tools_survive_size_field_edits_and_truncations() {
         assert!(!r.complete() || !r.input_had_footer, "cut at {n}");
     }
 }
+
+/// A log of 60 messages on /x in chunks of about 1 KiB, compressed or not.
+fn chunked_log(path: &Path, compression: Option<mcap::Compression>) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new()
+        .compression(compression)
+        .chunk_size(Some(1024))
+        .create(file)
+        .unwrap();
+    let ch = w
+        .add_channel(0, "/x", "application/octet-stream", &Default::default())
+        .unwrap();
+    for i in 0..60u64 {
+        let data = format!("PAYLOAD-{i:04}-{}", "abcdefgh".repeat(8));
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: i as u32,
+            log_time: i * 1000,
+            publish_time: i * 1000,
+        };
+        w.write_to_known_channel(&header, data.as_bytes()).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+/// Before: indexed reads returned a damaged chunk's bytes as they were (only `vpd info`
+/// checked chunk CRCs). Now a byte flipped in an uncompressed chunk, or a compressed chunk whose
+/// data no longer hashes to its recorded CRC, is an error naming the file and the chunk's offset.
+#[test]
+fn indexed_reads_check_chunk_crcs() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, compression) in [
+        ("none", None),
+        ("zstd", Some(mcap::Compression::Zstd)),
+        ("lz4", Some(mcap::Compression::Lz4)),
+    ] {
+        let good = dir.path().join(format!("{name}.mcap"));
+        chunked_log(&good, compression);
+        let bytes = std::fs::read(&good).unwrap();
+        let chunks = bodies(&bytes, 0x06);
+        assert!(chunks.len() >= 3, "{name}: {} chunks", chunks.len());
+        let r = LogReader::open(&good).unwrap();
+        assert!(r.is_indexed(), "{name}");
+        let mut n = 0;
+        r.for_each(&ReadFilter::default(), |m| {
+            assert!(m.data.starts_with(format!("PAYLOAD-{n:04}").as_bytes()));
+            n += 1;
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(n, 60, "{name}");
+        // The second chunk damaged: its data (uncompressed) or its recorded CRC (compressed).
+        let body = chunks[1];
+        let mut b = bytes.clone();
+        if compression.is_none() {
+            let at = body + b[body..].windows(7).position(|w| w == b"PAYLOAD").unwrap() + 9;
+            b[at] ^= 0x01;
+        } else {
+            b[body + 24] ^= 0x01;
+        }
+        let p = write(dir.path(), &format!("bad-{name}.mcap"), &b);
+        let r = LogReader::open(&p).unwrap();
+        assert!(r.is_indexed(), "{name}");
+        let mut seen = 0;
+        let e = r
+            .for_each(&ReadFilter::default(), |_| {
+                seen += 1;
+                Ok(())
+            })
+            .unwrap_err()
+            .to_string();
+        let chunk_offset = body - 9;
+        assert!(
+            e.contains(&format!("bad-{name}.mcap"))
+                && e.contains(&format!("chunk at offset {chunk_offset}:"))
+                && e.contains("CRC"),
+            "{name}: {e}"
+        );
+        assert!(seen < 60, "{name}: stopped at the damaged chunk");
+        // A read that does not need the damaged chunk is not stopped by it.
+        let last = r
+            .messages(&ReadFilter::default().between(Some(59_000), None))
+            .unwrap();
+        assert_eq!(last.len(), 1, "{name}");
+        // vpd info says the same chunk is damaged.
+        let e = vpd_log::info::info(&p).unwrap_err().to_string();
+        assert!(e.contains("CRC") || e.contains("crc"), "{name}: {e}");
+    }
+}
+
+fn ingest_radar(csv: &Path, out: &Path) -> vpd_log::Result<vpd_log::ingest::IngestReport> {
+    let src = vpd_log::ingest::IngestSources {
+        radar: Some(csv.to_path_buf()),
+        ..Default::default()
+    };
+    vpd_log::ingest::ingest_files(&src, out, &|_, _| {})
+}
+
+const RADAR_HEADER: &str = "timestamp_ns,target_id,range_m,range_rate_mps,azimuth_rad,strength\n";
+
+/// Before: a 100 MB radar CSV of bad rows took 716 MB (every skipped row was kept, with its
+/// position and detail strings). Now the first 1000 are listed and all are counted.
+#[test]
+fn radar_csv_of_many_bad_rows_lists_the_first_and_counts_all() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut text = String::from(RADAR_HEADER);
+    for i in 0..200_000u64 {
+        text.push_str(&format!("{},1,-{}.5,0,0,1\n", i + 1, i % 100));
+    }
+    text.push_str("300000,1,12.5,0,0,1\n");
+    let csv = write(dir.path(), "bad.csv", text.as_bytes());
+    let r = ingest_radar(&csv, &dir.path().join("bad.mcap")).unwrap();
+    assert_eq!(r.skipped.len(), vpd_log::ingest::MAX_LISTED_SKIPS);
+    assert_eq!(r.skipped_total, 200_000);
+    assert_eq!(
+        r.skipped_by_reason["NaN, infinite or negative radar value"],
+        200_000
+    );
+    assert_eq!(r.skipped[0].position, "line 2");
+    assert_eq!(r.messages["/radar/front"], 1);
+}
+
+/// A CSV of one endless line is an error naming the file and line, not a row held in memory.
+#[test]
+fn csv_lines_longer_than_the_cap_are_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut text = String::from(RADAR_HEADER);
+    text.push_str("1,1,5,0,0,1\n2,1,");
+    text.push_str(&"9".repeat(vpd_log::ingest::MAX_CSV_LINE + 10));
+    text.push_str(",0,0,1\n");
+    let csv = write(dir.path(), "long.csv", text.as_bytes());
+    let out = dir.path().join("long.mcap");
+    let e = ingest_radar(&csv, &out).unwrap_err().to_string();
+    assert!(
+        e.contains("long.csv") && e.contains("line 3 is longer than"),
+        "{e}"
+    );
+    assert!(!out.exists(), "no partial output");
+    // The image index CSV too.
+    let imgs = dir.path().join("frames");
+    std::fs::create_dir(&imgs).unwrap();
+    std::fs::write(
+        imgs.join("index.csv"),
+        format!("file,timestamp_ns\n{}\n", "a".repeat(3 << 20)),
+    )
+    .unwrap();
+    let src = vpd_log::ingest::IngestSources {
+        images: Some(vpd_log::ingest::ImageFolder {
+            dir: imgs.clone(),
+            frame_id: "camera_front".into(),
+            ..Default::default()
+        }),
+        ..Default::default()
+    };
+    let e = vpd_log::ingest::ingest_files(&src, &out, &|_, _| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("index.csv") && e.contains("line 2 is longer than"),
+        "{e}"
+    );
+}
+
+/// A large-ish radar CSV (50,000 scans of 4 targets, 6 MB) read back exactly, scan by scan.
+#[test]
+fn a_large_radar_csv_is_ingested_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let scans = 50_000u64;
+    let mut text = String::from(RADAR_HEADER);
+    let value = |t: u64, k: u64| {
+        (
+            t as f64 * 0.001 + k as f64,
+            k as f64 * -0.25,
+            (k as f64 - 1.5) * 0.01,
+            t as f64 % 7.0,
+        )
+    };
+    for t in 0..scans {
+        for k in 0..4 {
+            let (r, rr, az, st) = value(t, k);
+            text.push_str(&format!("{},{k},{r},{rr},{az},{st}\n", 1_000 + t * 50_000_000));
+        }
+    }
+    let csv = write(dir.path(), "radar.csv", text.as_bytes());
+    let out = dir.path().join("radar.mcap");
+    let r = ingest_radar(&csv, &out).unwrap();
+    assert_eq!((r.skipped_total, r.messages["/radar/front"]), (0, scans));
+    let log = LogReader::open(&out).unwrap();
+    let mut n = 0u64;
+    log.for_each_decoded::<vpd::RadarScan, _>(&ReadFilter::topic("/radar/front"), |t, s| {
+        assert_eq!(t, 1_000 + n * 50_000_000);
+        assert_eq!(s.targets.len(), 4);
+        for (k, tg) in s.targets.iter().enumerate() {
+            let (r, rr, az, st) = value(n, k as u64);
+            assert_eq!(
+                (tg.id, tg.range_m, tg.range_rate_mps, tg.azimuth_rad, tg.strength),
+                (k as u32, r, rr, az, st),
+                "scan {n}"
+            );
+        }
+        n += 1;
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!(n, scans);
+}
+
+/// Truncations, replaced bytes and numbers that do not fit, as in vpd-label's importer sweep.
+fn hostile_variants(bytes: &[u8]) -> Vec<Vec<u8>> {
+    let step = (bytes.len() / 40).max(1);
+    let mut out: Vec<Vec<u8>> = (0..bytes.len())
+        .step_by(step)
+        .map(|n| bytes[..n].to_vec())
+        .collect();
+    for i in (0..bytes.len()).step_by(step) {
+        for v in [b'"', b',', b'9', b'-', b'\n', 0xff] {
+            let mut b = bytes.to_vec();
+            b[i] = v;
+            out.push(b);
+        }
+    }
+    let mut i = 0;
+    let mut numbers = Vec::new();
+    while i < bytes.len() && numbers.len() < 25 {
+        if bytes[i].is_ascii_digit() {
+            let j = i + bytes[i..]
+                .iter()
+                .take_while(|c| c.is_ascii_digit() || **c == b'.')
+                .count();
+            numbers.push((i, j));
+            i = j;
+        } else {
+            i += 1;
+        }
+    }
+    for (a, b) in numbers {
+        for v in [
+            "18446744073709551616",
+            "18446744073709551615",
+            "-1",
+            "1e309",
+            "NaN",
+            "inf",
+            "4294967296",
+        ] {
+            let mut x = bytes[..a].to_vec();
+            x.extend_from_slice(v.as_bytes());
+            x.extend_from_slice(&bytes[b..]);
+            out.push(x);
+        }
+    }
+    out
+}
+
+/// The entry point of fuzz/fuzz_targets/ingest_files.rs on stable: a radar CSV, an image index
+/// CSV and a calibration JSON, each in hostile variants, through `ingest_files`. Each ingest
+/// writes a log or fails and leaves no output; never a panic.
+#[test]
+fn ingest_parsers_survive_truncations_and_edits() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let frames = d.join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(8, 6, image::Rgb([9, 9, 9]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    for n in ["0.png", "1.png"] {
+        std::fs::write(frames.join(n), &png).unwrap();
+    }
+    let radar =
+        format!("{RADAR_HEADER}1000,1,25.5,-1.2,0.01,12\n1000,2,40,0.5,-0.1,8\n2000,1,25.4,-1.2,0.01,12\n");
+    let index = "file,timestamp_ns\n0.png,1000\n1.png,2000\n";
+    let calib = r#"{"width": 8, "height": 6, "fx": 7.5, "fy": 7.5, "cx": 4, "cy": 3, "camera_height_m": 1.2, "pitch_rad": 0.05}"#;
+    let (mut ok, mut err) = (0, 0);
+    for (what, text) in [("radar", radar.as_str()), ("index", index), ("calib", calib)] {
+        for v in hostile_variants(text.as_bytes()) {
+            let out = d.join("out.mcap");
+            let _ = std::fs::remove_file(&out);
+            let mut src = vpd_log::ingest::IngestSources::default();
+            match what {
+                "radar" => src.radar = Some(write(d, "radar.csv", &v)),
+                "index" => {
+                    std::fs::write(frames.join("index.csv"), &v).unwrap();
+                    src.images = Some(vpd_log::ingest::ImageFolder {
+                        dir: frames.clone(),
+                        frame_id: "camera_front".into(),
+                        ..Default::default()
+                    });
+                }
+                _ => {
+                    std::fs::write(frames.join("index.csv"), index).unwrap();
+                    src.images = Some(vpd_log::ingest::ImageFolder {
+                        dir: frames.clone(),
+                        frame_id: "camera_front".into(),
+                        ..Default::default()
+                    });
+                    src.calib = Some(write(d, "calib.json", &v));
+                }
+            }
+            match vpd_log::ingest::ingest_files(&src, &out, &|_, _| {}) {
+                Ok(_) => {
+                    ok += 1;
+                    assert!(
+                        LogReader::open(&out).is_ok(),
+                        "{what}: {}",
+                        String::from_utf8_lossy(&v)
+                    );
+                }
+                Err(e) => {
+                    err += 1;
+                    assert!(!out.exists(), "{what}: a failed ingest left {e}");
+                }
+            }
+        }
+    }
+    assert!(ok > 0 && err > 0, "{ok} written, {err} refused");
+}
