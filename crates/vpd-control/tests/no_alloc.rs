@@ -1,14 +1,24 @@
 //! A CILQR solve allocates nothing once its controller exists.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Only the test's own thread is counted: the test harness's main thread allocates while the
+    // test runs (its bookkeeping of the running test), and on a loaded machine that overlapped
+    // the measured loop (CI once counted 4). A const-initialised Cell<bool> needs no allocation.
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        if COUNTING.with(Cell::get) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
@@ -42,6 +52,7 @@ fn cilqr_controllers_do_not_allocate_per_tick() {
     lat.step(&input);
     lon.step(&input);
     let before = ALLOCS.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(true));
     for i in 0..200 {
         input.offset_m = 0.8 * (1.0 - i as f64 / 200.0);
         input.speed_mps = 22.0 - i as f64 * 0.01;
@@ -53,5 +64,6 @@ fn cilqr_controllers_do_not_allocate_per_tick() {
         lat.plan(&mut u, &mut s);
         lon.plan(&mut u, &mut s);
     }
+    COUNTING.with(|c| c.set(false));
     assert_eq!(ALLOCS.load(Ordering::Relaxed) - before, 0);
 }
