@@ -64,27 +64,6 @@ pub struct ChunkInfo {
     pub compression: BTreeMap<String, u64>,
 }
 
-fn op_name(opcode: u8) -> &'static str {
-    match opcode {
-        op::HEADER => "Header",
-        op::FOOTER => "Footer",
-        op::SCHEMA => "Schema",
-        op::CHANNEL => "Channel",
-        op::MESSAGE => "Message",
-        op::CHUNK => "Chunk",
-        op::MESSAGE_INDEX => "MessageIndex",
-        op::CHUNK_INDEX => "ChunkIndex",
-        op::ATTACHMENT => "Attachment",
-        op::ATTACHMENT_INDEX => "AttachmentIndex",
-        op::STATISTICS => "Statistics",
-        op::METADATA => "Metadata",
-        op::METADATA_INDEX => "MetadataIndex",
-        op::SUMMARY_OFFSET => "SummaryOffset",
-        op::DATA_END => "DataEnd",
-        _ => "unknown",
-    }
-}
-
 #[derive(Default)]
 struct Walk {
     schemas: HashMap<u16, (String, String)>,
@@ -174,7 +153,7 @@ fn chunk_records(
                         path,
                         format!(
                             "offset {pos}: inside the Chunk record, a {} record (opcode 0x{opcode:02x}): {e}",
-                            op_name(opcode)
+                            crate::scan::op_name(opcode)
                         ),
                     )
                 })?;
@@ -183,7 +162,7 @@ fn chunk_records(
                         path,
                         format!(
                             "offset {pos}: inside the Chunk record, a {} record (opcode 0x{opcode:02x}) does not parse: {e}",
-                            op_name(opcode)
+                            crate::scan::op_name(opcode)
                         ),
                     )
                 })?;
@@ -252,7 +231,7 @@ pub fn info(path: &Path) -> Result<McapInfo> {
                 path,
                 format!(
                     "offset {pos}: {} record (opcode 0x{opcode:02x}) declares {rlen} bytes but only {available} remain: the file is truncated",
-                    op_name(opcode)
+                    crate::scan::op_name(opcode)
                 ),
             ));
         }
@@ -262,7 +241,7 @@ pub fn info(path: &Path) -> Result<McapInfo> {
                 path,
                 format!(
                     "offset {pos}: {} record (opcode 0x{opcode:02x}): {e}",
-                    op_name(opcode)
+                    crate::scan::op_name(opcode)
                 ),
             )
         })?;
@@ -271,7 +250,7 @@ pub fn info(path: &Path) -> Result<McapInfo> {
                 path,
                 format!(
                     "offset {pos}: {} record (opcode 0x{opcode:02x}) does not parse: {e}",
-                    op_name(opcode)
+                    crate::scan::op_name(opcode)
                 ),
             )
         })?;
