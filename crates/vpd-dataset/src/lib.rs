@@ -481,6 +481,10 @@ pub fn export(
                     )?;
                     Ok((w, h))
                 })
+                // In frame order, so that the error reported is the first bad frame's: a parallel
+                // collect into Result stops at whichever error a worker meets first.
+                .collect::<Vec<Result<_>>>()
+                .into_iter()
                 .collect::<Result<_>>()?;
             for (d, j) in dims.iter().zip(jobs.iter()) {
                 match size {
