@@ -2,7 +2,10 @@
 //! map them to the bird's-eye view through the road-plane homography, pick the two lines bounding
 //! the ego lane, fit them by least squares as two parallel quadratics, and read off the curvature
 //! f''/(1+f'^2)^1.5 at the car and 10 m ahead, the offset from the lane centre and the heading; the
-//! published offset and curvatures are the average of the last 8 frames.
+//! published offset and curvatures are the average of the last 8 frames. Not in the paper: a frame
+//! that shows only one of the two lines (the inner line of a tight bend leaves the camera's view)
+//! yields that line alone (`SingleLine`), which the Kalman estimator reads with the lane width of
+//! earlier frames.
 use crate::camera::Camera;
 use crate::dbscan::{Dbscan, DbscanParams, NOISE};
 use crate::runtime::INPUT_SIZE;
@@ -81,10 +84,59 @@ pub fn curvature(c1: f64, c2: f64, x: f64) -> f64 {
     2.0 * c2 / (1.0 + d * d).powf(1.5)
 }
 
+/// Which ego-lane line a single-line fit is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LineSide {
+    Left,
+    Right,
+}
+
+/// The one ego-lane line of a frame that shows only one (in a tight bend the inner line leaves
+/// the view; the camera sees 12-15 m of the outer one), read at the car: enough for the offset,
+/// heading and curvature once the lane's width is known from earlier frames
+/// (`SingleLine::centreline`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SingleLine {
+    pub side: LineSide,
+    pub line: Line,
+    /// Lateral position (from the car's reference point, positive left), slope dy/dx and
+    /// curvature of the line at the car, and its curvature 10 m ahead.
+    pub y_m: f64,
+    pub slope: f64,
+    pub curvature_0: f64,
+    pub curvature_10: f64,
+}
+
+impl SingleLine {
+    /// The lane's centreline from this line and the lane width: (offset of the car from it,
+    /// heading, curvature at the car, curvature 10 m ahead), the conventions of FrameLanes. The
+    /// centreline is concentric with the line, half a width to its inside (left line) or
+    /// outside: curvature kappa / (1 +- kappa w / 2).
+    pub fn centreline(&self, width_m: f64) -> (f64, f64, f64, f64) {
+        let h = 0.5 * width_m;
+        let sign = match self.side {
+            LineSide::Left => 1.0,
+            LineSide::Right => -1.0,
+        };
+        // Half a width along the normal moves y by h / cos(theta).
+        let y_c = self.y_m - sign * h * (1.0 + self.slope * self.slope).sqrt();
+        let shift = |k: f64| k / (1.0 + sign * k * h);
+        (
+            -y_c,
+            -self.slope.atan(),
+            shift(self.curvature_0),
+            shift(self.curvature_10),
+        )
+    }
+}
+
 /// The result of one frame, before averaging.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct FrameLanes {
+    /// Both ego-lane lines were found (the fields below are set only then).
     pub valid: bool,
+    /// Only one was: that line, for an estimator that knows the lane's width.
+    pub single: Option<SingleLine>,
     pub left: Line,
     pub right: Line,
     pub clusters: u32,
@@ -290,10 +342,44 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
             right = Some(k);
         }
     }
-    let (Some(l), Some(r)) = (left, right) else {
-        out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
-        return out;
+    let (l, r) = match (left, right) {
+        (Some(l), Some(r)) => (l, r),
+        (Some(one), None) | (None, Some(one)) => {
+            let side = if left.is_some() { 1 } else { 2 };
+            out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
+            let t1 = Instant::now();
+            out.single = single_line(geom, s, one, side);
+            out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
+            return out;
+        }
+        (None, None) => {
+            out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
+            return out;
+        }
     };
+    out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let t1 = Instant::now();
+    if !two_lines(geom, s, l, r, &mut out) {
+        // No lane from the two: the line with more pixels alone (the other seed is often the
+        // inner line's last dash at the edge of the view, or a misread).
+        for c in s.stats.iter_mut() {
+            c.side = 0;
+        }
+        let (one, side) = if s.stats[l].n >= s.stats[r].n {
+            (l, 1)
+        } else {
+            (r, 2)
+        };
+        out.single = single_line(geom, s, one, side);
+    }
+    out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
+    out
+}
+
+/// The two ego-lane lines seeded by clusters `l` and `r`, fitted jointly into `out`; false when
+/// they do not make a lane.
+fn two_lines(geom: &LaneGeometry, s: &mut LaneScratch, l: usize, r: usize, out: &mut FrameLanes) -> bool {
+    let p = &geom.params;
     let (yl, yr) = (s.stats[l].y0, s.stats[r].y0);
     for c in s.stats.iter_mut() {
         if c.n == 0 || c.x_min > p.near_m {
@@ -305,15 +391,92 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
             c.side = 2;
         }
     }
-    out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let t1 = Instant::now();
-    let Some(mut fit) = fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY) else {
-        out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
-        return out;
+    let Some(fit) = fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY, true) else {
+        return false;
     };
-    // Clusters not yet assigned (far dashes, the far part of a curve) join the line they follow,
-    // nearest first, refitting after each: a fit extrapolated far beyond its points is poor, so the
-    // tolerance grows with the square of the extrapolation distance.
+    let fit = attach_clusters(s, p, fit, &[1, 2], true);
+    let (xc, yc) = (geom.car_x, geom.car_y);
+    // Roads change curvature (TORCS tracks are straights and arcs), and one shape fitted to 30 m
+    // of road is a compromise across the change. The state at the car (offset, heading,
+    // curvature) is therefore read from a second fit of the near points only, when there are
+    // enough of them on both sides; the curvature 10 m ahead from the fit of all points.
+    let near = fit_parallel(&s.pts, &s.stats, p.ridge, p.near_fit_m, true)
+        .filter(|f| {
+            f.n[0] >= p.min_cluster_pixels as u32
+                && f.n[1] >= p.min_cluster_pixels as u32
+                && f.x_max[0].min(f.x_max[1]) - f.x_min[0].max(f.x_min[1]) > 3.0
+        })
+        .unwrap_or(fit);
+    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (near.eval(1, xc), near.eval(2, xc)) else {
+        return false;
+    };
+    if yl - yr <= 0.5 {
+        // The two "lines" crossed: not a lane.
+        return false;
+    }
+    let (Some((_, _, kl10)), Some((_, _, kr10))) = (fit.eval(1, xc + 10.0), fit.eval(2, xc + 10.0)) else {
+        return false;
+    };
+    out.valid = true;
+    out.left = fit.line(1);
+    out.right = fit.line(2);
+    out.offset_m = yc - 0.5 * (yl + yr);
+    let slope = 0.5 * (dl + dr);
+    out.heading_lines_rad = -slope.atan();
+    out.lane_width_m = (yl - yr) * slope.atan().cos();
+    // The centreline's curvature is the mean of the inner and outer line's (to second order).
+    out.curvature_0 = 0.5 * (kl + kr);
+    out.curvature_10 = 0.5 * (kl10 + kr10);
+    true
+}
+
+/// The fit of the one line seeded by cluster `seed` on `side` (1 left, 2 right), read at the car.
+fn single_line(geom: &LaneGeometry, s: &mut LaneScratch, seed: usize, side: u8) -> Option<SingleLine> {
+    let p = &geom.params;
+    let y0 = s.stats[seed].y0;
+    for c in s.stats.iter_mut() {
+        if c.n != 0 && c.x_min <= p.near_m && (c.y0 - y0).abs() < p.join_m {
+            c.side = side;
+        }
+    }
+    let fit = fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY, false)?;
+    let fit = attach_clusters(s, p, fit, &[side], false);
+    let i = (side - 1) as usize;
+    // One line alone fixes its shape with nothing to check it against: ask for a line seen over
+    // some metres, with enough pixels.
+    if fit.n[i] < 4 * p.min_cluster_pixels as u32 || fit.x_max[i] - fit.x_min[i] < 4.0 {
+        return None;
+    }
+    let near = fit_parallel(&s.pts, &s.stats, p.ridge, p.near_fit_m, false)
+        .filter(|f| f.n[i] >= 4 * p.min_cluster_pixels as u32 && f.x_max[i] - f.x_min[i] > 3.0)
+        .unwrap_or(fit);
+    let (xc, yc) = (geom.car_x, geom.car_y);
+    let (y, slope, curvature_0) = near.eval(side, xc)?;
+    let (_, _, curvature_10) = fit.eval(side, xc + 10.0)?;
+    Some(SingleLine {
+        side: if side == 1 {
+            LineSide::Left
+        } else {
+            LineSide::Right
+        },
+        line: fit.line(side),
+        y_m: y - yc,
+        slope,
+        curvature_0,
+        curvature_10,
+    })
+}
+
+/// Clusters not yet assigned (far dashes, the far part of a curve) join the line of `sides` they
+/// follow, nearest first, refitting after each: a fit extrapolated far beyond its points is poor,
+/// so the tolerance grows with the square of the extrapolation distance.
+fn attach_clusters(
+    s: &mut LaneScratch,
+    p: &LaneParams,
+    mut fit: ParallelFit,
+    sides: &[u8],
+    need_both: bool,
+) -> ParallelFit {
     loop {
         let mut best: Option<(usize, u8)> = None;
         for k in 0..s.stats.len() {
@@ -321,7 +484,7 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
             if c.n == 0 || c.side != 0 || best.is_some_and(|b| s.stats[b.0].x_min <= c.x_min) {
                 continue;
             }
-            for side in [1u8, 2] {
+            for &side in sides {
                 s.resid.clear();
                 s.resid.extend(
                     s.pts
@@ -343,45 +506,12 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
         }
         let Some((k, side)) = best else { break };
         s.stats[k].side = side;
-        match fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY) {
+        match fit_parallel(&s.pts, &s.stats, p.ridge, f64::INFINITY, need_both) {
             Some(f) => fit = f,
             None => break,
         }
     }
-    out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
-    let (xc, yc) = (geom.car_x, geom.car_y);
-    // Roads change curvature (TORCS tracks are straights and arcs), and one shape fitted to 30 m
-    // of road is a compromise across the change. The state at the car (offset, heading,
-    // curvature) is therefore read from a second fit of the near points only, when there are
-    // enough of them on both sides; the curvature 10 m ahead from the fit of all points.
-    let near = fit_parallel(&s.pts, &s.stats, p.ridge, p.near_fit_m)
-        .filter(|f| {
-            f.n[0] >= p.min_cluster_pixels as u32
-                && f.n[1] >= p.min_cluster_pixels as u32
-                && f.x_max[0].min(f.x_max[1]) - f.x_min[0].max(f.x_min[1]) > 3.0
-        })
-        .unwrap_or(fit);
-    let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (near.eval(1, xc), near.eval(2, xc)) else {
-        return out;
-    };
-    if yl - yr <= 0.5 {
-        // The two "lines" crossed: not a lane.
-        return out;
-    }
-    let (Some((_, _, kl10)), Some((_, _, kr10))) = (fit.eval(1, xc + 10.0), fit.eval(2, xc + 10.0)) else {
-        return out;
-    };
-    out.valid = true;
-    out.left = fit.line(1);
-    out.right = fit.line(2);
-    out.offset_m = yc - 0.5 * (yl + yr);
-    let slope = 0.5 * (dl + dr);
-    out.heading_lines_rad = -slope.atan();
-    out.lane_width_m = (yl - yr) * slope.atan().cos();
-    // The centreline's curvature is the mean of the inner and outer line's (to second order).
-    out.curvature_0 = 0.5 * (kl + kr);
-    out.curvature_10 = 0.5 * (kl10 + kr10);
-    out
+    fit
 }
 
 /// The two ego-lane lines, fitted jointly by least squares with the same shape ("parallel"):
@@ -450,6 +580,7 @@ fn fit_parallel(
     stats: &[ClusterStats],
     ridge: f64,
     x_lim: f64,
+    need_both: bool,
 ) -> Option<ParallelFit> {
     let mut m = Matrix5::<f64>::zeros();
     let mut b = Vector5::<f64>::zeros();
@@ -466,7 +597,8 @@ fn fit_parallel(
         x_min[i] = x_min[i].min(x);
         x_max[i] = x_max[i].max(x);
     }
-    if n[0] < 3 || n[1] < 3 {
+    let enough = |k: u32| k >= 3;
+    if (need_both && !(enough(n[0]) && enough(n[1]))) || !(enough(n[0]) || enough(n[1])) {
         return None;
     }
     // Every pixel weighs the same (normalised so that the ridge below means the same for any
@@ -489,6 +621,12 @@ fn fit_parallel(
     m[(2, 2)] += ridge;
     m[(3, 3)] += ridge * 1e2;
     m[(4, 4)] += ridge * 1e9;
+    // A side without points (a single-line fit) has no row: pin its offset to 0.
+    for i in 0..2 {
+        if n[i] == 0 {
+            m[(i, i)] += 1.0;
+        }
+    }
     let c = m.cholesky()?.solve(&b);
     Some(ParallelFit {
         f: [c[0], c[1]],
@@ -602,6 +740,42 @@ mod tests {
             assert!((f.curvature_0 - k).abs() < 0.002, "curvature {road:?} {f:?}");
             assert!((f.curvature_10 - k).abs() < 0.002, "curvature_10 {road:?} {f:?}");
             assert!((f.heading_lines_rad - hd).abs() < 0.01, "heading {road:?} {f:?}");
+        }
+    }
+
+    #[test]
+    fn one_line_gives_the_centreline_with_the_width() {
+        let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+        let mut s = LaneScratch::new(&geom.params);
+        let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
+        // A tight bend's outer line alone (the inner one out of view), and gentler cases. Solid
+        // lines, as the model paints a dashed one (one 3 m dash alone is too short to read).
+        for &(off, hd, k, left) in &[
+            (0.0, 0.0, 0.0, true),
+            (0.3, 0.02, 0.0, false),
+            (-0.4, -0.01, -0.05, true),
+            (0.2, 0.05, 0.05, false),
+            (0.5, 0.1, -0.05, true),
+        ] {
+            let road = Road {
+                offset_m: off,
+                heading_rad: hd,
+                curvature: k,
+                dashed_left: false,
+                ..Default::default()
+            };
+            mask.fill(0);
+            crate::render::render_line(&geom.camera, &road, left, &mut mask);
+            let f = process_mask(&geom, &mut s, &mask);
+            assert!(!f.valid, "{road:?} {f:?}");
+            let one = f.single.unwrap_or_else(|| panic!("no line: {road:?} {f:?}"));
+            assert_eq!(one.side == LineSide::Left, left, "{road:?} {one:?}");
+            let (o, h, k0, k10) = one.centreline(road.lane_width_m);
+            eprintln!("{off} {hd} {k} {left}: offset {o:.3} heading {h:.4} k0 {k0:.4} k10 {k10:.4}");
+            assert!((o - off).abs() < 0.1, "offset {road:?} {one:?}");
+            assert!((h - hd).abs() < 0.015, "heading {road:?} {one:?}");
+            assert!((k0 - k).abs() < 0.004, "curvature {road:?} {one:?}");
+            assert!((k10 - k).abs() < 0.004, "curvature_10 {road:?} {one:?}");
         }
     }
 

@@ -129,6 +129,10 @@ pub struct KalmanParams {
     /// lags a step from straight to arc, and the heading prediction r - v kappa drifts by v times
     /// the lag's error where the lines are out of view).
     pub curvature_preview: bool,
+    /// Correct with a frame that shows only one ego-lane line, taking the lane's width from the
+    /// last frame that showed both (in a tight bend the inner line leaves the view for a second
+    /// or more, and dead reckoning on a curvature that lags the bend's drifts off).
+    pub single_line: bool,
 }
 
 impl Default for KalmanParams {
@@ -156,6 +160,7 @@ impl Default for KalmanParams {
             gate_min_heading_rad: 0.1,
             gate_min_curvature: 0.0,
             curvature_preview: true,
+            single_line: true,
         }
     }
 }
@@ -373,6 +378,8 @@ pub struct Perceiver {
     kalman: LaneKalman,
     last: Perceived,
     have_geometry: bool,
+    /// The lane width of the last frame with both lines, m (for single-line frames).
+    lane_width_m: Option<f64>,
 }
 
 impl Perceiver {
@@ -384,6 +391,7 @@ impl Perceiver {
             kalman: LaneKalman::new(kalman),
             last: Perceived::default(),
             have_geometry: false,
+            lane_width_m: None,
         }
     }
 
@@ -427,9 +435,16 @@ impl Perceiver {
         out.estimator = LaneEstimator::Paper;
         out.heading_rad = pose;
         out.offset_m = out.offset_avg_m;
+        if lanes_ok && (2.0..=6.0).contains(&lanes.lane_width_m) {
+            // A running mean: one frame's width is off by tenths where a line is misread.
+            let w = lanes.lane_width_m;
+            self.lane_width_m = Some(self.lane_width_m.map_or(w, |m| m + 0.05 * (w - m)));
+        }
         if self.estimator == LaneEstimator::Kalman {
             if let Some(ego) = ego {
-                self.kalman.step(t_ns, ego, &l, heading_pose_rad);
+                let one = self.single_line_frame(lanes);
+                self.kalman
+                    .step(t_ns, ego, one.as_ref().unwrap_or(&l), heading_pose_rad);
                 if self.kalman.started() {
                     // The filter's curvature at the car too: with the preview it follows a change
                     // of curvature that the 8-frame average lags, and it is not frozen while the
@@ -447,6 +462,29 @@ impl Perceiver {
         }
         self.last = out;
         out
+    }
+
+    /// A frame with one line, as the filter's measurement of the centreline (a running filter
+    /// only: one line does not start it).
+    fn single_line_frame(&self, lanes: &FrameLanes) -> Option<FrameLanes> {
+        if lanes.valid || !self.kalman.params.single_line || !self.kalman.started() {
+            return None;
+        }
+        let (one, width) = (lanes.single?, self.lane_width_m?);
+        let (offset_m, heading_lines_rad, curvature_0, curvature_10) = one.centreline(width);
+        let f = FrameLanes {
+            valid: true,
+            offset_m,
+            heading_lines_rad,
+            curvature_0,
+            curvature_10,
+            lane_width_m: width,
+            ..*lanes
+        };
+        [offset_m, heading_lines_rad, curvature_0, curvature_10]
+            .iter()
+            .all(|v| v.is_finite())
+            .then_some(f)
     }
 }
 
@@ -511,6 +549,11 @@ impl LaneMessages {
         est.estimator = p.estimator.to_string();
         est.road_type_probs = road_type_probs.to_vec();
         est.clusters = lanes.clusters;
+        est.lines = if p.valid {
+            2
+        } else {
+            u32::from(lanes.single.is_some())
+        };
         est.decode_ms = timing.decode_ms;
         est.inference_ms = timing.inference_ms;
         est.postprocess_ms = timing.postprocess_ms;
@@ -622,6 +665,58 @@ mod tests {
         // step back) against 0.98 rad without (the curvature state stays at the straight's 0).
         assert!(with < 0.12, "heading error with the preview: {with}");
         assert!(without > 0.5, "without it the filter's curvature lags: {without}");
+    }
+
+    /// A straight into a 20 m arc whose start the fit did not preview (curvature 10 m ahead read
+    /// as 0), the inner line out of view in the arc: the outer line alone keeps the estimate.
+    #[test]
+    fn one_line_keeps_the_estimate_where_the_other_leaves_the_view() {
+        use crate::lanes::{LineSide, SingleLine};
+        let run = |single_line: bool| {
+            let params = KalmanParams {
+                single_line,
+                ..Default::default()
+            };
+            let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, params);
+            let (v, dt, arc_at, kappa) = (14.0, 1.0 / 30.0, 50.0, -0.05);
+            let mut worst: f64 = 0.0;
+            for i in 0..150 {
+                let s = v * dt * i as f64;
+                let in_arc = s >= arc_at;
+                let ego = EgoMotion {
+                    speed_mps: v,
+                    yaw_rate_rps: if in_arc { v * kappa } else { 0.0 },
+                    lateral_speed_mps: 0.0,
+                };
+                let mut f = FrameLanes {
+                    lane_width_m: 4.0,
+                    ..frame(0.0, 0.0, 0.0)
+                };
+                if in_arc {
+                    // The outer (left) line, concentric, half a lane outside the centreline.
+                    let k_line = kappa / (1.0 - kappa * 2.0);
+                    f.valid = false;
+                    f.single = Some(SingleLine {
+                        side: LineSide::Left,
+                        line: Default::default(),
+                        y_m: 2.0,
+                        slope: 0.0,
+                        curvature_0: k_line,
+                        curvature_10: k_line,
+                    });
+                }
+                let k = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
+                worst = worst.max(k.heading_rad.abs());
+            }
+            worst
+        };
+        let (with, without) = (run(true), run(false));
+        // Measured: 0.25 rad at the worst frame with the line (the gate holds the line's
+        // heading and curvature back for `reset_after` frames, then takes them) against 0.98 rad
+        // dead-reckoning on the straight's curvature. A smaller reset_after keeps this lower but
+        // was worse on the held-out logs (heading MAE 0.0065 against 0.0046 at 3 frames, set B).
+        assert!(with < 0.3, "heading error with one line: {with}");
+        assert!(without > 0.5, "without it the heading drifts: {without}");
     }
 
     #[test]

@@ -37,9 +37,16 @@ impl Default for Road {
 /// 228 x 228 camera. The car's reference point (base_link) is at s = 0.
 pub fn render_mask(cam: &Camera, road: &Road, mask: &mut [u8]) {
     mask.fill(0);
+    render_line(cam, road, true, mask);
+    render_line(cam, road, false, mask);
+}
+
+/// Adds one of the two lines (`left`, else the right one) to `mask`.
+pub fn render_line(cam: &Camera, road: &Road, left: bool, mask: &mut [u8]) {
     let k = road.curvature;
     let (sh, ch) = road.heading_rad.sin_cos();
-    for side in [1.0f64, -1.0] {
+    {
+        let side = if left { 1.0f64 } else { -1.0 };
         let e0 = side * road.lane_width_m / 2.0;
         let mut s: f64 = -3.0;
         while s < 80.0 {
