@@ -37,6 +37,14 @@ pub struct Args {
     /// Peak weaving offset of the driver, m (default 1.5 free, 0 car following).
     #[arg(long)]
     pub weave: Option<f64>,
+    /// Scale of the weave's wavelengths (1: 25-300 m; 0.3 weaves about three times as sharply,
+    /// with headings to 0.1-0.2 rad).
+    #[arg(long, default_value_t = 1.0)]
+    pub weave_wavelength: f64,
+    /// The weave shrinks by 1 + this x curvature in bends (25: to 44 % in a 20 m bend; 0 keeps the
+    /// full weave there, the offsets a closed loop meets when it runs wide in a hairpin).
+    #[arg(long, default_value_t = 25.0)]
+    pub bend_damping: f64,
     /// Lead car speed, km/h (car following).
     #[arg(long, default_value_t = 63.5)]
     pub lead_speed: f64,
@@ -97,6 +105,18 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     cfg.seed = a.seed;
     cfg.start_s = a.start;
     cfg.weave = a.weave;
+    anyhow::ensure!(
+        a.weave_wavelength.is_finite() && a.weave_wavelength >= 0.05,
+        "--weave-wavelength: expected a scale of at least 0.05, got {}",
+        a.weave_wavelength
+    );
+    anyhow::ensure!(
+        a.bend_damping.is_finite() && a.bend_damping >= 0.0,
+        "--bend-damping: expected 0 or more, got {}",
+        a.bend_damping
+    );
+    cfg.weave_wavelength = a.weave_wavelength;
+    cfg.bend_damping = a.bend_damping;
     cfg.lead_speed_kmh = a.lead_speed;
     cfg.lead_gap_m = a.lead_gap;
     cfg.camera = Camera::with_size(w, h);

@@ -19,6 +19,12 @@ pub struct DriverParams {
     pub time_gap: f64,
     /// Standstill gap, m.
     pub min_gap: f64,
+    /// Scale of the weaving's wavelengths (1: 25-300 m; shorter weaves with larger headings).
+    pub weave_wavelength: f64,
+    /// The weave shrinks by 1 + this x curvature (1/m) in bends (25: to 44 % in a 20 m bend, where
+    /// pure pursuit cuts the corner anyway; 0: the full weave in bends too, the offsets and
+    /// headings a closed loop that runs wide in a hairpin meets).
+    pub bend_damping: f64,
 }
 
 impl Default for DriverParams {
@@ -29,6 +35,8 @@ impl Default for DriverParams {
             speed_variation: 0.1,
             time_gap: 1.0,
             min_gap: 5.0,
+            weave_wavelength: 1.0,
+            bend_damping: 25.0,
         }
     }
 }
@@ -66,8 +74,9 @@ impl Driver {
     /// Target lateral offset from the lane centre at arc length s, m.
     pub fn weave_at(&self, s: f64) -> f64 {
         let mut w = 0.0;
+        let scale = self.params.weave_wavelength.max(0.05);
         for &(a, l, ph) in &self.weave {
-            w += a * (2.0 * PI * s / l + ph).sin();
+            w += a * (2.0 * PI * s / (l * scale) + ph).sin();
         }
         // Soft-clipped so the path spends time out near the peak, and a slow envelope.
         let w = (1.8 * w).tanh() / 1.8f64.tanh();
@@ -100,7 +109,7 @@ impl Driver {
             .curvature(s)
             .abs()
             .max(world.track.curvature(s + ld).abs());
-        let weave = self.weave_at(s + ld) / (1.0 + 25.0 * k_near);
+        let weave = self.weave_at(s + ld) / (1.0 + self.params.bend_damping.max(0.0) * k_near);
         let goal = world.track.pose_at(s + ld, lane + weave);
         let (sp, cp) = st.psi.sin_cos();
         let (rx, ry) = (st.x - p.lr * cp, st.y - p.lr * sp);
@@ -199,6 +208,35 @@ mod tests {
             );
             assert!(world.s() > 1000.0, "{track}: the car made progress");
         }
+    }
+
+    /// `bend_damping` 0 and short wavelengths: the offsets and headings a closed loop meets when
+    /// it runs wide in a bend (what finetune_bends.sh trains on), still inside the lane.
+    #[test]
+    fn sharp_weaving_in_bends_reaches_large_headings() {
+        let in_bends = |wavelength: f64, damping: f64| {
+            let mut cfg = SynthConfig::new(Arc::new(Track::builtin("track-b").unwrap()));
+            cfg.seed = 4;
+            cfg.speed_kmh = 45.0;
+            cfg.weave_wavelength = wavelength;
+            cfg.bend_damping = damping;
+            let (mut omax, mut hmax) = (0.0f64, 0.0f64);
+            run(&cfg, 120.0, |w| {
+                let g = w.ground_truth();
+                assert!(g.offset.abs() < 2.0, "left the lane at s {}", g.s);
+                if g.curvature_0.abs() > 0.03 {
+                    omax = omax.max(g.offset.abs());
+                    hmax = hmax.max(g.heading.abs());
+                }
+            });
+            (omax, hmax)
+        };
+        let (o0, h0) = in_bends(1.0, 25.0);
+        let (o1, h1) = in_bends(0.3, 0.0);
+        eprintln!("in bends: default {o0:.2} m {h0:.3} rad; sharp {o1:.2} m {h1:.3} rad");
+        // Measured: 0.72 m / 0.072 rad by default, 0.88 m / 0.118 rad sharp.
+        assert!(h1 > 0.1 && h1 > 1.4 * h0, "headings {h0} -> {h1}");
+        assert!(o1 > o0, "offsets {o0} -> {o1}");
     }
 
     /// The paper's Fig. 14: the ego car at 76 km/h closes on a lead car at 63-64 km/h and

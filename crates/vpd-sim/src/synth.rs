@@ -81,6 +81,9 @@ pub struct SynthConfig {
     pub start_s: Option<f64>,
     /// Weaving amplitude, m; None: 1.5 m in free driving, 0 in car following.
     pub weave: Option<f64>,
+    /// The driver's weave wavelength scale and bend damping (DriverParams).
+    pub weave_wavelength: f64,
+    pub bend_damping: f64,
     /// Lead car speed (km/h) and initial gap (m) in car following.
     pub lead_speed_kmh: f64,
     pub lead_gap_m: f64,
@@ -103,6 +106,8 @@ impl SynthConfig {
             jpeg_quality: 90,
             start_s: None,
             weave: None,
+            weave_wavelength: 1.0,
+            bend_damping: 25.0,
             lead_speed_kmh: 63.5,
             lead_gap_m: 60.0,
             command_line: String::new(),
@@ -188,6 +193,8 @@ impl SynthConfig {
             speed: self.speed_kmh / 3.6,
             weave,
             speed_variation: if self.scenario == Scenario::Free { 0.1 } else { 0.0 },
+            weave_wavelength: self.weave_wavelength,
+            bend_damping: self.bend_damping,
             ..Default::default()
         };
         Driver::new(params, self.seed)
