@@ -600,6 +600,16 @@ fn closed_loop_with_the_shipped_model() {
         .read(vpd_msgs::topics::PERCEPTION_LANES, &Default::default())
         .unwrap();
     assert!(!lanes.is_empty());
+    // Every frame also carries what `vpd synth` writes with it (the camera's calibration and
+    // mount, the true mask and boxes), so vpd infer and vpd dataset export read a record as a log.
+    for t in [
+        vpd_msgs::topics::CAMERA_CALIBRATION,
+        vpd_msgs::topics::TF,
+        vpd_msgs::topics::GROUND_TRUTH_LANE_MASK,
+        vpd_msgs::topics::GROUND_TRUTH_BOXES,
+    ] {
+        assert_eq!(rec.count(t).unwrap(), lanes.len() as u64, "{t} at every frame");
+    }
     let fitted: Vec<_> = lanes.iter().map(|(_, l)| l).filter(|l| l.valid).collect();
     assert!(!fitted.is_empty(), "two lines found on a straight");
     for l in &fitted {

@@ -553,8 +553,17 @@ fn record_frame(
             format: fmt.into(),
         },
     )?;
+    // The camera's calibration and mount, and the frame's true mask and lead box, as `vpd synth`
+    // writes them: `vpd infer` reads the record with the world's camera, and `vpd dataset
+    // export` makes training data of it (frames the closed loop met).
     r.writer
-        .write(topics::GROUND_TRUTH_STATE, t_ns, &world.ground_truth_msg(t_ns))?;
+        .write(topics::CAMERA_CALIBRATION, t_ns, &world.camera.calibration(t_ns))?;
+    r.writer.write(topics::TF, t_ns, &world.camera.transform(t_ns))?;
+    let gt = world.ground_truth_msg(t_ns);
+    let (mask, boxes) = vpd_sim::synth::frame_ground_truth(frame, t_ns, gt.lead_present);
+    r.writer.write(topics::GROUND_TRUTH_LANE_MASK, t_ns, &mask)?;
+    r.writer.write(topics::GROUND_TRUTH_BOXES, t_ns, &boxes)?;
+    r.writer.write(topics::GROUND_TRUTH_STATE, t_ns, &gt)?;
     let lanes = lanes.unwrap_or_else(|| vpd_msgs::vpd::LaneEstimate {
         timestamp: ts,
         valid: est.valid,

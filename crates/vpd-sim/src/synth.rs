@@ -365,43 +365,54 @@ fn encode_batch(renderer: &Renderer, cfg: &SynthConfig, snaps: &[Snapshot]) -> R
                     data: buf.clone(),
                     format: format.into(),
                 };
-                let mask = RawImage {
-                    timestamp: ts,
-                    frame_id: crate::camera::CAMERA_FRAME.into(),
-                    width: w,
-                    height: h,
-                    encoding: "mono8".into(),
-                    step: w,
-                    data: frame.mask.clone(),
-                };
-                let boxes = Boxes2D {
-                    timestamp: ts,
-                    frame_id: crate::camera::CAMERA_FRAME.into(),
-                    image_width: w,
-                    image_height: h,
-                    boxes: frame
-                        .lead_box
-                        .filter(|_| snap.gt.lead_present || snap.scene.lead.is_some())
-                        .map(|b| Box2D {
-                            x: b[0],
-                            y: b[1],
-                            w: b[2],
-                            h: b[3],
-                            class_id: 0,
-                            class_name: "car".into(),
-                            score: 1.0,
-                            source: BoxSource::GroundTruth as i32,
-                            track_id: 1,
-                            ..Default::default()
-                        })
-                        .into_iter()
-                        .collect(),
-                    model_sha256: String::new(),
-                };
+                let lead = snap.gt.lead_present || snap.scene.lead.is_some();
+                let (mask, boxes) = frame_ground_truth(frame, snap.t_ns, lead);
                 Ok(Encoded { image, mask, boxes })
             },
         )
         .collect()
+}
+
+/// A rendered frame's ground truth as messages: the lane mask (mono8) and the lead car's box
+/// (when `lead`: the lead is on the road). One home for synth's logs and the closed loop's
+/// `--record`, so a recorded run is a training log too.
+pub fn frame_ground_truth(frame: &Frame, t_ns: u64, lead: bool) -> (RawImage, Boxes2D) {
+    let ts = Some(vpd_msgs::timestamp(t_ns));
+    let (w, h) = (frame.width, frame.height);
+    let mask = RawImage {
+        timestamp: ts,
+        frame_id: crate::camera::CAMERA_FRAME.into(),
+        width: w,
+        height: h,
+        encoding: "mono8".into(),
+        step: w,
+        data: frame.mask.clone(),
+    };
+    let boxes = Boxes2D {
+        timestamp: ts,
+        frame_id: crate::camera::CAMERA_FRAME.into(),
+        image_width: w,
+        image_height: h,
+        boxes: frame
+            .lead_box
+            .filter(|_| lead)
+            .map(|b| Box2D {
+                x: b[0],
+                y: b[1],
+                w: b[2],
+                h: b[3],
+                class_id: 0,
+                class_name: "car".into(),
+                score: 1.0,
+                source: BoxSource::GroundTruth as i32,
+                track_id: 1,
+                ..Default::default()
+            })
+            .into_iter()
+            .collect(),
+        model_sha256: String::new(),
+    };
+    (mask, boxes)
 }
 
 /// Encodes the frame's RGB as JPEG or PNG into `out`; returns the foxglove format string.
