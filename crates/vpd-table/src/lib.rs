@@ -9,10 +9,11 @@
 mod export;
 pub mod json;
 mod table;
+mod wire;
 
 pub use export::{
-    export, read, topic_dir_name, ExportOptions, ExportSummary, Layout, LogSummary, Skipped, TopicBatches,
-    TopicSummary, ROW_GROUP_BYTES, ROW_GROUP_ROWS,
+    descriptor, export, read, topic_dir_name, ExportOptions, ExportSummary, Layout, LogSummary, Skipped,
+    TopicBatches, TopicSummary, ROW_GROUP_BYTES, ROW_GROUP_ROWS,
 };
 pub use table::{LeftOut, LeftOutReason, RowError, TableOptions, TopicTable, LOG_COLUMN, LOG_TIME_COLUMN};
 

@@ -67,6 +67,12 @@ pub struct TopicTable {
     /// image is never copied only to be dropped.
     skip: Vec<u32>,
     scratch: Vec<u8>,
+    /// The wire-to-column fast path (wire.rs); None when the message type has groups.
+    wire: Option<crate::wire::MsgSpec>,
+    /// Test hook: every message through DynamicMessage.
+    slow_only: bool,
+    /// Messages the fast path decoded (the tests check it is used).
+    fast: u64,
 }
 
 /// A decoding failure of one message; the caller adds file and position.
@@ -76,7 +82,7 @@ pub struct RowError(pub String);
 
 /// Where a top-level column's values come from: a field of the message, or of a singular message
 /// field flattened into dotted names.
-enum Node {
+pub(crate) enum Node {
     Leaf {
         field: FieldDescriptor,
         column: usize,
@@ -119,7 +125,11 @@ impl TopicTable {
             fields.push(Field::new(name, data_type, true));
             columns.push(column);
         }
+        let wire = crate::wire::top_spec(&descriptor, &nodes, &columns);
         TopicTable {
+            wire,
+            slow_only: false,
+            fast: 0,
             descriptor,
             log: log.to_string(),
             nodes,
@@ -132,6 +142,20 @@ impl TopicTable {
             skip,
             scratch: Vec::new(),
         }
+    }
+
+    /// Decodes every message through prost-reflect's DynamicMessage, as before the fast path (the
+    /// tests compare the two).
+    #[doc(hidden)]
+    pub fn slow_only(mut self) -> Self {
+        self.slow_only = true;
+        self
+    }
+
+    /// Messages decoded by the wire fast path so far.
+    #[doc(hidden)]
+    pub fn fast_count(&self) -> u64 {
+        self.fast
     }
 
     pub fn schema(&self) -> SchemaRef {
@@ -169,6 +193,18 @@ impl TopicTable {
                 data.len()
             ))
         };
+        if let (Some(spec), false) = (&mut self.wire, self.slow_only) {
+            let whole = crate::wire::whole(data);
+            if crate::wire::check(spec, data, &whole) {
+                crate::wire::push(spec, data, &whole, &mut self.columns)?;
+                self.log_time.append_value(t);
+                self.rows += 1;
+                self.bytes += data.len();
+                self.fast += 1;
+                return Ok(());
+            }
+        }
+        // Anything the fast path does not take: decoded, or its fault named, by prost-reflect.
         let wire = if self.skip.is_empty() {
             data
         } else {
@@ -225,9 +261,9 @@ fn timestamp_type() -> DataType {
     DataType::Timestamp(TimeUnit::Nanosecond, Some(UTC.into()))
 }
 
-const TIMESTAMP: &str = "google.protobuf.Timestamp";
-const DURATION: &str = "google.protobuf.Duration";
-const WRAPPERS: &[&str] = &[
+pub(crate) const TIMESTAMP: &str = "google.protobuf.Timestamp";
+pub(crate) const DURATION: &str = "google.protobuf.Duration";
+pub(crate) const WRAPPERS: &[&str] = &[
     "google.protobuf.DoubleValue",
     "google.protobuf.FloatValue",
     "google.protobuf.Int64Value",
@@ -458,13 +494,13 @@ fn value_column(
 }
 
 #[derive(Clone, Copy)]
-enum MapOrList {
+pub(crate) enum MapOrList {
     Map,
     List,
 }
 
 /// One Arrow column being built, any depth.
-enum Column {
+pub(crate) enum Column {
     Bool(BooleanBuilder),
     I32(Int32Builder),
     I64(Int64Builder),
@@ -508,7 +544,7 @@ impl Column {
     }
 
     /// Appends one value; None is a null.
-    fn push(&mut self, v: Option<&Value>) -> Result<(), RowError> {
+    pub(crate) fn push(&mut self, v: Option<&Value>) -> Result<(), RowError> {
         let Some(v) = v else {
             self.push_null();
             return Ok(());
@@ -530,23 +566,11 @@ impl Column {
             },
             (Column::Time(b), Value::Message(m)) => {
                 let (s, ns) = seconds_nanos(m);
-                let t = s
-                    .checked_mul(1_000_000_000)
-                    .and_then(|t| t.checked_add(ns))
-                    .ok_or_else(|| {
-                        RowError(format!(
-                            "{TIMESTAMP} {s} s {ns} ns is outside what an Arrow timestamp in ns holds (years 1677 to 2262)"
-                        ))
-                    })?;
-                b.append_value(t);
+                b.append_value(time_ns(TIMESTAMP, s, ns)?);
             }
             (Column::Duration(b), Value::Message(m)) => {
                 let (s, ns) = seconds_nanos(m);
-                let t = s
-                    .checked_mul(1_000_000_000)
-                    .and_then(|t| t.checked_add(ns))
-                    .ok_or_else(|| RowError(format!("{DURATION} {s} s {ns} ns does not fit 64-bit ns")))?;
-                b.append_value(t);
+                b.append_value(time_ns(DURATION, s, ns)?);
             }
             (Column::Wrapper(c), Value::Message(m)) => {
                 let inner = m.descriptor().get_field(1);
@@ -662,7 +686,7 @@ impl Column {
         }
     }
 
-    fn expects(&self) -> &'static str {
+    pub(crate) fn expects(&self) -> &'static str {
         match self {
             Column::Bool(_) => "a bool",
             Column::I32(_) => "an int32",
@@ -730,6 +754,19 @@ impl Column {
     }
 }
 
+/// A Timestamp's or Duration's (`what`) seconds and nanos as ns.
+pub(crate) fn time_ns(what: &str, s: i64, ns: i64) -> Result<i64, RowError> {
+    s.checked_mul(1_000_000_000).and_then(|t| t.checked_add(ns)).ok_or_else(|| {
+        if what == TIMESTAMP {
+            RowError(format!(
+                "{TIMESTAMP} {s} s {ns} ns is outside what an Arrow timestamp in ns holds (years 1677 to 2262)"
+            ))
+        } else {
+            RowError(format!("{DURATION} {s} s {ns} ns does not fit 64-bit ns"))
+        }
+    })
+}
+
 /// Fields 1 (seconds) and 2 (nanos) of a Timestamp or Duration.
 fn seconds_nanos(m: &DynamicMessage) -> (i64, i64) {
     let d = m.descriptor();
@@ -744,7 +781,7 @@ fn seconds_nanos(m: &DynamicMessage) -> (i64, i64) {
     (s, i64::from(ns))
 }
 
-fn push_offset(offsets: &mut Vec<i32>, n: usize) -> Result<(), RowError> {
+pub(crate) fn push_offset(offsets: &mut Vec<i32>, n: usize) -> Result<(), RowError> {
     let last = offsets.last().copied().unwrap_or(0);
     let next = i32::try_from(n)
         .ok()

@@ -286,3 +286,474 @@ fn topic_file_names_are_plain_and_reversible_enough() {
     assert_eq!(n("/.x"), "%2Ex");
     assert_eq!(n("/"), "_");
 }
+
+/// Pushes `msgs` through the wire fast path and through DynamicMessage alone: each push must
+/// succeed or fail in both, and the tables must be equal. After a failure both start again (a
+/// failed push may leave a row half appended).
+fn same_as_dynamic(d: &MessageDescriptor, opts: TableOptions, msgs: &[Vec<u8>]) -> (usize, usize, u64) {
+    let new = || {
+        (
+            TopicTable::new(d.clone(), "run", opts),
+            TopicTable::new(d.clone(), "run", opts).slow_only(),
+        )
+    };
+    let (mut fast, mut slow) = new();
+    let (mut ok, mut failed, mut fast_total) = (0, 0, 0);
+    let mut good: Vec<&Vec<u8>> = Vec::new();
+    for (i, m) in msgs.iter().enumerate() {
+        let (a, b) = (fast.push(i as u64, m), slow.push(i as u64, m));
+        match (&a, &b) {
+            (Ok(()), Ok(())) => {
+                ok += 1;
+                good.push(m);
+            }
+            (Err(x), Err(y)) => {
+                assert_eq!(x.0, y.0, "message {i} of {}", d.full_name());
+                failed += 1;
+                // The tables again with the messages since the last failure that decoded, compared.
+                fast_total += fast.fast_count();
+                (fast, slow) = new();
+                for g in good.drain(..) {
+                    fast.push(0, g).unwrap();
+                    slow.push(0, g).unwrap();
+                }
+                assert_eq!(
+                    fast.finish(),
+                    slow.finish(),
+                    "{} before message {i}",
+                    d.full_name()
+                );
+            }
+            _ => panic!(
+                "message {i} of {} ({m:02x?}): fast {a:?}, DynamicMessage {b:?}",
+                d.full_name()
+            ),
+        }
+    }
+    assert_eq!(fast.finish(), slow.finish(), "{}", d.full_name());
+    (ok, failed, fast_total + fast.fast_count())
+}
+
+/// A deterministic xorshift, for mutations.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        self.0
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+}
+
+/// Valid messages and mutations of them (bytes flipped, set to wire-type-changing values,
+/// removed, inserted, the message cut or doubled: protobuf merges a message given twice).
+fn mutations(valid: &[Vec<u8>], seed: u64, n: usize) -> Vec<Vec<u8>> {
+    let mut rng = Rng(seed);
+    let mut out: Vec<Vec<u8>> = valid.to_vec();
+    for _ in 0..n {
+        let mut m = valid[rng.below(valid.len())].clone();
+        for _ in 0..1 + rng.below(3) {
+            let at = rng.below(m.len());
+            match rng.below(6) {
+                0 if !m.is_empty() => m[at] ^= 1 << rng.below(8),
+                1 if !m.is_empty() => m[at] = [0x00, 0x02, 0x05, 0x0b, 0x80, 0xff][rng.below(6)],
+                2 if !m.is_empty() => {
+                    m.remove(at);
+                }
+                3 => m.insert(at, rng.next() as u8),
+                4 => m.truncate(at),
+                _ => {
+                    let copy = m.clone();
+                    m.extend(copy);
+                }
+            }
+        }
+        out.push(m);
+    }
+    out
+}
+
+#[test]
+fn the_wire_path_decodes_every_sample_topic_as_dynamic_message_does() {
+    let log = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../sample_logs/sample.mcap");
+    let r = vpd_log::LogReader::open(&log).unwrap();
+    let mut by_topic: std::collections::BTreeMap<String, (MessageDescriptor, Vec<Vec<u8>>)> =
+        Default::default();
+    for m in r.messages(&Default::default()).unwrap() {
+        let e = by_topic
+            .entry(m.channel.topic.clone())
+            .or_insert_with(|| (crate::descriptor(&m.channel).unwrap(), Vec::new()));
+        e.1.push(m.data);
+    }
+    assert_eq!(by_topic.len(), 8);
+    for (topic, (d, msgs)) in &by_topic {
+        // Images: a few, mutations of those are enough.
+        let msgs: Vec<Vec<u8>> = msgs
+            .iter()
+            .take(if d.full_name().contains("Image") { 5 } else { 400 })
+            .cloned()
+            .collect();
+        for with_bytes in [false, true] {
+            let opts = TableOptions { with_bytes };
+            let (ok, _, fast) = same_as_dynamic(d, opts, &msgs);
+            assert_eq!(ok, msgs.len(), "{topic}: every message of the log decodes");
+            assert_eq!(
+                fast, ok as u64,
+                "{topic}: every message of the log takes the wire path"
+            );
+            let (ok, failed, _) = same_as_dynamic(d, opts, &mutations(&msgs, 0x9e37_79b9_7f4a_7c15, 2000));
+            assert!(ok > 0 && failed > 0, "{topic}: {ok} decoded, {failed} failed");
+        }
+    }
+}
+
+/// Every scalar kind singular, repeated (packed and not) and optional, a oneof, nested and
+/// repeated messages, an enum, a Timestamp, a wrapper and a map; proto3 and proto2 (with
+/// declared defaults): the wire path against DynamicMessage on random messages and mutations.
+#[test]
+fn the_wire_path_agrees_with_dynamic_message_on_every_field_kind() {
+    use prost_reflect::{DynamicMessage, Value};
+    use prost_types::field_descriptor_proto::{Label, Type};
+    use prost_types::{
+        DescriptorProto, EnumDescriptorProto, EnumValueDescriptorProto, FieldDescriptorProto, FieldOptions,
+        FileDescriptorProto, FileDescriptorSet, MessageOptions, OneofDescriptorProto,
+    };
+    let scalars = [
+        Type::Double,
+        Type::Float,
+        Type::Int32,
+        Type::Int64,
+        Type::Uint32,
+        Type::Uint64,
+        Type::Sint32,
+        Type::Sint64,
+        Type::Fixed32,
+        Type::Fixed64,
+        Type::Sfixed32,
+        Type::Sfixed64,
+        Type::Bool,
+        Type::String,
+        Type::Bytes,
+    ];
+    let file = |syntax: &str, package: &str| {
+        let f = |name: String, number: i32, ty: Type, label: Label, type_name: Option<String>| {
+            FieldDescriptorProto {
+                name: Some(name),
+                number: Some(number),
+                r#type: Some(ty as i32),
+                label: Some(label as i32),
+                type_name,
+                ..Default::default()
+            }
+        };
+        let mut fields = Vec::new();
+        let mut n = 1;
+        for (i, ty) in scalars.iter().enumerate() {
+            let mut one = f(format!("s{i}"), n, *ty, Label::Optional, None);
+            if syntax == "proto2" && !matches!(ty, Type::Bytes) {
+                one.default_value = Some(match ty {
+                    Type::Bool => "true".into(),
+                    Type::String => "dflt".into(),
+                    Type::Double | Type::Float => "1.5".into(),
+                    _ => "7".into(),
+                });
+            }
+            fields.push(one);
+            let mut packed = f(format!("p{i}"), n + 1, *ty, Label::Repeated, None);
+            packed.options = Some(FieldOptions {
+                packed: Some(syntax == "proto3"),
+                ..Default::default()
+            });
+            fields.push(packed);
+            n += 2;
+        }
+        let enum_name = format!(".{package}.Color");
+        let inner_name = format!(".{package}.Inner");
+        fields.push(f(
+            "color".into(),
+            100,
+            Type::Enum,
+            Label::Optional,
+            Some(enum_name.clone()),
+        ));
+        fields.push(f(
+            "colors".into(),
+            101,
+            Type::Enum,
+            Label::Repeated,
+            Some(enum_name),
+        ));
+        fields.push(f(
+            "inner".into(),
+            102,
+            Type::Message,
+            Label::Optional,
+            Some(inner_name.clone()),
+        ));
+        fields.push(f(
+            "inners".into(),
+            103,
+            Type::Message,
+            Label::Repeated,
+            Some(inner_name),
+        ));
+        fields.push(f(
+            "stamp".into(),
+            104,
+            Type::Message,
+            Label::Optional,
+            Some(".google.protobuf.Timestamp".into()),
+        ));
+        fields.push(f(
+            "wrapped".into(),
+            105,
+            Type::Message,
+            Label::Optional,
+            Some(".google.protobuf.StringValue".into()),
+        ));
+        fields.push(f(
+            "counts".into(),
+            106,
+            Type::Message,
+            Label::Repeated,
+            Some(format!(".{package}.Outer.CountsEntry")),
+        ));
+        let mut a = f("one_a".into(), 107, Type::Int32, Label::Optional, None);
+        a.oneof_index = Some(0);
+        let mut b = f("one_b".into(), 108, Type::String, Label::Optional, None);
+        b.oneof_index = Some(0);
+        fields.extend([a, b]);
+        fields.push(f("big".into(), 5000, Type::Double, Label::Optional, None));
+        let entry = DescriptorProto {
+            name: Some("CountsEntry".into()),
+            field: vec![
+                f("key".into(), 1, Type::String, Label::Optional, None),
+                f("value".into(), 2, Type::Int32, Label::Optional, None),
+            ],
+            options: Some(MessageOptions {
+                map_entry: Some(true),
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let outer = DescriptorProto {
+            name: Some("Outer".into()),
+            field: fields,
+            nested_type: vec![entry],
+            oneof_decl: vec![OneofDescriptorProto {
+                name: Some("choice".into()),
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        let inner = DescriptorProto {
+            name: Some("Inner".into()),
+            field: vec![
+                f("x".into(), 1, Type::Double, Label::Optional, None),
+                f("ids".into(), 2, Type::Sint32, Label::Repeated, None),
+                f("name".into(), 3, Type::String, Label::Optional, None),
+                f(
+                    "stamp".into(),
+                    4,
+                    Type::Message,
+                    Label::Optional,
+                    Some(".google.protobuf.Timestamp".into()),
+                ),
+                f("blob".into(), 5, Type::Bytes, Label::Optional, None),
+            ],
+            ..Default::default()
+        };
+        let color = EnumDescriptorProto {
+            name: Some("Color".into()),
+            value: ["RED", "GREEN", "BLUE"]
+                .iter()
+                .enumerate()
+                .map(|(i, n)| EnumValueDescriptorProto {
+                    name: Some(format!("{package}_{n}")),
+                    number: Some(i as i32),
+                    ..Default::default()
+                })
+                .collect(),
+            ..Default::default()
+        };
+        FileDescriptorProto {
+            name: Some(format!("{package}.proto")),
+            package: Some(package.into()),
+            syntax: Some(syntax.into()),
+            dependency: vec![
+                "google/protobuf/timestamp.proto".into(),
+                "google/protobuf/wrappers.proto".into(),
+            ],
+            message_type: vec![outer, inner],
+            enum_type: vec![color],
+            ..Default::default()
+        }
+    };
+    let mut pool = DescriptorPool::new();
+    for wk in [
+        "google/protobuf/timestamp.proto",
+        "google/protobuf/wrappers.proto",
+    ] {
+        let proto = DescriptorPool::global().get_file_by_name(wk).unwrap();
+        pool.add_file_descriptor_proto(proto.file_descriptor_proto().clone())
+            .unwrap();
+    }
+    pool.add_file_descriptor_set(FileDescriptorSet {
+        file: vec![file("proto3", "p3"), file("proto2", "p2")],
+    })
+    .unwrap();
+    let mut rng = Rng(0x2545_f491_4f6c_dd1d);
+    fn value(kind: &prost_reflect::Kind, rng: &mut Rng, depth: usize) -> Value {
+        use prost_reflect::Kind as K;
+        let r = rng.next();
+        match kind {
+            K::Double => Value::F64([0.0, -1.25, f64::NAN, f64::INFINITY, 3e300][(r % 5) as usize]),
+            K::Float => Value::F32([0.0, 2.5, f32::NAN, -1e30][(r % 4) as usize]),
+            K::Int32 | K::Sint32 | K::Sfixed32 => {
+                Value::I32([0, -1, i32::MIN, i32::MAX, 77][(r % 5) as usize])
+            }
+            K::Int64 | K::Sint64 | K::Sfixed64 => {
+                Value::I64([0, -1, i64::MIN, i64::MAX, 1 << 40][(r % 5) as usize])
+            }
+            K::Uint32 | K::Fixed32 => Value::U32([0, 1, u32::MAX][(r % 3) as usize]),
+            K::Uint64 | K::Fixed64 => Value::U64([0, 1, u64::MAX][(r % 3) as usize]),
+            K::Bool => Value::Bool(r.is_multiple_of(2)),
+            K::String => Value::String(["", "a", "ünï", "long string here"][(r % 4) as usize].into()),
+            K::Bytes => Value::Bytes(vec![r as u8; (r % 5) as usize].into()),
+            K::Enum(_) => Value::EnumNumber((r % 5) as i32 - 1),
+            K::Message(m) => Value::Message(message(m, rng, depth + 1)),
+        }
+    }
+    fn message(d: &MessageDescriptor, rng: &mut Rng, depth: usize) -> prost_reflect::DynamicMessage {
+        let mut m = DynamicMessage::new(d.clone());
+        for f in d.fields() {
+            if depth > 2 || rng.below(3) == 0 {
+                continue;
+            }
+            let kind = f.kind();
+            if f.is_map() {
+                let prost_reflect::Kind::Message(e) = &kind else {
+                    unreachable!()
+                };
+                let mut map = std::collections::HashMap::new();
+                for _ in 0..rng.below(4) {
+                    let k = ["a", "b", "c"][rng.below(3)];
+                    map.insert(
+                        prost_reflect::MapKey::String(k.into()),
+                        value(&e.map_entry_value_field().kind(), rng, depth),
+                    );
+                }
+                m.set_field(&f, Value::Map(map));
+            } else if f.is_list() {
+                let n = rng.below(4);
+                m.set_field(
+                    &f,
+                    Value::List((0..n).map(|_| value(&kind, rng, depth)).collect()),
+                );
+            } else {
+                m.set_field(&f, value(&kind, rng, depth));
+            }
+        }
+        m
+    }
+    use prost::Message as _;
+    for name in ["p3.Outer", "p2.Outer"] {
+        let d = pool.get_message_by_name(name).unwrap();
+        let valid: Vec<Vec<u8>> = (0..300)
+            .map(|_| message(&d, &mut rng, 0).encode_to_vec())
+            .collect();
+        for with_bytes in [false, true] {
+            let opts = TableOptions { with_bytes };
+            // Some fail in both: a Timestamp past what ns since 1970 hold.
+            let (ok, _, fast) = same_as_dynamic(&d, opts, &valid);
+            assert!(ok > 100, "{name}: {ok} of {} decoded", valid.len());
+            // The rest hold a map, or both members of the oneof.
+            assert!(fast > 30, "{name}: {fast} of {ok} through the wire path");
+            let (ok, failed, _) = same_as_dynamic(&d, opts, &mutations(&valid, 0x1234_5678_9abc_def1, 3000));
+            assert!(ok > 100 && failed > 100, "{name}: {ok} decoded, {failed} failed");
+        }
+    }
+}
+
+/// `read` goes chunk by chunk; a topic out of log-time order in the file (here /b, written going
+/// back in time, across chunks) sends the read through the indexed reader, which sorts it, and
+/// rows come out in log-time order either way, each topic whole.
+#[test]
+fn reads_are_in_log_time_order_when_the_file_is_not() {
+    use arrow_array::types::TimestampNanosecondType;
+    use vpd_msgs::vpd::EgoState;
+    let dir = tempfile::tempdir().unwrap();
+    for (name, b_backwards, compress) in [
+        ("ordered", false, true),
+        ("backwards", true, true),
+        ("plain", true, false),
+    ] {
+        let path = dir.path().join(format!("{name}.mcap"));
+        let mut w = vpd_log::LogWriter::with_options(
+            &path,
+            vpd_log::WriterOptions {
+                chunk_size: 2048,
+                compress,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        for i in 0..500u64 {
+            let msg = EgoState {
+                speed_mps: i as f64,
+                ..Default::default()
+            };
+            w.write("/a", 1_000 + i * 10, &msg).unwrap();
+            let tb = if b_backwards {
+                10_000 - i * 10
+            } else {
+                1_000 + i * 10
+            };
+            w.write("/b", tb, &msg).unwrap();
+        }
+        w.finish().unwrap();
+        let r = vpd_log::LogReader::open(&path).unwrap();
+        assert!(
+            r.summary().unwrap().chunk_indexes.len() > 10,
+            "{name}: several chunks"
+        );
+        for (topics, start) in [(vec![], None), (vec!["/b".to_string()], Some(3_000))] {
+            let opts = crate::ExportOptions {
+                topics: topics.clone(),
+                start,
+                ..Default::default()
+            };
+            let out = crate::read(&path, &opts).unwrap();
+            assert_eq!(out.len(), if topics.is_empty() { 2 } else { 1 });
+            for t in out {
+                let times: Vec<i64> = t
+                    .batches
+                    .iter()
+                    .flat_map(|b| {
+                        col(b, "log_time")
+                            .as_primitive::<TimestampNanosecondType>()
+                            .values()
+                            .to_vec()
+                    })
+                    .collect();
+                let tb = |i: u64| {
+                    if b_backwards {
+                        10_000 - i * 10
+                    } else {
+                        1_000 + i * 10
+                    }
+                };
+                let want = (0..500u64).filter(|&i| start.is_none_or(|s| tb(i) >= s)).count();
+                assert_eq!(times.len(), want, "{name} {}", t.topic);
+                assert!(
+                    times.windows(2).all(|w| w[0] <= w[1]),
+                    "{name} {}: in log-time order",
+                    t.topic
+                );
+            }
+        }
+    }
+}
