@@ -12,6 +12,7 @@
 
 mod atomic;
 mod bounds;
+mod chunks;
 pub mod copy;
 mod crc;
 pub mod doctor;
@@ -24,6 +25,7 @@ mod scan;
 mod writer;
 
 pub use atomic::AtomicFile;
+pub use chunks::{ChunkPlan, ChunkScratch};
 pub use error::{Error, Result};
 pub use reader::{LogReader, Message, MessageRef, ReadFilter};
 pub use writer::{ChannelId, LogWriter, WriteStats, WriterOptions};

@@ -260,7 +260,6 @@ fn writer_props(log: &Path, topic: &str, schema: &str) -> WriterProperties {
 struct Sink {
     topic: String,
     schema: String,
-    descriptor: MessageDescriptor,
     writer: ArrowWriter<File>,
     path: PathBuf,
     rows: u64,
@@ -280,6 +279,44 @@ impl Sink {
         }
         Ok(())
     }
+}
+
+/// The Parquet file of one job, created (or truncated) under `root`.
+fn open_sink(
+    path: &Path,
+    name: &str,
+    job: &Job,
+    root: &Path,
+    layout: Layout,
+    opts: &ExportOptions,
+) -> Result<Sink> {
+    let table = TopicTable::new(job.descriptor.clone(), name, opts.table);
+    let file = match layout {
+        Layout::File => root.join(format!("{}.parquet", topic_dir_name(&job.topic))),
+        Layout::Hive => {
+            let dir = root
+                .join(format!("topic={}", topic_dir_name(&job.topic)))
+                .join(format!("log={}", path_part(name, false)));
+            std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+            dir.join("part.parquet")
+        }
+    };
+    let f = File::create(&file).map_err(|e| Error::io(&file, e))?;
+    let writer = ArrowWriter::try_new(
+        f,
+        table.schema(),
+        Some(writer_props(path, &job.topic, &job.schema)),
+    )
+    .map_err(|e| Error::parquet(&file, e))?;
+    Ok(Sink {
+        topic: job.topic.clone(),
+        schema: job.schema.clone(),
+        writer,
+        path: file,
+        rows: 0,
+        columns: table.schema().fields().iter().map(|f| f.name().clone()).collect(),
+        left_out: table.left_out().to_vec(),
+    })
 }
 
 struct LogResult {
@@ -337,49 +374,73 @@ struct Window {
     batches: Vec<Vec<RecordBatch>>,
     messages: u64,
     bytes: u64,
+    /// Per sink, the log times of its first and last message in the window.
+    times: Vec<Option<(u64, u64)>>,
+    /// Whether each sink's messages came in log-time order within the window.
+    ordered: bool,
 }
 
-/// Decodes the messages of one time window into batches per sink. A message's index in an error
+/// Where a window's messages come from: a time range read through the indexed reader, or a run
+/// of chunks read one by one ([`LogReader::chunks`]).
+#[derive(Clone, Copy)]
+enum Span<'a> {
+    Time(Option<u64>, Option<u64>),
+    Chunks(&'a vpd_log::ChunkPlan<'a>, &'a [&'a mcap::records::ChunkIndex]),
+}
+
+/// The topics of one log being decoded: what [`decode_window`] needs besides its window.
+struct Decode<'a> {
+    path: &'a Path,
+    reader: &'a LogReader,
+    name: &'a str,
+    sinks: &'a [(String, MessageDescriptor)],
+    by_channel: &'a HashMap<u16, usize>,
+    opts: &'a ExportOptions,
+    done: &'a AtomicU64,
+    progress: &'a (dyn Fn(u64) + Sync),
+}
+
+/// Decodes the messages of one window into batches per sink. A message's index in an error
 /// counts from the window's start (the caller adds the rows before it).
-#[allow(clippy::too_many_arguments)]
-fn decode_window(
-    path: &Path,
-    reader: &LogReader,
-    name: &str,
-    sinks: &[(String, MessageDescriptor)],
-    by_channel: &HashMap<u16, usize>,
-    (start, end): (Option<u64>, Option<u64>),
-    opts: &ExportOptions,
-    done: &AtomicU64,
-    progress: &(dyn Fn(u64) + Sync),
-) -> Result<Window> {
+fn decode_window(job: &Decode<'_>, span: Span<'_>, scratch: &mut vpd_log::ChunkScratch) -> Result<Window> {
+    let Decode {
+        path,
+        reader,
+        name,
+        sinks,
+        by_channel,
+        opts,
+        done,
+        progress,
+    } = *job;
     let mut tables: Vec<TopicTable> = sinks
         .iter()
         .map(|(_, d)| TopicTable::new(d.clone(), name, opts.table))
         .collect();
     let mut batches: Vec<Vec<RecordBatch>> = vec![Vec::new(); sinks.len()];
     let mut rows = vec![0u64; sinks.len()];
-    let topics: Vec<String> = sinks.iter().map(|(t, _)| t.clone()).collect();
-    let filter = ReadFilter::topics(topics).between(start, end);
     let (mut messages, mut bytes) = (0u64, 0u64);
-    let mut failure: Option<Error> = None;
-    let read = reader.for_each(&filter, |m| {
+    let mut times: Vec<Option<(u64, u64)>> = vec![None; sinks.len()];
+    let mut ordered = true;
+    let mut each = |m: vpd_log::MessageRef<'_>| -> std::ops::ControlFlow<Error> {
         let Some(&i) = by_channel.get(&m.channel.id) else {
-            return Ok(());
+            return std::ops::ControlFlow::Continue(());
         };
+        match &mut times[i] {
+            Some((_, last)) => {
+                ordered &= m.log_time >= *last;
+                *last = m.log_time;
+            }
+            t @ None => *t = Some((m.log_time, m.log_time)),
+        }
         let table = &mut tables[i];
         if let Err(e) = table.push(m.log_time, m.data) {
-            failure = Some(Error::Message {
+            return std::ops::ControlFlow::Break(Error::Message {
                 path: path.to_path_buf(),
                 topic: sinks[i].0.clone(),
                 index: rows[i],
                 log_time: m.log_time,
                 message: e.0,
-            });
-            // Stops the read; `failure` is the error reported.
-            return Err(vpd_log::Error::Invalid {
-                path: path.to_path_buf(),
-                message: "stopped".into(),
             });
         }
         rows[i] += 1;
@@ -391,12 +452,27 @@ fn decode_window(
         if messages.is_multiple_of(1024) {
             progress(done.fetch_add(1024, Ordering::Relaxed) + 1024);
         }
-        Ok(())
-    });
-    if let Some(e) = failure {
+        std::ops::ControlFlow::Continue(())
+    };
+    let flow = match span {
+        Span::Chunks(plan, chunks) => {
+            let mut flow = std::ops::ControlFlow::Continue(());
+            for ci in chunks {
+                flow = reader.read_chunk(plan, ci, scratch, &mut each)?;
+                if flow.is_break() {
+                    break;
+                }
+            }
+            flow
+        }
+        Span::Time(start, end) => {
+            let topics: Vec<String> = sinks.iter().map(|(t, _)| t.clone()).collect();
+            reader.visit(&ReadFilter::topics(topics).between(start, end), &mut each)?
+        }
+    };
+    if let std::ops::ControlFlow::Break(e) = flow {
         return Err(e);
     }
-    read?;
     progress(done.fetch_add(messages % 1024, Ordering::Relaxed) + messages % 1024);
     for (i, t) in tables.iter_mut().enumerate() {
         if t.rows() > 0 {
@@ -407,13 +483,19 @@ fn decode_window(
         batches,
         messages,
         bytes,
+        times,
+        ordered,
     })
 }
 
 /// Decodes the topics `decoders` of one log (`by_channel`: channel id to index in `decoders`),
 /// handing each batch to `sink` with its topic's index, in the log's order. The log is cut into
-/// time windows decoded in parallel, a few per thread at a time, so memory stays bounded by what
-/// they hold. Returns the messages decoded and their bytes.
+/// windows decoded in parallel, a few per thread at a time, so memory stays bounded by what they
+/// hold: runs of chunks read one by one when `chunks` and the log allows (each thread decompresses
+/// into its own reused buffer), else time windows read through the indexed reader, which merges
+/// chunks that overlap in time. Returns the messages decoded and their bytes; None when the run of
+/// chunks met a topic out of log-time order (file order is then not the order wanted: the caller
+/// starts again without `chunks`, and drops what `sink` got).
 #[allow(clippy::too_many_arguments)]
 fn decode_log(
     path: &Path,
@@ -424,16 +506,50 @@ fn decode_log(
     opts: &ExportOptions,
     done: &AtomicU64,
     progress: &(dyn Fn(u64) + Sync),
+    chunks: bool,
     mut sink: impl FnMut(usize, &RecordBatch) -> Result<()>,
-) -> Result<(u64, u64)> {
-    let windows = windows(reader, opts);
+) -> Result<Option<(u64, u64)>> {
+    let threads = rayon::current_num_threads().max(1);
+    let topics: Vec<String> = decoders.iter().map(|(t, _)| t.clone()).collect();
+    let plan = if chunks {
+        reader.chunks(&ReadFilter::topics(topics).between(opts.start, opts.end))
+    } else {
+        None
+    };
+    let time_windows;
+    let spans: Vec<Span<'_>> = match &plan {
+        Some(plan) => {
+            // About 8 windows per thread: enough to balance, few enough that each covers several chunks.
+            let per = plan.chunks.len().div_ceil(threads * 8).max(1);
+            plan.chunks.chunks(per).map(|c| Span::Chunks(plan, c)).collect()
+        }
+        None => {
+            time_windows = windows(reader, opts);
+            time_windows.iter().map(|&(s, e)| Span::Time(s, e)).collect()
+        }
+    };
+    let job = Decode {
+        path,
+        reader,
+        name,
+        sinks: decoders,
+        by_channel,
+        opts,
+        done,
+        progress,
+    };
     let (mut messages, mut bytes) = (0u64, 0u64);
     let mut rows = vec![0u64; decoders.len()];
-    for group in windows.chunks(rayon::current_num_threads().max(1) * 2) {
+    let mut last: Vec<Option<u64>> = vec![None; decoders.len()];
+    let mut counted = 0u64;
+    for group in spans.chunks(threads * 2) {
         let decoded: Vec<Result<Window>> = group
             .par_iter()
-            .map(|w| decode_window(path, reader, name, decoders, by_channel, *w, opts, done, progress))
+            .map_init(vpd_log::ChunkScratch::default, |scratch, span| {
+                decode_window(&job, *span, scratch)
+            })
             .collect();
+        counted += decoded.iter().flatten().map(|w| w.messages).sum::<u64>();
         for w in decoded {
             let w = match w {
                 Ok(w) => w,
@@ -459,6 +575,22 @@ fn decode_log(
                 }
                 Err(e) => return Err(e),
             };
+            if plan.is_some() {
+                let joins = w.times.iter().zip(&last).all(|(t, l)| match (t, l) {
+                    (Some((first, _)), Some(l)) => first >= l,
+                    _ => true,
+                });
+                if !w.ordered || !joins {
+                    // The progress counted so far is counted again by the caller's next read.
+                    done.fetch_sub(counted, Ordering::Relaxed);
+                    return Ok(None);
+                }
+                for (l, t) in last.iter_mut().zip(&w.times) {
+                    if let Some((_, end)) = t {
+                        *l = Some(*end);
+                    }
+                }
+            }
             for (i, batches) in w.batches.iter().enumerate() {
                 for b in batches {
                     rows[i] += b.num_rows() as u64;
@@ -469,11 +601,11 @@ fn decode_log(
             bytes += w.bytes;
         }
     }
-    Ok((messages, bytes))
+    Ok(Some((messages, bytes)))
 }
 
 /// Decodes the jobs of one log, writing each topic's file under `root` (the temporary output
-/// folder). The log is cut into time windows decoded in parallel and written in order, so rows keep
+/// folder). The log is cut into windows decoded in parallel and written in order, so rows keep
 /// the log's order.
 #[allow(clippy::too_many_arguments)]
 fn export_log(
@@ -487,56 +619,45 @@ fn export_log(
     done: &AtomicU64,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<LogResult> {
-    let mut sinks = Vec::with_capacity(jobs.len());
-    let mut by_channel: HashMap<u16, usize> = HashMap::new();
-    for job in jobs {
-        let table = TopicTable::new(job.descriptor.clone(), name, opts.table);
-        let file = match layout {
-            Layout::File => root.join(format!("{}.parquet", topic_dir_name(&job.topic))),
-            Layout::Hive => {
-                let dir = root
-                    .join(format!("topic={}", topic_dir_name(&job.topic)))
-                    .join(format!("log={}", path_part(name, false)));
-                std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-                dir.join("part.parquet")
-            }
-        };
-        let f = File::create(&file).map_err(|e| Error::io(&file, e))?;
-        let writer = ArrowWriter::try_new(
-            f,
-            table.schema(),
-            Some(writer_props(path, &job.topic, &job.schema)),
-        )
-        .map_err(|e| Error::parquet(&file, e))?;
-        for c in &job.channels {
-            by_channel.insert(*c, sinks.len());
-        }
-        sinks.push(Sink {
-            topic: job.topic,
-            schema: job.schema,
-            descriptor: job.descriptor,
-            writer,
-            path: file,
-            rows: 0,
-            columns: table.schema().fields().iter().map(|f| f.name().clone()).collect(),
-            left_out: table.left_out().to_vec(),
-        });
-    }
-    let decoders: Vec<(String, MessageDescriptor)> = sinks
+    let decoders: Vec<(String, MessageDescriptor)> = jobs
         .iter()
-        .map(|s| (s.topic.clone(), s.descriptor.clone()))
+        .map(|j| (j.topic.clone(), j.descriptor.clone()))
         .collect();
-    let (messages, bytes) = decode_log(
-        path,
-        reader,
-        name,
-        &decoders,
-        &by_channel,
-        opts,
-        done,
-        progress,
-        |i, b| sinks[i].write(b),
-    )?;
+    let mut by_channel: HashMap<u16, usize> = HashMap::new();
+    for (i, job) in jobs.iter().enumerate() {
+        for c in &job.channels {
+            by_channel.insert(*c, i);
+        }
+    }
+    // Chunk by chunk first; when a topic turns out not to be in log-time order in the file, once
+    // more through the indexed reader into fresh files.
+    let attempt = |chunks: bool| -> Result<Option<(Vec<Sink>, u64, u64)>> {
+        let mut sinks = Vec::with_capacity(jobs.len());
+        for job in &jobs {
+            sinks.push(open_sink(path, name, job, root, layout, opts)?);
+        }
+        let got = decode_log(
+            path,
+            reader,
+            name,
+            &decoders,
+            &by_channel,
+            opts,
+            done,
+            progress,
+            chunks,
+            |i, b| sinks[i].write(b),
+        )?;
+        Ok(got.map(|(m, b)| (sinks, m, b)))
+    };
+    let (sinks, messages, bytes) = match attempt(true)? {
+        Some(done) => done,
+        None => attempt(false)?.ok_or_else(|| Error::Topic {
+            path: path.to_path_buf(),
+            topic: String::new(),
+            message: "the indexed reader gave messages out of log-time order".into(),
+        })?,
+    };
     let mut out = Vec::with_capacity(sinks.len());
     for sink in sinks {
         let f = sink
@@ -840,19 +961,32 @@ pub fn read(log: &Path, opts: &ExportOptions) -> Result<Vec<TopicBatches>> {
         decoders.push((job.topic, job.descriptor));
     }
     let done = AtomicU64::new(0);
-    decode_log(
-        log,
-        &reader,
-        &name,
-        &decoders,
-        &by_channel,
-        opts,
-        &done,
-        &|_| {},
-        |i, b| {
-            out[i].batches.push(b.clone());
-            Ok(())
-        },
-    )?;
-    Ok(out)
+    for chunks in [true, false] {
+        for t in &mut out {
+            t.batches.clear();
+        }
+        let got = decode_log(
+            log,
+            &reader,
+            &name,
+            &decoders,
+            &by_channel,
+            opts,
+            &done,
+            &|_| {},
+            chunks,
+            |i, b| {
+                out[i].batches.push(b.clone());
+                Ok(())
+            },
+        )?;
+        if got.is_some() {
+            return Ok(out);
+        }
+    }
+    Err(Error::Topic {
+        path: log.to_path_buf(),
+        topic: String::new(),
+        message: "the indexed reader gave messages out of log-time order".into(),
+    })
 }
