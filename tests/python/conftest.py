@@ -5,6 +5,7 @@ import os
 import pathlib
 import shutil
 import subprocess
+import sys
 
 import pytest
 
@@ -56,3 +57,20 @@ def material(request):
 @pytest.fixture(scope="session")
 def root():
     return ROOT
+
+
+@pytest.fixture(scope="session")
+def vpd_py():
+    """The Python package python/vpd as installed in this venv: the wheel scripts/test builds with
+    maturin (from the cargo target) and installs before the tests, so what is tested is what
+    `pip install ./python/vpd` gives a user."""
+    try:
+        import vpd
+    except ImportError as e:
+        pytest.fail(f"the vpd package (python/vpd) is not installed in {sys.prefix} ({e}): scripts/test builds its wheel and installs it; by hand: pip install ./python/vpd")
+    pkg = pathlib.Path(vpd.__file__).parent
+    src = ROOT / "python" / "vpd" / "vpd"
+    stale = [p.name for p in src.glob("*.py") if not (pkg / p.name).is_file() or (pkg / p.name).read_bytes() != p.read_bytes()]
+    if stale:
+        pytest.fail(f"the vpd package installed at {pkg} is not this checkout's ({', '.join(stale)} differ): reinstall it (scripts/test, or pip install ./python/vpd)")
+    return vpd

@@ -2,41 +2,15 @@
 (the same columns, types and values, checked against Python `mcap` + protobuf decoding by
 test_export_parquet.py), through the Arrow C stream interface; `vpd.info` is `vpd info --json`.
 
-The module is the one scripts/test builds (`cargo build --release -p vpd-py --features
-extension-module`, the build maturin makes), staged here beside the package's __init__.py;
-`pip install ./python/vpd` builds the same with maturin."""
-import importlib
+The package is the wheel scripts/test builds with maturin and installs into the venv (the conftest's
+`vpd_py` fixture checks it is this checkout's); `pip install ./python/vpd` builds the same.
+`vpd.lanes.fit` is checked against what `vpd infer` recorded for the same masks and against the
+ground truth of synthetic logs."""
 import json
-import os
-import pathlib
-import shutil
-import sys
 
 import polars as pl
 import pyarrow as pa
 import pytest
-
-ROOT = pathlib.Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def vpd_py(tmp_path_factory):
-    target = pathlib.Path(os.environ.get("CARGO_TARGET_DIR") or ROOT / "target")
-    so = pathlib.Path(os.environ.get("VPD_PY_MODULE") or target / "release" / "lib_vpd.so")
-    if not so.is_file():
-        pytest.fail(f"{so} not built: run `cargo build --release -p vpd-py --features extension-module` (scripts/test does)")
-    pkg = tmp_path_factory.mktemp("site") / "vpd"
-    shutil.copytree(ROOT / "python" / "vpd" / "vpd", pkg, ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copy(so, pkg / "_vpd.abi3.so")
-    sys.path.insert(0, str(pkg.parent))
-    try:
-        sys.modules.pop("vpd", None)
-        yield importlib.import_module("vpd")
-    finally:
-        sys.path.remove(str(pkg.parent))
-        sys.modules.pop("vpd", None)
-        for m in [m for m in sys.modules if m.startswith("vpd.")]:
-            sys.modules.pop(m)
 
 
 def sample(root):
@@ -106,3 +80,87 @@ def test_lateral_cilqr_solves_as_vpd_control_solve(vpd_py, vpd, controller, curv
         c.solve((1.0, 0.05), 0.0)
     with pytest.raises(ValueError, match="ControlParams"):
         vpd_py.control.LateralCilqr({"lateral": {"no_such_field": 1}})
+
+
+@pytest.fixture(scope="module")
+def inferred(vpd, tmp_path_factory):
+    """Two seconds of track A through `vpd infer` with the shipped model."""
+    d = tmp_path_factory.mktemp("lanes")
+    log, out = d / "a.mcap", d / "a-out.mcap"
+    vpd("-q", "synth", "--track", "track-a", "--duration", "2", "-o", log)
+    vpd("-q", "infer", log, "-o", out)
+    return log, out
+
+
+def png_mask(data):
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(data)).convert("L"))
+
+
+def test_lanes_fit_gives_what_vpd_infer_recorded(vpd_py, inferred):
+    """vpd.lanes.fit on the mask /perception/lane_mask holds (the model's logits thresholded)
+    gives the per-frame fit /perception/lanes records: the same Rust function on the same pixels."""
+    log, out = inferred
+    masks = vpd_py.read(out, "/perception/lane_mask", with_bytes=True)
+    lanes = vpd_py.read(out, "/perception/lanes")
+    assert len(masks) == len(lanes) == 40
+    fitter = vpd_py.lanes.Fitter.from_log(log)
+    assert "/camera/front/calibration" in fitter.camera
+    valid = 0
+    for mask, est in zip(masks.iter_rows(named=True), lanes.iter_rows(named=True)):
+        assert mask["log_time"] == est["log_time"]
+        got = fitter.fit(png_mask(mask["data"]))
+        assert got["valid"] == est["valid"], est["log_time"]
+        assert got["clusters"] == est["clusters"]
+        if not est["valid"]:
+            continue  # /perception/lanes holds the last valid frame's lines then
+        valid += 1
+        for side in ("left", "right"):
+            for k in ("c0", "c1", "c2", "points", "x_min_m", "x_max_m"):
+                assert got[side][k] == est[f"{side}.{k}"], (side, k)
+        assert got["offset_m"] == est["offset_raw_m"]
+        assert got["heading_lines_rad"] == est["heading_lines_rad"]
+        assert got["curvature_0"] == est["curvature_0_raw"]
+        assert got["curvature_10"] == est["curvature_10_raw"]
+        assert got["lane_width_m"] == est["lane_width_m"]
+    assert valid >= 30, f"{valid} of 40 frames with both lines"
+
+
+def test_lanes_fit_on_ground_truth_masks_finds_the_true_offset(vpd_py, inferred):
+    """The ground-truth masks (a perfect model's) of a synthetic log, with the log's camera given as
+    dicts from vpd.read, fit to the recorded lateral offset and lane width."""
+    import numpy as np
+
+    log, _ = inferred
+    calib = vpd_py.read(log, "/camera/front/calibration").row(0, named=True)
+    tf = vpd_py.read(log, "/tf").row(0, named=True)["transforms"]
+    (cam,) = [t for t in tf if "camera" in t["child_frame_id"]]
+    masks = vpd_py.read(log, "/ground_truth/lane_mask", with_bytes=True)
+    truth = vpd_py.read(log, "/ground_truth/state")
+    fitter = vpd_py.lanes.Fitter(calib, cam)
+    errors = []
+    for m, gt in zip(masks.iter_rows(named=True), truth.iter_rows(named=True)):
+        mask = np.frombuffer(m["data"], dtype=np.uint8).reshape(m["height"], m["width"])
+        got = fitter.fit(mask)
+        assert got == vpd_py.lanes.fit(mask.astype(bool), calib, cam)
+        assert got["valid"]
+        errors.append(abs(got["offset_m"] - gt["offset_m"]))
+        assert abs(got["lane_width_m"] - 4.0) < 0.3
+    assert np.median(errors) < 0.05, errors
+
+
+def test_lanes_fit_refuses_what_it_cannot_fit(vpd_py):
+    import numpy as np
+
+    with pytest.raises(ValueError, match=r"\(228, 228\)"):
+        vpd_py.lanes.fit(np.zeros((100, 100), dtype=np.uint8))
+    with pytest.raises(ValueError, match="or neither"):
+        vpd_py.lanes.Fitter({"width": 228, "height": 228, "K": [1.0] * 9})
+    with pytest.raises(ValueError, match="K has 3 values"):
+        vpd_py.lanes.Fitter({"width": 228, "height": 228, "K": [1.0] * 3}, {"translation": (1.5, 0, 1.2), "rotation": (0, 0, 0, 1)})
+    empty = vpd_py.lanes.fit(np.zeros((228, 228), dtype=np.uint8))
+    assert empty["valid"] is False and empty["clusters"] == 0

@@ -1,8 +1,9 @@
 //! vpd-py owns vpd's Python bindings (the `vpd._vpd` module under the `vpd` package): a log's
 //! protobuf topics decoded by vpd-table into Arrow batches and handed to Python through the Arrow
 //! C stream interface (`__arrow_c_stream__`), which Polars and pyarrow import without copying;
-//! `vpd info`'s summary of any MCAP file; and the paper's lateral CILQR (with VPC), as `vpd control
-//! solve --lateral --json` states it. The Python side (vpd/__init__.py) turns the tables
+//! `vpd info`'s summary of any MCAP file; the paper's lateral CILQR (with VPC), as `vpd control
+//! solve --lateral --json` states it; and the lane post-processing of `vpd infer`
+//! (vpd_perception::lanes::process_mask) on a mask from Python. The Python side (vpd/__init__.py) turns the tables
 //! into Polars DataFrames.
 use arrow_array::ffi_stream::FFI_ArrowArrayStream;
 use arrow_array::{RecordBatch, RecordBatchIterator};
@@ -200,11 +201,147 @@ impl LateralCilqr {
     }
 }
 
+/// The lane post-processing of `vpd infer` for one camera: the bird's-eye view of every mask pixel
+/// is computed once here, then [`LaneFitter::fit`] runs `vpd_perception::lanes::process_mask` on
+/// each 228 x 228 mask (DBSCAN, the two ego-lane lines, their parallel quadratic fit, offset,
+/// heading and curvature).
+#[pyclass(module = "vpd._vpd")]
+struct LaneFitter {
+    geom: vpd_perception::lanes::LaneGeometry,
+    scratch: vpd_perception::lanes::LaneScratch,
+    /// Where the camera model came from.
+    #[pyo3(get)]
+    camera: String,
+}
+
+const MASK_SIDE: usize = vpd_perception::runtime::INPUT_SIZE;
+
+impl LaneFitter {
+    fn with_camera(camera: &vpd_perception::camera::Camera, source: String) -> Self {
+        let params = vpd_perception::lanes::LaneParams::default();
+        LaneFitter {
+            scratch: vpd_perception::lanes::LaneScratch::new(&params),
+            geom: vpd_perception::lanes::LaneGeometry::new(camera, params),
+            camera: source,
+        }
+    }
+}
+
+fn line_dict<'py>(
+    py: Python<'py>,
+    l: &vpd_perception::lanes::Line,
+) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let d = pyo3::types::PyDict::new(py);
+    d.set_item("c0", l.c0)?;
+    d.set_item("c1", l.c1)?;
+    d.set_item("c2", l.c2)?;
+    d.set_item("points", l.points)?;
+    d.set_item("x_min_m", l.x_min)?;
+    d.set_item("x_max_m", l.x_max)?;
+    Ok(d)
+}
+
+#[pymethods]
+impl LaneFitter {
+    /// The camera of the frames: `width`, `height` and `k` (the 3 x 3 intrinsics, row-major, as
+    /// foxglove.CameraCalibration's K) with the camera's pose on the car (`translation` x, y, z
+    /// in m and `rotation` x, y, z, w: the base_link -> camera transform of /tf); all None:
+    /// vpd-sim's front camera.
+    #[new]
+    #[pyo3(signature = (width=None, height=None, k=None, translation=None, rotation=None))]
+    fn new(
+        width: Option<u32>,
+        height: Option<u32>,
+        k: Option<Vec<f64>>,
+        translation: Option<[f64; 3]>,
+        rotation: Option<[f64; 4]>,
+    ) -> PyResult<Self> {
+        use vpd_msgs::foxglove::{CameraCalibration, FrameTransform, Quaternion, Vector3};
+        let none =
+            width.is_none() && height.is_none() && k.is_none() && translation.is_none() && rotation.is_none();
+        let (Some(width), Some(height), Some(k), Some(t), Some(q)) =
+            (width, height, k, translation, rotation)
+        else {
+            if none {
+                return Ok(Self::with_camera(
+                    &vpd_perception::camera::Camera::default_front(),
+                    "default (vpd-sim's front camera)".into(),
+                ));
+            }
+            return Err(PyValueError::new_err(
+                "expected the calibration's width, height and K with the camera's translation and rotation (all or none)",
+            ));
+        };
+        let calib = CameraCalibration {
+            width,
+            height,
+            k,
+            ..Default::default()
+        };
+        let tf = FrameTransform {
+            translation: Some(Vector3 {
+                x: t[0],
+                y: t[1],
+                z: t[2],
+            }),
+            rotation: Some(Quaternion {
+                x: q[0],
+                y: q[1],
+                z: q[2],
+                w: q[3],
+            }),
+            ..Default::default()
+        };
+        let cam = vpd_perception::camera::Camera::from_msgs(&calib, &tf)
+            .map_err(|e| PyValueError::new_err(format!("camera: {e}")))?;
+        Ok(Self::with_camera(&cam, "given".into()))
+    }
+
+    /// The camera `vpd infer` uses for `log`: its first /camera/front/calibration and the /tf
+    /// transform to that camera's frame, else vpd-sim's front camera.
+    #[staticmethod]
+    fn from_log(py: Python<'_>, log: PathBuf) -> PyResult<Self> {
+        let (cam, source) = py.detach(|| {
+            let r = vpd_log::LogReader::open(&log).map_err(|e| PyOSError::new_err(e.to_string()))?;
+            vpd_perception::pipeline::log_camera(&r).map_err(|e| PyValueError::new_err(e.to_string()))
+        })?;
+        Ok(Self::with_camera(&cam, source))
+    }
+
+    /// Fits the lane lines of one mask: `mask` the 228 x 228 pixels row by row, nonzero = lane.
+    /// Returns a dict: valid, left and right (c0, c1, c2 of y = c0 + c1 x + c2 x^2 in the bird's-eye
+    /// view, x forward and y left in m from the camera's ground point; points, x_min_m,
+    /// x_max_m), offset_m (from the lane centre, left positive), heading_lines_rad, curvature_0,
+    /// curvature_10 (1/m, at the car and 10 m ahead), lane_width_m, clusters.
+    fn fit<'py>(&mut self, py: Python<'py>, mask: &[u8]) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+        if mask.len() != MASK_SIDE * MASK_SIDE {
+            return Err(PyValueError::new_err(format!(
+                "mask has {} pixels, expected {MASK_SIDE} x {MASK_SIDE} = {} (the model's mask size)",
+                mask.len(),
+                MASK_SIDE * MASK_SIDE
+            )));
+        }
+        let f = vpd_perception::lanes::process_mask(&self.geom, &mut self.scratch, mask);
+        let d = pyo3::types::PyDict::new(py);
+        d.set_item("valid", f.valid)?;
+        d.set_item("left", line_dict(py, &f.left)?)?;
+        d.set_item("right", line_dict(py, &f.right)?)?;
+        d.set_item("offset_m", f.offset_m)?;
+        d.set_item("heading_lines_rad", f.heading_lines_rad)?;
+        d.set_item("curvature_0", f.curvature_0)?;
+        d.set_item("curvature_10", f.curvature_10)?;
+        d.set_item("lane_width_m", f.lane_width_m)?;
+        d.set_item("clusters", f.clusters)?;
+        Ok(d)
+    }
+}
+
 #[pymodule]
 fn _vpd(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_class::<Table>()?;
     m.add_class::<LateralCilqr>()?;
+    m.add_class::<LaneFitter>()?;
     m.add_function(wrap_pyfunction!(read, m)?)?;
     m.add_function(wrap_pyfunction!(info_json, m)?)?;
     Ok(())

@@ -5,7 +5,8 @@ from the file) in Rust and hands the columns to Polars through Arrow without cop
 are those ``vpd export`` writes: ``log``, ``log_time`` (Datetime ns UTC), then the message's fields,
 nested messages flattened into dotted names, repeated fields as lists, enums by name, bytes fields
 (images, masks) left out unless ``with_bytes=True``. ``vpd.info(log)`` is ``vpd info --json``;
-``vpd.control.LateralCilqr(params).solve(state, speed, curvature)`` the paper's lateral controller.
+``vpd.control.LateralCilqr(params).solve(state, speed, curvature)`` the paper's lateral controller;
+``vpd.lanes.fit(mask, calibration, transform)`` the lane post-processing of ``vpd infer``.
 """
 from __future__ import annotations
 
@@ -13,10 +14,10 @@ import json
 import os
 from typing import Iterable, Optional, Union
 
-from . import _vpd, control
+from . import _vpd, control, lanes
 
 __version__ = _vpd.__version__
-__all__ = ["read", "read_tables", "info", "control", "__version__"]
+__all__ = ["read", "read_tables", "info", "control", "lanes", "__version__"]
 
 
 def _ns(t) -> Optional[int]:
