@@ -372,10 +372,10 @@ PERCEPTION = [
 
 This notebook reads MCAP logs that carry both the model's estimates (`/perception/lanes`, `vpd.LaneEstimate`) and
 the synthetic world's truth (`/ground_truth/state`, `vpd.GroundTruth`), such as `vpd synth` followed by
-`vpd infer`, or a closed-loop `vpd replay --record` run. It decodes them with the official Python `mcap` reader
-and `mcap-protobuf-support` (the schemas travel inside the file: no vpd code is needed), joins them on
-`log_time` with Polars, and breaks the error down by track, road curvature and speed. Last, the worst frames are
-shown with their camera images, read back from the log.
+`vpd infer`, or a closed-loop `vpd replay --record` run. It reads them with the `vpd` Python package
+(`vpd.read`: every topic of an MCAP file as a Polars DataFrame, decoded in Rust from the schemas stored in the
+file; `pip install ./python/vpd`), joins them on `log_time` with Polars, and breaks the error down by track,
+road curvature and speed. Last, the worst frames are shown with their camera images, read back from the log.
 
 Set `VPD_LOG` to one log, or several separated by `:` (`os.pathsep`); the default is `out/perception.mcap`
 of the checkout.
@@ -383,8 +383,7 @@ of the checkout.
     code(SETUP + """
 import io
 
-from mcap.reader import make_reader
-from mcap_protobuf.decoder import DecoderFactory
+import vpd
 from PIL import Image
 
 LOGS = [pathlib.Path(p) for p in os.environ.get("VPD_LOG", str(ROOT / "out" / "perception.mcap")).split(os.pathsep) if p]
@@ -395,38 +394,40 @@ LOGS
     md("""
 ## Decoding the logs
 
-One pass over each log, reading only the three topics we need. `log_time` (ns) is the camera frame's capture
-time: the estimate of a frame and the truth of that frame carry the same one.
+`vpd.read` gives each topic as a DataFrame: `log_time`, then the message's fields (nested messages as dotted
+names, enums by name, repeated fields as lists). Only the three topics we need are read, and only the chunks that
+hold them are decompressed. `log_time` is the camera frame's capture time: the estimate of a frame and the truth
+of that frame carry the same one; it is kept here as ns since 1970 (an integer) for the arithmetic below.
 """),
     code('''
 GT, LANES, EGO, CAMERA, MASK = "/ground_truth/state", "/perception/lanes", "/ego/state", "/camera/front", "/perception/lane_mask"
 GT_MASK = "/ground_truth/lane_mask"
-ROAD_TYPES = {0: "unknown", 1: "left", 2: "straight", 3: "right"}
+ROAD_TYPES = {"ROAD_TYPE_LEFT": "left", "ROAD_TYPE_STRAIGHT": "straight", "ROAD_TYPE_RIGHT": "right"}
 
 
 def read_log(path: pathlib.Path):
-    gt, lanes, ego = [], [], []
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _schema, channel, message, m in reader.iter_decoded_messages(topics=[GT, LANES, EGO]):
-            t = message.log_time
-            if channel.topic == GT:
-                gt.append({"log_time": t, "track": m.track, "s_m": m.s_m, "true_heading_rad": m.heading_rad,
-                           "true_offset_m": m.offset_m, "true_curvature_0": m.curvature_0,
-                           "true_curvature_10": m.curvature_10, "true_road_type": ROAD_TYPES.get(m.road_type, "unknown"),
-                           "true_speed_mps": m.speed_mps})
-            elif channel.topic == LANES:
-                probs = list(m.road_type_probs)
-                lanes.append({"log_time": t, "valid": m.valid, "est_heading_rad": m.heading_rad,
-                              "est_offset_m": m.offset_m, "est_curvature_0": m.curvature_0,
-                              "est_curvature_10": m.curvature_10,
-                              "est_road_type": ["left", "straight", "right"][int(np.argmax(probs))] if len(probs) == 3 else "unknown",
-                              "inference_ms": m.inference_ms, "postprocess_ms": m.postprocess_ms})
-            else:
-                ego.append({"log_time": t, "speed_mps": m.speed_mps})
-    assert gt, f"{path}: no {GT} (a log from vpd synth or vpd replay --record has it)"
-    assert lanes, f"{path}: no {LANES} (run vpd infer on it first)"
-    return pl.DataFrame(gt), pl.DataFrame(lanes), pl.DataFrame(ego) if ego else None
+    present = {t["topic"] for t in vpd.info(path)["topics"]}
+    assert GT in present, f"{path}: no {GT} (a log from vpd synth or vpd replay --record has it)"
+    assert LANES in present, f"{path}: no {LANES} (run vpd infer on it first)"
+    frames = vpd.read(path, [t for t in (GT, LANES, EGO) if t in present])
+    ns = pl.col("log_time").dt.epoch("ns")
+    gt = frames[GT].select(
+        ns, "track", "s_m", true_heading_rad="heading_rad", true_offset_m="offset_m",
+        true_curvature_0="curvature_0", true_curvature_10="curvature_10",
+        true_road_type=pl.col("road_type").replace_strict(ROAD_TYPES, default="unknown"),
+        true_speed_mps="speed_mps",
+    )
+    probs = pl.col("road_type_probs")
+    lanes = frames[LANES].select(
+        ns, "valid", est_heading_rad="heading_rad", est_offset_m="offset_m", est_curvature_0="curvature_0",
+        est_curvature_10="curvature_10",
+        est_road_type=pl.when(probs.list.len() == 3)
+        .then(probs.list.arg_max().replace_strict({0: "left", 1: "straight", 2: "right"}, return_dtype=pl.String))
+        .otherwise(pl.lit("unknown")),
+        inference_ms="inference_ms", postprocess_ms="postprocess_ms",
+    )
+    ego = frames[EGO].select(ns, "speed_mps") if EGO in frames else None
+    return gt, lanes, ego
 
 
 parts = []
@@ -521,8 +522,8 @@ plt.show()
 
 The frames with the largest heading error, and the valid frames with the largest offset error, shown with the
 camera image, the model's lane mask (`/perception/lane_mask`, PNG) and the true one (`/ground_truth/lane_mask`,
-a raw mono8 image). A second pass over each log decodes only those frames' images, with the
-decoder `mcap-protobuf-support` builds from the schema stored in the file.
+a raw mono8 image). `vpd.read` with `with_bytes=True` keeps the image bytes (left out by default), and a time
+range of one instant reads only that frame.
 """),
     code('''
 WORST = 4
@@ -546,21 +547,19 @@ worst.select("why", "log", "log_time", "track", "s_m", "speed_kmh", "valid", "he
 '''),
     code('''
 def read_images(path: pathlib.Path, times: set) -> dict:
-    """(topic, log_time) -> image array, for the camera frames and lane masks at `times`, decoding only those."""
-    out, decoders = {}, {}
-    factory = DecoderFactory()
-    with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages(topics=[CAMERA, MASK, GT_MASK]):
-            if message.log_time not in times:
-                continue
-            if channel.id not in decoders:
-                decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
-            img = decoders[channel.id](message.data)
-            if schema.name == "foxglove.RawImage":  # mono8 rows of `step` bytes
-                pixels = np.frombuffer(img.data, dtype=np.uint8).reshape(img.height, img.step)[:, : img.width]
-            else:  # foxglove.CompressedImage: JPEG or PNG
-                pixels = np.asarray(Image.open(io.BytesIO(img.data)))
-            out[(channel.topic, message.log_time)] = pixels
+    """(topic, log_time) -> image array, for the camera frames and lane masks at `times`: one read per frame,
+    over its own instant, so only the chunks holding it are decompressed."""
+    out = {}
+    present = {t["topic"] for t in vpd.info(path)["topics"]}
+    topics = [t for t in (CAMERA, MASK, GT_MASK) if t in present]
+    for t in sorted(times):
+        for topic, frame in vpd.read(path, topics, start=t, end=t + 1, with_bytes=True).items():
+            for img in frame.iter_rows(named=True):
+                if "step" in img:  # foxglove.RawImage: mono8 rows of `step` bytes
+                    pixels = np.frombuffer(img["data"], dtype=np.uint8).reshape(img["height"], img["step"])[:, : img["width"]]
+                else:  # foxglove.CompressedImage: JPEG or PNG
+                    pixels = np.asarray(Image.open(io.BytesIO(img["data"])))
+                out[(topic, t)] = pixels
     return out
 
 

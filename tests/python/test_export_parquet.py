@@ -1,4 +1,4 @@
-"""`vpd export` (issue 21): the Parquet tables it writes hold, in Polars and in pyarrow, the same
+"""`vpd export` (issue 21): the Parquet tables it writes hold, in Polars, pyarrow and DuckDB, the same
 rows and values as decoding the log with Python `mcap` + protobuf, over every topic of the sample
 log, of a log from another writer (Python's, with maps, oneofs, optional and recursive fields, and
 the well-known types), and of the external MCAP files with protobuf schemas.
@@ -12,6 +12,7 @@ import math
 import pathlib
 import shutil
 
+import duckdb
 import polars as pl
 import pyarrow as pa
 import pyarrow.dataset as pads
@@ -178,6 +179,12 @@ def assert_rows(got, want, what):
         assert same(g, w), f"{what}: row {i} differs:\n got  {g}\n want {w}"
 
 
+def duckdb_table(path, hive=False):
+    """What DuckDB reads from a Parquet file (or a Hive folder), as Arrow."""
+    src = f"{path}/**/*.parquet" if hive else str(path)
+    return duckdb.connect().sql("SELECT * FROM read_parquet(?, hive_partitioning = ?)", params=[src, hive]).to_arrow_table()
+
+
 def check_export(vpd, log, tmp_path, extra=()):
     """Exports every topic of `log` and compares each file with the Python decoding."""
     out = tmp_path / (pathlib.Path(log).stem + "-out")
@@ -193,6 +200,9 @@ def check_export(vpd, log, tmp_path, extra=()):
         assert df.columns == cols, f"{topic}: columns {df.columns}, expected {cols}"
         assert_rows(polars_rows(df), rows, f"{topic} (Polars)")
         assert_rows(pyarrow_rows(pq.read_table(path)), rows, f"{topic} (pyarrow)")
+        t = duckdb_table(path)
+        assert t.column_names == cols, f"{topic}: DuckDB columns {t.column_names}"
+        assert_rows(pyarrow_rows(t), rows, f"{topic} (DuckDB)")
     return out, want
 
 
@@ -249,6 +259,9 @@ def test_several_logs_are_hive_partitioned(vpd, root, tmp_path):
         t = pads.dataset(d, format="parquet", partitioning="hive").to_table()
         got = sorted(pyarrow_rows(t.select(cols)), key=lambda r: r["log"])
         assert_rows(got, sorted(want, key=lambda r: r["log"]), f"{topic} (pyarrow, hive)")
+        t = duckdb_table(d, hive=True)
+        got = sorted(pyarrow_rows(t.select(cols)), key=lambda r: (r["log"], r["log_time"]))
+        assert_rows(got, sorted(want, key=lambda r: (r["log"], r["log_time"])), f"{topic} (DuckDB, hive)")
 
 
 def other_writers_log(path, n=40):
