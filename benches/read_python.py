@@ -8,7 +8,8 @@ one `pl.DataFrame` per topic. "Numeric" topics: those with a protobuf schema who
 not images (no bytes field holding the frame); they are what a user queries.
 
 Usage: read_python.py LOG [RUNS]   (VPD_PY_MODULE: the built module; see benches/read.sh).
-Prints one JSON line per run."""
+Prints one JSON line per run: vpd.read's median of three reads (wall and the CPU time of that read,
+all threads), the Python loop's one pass, and their ratios."""
 import json
 import math
 import os
@@ -127,9 +128,16 @@ def main():
     topics = numeric_topics(log)
     for run in range(runs):
         out = {"log_mb": round(os.path.getsize(log) / 1e6, 1), "topics": len(topics)}
-        t, c = time.perf_counter(), time.process_time()
-        frames = vpd.read(log, topics)
-        out["vpd_read"] = {"s": round(time.perf_counter() - t, 3), "cpu_s": round(time.process_time() - c, 3)}
+        # vpd.read three times (a few seconds each, so a moment of load from other work on a shared
+        # machine moves one of them a lot): the median is reported, all three listed.
+        reads = []
+        for _ in range(3):
+            frames = None
+            t, c = time.perf_counter(), time.process_time()
+            frames = vpd.read(log, topics)
+            reads.append((time.perf_counter() - t, time.process_time() - c))
+        wall, cpu = sorted(reads)[1]
+        out["vpd_read"] = {"s": round(wall, 3), "cpu_s": round(cpu, 3), "runs_s": [round(w, 3) for w, _ in reads]}
         out["rows"] = sum(len(df) for df in frames.values())
         t, c = time.perf_counter(), time.process_time()
         py, rows = python_loop(log, topics)

@@ -490,12 +490,12 @@ fn decode_window(job: &Decode<'_>, span: Span<'_>, scratch: &mut vpd_log::ChunkS
 
 /// Decodes the topics `decoders` of one log (`by_channel`: channel id to index in `decoders`),
 /// handing each batch to `sink` with its topic's index, in the log's order. The log is cut into
-/// windows decoded in parallel, a few per thread at a time, so memory stays bounded by what they
-/// hold: runs of chunks read one by one when `chunks` and the log allows (each thread decompresses
-/// into its own reused buffer), else time windows read through the indexed reader, which merges
-/// chunks that overlap in time. Returns the messages decoded and their bytes; None when the run of
-/// chunks met a topic out of log-time order (file order is then not the order wanted: the caller
-/// starts again without `chunks`, and drops what `sink` got).
+/// windows decoded in parallel (`bounded`: a few per thread at a time, so memory stays bounded by
+/// what they hold; else all at once): runs of chunks read one by one when `chunks` and the log
+/// allow (each thread decompresses into its own reused buffer), else time windows read through
+/// the indexed reader, which merges chunks that overlap in time. Returns the messages decoded and
+/// their bytes; None when the run of chunks met a topic out of log-time order (file order is then
+/// not the order wanted: the caller starts again without `chunks`, and drops what `sink` got).
 #[allow(clippy::too_many_arguments)]
 fn decode_log(
     path: &Path,
@@ -507,6 +507,7 @@ fn decode_log(
     done: &AtomicU64,
     progress: &(dyn Fn(u64) + Sync),
     chunks: bool,
+    bounded: bool,
     mut sink: impl FnMut(usize, &RecordBatch) -> Result<()>,
 ) -> Result<Option<(u64, u64)>> {
     let threads = rayon::current_num_threads().max(1);
@@ -542,7 +543,11 @@ fn decode_log(
     let mut rows = vec![0u64; decoders.len()];
     let mut last: Vec<Option<u64>> = vec![None; decoders.len()];
     let mut counted = 0u64;
-    for group in spans.chunks(threads * 2) {
+    // A streaming sink (export) takes the windows a few per thread at a time, so memory stays
+    // bounded; one that keeps everything (read) takes them all at once, so no thread waits at a
+    // group's end for another's last window (on a loaded machine that wait was most of the time).
+    let group = if bounded { threads * 2 } else { spans.len().max(1) };
+    for group in spans.chunks(group) {
         let decoded: Vec<Result<Window>> = group
             .par_iter()
             .map_init(vpd_log::ChunkScratch::default, |scratch, span| {
@@ -646,6 +651,7 @@ fn export_log(
             done,
             progress,
             chunks,
+            true,
             |i, b| sinks[i].write(b),
         )?;
         Ok(got.map(|(m, b)| (sinks, m, b)))
@@ -975,6 +981,7 @@ pub fn read(log: &Path, opts: &ExportOptions) -> Result<Vec<TopicBatches>> {
             &done,
             &|_| {},
             chunks,
+            false,
             |i, b| {
                 out[i].batches.push(b.clone());
                 Ok(())

@@ -246,7 +246,7 @@ impl LaneFitter {
     /// The camera of the frames: `width`, `height` and `k` (the 3 x 3 intrinsics, row-major, as
     /// foxglove.CameraCalibration's K) with the camera's pose on the car (`translation` x, y, z
     /// in m and `rotation` x, y, z, w: the base_link -> camera transform of /tf); all None:
-    /// vpd-sim's front camera.
+    /// the camera `vpd infer` assumes for a log without calibration (`Camera::default_front`).
     #[new]
     #[pyo3(signature = (width=None, height=None, k=None, translation=None, rotation=None))]
     fn new(
@@ -265,7 +265,7 @@ impl LaneFitter {
             if none {
                 return Ok(Self::with_camera(
                     &vpd_perception::camera::Camera::default_front(),
-                    "default (vpd-sim's front camera)".into(),
+                    "default (Camera::default_front, as vpd infer for a log without calibration)".into(),
                 ));
             }
             return Err(PyValueError::new_err(
@@ -298,7 +298,7 @@ impl LaneFitter {
     }
 
     /// The camera `vpd infer` uses for `log`: its first /camera/front/calibration and the /tf
-    /// transform to that camera's frame, else vpd-sim's front camera.
+    /// transform to that camera's frame, else the default camera.
     #[staticmethod]
     fn from_log(py: Python<'_>, log: PathBuf) -> PyResult<Self> {
         let (cam, source) = py.detach(|| {

@@ -29,15 +29,18 @@ class Fitter:
     """``calibration``: a foxglove.CameraCalibration as a mapping (``width``, ``height``, ``K``:
     the 3 x 3 intrinsics row-major), such as a row of ``vpd.read(log, "/camera/front/calibration")``;
     ``transform``: the base_link -> camera transform (``translation`` x, y, z in m and ``rotation``
-    x, y, z, w, mappings or sequences), such as an item of a /tf row's ``transforms``. Both None:
-    vpd-sim's front camera (228 x 228, 60 deg field of view, 1.2 m high, pitched 5 deg down)."""
+    x, y, z, w, mappings or sequences), such as an item of a /tf row's ``transforms``. Both None: the
+    camera ``vpd infer`` assumes for a log without calibration (vpd-perception's
+    ``Camera::default_front``: 228 x 228, 60 deg field of view, 1.2 m high, 1.5 m ahead of
+    base_link, pitched 5 deg down; not the camera ``vpd synth`` records, which is 1.3 m high at
+    base_link, pitched 4 deg: give a synthetic log's own calibration, or use ``from_log``)."""
 
     def __init__(self, calibration: Optional[Mapping[str, Any]] = None, transform: Optional[Mapping[str, Any]] = None):
         if calibration is None and transform is None:
             self._f = _vpd.LaneFitter()
             return
         if calibration is None or transform is None:
-            raise ValueError("give both the calibration and the camera's transform, or neither (vpd-sim's camera)")
+            raise ValueError("give both the calibration and the camera's transform, or neither (the default camera)")
         k = calibration.get("K", calibration.get("k"))
         if k is None:
             raise ValueError("calibration has no K (the 3 x 3 intrinsics, row-major)")
@@ -52,7 +55,7 @@ class Fitter:
     @classmethod
     def from_log(cls, log) -> "Fitter":
         """The camera ``vpd infer`` uses for ``log``: its first calibration and the /tf transform to
-        that camera, else vpd-sim's front camera (``camera`` says which)."""
+        that camera, else the default camera (``camera`` says which)."""
         import os
 
         f = cls.__new__(cls)
