@@ -116,6 +116,8 @@ def test_lanes_fit_gives_what_vpd_infer_recorded(vpd_py, inferred):
         got = fitter.fit(png_mask(mask["data"]))
         assert got["valid"] == est["valid"], est["log_time"]
         assert got["clusters"] == est["clusters"]
+        assert got["lines"] == est["lines"]
+        assert (got["single"] is not None) == (got["lines"] == 1)
         if not est["valid"]:
             continue  # /perception/lanes holds the last valid frame's lines then
         valid += 1

@@ -312,7 +312,8 @@ impl LaneFitter {
     /// Returns a dict: valid, left and right (c0, c1, c2 of y = c0 + c1 x + c2 x^2 in the bird's-eye
     /// view, x forward and y left in m from the camera's ground point; points, x_min_m,
     /// x_max_m), offset_m (from the lane centre, left positive), heading_lines_rad, curvature_0,
-    /// curvature_10 (1/m, at the car and 10 m ahead), lane_width_m, clusters.
+    /// curvature_10 (1/m, at the car and 10 m ahead), lane_width_m, clusters, lines (2, or 1 when
+    /// only one line was found, then `single`: its side, line, y_m, slope and curvatures).
     fn fit<'py>(&mut self, py: Python<'py>, mask: &[u8]) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
         if mask.len() != MASK_SIDE * MASK_SIDE {
             return Err(PyValueError::new_err(format!(
@@ -332,6 +333,27 @@ impl LaneFitter {
         d.set_item("curvature_10", f.curvature_10)?;
         d.set_item("lane_width_m", f.lane_width_m)?;
         d.set_item("clusters", f.clusters)?;
+        // One line found (a tight bend, a line out of view): that line alone, for an estimator
+        // that knows the lane's width; /perception/lanes counts it in `lines`.
+        let lines: u32 = if f.valid { 2 } else { u32::from(f.single.is_some()) };
+        d.set_item("lines", lines)?;
+        match &f.single {
+            Some(one) => {
+                let s = pyo3::types::PyDict::new(py);
+                let side = match one.side {
+                    vpd_perception::lanes::LineSide::Left => "left",
+                    vpd_perception::lanes::LineSide::Right => "right",
+                };
+                s.set_item("side", side)?;
+                s.set_item("line", line_dict(py, &one.line)?)?;
+                s.set_item("y_m", one.y_m)?;
+                s.set_item("slope", one.slope)?;
+                s.set_item("curvature_0", one.curvature_0)?;
+                s.set_item("curvature_10", one.curvature_10)?;
+                d.set_item("single", s)?;
+            }
+            None => d.set_item("single", py.None())?,
+        }
         Ok(d)
     }
 }
