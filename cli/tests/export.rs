@@ -272,3 +272,41 @@ fn any_mcap_file_exports_or_is_refused_cleanly() {
     assert!(left.is_empty(), "temporary folders left: {left:?}");
     eprintln!("{exported} of {} MCAP files exported", files.len());
 }
+
+/// `--start/--end` are the flags (and the parser) of `vpd cat` and `vpd filter`: seconds from the
+/// log's first message or log times in ns; `--start-ns/--end-ns` still work.
+#[test]
+fn export_takes_the_time_range_of_the_log_tools() {
+    let d = tempfile::tempdir().unwrap();
+    let log = small_log(d.path(), "run.mcap");
+    let t0 = LogReader::open(&log)
+        .unwrap()
+        .summary()
+        .unwrap()
+        .stats
+        .as_ref()
+        .unwrap()
+        .message_start_time;
+    let ns = format!("{}ns", t0 + 700_000_000);
+    let start_ns = (t0 + 200_000_000).to_string();
+    for (name, extra) in [
+        ("secs", vec!["--start", "0.2", "--end", "0.7"]),
+        ("ns", vec!["--start-ns", &start_ns, "--end", &ns]),
+    ] {
+        let out = d.path().join(name);
+        ok(export(
+            &[&log],
+            &out,
+            &[&["--topic", topics::EGO_STATE][..], &extra[..]].concat(),
+        ));
+        let b = read(&out.join("ego.state.parquet"));
+        assert_eq!(b.num_rows(), 10, "{name}");
+        let t = b
+            .column_by_name("log_time")
+            .unwrap()
+            .as_primitive::<TimestampNanosecondType>();
+        assert_eq!(t.value(0) as u64, t0 + 200_000_000, "{name}");
+    }
+    let o = export(&[&log], &d.path().join("x"), &["--start", "1", "--end", "0.5"]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}

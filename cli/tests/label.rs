@@ -366,3 +366,48 @@ fn a_failed_import_leaves_no_store_it_created() {
     ]);
     assert!(out.contains("2 frames imported before"), "{out}");
 }
+
+/// `label import --start/--end` imports the frames of a log-time range and their boxes only;
+/// `--topic` is `--camera`; a range with no frame leaves no store behind.
+#[test]
+fn import_a_time_range() {
+    let d = tempfile::tempdir().unwrap();
+    let log = d.path().join("demo.mcap");
+    let db = d.path().join("labels.db");
+    // 8 frames 50 ms apart.
+    ok(&["label", "demo", s(&log), "--frames", "8"]);
+    let r: serde_json::Value = serde_json::from_str(&ok(&[
+        "label",
+        "import",
+        s(&log),
+        "--store",
+        s(&db),
+        "--from",
+        "ground-truth",
+        "--topic",
+        "/camera/front",
+        "--start",
+        "0.1",
+        "--end",
+        "0.3",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(r["frames"], 4, "{r}");
+    assert_eq!(r["unmatched_messages"], 0, "the boxes of the range only: {r}");
+    let empty = d.path().join("empty.db");
+    let o = vpd(&[
+        "label",
+        "import",
+        s(&log),
+        "--store",
+        s(&empty),
+        "--from",
+        "ground-truth",
+        "--start",
+        "5",
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("in log time"));
+    assert!(!empty.exists());
+}

@@ -742,3 +742,87 @@ fn ground_truth_lead_box_associates_with_its_radar_target() {
     assert!(share > 0.9, "matched {share}");
     assert!(range_err / (matched.max(1) as f64) < 3.0);
 }
+
+/// `--start/--end` infer only the frames in the range; `--topic/--exclude-topic` choose what is
+/// copied (the camera frames are inferred whether or not they are copied); the output is in
+/// log-time order (doctor clean); an empty range is an error with no output.
+#[test]
+fn infer_a_time_range_and_a_topic_selection() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = small_log(dir.path());
+    let t0 = LogReader::open(&log)
+        .unwrap()
+        .summary()
+        .unwrap()
+        .stats
+        .as_ref()
+        .unwrap()
+        .message_start_time;
+    let out = dir.path().join("part.mcap");
+    let o = infer(
+        &log,
+        &out,
+        &fixture("tiny.onnx"),
+        &[
+            "--json",
+            "--start",
+            "0.5",
+            "--end",
+            "1",
+            "--exclude-topic",
+            "/camera/front",
+            "-x",
+            "/ground_truth/*",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(report["processed"], 10, "0.5 s at 20 Hz");
+    let r = LogReader::open(&out).unwrap();
+    let names: Vec<String> = r.topics().unwrap().into_iter().map(|(t, _)| t).collect();
+    assert!(
+        !names
+            .iter()
+            .any(|t| t == topics::CAMERA_FRONT || t.starts_with("/ground_truth")),
+        "{names:?}"
+    );
+    assert!(names.iter().any(|t| t == topics::EGO_STATE), "{names:?}");
+    let lanes = raw(&out, topics::PERCEPTION_LANES);
+    assert_eq!(lanes.len(), 10);
+    let (lo, hi) = (t0 + 500_000_000, t0 + 1_000_000_000);
+    for t in names.iter() {
+        assert!(
+            raw(&out, t).iter().all(|(lt, _)| (lo..hi).contains(lt)),
+            "{t} in [{lo}, {hi})"
+        );
+    }
+    let meta = r.metadata().unwrap();
+    let p = meta.iter().find(|m| m.name == "perception").unwrap();
+    assert_eq!(p.metadata["start_ns"], lo.to_string());
+    // The whole log's output is in log-time order too.
+    let whole = dir.path().join("whole.mcap");
+    assert!(infer(&log, &whole, &fixture("tiny.onnx"), &[]).status.success());
+    for f in [&out, &whole] {
+        let d = vpd().arg("doctor").arg(f).output().unwrap();
+        assert_eq!(d.status.code(), Some(0), "{}", String::from_utf8_lossy(&d.stdout));
+    }
+    // Past the end of the log, or past the end of time: an error naming the log, no output.
+    for start in ["100", "18446744073709551615ns"] {
+        let none = dir.path().join("none.mcap");
+        let o = infer(&log, &none, &fixture("tiny.onnx"), &["--start", start]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{err}");
+        assert!(
+            err.contains("small.mcap") && err.contains("no /camera/front frame"),
+            "{err}"
+        );
+        assert!(!none.exists());
+    }
+    let o = infer(
+        &log,
+        &dir.path().join("x.mcap"),
+        &fixture("tiny.onnx"),
+        &["--start", "18446744073709551616ns"],
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", String::from_utf8_lossy(&o.stderr));
+}

@@ -900,3 +900,85 @@ fn sweep_plans_and_runs_one_cell() {
     assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--cell 2: the grid has 2 cells"));
 }
+
+/// Open loop replays only the frames in `--start/--end`; a range with no frame, one past the end
+/// of time, or `--start` in closed loop are clear errors.
+#[test]
+fn open_loop_replays_a_time_range() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("s.mcap");
+    ok(vpd()
+        .args([
+            "-q",
+            "synth",
+            "--track",
+            "track-a",
+            "--duration",
+            "3",
+            "--size",
+            "64x64",
+            "-o",
+        ])
+        .arg(&log)
+        .output()
+        .unwrap());
+    let t0 = vpd_log::LogReader::open(&log)
+        .unwrap()
+        .summary()
+        .unwrap()
+        .stats
+        .as_ref()
+        .unwrap()
+        .message_start_time;
+    let out = dir.path().join("r.parquet");
+    let start_ns = format!("{}ns", t0 + 1_000_000_000);
+    ok(vpd()
+        .args(["-q", "replay"])
+        .arg(&log)
+        .args(["--start", &start_ns, "--end", "2.5", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap());
+    let m = read_metrics(&out).unwrap();
+    assert_eq!(m.rows.len(), 30, "1.5 s at 20 Hz");
+    assert_eq!(m.rows[0].log_time_ns, t0 + 1_000_000_000);
+    assert!(m.rows.iter().all(|r| r.log_time_ns < t0 + 2_500_000_000));
+    let cfg: serde_json::Value = serde_json::from_str(&m.metadata[meta::CONFIG]).unwrap();
+    assert_eq!(cfg["start_ns"], t0 + 1_000_000_000);
+    let run = |args: &[&str]| {
+        vpd()
+            .args(["-q", "replay"])
+            .args(args)
+            .arg("-o")
+            .arg(dir.path().join("x.parquet"))
+            .output()
+            .unwrap()
+    };
+    let l = log.to_str().unwrap();
+    for (args, code, says) in [
+        (
+            vec![l, "--start", "10"],
+            1,
+            "no /perception/lanes or /ground_truth/state message in log time",
+        ),
+        (
+            vec![l, "--start", "18446744073709551615ns"],
+            1,
+            "in log time [18446744073709551615, end)",
+        ),
+        (
+            vec![l, "--start", "18446744073709551616"],
+            2,
+            "beyond the largest",
+        ),
+        (vec![l, "--start", "2", "--end", "1"], 2, "before --start"),
+        (vec!["--mode", "closed", "--start", "1"], 2, "open-loop"),
+        (vec![l, "--topic", "/ego/state"], 2, "--topic"),
+    ] {
+        let o = run(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "{args:?}: {err}");
+        assert!(err.contains(says), "{args:?}: {err}");
+        assert!(!dir.path().join("x.parquet").exists());
+    }
+}

@@ -1,6 +1,7 @@
 use clap::Args as ClapArgs;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
+use vpd_log::copy::TimeArg;
 
 /// Decode topics of MCAP logs into Parquet tables, from the protobuf schemas stored in the files.
 ///
@@ -18,11 +19,15 @@ pub struct Args {
     /// A topic to export (repeatable). Default: every topic with a protobuf schema.
     #[arg(long = "topic", value_name = "TOPIC")]
     pub topics: Vec<String>,
-    /// Only messages with log_time >= NS.
-    #[arg(long, value_name = "NS")]
+    /// The time range, as in `vpd cat` and `vpd filter` (with several logs, seconds count from
+    /// the earliest first message).
+    #[command(flatten)]
+    pub range: crate::cmd::select::RangeArgs,
+    /// Only messages with log_time >= NS (the same as --start NSns).
+    #[arg(long, value_name = "NS", conflicts_with = "start", hide = true)]
     pub start_ns: Option<u64>,
-    /// Only messages with log_time < NS.
-    #[arg(long, value_name = "NS")]
+    /// Only messages with log_time < NS (the same as --end NSns).
+    #[arg(long, value_name = "NS", conflicts_with = "end", hide = true)]
     pub end_ns: Option<u64>,
     /// Keep bytes fields (image data, masks) as binary columns.
     #[arg(long)]
@@ -41,17 +46,35 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let inputs: Vec<&Path> = a.logs.iter().map(PathBuf::as_path).collect();
     crate::outputs::folder(&a.out, &inputs, a.force, crate::outputs::Folder::Replaced)?;
-    if let (Some(s), Some(e)) = (a.start_ns, a.end_ns) {
+    let (start, end) = a.range.checked()?;
+    let (start, end) = (
+        start.or(a.start_ns.map(TimeArg::Absolute)),
+        end.or(a.end_ns.map(TimeArg::Absolute)),
+    );
+    // Seconds count from the earliest first message of the logs (as in `vpd merge`).
+    let base = if matches!(start, Some(TimeArg::FromStart(_))) || matches!(end, Some(TimeArg::FromStart(_))) {
+        let mut first = None::<u64>;
+        for l in &a.logs {
+            if let Some(t) = vpd_log::copy::first_log_time(l)? {
+                first = Some(first.map_or(t, |f| f.min(t)));
+            }
+        }
+        first.unwrap_or(0)
+    } else {
+        0
+    };
+    let (start, end) = (start.map(|t| t.resolve(base)), end.map(|t| t.resolve(base)));
+    if let (Some(s), Some(e)) = (start, end) {
         if e <= s {
             return Err(crate::outputs::usage(format!(
-                "--end-ns {e} is not after --start-ns {s}: expected a non-empty range"
+                "the end {e} ns is not after the start {s} ns: expected a non-empty range"
             )));
         }
     }
     let opts = vpd_table::ExportOptions {
         topics: a.topics,
-        start: a.start_ns,
-        end: a.end_ns,
+        start,
+        end,
         table: vpd_table::TableOptions {
             with_bytes: a.with_bytes,
         },

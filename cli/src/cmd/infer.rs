@@ -5,6 +5,11 @@ use vpd_perception::pipeline::{infer_log, InferOptions};
 
 /// Run the perception model (MTUNet via ONNX Runtime) and the lane post-processing over every
 /// camera frame of a log; write the log again with /perception/{lanes,lane_mask,boxes,overlay}.
+///
+/// --start/--end infer only the /camera/front frames in that log-time range, and the output holds
+/// only the range. --topic/--exclude-topic choose the input topics copied into the output (as in
+/// `vpd filter`); the camera frames are inferred whether or not /camera/front is copied, so
+/// `--exclude-topic /camera/front` gives a log of the perception without the images.
 #[derive(ClapArgs)]
 pub struct Args {
     /// Input MCAP log (with /camera/front; calibration and /tf for the lane geometry).
@@ -53,6 +58,8 @@ pub struct Args {
     /// Print the run's report as JSON on stdout.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub select: crate::cmd::select::SelectArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<ExitCode> {
@@ -69,6 +76,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     opts.sessions = a.sessions;
     opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
     opts.estimator = a.lane_estimator;
+    opts.select = a.select.selection()?;
     // vpd_log's errors name the file.
     let total = vpd_log::LogReader::open(&a.input).and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))?;
     let pb = crate::progress::bar(total, "infer");

@@ -65,6 +65,10 @@ pub struct Args {
 #[derive(Subcommand)]
 pub enum Cmd {
     /// Fill the store (created when missing) with a log's frames and the boxes of one topic.
+    ///
+    /// The topics are chosen by meaning: --camera (also --topic) names the topic of the frames,
+    /// --from the topic of the boxes; --start/--end import only the frames (and their boxes) in
+    /// that log-time range.
     Import {
         /// The MCAP log.
         log: PathBuf,
@@ -75,9 +79,11 @@ pub enum Cmd {
         /// labels (/labels/boxes, a person's, already reviewed).
         #[arg(long, value_name = "ground-truth|perception|labels")]
         from: String,
-        /// Camera topic the boxes belong to.
-        #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
+        /// Camera topic whose frames are imported (the boxes' frames).
+        #[arg(long, visible_alias = "topic", default_value = vpd_msgs::topics::CAMERA_FRONT)]
         camera: String,
+        #[command(flatten)]
+        range: crate::cmd::select::RangeArgs,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
@@ -259,12 +265,16 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             store,
             from,
             camera,
+            range,
             json,
         } => {
             let f = ImportFrom::parse(&from)
                 .with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
             crate::outputs::not_an_input(&store, &[&log])?;
-            let r = importing(&store, |s| vpd_label::import_log(s, &log, f, &camera))?;
+            let (start, end) = range.resolve(&log)?;
+            let r = importing(&store, |s| {
+                vpd_label::import_log_between(s, &log, f, &camera, start, end)
+            })?;
             if !r.topic_present {
                 eprintln!(
                     "warning: {} has no {} topic: frames imported, no boxes",

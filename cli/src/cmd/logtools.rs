@@ -1,9 +1,9 @@
 //! The log tools: `vpd recover`, `vpd doctor`, `vpd cat`, `vpd filter`, `vpd merge`. Each parses
 //! its flags, checks its output with `outputs`, and calls `vpd_log` (`vpd_table` for cat).
+pub use crate::cmd::select::SelectArgs;
 use clap::Args as ClapArgs;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use vpd_log::copy::{Selection, TimeArg};
 
 fn bar_progress(what: &str) -> (indicatif::ProgressBar, impl Fn(u64, u64)) {
     let bar = crate::progress::bar(0, what);
@@ -122,49 +122,6 @@ pub fn doctor(a: DoctorArgs) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::from(code))
-}
-
-/// Topic and time selection shared by filter and merge.
-#[derive(ClapArgs)]
-pub struct SelectArgs {
-    /// A topic to keep, by name or glob (`/camera/*`; `*` matches any characters, `/` too,
-    /// `?` one). Repeatable; default every topic.
-    #[arg(long = "topic", short = 't', value_name = "NAME_OR_GLOB")]
-    pub topics: Vec<String>,
-    /// A topic to leave out, by name or glob (applied after --topic). Repeatable.
-    #[arg(long = "exclude-topic", short = 'x', value_name = "NAME_OR_GLOB")]
-    pub exclude: Vec<String>,
-    /// Keep messages with log time at or after this: seconds from the log's first message (12.5,
-    /// 12.5s) or an absolute log time in ns (1700000000000000000ns; a bare integer of 10^12 or
-    /// more is ns too).
-    #[arg(long, value_name = "TIME")]
-    pub start: Option<TimeArg>,
-    /// Keep messages with log time before this (same forms as --start).
-    #[arg(long, value_name = "TIME")]
-    pub end: Option<TimeArg>,
-}
-
-impl SelectArgs {
-    pub fn selection(&self) -> anyhow::Result<Selection> {
-        if let (Some(s), Some(e)) = (self.start, self.end) {
-            let bad = match (s, e) {
-                (TimeArg::FromStart(a), TimeArg::FromStart(b)) => b < a,
-                (TimeArg::Absolute(a), TimeArg::Absolute(b)) => b < a,
-                _ => false,
-            };
-            if bad {
-                return Err(crate::outputs::usage(format!(
-                    "--end {e:?} is before --start {s:?}: expected a range"
-                )));
-            }
-        }
-        Ok(Selection {
-            topics: self.topics.clone(),
-            exclude: self.exclude.clone(),
-            start: self.start,
-            end: self.end,
-        })
-    }
 }
 
 /// Copy the messages of chosen topics and a log-time range of an MCAP file into a new one.

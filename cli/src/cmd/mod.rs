@@ -10,6 +10,7 @@ pub mod label;
 pub mod logtools;
 pub mod replay;
 pub mod report;
+pub mod select;
 pub mod sweep;
 pub mod synth;
 pub mod track;

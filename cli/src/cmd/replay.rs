@@ -131,6 +131,13 @@ impl ClosedArgs {
 
 /// Replay a log through the controllers (open loop) or drive the synthetic world with them
 /// (closed loop), writing one Parquet row per frame (schema: crates/vpd-replay/SCHEMA.md).
+///
+/// Open loop: the frames are the log's /perception/lanes messages (else /ground_truth/state),
+/// with /ego/state, /radar/front and /control/command looked up by name at each frame.
+/// --start/--end replay only the frames in that log-time range. There is no --topic: the topics
+/// read are fixed by their meaning (to replay a log without one, say its /perception/lanes so
+/// that the ground truth drives, copy it without that topic first: `vpd filter LOG -o OUT -x
+/// /perception/lanes`).
 #[derive(ClapArgs)]
 pub struct Args {
     /// The log to replay (open loop).
@@ -178,6 +185,9 @@ pub struct Args {
     /// Print the run's summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Open loop: the frames replayed.
+    #[command(flatten)]
+    pub range: crate::cmd::select::RangeArgs,
     // Last: clap's help headings carry on past a flattened struct's.
     #[command(flatten)]
     pub closed: ClosedArgs,
@@ -259,6 +269,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let pb = crate::progress::bar(1000, "replay");
     let summary = if a.mode == "open" {
         let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
+        let (start_ns, end_ns) = a.range.resolve(log)?;
         let cfg = RunConfig {
             mode: Mode::Open,
             controller: a.controller,
@@ -267,6 +278,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             perception: vpd_replay::Perception::Log,
             latency,
             log: Some(log.display().to_string()),
+            start_ns,
+            end_ns,
             seed: a.closed.seed,
             ..Default::default()
         };
@@ -300,6 +313,11 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             a.log.is_none(),
             "--mode closed drives the synthetic world: give --track, not a log"
         );
+        if a.range.is_set() {
+            return Err(crate::outputs::usage(
+                "--start/--end choose the frames of an open-loop replay; a closed-loop run has no log (--distance and --laps bound it)",
+            ));
+        }
         let mut cfg = a.closed.base_config();
         cfg.controller = a.controller;
         cfg.track = a.track.clone();

@@ -35,5 +35,7 @@ pub mod writeback;
 pub use error::{Error, Result};
 pub use exchange::{export, import_annotations, ExportOptions, Split, SplitBy};
 pub use formats::Format;
-pub use logs::{import_log, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport};
+pub use logs::{
+    import_log, import_log_between, write_demo_log, DemoOptions, ImageSource, ImportFrom, ImportReport,
+};
 pub use store::{BoxPatch, BoxSet, Image, ImageFilter, LabelBox, NewBox, Progress, Source, Store};

@@ -87,6 +87,19 @@ pub fn import_log(
     from: ImportFrom,
     camera_topic: &str,
 ) -> Result<ImportReport> {
+    import_log_between(store, log, from, camera_topic, None, None)
+}
+
+/// [`import_log`] of the frames (and their boxes) with log time in `[start, end)` only.
+pub fn import_log_between(
+    store: &mut Store,
+    log: &Path,
+    from: ImportFrom,
+    camera_topic: &str,
+    start: Option<u64>,
+    end: Option<u64>,
+) -> Result<ImportReport> {
+    let range = ReadFilter::default().between(start, end);
     let reader = LogReader::open(log)?;
     let log_s = canonical(log)?;
     let present = reader.topics()?;
@@ -100,46 +113,57 @@ pub fn import_log(
     let mut frames: Vec<Image> = Vec::new();
     let mut err = None;
     let mut index = 0u64;
-    reader.for_each_decoded::<CompressedImage, _>(&ReadFilter::topic(camera_topic), |t, m| {
-        index += 1;
-        if err.is_some() {
-            return Ok(());
-        }
-        let what = || {
-            format!(
-                "{}: {camera_topic} message {index} at log_time {t}",
-                log.display()
-            )
-        };
-        match probe(&m.data, &what) {
-            Ok((w, h, fmt)) => frames.push(Image {
-                id: 0,
-                log: log_s.clone(),
-                topic: camera_topic.to_string(),
-                log_time: t,
-                sha256: sha256_hex(&m.data),
-                width: w,
-                height: h,
-                bytes: m.data.len() as u64,
-                format: fmt,
-                reviewed: false,
-            }),
-            Err(e) => err = Some(e),
-        }
-        Ok(())
-    })?;
+    reader.for_each_decoded::<CompressedImage, _>(
+        &ReadFilter::topic(camera_topic).between(start, end),
+        |t, m| {
+            index += 1;
+            if err.is_some() {
+                return Ok(());
+            }
+            let what = || {
+                format!(
+                    "{}: {camera_topic} message {index} at log_time {t}",
+                    log.display()
+                )
+            };
+            match probe(&m.data, &what) {
+                Ok((w, h, fmt)) => frames.push(Image {
+                    id: 0,
+                    log: log_s.clone(),
+                    topic: camera_topic.to_string(),
+                    log_time: t,
+                    sha256: sha256_hex(&m.data),
+                    width: w,
+                    height: h,
+                    bytes: m.data.len() as u64,
+                    format: fmt,
+                    reviewed: false,
+                }),
+                Err(e) => err = Some(e),
+            }
+            Ok(())
+        },
+    )?;
     if let Some(e) = err {
         return Err(e);
     }
     let topic = from.topic();
     let boxes: Vec<(u64, Boxes2D)> = if present.iter().any(|(t, _)| t == topic) {
-        reader.read::<Boxes2D>(topic, &ReadFilter::default())?
+        reader.read::<Boxes2D>(topic, &range)?
     } else {
         Vec::new()
     };
     if frames.is_empty() {
+        let within = match (start, end) {
+            (None, None) => String::new(),
+            (s, e) => format!(
+                " in log time [{}, {}) ns",
+                s.map_or("start".to_string(), |t| t.to_string()),
+                e.map_or("end".to_string(), |t| t.to_string())
+            ),
+        };
         return Err(Error::Usage(format!(
-            "{}: no frames on {camera_topic}",
+            "{}: no frames on {camera_topic}{within}",
             log.display()
         )));
     }

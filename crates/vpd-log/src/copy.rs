@@ -35,17 +35,28 @@ impl std::str::FromStr for TimeArg {
     /// at least 10^12 without a suffix: log time in ns.
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         let t = s.trim();
-        if let Some(ns) = t.strip_suffix("ns") {
-            return ns
-                .trim()
+        // A log time is a u64: one past it is an error, never a wrap or a saturation.
+        let ns = |digits: &str| {
+            digits
                 .parse::<u64>()
                 .map(TimeArg::Absolute)
-                .map_err(|_| format!("{s:?}: expected a log time in ns (an integer) before \"ns\""));
+                .map_err(|e| match e.kind() {
+                    std::num::IntErrorKind::PosOverflow => {
+                        format!("{s:?}: log time beyond the largest, {} ns", u64::MAX)
+                    }
+                    _ => format!("{s:?}: expected a log time in ns (an integer) before \"ns\""),
+                })
+        };
+        if let Some(digits) = t.strip_suffix("ns") {
+            return ns(digits.trim());
         }
         let secs = t.strip_suffix('s').unwrap_or(t).trim();
-        if let Ok(n) = secs.parse::<u64>() {
-            if n >= ABSOLUTE_FROM && !t.ends_with('s') {
-                return Ok(TimeArg::Absolute(n));
+        if !t.ends_with('s') && !secs.is_empty() && secs.bytes().all(|b| b.is_ascii_digit()) {
+            // A bare integer of 13 digits or more is ns (also one too large for a u64).
+            if secs.trim_start_matches('0').len() > 12
+                || secs.parse::<u64>().is_ok_and(|n| n >= ABSOLUTE_FROM)
+            {
+                return ns(secs);
             }
         }
         match secs.parse::<f64>() {
@@ -53,6 +64,16 @@ impl std::str::FromStr for TimeArg {
             _ => Err(format!(
                 "{s:?}: expected seconds from the log start (12.5), or a log time in ns (1700000000000000000ns)"
             )),
+        }
+    }
+}
+
+impl std::fmt::Display for TimeArg {
+    /// As given on the command line: `12.5` (seconds from the start) or `1700000000000000000ns`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            TimeArg::FromStart(s) => write!(f, "{s}"),
+            TimeArg::Absolute(n) => write!(f, "{n}ns"),
         }
     }
 }
@@ -374,6 +395,33 @@ pub fn resolve(path: &Path, r: &LogReader, sel: &Selection) -> Result<ReadFilter
     Ok(f)
 }
 
+/// The log time of the first message of the log at `path` (None for a log without messages):
+/// what `--start 12.5` counts from.
+pub fn first_log_time(path: &Path) -> Result<Option<u64>> {
+    log_start(&LogReader::open(path)?)
+}
+
+/// The log-time range `[start, end)` that `start` and `end` name in the log at `path` (seconds
+/// counted from its first message). Err when the log cannot be read, or the range ends before it
+/// starts; a range past the log's end is empty, not an error.
+pub fn resolve_range(
+    path: &Path,
+    start: Option<TimeArg>,
+    end: Option<TimeArg>,
+) -> Result<(Option<u64>, Option<u64>)> {
+    let r = LogReader::open(path)?;
+    let f = resolve(
+        path,
+        &r,
+        &Selection {
+            start,
+            end,
+            ..Default::default()
+        },
+    )?;
+    Ok((f.start, f.end))
+}
+
 /// How many of the input's indexed chunks a read with `f` opens (the same test as the indexed
 /// reader's: the time range overlaps, and a selected channel is in the chunk's message indexes,
 /// or it has none).
@@ -668,5 +716,21 @@ mod tests {
         assert_eq!(p("5ns"), Ok(TimeArg::Absolute(5)));
         assert!(p("-1").is_err() && p("abc").is_err() && p("1.5ns").is_err());
         assert_eq!(TimeArg::FromStart(1.5).resolve(100), 1_500_000_100);
+        // The largest log time is one; one more is an error, as ns or as a bare integer.
+        assert_eq!(p("18446744073709551615ns"), Ok(TimeArg::Absolute(u64::MAX)));
+        assert_eq!(p("18446744073709551615"), Ok(TimeArg::Absolute(u64::MAX)));
+        for big in [
+            "18446744073709551616ns",
+            "18446744073709551616",
+            "99999999999999999999999",
+        ] {
+            let e = p(big).unwrap_err();
+            assert!(e.contains("beyond the largest"), "{big}: {e}");
+        }
+        // Seconds past the end of time saturate: an empty range, not a wrap to the log's start.
+        assert_eq!(TimeArg::FromStart(1e300).resolve(5), u64::MAX);
+        assert_eq!(TimeArg::FromStart(20.0).resolve(u64::MAX - 1), u64::MAX);
+        assert_eq!(TimeArg::FromStart(12.5).to_string(), "12.5");
+        assert_eq!(TimeArg::Absolute(7).to_string(), "7ns");
     }
 }

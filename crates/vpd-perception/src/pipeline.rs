@@ -47,6 +47,10 @@ pub struct InferOptions {
     pub detect: DetectParams,
     /// Write the model input and raw outputs of the first `usize` frames as .npy files here.
     pub dump_raw: Option<(PathBuf, usize)>,
+    /// The topics copied into the output and the log-time range of the run: only camera frames
+    /// in the range are inferred, only messages of the chosen topics in the range are copied (the
+    /// camera frames are read whether or not their topic is copied). Default: all of the log.
+    pub select: vpd_log::copy::Selection,
 }
 
 impl InferOptions {
@@ -62,6 +66,7 @@ impl InferOptions {
             kalman: None,
             detect: DetectParams::default(),
             dump_raw: None,
+            select: vpd_log::copy::Selection::default(),
         }
     }
 }
@@ -320,6 +325,12 @@ pub fn infer_log(
             ),
         });
     }
+    // The topics to copy and the range, resolved against the log's first message.
+    let mut read_filter = vpd_log::copy::resolve(input, &r, &opts.select)?;
+    let range = (read_filter.start, read_filter.end);
+    if !read_filter.topics.is_empty() && !read_filter.topics.iter().any(|t| t == topics::CAMERA_FRONT) {
+        read_filter.topics.push(topics::CAMERA_FRONT.to_string());
+    }
     let (camera, camera_src) = log_camera(&r)?;
     let radar = if topic_list.iter().any(|(t, _)| t == topics::RADAR_FRONT) {
         r.read::<RadarScan>(topics::RADAR_FRONT, &ReadFilter::default())?
@@ -358,7 +369,7 @@ pub fn infer_log(
 
     let mut writer = LogWriter::create(output)?;
     let mut channels: BTreeMap<String, Option<ChannelId>> = BTreeMap::new();
-    for (t, schema) in &topic_list {
+    for (t, schema) in topic_list.iter().filter(|(t, _)| opts.select.wants(t)) {
         let ch = channel_like(&mut writer, t, schema)?;
         if ch.is_none() {
             tracing::warn!(
@@ -386,6 +397,16 @@ pub fn infer_log(
             "kalman_params".to_string(),
             serde_json::to_string(&kalman).unwrap_or_default(),
         );
+    }
+    if let Some(s) = range.0 {
+        meta.insert("start_ns".to_string(), s.to_string());
+    }
+    if let Some(e) = range.1 {
+        meta.insert("end_ns".to_string(), e.to_string());
+    }
+    if !opts.select.topics.is_empty() || !opts.select.exclude.is_empty() {
+        meta.insert("topics".to_string(), opts.select.topics.join(","));
+        meta.insert("exclude_topics".to_string(), opts.select.exclude.join(","));
     }
     meta.insert("batch".to_string(), opts.batch.to_string());
     meta.insert("sessions".to_string(), plan.sessions.to_string());
@@ -470,7 +491,7 @@ pub fn infer_log(
             Ok(tx.send(w).is_ok())
         };
         let read = r
-            .visit(&ReadFilter::default(), |m| {
+            .visit(&read_filter, |m| {
                 if let Some(Some(ch)) = channels.get(m.topic()) {
                     pending.push(Pending {
                         log_time: m.log_time,
@@ -528,6 +549,18 @@ pub fn infer_log(
     // The sink's error first: a read that stopped early stopped because of it.
     let sink = sink?;
     read?;
+    if frames_seen == 0 && (range.0.is_some() || range.1.is_some()) {
+        // Nothing to infer: an error, and the unfinished output is removed with the writer.
+        return Err(Error::Input {
+            path: input.to_path_buf(),
+            message: format!(
+                "no {} frame in log time [{}, {}) ns: expected a range that holds camera frames",
+                topics::CAMERA_FRONT,
+                range.0.map_or("start".to_string(), |t| t.to_string()),
+                range.1.map_or("end".to_string(), |t| t.to_string()),
+            ),
+        });
+    }
     if let Some(d) = &dump {
         d.write()?;
     }
@@ -589,14 +622,20 @@ impl Sink {
     }
 
     fn write_window(&mut self, w: Window) -> Result<()> {
-        for p in w.pending {
-            self.writer.write_raw(p.ch, p.log_time, p.publish_time, &p.data)?;
-        }
+        // The copied messages interleaved with each frame's outputs, so that the output is in
+        // log-time order as the input is (`vpd doctor` warns on a file that is not).
+        let mut pending = w.pending.into_iter().peekable();
         for (f, res) in w.frames.iter().zip(w.results) {
+            while let Some(p) = pending.next_if(|p| p.log_time <= f.log_time) {
+                self.writer.write_raw(p.ch, p.log_time, p.publish_time, &p.data)?;
+            }
             match res {
                 Ok(out) => self.write_frame(f, &out)?,
                 Err(e) => self.skip(f.index, f.log_time, e),
             }
+        }
+        for p in pending {
+            self.writer.write_raw(p.ch, p.log_time, p.publish_time, &p.data)?;
         }
         Ok(())
     }

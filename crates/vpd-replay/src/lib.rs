@@ -107,6 +107,10 @@ pub struct RunConfig {
     pub seed: u64,
     /// Open loop: the log replayed.
     pub log: Option<String>,
+    /// Open loop: only the frames with log time in `[start_ns, end_ns)` are replayed (None: from
+    /// the log's first frame, to its last).
+    pub start_ns: Option<u64>,
+    pub end_ns: Option<u64>,
     /// The ONNX model (perception `model`).
     pub model: Option<String>,
     pub control_hz: f64,
@@ -163,6 +167,8 @@ impl Default for RunConfig {
             timing: latency::LatencyTiming::Sync,
             seed: 0,
             log: None,
+            start_ns: None,
+            end_ns: None,
             model: None,
             control_hz: 150.0,
             camera_hz: 30.0,

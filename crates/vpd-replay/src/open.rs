@@ -74,14 +74,17 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
         .ok_or_else(|| Error::Config("open loop needs a LOG.mcap".into()))?;
     let reader = LogReader::open(log)?;
     let all = ReadFilter::default();
+    // The frames (estimates or ground truth) in the range; ego state, radar and recorded commands
+    // whole, for the lookups at or before a frame.
+    let range = ReadFilter::default().between(cfg.start_ns, cfg.end_ns);
     let has = |t: &str| reader.count(t).map(|n| n > 0);
     let lanes: Vec<(u64, LaneEstimate)> = if has(topics::PERCEPTION_LANES)? {
-        reader.read(topics::PERCEPTION_LANES, &all)?
+        reader.read(topics::PERCEPTION_LANES, &range)?
     } else {
         Vec::new()
     };
     let gts: Vec<(u64, GroundTruth)> = if has(topics::GROUND_TRUTH_STATE)? {
-        reader.read(topics::GROUND_TRUTH_STATE, &all)?
+        reader.read(topics::GROUND_TRUTH_STATE, &range)?
     } else {
         Vec::new()
     };
@@ -107,6 +110,20 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             crate::Perception::GroundTruth,
             gts.iter().map(|(t, _)| *t).collect(),
         )
+    } else if (cfg.start_ns.is_some() || cfg.end_ns.is_some())
+        && (has(topics::PERCEPTION_LANES)? || has(topics::GROUND_TRUTH_STATE)?)
+    {
+        let t = |v: Option<u64>, open: &str| v.map_or(open.to_string(), |t| t.to_string());
+        return Err(Error::invalid(
+            log,
+            format!(
+                "no {} or {} message in log time [{}, {}) ns: expected a range that holds frames",
+                topics::PERCEPTION_LANES,
+                topics::GROUND_TRUTH_STATE,
+                t(cfg.start_ns, "start"),
+                t(cfg.end_ns, "end")
+            ),
+        ));
     } else {
         return Err(Error::invalid(
             log,
