@@ -8,7 +8,7 @@ use vpd_log::ingest::{self, ImageFolder, IngestReport, IngestSources};
 /// Convert camera and radar logs into a vpd MCAP log.
 ///
 /// Either an image folder (with optional radar CSV and calibration JSON) or a ROS 2 bag in MCAP
-/// storage. Bad items (unreadable images, timestamps going backwards or repeated, NaN or negative
+/// or sqlite3 (.db3) storage. Bad items (unreadable images, timestamps going backwards or repeated, NaN or negative
 /// radar ranges, unparsable rows) are skipped and listed at the end; --strict fails on the first.
 /// The output appears only when the ingest succeeds.
 #[derive(ClapArgs)]
@@ -35,7 +35,9 @@ pub struct Args {
     /// Calibration JSON: width, height, fx, fy, cx, cy (or K), camera_height_m, pitch_rad.
     #[arg(long, value_name = "JSON", conflicts_with = "ros2")]
     pub calib: Option<PathBuf>,
-    /// A ROS 2 bag in MCAP storage: the .mcap file or its folder.
+    /// A ROS 2 bag in MCAP or sqlite3 storage: the .mcap or .db3 file, or its folder (split files
+    /// read in order). A .db3 from before Iron stores no message definitions: vpd's own of the
+    /// four types it ingests are used.
     #[arg(long, value_name = "BAG")]
     pub ros2: Option<PathBuf>,
     /// Output topic for a bag topic, SRC=DST (repeatable).

@@ -1,5 +1,5 @@
 //! Ingest adapters: camera image folders, radar CSV, camera calibration JSON and ROS 2 bags
-//! (MCAP storage, CDR) into a vpd log.
+//! (MCAP or sqlite3 storage, CDR) into a vpd log.
 //!
 //! Bad items are skipped and counted with their reason and position, or, with `strict`, the first
 //! one fails the whole ingest. Either way the output is written atomically: a failed ingest leaves
@@ -9,6 +9,7 @@ pub mod cdr;
 mod files;
 mod ros2;
 pub mod ros2msg;
+mod sqlite;
 
 pub use files::{camera_calibration, camera_mount, CalibrationFile, ImageFolder, RadarCsv, MAX_CSV_LINE};
 pub use ros2::ingest_ros2;

@@ -1,8 +1,11 @@
-//! ROS 2 bags in MCAP storage: sensor_msgs Image, CompressedImage and CameraInfo and radar_msgs
-//! RadarScan, decoded from CDR with the message definitions stored in the bag.
+//! ROS 2 bags in MCAP or sqlite3 (`.db3`) storage: sensor_msgs Image, CompressedImage and
+//! CameraInfo and radar_msgs RadarScan, decoded from CDR with the message definitions stored in
+//! the bag, or vpd's own copies of those four (ros2msg::builtin) where the bag stores none (`.db3`
+//! before Iron).
 
 use super::cdr::{self, Value};
 use super::ros2msg::{self, MessageDefs};
+use super::sqlite;
 use super::{report, IngestReport, SkipReason, Skips};
 use crate::{ChannelId, Error, LogReader, LogWriter, ReadFilter, Result};
 use std::collections::{hash_map::Entry, BTreeMap, HashMap};
@@ -37,24 +40,81 @@ struct Route {
     last_t: Option<u64>,
 }
 
-/// The `.mcap` files of a bag: the file itself, or the sorted `.mcap` files of its folder.
-pub fn bag_files(bag: &Path) -> Result<Vec<PathBuf>> {
+/// How a bag file stores its messages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Storage {
+    /// MCAP (`.mcap`), the default since ROS 2 Iron: message definitions in the schemas.
+    Mcap,
+    /// SQLite 3 (`.db3`), the default before Iron: tables `topics` and `messages`, and since
+    /// Iron `message_definitions`; older files store no definitions.
+    Sqlite3,
+}
+
+impl Storage {
+    fn of(path: &Path) -> Option<Storage> {
+        match path.extension().and_then(|x| x.to_str()) {
+            Some("mcap") => Some(Storage::Mcap),
+            Some("db3") => Some(Storage::Sqlite3),
+            _ => None,
+        }
+    }
+}
+
+/// A bag file name's split index: `bag_10.db3` -> (`bag_`, 10), so that `bag_2` sorts before
+/// `bag_10` (rosbag2 numbers its splits; each holds the next stretch of time).
+fn split_key(p: &Path) -> (String, u64, String) {
+    let name = p
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let stem = p
+        .file_stem()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let digits = stem.len() - stem.trim_end_matches(|c: char| c.is_ascii_digit()).len();
+    let (prefix, n) = stem.split_at(stem.len() - digits);
+    (prefix.to_string(), n.parse().unwrap_or(0), name)
+}
+
+/// The files of a bag: the file itself (`.mcap` or `.db3`; another name is read as MCAP), or the
+/// `.mcap` or `.db3` files of its folder, in split order.
+pub fn bag_files(bag: &Path) -> Result<Vec<(PathBuf, Storage)>> {
     if bag.is_file() {
-        return Ok(vec![bag.to_path_buf()]);
+        return Ok(vec![(
+            bag.to_path_buf(),
+            Storage::of(bag).unwrap_or(Storage::Mcap),
+        )]);
     }
     if !bag.is_dir() {
         return Err(Error::invalid(bag, "no such bag file or folder"));
     }
-    let mut files: Vec<PathBuf> = std::fs::read_dir(bag)
+    let entries: Vec<PathBuf> = std::fs::read_dir(bag)
         .map_err(|e| Error::io(bag, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
         .collect();
-    files.sort();
-    if files.is_empty() {
+    let mut files: Vec<(PathBuf, Storage)> = entries
+        .iter()
+        .filter_map(|p| Storage::of(p).map(|s| (p.clone(), s)))
+        .collect();
+    files.sort_by_key(|(p, _)| split_key(p));
+    if files.iter().any(|(_, s)| *s != files[0].1) {
         return Err(Error::invalid(
             bag,
-            "folder holds no .mcap file (vpd reads ROS 2 bags in MCAP storage)",
+            "folder holds both .mcap and .db3 files: expected one bag (give the file to read)",
+        ));
+    }
+    if files.is_empty() {
+        let compressed = entries.iter().any(|p| {
+            let n = p.to_string_lossy();
+            n.ends_with(".db3.zstd") || n.ends_with(".mcap.zstd")
+        });
+        return Err(Error::invalid(
+            bag,
+            if compressed {
+                "folder holds only zstd-compressed bag files: decompress them first (`ros2 bag decompress`)"
+            } else {
+                "folder holds no .mcap or .db3 file (vpd reads ROS 2 bags in MCAP or sqlite3 storage)"
+            },
         ));
     }
     Ok(files)
@@ -89,7 +149,256 @@ fn default_topic(kind: Kind, src: &str) -> String {
     t
 }
 
-/// Ingests a ROS 2 bag. `topic_map` overrides output topics by source topic.
+/// A topic of a bag as its storage describes it.
+struct BagTopic<'a> {
+    name: &'a str,
+    /// `sensor_msgs/msg/Image`.
+    type_name: &'a str,
+    message_encoding: &'a str,
+    /// The stored definition (encoding, text); None when the file stores none (a `.db3` bag
+    /// before Iron, or a definition rosbag2 could not find), then vpd's own is used.
+    definition: Option<(&'a str, &'a str)>,
+}
+
+/// The messages of a bag's files into one log: the same path for every storage.
+struct Converter<'m> {
+    topic_map: &'m BTreeMap<String, String>,
+    w: LogWriter,
+    skips: Skips,
+    used_topics: HashMap<String, String>, // output -> source
+    mapping: BTreeMap<String, String>,
+    unknown: BTreeMap<(String, String), u64>,
+    png: Vec<u8>,
+}
+
+impl Converter<'_> {
+    /// The route of a topic's messages; None for a type vpd does not ingest (counted as skipped).
+    fn route(&mut self, file: &Path, t: &BagTopic) -> Result<Option<Route>> {
+        let Some(kind) = Kind::of(t.type_name) else {
+            return Ok(None);
+        };
+        if t.message_encoding != "cdr" {
+            return Err(Error::invalid(
+                file,
+                format!(
+                    "topic {} ({}): message encoding `{}`; expected cdr",
+                    t.name, t.type_name, t.message_encoding
+                ),
+            ));
+        }
+        let defs = match t.definition {
+            Some(("ros2msg", text)) => ros2msg::parse(t.type_name, text),
+            Some((enc, _)) => {
+                return Err(Error::invalid(
+                    file,
+                    format!(
+                        "topic {} ({}): schema encoding `{enc}`; expected ros2msg",
+                        t.name, t.type_name
+                    ),
+                ))
+            }
+            None => match ros2msg::builtin(t.type_name) {
+                Some(text) => ros2msg::parse(t.type_name, &text),
+                None => {
+                    return Err(Error::invalid(
+                        file,
+                        format!(
+                            "topic {}: no message definition of {} in the bag, and vpd has none built in",
+                            t.name, t.type_name
+                        ),
+                    ))
+                }
+            },
+        }
+        .map_err(|e| Error::invalid(file, format!("schema {} of topic {}: {e}", t.type_name, t.name)))?;
+        let mut out_topic = self
+            .topic_map
+            .get(t.name)
+            .cloned()
+            .unwrap_or_else(|| default_topic(kind, t.name));
+        if !self.topic_map.contains_key(t.name) {
+            if let Some(other) = self.used_topics.get(&out_topic) {
+                if other != t.name {
+                    // Two sources for one name (e.g. raw and compressed): keep them apart.
+                    out_topic = t.name.to_string();
+                }
+            }
+        }
+        self.used_topics.insert(out_topic.clone(), t.name.to_string());
+        self.mapping.insert(t.name.to_string(), out_topic.clone());
+        let out = match kind {
+            Kind::Image | Kind::CompressedImage => self.w.channel::<fg::CompressedImage>(&out_topic)?,
+            Kind::CameraInfo => self.w.channel::<fg::CameraCalibration>(&out_topic)?,
+            Kind::RadarScan => self.w.channel::<vpd::RadarScan>(&out_topic)?,
+        };
+        Ok(Some(Route {
+            kind,
+            defs,
+            out,
+            out_topic,
+            last_t: None,
+        }))
+    }
+
+    /// One message of `topic` (the `index`th of `file`), converted and written or skipped.
+    /// `topic` is (name, type).
+    fn message(
+        &mut self,
+        file: &Path,
+        index: u64,
+        route: &mut Option<Route>,
+        (topic, type_name): (&str, &str),
+        log_time: u64,
+        data: &[u8],
+    ) -> Result<()> {
+        let Some(route) = route else {
+            *self
+                .unknown
+                .entry((topic.to_string(), type_name.to_string()))
+                .or_insert(0) += 1;
+            return Ok(());
+        };
+        let w = &mut self.w;
+        let skips = &mut self.skips;
+        let pos = format!("message {index} on {topic} (log_time {log_time})");
+        if let Some(prev) = route.last_t {
+            if log_time <= prev {
+                let reason = if log_time == prev {
+                    SkipReason::DuplicateTimestamp
+                } else {
+                    SkipReason::NonMonotonicTimestamp
+                };
+                return skips.skip(file, pos, reason, format!("{log_time} ns after {prev} ns"));
+            }
+        }
+        let value = match cdr::decode(&route.defs, data) {
+            Ok(v) => v,
+            Err(e) => return skips.skip(file, pos, SkipReason::UndecodableMessage, e),
+        };
+        let stamp = header_ns(&value).unwrap_or(log_time);
+        let frame_id = value
+            .path("header.frame_id")
+            .and_then(Value::as_str)
+            .unwrap_or("")
+            .to_string();
+        let png = &mut self.png;
+        let written = match route.kind {
+            Kind::CompressedImage => {
+                compressed(&value, stamp, frame_id).map(|msg| w.write_to(route.out, log_time, &msg))
+            }
+            Kind::Image => raw_to_png(&value, png).map(|()| {
+                let msg = fg::CompressedImage {
+                    timestamp: Some(timestamp(stamp)),
+                    frame_id,
+                    data: png.clone(),
+                    format: "png".into(),
+                };
+                w.write_to(route.out, log_time, &msg)
+            }),
+            Kind::CameraInfo => {
+                camera_info(&value, stamp, frame_id).map(|msg| w.write_to(route.out, log_time, &msg))
+            }
+            Kind::RadarScan => {
+                radar(&value, stamp, frame_id).map(|msg| w.write_to(route.out, log_time, &msg))
+            }
+        };
+        match written {
+            Ok(r) => {
+                r?;
+                route.last_t = Some(log_time);
+                Ok(())
+            }
+            Err(e) => skips.skip(
+                file,
+                pos,
+                SkipReason::UndecodableMessage,
+                format!("{topic} -> {}: {e}", route.out_topic),
+            ),
+        }
+    }
+
+    /// The messages of one `.mcap` file.
+    fn mcap_file(
+        &mut self,
+        file: &Path,
+        done: &mut u64,
+        total: u64,
+        progress: &(dyn Fn(u64, u64) + Sync),
+    ) -> Result<u64> {
+        let reader = LogReader::open(file)?;
+        let mut routes: HashMap<u16, Option<Route>> = HashMap::new();
+        let mut index = 0u64;
+        reader.for_each(&ReadFilter::default(), |m| {
+            index += 1;
+            *done += 1;
+            if done.is_multiple_of(256) {
+                progress(*done, total);
+            }
+            let ch = m.channel;
+            let type_name = ch
+                .schema
+                .as_ref()
+                .map(|s| s.name.as_str())
+                .unwrap_or("(no schema)");
+            if let Entry::Vacant(slot) = routes.entry(ch.id) {
+                let schema = ch.schema.as_ref();
+                let text = schema.map(|s| String::from_utf8_lossy(&s.data));
+                let topic = BagTopic {
+                    name: &ch.topic,
+                    type_name,
+                    message_encoding: &ch.message_encoding,
+                    definition: schema.map(|s| s.encoding.as_str()).zip(text.as_deref()),
+                };
+                slot.insert(self.route(file, &topic)?);
+            }
+            let route = routes.get_mut(&ch.id).expect("inserted above");
+            self.message(file, index, route, (&ch.topic, type_name), m.log_time, m.data)
+        })?;
+        Ok(reader.bytes().len() as u64)
+    }
+
+    /// The messages of one `.db3` file, in timestamp order (rosbag2 indexes them so).
+    fn sqlite_file(
+        &mut self,
+        file: &Path,
+        done: &mut u64,
+        progress: &(dyn Fn(u64, u64) + Sync),
+    ) -> Result<u64> {
+        let db = sqlite::Db3::open(file)?;
+        let total = *done + db.message_count()?;
+        let mut routes: HashMap<i64, Option<Route>> = HashMap::new();
+        let mut index = 0u64;
+        db.for_each_message(|topic_id, log_time, data| {
+            index += 1;
+            *done += 1;
+            if done.is_multiple_of(256) {
+                progress(*done, total);
+            }
+            let Some(t) = db.topics.get(&topic_id) else {
+                return Err(Error::invalid(
+                    file,
+                    format!("message {index} (log_time {log_time}): topic_id {topic_id} is not in the topics table"),
+                ));
+            };
+            if let Entry::Vacant(slot) = routes.entry(topic_id) {
+                let def = db.definitions.get(&t.type_name).filter(|(enc, text)| enc == "ros2msg" && !text.trim().is_empty());
+                let topic = BagTopic {
+                    name: &t.name,
+                    type_name: &t.type_name,
+                    message_encoding: &t.serialization_format,
+                    definition: def.map(|(e, d)| (e.as_str(), d.as_str())),
+                };
+                slot.insert(self.route(file, &topic)?);
+            }
+            let route = routes.get_mut(&topic_id).expect("inserted above");
+            self.message(file, index, route, (&t.name, &t.type_name), log_time, data)
+        })?;
+        Ok(std::fs::metadata(file).map(|m| m.len()).unwrap_or(0))
+    }
+}
+
+/// Ingests a ROS 2 bag (MCAP or sqlite3 storage). `topic_map` overrides output topics by source
+/// topic.
 pub fn ingest_ros2(
     bag: &Path,
     output: &Path,
@@ -99,15 +408,20 @@ pub fn ingest_ros2(
 ) -> Result<IngestReport> {
     let started = std::time::Instant::now();
     let files = bag_files(bag)?;
-    let mut skips = Skips::new(strict);
-    let mut w = LogWriter::create(output)?;
-    let mut used_topics: HashMap<String, String> = HashMap::new(); // output -> source
-    let mut mapping = BTreeMap::new();
-    let mut unknown: BTreeMap<(String, String), u64> = BTreeMap::new();
+    let mut c = Converter {
+        topic_map,
+        w: LogWriter::create(output)?,
+        skips: Skips::new(strict),
+        used_topics: HashMap::new(),
+        mapping: BTreeMap::new(),
+        unknown: BTreeMap::new(),
+        png: Vec::new(),
+    };
     let mut input_bytes = 0;
     let total: u64 = files
         .iter()
-        .filter_map(|f| LogReader::open(f).ok())
+        .filter(|(_, s)| *s == Storage::Mcap)
+        .filter_map(|(f, _)| LogReader::open(f).ok())
         .filter_map(|r| {
             r.summary()
                 .and_then(|s| s.stats.as_ref())
@@ -115,94 +429,20 @@ pub fn ingest_ros2(
         })
         .sum();
     let mut done = 0u64;
-    for file in &files {
-        let reader = LogReader::open(file)?;
-        input_bytes += reader.bytes().len() as u64;
-        let mut routes: HashMap<u16, Option<Route>> = HashMap::new();
-        let mut index = 0u64;
-        let mut png = Vec::new();
-        reader.for_each(&ReadFilter::default(), |m| {
-            index += 1;
-            done += 1;
-            if done.is_multiple_of(256) {
-                progress(done, total);
-            }
-            let ch = m.channel;
-            if let Entry::Vacant(slot) = routes.entry(ch.id) {
-                let route = match ch.schema.as_ref().and_then(|s| Kind::of(&s.name).map(|k| (k, s))) {
-                    None => None,
-                    Some((kind, schema)) => {
-                        if schema.encoding != "ros2msg" || ch.message_encoding != "cdr" {
-                            return Err(Error::invalid(
-                                file,
-                                format!(
-                                    "topic {}: schema encoding `{}` / message encoding `{}`; expected ros2msg / cdr",
-                                    ch.topic, schema.encoding, ch.message_encoding
-                                ),
-                            ));
-                        }
-                        let text = String::from_utf8_lossy(&schema.data);
-                        let defs = ros2msg::parse(&schema.name, &text)
-                            .map_err(|e| Error::invalid(file, format!("schema {} of topic {}: {e}", schema.name, ch.topic)))?;
-                        let mut out_topic = topic_map.get(&ch.topic).cloned().unwrap_or_else(|| default_topic(kind, &ch.topic));
-                        if !topic_map.contains_key(&ch.topic) {
-                            if let Some(other) = used_topics.get(&out_topic) {
-                                if other != &ch.topic {
-                                    // Two sources for one name (e.g. raw and compressed): keep them apart.
-                                    out_topic = ch.topic.clone();
-                                }
-                            }
-                        }
-                        used_topics.insert(out_topic.clone(), ch.topic.clone());
-                        mapping.insert(ch.topic.clone(), out_topic.clone());
-                        let out = match kind {
-                            Kind::Image | Kind::CompressedImage => w.channel::<fg::CompressedImage>(&out_topic)?,
-                            Kind::CameraInfo => w.channel::<fg::CameraCalibration>(&out_topic)?,
-                            Kind::RadarScan => w.channel::<vpd::RadarScan>(&out_topic)?,
-                        };
-                        Some(Route { kind, defs, out, out_topic, last_t: None })
-                    }
-                };
-                slot.insert(route);
-            }
-            let Some(route) = routes.get_mut(&ch.id).unwrap() else {
-                let ty = ch.schema.as_ref().map(|s| s.name.clone()).unwrap_or_else(|| "(no schema)".into());
-                *unknown.entry((ch.topic.clone(), ty)).or_insert(0) += 1;
-                return Ok(());
-            };
-            let pos = format!("message {index} on {} (log_time {})", ch.topic, m.log_time);
-            if let Some(prev) = route.last_t {
-                if m.log_time <= prev {
-                    let reason = if m.log_time == prev { SkipReason::DuplicateTimestamp } else { SkipReason::NonMonotonicTimestamp };
-                    return skips.skip(file, pos, reason, format!("{} ns after {prev} ns", m.log_time));
-                }
-            }
-            let value = match cdr::decode(&route.defs, m.data) {
-                Ok(v) => v,
-                Err(e) => return skips.skip(file, pos, SkipReason::UndecodableMessage, e),
-            };
-            let stamp = header_ns(&value).unwrap_or(m.log_time);
-            let frame_id = value.path("header.frame_id").and_then(Value::as_str).unwrap_or("").to_string();
-            let written = match route.kind {
-                Kind::CompressedImage => compressed(&value, stamp, frame_id).map(|msg| w.write_to(route.out, m.log_time, &msg)),
-                Kind::Image => raw_to_png(&value, &mut png).map(|()| {
-                    let msg = fg::CompressedImage { timestamp: Some(timestamp(stamp)), frame_id, data: png.clone(), format: "png".into() };
-                    w.write_to(route.out, m.log_time, &msg)
-                }),
-                Kind::CameraInfo => camera_info(&value, stamp, frame_id).map(|msg| w.write_to(route.out, m.log_time, &msg)),
-                Kind::RadarScan => radar(&value, stamp, frame_id).map(|msg| w.write_to(route.out, m.log_time, &msg)),
-            };
-            match written {
-                Ok(r) => {
-                    r?;
-                    route.last_t = Some(m.log_time);
-                    Ok(())
-                }
-                Err(e) => skips.skip(file, pos, SkipReason::UndecodableMessage, format!("{} -> {}: {e}", ch.topic, route.out_topic)),
-            }
-        })?;
+    for (file, storage) in &files {
+        input_bytes += match storage {
+            Storage::Mcap => c.mcap_file(file, &mut done, total, progress)?,
+            Storage::Sqlite3 => c.sqlite_file(file, &mut done, progress)?,
+        };
     }
-    progress(done, total);
+    progress(done, total.max(done));
+    let Converter {
+        mut w,
+        mut skips,
+        mapping,
+        unknown,
+        ..
+    } = c;
     let mut meta = BTreeMap::new();
     meta.insert("ros2_bag".to_string(), bag.display().to_string());
     meta.insert("vpd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());

@@ -175,3 +175,55 @@ pub fn parse(root_name: &str, text: &str) -> Result<MessageDefs, String> {
     }
     Ok(defs)
 }
+
+const SEP: &str = "================================================================================\n";
+const HEADER: &str = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n";
+const TIME: &str = "MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
+
+/// vpd's copies of the definitions of the types it ingests (ROS 2 Humble's sensor_msgs and
+/// ros-perception's radar_msgs), in the `ros2msg` form rosbag2 stores in MCAP: for bags that store
+/// none (`.db3` before Iron). None for any other type.
+pub fn builtin(type_name: &str) -> Option<String> {
+    let (root, extra) = match normalise(type_name).as_str() {
+        "sensor_msgs/Image" => (
+            "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n",
+            "",
+        ),
+        "sensor_msgs/CompressedImage" => ("std_msgs/Header header\nstring format\nuint8[] data\n", ""),
+        "sensor_msgs/CameraInfo" => (
+            "std_msgs/Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] d\nfloat64[9] k\nfloat64[9] r\nfloat64[12] p\nuint32 binning_x\nuint32 binning_y\nsensor_msgs/RegionOfInterest roi\n",
+            "MSG: sensor_msgs/RegionOfInterest\nuint32 x_offset\nuint32 y_offset\nuint32 height\nuint32 width\nbool do_rectify\n",
+        ),
+        "radar_msgs/RadarScan" => (
+            "std_msgs/Header header\nradar_msgs/RadarReturn[] returns\n",
+            "MSG: radar_msgs/RadarReturn\nfloat32 range\nfloat32 azimuth\nfloat32 elevation\nfloat32 doppler_velocity\nfloat32 amplitude\n",
+        ),
+        _ => return None,
+    };
+    let mut s = format!("{root}{SEP}{HEADER}{SEP}{TIME}");
+    if !extra.is_empty() {
+        s.push_str(SEP);
+        s.push_str(extra);
+    }
+    Some(s)
+}
+
+#[cfg(test)]
+mod builtin_tests {
+    use super::*;
+
+    #[test]
+    fn builtin_definitions_parse() {
+        for t in [
+            "sensor_msgs/msg/Image",
+            "sensor_msgs/msg/CompressedImage",
+            "sensor_msgs/msg/CameraInfo",
+            "radar_msgs/msg/RadarScan",
+        ] {
+            let text = builtin(t).unwrap();
+            let d = parse(t, &text).unwrap_or_else(|e| panic!("{t}: {e}"));
+            assert_eq!(d.root, normalise(t));
+        }
+        assert!(builtin("std_msgs/msg/String").is_none());
+    }
+}
