@@ -395,8 +395,10 @@ LOGS
     md("""
 ## Decoding the logs
 
-One pass over each log, reading only the three topics we need. `log_time` (ns) is the camera frame's capture
-time: the estimate of a frame and the truth of that frame carry the same one.
+One pass over each log, reading only the three topics we need. `log_time` (ns since the Unix epoch) is the
+camera frame's capture time: the estimate of a frame and the truth of that frame carry the same one. `t_s` counts
+seconds from the log's first message (a synthetic log starts at its `--start-time`, 2024-01-01 by default; a
+recorded one whenever it was recorded).
 """),
     code('''
 GT, LANES, EGO, CAMERA, MASK = "/ground_truth/state", "/perception/lanes", "/ego/state", "/camera/front", "/perception/lane_mask"
@@ -408,6 +410,7 @@ def read_log(path: pathlib.Path):
     gt, lanes, ego = [], [], []
     with open(path, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        stats = reader.get_summary().statistics
         for _schema, channel, message, m in reader.iter_decoded_messages(topics=[GT, LANES, EGO]):
             t = message.log_time
             if channel.topic == GT:
@@ -426,17 +429,17 @@ def read_log(path: pathlib.Path):
                 ego.append({"log_time": t, "speed_mps": m.speed_mps})
     assert gt, f"{path}: no {GT} (a log from vpd synth or vpd replay --record has it)"
     assert lanes, f"{path}: no {LANES} (run vpd infer on it first)"
-    return pl.DataFrame(gt), pl.DataFrame(lanes), pl.DataFrame(ego) if ego else None
+    return pl.DataFrame(gt), pl.DataFrame(lanes), pl.DataFrame(ego) if ego else None, stats.message_start_time
 
 
 parts = []
 for log in LOGS:
-    gt, lanes, ego = read_log(log)
+    gt, lanes, ego, t0 = read_log(log)
     # Every estimate with the truth of its frame: an exact join on log_time.
     j = lanes.join(gt, on="log_time", how="inner")
     if ego is not None:
         j = j.join(ego, on="log_time", how="left")
-    parts.append(j.with_columns(log=pl.lit(log.name)))
+    parts.append(j.with_columns(log=pl.lit(log.name), t_s=(pl.col("log_time") - t0) / 1e9))
     print(f"{log.name}: {len(lanes)} estimates, {len(gt)} ground-truth states, {len(j)} joined")
 df = pl.concat(parts, how="diagonal_relaxed").sort("log", "log_time")
 df.head()
@@ -531,7 +534,7 @@ WORST = 4
 def worst_by(frame: pl.DataFrame, err: str) -> pl.DataFrame:
     """The WORST frames by |err|, at most one per second of each log (neighbours look alike)."""
     return (
-        frame.with_columns(second=pl.col("log_time") // 1_000_000_000)
+        frame.with_columns(second=pl.col("t_s").floor())
         .sort(pl.col(err).abs(), descending=True)
         .unique(subset=["log", "second"], keep="first", maintain_order=True)
         .head(WORST)
@@ -542,7 +545,7 @@ def worst_by(frame: pl.DataFrame, err: str) -> pl.DataFrame:
 worst = pl.concat([worst_by(df, "heading_err"), worst_by(df.filter(pl.col("valid")), "offset_err")]).unique(
     subset=["log", "log_time"], keep="first", maintain_order=True
 )
-worst.select("why", "log", "log_time", "track", "s_m", "speed_kmh", "valid", "heading_err", "offset_err", "true_curvature_0")
+worst.select("why", "log", "log_time", "t_s", "track", "s_m", "speed_kmh", "valid", "heading_err", "offset_err", "true_curvature_0")
 '''),
     code('''
 def read_images(path: pathlib.Path, times: set) -> dict:
@@ -579,7 +582,7 @@ if rows:
         if true is not None:
             ax_true.imshow(true, cmap="gray")
         off = "-" if r["offset_err"] is None else f"{r['offset_err']:+.2f} m"
-        ax_img.set_title(f"{r['log']} t={r['log_time'] / 1e9:.2f} s, s={r['s_m']:.0f} m\\nheading err {r['heading_err']:+.4f} rad, offset err {off}", fontsize=8)
+        ax_img.set_title(f"{r['log']} t={r['t_s']:.2f} s, s={r['s_m']:.0f} m\\nheading err {r['heading_err']:+.4f} rad, offset err {off}", fontsize=8)
         ax_mask.set_title("model lane mask" if mask is not None else "(no /perception/lane_mask)", fontsize=8)
         ax_true.set_title("true lane mask" if true is not None else "(no /ground_truth/lane_mask)", fontsize=8)
         for a in (ax_img, ax_mask, ax_true):

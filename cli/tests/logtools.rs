@@ -35,6 +35,9 @@ fn messages(p: &Path) -> Vec<(String, u64, Vec<u8>)> {
     v
 }
 
+/// The Footer record (opcode, length, 20 bytes) and the closing magic (8 bytes).
+const FOOTER_AND_MAGIC: usize = 1 + 8 + 20 + 8;
+
 #[test]
 fn recover_keeps_what_a_truncation_left_and_says_what_was_lost() {
     let d = tempfile::tempdir().unwrap();
@@ -58,6 +61,10 @@ fn recover_keeps_what_a_truncation_left_and_says_what_was_lost() {
         if n == bytes.len() {
             assert_eq!(code, Some(0));
             assert_eq!(got, all);
+        } else if n + FOOTER_AND_MAGIC >= bytes.len() {
+            // Cut inside the Footer record or the closing magic: every record before it was read.
+            assert!(matches!(code, Some(0 | 3)), "cut at {n}");
+            assert_eq!(got, all, "cut at {n}");
         } else {
             assert_eq!(code, Some(3), "cut at {n}: something was lost");
             assert!(r["bytes_unreadable"].as_u64().unwrap() > 0 || n < 9);
@@ -120,7 +127,15 @@ fn cat_prints_one_decoded_line_per_message() {
     assert_eq!(lines.len(), 20);
     let ego = lines.iter().find(|l| l["topic"] == "/ego/state").unwrap();
     assert!(ego["message"]["speed_mps"].as_f64().unwrap() > 0.0);
-    assert!(ego["log_time"].as_u64().unwrap() >= 500_000_000);
+    let t0 = LogReader::open(&log)
+        .unwrap()
+        .summary()
+        .unwrap()
+        .stats
+        .as_ref()
+        .unwrap()
+        .message_start_time;
+    assert!(ego["log_time"].as_u64().unwrap() >= t0 + 500_000_000);
     let cam = lines.iter().find(|l| l["topic"] == "/camera/front").unwrap();
     assert!(cam["message"]["data"]["bytes"].as_u64().unwrap() > 100, "{cam}");
     let o = run(&[

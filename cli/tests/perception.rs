@@ -291,9 +291,11 @@ fn non_finite_model_outputs_are_counted_replaced_and_fail_strict() {
         let o = infer(&log, &out, &fixture(model), &["--strict", "--force"]);
         assert_eq!(o.status.code(), Some(3), "{model}");
         let stderr = String::from_utf8_lossy(&o.stderr);
+        // The first frame's log time is the log's start (vpd synth's epoch, not 0).
+        let t0 = raw(&log, topics::CAMERA_FRONT)[0].0;
         assert!(
             stderr.contains(&format!(
-                "frame 0 (log_time 0): model output {outputs} is not finite"
+                "frame 0 (log_time {t0}): model output {outputs} is not finite"
             )),
             "{stderr}"
         );

@@ -164,8 +164,9 @@ fn bad_input_is_a_clear_error() {
     let o = vpd(d.path(), &["track", "show", "torcs:bad.xml"]);
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("bad.xml:3") && e.contains("radius"), "{e}");
+    // A value out of range is a usage error, as the README's exit codes say.
     let o = vpd(d.path(), &["synth", "--speed=-3", "-o", "x.mcap"]);
-    assert_eq!(o.status.code(), Some(1));
+    assert_eq!(o.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--speed"));
     assert!(!d.path().join("x.mcap").exists(), "no partial output");
     let o = vpd(d.path(), &["synth", "--scenario", "chase", "-o", "x.mcap"]);
@@ -232,4 +233,115 @@ fn synth_png_any_size_random_track() {
     let o = vpd(d.path(), &["synth", "--size", "12x9000", "-o", "x.mcap"]);
     assert_eq!(o.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--size"));
+}
+
+/// A fresh synthetic log starts at the documented epoch (or `--start-time`) and is in log-time
+/// order: `vpd doctor` reports no warning (radar scans used to be written ahead of the frames of
+/// their batch).
+#[test]
+fn synth_logs_start_at_the_epoch_and_doctor_is_clean() {
+    let d = tempfile::tempdir().unwrap();
+    // 3 s: 60 frames, two render batches.
+    let o = vpd(
+        d.path(),
+        &[
+            "-q",
+            "synth",
+            "--scenario",
+            "car-following",
+            "--track",
+            "track-b",
+            "--duration",
+            "3",
+            "-o",
+            "a.mcap",
+            "--json",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(v["frames"], 60);
+    assert_eq!(v["start_time"], "2024-01-01T00:00:00Z");
+    let r = LogReader::open(d.path().join("a.mcap")).unwrap();
+    let st = r.summary().unwrap().stats.clone().unwrap();
+    assert_eq!(st.message_start_time, vpd_sim::synth::SYNTH_EPOCH_NS);
+    assert_eq!(st.message_start_time, 1_704_067_200_000_000_000);
+    let d1 = vpd(d.path(), &["doctor", "--json", "a.mcap"]);
+    let rep: serde_json::Value = serde_json::from_slice(&d1.stdout).unwrap();
+    assert_eq!(d1.status.code(), Some(0), "{rep:#}");
+    assert_eq!(rep["warnings"].as_array().unwrap().len(), 0, "{rep:#}");
+    let o = vpd(
+        d.path(),
+        &[
+            "-q",
+            "synth",
+            "--duration",
+            "1",
+            "--start-time",
+            "2024-06-30T14:00:00.5+02:00",
+            "-o",
+            "b.mcap",
+        ],
+    );
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = LogReader::open(d.path().join("b.mcap")).unwrap();
+    let gt = r
+        .read::<GroundTruth>(topics::GROUND_TRUTH_STATE, &ReadFilter::default())
+        .unwrap();
+    assert_eq!(gt[0].0, 1_719_748_800_500_000_000);
+    assert_eq!(gt[1].0, 1_719_748_800_550_000_000);
+    let ts = gt[0].1.timestamp.unwrap();
+    assert_eq!(
+        (ts.seconds, ts.nanos),
+        (1_719_748_800, 500_000_000),
+        "header stamps follow"
+    );
+    // ns, and the end of time: a usage error, nothing written.
+    let o = vpd(
+        d.path(),
+        &[
+            "-q",
+            "synth",
+            "--duration",
+            "1",
+            "--start-time",
+            "5ns",
+            "-o",
+            "c.mcap",
+        ],
+    );
+    assert!(o.status.success());
+    assert_eq!(
+        LogReader::open(d.path().join("c.mcap"))
+            .unwrap()
+            .summary()
+            .unwrap()
+            .stats
+            .as_ref()
+            .unwrap()
+            .message_start_time,
+        5
+    );
+    for bad in ["18446744073709551615", "2024-02-30T00:00:00Z", "yesterday"] {
+        let o = vpd(
+            d.path(),
+            &[
+                "-q",
+                "synth",
+                "--duration",
+                "1",
+                "--start-time",
+                bad,
+                "-o",
+                "d.mcap",
+            ],
+        );
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{bad}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(!d.path().join("d.mcap").exists());
+    }
 }

@@ -218,15 +218,18 @@ def test_with_bytes_keeps_image_data(vpd, root, tmp_path):
 
 def test_time_range(vpd, root, tmp_path):
     log = root / "sample_logs" / "sample.mcap"
-    out = tmp_path / "r"
-    start, end = 1_000_000_000, 2_500_000_000
-    vpd("export", log, "--topic", "/ego/state", "--topic", "/ground_truth/state", "--start-ns", start, "--end-ns", end, "-o", out)
+    # The sample starts at vpd synth's epoch, 2024-01-01T00:00:00Z; --start/--end count seconds from there, as in
+    # vpd filter, and the older --start-ns/--end-ns take log times.
+    t0 = 1_704_067_200_000_000_000
+    start, end = t0 + 1_000_000_000, t0 + 2_500_000_000
     want = expected_tables(log, "sample", start, end)
-    for topic in ("/ego/state", "/ground_truth/state"):
-        path = out / (topic.lstrip("/").replace("/", ".") + ".parquet")
-        rows = want[topic][1]
-        assert len(rows) == 30
-        assert_rows(polars_rows(pl.read_parquet(path)), rows, topic)
+    for i, flags in enumerate([["--start-ns", start, "--end-ns", end], ["--start", "1", "--end", "2.5"]]):
+        vpd("export", log, "--topic", "/ego/state", "--topic", "/ground_truth/state", *flags, "-o", tmp_path / f"r{i}")
+        for topic in ("/ego/state", "/ground_truth/state"):
+            path = tmp_path / f"r{i}" / (topic.lstrip("/").replace("/", ".") + ".parquet")
+            rows = want[topic][1]
+            assert len(rows) == 30
+            assert_rows(polars_rows(pl.read_parquet(path)), rows, topic)
 
 
 def test_several_logs_are_hive_partitioned(vpd, root, tmp_path):

@@ -73,7 +73,8 @@ def test_filter_by_topic_and_time(vpd, synth, tmp_path):
     vpd("filter", a, "-o", out, "--topic", "/camera/*", "--exclude-topic", "*/calibration",
         "--start", "0.5", "--end", "1.5")
     got = messages(out)
-    want = [m for m in messages(a) if m[0] == "/camera/front" and 500_000_000 <= m[1] < 1_500_000_000]
+    t0 = min(m[1] for m in messages(a))  # seconds count from the first message (vpd synth's epoch)
+    want = [m for m in messages(a) if m[0] == "/camera/front" and t0 + 500_000_000 <= m[1] < t0 + 1_500_000_000]
     assert got == want and len(want) == 20
 
 

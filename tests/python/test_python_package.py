@@ -57,9 +57,11 @@ def test_read_gives_the_exported_tables(vpd_py, vpd, root, tmp_path):
 
 
 def test_one_topic_a_time_range_and_pyarrow(vpd_py, root):
-    df = vpd_py.read(sample(root), "/ground_truth/state", start=1_000_000_000, end=2_500_000_000)
+    # Log times are ns since the Unix epoch; the sample starts at vpd synth's 2024-01-01T00:00:00Z.
+    t0 = 1_704_067_200_000_000_000
+    df = vpd_py.read(sample(root), "/ground_truth/state", start=t0 + 1_000_000_000, end=t0 + 2_500_000_000)
     assert isinstance(df, pl.DataFrame) and len(df) == 30
-    assert df["log_time"].dt.epoch("ns").min() == 1_000_000_000
+    assert df["log_time"].dt.epoch("ns").min() == t0 + 1_000_000_000
     (t,) = vpd_py.read_tables(sample(root), ["/radar/front"])
     assert t.topic == "/radar/front" and t.schema_name == "vpd.RadarScan" and t.num_rows == 400
     # The same object imports twice, into pyarrow and Polars.

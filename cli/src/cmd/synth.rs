@@ -8,6 +8,9 @@ use vpd_sim::{Camera, Track};
 
 /// Drive the synthetic world and write a log of every synthetic topic (camera, calibration, /tf,
 /// radar, ego state, ground truth state, lane mask and boxes).
+///
+/// Log times start at --start-time (default 2024-01-01T00:00:00Z, a fixed epoch so that the
+/// same command gives the same bytes on any day) and advance with the simulated time.
 #[derive(ClapArgs)]
 pub struct Args {
     /// track-a, track-b, torcs:PATH (a TORCS track XML) or random:SEED.
@@ -66,12 +69,32 @@ pub struct Args {
     /// JPEG quality, 1..100.
     #[arg(long, default_value_t = 90)]
     pub jpeg_quality: u8,
+    /// Log time of the first message: an RFC 3339 time (2024-06-30T12:00:00Z,
+    /// 2024-06-30T14:00:00.5+02:00) or ns since the Unix epoch (1719748800000000000, or with
+    /// "ns").
+    #[arg(long, value_name = "TIME", default_value = "2024-01-01T00:00:00Z", value_parser = parse_start_time)]
+    pub start_time: u64,
     /// Output MCAP file.
     #[arg(short, long)]
     pub output: PathBuf,
     /// Overwrite an existing output.
     #[arg(long)]
     pub force: bool,
+    /// Print what was written as JSON on stdout.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `--start-time`: RFC 3339, or an integer of ns (optionally with "ns").
+pub fn parse_start_time(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let digits = t.strip_suffix("ns").unwrap_or(t).trim();
+    if !digits.is_empty() && digits.bytes().all(|b| b.is_ascii_digit()) {
+        return digits
+            .parse::<u64>()
+            .map_err(|_| format!("{s:?}: beyond the largest log time, {} ns", u64::MAX));
+    }
+    vpd_msgs::rfc3339_ns(t).map_err(|e| format!("{e} (or ns since the Unix epoch)"))
 }
 
 pub fn parse_size(s: &str) -> anyhow::Result<(u32, u32)> {
@@ -128,6 +151,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         f => anyhow::bail!("--format: expected jpeg or png, got '{f}'"),
     };
     cfg.jpeg_quality = a.jpeg_quality;
+    cfg.start_time_ns = a.start_time;
     // "vpd" whatever the binary's path, so that the same command gives the same bytes anywhere.
     cfg.command_line = std::iter::once("vpd".to_string())
         .chain(std::env::args().skip(1))
@@ -135,9 +159,21 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         .join(" ");
     let total = vpd_sim::synth::total_frames(&cfg);
     let pb = crate::progress::bar(total, "synth");
-    let stats = vpd_sim::synth::run(&cfg, &a.output, &mut |n| pb.set_position(n))
-        .with_context(|| format!("writing {}", a.output.display()))?;
+    let stats = match vpd_sim::synth::run(&cfg, &a.output, &mut |n| pb.set_position(n)) {
+        Ok(s) => s,
+        // A value out of range is a usage error (exit 2).
+        Err(vpd_sim::Error::Config(m)) => return Err(crate::outputs::usage(m)),
+        Err(e) => return Err(anyhow::Error::from(e).context(format!("writing {}", a.output.display()))),
+    };
     pb.finish_and_clear();
+    if a.json {
+        let mut v = serde_json::to_value(&stats)?;
+        v["output"] = serde_json::json!(a.output);
+        v["start_time_ns"] = serde_json::json!(cfg.start_time_ns);
+        v["start_time"] = serde_json::json!(vpd_msgs::rfc3339(cfg.start_time_ns));
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(ExitCode::SUCCESS);
+    }
     eprintln!(
         "wrote {}: {} frames, {} radar scans, {:.1} MB{}{}",
         a.output.display(),

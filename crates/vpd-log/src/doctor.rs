@@ -256,8 +256,11 @@ impl Doctor {
         }
         if let Some((prev_at, prev)) = self.chunks.iter().next_back() {
             let p = &prev.header;
-            if header.message_start_time <= p.message_end_time
-                && p.message_start_time <= header.message_end_time
+            // Chunks that only touch (the last instant of one is the first of the next, as when
+            // a writer cuts a chunk between messages of one instant) do not overlap: a reader in
+            // log-time order finishes the first before it needs the second.
+            if header.message_start_time < p.message_end_time
+                && p.message_start_time < header.message_end_time
                 && prev.count > 0
                 && header.message_end_time >= header.message_start_time
             {

@@ -414,7 +414,14 @@ impl McapInfo {
         );
         let _ = writeln!(s, "messages:  {}", self.message_count);
         if let (Some(a), Some(b)) = (self.start_ns, self.end_ns) {
-            let _ = writeln!(s, "time:      {a} .. {b} ns ({:.3} s)", self.duration_s);
+            // Dates too, for logs stamped in Unix time (from 2001 on; earlier ones are more
+            // likely times since boot, as in a log that starts at 0).
+            let date = |t: u64| (t >= 1_000_000_000_000_000_000).then(|| vpd_msgs::rfc3339(t));
+            let dates = match (date(a), date(b)) {
+                (Some(x), Some(y)) => format!(", {x} .. {y}"),
+                _ => String::new(),
+            };
+            let _ = writeln!(s, "time:      {a} .. {b} ns ({:.3} s{dates})", self.duration_s);
         }
         let c = &self.chunks;
         if c.count > 0 {

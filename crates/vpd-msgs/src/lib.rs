@@ -130,6 +130,136 @@ pub fn timestamp_ns(t: &Timestamp) -> u64 {
     t.seconds as u64 * 1_000_000_000 + t.nanos.max(0) as u64
 }
 
+/// Days since 1970-01-01 of a proleptic Gregorian date (Howard Hinnant's days_from_civil).
+fn days_from_civil(y: i64, m: u32, d: u32) -> i64 {
+    let y = if m <= 2 { y - 1 } else { y };
+    let era = y.div_euclid(400);
+    let yoe = y - era * 400;
+    let mp = (m as i64 + 9) % 12;
+    let doy = (153 * mp + 2) / 5 + d as i64 - 1;
+    let doe = yoe * 365 + yoe / 4 - yoe / 100 + doy;
+    era * 146_097 + doe - 719_468
+}
+
+/// An RFC 3339 date-time (`2024-01-01T00:00:00Z`, `2024-06-30T12:00:00.5+02:00`; `t` or a space
+/// for `T`, `z` for `Z`) as nanoseconds since the Unix epoch. Err says what was expected; times
+/// before 1970 or past 2554 (the u64 range of ns) are refused.
+pub fn rfc3339_ns(s: &str) -> Result<u64, String> {
+    let bad = || format!("{s:?}: expected an RFC 3339 time such as 2024-01-01T00:00:00Z");
+    let b = s.trim().as_bytes();
+    let num = |r: std::ops::Range<usize>| -> Result<u32, String> {
+        let part = b.get(r).ok_or_else(bad)?;
+        if part.iter().all(u8::is_ascii_digit) {
+            Ok(part.iter().fold(0, |a, d| a * 10 + (d - b'0') as u32))
+        } else {
+            Err(bad())
+        }
+    };
+    if b.len() < 20
+        || b[4] != b'-'
+        || b[7] != b'-'
+        || !matches!(b[10], b'T' | b't' | b' ')
+        || b[13] != b':'
+        || b[16] != b':'
+    {
+        return Err(bad());
+    }
+    let (y, mo, d, h, mi, sec) = (
+        num(0..4)?,
+        num(5..7)?,
+        num(8..10)?,
+        num(11..13)?,
+        num(14..16)?,
+        num(17..19)?,
+    );
+    let leap = (y % 4 == 0 && y % 100 != 0) || y % 400 == 0;
+    let days_in = [
+        31,
+        if leap { 29 } else { 28 },
+        31,
+        30,
+        31,
+        30,
+        31,
+        31,
+        30,
+        31,
+        30,
+        31,
+    ];
+    if !(1..=12).contains(&mo) || d == 0 || d > days_in[mo as usize - 1] || h > 23 || mi > 59 || sec > 60 {
+        return Err(format!("{s:?}: no such date or time of day"));
+    }
+    let mut i = 19;
+    let mut frac_ns = 0u64;
+    if b.get(i) == Some(&b'.') {
+        i += 1;
+        let start = i;
+        while b.get(i).is_some_and(u8::is_ascii_digit) {
+            if i - start < 9 {
+                frac_ns = frac_ns * 10 + (b[i] - b'0') as u64;
+            }
+            i += 1;
+        }
+        if i == start {
+            return Err(bad());
+        }
+        frac_ns *= 10u64.pow(9u32.saturating_sub((i - start) as u32));
+    }
+    let offset_s: i64 = match b.get(i) {
+        Some(b'Z' | b'z') if i + 1 == b.len() => 0,
+        Some(&c @ (b'+' | b'-')) if i + 6 == b.len() && b[i + 3] == b':' => {
+            let (oh, om) = (num(i + 1..i + 3)?, num(i + 4..i + 6)?);
+            if oh > 23 || om > 59 {
+                return Err(bad());
+            }
+            let o = (oh * 3600 + om * 60) as i64;
+            if c == b'+' {
+                o
+            } else {
+                -o
+            }
+        }
+        _ => return Err(bad()),
+    };
+    // A leap second (:60) is the next second's start, as in POSIX time.
+    let secs = days_from_civil(y as i64, mo, d) * 86_400 + (h * 3600 + mi * 60 + sec) as i64 - offset_s;
+    u64::try_from(secs)
+        .ok()
+        .and_then(|s| s.checked_mul(1_000_000_000))
+        .and_then(|n| n.checked_add(frac_ns))
+        .ok_or_else(|| format!("{s:?}: outside the times a log can hold (1970 to 2554)"))
+}
+
+/// Nanoseconds since the Unix epoch as RFC 3339 in UTC (`2024-01-01T00:00:00Z`, with the fraction
+/// of a second only when there is one).
+pub fn rfc3339(ns: u64) -> String {
+    let secs = (ns / 1_000_000_000) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // civil_from_days (Hinnant).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    let frac = ns % 1_000_000_000;
+    let frac = if frac == 0 {
+        String::new()
+    } else {
+        format!(".{frac:09}").trim_end_matches('0').to_string()
+    };
+    format!(
+        "{y:04}-{m:02}-{d:02}T{:02}:{:02}:{:02}{frac}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
+}
+
 impl vpd::RoadType {
     /// Index into MTUNet's 3-way road-type output (left, straight, right); `None` for unknown.
     pub fn class_index(self) -> Option<usize> {
@@ -181,5 +311,45 @@ mod tests {
         for ns in [0u64, 1, 999_999_999, 1_000_000_000, 1_700_000_000_123_456_789] {
             assert_eq!(timestamp_ns(&timestamp(ns)), ns);
         }
+    }
+
+    #[test]
+    fn rfc3339_both_ways() {
+        assert_eq!(rfc3339_ns("1970-01-01T00:00:00Z"), Ok(0));
+        assert_eq!(rfc3339_ns("2024-01-01T00:00:00Z"), Ok(1_704_067_200_000_000_000));
+        assert_eq!(
+            rfc3339_ns("2024-01-01T01:00:00+01:00"),
+            Ok(1_704_067_200_000_000_000)
+        );
+        assert_eq!(
+            rfc3339_ns("2024-02-29 12:30:15.25z"),
+            Ok(1_709_209_815_250_000_000)
+        );
+        assert_eq!(
+            rfc3339_ns("2000-03-01T00:00:00.123456789123Z"),
+            Ok(951_868_800_123_456_789)
+        );
+        for bad in [
+            "2024-01-01",
+            "2024-13-01T00:00:00Z",
+            "2023-02-29T00:00:00Z",
+            "1969-12-31T23:59:59Z",
+            "2024-01-01T00:00:00",
+            "9999-01-01T00:00:00Z",
+            "2024-01-01T00:00:00.Z",
+            "2024-01-01T00:00:00+1:00",
+        ] {
+            assert!(rfc3339_ns(bad).is_err(), "{bad}");
+        }
+        for ns in [
+            0u64,
+            1_704_067_200_000_000_000,
+            1_709_209_815_250_000_000,
+            951_868_800_123_456_789,
+            u64::MAX / 1_000_000_000 * 1_000_000_000,
+        ] {
+            assert_eq!(rfc3339_ns(&rfc3339(ns)), Ok(ns), "{}", rfc3339(ns));
+        }
+        assert_eq!(rfc3339(1_704_067_200_500_000_000), "2024-01-01T00:00:00.5Z");
     }
 }

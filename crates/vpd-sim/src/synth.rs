@@ -57,6 +57,11 @@ impl std::str::FromStr for Scenario {
     }
 }
 
+/// Log time of a synthetic log's first message unless `--start-time` says otherwise:
+/// 2024-01-01T00:00:00Z, in ns since the Unix epoch. Fixed, so that a seed gives the same bytes on
+/// any day; not 0, so that viewers (Foxglove) and tables show a plausible date, not 1970.
+pub const SYNTH_EPOCH_NS: u64 = 1_704_067_200_000_000_000;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 pub enum ImageFormat {
     Jpeg,
@@ -89,6 +94,9 @@ pub struct SynthConfig {
     pub lead_gap_m: f64,
     /// The command line, recorded in the metadata.
     pub command_line: String,
+    /// Log time of the first message, ns since the Unix epoch ([`SYNTH_EPOCH_NS`] by default);
+    /// every message is stamped this plus the simulated time.
+    pub start_time_ns: u64,
 }
 
 impl SynthConfig {
@@ -111,6 +119,7 @@ impl SynthConfig {
             lead_speed_kmh: 63.5,
             lead_gap_m: 60.0,
             command_line: String::new(),
+            start_time_ns: SYNTH_EPOCH_NS,
         }
     }
 
@@ -145,6 +154,15 @@ impl SynthConfig {
             return bad(format!(
                 "--size: expected 16..4096 pixels a side, got {}x{}",
                 self.camera.width, self.camera.height
+            ));
+        }
+        let span_ns = (self.duration_s * 1e9).round() as u64 + CONTROL_NS;
+        if self.start_time_ns.checked_add(span_ns).is_none() {
+            return bad(format!(
+                "--start-time: {} ns plus the {} s duration is past the largest log time ({} ns)",
+                self.start_time_ns,
+                self.duration_s,
+                u64::MAX
             ));
         }
         if !(1..=100).contains(&self.jpeg_quality) {
@@ -248,11 +266,13 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     meta.insert("seed".to_string(), cfg.seed.to_string());
     meta.insert("vpd_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
     meta.insert("command".to_string(), cfg.command_line.clone());
-    meta.insert("scenario".to_string(), format!("{:?}", cfg.scenario));
+    meta.insert("scenario".to_string(), cfg.scenario.name().to_string());
     meta.insert("speed_kmh".to_string(), cfg.speed_kmh.to_string());
     meta.insert("duration_s".to_string(), cfg.duration_s.to_string());
     meta.insert("track_length_m".to_string(), cfg.track.length().to_string());
     meta.insert("camera".to_string(), serde_json_like(&cfg.camera));
+    meta.insert("start_time_ns".to_string(), cfg.start_time_ns.to_string());
+    meta.insert("start_time".to_string(), vpd_msgs::rfc3339(cfg.start_time_ns));
     w.metadata("vpd.source", meta)?;
     let ch_img = w.channel::<CompressedImage>(topics::CAMERA_FRONT)?;
     let ch_cal = w.channel::<vpd_msgs::foxglove::CameraCalibration>(topics::CAMERA_CALIBRATION)?;
@@ -269,6 +289,10 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     let (mut next_cam, mut next_radar) = (0u64, 0u64);
     let mut stats = SynthStats::default();
     let mut pending: Vec<Snapshot> = Vec::with_capacity(BATCH);
+    // Radar scans wait with the frames of their batch, so that the log is in log-time order (a
+    // scan is written before the frame of its instant, as it is taken first).
+    let mut pending_radar: std::collections::VecDeque<(u64, vpd_msgs::vpd::RadarScan)> = Default::default();
+    let t0 = cfg.start_time_ns;
     let renderer = world.renderer.clone();
     let cal = cfg.camera.calibration(0);
     let tf = cfg.camera.transform(0);
@@ -276,23 +300,27 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
     let dt = CONTROL_NS as f64 * 1e-9;
     loop {
         if t >= next_radar && t < total_ns {
-            let scan = world.radar_scan(&mut radar_rng, t);
-            w.write_to(ch_radar, t, &scan)?;
+            pending_radar.push_back((t0 + t, world.radar_scan(&mut radar_rng, t0 + t)));
             stats.radar_scans += 1;
             next_radar += radar_ns;
         }
         if t >= next_cam && t < total_ns {
             pending.push(Snapshot {
-                t_ns: t,
+                t_ns: t0 + t,
                 scene: world.scene(),
-                gt: world.ground_truth_msg(t),
-                ego: world.ego_state(t),
+                gt: world.ground_truth_msg(t0 + t),
+                ego: world.ego_state(t0 + t),
             });
             next_cam += cam_ns;
         }
         if pending.len() == BATCH || (t >= total_ns && !pending.is_empty()) {
             let enc = encode_batch(&renderer, cfg, &pending)?;
             for (snap, e) in pending.iter().zip(enc) {
+                while pending_radar.front().is_some_and(|(rt, _)| *rt <= snap.t_ns) {
+                    if let Some((rt, scan)) = pending_radar.pop_front() {
+                        w.write_to(ch_radar, rt, &scan)?;
+                    }
+                }
                 let ts = Some(vpd_msgs::timestamp(snap.t_ns));
                 w.write_to(ch_img, snap.t_ns, &e.image)?;
                 w.write_to(
@@ -316,6 +344,9 @@ pub fn run(cfg: &SynthConfig, out: &Path, progress: &mut dyn FnMut(u64)) -> Resu
             progress(stats.frames);
         }
         if t >= total_ns {
+            for (rt, scan) in pending_radar.drain(..) {
+                w.write_to(ch_radar, rt, &scan)?;
+            }
             break;
         }
         let cmd = driver.command(&world, dt);
