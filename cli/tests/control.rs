@@ -28,7 +28,7 @@ fn lateral_solve_prints_plan_report_and_objective() {
         "--lateral",
         "--state",
         "-0.8,0,0.02,0",
-        "--speed",
+        "--speed-mps",
         "20",
         "--json",
     ]);
@@ -72,7 +72,7 @@ fn longitudinal_solve_with_cilqr_and_sqp() {
             "--longitudinal",
             "--state",
             "30,22,0",
-            "--lead-speed",
+            "--lead-speed-mps",
             "18",
             "--controller",
             c,
@@ -102,7 +102,7 @@ fn longitudinal_solve_with_cilqr_and_sqp() {
         "--longitudinal",
         "--state",
         "30,22,0",
-        "--lead-speed",
+        "--lead-speed-mps",
         "18",
         "--json",
     ]);
@@ -112,9 +112,9 @@ fn longitudinal_solve_with_cilqr_and_sqp() {
         "--longitudinal",
         "--state",
         "30,0",
-        "--speed",
+        "--speed-mps",
         "22",
-        "--lead-speed",
+        "--lead-speed-mps",
         "18",
         "--json",
     ]);
@@ -129,7 +129,7 @@ fn bad_input_is_refused_with_a_reason() {
         "--lateral",
         "--state",
         "1,2,3",
-        "--speed",
+        "--speed-mps",
         "20",
     ]);
     assert_eq!(code, 1);
@@ -146,14 +146,14 @@ fn bad_input_is_refused_with_a_reason() {
         "--lateral",
         "--state",
         "1,0",
-        "--speed",
+        "--speed-mps",
         "20",
         "--controller",
         "pid",
     ]);
     assert_eq!(code, 2, "an unknown controller is a usage error");
     assert!(err.contains("pid") && err.contains("vpc-sqp"), "{err}");
-    let (code, _, _) = vpd(&["control", "solve", "--state", "1,0", "--speed", "20"]);
+    let (code, _, _) = vpd(&["control", "solve", "--state", "1,0", "--speed-mps", "20"]);
     assert_eq!(code, 2, "neither --lateral nor --longitudinal is a usage error");
     let (code, _, err) = vpd(&[
         "control",
@@ -161,7 +161,7 @@ fn bad_input_is_refused_with_a_reason() {
         "--lateral",
         "--state",
         "1,0",
-        "--speed",
+        "--speed-mps",
         "20",
         "--params",
         "/nonexistent/p.json",
@@ -185,7 +185,7 @@ fn params_file_changes_the_problem() {
         "--lateral",
         "--state",
         "0.5,0",
-        "--speed",
+        "--speed-mps",
         "20",
         "--params",
         p.to_str().unwrap(),
@@ -266,4 +266,69 @@ fn hostile_params_are_refused_with_their_names() {
             );
         }
     }
+}
+
+/// `--speed` and `--lead-speed` are km/h, as in replay, synth and sweep; `--speed-mps` and
+/// `--lead-speed-mps` give the problem's own unit. Issue 17: `--speed` was m/s here only.
+#[test]
+fn speeds_are_km_h_unless_the_flag_says_m_s() {
+    let kmh = json(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "0.5,0",
+        "--speed",
+        "72",
+        "--json",
+    ]);
+    let mps = json(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "0.5,0",
+        "--speed-mps",
+        "20",
+        "--json",
+    ]);
+    assert_eq!(kmh["speed_mps"], 20.0);
+    assert_eq!(kmh["plan"], mps["plan"]);
+    let kmh = json(&[
+        "control",
+        "solve",
+        "--longitudinal",
+        "--state",
+        "30,22,0",
+        "--lead-speed",
+        "64.8",
+        "--json",
+    ]);
+    let mps = json(&[
+        "control",
+        "solve",
+        "--longitudinal",
+        "--state",
+        "30,22,0",
+        "--lead-speed-mps",
+        "18",
+        "--json",
+    ]);
+    assert!((kmh["lead_speed_mps"].as_f64().unwrap() - 18.0).abs() < 1e-12);
+    assert_eq!(
+        kmh["plan"]["controls"].as_array().unwrap().len(),
+        mps["plan"]["controls"].as_array().unwrap().len()
+    );
+    let (code, _, err) = vpd(&[
+        "control",
+        "solve",
+        "--lateral",
+        "--state",
+        "0.5,0",
+        "--speed",
+        "72",
+        "--speed-mps",
+        "20",
+    ]);
+    assert_eq!(code, 2, "{err}");
 }

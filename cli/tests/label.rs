@@ -242,6 +242,18 @@ fn writeback_anchors_and_errors() {
     ]);
     let t = ok(&["label", "writeback", s(&db), s(&log), "-o", s(&out), "--force"]);
     assert!(t.contains("12 labelled frames"), "{t}");
+    let j: serde_json::Value = serde_json::from_str(&ok(&[
+        "label",
+        "writeback",
+        s(&db),
+        s(&log),
+        "-o",
+        s(&out),
+        "--force",
+        "--json",
+    ]))
+    .unwrap();
+    assert_eq!(j["labelled_frames"], 12, "{j}");
     let db2 = d.path().join("again.db");
     let t = ok(&["label", "import", s(&out), "--store", s(&db2), "--from", "labels"]);
     assert!(t.contains("12 frames"), "{t}");

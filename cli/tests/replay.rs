@@ -974,6 +974,9 @@ fn open_loop_replays_a_time_range() {
         (vec![l, "--start", "2", "--end", "1"], 2, "before --start"),
         (vec!["--mode", "closed", "--start", "1"], 2, "open-loop"),
         (vec![l, "--topic", "/ego/state"], 2, "--topic"),
+        (vec![], 2, "--mode open needs a LOG.mcap"),
+        (vec!["--mode", "closed", l], 2, "not a log"),
+        (vec![l, "--record", "r.mcap"], 2, "--record is for closed loop"),
     ] {
         let o = run(&args);
         let err = String::from_utf8_lossy(&o.stderr);
@@ -981,4 +984,22 @@ fn open_loop_replays_a_time_range() {
         assert!(err.contains(says), "{args:?}: {err}");
         assert!(!dir.path().join("x.parquet").exists());
     }
+}
+
+/// Summaries say how a run ended in words, not by the Rust name (issue 17: "DistanceLimit at
+/// 200 m"); the JSON keeps the snake_case names.
+#[test]
+fn summaries_name_the_end_in_words() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("c.parquet");
+    let o = vpd()
+        .args(["replay", "--mode", "closed", "--distance", "30", "-o"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("reached the distance limit at 30 m"), "{err}");
+    assert!(!err.contains("DistanceLimit"), "{err}");
+    assert_eq!(outcome(&out).end, EndReason::DistanceLimit);
 }

@@ -94,7 +94,7 @@ def test_info_is_vpd_info_json(vpd_py, vpd, root):
 
 @pytest.mark.parametrize("controller,curvature", [("cilqr", None), ("vpc-cilqr", (0.004, 0.006))])
 def test_lateral_cilqr_solves_as_vpd_control_solve(vpd_py, vpd, controller, curvature):
-    args = ["control", "solve", "--lateral", "--state", "1.0,0.05", "--speed", "20", "--controller", controller, "--json"]
+    args = ["control", "solve", "--lateral", "--state", "1.0,0.05", "--speed-mps", "20", "--controller", controller, "--json"]
     if curvature:
         args += ["--curvature", ",".join(map(str, curvature))]
     want = json.loads(vpd(*args).stdout)

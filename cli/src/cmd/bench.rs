@@ -46,8 +46,10 @@ pub struct ReplayBenchArgs {
         value_parser = crate::cmd::replay::controller_names()
     )]
     pub controllers: Vec<vpd_control::Controller>,
+    /// Track of the runs: track-a, track-b, torcs:PATH or random:SEED.
     #[arg(long, default_value = "track-a")]
     pub track: String,
+    /// Cruise speed, km/h.
     #[arg(long, default_value_t = 76.0)]
     pub speed: f64,
     /// Latency profile.
@@ -136,7 +138,7 @@ fn replay(a: ReplayBenchArgs) -> anyhow::Result<ExitCode> {
         if !a.json {
             let s = &st.split;
             println!(
-                "replay {c} on {} at {} km/h, oracle perception{}: {:.1} s simulated in {:.2} s = {:.0}x real time ({:?} at {:.0} m); control {:.2} s, world {:.2} s, render {:.2} s, metrics {:.2} s",
+                "replay {c} on {} at {} km/h, oracle perception{}: {:.1} s simulated in {:.2} s = {:.0}x real time ({} at {:.0} m); control {:.2} s, world {:.2} s, render {:.2} s, metrics {:.2} s",
                 a.track, a.speed, if a.render { " + rendering" } else { "" }, st.outcome.t_s, s.total_s, st.real_time_factor, st.outcome.end, st.outcome.s_m,
                 s.control_s, s.world_s, s.render_s, s.metrics_s
             );

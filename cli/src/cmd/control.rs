@@ -32,18 +32,25 @@ pub struct SolveArgs {
     #[arg(long)]
     pub lateral: bool,
     /// The car-following problem (eqs. 25-27): --state gap,speed,accel (m, m/s, m/s²), or
-    /// gap,accel with --speed.
+    /// gap,accel with --speed or --speed-mps.
     #[arg(long)]
     pub longitudinal: bool,
     /// The initial state, comma-separated.
     #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
     pub state: Vec<f64>,
-    /// Ego speed, m/s (required for --lateral).
-    #[arg(long)]
+    /// Ego speed, km/h, as in every other command (or --speed-mps; one is required for
+    /// --lateral).
+    #[arg(long, conflicts_with = "speed_mps")]
     pub speed: Option<f64>,
-    /// Lead speed, m/s (required for --longitudinal).
+    /// Ego speed, m/s (the unit of the problem and its --state).
     #[arg(long)]
+    pub speed_mps: Option<f64>,
+    /// Lead speed, km/h (or --lead-speed-mps; one is required for --longitudinal).
+    #[arg(long, conflicts_with = "lead_speed_mps")]
     pub lead_speed: Option<f64>,
+    /// Lead speed, m/s.
+    #[arg(long)]
+    pub lead_speed_mps: Option<f64>,
     /// Lead acceleration, m/s² (the paper assumes 0).
     #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
     pub lead_accel: f64,
@@ -76,7 +83,18 @@ fn finite(name: &str, v: f64) -> anyhow::Result<f64> {
     Ok(v)
 }
 
+/// A speed in m/s from the km/h flag or the m/s one.
+fn mps(kmh: Option<f64>, mps: Option<f64>, flag: &str) -> anyhow::Result<Option<f64>> {
+    Ok(match (kmh, mps) {
+        (Some(k), _) => Some(finite(&format!("--{flag}"), k)? / 3.6),
+        (None, Some(m)) => Some(finite(&format!("--{flag}-mps"), m)?),
+        (None, None) => None,
+    })
+}
+
 fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
+    let ego_speed = mps(a.speed, a.speed_mps, "speed")?;
+    let lead_speed = mps(a.lead_speed, a.lead_speed_mps, "lead-speed")?;
     let params: ControlParams = match &a.params {
         Some(p) => {
             let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
@@ -108,9 +126,9 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
         other => unreachable!("clap admits no controller {other:?}"),
     };
     let out = if a.lateral {
-        let speed = finite("--speed", a.speed.context("--lateral needs --speed (m/s)")?)?;
+        let speed = ego_speed.context("--lateral needs --speed (km/h) or --speed-mps")?;
         if speed <= 0.0 {
-            bail!("--speed must be positive, got {speed}");
+            bail!("--speed must be positive, got {speed} m/s");
         }
         let x0 = match a.state[..] {
             [o, h] => nalgebra::Vector4::new(o, 0.0, h, 0.0),
@@ -162,16 +180,13 @@ fn solve(a: SolveArgs) -> anyhow::Result<ExitCode> {
             "command": { "steer_cmd": cmd, "steer_rad": cmd * params.lateral.steer_max_rad, "vpc_correction": corr },
         })
     } else {
-        let x0 = match (&a.state[..], a.speed) {
+        let x0 = match (&a.state[..], ego_speed) {
             ([d, v, acc], None) => nalgebra::Vector3::new(*d, *v, *acc),
-            ([d, acc], Some(v)) => nalgebra::Vector3::new(*d, finite("--speed", v)?, *acc),
+            ([d, acc], Some(v)) => nalgebra::Vector3::new(*d, v, *acc),
             ([_, _, _], Some(_)) => bail!("--longitudinal --state gap,speed,accel already gives the speed: leave out --speed, or give --state gap,accel"),
             _ => bail!("--longitudinal --state takes gap,speed,accel (or gap,accel with --speed); got {} values", a.state.len()),
         };
-        let vl = finite(
-            "--lead-speed",
-            a.lead_speed.context("--longitudinal needs --lead-speed (m/s)")?,
-        )?;
+        let vl = lead_speed.context("--longitudinal needs --lead-speed (km/h) or --lead-speed-mps")?;
         let al = finite("--lead-accel", a.lead_accel)?;
         if vpc {
             bail!("VPC corrects steering only: use --controller cilqr or sqp with --longitudinal");

@@ -165,6 +165,9 @@ pub enum Cmd {
         /// Overwrite an existing output.
         #[arg(long)]
         force: bool,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Anchor boxes by k-means with 1 - IoU distance on box sizes.
     Anchors {
@@ -179,6 +182,7 @@ pub enum Cmd {
         /// k-means runs from different seeds; the best mean IoU is kept.
         #[arg(long, default_value_t = 10)]
         restarts: usize,
+        /// Seed of the k-means starts (the same seed and boxes give the same anchors).
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Print JSON.
@@ -430,10 +434,17 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             output,
             camera,
             force,
+            json,
         } => {
             crate::outputs::file(&output, &[&log, &store], force)?;
             let s = Store::open(&store, false)?;
             let r = writeback::writeback(&s, &log, &output, &camera)?;
+            if json {
+                let mut v = serde_json::to_value(&r)?;
+                v["output"] = serde_json::json!(output);
+                print_json(&v)?;
+                return Ok(ExitCode::SUCCESS);
+            }
             println!(
                 "{}: {} messages copied, {} labelled frames, {} boxes",
                 output.display(),

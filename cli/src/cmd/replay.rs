@@ -246,14 +246,30 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         tol.set(t).map_err(anyhow::Error::msg)?;
     }
     let mut inputs = a.against.clone().into_iter().collect::<Vec<_>>();
+    // Flags that do not fit the mode are usage errors (exit 2), checked before anything runs.
     if a.mode == "open" {
-        let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
-        anyhow::ensure!(
-            a.record.is_none(),
-            "--record is for closed loop (an open-loop run replays a log that exists)"
-        );
+        let Some(log) = a.log.as_ref() else {
+            return Err(crate::outputs::usage(
+                "--mode open needs a LOG.mcap (or --mode closed to drive the synthetic world)",
+            ));
+        };
+        if a.record.is_some() {
+            return Err(crate::outputs::usage(
+                "--record is for closed loop (an open-loop run replays a log that exists)",
+            ));
+        }
         inputs.push(log.clone());
     } else {
+        if a.log.is_some() {
+            return Err(crate::outputs::usage(
+                "--mode closed drives the synthetic world: give --track, not a log",
+            ));
+        }
+        if a.range.is_set() {
+            return Err(crate::outputs::usage(
+                "--start/--end choose the frames of an open-loop replay; a closed-loop run has no log (--distance and --laps bound it)",
+            ));
+        }
         inputs.extend(run_inputs(
             &a.closed,
             [&a.track],
@@ -309,15 +325,6 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         }
         serde_json::to_value(&st)?
     } else {
-        anyhow::ensure!(
-            a.log.is_none(),
-            "--mode closed drives the synthetic world: give --track, not a log"
-        );
-        if a.range.is_set() {
-            return Err(crate::outputs::usage(
-                "--start/--end choose the frames of an open-loop replay; a closed-loop run has no log (--distance and --laps bound it)",
-            ));
-        }
         let mut cfg = a.closed.base_config();
         cfg.controller = a.controller;
         cfg.track = a.track.clone();
@@ -336,7 +343,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         if !a.json {
             let o = &st.outcome;
             eprintln!(
-                "{} on {} at {} km/h: {:?} at {:.0} m after {:.1} s ({} ticks, {:.0}x real time): {}",
+                "{} on {} at {} km/h: {} at {:.0} m after {:.1} s ({} ticks, {:.0}x real time): {}",
                 cfg.controller,
                 cfg.track,
                 cfg.speed_kmh,

@@ -156,7 +156,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         |cell, r| {
             pb.inc(1);
             match r {
-                Ok(o) => pb.println(format!("{}: {:?} at {:.0} m", cell.path.display(), o.end, o.s_m)),
+                Ok(o) => pb.println(format!("{}: {} at {:.0} m", cell.path.display(), o.end, o.s_m)),
                 Err(e) => pb.println(format!("{}: FAILED: {e}", cell.path.display())),
             }
         },

@@ -128,16 +128,19 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     cfg.seed = a.seed;
     cfg.start_s = a.start;
     cfg.weave = a.weave;
-    anyhow::ensure!(
-        a.weave_wavelength.is_finite() && a.weave_wavelength >= 0.05,
-        "--weave-wavelength: expected a scale of at least 0.05, got {}",
-        a.weave_wavelength
-    );
-    anyhow::ensure!(
-        a.bend_damping.is_finite() && a.bend_damping >= 0.0,
-        "--bend-damping: expected 0 or more, got {}",
-        a.bend_damping
-    );
+    // Values out of range are usage errors (exit 2), as the library's checks below.
+    if !(a.weave_wavelength.is_finite() && a.weave_wavelength >= 0.05) {
+        return Err(crate::outputs::usage(format!(
+            "--weave-wavelength: expected a scale of at least 0.05, got {}",
+            a.weave_wavelength
+        )));
+    }
+    if !(a.bend_damping.is_finite() && a.bend_damping >= 0.0) {
+        return Err(crate::outputs::usage(format!(
+            "--bend-damping: expected 0 or more, got {}",
+            a.bend_damping
+        )));
+    }
     cfg.weave_wavelength = a.weave_wavelength;
     cfg.bend_damping = a.bend_damping;
     cfg.lead_speed_kmh = a.lead_speed;

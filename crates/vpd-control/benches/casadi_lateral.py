@@ -22,7 +22,7 @@ import casadi as ca
 
 def vpd_solve(vpd, state, speed):
     out = subprocess.run(
-        [vpd, "control", "solve", "--lateral", "--state", ",".join(map(str, state)), "--speed", str(speed), "--json"],
+        [vpd, "control", "solve", "--lateral", "--state", ",".join(map(str, state)), "--speed-mps", str(speed), "--json"],
         check=True, capture_output=True, text=True,
     ).stdout
     return json.loads(out)

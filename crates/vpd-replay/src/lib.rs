@@ -205,6 +205,19 @@ pub enum EndReason {
     DistanceLimit,
 }
 
+impl std::fmt::Display for EndReason {
+    /// In words, for summaries (`left the lane at 352 m`); the JSON keeps the snake_case names.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            EndReason::Finish => "finished",
+            EndReason::Departure => "left the lane",
+            EndReason::Collision => "collided",
+            EndReason::EndOfLog => "end of log",
+            EndReason::DistanceLimit => "reached the distance limit",
+        })
+    }
+}
+
 /// The end of a run; stored as JSON in the metadata when the file is finished.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Outcome {
