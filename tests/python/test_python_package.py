@@ -31,9 +31,11 @@ def test_read_gives_the_exported_tables(vpd_py, vpd, root, tmp_path):
 
 
 def test_one_topic_a_time_range_and_pyarrow(vpd_py, root):
-    df = vpd_py.read(sample(root), "/ground_truth/state", start=1_000_000_000, end=2_500_000_000)
+    # Log times are ns since the Unix epoch; the sample starts at vpd synth's 2024-01-01T00:00:00Z.
+    t0 = 1_704_067_200_000_000_000
+    df = vpd_py.read(sample(root), "/ground_truth/state", start=t0 + 1_000_000_000, end=t0 + 2_500_000_000)
     assert isinstance(df, pl.DataFrame) and len(df) == 30
-    assert df["log_time"].dt.epoch("ns").min() == 1_000_000_000
+    assert df["log_time"].dt.epoch("ns").min() == t0 + 1_000_000_000
     (t,) = vpd_py.read_tables(sample(root), ["/radar/front"])
     assert t.topic == "/radar/front" and t.schema_name == "vpd.RadarScan" and t.num_rows == 400
     # The same object imports twice, into pyarrow and Polars.
@@ -66,7 +68,7 @@ def test_info_is_vpd_info_json(vpd_py, vpd, root):
 
 @pytest.mark.parametrize("controller,curvature", [("cilqr", None), ("vpc-cilqr", (0.004, 0.006))])
 def test_lateral_cilqr_solves_as_vpd_control_solve(vpd_py, vpd, controller, curvature):
-    args = ["control", "solve", "--lateral", "--state", "1.0,0.05", "--speed", "20", "--controller", controller, "--json"]
+    args = ["control", "solve", "--lateral", "--state", "1.0,0.05", "--speed-mps", "20", "--controller", controller, "--json"]
     if curvature:
         args += ["--curvature", ",".join(map(str, curvature))]
     want = json.loads(vpd(*args).stdout)

@@ -65,6 +65,10 @@ pub struct Args {
 #[derive(Subcommand)]
 pub enum Cmd {
     /// Fill the store (created when missing) with a log's frames and the boxes of one topic.
+    ///
+    /// The topics are chosen by meaning: --camera (also --topic) names the topic of the frames,
+    /// --from the topic of the boxes; --start/--end import only the frames (and their boxes) in
+    /// that log-time range.
     Import {
         /// The MCAP log.
         log: PathBuf,
@@ -75,9 +79,11 @@ pub enum Cmd {
         /// labels (/labels/boxes, a person's, already reviewed).
         #[arg(long, value_name = "ground-truth|perception|labels")]
         from: String,
-        /// Camera topic the boxes belong to.
-        #[arg(long, default_value = vpd_msgs::topics::CAMERA_FRONT)]
+        /// Camera topic whose frames are imported (the boxes' frames).
+        #[arg(long, visible_alias = "topic", default_value = vpd_msgs::topics::CAMERA_FRONT)]
         camera: String,
+        #[command(flatten)]
+        range: crate::cmd::select::RangeArgs,
         /// Print the report as JSON.
         #[arg(long)]
         json: bool,
@@ -159,6 +165,9 @@ pub enum Cmd {
         /// Overwrite an existing output.
         #[arg(long)]
         force: bool,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Anchor boxes by k-means with 1 - IoU distance on box sizes.
     Anchors {
@@ -173,6 +182,7 @@ pub enum Cmd {
         /// k-means runs from different seeds; the best mean IoU is kept.
         #[arg(long, default_value_t = 10)]
         restarts: usize,
+        /// Seed of the k-means starts (the same seed and boxes give the same anchors).
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Print JSON.
@@ -259,12 +269,16 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             store,
             from,
             camera,
+            range,
             json,
         } => {
             let f = ImportFrom::parse(&from)
                 .with_context(|| format!("--from {from:?}: expected ground-truth, perception or labels"))?;
             crate::outputs::not_an_input(&store, &[&log])?;
-            let r = importing(&store, |s| vpd_label::import_log(s, &log, f, &camera))?;
+            let (start, end) = range.resolve(&log)?;
+            let r = importing(&store, |s| {
+                vpd_label::import_log_between(s, &log, f, &camera, start, end)
+            })?;
             if !r.topic_present {
                 eprintln!(
                     "warning: {} has no {} topic: frames imported, no boxes",
@@ -420,10 +434,17 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             output,
             camera,
             force,
+            json,
         } => {
             crate::outputs::file(&output, &[&log, &store], force)?;
             let s = Store::open(&store, false)?;
             let r = writeback::writeback(&s, &log, &output, &camera)?;
+            if json {
+                let mut v = serde_json::to_value(&r)?;
+                v["output"] = serde_json::json!(output);
+                print_json(&v)?;
+                return Ok(ExitCode::SUCCESS);
+            }
             println!(
                 "{}: {} messages copied, {} labelled frames, {} boxes",
                 output.display(),

@@ -131,6 +131,13 @@ impl ClosedArgs {
 
 /// Replay a log through the controllers (open loop) or drive the synthetic world with them
 /// (closed loop), writing one Parquet row per frame (schema: crates/vpd-replay/SCHEMA.md).
+///
+/// Open loop: the frames are the log's /perception/lanes messages (else /ground_truth/state),
+/// with /ego/state, /radar/front and /control/command looked up by name at each frame.
+/// --start/--end replay only the frames in that log-time range. There is no --topic: the topics
+/// read are fixed by their meaning (to replay a log without one, say its /perception/lanes so
+/// that the ground truth drives, copy it without that topic first: `vpd filter LOG -o OUT -x
+/// /perception/lanes`).
 #[derive(ClapArgs)]
 pub struct Args {
     /// The log to replay (open loop).
@@ -178,6 +185,9 @@ pub struct Args {
     /// Print the run's summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Open loop: the frames replayed.
+    #[command(flatten)]
+    pub range: crate::cmd::select::RangeArgs,
     // Last: clap's help headings carry on past a flattened struct's.
     #[command(flatten)]
     pub closed: ClosedArgs,
@@ -236,14 +246,30 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         tol.set(t).map_err(anyhow::Error::msg)?;
     }
     let mut inputs = a.against.clone().into_iter().collect::<Vec<_>>();
+    // Flags that do not fit the mode are usage errors (exit 2), checked before anything runs.
     if a.mode == "open" {
-        let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
-        anyhow::ensure!(
-            a.record.is_none(),
-            "--record is for closed loop (an open-loop run replays a log that exists)"
-        );
+        let Some(log) = a.log.as_ref() else {
+            return Err(crate::outputs::usage(
+                "--mode open needs a LOG.mcap (or --mode closed to drive the synthetic world)",
+            ));
+        };
+        if a.record.is_some() {
+            return Err(crate::outputs::usage(
+                "--record is for closed loop (an open-loop run replays a log that exists)",
+            ));
+        }
         inputs.push(log.clone());
     } else {
+        if a.log.is_some() {
+            return Err(crate::outputs::usage(
+                "--mode closed drives the synthetic world: give --track, not a log",
+            ));
+        }
+        if a.range.is_set() {
+            return Err(crate::outputs::usage(
+                "--start/--end choose the frames of an open-loop replay; a closed-loop run has no log (--distance and --laps bound it)",
+            ));
+        }
         inputs.extend(run_inputs(
             &a.closed,
             [&a.track],
@@ -259,6 +285,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     let pb = crate::progress::bar(1000, "replay");
     let summary = if a.mode == "open" {
         let log = a.log.as_ref().context("--mode open needs a LOG.mcap")?;
+        let (start_ns, end_ns) = a.range.resolve(log)?;
         let cfg = RunConfig {
             mode: Mode::Open,
             controller: a.controller,
@@ -267,6 +294,8 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
             perception: vpd_replay::Perception::Log,
             latency,
             log: Some(log.display().to_string()),
+            start_ns,
+            end_ns,
             seed: a.closed.seed,
             ..Default::default()
         };
@@ -296,10 +325,6 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         }
         serde_json::to_value(&st)?
     } else {
-        anyhow::ensure!(
-            a.log.is_none(),
-            "--mode closed drives the synthetic world: give --track, not a log"
-        );
         let mut cfg = a.closed.base_config();
         cfg.controller = a.controller;
         cfg.track = a.track.clone();
@@ -318,7 +343,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
         if !a.json {
             let o = &st.outcome;
             eprintln!(
-                "{} on {} at {} km/h: {:?} at {:.0} m after {:.1} s ({} ticks, {:.0}x real time): {}",
+                "{} on {} at {} km/h: {} at {:.0} m after {:.1} s ({} ticks, {:.0}x real time): {}",
                 cfg.controller,
                 cfg.track,
                 cfg.speed_kmh,
