@@ -51,6 +51,10 @@ pub struct Args {
     /// rate) or paper (pose head, 8-frame average offset). Both are written beside it.
     #[arg(long, default_value = "kalman", value_parser = crate::cmd::replay::parse_estimator)]
     pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
+    /// Change Kalman estimator parameters, KEY=VALUE,... (KalmanParams' fields, e.g.
+    /// curvature_preview=false,single_line=false), over the model's or the defaults
+    #[arg(long, value_name = "KEY=VALUE,...", default_value = "")]
+    pub kalman: vpd_perception::perceiver::KalmanSettings,
     /// Exit with 3 when a frame had to be skipped or a model output held NaN or infinity (named
     /// with its frame and log time; the output is still written, with those values replaced).
     #[arg(long)]
@@ -77,6 +81,7 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     opts.dump_raw = a.dump_raw.map(|d| (d, a.dump_frames));
     opts.estimator = a.lane_estimator;
     opts.select = a.select.selection()?;
+    opts.kalman = a.kalman;
     // vpd_log's errors name the file.
     let total = vpd_log::LogReader::open(&a.input).and_then(|r| r.count(vpd_msgs::topics::CAMERA_FRONT))?;
     let pb = crate::progress::bar(total, "infer");

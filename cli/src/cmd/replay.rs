@@ -86,6 +86,11 @@ pub struct ClosedArgs {
     /// paper: the pose head's heading and the 8-frame average offset (section II-C).
     #[arg(long, default_value = "kalman", value_parser = parse_estimator)]
     pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
+    /// Model perception: change Kalman estimator parameters, KEY=VALUE,... (KalmanParams' fields,
+    /// e.g. curvature_preview=false,single_line=false,r_offset=0.2), over the model's or the
+    /// defaults
+    #[arg(long, value_name = "KEY=VALUE,...", default_value = "")]
+    pub kalman: vpd_perception::perceiver::KalmanSettings,
 }
 
 pub fn parse_estimator(s: &str) -> Result<vpd_perception::perceiver::LaneEstimator, String> {
@@ -117,6 +122,7 @@ impl ClosedArgs {
             measured_rates: self.measured_rates,
             line_heading: self.line_heading,
             lane_estimator: self.lane_estimator,
+            kalman: self.kalman.clone(),
             steer_rate_radps: Some(self.steer_rate),
             steer_delay_ms: self.steer_delay,
             steer_lock_rad: Some(self.steer_lock),
@@ -384,7 +390,7 @@ pub fn model_perception(
     }
     let path = crate::paths::model(cfg.model.as_deref().map(std::path::Path::new))?;
     let camera = vpd_replay::closed::world_for(cfg)?.camera;
-    let mut m = vpd_replay::model::ModelPerception::load(&path, &camera, cfg.lane_estimator)?;
+    let mut m = vpd_replay::model::ModelPerception::load(&path, &camera, cfg.lane_estimator, &cfg.kalman)?;
     m.line_heading = cfg.line_heading;
     Ok(Some(Box::new(m)))
 }

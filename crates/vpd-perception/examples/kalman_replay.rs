@@ -9,7 +9,7 @@ use std::collections::HashMap;
 use vpd_log::{LogReader, ReadFilter};
 use vpd_msgs::vpd::{EgoState, GroundTruth, LaneEstimate};
 use vpd_perception::lanes::FrameLanes;
-use vpd_perception::perceiver::{EgoMotion, KalmanParams, LaneEstimator, Perceiver};
+use vpd_perception::perceiver::{EgoMotion, KalmanParams, KalmanSettings, LaneEstimator, Perceiver};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -18,14 +18,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut it = args.iter();
     while let Some(a) = it.next() {
         if a == "--set" {
-            // KEY=VALUE,... over the defaults, read as KalmanParams' own JSON (unknown keys refused).
+            // KEY=VALUE,... over the defaults (vpd infer's --kalman).
             let kv = it.next().ok_or("--set needs KEY=VALUE,...")?;
-            let mut json = serde_json::to_value(p)?;
-            for pair in kv.split(',') {
-                let (k, v) = pair.split_once('=').ok_or("expected KEY=VALUE")?;
-                json[k] = serde_json::from_str(v)?;
-            }
-            p = serde_json::from_value(json)?;
+            p = kv.parse::<KalmanSettings>()?.apply(p)?;
         } else {
             logs.push(a.clone());
         }

@@ -165,6 +165,49 @@ impl Default for KalmanParams {
     }
 }
 
+/// Changes to some of the estimator's parameters (`--kalman KEY=VALUE,...` of vpd infer and
+/// replay), over whichever set a run starts from (the model's `vpd.lane_estimator`, else the
+/// defaults). Parsed once: unknown keys and values of the wrong type are refused up front.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(transparent)]
+pub struct KalmanSettings(serde_json::Map<String, serde_json::Value>);
+
+impl KalmanSettings {
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// The parameters `base` with these changes.
+    pub fn apply(&self, base: KalmanParams) -> Result<KalmanParams, String> {
+        let mut json = serde_json::to_value(base).map_err(|e| e.to_string())?;
+        for (k, v) in &self.0 {
+            json[k] = v.clone();
+        }
+        serde_json::from_value(json).map_err(|e| format!("--kalman: {e}"))
+    }
+}
+
+impl std::str::FromStr for KalmanSettings {
+    type Err = String;
+
+    /// `KEY=VALUE[,KEY=VALUE...]`, keys and values as in KalmanParams (numbers, true/false).
+    fn from_str(s: &str) -> Result<Self, String> {
+        let mut map = serde_json::Map::new();
+        for pair in s.split(',').filter(|p| !p.trim().is_empty()) {
+            let (k, v) = pair
+                .split_once('=')
+                .ok_or_else(|| format!("expected KEY=VALUE, got '{pair}'"))?;
+            let v: serde_json::Value = serde_json::from_str(v.trim())
+                .map_err(|_| format!("{}: expected a number or true/false, got '{v}'", k.trim()))?;
+            map.insert(k.trim().to_string(), v);
+        }
+        let set = KalmanSettings(map);
+        // Checked against the defaults, so a misspelt key fails here, not at the first frame.
+        set.apply(KalmanParams::default())?;
+        Ok(set)
+    }
+}
+
 /// A measurement gain the filter can divide by (not NaN, not about 0).
 fn usable_gain(g: f64) -> Option<f64> {
     (g.abs() > 1e-3).then_some(g)
@@ -717,6 +760,21 @@ mod tests {
         // was worse on the held-out logs (heading MAE 0.0065 against 0.0046 at 3 frames, set B).
         assert!(with < 0.3, "heading error with one line: {with}");
         assert!(without > 0.5, "without it the heading drifts: {without}");
+    }
+
+    #[test]
+    fn kalman_settings_change_named_parameters_and_refuse_unknown_ones() {
+        let set: KalmanSettings = "curvature_preview=false, r_offset=0.2".parse().unwrap();
+        let p = set.apply(KalmanParams::default()).unwrap();
+        assert!(!p.curvature_preview && p.r_offset == 0.2 && p.single_line);
+        let e = "curvature_previw=false".parse::<KalmanSettings>().unwrap_err();
+        assert!(e.contains("curvature_previw"), "{e}");
+        assert!("r_offset=fast".parse::<KalmanSettings>().is_err());
+        assert!(
+            "single_line=1".parse::<KalmanSettings>().is_err(),
+            "a bool, not a number"
+        );
+        assert!("".parse::<KalmanSettings>().unwrap().is_empty());
     }
 
     #[test]

@@ -11,7 +11,7 @@ use crate::camera::Camera;
 use crate::detect::{self, DetectParams};
 use crate::engine::{Engine, FrameOut};
 use crate::lanes::{LaneGeometry, LaneParams};
-use crate::perceiver::{EgoMotion, FrameTiming, KalmanParams, LaneEstimator, LaneMessages, Perceiver};
+use crate::perceiver::{EgoMotion, FrameTiming, KalmanSettings, LaneEstimator, LaneMessages, Perceiver};
 use crate::runtime::{Model, ModelConventions, SessionOptions, INPUT_SIZE};
 use crate::{Error, Result};
 use std::collections::BTreeMap;
@@ -42,8 +42,9 @@ pub struct InferOptions {
     pub lanes: LaneParams,
     /// The estimate of offset and heading written as LaneEstimate.offset_m / heading_rad.
     pub estimator: LaneEstimator,
-    /// The Kalman estimator's parameters; None: the model's `vpd.lane_estimator`, else defaults.
-    pub kalman: Option<KalmanParams>,
+    /// Changes to the Kalman estimator's parameters, which are the model's `vpd.lane_estimator`,
+    /// else KalmanParams' defaults.
+    pub kalman: KalmanSettings,
     pub detect: DetectParams,
     /// Write the model input and raw outputs of the first `usize` frames as .npy files here.
     pub dump_raw: Option<(PathBuf, usize)>,
@@ -63,7 +64,7 @@ impl InferOptions {
             sessions: 0,
             lanes: LaneParams::default(),
             estimator: LaneEstimator::default(),
-            kalman: None,
+            kalman: KalmanSettings::default(),
             detect: DetectParams::default(),
             dump_raw: None,
             select: vpd_log::copy::Selection::default(),
@@ -358,8 +359,11 @@ pub fn infer_log(
     };
     let kalman = opts
         .kalman
-        .or(model.conventions().lane_estimator)
-        .unwrap_or_default();
+        .apply(model.conventions().lane_estimator.unwrap_or_default())
+        .map_err(|message| Error::Model {
+            path: opts.model.clone(),
+            message,
+        })?;
     let sha = model.sha256().to_string();
     let precision = model.conventions().precision.clone();
     let conventions = serde_json::to_string(model.conventions()).unwrap_or_default();

@@ -125,6 +125,9 @@ pub struct RunConfig {
     pub line_heading: bool,
     /// Model perception: the estimate of offset and heading the controllers get.
     pub lane_estimator: vpd_perception::perceiver::LaneEstimator,
+    /// Model perception: changes to the Kalman estimator's parameters (`--kalman`).
+    #[serde(skip_serializing_if = "vpd_perception::perceiver::KalmanSettings::is_empty")]
+    pub kalman: vpd_perception::perceiver::KalmanSettings,
     /// Oracle noise: standard deviations of heading (rad), offset (m) and curvature (1/m).
     pub noise_heading_rad: f64,
     pub noise_offset_m: f64,
@@ -176,6 +179,7 @@ impl Default for RunConfig {
             measured_rates: false,
             line_heading: false,
             lane_estimator: Default::default(),
+            kalman: Default::default(),
             // About the paper's MTUNet heading MAE (0.004-0.005 rad, Table V) and a few cm of
             // offset error from the lane fit.
             noise_heading_rad: 0.005,

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::Instant;
 use vpd_perception::lanes::{self, LaneGeometry, LaneParams, LaneScratch};
 use vpd_perception::perceiver::{
-    EgoMotion, FrameTiming, KalmanParams, LaneEstimator, LaneMessages, Perceived, Perceiver,
+    EgoMotion, FrameTiming, KalmanSettings, LaneEstimator, LaneMessages, Perceived, Perceiver,
 };
 use vpd_perception::runtime::{Model, Outputs, SessionOptions, INPUT_SIZE};
 use vpd_sim::render::Frame;
@@ -31,7 +31,13 @@ pub struct ModelPerception {
 
 impl ModelPerception {
     /// Loads `path` for frames of `camera` (the world's camera).
-    pub fn load(path: &Path, camera: &vpd_sim::Camera, estimator: LaneEstimator) -> Result<Self> {
+    /// `kalman`: changes to the estimator's parameters (the model's, else the defaults).
+    pub fn load(
+        path: &Path,
+        camera: &vpd_sim::Camera,
+        estimator: LaneEstimator,
+        kalman: &KalmanSettings,
+    ) -> Result<Self> {
         if camera.width as usize != INPUT_SIZE || camera.height as usize != INPUT_SIZE {
             return Err(Error::Config(format!(
                 "--perception model renders {INPUT_SIZE}x{INPUT_SIZE} frames; the camera is {}x{}",
@@ -49,7 +55,9 @@ impl ModelPerception {
         let cam = vpd_perception::camera::Camera::from_msgs(&cal, t)
             .map_err(|e| Error::Config(format!("camera: {e}")))?;
         let params = LaneParams::default();
-        let kalman: KalmanParams = model.conventions().lane_estimator.unwrap_or_default();
+        let kalman = kalman
+            .apply(model.conventions().lane_estimator.unwrap_or_default())
+            .map_err(Error::Config)?;
         let perceiver = Perceiver::new(estimator, params.average, kalman);
         Ok(ModelPerception {
             scratch: LaneScratch::new(&params),
