@@ -5,7 +5,7 @@ use crate::barrier::{exp_barrier, log_box, EXP_CAP};
 use crate::cilqr::{Cilqr, CilqrProblem, SolveReport, StageExpansion};
 use crate::controller::{ControlInput, LateralCommand, LateralController};
 use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec};
-use crate::params::{ControlParams, LateralModelForm, LateralParams, VehicleParams};
+use crate::params::{ControlParams, LateralParams, Vehicle};
 use crate::vpc::Vpc;
 use nalgebra::{SMatrix, SVector, Vector1, Vector4};
 
@@ -15,38 +15,15 @@ pub type LatControl = Vector1<f64>;
 /// A and B of eq. 19 at speed v (clamped below to `min_model_speed_mps`).
 pub fn lateral_model(
     p: &LateralParams,
-    veh: &VehicleParams,
+    veh: &Vehicle,
     speed_mps: f64,
 ) -> (SMatrix<f64, 4, 4>, SVector<f64, 4>) {
     let v = speed_mps.max(p.min_model_speed_mps);
-    let dt = p.dt_s;
-    let VehicleParams {
-        mass_kg: m,
-        iz_kgm2: iz,
-        lf_m: lf,
-        lr_m: lr,
-        cf_npr: cf,
-        cr_npr: cr,
-    } = *veh;
-    let (a42, a44) = match p.model {
-        LateralModelForm::Rajamani => (
-            -2.0 * (cf * lf - cr * lr) * dt / (iz * v),
-            1.0 - 2.0 * (cf * lf * lf + cr * lr * lr) * dt / (iz * v),
-        ),
-        LateralModelForm::AsPrinted => (
-            2.0 * (cf * lf - cr * lr) * dt / (iz * v),
-            1.0 - 2.0 * (cf * lf * lf - cr * lr * lr) * dt / (iz * v),
-        ),
-    };
-    #[rustfmt::skip]
-    let a = SMatrix::<f64, 4, 4>::new(
-        1.0, dt, 0.0, 0.0,
-        0.0, 1.0 - 2.0 * (cf + cr) * dt / (m * v), 2.0 * (cf + cr) * dt / m, 2.0 * (-cf * lf + cr * lr) * dt / (m * v),
-        0.0, 0.0, 1.0, dt,
-        0.0, a42, 2.0 * (cf * lf - cr * lr) * dt / iz, a44,
-    );
-    let b = SVector::<f64, 4>::new(0.0, 2.0 * cf * dt / m, 0.0, 2.0 * cf * lf * dt / iz);
-    (a, b)
+    let (a, b) = vpd_model::lateral_error_model(veh, p.model, v, p.dt_s);
+    (
+        SMatrix::<f64, 4, 4>::from_fn(|i, j| a[i][j]),
+        SVector::<f64, 4>::from(b),
+    )
 }
 
 /// The lateral problem of eqs. 19-21 for one solve.
@@ -69,7 +46,7 @@ pub struct LateralProblem {
 }
 
 impl LateralProblem {
-    pub fn new(params: &LateralParams, veh: &VehicleParams, speed_mps: f64, x0: LatState) -> Self {
+    pub fn new(params: &LateralParams, veh: &Vehicle, speed_mps: f64, x0: LatState) -> Self {
         let (a, b) = lateral_model(params, veh, speed_mps);
         let offset_sign = if x0[0] >= 0.0 { 1.0 } else { -1.0 };
         let ea = SVector::<f64, 4>::new(a[(0, 0)] - 1.0, a[(0, 1)], a[(0, 2)], a[(0, 3)]) * offset_sign;
@@ -202,7 +179,7 @@ impl CilqrProblem<4, 1> for LateralProblem {
 /// The lateral CILQR controller, with or without VPC (eq. 34).
 pub struct LateralCilqr {
     pub params: LateralParams,
-    pub vehicle: VehicleParams,
+    pub vehicle: Vehicle,
     pub vpc: Option<Vpc>,
     solver: Cilqr<4, 1>,
     solved: bool,
@@ -314,11 +291,12 @@ pub(crate) fn steer_command(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::params::LateralModelForm;
 
     #[test]
     fn eq_19_at_20_mps() {
         let p = LateralParams::default();
-        let veh = VehicleParams::default();
+        let veh = Vehicle::default();
         let (a, b) = lateral_model(&p, &veh, 20.0);
         // By hand from eq. 19 with m 1150, Iz 2000, lf 1.27, lr 1.37, C 80 000, dt 0.05.
         let close = |x: f64, y: f64| (x - y).abs() < 1e-12 * (1.0 + y.abs());

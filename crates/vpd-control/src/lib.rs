@@ -52,7 +52,7 @@ pub use longitudinal::{
 pub use objective::{ObjectiveSpec, PlanSpec, TermSpec};
 pub use params::{
     AccelBarrier, CilqrSettings, ControlParams, FollowParams, LateralModelForm, LateralParams,
-    LongitudinalParams, PiParams, StanleyParams, VehicleParams, VpcParams,
+    LongitudinalParams, PiParams, StanleyParams, Vehicle, VpcParams,
 };
 pub use sqp::{LateralSqp, SqpPlanner};
 pub use stanley::Stanley;

@@ -4,56 +4,8 @@
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
-/// The vehicle of eq. 19 (section II-B): the paper's values by default.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct VehicleParams {
-    /// Mass, kg.
-    pub mass_kg: f64,
-    /// Yaw moment of inertia, kg m².
-    pub iz_kgm2: f64,
-    /// Centre of gravity to front axle, m.
-    pub lf_m: f64,
-    /// Centre of gravity to rear axle, m.
-    pub lr_m: f64,
-    /// Front cornering stiffness (per tyre, as eq. 19 doubles it), N/rad.
-    pub cf_npr: f64,
-    /// Rear cornering stiffness (per tyre), N/rad.
-    pub cr_npr: f64,
-}
-
-impl Default for VehicleParams {
-    fn default() -> Self {
-        Self {
-            mass_kg: 1150.0,
-            iz_kgm2: 2000.0,
-            lf_m: 1.27,
-            lr_m: 1.37,
-            cf_npr: 80_000.0,
-            cr_npr: 80_000.0,
-        }
-    }
-}
-
-impl VehicleParams {
-    /// Wheelbase lf + lr, m.
-    pub fn wheelbase_m(&self) -> f64 {
-        self.lf_m + self.lr_m
-    }
-}
-
-/// Which heading-rate row of eq. 19 to use.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum LateralModelForm {
-    /// The lane-keeping error model of Rajamani (eq. 2.45), which eq. 19 transcribes: α42 =
-    /// -2(Cf lf - Cr lr) dt/(Iz v) and α44 = 1 - 2(Cf lf² + Cr lr²) dt/(Iz v). Our default.
-    Rajamani,
-    /// Eq. 19 exactly as printed: α42 = +2(Cf lf - Cr lr) dt/(Iz v) and α44 = 1 - 2(Cf lf² - Cr lr²)
-    /// dt/(Iz v). With the paper's vehicle the printed α44 exceeds 1 (an unstable yaw mode with no
-    /// physical cause), which we read as two sign typos; kept so the difference can be measured.
-    AsPrinted,
-}
+// The car of eq. 19 and its two forms are vpd-model's: the plant drives the same car.
+pub use vpd_model::{LateralModelForm, Vehicle};
 
 /// The constants of the log barrier schedule and of the iteration (eqs. 15, 18).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -365,7 +317,7 @@ impl std::str::FromStr for VpcSign {
 impl Default for VpcParams {
     fn default() -> Self {
         Self {
-            c_m: VehicleParams::default().wheelbase_m(),
+            c_m: Vehicle::default().wheelbase_m(),
             look_ahead_m: 10.0,
             sign: VpcSign::default(),
         }
@@ -398,7 +350,7 @@ impl Default for StanleyParams {
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ControlParams {
-    pub vehicle: VehicleParams,
+    pub vehicle: Vehicle,
     pub lateral: LateralParams,
     pub longitudinal: LongitudinalParams,
     pub pi: PiParams,

@@ -15,7 +15,7 @@ use crate::controller::{ControlInput, LateralCommand, LateralController};
 use crate::lateral::{steer_command, LatState, LateralProblem};
 use crate::longitudinal::LongitudinalProblem;
 use crate::objective::{plan_spec, write_plan, ObjectiveSpec, PlanSpec, TermSpec};
-use crate::params::{ControlParams, LateralParams, VehicleParams};
+use crate::params::{ControlParams, LateralParams, Vehicle};
 use crate::vpc::Vpc;
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, NonnegativeConeT, SolverStatus, ZeroConeT};
@@ -705,7 +705,7 @@ pub fn longitudinal_sqp_objective(pb: &LongitudinalProblem) -> ObjectiveSpec {
 /// The lateral SQP controller, with or without VPC.
 pub struct LateralSqp {
     pub params: LateralParams,
-    pub vehicle: VehicleParams,
+    pub vehicle: Vehicle,
     pub vpc: Option<Vpc>,
     pub planner: SqpPlanner<4>,
     solved: bool,

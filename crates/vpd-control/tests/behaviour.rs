@@ -4,7 +4,7 @@
 use nalgebra::Vector3;
 use vpd_control::{
     controller_by_name, lateral_model, longitudinal_model, ControlInput, ControlParams, LateralParams,
-    LongitudinalCilqr, LongitudinalSqp, VehicleParams,
+    LongitudinalCilqr, LongitudinalSqp, Vehicle,
 };
 
 /// From 1 m left of centre at 20 m/s: the offset trajectory over `seconds`, at the lateral dt.
@@ -12,7 +12,7 @@ fn lateral_response(name: &str, seconds: f64, feed_rates: bool) -> Vec<f64> {
     let params = ControlParams::default();
     let (mut lat, _) = controller_by_name(name, &params).unwrap();
     let lp = LateralParams::default();
-    let (a, b) = lateral_model(&lp, &VehicleParams::default(), 20.0);
+    let (a, b) = lateral_model(&lp, &Vehicle::default(), 20.0);
     let mut x = nalgebra::Vector4::new(1.0, 0.0, 0.0, 0.0);
     let mut offsets = vec![x[0]];
     for _ in 0..(seconds / lp.dt_s).round() as usize {

@@ -112,11 +112,11 @@ impl Driver {
         let weave = self.weave_at(s + ld) / (1.0 + self.params.bend_damping.max(0.0) * k_near);
         let goal = world.track.pose_at(s + ld, lane + weave);
         let (sp, cp) = st.psi.sin_cos();
-        let (rx, ry) = (st.x - p.lr * cp, st.y - p.lr * sp);
+        let (rx, ry) = (st.x - p.vehicle.lr_m * cp, st.y - p.vehicle.lr_m * sp);
         let (dx, dy) = (goal.x - rx, goal.y - ry);
         let gx = dx * cp + dy * sp;
         let gy = -dx * sp + dy * cp;
-        let l = p.lf + p.lr;
+        let l = p.vehicle.wheelbase_m();
         let d2 = (gx * gx + gy * gy).max(1.0);
         let delta = (2.0 * l * gy / d2).atan();
         // Longitudinal: speed target, capped by the gap to the lead car (IDM) and by the curve.
@@ -140,7 +140,7 @@ impl Driver {
         }
         let a_des = a_des.clamp(-6.0, 3.0);
         // Invert the plant's longitudinal model.
-        let f = p.m * a_des + resistance(&p, st.vx);
+        let f = p.vehicle.mass_kg * a_des + resistance(&p, st.vx);
         let (accel_cmd, brake_cmd) = if f >= 0.0 {
             ((f / drive_force(&p, st.vx)).min(1.0), 0.0)
         } else {

@@ -7,20 +7,14 @@
 //! (the factor 2 there): an axle has 2 C.
 
 use std::collections::VecDeque;
+pub use vpd_model::Vehicle;
 
 /// Vehicle and actuator parameters. Defaults are the paper's (section II-D) where it gives them.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PlantParams {
-    /// Mass, kg.
-    pub m: f64,
-    /// Yaw moment of inertia, kg m^2.
-    pub iz: f64,
-    /// CG to front / rear axle, m.
-    pub lf: f64,
-    pub lr: f64,
-    /// Cornering stiffness per tyre, N/rad (front and rear).
-    pub c_alpha_f: f64,
-    pub c_alpha_r: f64,
+    /// Mass, inertia, axle distances and cornering stiffnesses: the car of eq. 19 that the
+    /// controllers model too.
+    pub vehicle: Vehicle,
     /// Tyre-road friction coefficient (lateral force saturates at mu Fz per axle). TORCS's
     /// racing tyres grip about this much; the paper's 76 km/h on Track A's 30 m bend needs 1.5 g.
     pub mu: f64,
@@ -49,12 +43,7 @@ pub struct PlantParams {
 impl Default for PlantParams {
     fn default() -> Self {
         PlantParams {
-            m: 1150.0,
-            iz: 2000.0,
-            lf: 1.27,
-            lr: 1.37,
-            c_alpha_f: 80_000.0,
-            c_alpha_r: 80_000.0,
+            vehicle: Vehicle::default(),
             mu: 1.6,
             max_steer: std::f64::consts::FRAC_PI_6,
             max_steer_rate: 1.5,
@@ -206,7 +195,7 @@ pub fn resistance(p: &PlantParams, vx: f64) -> f64 {
     if vx <= 0.0 {
         0.0
     } else {
-        p.drag * vx * vx + p.rolling * p.m * G
+        p.drag * vx * vx + p.rolling * p.vehicle.mass_kg * G
     }
 }
 
@@ -217,7 +206,7 @@ fn tyre(c_axle: f64, alpha: f64, fmax: f64) -> f64 {
 }
 
 fn deriv(p: &PlantParams, s: &PlantState, delta: f64, throttle: f64, brake: f64) -> PlantState {
-    let l = p.lf + p.lr;
+    let l = p.vehicle.wheelbase_m();
     let vx = s.vx.max(0.0);
     let fx = throttle * drive_force(p, vx)
         - if vx > 0.0 { brake * p.max_brake_force } else { 0.0 }
@@ -228,14 +217,14 @@ fn deriv(p: &PlantParams, s: &PlantState, delta: f64, throttle: f64, brake: f64)
     let w = ((vx - 1.0) / 2.0).clamp(0.0, 1.0);
     let (dvy, dr, fyf) = if w > 0.0 {
         let vxs = vx.max(0.5);
-        let af = delta - ((s.vy + p.lf * s.r) / vxs).atan();
-        let ar = -((s.vy - p.lr * s.r) / vxs).atan();
-        let fzf = p.m * G * p.lr / l;
-        let fzr = p.m * G * p.lf / l;
-        let fyf = tyre(2.0 * p.c_alpha_f, af, p.mu * fzf);
-        let fyr = tyre(2.0 * p.c_alpha_r, ar, p.mu * fzr);
-        let dvy = (fyr + fyf * cd) / p.m - vx * s.r;
-        let dr = (p.lf * fyf * cd - p.lr * fyr) / p.iz;
+        let af = delta - ((s.vy + p.vehicle.lf_m * s.r) / vxs).atan();
+        let ar = -((s.vy - p.vehicle.lr_m * s.r) / vxs).atan();
+        let fzf = p.vehicle.mass_kg * G * p.vehicle.lr_m / l;
+        let fzr = p.vehicle.mass_kg * G * p.vehicle.lf_m / l;
+        let fyf = tyre(2.0 * p.vehicle.cf_npr, af, p.mu * fzf);
+        let fyr = tyre(2.0 * p.vehicle.cr_npr, ar, p.mu * fzr);
+        let dvy = (fyr + fyf * cd) / p.vehicle.mass_kg - vx * s.r;
+        let dr = (p.vehicle.lf_m * fyf * cd - p.vehicle.lr_m * fyr) / p.vehicle.iz_kgm2;
         (dvy, dr, fyf)
     } else {
         (0.0, 0.0, 0.0)
@@ -249,7 +238,7 @@ fn deriv(p: &PlantParams, s: &PlantState, delta: f64, throttle: f64, brake: f64)
     } else {
         (dvy, dr)
     };
-    let dvx = (fx - fyf * sd) / p.m + s.vy * s.r;
+    let dvx = (fx - fyf * sd) / p.vehicle.mass_kg + s.vy * s.r;
     PlantState {
         x: vx * cp - s.vy * sp,
         y: vx * sp + s.vy * cp,
@@ -283,28 +272,6 @@ fn rk4(p: &PlantParams, s: &PlantState, delta: f64, th: f64, br: f64, h: f64) ->
     }
 }
 
-/// The paper's lateral error model (eq. 19) in continuous time, `x = [offset, offset rate,
-/// heading, heading rate]`, on a straight road at speed `v`. The paper's printed alpha_42 and
-/// alpha_44 carry sign slips; this is the standard form (Rajamani, eq. 2.45) they come from:
-/// a42 = -2(Cf lf - Cr lr)/(Iz v), a44 = -2(Cf lf^2 + Cr lr^2)/(Iz v).
-pub fn lateral_linear_deriv(p: &PlantParams, v: f64, x: [f64; 4], delta: f64) -> [f64; 4] {
-    let (cf, cr, m, iz, lf, lr) = (p.c_alpha_f, p.c_alpha_r, p.m, p.iz, p.lf, p.lr);
-    let a22 = -2.0 * (cf + cr) / (m * v);
-    let a23 = 2.0 * (cf + cr) / m;
-    let a24 = 2.0 * (-cf * lf + cr * lr) / (m * v);
-    let a42 = -2.0 * (cf * lf - cr * lr) / (iz * v);
-    let a43 = 2.0 * (cf * lf - cr * lr) / iz;
-    let a44 = -2.0 * (cf * lf * lf + cr * lr * lr) / (iz * v);
-    let b1 = 2.0 * cf / m;
-    let b2 = 2.0 * cf * lf / iz;
-    [
-        x[1],
-        a22 * x[1] + a23 * x[2] + a24 * x[3] + b1 * delta,
-        x[3],
-        a42 * x[1] + a43 * x[2] + a44 * x[3] + b2 * delta,
-    ]
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -330,6 +297,7 @@ mod tests {
         );
         let mut lin = [0.0; 4];
         let dt = 0.001;
+        let (a, b) = vpd_model::lateral_error_model(&p.vehicle, vpd_model::LateralModelForm::Rajamani, v, dt);
         let mut max_off: f64 = 0.0;
         let mut max_head: f64 = 0.0;
         let mut err_off: f64 = 0.0;
@@ -344,13 +312,8 @@ mod tests {
                     ..Default::default()
                 },
             );
-            // Midpoint RK2 of the linear model with the same input.
-            let k1 = lateral_linear_deriv(&p, v, lin, delta);
-            let mid: [f64; 4] = std::array::from_fn(|j| lin[j] + 0.5 * dt * k1[j]);
-            let k2 = lateral_linear_deriv(&p, v, mid, delta);
-            for j in 0..4 {
-                lin[j] += dt * k2[j];
-            }
+            // Eq. 19 itself (vpd-model, the controllers' model) stepped with the same input.
+            lin = std::array::from_fn(|r| (0..4).map(|c| a[r][c] * lin[c]).sum::<f64>() + b[r] * delta);
             max_off = max_off.max(lin[0].abs());
             max_head = max_head.max(lin[2].abs());
             err_off = err_off.max((plant.state.y - lin[0]).abs());
