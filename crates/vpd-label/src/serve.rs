@@ -645,7 +645,9 @@ mod tests {
     fn raw(addr: SocketAddr, raw: &[u8]) -> String {
         let mut s = TcpStream::connect(addr).unwrap();
         s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
-        s.write_all(raw).unwrap();
+        // A server that refuses (503) may close before it has read the request: the write can
+        // then fail with a broken pipe, and what was answered is still read below.
+        let _ = s.write_all(raw);
         let mut out = Vec::new();
         let _ = s.read_to_end(&mut out);
         String::from_utf8_lossy(&out).into_owned()
@@ -729,8 +731,13 @@ mod tests {
         drop(idle);
         let t0 = std::time::Instant::now();
         loop {
-            let (st, _) = http(addr, "GET", "/api/stats", None);
-            if st == 200 {
+            // Until the server has seen the idle ones close, a probe is refused, and a refused
+            // probe may read a 503 or, when the refusal's close resets it, nothing.
+            let r = raw(
+                addr,
+                format!("GET /api/stats HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes(),
+            );
+            if r.split_whitespace().nth(1) == Some("200") {
                 break;
             }
             assert!(

@@ -1,8 +1,13 @@
-//! The car that the rest of vpd models, defined once and without I/O: the vehicle parameters of the
-//! paper's eq. 19 (section II-B, section II-D's values). vpd-sim's plant integrates its nonlinear
-//! bicycle model with them and vpd-control's controllers linearise eq. 19 with the same ones, so
-//! the car a controller believes in and the car it drives are one unless a user changes one of
-//! them (`--params` for the controllers).
+//! The car that the rest of vpd models, defined once and without I/O:
+//! - the vehicle parameters of the paper's eq. 19 (section II-B, section II-D's values) and eq. 19
+//!   itself. vpd-sim's plant integrates its nonlinear bicycle model with them and vpd-control's
+//!   controllers linearise eq. 19 with the same ones, so the car a controller believes in and the
+//!   car it drives are one unless a user changes one of them (`--params` for the controllers);
+//! - the mounted front camera ([`camera::Camera`]): vpd-sim renders with it and writes it as
+//!   calibration and /tf; vpd-perception builds its lane-fit camera from it (`Camera::mounted`)
+//!   and shares its optical rotation.
+
+pub mod camera;
 
 use serde::{Deserialize, Serialize};
 

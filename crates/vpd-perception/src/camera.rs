@@ -73,12 +73,21 @@ impl Camera {
     }
 
     /// Rotation of an optical frame pitched down by `pitch` rad (positive = nose down) on base_link
-    /// (x forward, y left, z up).
+    /// (x forward, y left, z up): vpd-model's, as a matrix.
     pub fn optical_rotation(pitch: f64) -> Matrix3<f64> {
-        // Optical axes in base_link at zero pitch: x_opt = -y, y_opt = -z, z_opt = +x.
-        let level = Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
-        let pitch_down = nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), pitch).into_inner();
-        pitch_down * level
+        let r = vpd_model::camera::optical_rotation(pitch);
+        Matrix3::from_fn(|i, j| r[i][j])
+    }
+
+    /// A camera mounted as vpd-model describes it (the one vpd-sim renders with and writes).
+    pub fn mounted(c: &vpd_model::camera::Camera) -> Result<Camera, String> {
+        Camera::new(
+            c.width,
+            c.height,
+            [c.fx, c.fy, c.cx, c.cy],
+            Self::optical_rotation(c.pitch),
+            Vector3::new(c.mount_x, 0.0, c.mount_height),
+        )
     }
 
     /// From the log's messages. `tf` is the base_link -> camera transform (None: camera at base_link
@@ -104,8 +113,12 @@ impl Camera {
         Camera::new(calib.width, calib.height, k, r, Vector3::new(tr.x, tr.y, tr.z))
     }
 
-    /// The default camera for logs without calibration: vpd-sim's front camera (228 x 228, 60 deg
-    /// horizontal field of view, 1.2 m high, pitched 5 deg down, 1.5 m ahead of base_link).
+    /// The default camera for logs without calibration: 228 x 228, 60 deg horizontal field of
+    /// view, 1.2 m high, pitched 5 deg down, 1.5 m ahead of base_link. Not vpd-sim's camera
+    /// (vpd-model's: 1.3 m, 4 deg, at base_link), which every synthetic log and closed-loop
+    /// record carries in its calibration. Kept because the lane fit's tests and benchmarks were
+    /// set up with it, and with the sim's camera one of them fails (see lanes.rs,
+    /// `a_20_m_curve_through_the_sim_camera`).
     pub fn default_front() -> Camera {
         let f = 114.0 / (30f64.to_radians()).tan();
         Camera::new(

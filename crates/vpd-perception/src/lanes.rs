@@ -695,6 +695,26 @@ mod tests {
         process_mask(&geom, &mut s, &mask)
     }
 
+    /// Known limitation (issue 14), kept as the target of the next fix of the lane fit: through
+    /// vpd-sim's own camera, a perfect mask of a 20 m left curve with the car centred gives no
+    /// lane. The inner line leaves the view after a few metres (52 pixels, 7-9 m ahead), and
+    /// the outer line's cluster, seeded by its straight-line intercept at the car, reads -4.2 m
+    /// for -2.0. Through default_front (1.5 m further ahead, pitched 5 deg) the same road passes.
+    #[test]
+    #[ignore = "known: the cluster seeding by straight-line intercept fails in 20 m curves"]
+    fn a_20_m_curve_through_the_sim_camera() {
+        let road = Road {
+            curvature: 0.05,
+            ..Default::default()
+        };
+        let cam = Camera::mounted(&vpd_model::camera::Camera::default()).unwrap();
+        let geom = LaneGeometry::new(&cam, LaneParams::default());
+        let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
+        render_mask(&geom.camera, &road, &mut mask);
+        let f = process_mask(&geom, &mut LaneScratch::new(&geom.params), &mask);
+        assert!(f.valid && f.offset_m.abs() < 0.05, "{f:?}");
+    }
+
     #[test]
     fn curvature_formula() {
         // y = x^2 / (2R) has curvature 1/R at its vertex.

@@ -28,6 +28,7 @@ use vpd_perception::perceiver::EgoMotion;
 use vpd_sim::render::Frame;
 use vpd_sim::rng::Rng;
 use vpd_sim::synth::SynthConfig;
+use vpd_sim::CameraMsgs;
 use vpd_sim::{ActuatorCommand, Track, World};
 
 /// One perception estimate of the ego lane.

@@ -13,6 +13,7 @@ use vpd_perception::perceiver::{
 };
 use vpd_perception::runtime::{Model, Outputs, SessionOptions, INPUT_SIZE};
 use vpd_sim::render::Frame;
+use vpd_sim::CameraMsgs;
 
 pub struct ModelPerception {
     model: Model,

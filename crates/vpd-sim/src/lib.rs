@@ -52,7 +52,7 @@ pub mod torcs;
 pub mod track;
 pub mod world;
 
-pub use camera::Camera;
+pub use camera::{Camera, CameraMsgs};
 pub use driver::{Driver, DriverParams};
 pub use error::{Error, Result};
 pub use plant::{ActuatorCommand, Plant, PlantParams, PlantState};

@@ -2,7 +2,7 @@
 //! synthetic log. The world steps sequentially; frames are rendered and encoded in parallel
 //! batches (rayon) and written in order, so the output is identical whatever the thread count.
 
-use crate::camera::Camera;
+use crate::camera::{Camera, CameraMsgs};
 use crate::driver::{Driver, DriverParams};
 use crate::render::{Frame, Renderer, Scene};
 use crate::rng::Rng;

@@ -2,7 +2,7 @@
 //! log carries, lie on the true marking lines (within 5 cm of the painted strip).
 
 use std::sync::Arc;
-use vpd_sim::{Frame, Track, World, WorldConfig};
+use vpd_sim::{CameraMsgs, Frame, Track, World, WorldConfig};
 
 /// Rotates v by the quaternion (x, y, z, w).
 fn qrot(q: [f64; 4], v: [f64; 3]) -> [f64; 3] {

@@ -1,0 +1,106 @@
+//! The front camera: a pinhole with intrinsics, mounted on the car at a height and pitch.
+//!
+//! Pixel coordinates follow OpenCV (and the K of foxglove.CameraCalibration): the centre of pixel
+//! column `i` is at u = i. Boxes in vpd.Boxes2D use the image's top-left corner as origin, so a
+//! box edge at u in K's coordinates is at u + 0.5 there.
+//!
+//! Frames: `base_link` is ISO 8855 (x forward, y left, z up) on the ground under the car's centre
+//! of gravity. `camera_front` is the optical frame (z forward, x right, y down). Its orientation
+//! in base_link, for a pitch `theta` (positive looking down), has the columns
+//! x_c = (0, -1, 0), y_c = (-sin theta, 0, -cos theta), z_c = (cos theta, 0, -sin theta).
+
+/// The front camera: a pinhole mounted at `mount_x` ahead of base_link, `mount_height` above the
+/// road, pitched `pitch` down. What vpd-sim renders with and writes as calibration and /tf.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Camera {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    /// Mounting: metres forward of base_link, height above the ground, pitch down (rad).
+    pub mount_x: f64,
+    pub mount_height: f64,
+    pub pitch: f64,
+}
+
+/// Horizontal field of view of the default camera, degrees.
+pub const DEFAULT_HFOV_DEG: f64 = 60.0;
+
+impl Default for Camera {
+    fn default() -> Self {
+        Camera::with_size(228, 228)
+    }
+}
+
+impl Camera {
+    /// The default camera (60 degree horizontal field of view, 1.3 m high, pitched 4 degrees
+    /// down) at another resolution: the field of view is kept.
+    pub fn with_size(width: u32, height: u32) -> Self {
+        let f = 0.5 * width as f64 / (0.5 * DEFAULT_HFOV_DEG.to_radians()).tan();
+        Camera {
+            width,
+            height,
+            fx: f,
+            fy: f,
+            cx: 0.5 * (width as f64 - 1.0),
+            cy: 0.5 * (height as f64 - 1.0),
+            mount_x: 0.0,
+            mount_height: 1.3,
+            pitch: 4f64.to_radians(),
+        }
+    }
+
+    /// Row (K coordinates) of the horizon.
+    pub fn horizon_v(&self) -> f64 {
+        self.cy - self.fy * self.pitch.tan()
+    }
+
+    /// Where the ray through pixel (u, v) meets the ground, in base_link (x forward, y left), or
+    /// None above the horizon.
+    #[inline]
+    pub fn ground_point(&self, u: f64, v: f64) -> Option<(f64, f64)> {
+        let a = (u - self.cx) / self.fx;
+        let b = (v - self.cy) / self.fy;
+        let (s, c) = self.pitch.sin_cos();
+        let den = b * c + s;
+        if den <= 1e-9 {
+            return None;
+        }
+        let t = self.mount_height / den;
+        Some((self.mount_x + t * (c - b * s), -t * a))
+    }
+
+    /// Projects a point in base_link (x forward, y left, z up) to pixel (u, v) and its depth
+    /// along the optical axis.
+    #[inline]
+    pub fn project(&self, x: f64, y: f64, z: f64) -> (f64, f64, f64) {
+        let (s, c) = self.pitch.sin_cos();
+        let xr = x - self.mount_x;
+        let zr = z - self.mount_height;
+        let xc = -y;
+        let yc = -s * xr - c * zr;
+        let zc = c * xr - s * zr;
+        (self.cx + self.fx * xc / zc, self.cy + self.fy * yc / zc, zc)
+    }
+
+    /// K row-major (3x3).
+    pub fn k(&self) -> [f64; 9] {
+        [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+    }
+
+    /// The optical frame's axes in base_link (rows of R, p_base = R p_cam + mount): the
+    /// columns are x_c = (0, -1, 0), y_c = (-sin pitch, 0, -cos pitch), z_c = (cos pitch, 0,
+    /// -sin pitch).
+    pub fn optical_rotation(&self) -> [[f64; 3]; 3] {
+        optical_rotation(self.pitch)
+    }
+}
+
+/// Rotation of an optical frame (z forward, x right, y down) pitched down by `pitch` rad on
+/// base_link (x forward, y left, z up), rows of R with p_base = R p_cam.
+pub fn optical_rotation(pitch: f64) -> [[f64; 3]; 3] {
+    let (s, c) = pitch.sin_cos();
+    [[0.0, -s, c], [-1.0, 0.0, 0.0], [0.0, -c, -s]]
+}
