@@ -700,6 +700,10 @@ mod tests {
     /// lane. The inner line leaves the view after a few metres (52 pixels, 7-9 m ahead), and
     /// the outer line's cluster, seeded by its straight-line intercept at the car, reads -4.2 m
     /// for -2.0. Through default_front (1.5 m further ahead, pitched 5 deg) the same road passes.
+    /// Tried: siding the seeds by each cluster's near end instead of its intercept at the car.
+    /// It passes this test, but on held-out logs it was neutral on sets A and B and worse on C
+    /// (heading MAE 0.0062 against 0.0056 rad), and Track B's hairpin was still lost (2780 m),
+    /// so it was not kept.
     #[test]
     #[ignore = "known: the cluster seeding by straight-line intercept fails in 20 m curves"]
     fn a_20_m_curve_through_the_sim_camera() {
