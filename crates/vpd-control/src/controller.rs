@@ -68,6 +68,9 @@ pub struct LongitudinalCommand {
     pub jerk_mps3: f64,
     /// Whether a slower lead within range was being followed (the CILQR/SQP ran).
     pub following: bool,
+    /// The cruise speed of this tick, m/s: the set speed held to the curve-speed limit of the
+    /// perceived curvature (the PI's reference unless a slower lead is followed).
+    pub cruise_speed_mps: f64,
     /// The solve's report when the planner ran.
     pub report: Option<SolveReport>,
 }

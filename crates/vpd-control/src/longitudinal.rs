@@ -399,6 +399,7 @@ impl CruiseLogic {
             brake_cmd: brake,
             jerk_mps3: jerk,
             following: lead.is_some(),
+            cruise_speed_mps: cruise,
             report,
         }
     }
