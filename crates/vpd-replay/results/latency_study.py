@@ -13,15 +13,12 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import json
 import os
-import subprocess
 import sys
 import tempfile
 
-import polars as pl
+from closed_loop import ReplayFailed, replay_closed, write_table
 
-VPD = os.environ.get("VPD_BIN", "vpd")
 CELLS = [("track-a", 76), ("track-b", 50), ("track-b", 60)]
 CONTROLLERS = ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp"]
 FACTORS = [
@@ -40,14 +37,11 @@ FACTORS = [
 
 def run(track: str, speed: float, controller: str, extra: list, perception: str, tmp: str) -> str:
     out = os.path.join(tmp, f"{controller}-{track}-{speed}-{abs(hash(tuple(extra)))}.parquet")
-    cmd = [VPD, "replay", "--mode", "closed", "--controller", controller, "--track", track, "--speed", str(speed),
-           "--perception", perception, "-o", out, "--json", *extra]
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    if p.returncode != 0:
-        return f"error: {p.stderr.strip().splitlines()[-1] if p.stderr.strip() else p.returncode}"
-    o = json.loads(p.stdout)["outcome"]
-    df = pl.read_parquet(out)
-    os.unlink(out)
+    try:
+        st, df = replay_closed(controller, track, speed, perception, out, extra)
+    except ReplayFailed as e:
+        return f"error: {e}"
+    o = st["outcome"]
     h = df["true_heading_rad"].abs().mean()
     d = df["true_offset_m"].abs().mean()
     if o["end"] == "finish":
@@ -80,11 +74,7 @@ def main(argv=None) -> int:
             flags = " ".join(extra) or "-"
             lines.append(f"| {name} (`{flags}`) | " + " | ".join(res[(fi, c, t, v)] for t, v in CELLS) + " |")
         lines.append("")
-    text = "\n".join(lines)
-    with open(a.out + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(a.out + ".tmp", a.out)
-    print(text)
+    write_table(a.out, "\n".join(lines))
     return 0
 
 

@@ -8,15 +8,12 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import json
 import os
-import subprocess
 import sys
 import tempfile
 
-import polars as pl
+from closed_loop import ReplayFailed, replay_closed, write_table
 
-VPD = os.environ.get("VPD_BIN", "vpd")
 CELLS = [("track-a", 76), ("track-a", 80), ("track-b", 50), ("track-b", 60)]
 CONTROLLERS = ["vpc-cilqr", "cilqr", "vpc-sqp", "sqp"]
 PAPER = {  # Table VIII: heading MAE (rad) / offset MAE (m), MTUNet_1x in TORCS
@@ -33,14 +30,11 @@ PAPER = {  # Table VIII: heading MAE (rad) / offset MAE (m), MTUNet_1x in TORCS
 
 def run(controller: str, track: str, speed: int, tmp: str, extra: list) -> dict:
     out = os.path.join(tmp, f"{controller}-{track}-{speed}.parquet")
-    cmd = [VPD, "replay", "--mode", "closed", "--controller", controller, "--track", track, "--speed", str(speed),
-           "--perception", "model", "-o", out, "--json", *extra]
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    if p.returncode != 0:
-        return {"cell": f"error: {p.stderr.strip()[-200:]}"}
-    st = json.loads(p.stdout)
+    try:
+        st, df = replay_closed(controller, track, speed, "model", out, extra)
+    except ReplayFailed as e:
+        return {"cell": f"error: {e}"}
     o = st["outcome"]
-    df = pl.read_parquet(out)
     h, d = df["true_heading_rad"].abs().mean(), df["true_offset_m"].abs().mean()
     eh = (df["est_heading_rad"] - df["true_heading_rad"]).abs().mean()
     ed = (df["est_offset_m"] - df["true_offset_m"]).abs().mean()
@@ -72,12 +66,8 @@ def main(argv=None) -> int:
             cells.append(f"{r['cell']} ({PAPER[(c, t, v)]})" + (f" [{r['est']}]" if "est" in r else ""))
         lines.append(f"| {t.replace('track-', '')}, {v} | " + " | ".join(cells) + " |")
     if rtf:
-        lines += ["", f"Real-time factor of these runs (2 in parallel on the 2 cores): {min(rtf):.1f}-{max(rtf):.1f}x."]
-    text = "\n".join(lines) + "\n"
-    with open(a.out + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(a.out + ".tmp", a.out)
-    print(text)
+        lines += ["", f"Real-time factor of these runs ({a.jobs} in parallel on the 2 cores): {min(rtf):.1f}-{max(rtf):.1f}x."]
+    write_table(a.out, "\n".join(lines) + "\n")
     return 0
 
 

@@ -12,15 +12,14 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import json
 import os
-import subprocess
 import sys
 import tempfile
 
 import polars as pl
 
-VPD = os.environ.get("VPD_BIN", "vpd")
+from closed_loop import ReplayFailed, replay_closed, write_table
+
 TRACKS = os.environ.get("TORCS_TRACKS", "/usr/share/games/torcs/tracks/road")
 
 
@@ -35,14 +34,11 @@ def tracks() -> list[tuple[str, str]]:
 
 def run(controller: str, name: str, xml: str, a, tmp: str) -> dict:
     out = os.path.join(tmp, f"{controller}-{name}.parquet")
-    cmd = [VPD, "-q", "replay", "--mode", "closed", "--controller", controller, "--track", f"torcs:{xml}",
-           "--speed", str(a.speed), "--perception", a.perception, "-o", out, "--json", *a.extra]
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    if p.returncode != 0:
-        return {"cell": f"error: {p.stderr.strip()[-200:]}", "finish": False}
-    st = json.loads(p.stdout)
+    try:
+        st, df = replay_closed(controller, f"torcs:{xml}", a.speed, a.perception, out, a.extra)
+    except ReplayFailed as e:
+        return {"cell": f"error: {e}", "finish": False}
     o = st["outcome"]
-    df = pl.read_parquet(out)
     finish = o["end"] == "finish"
     if finish:
         cell = (f"{df['true_offset_m'].abs().mean():.3f}, max {df['true_offset_m'].abs().max():.2f} m, "
@@ -90,11 +86,7 @@ def main(argv=None) -> int:
     if rtf:
         lines += ["", f"Real-time factor ({a.jobs} runs in parallel on this machine's 2 cores): "
                       f"{min(rtf):.1f}-{max(rtf):.1f}x."]
-    text = "\n".join(lines) + "\n"
-    with open(out_md + ".tmp", "w") as f:
-        f.write(text)
-    os.replace(out_md + ".tmp", out_md)
-    print(text)
+    write_table(out_md, "\n".join(lines) + "\n")
     return 0
 
 
