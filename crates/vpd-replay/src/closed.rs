@@ -22,7 +22,7 @@ use crate::{outcome_metadata, run_metadata, EndReason, Error, FrameRow, Outcome,
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
-use vpd_control::controller::{ControlInput, LeadObservation};
+use vpd_control::controller::{ControlInput, LateralController, LeadObservation, LongitudinalController};
 use vpd_control::params::ControlParams;
 use vpd_perception::perceiver::EgoMotion;
 use vpd_sim::render::Frame;
@@ -206,228 +206,300 @@ impl Recorder {
     }
 }
 
-/// Runs one closed-loop run and writes its metrics to `out`.
-pub fn run(
-    cfg: &RunConfig,
-    out: &Path,
-    mut model: Option<Box<dyn FramePerception>>,
-    mut record: Option<Recorder>,
-    mut progress: impl FnMut(f64),
-) -> Result<ClosedLoopStats> {
-    check(cfg)?;
-    if cfg.perception == crate::Perception::Model && model.is_none() {
-        return Err(Error::Config(
-            "--perception model needs --model MODEL.onnx".into(),
-        ));
+/// One closed-loop run, a control tick at a time: [`ClosedLoop::tick`] perceives (at camera
+/// frames), controls, builds the tick's metrics row and steps the world; [`run`] drives it to
+/// the end and writes the rows. Everything a tick needs lives here, allocated once.
+pub struct ClosedLoop {
+    cfg: RunConfig,
+    world: World,
+    model: Option<Box<dyn FramePerception>>,
+    record: Option<Recorder>,
+    lat: Box<dyn LateralController>,
+    lon: Box<dyn LongitudinalController>,
+    latency: LatencyModel,
+    dt_ns: u64,
+    dt: f64,
+    cam_ns: u64,
+    radar_ns: u64,
+    lat_q: DelayQueue<f64>,
+    lon_q: DelayQueue<(f64, f64)>,
+    /// Estimates on their way from the camera to the controllers (physical timing).
+    est_q: DelayQueue<Estimate>,
+    oracle: Oracle,
+    radar_rng: Rng,
+    render_needed: bool,
+    frame: Frame,
+    /// Cruise speed, m/s.
+    target: f64,
+    est: Estimate,
+    lead: Option<LeadObservation>,
+    lead_seen_ns: u64,
+    act: ActuatorCommand,
+    applied: (f64, f64, f64),
+    split: TimeSplit,
+    camera_frames: u64,
+    rendered: u64,
+    last_times: StepTimes,
+    k: u64,
+    next_cam_ns: u64,
+    next_radar_ns: u64,
+    start_s: f64,
+    goal_m: f64,
+}
+
+/// What one tick did: its metrics row, how far the car has come, and whether the run ended.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    pub row: FrameRow,
+    /// Metres driven from the start, before this tick's step.
+    pub travelled_m: f64,
+    /// Set on the run's last tick (the world is then not stepped).
+    pub end: Option<EndReason>,
+}
+
+impl ClosedLoop {
+    /// The run's world, controllers and queues, checked: `model` is the frame perception of
+    /// `--perception model`, `record` where `--record` writes.
+    pub fn new(
+        cfg: &RunConfig,
+        model: Option<Box<dyn FramePerception>>,
+        record: Option<Recorder>,
+    ) -> Result<Self> {
+        check(cfg)?;
+        if cfg.perception == crate::Perception::Model && model.is_none() {
+            return Err(Error::Config(
+                "--perception model needs --model MODEL.onnx".into(),
+            ));
+        }
+        let world = world_for(cfg)?;
+        let track_len = world.track.length();
+        let start_s = world.s();
+        let goal_m = if cfg.max_distance_m > 0.0 {
+            cfg.max_distance_m
+        } else {
+            track_len * cfg.laps as f64
+        };
+        let mut params = ControlParams::default();
+        params.vpc.sign = cfg.vpc_sign;
+        params.curve_speed.max_lateral_accel_mps2 = cfg.curve_accel_mps2;
+        let (lat, lon) = cfg.controller.pair(&params);
+        let dt_ns = (1e9 / cfg.control_hz).round() as u64;
+        // Room for a second of commands in flight: far more than any latency profile asks.
+        let cap = (cfg.control_hz as usize).max(16);
+        let render_needed = model.is_some() || record.is_some() || cfg.render;
+        let frame = if render_needed {
+            Frame::new(world.camera.width, world.camera.height)
+        } else {
+            Frame::default()
+        };
+        Ok(ClosedLoop {
+            latency: LatencyModel::new(cfg.latency, cfg.controller),
+            dt_ns,
+            dt: dt_ns as f64 * 1e-9,
+            cam_ns: (1e9 / cfg.camera_hz).round() as u64,
+            radar_ns: (1e9 / world.radar.rate_hz.max(1.0)).round() as u64,
+            lat_q: DelayQueue::with_capacity(cap),
+            lon_q: DelayQueue::with_capacity(cap),
+            est_q: DelayQueue::with_capacity(cap),
+            oracle: Oracle::new(cfg),
+            radar_rng: Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x00AD_A000)),
+            render_needed,
+            frame,
+            target: cfg.speed_kmh / 3.6,
+            est: Estimate::default(),
+            lead: None,
+            lead_seen_ns: 0,
+            act: ActuatorCommand::default(),
+            applied: (0.0, 0.0, 0.0),
+            split: TimeSplit::default(),
+            camera_frames: 0,
+            rendered: 0,
+            last_times: StepTimes::default(),
+            k: 0,
+            next_cam_ns: 0,
+            next_radar_ns: 0,
+            start_s,
+            goal_m,
+            cfg: cfg.clone(),
+            world,
+            model,
+            record,
+            lat,
+            lon,
+        })
     }
-    let wall0 = Instant::now();
-    let mut world = world_for(cfg)?;
-    let track_len = world.track.length();
-    let start_s = world.s();
-    let goal_m = if cfg.max_distance_m > 0.0 {
-        cfg.max_distance_m
-    } else {
-        track_len * cfg.laps as f64
-    };
-    let mut params = ControlParams::default();
-    params.vpc.sign = cfg.vpc_sign;
-    params.curve_speed.max_lateral_accel_mps2 = cfg.curve_accel_mps2;
-    let (mut lat, mut lon) = cfg.controller.pair(&params);
-    let latency = LatencyModel::new(cfg.latency, cfg.controller);
-    let model_sha = model.as_ref().and_then(|m| m.model_sha256());
-    let mut writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
 
-    let dt_ns = (1e9 / cfg.control_hz).round() as u64;
-    let dt = dt_ns as f64 * 1e-9;
-    let cam_ns = (1e9 / cfg.camera_hz).round() as u64;
-    let radar_ns = (1e9 / world.radar.rate_hz.max(1.0)).round() as u64;
-    // Room for a second of commands in flight: far more than any latency profile asks.
-    let cap = (cfg.control_hz as usize).max(16);
-    let mut lat_q = DelayQueue::<f64>::with_capacity(cap);
-    let mut lon_q = DelayQueue::<(f64, f64)>::with_capacity(cap);
-    // Estimates on their way from the camera to the controllers (physical timing).
-    let mut est_q = DelayQueue::<Estimate>::with_capacity(cap);
-    let mut oracle = Oracle::new(cfg);
-    let mut radar_rng = Rng::new(vpd_sim::rng::mix(cfg.seed ^ 0x00AD_A000));
-    let render_needed = model.is_some() || record.is_some() || cfg.render;
-    let mut frame = if render_needed {
-        Frame::new(world.camera.width, world.camera.height)
-    } else {
-        Frame::default()
-    };
-    let target = cfg.speed_kmh / 3.6;
+    /// The world as it is now (before the next tick).
+    pub fn world(&self) -> &World {
+        &self.world
+    }
 
-    let mut est = Estimate::default();
-    let mut lead: Option<LeadObservation> = None;
-    let mut lead_seen_ns = 0u64;
-    let mut act = ActuatorCommand::default();
-    let mut applied = (0.0, 0.0, 0.0);
-    let mut split = TimeSplit::default();
-    let mut camera_frames = 0u64;
-    let mut rendered = 0u64;
-    let mut last_times = StepTimes::default();
-    let end;
-    let mut k: u64 = 0;
-    let mut next_cam_ns = 0u64;
-    let mut next_radar_ns = 0u64;
-    let mut last;
-    loop {
-        let t_ns = k * dt_ns;
+    /// One control tick; the world is stepped unless the run ended here.
+    pub fn tick(&mut self) -> Result<Tick> {
+        let t_ns = self.k * self.dt_ns;
         let t0 = Instant::now();
-        let gt = world.ground_truth();
-        let travelled = world.s() - start_s;
+        let gt = self.world.ground_truth();
+        let travelled = self.world.s() - self.start_s;
         let mut row = FrameRow {
-            frame: k,
+            frame: self.k,
             t_s: t_ns as f64 * 1e-9,
             log_time_ns: t_ns,
-            s_m: world.s(),
+            s_m: self.world.s(),
             ..Default::default()
         };
 
         // Perception at camera frames.
-        if t_ns >= next_cam_ns {
-            next_cam_ns += cam_ns;
-            camera_frames += 1;
+        if t_ns >= self.next_cam_ns {
+            self.next_cam_ns += self.cam_ns;
+            self.camera_frames += 1;
             row.new_frame = true;
-            if render_needed {
+            if self.render_needed {
                 let tr = Instant::now();
-                world.render(&mut frame);
-                rendered += 1;
+                self.world.render(&mut self.frame);
+                self.rendered += 1;
                 row.render_time_ms = tr.elapsed().as_secs_f64() * 1e3;
-                split.render_s += row.render_time_ms * 1e-3;
+                self.split.render_s += row.render_time_ms * 1e-3;
             }
             let tp = Instant::now();
-            let new = match model.as_mut() {
-                Some(m) => m.perceive(&frame, t_ns, &ego_motion(&world, t_ns)).map_err(|e| {
-                    Error::Config(format!(
-                        "perception at frame {camera_frames} (t = {:.3} s): {e}",
-                        row.t_s
-                    ))
-                })?,
-                None => oracle.estimate(&gt),
+            let new = match self.model.as_mut() {
+                Some(m) => m
+                    .perceive(&self.frame, t_ns, &ego_motion(&self.world, t_ns))
+                    .map_err(|e| {
+                        Error::Config(format!(
+                            "perception at frame {} (t = {:.3} s): {e}",
+                            self.camera_frames, row.t_s
+                        ))
+                    })?,
+                None => self.oracle.estimate(&gt),
             };
             let p_ms = tp.elapsed().as_secs_f64() * 1e3;
-            if model.is_some() {
-                split.inference_s += new.inference_ms * 1e-3;
-                split.postprocess_s += new.postprocess_ms * 1e-3;
+            if self.model.is_some() {
+                self.split.inference_s += new.inference_ms * 1e-3;
+                self.split.postprocess_s += new.postprocess_ms * 1e-3;
             } else {
-                split.oracle_s += p_ms * 1e-3;
+                self.split.oracle_s += p_ms * 1e-3;
             }
             row.inference_ms = new.inference_ms;
             row.postprocess_ms = new.postprocess_ms;
             row.perception_time_ms = p_ms;
-            last_times.perception_ms = if model.is_some() { new.inference_ms } else { p_ms };
-            last_times.vpc_ms = new.postprocess_ms;
-            let est_ms = latency.delays(&last_times, cfg.timing).estimate_ms;
-            est_q.push(t_ns + ms_to_ns(est_ms), new);
-            if let Some(r) = record.as_mut() {
+            self.last_times.perception_ms = if self.model.is_some() {
+                new.inference_ms
+            } else {
+                p_ms
+            };
+            self.last_times.vpc_ms = new.postprocess_ms;
+            let est_ms = self.latency.delays(&self.last_times, self.cfg.timing).estimate_ms;
+            self.est_q.push(t_ns + ms_to_ns(est_ms), new);
+            if let Some(r) = self.record.as_mut() {
                 let trc = Instant::now();
-                let lanes = model.as_mut().and_then(|m| m.lane_message(t_ns));
-                record_frame(r, &world, &frame, &new, lanes, t_ns)?;
-                split.record_s += trc.elapsed().as_secs_f64();
+                let lanes = self.model.as_mut().and_then(|m| m.lane_message(t_ns));
+                record_frame(r, &self.world, &self.frame, &new, lanes, t_ns)?;
+                self.split.record_s += trc.elapsed().as_secs_f64();
             }
         }
         // Radar at its own rate; a target unseen for half a second is gone.
-        if t_ns >= next_radar_ns {
-            next_radar_ns += radar_ns;
-            let scan = world.radar_scan(&mut radar_rng, t_ns);
+        if t_ns >= self.next_radar_ns {
+            self.next_radar_ns += self.radar_ns;
+            let scan = self.world.radar_scan(&mut self.radar_rng, t_ns);
             if let Some(tgt) = scan.targets.iter().min_by(|a, b| a.range_m.total_cmp(&b.range_m)) {
-                lead = Some(LeadObservation {
+                self.lead = Some(LeadObservation {
                     gap_m: tgt.range_m,
                     speed_mps: gt.speed + tgt.range_rate_mps,
                     accel_mps2: 0.0,
                 });
-                lead_seen_ns = t_ns;
-            } else if t_ns.saturating_sub(lead_seen_ns) > 500_000_000 {
-                lead = None;
+                self.lead_seen_ns = t_ns;
+            } else if t_ns.saturating_sub(self.lead_seen_ns) > 500_000_000 {
+                self.lead = None;
             }
-            if let Some(r) = record.as_mut() {
+            if let Some(r) = self.record.as_mut() {
                 r.writer.write(vpd_msgs::topics::RADAR_FRONT, t_ns, &scan)?;
             }
         }
         let t1 = Instant::now();
-        split.world_s += (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
+        self.split.world_s +=
+            (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
 
         // The estimate that has reached the controllers by now, whether or not its frame showed
         // two lines: the perceiver's estimate of a frame without them is still its best (the
         // Kalman filter predicts with the ego's motion; the paper's keeps the last average and
         // reads the pose head). Holding the last valid estimate instead froze the steering
         // where a hairpin took the lines out of view (Track B, 2743 m) and the car ran wide.
-        if let Some(new) = est_q.pop_due(t_ns) {
-            est = new;
+        if let Some(new) = self.est_q.pop_due(t_ns) {
+            self.est = new;
         }
 
         // Control.
-        let (offset_rate_mps, heading_rate_radps) = if cfg.measured_rates {
+        let (offset_rate_mps, heading_rate_radps) = if self.cfg.measured_rates {
             (
-                gt.speed * est.heading_rad.sin(),
-                world.plant.state.r - gt.speed * est.curvature_0,
+                gt.speed * self.est.heading_rad.sin(),
+                self.world.plant.state.r - gt.speed * self.est.curvature_0,
             )
         } else {
             (0.0, 0.0)
         };
         let input = ControlInput {
-            offset_m: est.offset_m,
-            heading_rad: est.heading_rad,
+            offset_m: self.est.offset_m,
+            heading_rad: self.est.heading_rad,
             offset_rate_mps,
             heading_rate_radps,
-            curvature_0: est.curvature_0,
-            curvature_10: est.curvature_10,
+            curvature_0: self.est.curvature_0,
+            curvature_10: self.est.curvature_10,
             speed_mps: gt.speed,
-            accel_mps2: world.plant.accel,
-            target_speed_mps: target,
-            lead,
-            dt_s: dt,
+            accel_mps2: self.world.plant.accel,
+            target_speed_mps: self.target,
+            lead: self.lead,
+            dt_s: self.dt,
         };
         let tc = Instant::now();
-        let lc = if cfg.steering_disabled {
+        let lc = if self.cfg.steering_disabled {
             Default::default()
         } else {
-            lat.step(&input)
+            self.lat.step(&input)
         };
-        let gc = lon.step(&input);
+        let gc = self.lon.step(&input);
         let control_us = tc.elapsed().as_secs_f64() * 1e6;
-        split.control_s += control_us * 1e-6;
+        self.split.control_s += control_us * 1e-6;
         let lat_us = lc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
         let lon_us = gc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
-        last_times.lateral_ms = lat_us * 1e-3;
-        last_times.longitudinal_ms = lon_us * 1e-3;
-        let delays = latency.delays(&last_times, cfg.timing);
+        self.last_times.lateral_ms = lat_us * 1e-3;
+        self.last_times.longitudinal_ms = lon_us * 1e-3;
+        let delays = self.latency.delays(&self.last_times, self.cfg.timing);
         let (lat_ms, lon_ms) = (delays.frame_to_steer_ms(), delays.lon_ms);
-        lat_q.push(t_ns + ms_to_ns(delays.steer_ms), lc.steer_cmd);
-        lon_q.push(t_ns + ms_to_ns(lon_ms), (gc.accel_cmd, gc.brake_cmd));
-        if let Some(s) = lat_q.pop_due(t_ns) {
-            applied.0 = s;
+        self.lat_q.push(t_ns + ms_to_ns(delays.steer_ms), lc.steer_cmd);
+        self.lon_q
+            .push(t_ns + ms_to_ns(lon_ms), (gc.accel_cmd, gc.brake_cmd));
+        if let Some(s) = self.lat_q.pop_due(t_ns) {
+            self.applied.0 = s;
         }
-        if let Some((a, b)) = lon_q.pop_due(t_ns) {
-            applied.1 = a;
-            applied.2 = b;
+        if let Some((a, b)) = self.lon_q.pop_due(t_ns) {
+            self.applied.1 = a;
+            self.applied.2 = b;
         }
         // The plant has throttle and brake; a negative acceleration command brakes in proportion
         // (the controllers ask for deceleration that way, eq. 28).
-        act.steer_cmd = applied.0;
-        act.accel_cmd = applied.1.max(0.0);
-        act.brake_cmd = applied.2.max((-applied.1).max(0.0)).min(1.0);
+        self.act.steer_cmd = self.applied.0;
+        self.act.accel_cmd = self.applied.1.max(0.0);
+        self.act.brake_cmd = self.applied.2.max((-self.applied.1).max(0.0)).min(1.0);
 
         // The row: what this tick saw and did.
-        row.camera_frame = camera_frames.saturating_sub(1);
-        row.perception_valid = est.valid;
+        row.camera_frame = self.camera_frames.saturating_sub(1);
+        row.perception_valid = self.est.valid;
         row.true_heading_rad = Some(gt.heading);
         row.true_offset_m = Some(gt.offset);
         row.true_curvature_0 = Some(gt.curvature_0);
         row.true_curvature_10 = Some(gt.curvature_10);
-        row.est_heading_rad = est.heading_rad;
-        row.est_offset_m = est.offset_m;
-        row.est_curvature_0 = est.curvature_0;
-        row.est_curvature_10 = est.curvature_10;
+        row.est_heading_rad = self.est.heading_rad;
+        row.est_offset_m = self.est.offset_m;
+        row.est_curvature_0 = self.est.curvature_0;
+        row.est_curvature_10 = self.est.curvature_10;
         row.speed_mps = gt.speed;
-        row.accel_mps2 = world.plant.accel;
+        row.accel_mps2 = self.world.plant.accel;
         row.target_speed_mps = gc.cruise_speed_mps;
         row.lead_present = gt.lead_present;
         row.lead_gap_m = gt.lead_present.then_some(gt.lead_distance);
         row.lead_speed_mps = gt.lead_present.then_some(gt.lead_speed);
-        row.radar_gap_m = lead.map(|l| l.gap_m);
-        row.radar_lead_speed_mps = lead.map(|l| l.speed_mps);
+        row.radar_gap_m = self.lead.map(|l| l.gap_m);
+        row.radar_lead_speed_mps = self.lead.map(|l| l.speed_mps);
         row.steer_cmd = lc.steer_cmd;
         row.steer_rad = lc.steer_rad;
         row.vpc_correction = lc.vpc_correction;
@@ -435,10 +507,10 @@ pub fn run(
         row.brake_cmd = gc.brake_cmd;
         row.jerk_mps3 = gc.jerk_mps3;
         row.following = gc.following;
-        row.applied_steer_cmd = Some(act.steer_cmd);
-        row.applied_accel_cmd = Some(act.accel_cmd);
-        row.applied_brake_cmd = Some(act.brake_cmd);
-        row.wheel_angle_rad = Some(world.plant.steer);
+        row.applied_steer_cmd = Some(self.act.steer_cmd);
+        row.applied_accel_cmd = Some(self.act.accel_cmd);
+        row.applied_brake_cmd = Some(self.act.brake_cmd);
+        row.wheel_angle_rad = Some(self.world.plant.steer);
         if let Some(r) = lc.report {
             row.lat_iterations = r.iterations;
             row.lat_outer_iterations = r.outer_iterations;
@@ -457,59 +529,84 @@ pub fn run(
         row.lat_latency_ms = lat_ms;
         row.lon_latency_ms = lon_ms;
         row.departed = gt.offset.abs() > vpd_sim::world::DEPARTURE_OFFSET;
-        row.collided = world.collided();
+        row.collided = self.world.collided();
 
-        if let Some(r) = record.as_mut() {
+        if let Some(r) = self.record.as_mut() {
             let trc = Instant::now();
-            record_tick(r, &world, &lc, &gc, cfg.controller, t_ns)?;
-            split.record_s += trc.elapsed().as_secs_f64();
+            record_tick(r, &self.world, &lc, &gc, self.cfg.controller, t_ns)?;
+            self.split.record_s += trc.elapsed().as_secs_f64();
         }
-        let tm = Instant::now();
-        writer.push(&row)?;
-        split.metrics_s += tm.elapsed().as_secs_f64();
-        last = row;
-        if row.departed {
-            end = EndReason::Departure;
-            break;
-        }
-        if row.collided {
-            end = EndReason::Collision;
-            break;
-        }
-        if travelled >= goal_m {
-            end = if cfg.max_distance_m > 0.0 {
+
+        let end = if row.departed {
+            Some(EndReason::Departure)
+        } else if row.collided {
+            Some(EndReason::Collision)
+        } else if travelled >= self.goal_m {
+            Some(if self.cfg.max_distance_m > 0.0 {
                 EndReason::DistanceLimit
             } else {
                 EndReason::Finish
-            };
-            break;
+            })
+        } else if row.t_s > self.goal_m / self.target.max(1.0) * 3.0 + 600.0 {
+            // A car that stopped will never finish: 10 minutes of simulated time past the
+            // expected lap time end the run where it stands.
+            Some(EndReason::DistanceLimit)
+        } else {
+            None
+        };
+        if end.is_none() {
+            let tw = Instant::now();
+            self.world.step(self.dt, &self.act);
+            self.split.world_s += tw.elapsed().as_secs_f64();
+            self.k += 1;
         }
-        // A car that stopped will never finish: 10 minutes of simulated time past the expected
-        // lap time end the run where it stands.
-        if row.t_s > goal_m / target.max(1.0) * 3.0 + 600.0 {
-            end = EndReason::DistanceLimit;
-            break;
-        }
-        let tw = Instant::now();
-        world.step(dt, &act);
-        split.world_s += tw.elapsed().as_secs_f64();
-        k += 1;
-        if k.is_multiple_of(1500) {
-            progress((travelled / goal_m).clamp(0.0, 1.0));
-        }
+        Ok(Tick {
+            row,
+            travelled_m: travelled,
+            end,
+        })
     }
+}
+
+/// Runs one closed-loop run and writes its metrics to `out`.
+pub fn run(
+    cfg: &RunConfig,
+    out: &Path,
+    model: Option<Box<dyn FramePerception>>,
+    record: Option<Recorder>,
+    mut progress: impl FnMut(f64),
+) -> Result<ClosedLoopStats> {
+    let wall0 = Instant::now();
+    let model_sha = model.as_ref().and_then(|m| m.model_sha256());
+    let mut lp = ClosedLoop::new(cfg, model, record)?;
+    let mut writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
+    let mut metrics_s = 0.0;
+    let (end, last) = loop {
+        let tick = lp.tick()?;
+        let tm = Instant::now();
+        writer.push(&tick.row)?;
+        metrics_s += tm.elapsed().as_secs_f64();
+        if let Some(end) = tick.end {
+            break (end, tick.row);
+        }
+        if lp.k.is_multiple_of(1500) {
+            progress((tick.travelled_m / lp.goal_m).clamp(0.0, 1.0));
+        }
+    };
     progress(1.0);
     let outcome = Outcome {
         end,
-        frames: k + 1,
+        frames: lp.k + 1,
         t_s: last.t_s,
         s_m: last.s_m,
         offset_m: last.true_offset_m.unwrap_or(0.0),
     };
     let tm = Instant::now();
     writer.finish(&outcome_metadata(&outcome))?;
-    split.metrics_s += tm.elapsed().as_secs_f64();
-    if let Some(r) = record {
+    metrics_s += tm.elapsed().as_secs_f64();
+    let mut split = lp.split;
+    split.metrics_s += metrics_s;
+    if let Some(r) = lp.record.take() {
         let tr = Instant::now();
         let mut w = r.writer;
         w.metadata("vpd.replay", run_metadata(cfg, model_sha.as_deref()))?;
@@ -519,8 +616,8 @@ pub fn run(
     split.total_s = wall0.elapsed().as_secs_f64();
     Ok(ClosedLoopStats {
         outcome,
-        frames_rendered: rendered,
-        camera_frames,
+        frames_rendered: lp.rendered,
+        camera_frames: lp.camera_frames,
         split,
         real_time_factor: outcome.t_s / split.total_s.max(1e-9),
         output: out.to_path_buf(),
