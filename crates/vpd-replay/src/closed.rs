@@ -500,31 +500,11 @@ impl ClosedLoop {
         row.lead_speed_mps = gt.lead_present.then_some(gt.lead_speed);
         row.radar_gap_m = self.lead.map(|l| l.gap_m);
         row.radar_lead_speed_mps = self.lead.map(|l| l.speed_mps);
-        row.steer_cmd = lc.steer_cmd;
-        row.steer_rad = lc.steer_rad;
-        row.vpc_correction = lc.vpc_correction;
-        row.accel_cmd = gc.accel_cmd;
-        row.brake_cmd = gc.brake_cmd;
-        row.jerk_mps3 = gc.jerk_mps3;
-        row.following = gc.following;
+        row.set_commands(&lc, &gc);
         row.applied_steer_cmd = Some(self.act.steer_cmd);
         row.applied_accel_cmd = Some(self.act.accel_cmd);
         row.applied_brake_cmd = Some(self.act.brake_cmd);
         row.wheel_angle_rad = Some(self.world.plant.steer);
-        if let Some(r) = lc.report {
-            row.lat_iterations = r.iterations;
-            row.lat_outer_iterations = r.outer_iterations;
-            row.lat_cost = Some(r.cost);
-            row.lat_converged = r.converged;
-        } else {
-            row.lat_converged = true;
-        }
-        row.lat_solve_time_us = lat_us;
-        if let Some(r) = gc.report {
-            row.lon_iterations = r.iterations;
-            row.lon_cost = Some(r.cost);
-        }
-        row.lon_solve_time_us = lon_us;
         row.control_time_us = control_us;
         row.lat_latency_ms = lat_ms;
         row.lon_latency_ms = lon_ms;

@@ -246,6 +246,36 @@ frame_columns! {
     collided: Bool, "", false, "Collision with the lead car at this tick (gap <= 0); the run ends on the first.";
 }
 
+impl FrameRow {
+    /// The controllers' part of the row, the same in both loops: what they commanded this tick
+    /// and how their solves went.
+    pub fn set_commands(
+        &mut self,
+        lc: &vpd_control::controller::LateralCommand,
+        gc: &vpd_control::controller::LongitudinalCommand,
+    ) {
+        self.steer_cmd = lc.steer_cmd;
+        self.steer_rad = lc.steer_rad;
+        self.vpc_correction = lc.vpc_correction;
+        self.accel_cmd = gc.accel_cmd;
+        self.brake_cmd = gc.brake_cmd;
+        self.jerk_mps3 = gc.jerk_mps3;
+        self.following = gc.following;
+        self.lat_converged = lc.report.map(|r| r.converged).unwrap_or(true);
+        self.lat_solve_time_us = lc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
+        self.lon_solve_time_us = gc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
+        if let Some(r) = lc.report {
+            self.lat_iterations = r.iterations;
+            self.lat_outer_iterations = r.outer_iterations;
+            self.lat_cost = Some(r.cost);
+        }
+        if let Some(r) = gc.report {
+            self.lon_iterations = r.iterations;
+            self.lon_cost = Some(r.cost);
+        }
+    }
+}
+
 /// The Arrow schema of the table.
 pub fn schema() -> SchemaRef {
     Arc::new(Schema::new(

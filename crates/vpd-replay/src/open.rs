@@ -317,16 +317,6 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             lead_speed_mps: gt.filter(|g| g.lead_present).map(|g| g.lead_speed_mps),
             radar_gap_m: lead.map(|l| l.gap_m),
             radar_lead_speed_mps: lead.map(|l| l.speed_mps),
-            steer_cmd: lc.steer_cmd,
-            steer_rad: lc.steer_rad,
-            vpc_correction: lc.vpc_correction,
-            accel_cmd: gc.accel_cmd,
-            brake_cmd: gc.brake_cmd,
-            jerk_mps3: gc.jerk_mps3,
-            following: gc.following,
-            lat_converged: lc.report.map(|r| r.converged).unwrap_or(true),
-            lat_solve_time_us: lc.report.map(|r| r.solve_time_us).unwrap_or(0.0),
-            lon_solve_time_us: gc.report.map(|r| r.solve_time_us).unwrap_or(0.0),
             control_time_us: control_us,
             inference_ms: p_ms.0,
             postprocess_ms: p_ms.1,
@@ -341,15 +331,7 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
                 .unwrap_or(false),
             ..Default::default()
         };
-        if let Some(r) = lc.report {
-            row.lat_iterations = r.iterations;
-            row.lat_outer_iterations = r.outer_iterations;
-            row.lat_cost = Some(r.cost);
-        }
-        if let Some(r) = gc.report {
-            row.lon_iterations = r.iterations;
-            row.lon_cost = Some(r.cost);
-        }
+        row.set_commands(&lc, &gc);
         if let Some(d) = row.steer_diff {
             diff_sum += d.abs();
             diff_n += 1;
