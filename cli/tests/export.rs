@@ -279,14 +279,7 @@ fn any_mcap_file_exports_or_is_refused_cleanly() {
 fn export_takes_the_time_range_of_the_log_tools() {
     let d = tempfile::tempdir().unwrap();
     let log = small_log(d.path(), "run.mcap");
-    let t0 = LogReader::open(&log)
-        .unwrap()
-        .summary()
-        .unwrap()
-        .stats
-        .as_ref()
-        .unwrap()
-        .message_start_time;
+    let t0 = vpd_log::copy::first_log_time(&log).unwrap().unwrap();
     let ns = format!("{}ns", t0 + 700_000_000);
     let start_ns = (t0 + 200_000_000).to_string();
     for (name, extra) in [

@@ -127,14 +127,7 @@ fn cat_prints_one_decoded_line_per_message() {
     assert_eq!(lines.len(), 20);
     let ego = lines.iter().find(|l| l["topic"] == "/ego/state").unwrap();
     assert!(ego["message"]["speed_mps"].as_f64().unwrap() > 0.0);
-    let t0 = LogReader::open(&log)
-        .unwrap()
-        .summary()
-        .unwrap()
-        .stats
-        .as_ref()
-        .unwrap()
-        .message_start_time;
+    let t0 = vpd_log::copy::first_log_time(&log).unwrap().unwrap();
     assert!(ego["log_time"].as_u64().unwrap() >= t0 + 500_000_000);
     let cam = lines.iter().find(|l| l["topic"] == "/camera/front").unwrap();
     assert!(cam["message"]["data"]["bytes"].as_u64().unwrap() > 100, "{cam}");

@@ -752,14 +752,7 @@ fn ground_truth_lead_box_associates_with_its_radar_target() {
 fn infer_a_time_range_and_a_topic_selection() {
     let dir = tempfile::tempdir().unwrap();
     let log = small_log(dir.path());
-    let t0 = LogReader::open(&log)
-        .unwrap()
-        .summary()
-        .unwrap()
-        .stats
-        .as_ref()
-        .unwrap()
-        .message_start_time;
+    let t0 = vpd_log::copy::first_log_time(&log).unwrap().unwrap();
     let out = dir.path().join("part.mcap");
     let o = infer(
         &log,

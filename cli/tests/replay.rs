@@ -922,14 +922,7 @@ fn open_loop_replays_a_time_range() {
         .arg(&log)
         .output()
         .unwrap());
-    let t0 = vpd_log::LogReader::open(&log)
-        .unwrap()
-        .summary()
-        .unwrap()
-        .stats
-        .as_ref()
-        .unwrap()
-        .message_start_time;
+    let t0 = vpd_log::copy::first_log_time(&log).unwrap().unwrap();
     let out = dir.path().join("r.parquet");
     let start_ns = format!("{}ns", t0 + 1_000_000_000);
     ok(vpd()

@@ -4,8 +4,8 @@
 //!   controllers linearise eq. 19 with the same ones, so the car a controller believes in and the
 //!   car it drives are one unless a user changes one of them (`--params` for the controllers);
 //! - the mounted front camera ([`camera::Camera`]): vpd-sim renders with it and writes it as
-//!   calibration and /tf; vpd-perception builds its lane-fit camera from it (`Camera::mounted`)
-//!   and shares its optical rotation.
+//!   calibration and /tf; vpd-perception shares its optical rotation and can build a lane-fit
+//!   camera from it (`Camera::mounted`).
 
 pub mod camera;
 

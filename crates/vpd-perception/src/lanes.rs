@@ -342,35 +342,27 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
             right = Some(k);
         }
     }
-    let (l, r) = match (left, right) {
-        (Some(l), Some(r)) => (l, r),
-        (Some(one), None) | (None, Some(one)) => {
-            let side = if left.is_some() { 1 } else { 2 };
-            out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
-            let t1 = Instant::now();
-            out.single = single_line(geom, s, one, side);
-            out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
-            return out;
-        }
-        (None, None) => {
-            out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
-            return out;
-        }
-    };
     out.cluster_ms = t0.elapsed().as_secs_f64() * 1e3;
     let t1 = Instant::now();
-    if !two_lines(geom, s, l, r, &mut out) {
-        // No lane from the two: the line with more pixels alone (the other seed is often the
-        // inner line's last dash at the edge of the view, or a misread).
-        for c in s.stats.iter_mut() {
-            c.side = 0;
+    match (left, right) {
+        (Some(l), Some(r)) => {
+            if !two_lines(geom, s, l, r, &mut out) {
+                // No lane from the two: the line with more pixels alone (the other seed is often
+                // the inner line's last dash at the edge of the view, or a misread).
+                for c in s.stats.iter_mut() {
+                    c.side = 0;
+                }
+                let (one, side) = if s.stats[l].n >= s.stats[r].n {
+                    (l, 1)
+                } else {
+                    (r, 2)
+                };
+                out.single = single_line(geom, s, one, side);
+            }
         }
-        let (one, side) = if s.stats[l].n >= s.stats[r].n {
-            (l, 1)
-        } else {
-            (r, 2)
-        };
-        out.single = single_line(geom, s, one, side);
+        (Some(one), None) => out.single = single_line(geom, s, one, 1),
+        (None, Some(one)) => out.single = single_line(geom, s, one, 2),
+        (None, None) => {}
     }
     out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
     out
@@ -597,8 +589,13 @@ fn fit_parallel(
         x_min[i] = x_min[i].min(x);
         x_max[i] = x_max[i].max(x);
     }
-    let enough = |k: u32| k >= 3;
-    if (need_both && !(enough(n[0]) && enough(n[1]))) || !(enough(n[0]) || enough(n[1])) {
+    // Three points a side, or on one side at least for a single-line fit.
+    let (left_ok, right_ok) = (n[0] >= 3, n[1] >= 3);
+    if !(if need_both {
+        left_ok && right_ok
+    } else {
+        left_ok || right_ok
+    }) {
         return None;
     }
     // Every pixel weighs the same (normalised so that the ridge below means the same for any

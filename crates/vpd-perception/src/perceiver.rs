@@ -130,7 +130,7 @@ pub struct KalmanParams {
     /// the lag's error where the lines are out of view).
     pub curvature_preview: bool,
     /// Correct with a frame that shows only one ego-lane line, taking the lane's width from the
-    /// last frame that showed both (in a tight bend the inner line leaves the view for a second
+    /// frames that showed both (a running mean; in a tight bend the inner line leaves the view for a second
     /// or more, and dead reckoning on a curvature that lags the bend's drifts off).
     pub single_line: bool,
 }
@@ -421,7 +421,7 @@ pub struct Perceiver {
     kalman: LaneKalman,
     last: Perceived,
     have_geometry: bool,
-    /// The lane width of the last frame with both lines, m (for single-line frames).
+    /// Running mean of the lane width of frames with both lines, m (for single-line frames).
     lane_width_m: Option<f64>,
 }
 

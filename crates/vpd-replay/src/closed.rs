@@ -329,11 +329,6 @@ impl ClosedLoop {
         })
     }
 
-    /// The world as it is now (before the next tick).
-    pub fn world(&self) -> &World {
-        &self.world
-    }
-
     /// One control tick; the world is stepped unless the run ended here.
     pub fn tick(&mut self) -> Result<Tick> {
         let t_ns = self.k * self.dt_ns;

@@ -47,6 +47,8 @@ impl ModelPerception {
         }
         let model = Model::load(path, &SessionOptions::default())
             .map_err(|e| Error::Config(format!("--model {}: {e}", path.display())))?;
+        // Through the messages the recording writes (not Camera::mounted), so that `vpd infer` on
+        // a record builds the same camera, to the bit, as the loop that recorded it.
         let cal = camera.calibration(0);
         let tf = camera.transform(0);
         let t = tf
