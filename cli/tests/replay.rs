@@ -842,6 +842,44 @@ fn the_defaults_drive_with_the_shipped_model() {
 }
 
 #[test]
+fn ground_truth_masks_drive_track_b_hairpin() {
+    // `--perception mask`: the rendered frames' true lane masks through the same lane fit and
+    // Kalman estimator as the model's. Through Track B's 20 m hairpin (2740-2760 m) at 60 km/h,
+    // where the shipped model's masks lose the lane, a perfect segmentation keeps it: what is left
+    // of that failure is the model's.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mask.parquet");
+    let o = defaults_run(
+        &out,
+        "vpc-cilqr",
+        "track-b",
+        "60",
+        "2850",
+        &["--perception", "mask"],
+    );
+    assert_eq!(o.end, EndReason::DistanceLimit, "{o:?}");
+    let m = read_metrics(&out).unwrap();
+    assert_eq!(m.metadata[meta::MODEL_SHA256], "", "no model in a mask run");
+    let hairpin: Vec<_> = m
+        .rows
+        .iter()
+        .filter(|r| r.new_frame && (2730.0..2790.0).contains(&r.s_m))
+        .collect();
+    assert!(hairpin.len() > 50);
+    let err: Vec<f64> = hairpin
+        .iter()
+        .map(|r| (r.est_offset_m - r.true_offset_m.unwrap()).abs())
+        .collect();
+    let mean = err.iter().sum::<f64>() / err.len() as f64;
+    let max = err.iter().fold(0.0, |a: f64, &b| a.max(b));
+    // Measured: 0.11 m mean, 0.29 m largest (the shipped model's: 0.45 m and 2.1 m, leaving).
+    assert!(
+        mean < 0.2 && max < 0.5,
+        "estimate error in the hairpin: mean {mean} m, largest {max} m"
+    );
+}
+
+#[test]
 fn sweep_plans_and_runs_one_cell() {
     // What `python -m vpd_fleet sweep` builds on: --plan lists the cells with their state, --cell
     // runs one of them with the sweep's own naming and resume rules.

@@ -168,8 +168,9 @@ pub struct Args {
     /// Cruise speed, km/h (open loop: default the log's first ego speed; closed loop: 76).
     #[arg(long)]
     pub speed: Option<f64>,
-    /// Perception (closed loop): model (render, MTUNet, lane fit) or oracle (ground truth plus
-    /// seeded noise; nothing rendered).
+    /// Perception (closed loop): model (render, MTUNet, lane fit), oracle (ground truth plus
+    /// seeded noise; nothing rendered) or mask (render, the frame's ground-truth lane mask through
+    /// the same lane fit and estimator: a perfect segmentation).
     #[arg(long, default_value = "oracle", value_parser = perception_names())]
     pub perception: vpd_replay::Perception,
     /// Delay from camera frame to actuator: measured, paper (Table IX) or fixed:MS.
@@ -216,7 +217,7 @@ pub fn scenario_names() -> impl clap::builder::TypedValueParser<Value = vpd_sim:
 /// `--perception`'s values in closed loop (`log` is the open loop's own).
 pub fn perception_names() -> impl clap::builder::TypedValueParser<Value = vpd_replay::Perception> {
     use clap::builder::TypedValueParser;
-    clap::builder::PossibleValuesParser::new(["model", "oracle"])
+    clap::builder::PossibleValuesParser::new(["model", "oracle", "mask"])
         .try_map(|s| s.parse::<vpd_replay::Perception>())
 }
 
@@ -381,16 +382,23 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The model perception of a configuration (None for oracle).
+/// The frame perception of a configuration: the model, or the ground-truth masks (None for
+/// oracle).
 pub fn model_perception(
     cfg: &RunConfig,
 ) -> anyhow::Result<Option<Box<dyn vpd_replay::closed::FramePerception>>> {
-    if cfg.perception != vpd_replay::Perception::Model {
-        return Ok(None);
-    }
-    let path = crate::paths::model(cfg.model.as_deref().map(std::path::Path::new))?;
-    let camera = vpd_replay::closed::world_for(cfg)?.camera;
-    let mut m = vpd_replay::model::ModelPerception::load(&path, &camera, cfg.lane_estimator, &cfg.kalman)?;
+    use vpd_replay::model::ModelPerception;
+    let camera = || vpd_replay::closed::world_for(cfg).map(|w| w.camera);
+    let mut m = match cfg.perception {
+        vpd_replay::Perception::Model => {
+            let path = crate::paths::model(cfg.model.as_deref().map(std::path::Path::new))?;
+            ModelPerception::load(&path, &camera()?, cfg.lane_estimator, &cfg.kalman)?
+        }
+        vpd_replay::Perception::Mask => {
+            ModelPerception::ground_truth_mask(&camera()?, cfg.lane_estimator, &cfg.kalman)?
+        }
+        _ => return Ok(None),
+    };
     m.line_heading = cfg.line_heading;
     Ok(Some(Box::new(m)))
 }

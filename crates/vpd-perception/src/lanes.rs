@@ -9,7 +9,7 @@
 use crate::camera::Camera;
 use crate::dbscan::{Dbscan, DbscanParams, NOISE};
 use crate::runtime::INPUT_SIZE;
-use nalgebra::{Matrix5, Vector5};
+use nalgebra::{Matrix3, Matrix5, Vector3, Vector5};
 use std::time::Instant;
 
 /// Tuning of the post-processing, with the reasons for each default.
@@ -211,11 +211,17 @@ struct ClusterStats {
     sy: f64,
     sxx: f64,
     sxy: f64,
+    /// Sums over u = x^2 + y^2 (the circle term of the concentric-arc model).
+    su: f64,
+    sxu: f64,
+    syu: f64,
+    suu: f64,
     x_min: f64,
     x_max: f64,
     /// 0 unassigned, 1 left, 2 right.
     side: u8,
-    /// Lateral position extrapolated to x = 0.
+    /// Lateral position extrapolated to x = 0 along an arc concentric with the road
+    /// (`seed_intercepts`).
     y0: f64,
 }
 
@@ -301,6 +307,11 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
             c.sy += y;
             c.sxx += x * x;
             c.sxy += x * y;
+            let u = x * x + y * y;
+            c.su += u;
+            c.sxu += x * u;
+            c.syu += y * u;
+            c.suu += u * u;
             c.x_min = c.x_min.min(x);
             c.x_max = c.x_max.max(x);
             s.pts.push((l as u32, x, y));
@@ -311,22 +322,12 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
         clusters: n_clusters as u32,
         ..Default::default()
     };
-    // Each cluster's lateral position extrapolated to x = 0 along its own straight-line fit.
     for c in s.stats.iter_mut() {
         if c.n < p.min_cluster_pixels {
             c.n = 0;
-            continue;
         }
-        let n = c.n as f64;
-        let (mx, my) = (c.sx / n, c.sy / n);
-        let var = c.sxx / n - mx * mx;
-        let slope = if c.x_max - c.x_min > 1.5 && var > 1e-9 {
-            (c.sxy / n - mx * my) / var
-        } else {
-            0.0
-        };
-        c.y0 = my - slope * mx;
     }
+    seed_intercepts(&mut s.stats, p);
     // Seeds: the nearest line on either side among the clusters that start close to the car.
     let mut left: Option<usize> = None;
     let mut right: Option<usize> = None;
@@ -366,6 +367,60 @@ fn process_fg(geom: &LaneGeometry, s: &mut LaneScratch) -> FrameLanes {
     }
     out.fit_ms = t1.elapsed().as_secs_f64() * 1e3;
     out
+}
+
+/// Each cluster's lateral position at x = 0, by which the ego-lane lines are seeded and dashes
+/// joined. A straight-line extrapolation fails in tight bends: through a camera at the car, a
+/// 20 m curve's outer line is seen from 3 m to 19 m and its straight fit meets x = 0 two metres
+/// outside the line; the inner line's last few metres in view, steep, extrapolate to the wrong
+/// side of the car. The lines of a road are concentric arcs, so the arc's bend is taken from the
+/// longest near cluster (the circle term `a` of the model of `fit_parallel`) and every cluster is
+/// extrapolated along an arc with that bend. On a straight road `a` is ~0 and this is the straight
+/// extrapolation.
+fn seed_intercepts(stats: &mut [ClusterStats], p: &LaneParams) {
+    // Shorter clusters leave the bend to the ridge; the reference must show some of it.
+    const MIN_SPAN_M: f64 = 5.0;
+    let reference = stats
+        .iter()
+        .filter(|c| c.n > 0 && c.x_min <= p.near_m && c.x_max - c.x_min >= MIN_SPAN_M)
+        .max_by_key(|c| c.n);
+    let a = reference.map_or(0.0, |c| {
+        // y = F + D x + a u, least squares (normalised by n, ridged like fit_parallel).
+        let n = c.n as f64;
+        let m = Matrix3::new(
+            1.0,
+            c.sx / n,
+            c.su / n,
+            c.sx / n,
+            c.sxx / n + p.ridge,
+            c.sxu / n,
+            c.su / n,
+            c.sxu / n,
+            c.suu / n + p.ridge * 1e2,
+        );
+        let b = Vector3::new(c.sy / n, c.sxy / n, c.syu / n);
+        m.cholesky().map_or(0.0, |ch| ch.solve(&b)[2])
+    });
+    for c in stats.iter_mut().filter(|c| c.n > 0) {
+        // z = y - a u = F + D x along the cluster: a straight-line fit of z.
+        let n = c.n as f64;
+        let (mx, mz) = (c.sx / n, (c.sy - a * c.su) / n);
+        let var = c.sxx / n - mx * mx;
+        let d = if c.x_max - c.x_min > 1.5 && var > 1e-9 {
+            ((c.sxy - a * c.sxu) / n - mx * mz) / var
+        } else {
+            0.0
+        };
+        let f = mz - d * mx;
+        // a y^2 - y + F = 0 at x = 0, the root near the car (stable as a -> 0); a cluster whose
+        // arc never reaches x = 0 keeps its straight intercept.
+        let disc = 1.0 - 4.0 * a * f;
+        c.y0 = if disc >= 0.0 {
+            2.0 * f / (1.0 + disc.sqrt())
+        } else {
+            f
+        };
+    }
 }
 
 /// The two ego-lane lines seeded by clusters `l` and `r`, fitted jointly into `out`; false when
@@ -685,24 +740,23 @@ mod tests {
     use crate::render::{render_mask, Road};
 
     fn run(road: &Road) -> FrameLanes {
-        let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
+        run_with(&Camera::default_front(), road)
+    }
+
+    fn run_with(camera: &Camera, road: &Road) -> FrameLanes {
+        let geom = LaneGeometry::new(camera, LaneParams::default());
         let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
         render_mask(&geom.camera, road, &mut mask);
         let mut s = LaneScratch::new(&geom.params);
         process_mask(&geom, &mut s, &mask)
     }
 
-    /// Known limitation (issue 14), kept as the target of the next fix of the lane fit: through
-    /// vpd-sim's own camera, a perfect mask of a 20 m left curve with the car centred gives no
-    /// lane. The inner line leaves the view after a few metres (52 pixels, 7-9 m ahead), and
-    /// the outer line's cluster, seeded by its straight-line intercept at the car, reads -4.2 m
-    /// for -2.0. Through default_front (1.5 m further ahead, pitched 5 deg) the same road passes.
-    /// Tried: siding the seeds by each cluster's near end instead of its intercept at the car.
-    /// It passes this test, but on held-out logs it was neutral on sets A and B and worse on C
-    /// (heading MAE 0.0062 against 0.0056 rad), and Track B's hairpin was still lost (2780 m),
-    /// so it was not kept.
+    /// Through vpd-sim's own camera a perfect mask of a 20 m left curve with the car centred
+    /// shows the inner line only 7-9 m ahead (52 pixels, steep), and the outer line from 3 m to
+    /// 19 m. Seeded by straight-line intercepts at the car, the inner line read -0.2 m (the
+    /// wrong side) and the outer -4.2 m for -2.0: no lane. Seeded along arcs concentric with the
+    /// outer line (`seed_intercepts`) the lane is found.
     #[test]
-    #[ignore = "known: the cluster seeding by straight-line intercept fails in 20 m curves"]
     fn a_20_m_curve_through_the_sim_camera() {
         let road = Road {
             curvature: 0.05,
@@ -714,6 +768,39 @@ mod tests {
         render_mask(&geom.camera, &road, &mut mask);
         let f = process_mask(&geom, &mut LaneScratch::new(&geom.params), &mask);
         assert!(f.valid && f.offset_m.abs() < 0.05, "{f:?}");
+    }
+
+    #[test]
+    fn tight_bends_through_the_sim_camera() {
+        // Through vpd-sim's camera (at the car, 1.3 m high: the near metres of a bend's inner line
+        // are out of view), bends to 14 m radius with the car off centre: two lines with the
+        // offset, heading and curvature of the road, or in the tightest, the outer line alone.
+        // Seeded by straight-line intercepts, 5 of these 27 gave no lane at all.
+        let cam = Camera::mounted(&vpd_model::camera::Camera::default()).unwrap();
+        for k in [0.0, 0.02, -0.02, 0.033, -0.033, 0.05, -0.05, 0.06, 0.07] {
+            for off in [-0.4, 0.0, 0.4] {
+                let road = Road {
+                    offset_m: off,
+                    curvature: k,
+                    ..Default::default()
+                };
+                let f = run_with(&cam, &road);
+                let (o, h, k0) = match f.single {
+                    Some(one) if k > 0.05 => {
+                        assert_eq!(one.side, LineSide::Right, "the outer line {road:?} {f:?}");
+                        let (o, h, k0, _) = one.centreline(road.lane_width_m);
+                        (o, h, k0)
+                    }
+                    _ => {
+                        assert!(f.valid, "{road:?} {f:?}");
+                        (f.offset_m, f.heading_lines_rad, f.curvature_0)
+                    }
+                };
+                assert!((o - off).abs() < 0.05, "offset {road:?} {f:?}");
+                assert!(h.abs() < 0.012, "heading {road:?} {f:?}");
+                assert!((k0 - k).abs() < 0.007, "curvature {road:?} {f:?}");
+            }
+        }
     }
 
     #[test]

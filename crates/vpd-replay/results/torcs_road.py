@@ -2,7 +2,7 @@
 closed loop on roads that nothing was tuned on (Tracks A and B aside, these are evaluation tracks:
 never tune or choose settings on them).
 
-    python crates/vpd-replay/results/torcs_road.py [--perception oracle|model] [--speed 76]
+    python crates/vpd-replay/results/torcs_road.py [--perception oracle|model|mask] [--speed 76]
         [--controllers vpc-cilqr,cilqr] [--jobs 2] [--out FILE] [-- more vpd replay flags]
 
 The tracks come from $TORCS_TRACKS (default /usr/share/games/torcs/tracks/road, Debian's
@@ -53,7 +53,7 @@ def run(controller: str, name: str, xml: str, a, tmp: str) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--perception", choices=["oracle", "model"], default="oracle")
+    ap.add_argument("--perception", choices=["oracle", "model", "mask"], default="oracle")
     ap.add_argument("--speed", type=float, default=76)
     ap.add_argument("--controllers", default="vpc-cilqr,cilqr")
     ap.add_argument("--jobs", type=int, default=2)

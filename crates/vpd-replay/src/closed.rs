@@ -266,10 +266,11 @@ impl ClosedLoop {
         record: Option<Recorder>,
     ) -> Result<Self> {
         check(cfg)?;
-        if cfg.perception == crate::Perception::Model && model.is_none() {
-            return Err(Error::Config(
-                "--perception model needs --model MODEL.onnx".into(),
-            ));
+        if matches!(cfg.perception, crate::Perception::Model | crate::Perception::Mask) && model.is_none() {
+            return Err(Error::Config(format!(
+                "--perception {} needs its frame perception",
+                cfg.perception
+            )));
         }
         let world = world_for(cfg)?;
         let track_len = world.track.length();

@@ -45,6 +45,10 @@ pub enum Perception {
     Oracle,
     /// Rendered frames through MTUNet and the lane post-processing (closed loop).
     Model,
+    /// The rendered frames' ground-truth lane masks through the same lane post-processing and
+    /// estimator, no model (closed loop): a perfect segmentation, which separates what the
+    /// model misses from what the lane fit and the estimator do.
+    Mask,
     /// The log's own /perception/lanes (open loop).
     Log,
     /// The log's /ground_truth/state, for a log without perception (open loop).
@@ -57,6 +61,7 @@ impl Perception {
         match self {
             Perception::Oracle => "oracle",
             Perception::Model => "model",
+            Perception::Mask => "mask",
             Perception::Log => "log",
             Perception::GroundTruth => "ground_truth",
         }
@@ -75,6 +80,7 @@ impl std::str::FromStr for Perception {
         [
             Perception::Oracle,
             Perception::Model,
+            Perception::Mask,
             Perception::Log,
             Perception::GroundTruth,
         ]
@@ -82,7 +88,7 @@ impl std::str::FromStr for Perception {
         .find(|p| p.name() == s)
         .ok_or_else(|| {
             Error::Config(format!(
-                "perception {s:?}: expected oracle, model, log or ground_truth"
+                "perception {s:?}: expected oracle, model, mask, log or ground_truth"
             ))
         })
     }

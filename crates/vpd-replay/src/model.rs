@@ -2,6 +2,8 @@
 //! each rendered frame, then the paper's lane post-processing and vpd-perception's [`Perceiver`]
 //! (the 8-frame average or the Kalman filter with the plant's speed and yaw rate), as `vpd infer`
 //! does for a log. The model must take 228 x 228 frames (the camera renders at that size).
+//! `--perception mask` is the same path with the frame's ground-truth lane mask in place of the
+//! model's.
 
 use crate::closed::{Estimate, FramePerception};
 use crate::{Error, Result};
@@ -16,7 +18,8 @@ use vpd_sim::render::Frame;
 use vpd_sim::CameraMsgs;
 
 pub struct ModelPerception {
-    model: Model,
+    /// None: the frame's ground-truth mask is the segmentation (`--perception mask`).
+    model: Option<Model>,
     geom: LaneGeometry,
     scratch: LaneScratch,
     perceiver: Perceiver,
@@ -39,14 +42,33 @@ impl ModelPerception {
         estimator: LaneEstimator,
         kalman: &KalmanSettings,
     ) -> Result<Self> {
+        let model = Model::load(path, &SessionOptions::default())
+            .map_err(|e| Error::Config(format!("--model {}: {e}", path.display())))?;
+        Self::new(Some(model), camera, estimator, kalman)
+    }
+
+    /// The ground-truth lane mask of each frame in place of a model (`--perception mask`), with
+    /// the estimator's default parameters changed by `kalman`.
+    pub fn ground_truth_mask(
+        camera: &vpd_sim::Camera,
+        estimator: LaneEstimator,
+        kalman: &KalmanSettings,
+    ) -> Result<Self> {
+        Self::new(None, camera, estimator, kalman)
+    }
+
+    fn new(
+        model: Option<Model>,
+        camera: &vpd_sim::Camera,
+        estimator: LaneEstimator,
+        kalman: &KalmanSettings,
+    ) -> Result<Self> {
         if camera.width as usize != INPUT_SIZE || camera.height as usize != INPUT_SIZE {
             return Err(Error::Config(format!(
-                "--perception model renders {INPUT_SIZE}x{INPUT_SIZE} frames; the camera is {}x{}",
+                "frame perception renders {INPUT_SIZE}x{INPUT_SIZE} frames; the camera is {}x{}",
                 camera.width, camera.height
             )));
         }
-        let model = Model::load(path, &SessionOptions::default())
-            .map_err(|e| Error::Config(format!("--model {}: {e}", path.display())))?;
         // Through the messages the recording writes (not Camera::mounted), so that `vpd infer` on
         // a record builds the same camera, to the bit, as the loop that recorded it.
         let cal = camera.calibration(0);
@@ -58,9 +80,11 @@ impl ModelPerception {
         let cam = vpd_perception::camera::Camera::from_msgs(&cal, t)
             .map_err(|e| Error::Config(format!("camera: {e}")))?;
         let params = LaneParams::default();
-        let kalman = kalman
-            .apply(model.conventions().lane_estimator.unwrap_or_default())
-            .map_err(Error::Config)?;
+        let base = model
+            .as_ref()
+            .and_then(|m| m.conventions().lane_estimator)
+            .unwrap_or_default();
+        let kalman = kalman.apply(base).map_err(Error::Config)?;
         let perceiver = Perceiver::new(estimator, params.average, kalman);
         Ok(ModelPerception {
             scratch: LaneScratch::new(&params),
@@ -84,21 +108,30 @@ impl FramePerception for ModelPerception {
         ego: &EgoMotion,
     ) -> std::result::Result<Estimate, String> {
         let t0 = Instant::now();
-        vpd_perception::preprocess::rgb_to_planar(&frame.rgb, &mut self.input);
-        self.model
-            .run(&self.input, 1, &mut self.out)
-            .map_err(|e| e.to_string())?;
-        let inference_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let t1 = Instant::now();
-        let conv = self.model.conventions();
-        let l = lanes::process_logits(
-            &self.geom,
-            &mut self.scratch,
-            self.out.lane(0),
-            conv.lane_threshold,
-        );
-        let h = self.out.heading.first().copied().unwrap_or(0.5);
-        let pose = conv.heading_rad(h);
+        let (l, pose, inference_ms) = match &mut self.model {
+            Some(model) => {
+                vpd_perception::preprocess::rgb_to_planar(&frame.rgb, &mut self.input);
+                model
+                    .run(&self.input, 1, &mut self.out)
+                    .map_err(|e| e.to_string())?;
+                let inference_ms = t0.elapsed().as_secs_f64() * 1e3;
+                let conv = model.conventions();
+                let l = lanes::process_logits(
+                    &self.geom,
+                    &mut self.scratch,
+                    self.out.lane(0),
+                    conv.lane_threshold,
+                );
+                let h = self.out.heading.first().copied().unwrap_or(0.5);
+                (l, conv.heading_rad(h), inference_ms)
+            }
+            // No pose head: the estimator goes by the lines alone.
+            None => (
+                lanes::process_mask(&self.geom, &mut self.scratch, &frame.mask),
+                f64::NAN,
+                0.0,
+            ),
+        };
         let p = self.perceiver.update(t_ns, &l, pose, Some(ego));
         // --line-heading: the fitted lines' heading of this frame for the paper's estimator
         // (the Kalman filter already uses both headings).
@@ -107,7 +140,7 @@ impl FramePerception for ModelPerception {
         } else {
             p.heading_rad
         };
-        let postprocess_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let postprocess_ms = t0.elapsed().as_secs_f64() * 1e3 - inference_ms;
         let timing = FrameTiming {
             decode_ms: 0.0,
             inference_ms,
@@ -131,12 +164,19 @@ impl FramePerception for ModelPerception {
     }
 
     fn model_sha256(&self) -> Option<String> {
-        Some(self.model.sha256().to_string())
+        self.model.as_ref().map(|m| m.sha256().to_string())
     }
 
     fn lane_message(&mut self, t_ns: u64) -> Option<vpd_msgs::vpd::LaneEstimate> {
         let (l, p, timing) = &self.last;
-        let road_type = self.model.conventions().road_type_probs(&self.out.road_type);
-        Some(self.messages.message(t_ns, l, p, &road_type, *timing))
+        let probs;
+        let road_type: &[f64] = match &self.model {
+            Some(m) => {
+                probs = m.conventions().road_type_probs(&self.out.road_type);
+                &probs
+            }
+            None => &[],
+        };
+        Some(self.messages.message(t_ns, l, p, road_type, *timing))
     }
 }
