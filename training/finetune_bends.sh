@@ -21,7 +21,18 @@ MAX_MINUTES="${MAX_MINUTES-60}"
 THREADS="${THREADS:-1}"
 # The driver's --weave-wavelength / --bend-damping are newer than make_model.sh's binary.
 VPD="${VPD:-$VPD_BIN}"
-[ -f "$BASE/model.pt" ] || { echo "finetune_bends: no $BASE/model.pt: run training/finetune_tight.sh first" >&2; exit 1; }
+# The tight fine-tune's checkpoint, else one rebuilt from the shipped ONNX file (training/from_onnx.py:
+# its BatchNorms are folded, so they stay in eval mode while training, --freeze-bn).
+INIT="$BASE/model.pt"
+FREEZE=()
+if [ ! -f "$INIT" ]; then
+  INIT="runs/from-onnx/model.pt"
+  [ -f "$INIT" ] || OMP_WAIT_POLICY=PASSIVE "$PY" training/from_onnx.py --onnx models/mtunet-compact.onnx --out "$INIT"
+  FREEZE=(--freeze-bn)
+fi
+for d in logs2 logs-tight; do
+  ls "$DATA/$d"/*.mcap >/dev/null 2>&1 || { echo "finetune_bends: no $DATA/$d logs: run the synth steps of training/make_model.sh and finetune_tight.sh" >&2; exit 1; }
+done
 [ -x "$VPD" ] || { echo "finetune_bends: no vpd binary at $VPD: cargo build --release --bin vpd" >&2; exit 1; }
 mkdir -p "$DATA/logs-bends"
 curv=(0.05 0.06 0.07 0.045 0.065 0.055)
@@ -39,6 +50,6 @@ done
   "$DATA"/logs-bends/*.mcap --out "$DATA/model-bends" --every 3 --test-track track-b --test-track random:103
 # Stage 3 only (every head), from the tight fine-tune, at its rate.
 OMP_WAIT_POLICY=PASSIVE "$PY" training/train.py --data "$DATA/model-bends" --out "$RUN" --backbone unet1x \
-  --width 0.125 --preset cpu --stages 3 --init "$BASE/model.pt" --epochs 8 --bs 8 --lr 3e-4 --threads "$THREADS" \
+  --width 0.125 --preset cpu --stages 3 --init "$INIT" "${FREEZE[@]}" --epochs 8 --bs 8 --lr 3e-4 --threads "$THREADS" \
   --seed 2 --amp bf16 --pose-grid 4 --w-heading 40 --cache --resume \
   ${MAX_MINUTES:+--max-minutes $MAX_MINUTES --stage-share 0,0,1}

@@ -71,6 +71,9 @@ def parse_args(argv=None):
     p.add_argument("--opt", help="optimiser per stage: sgd or adam")
     p.add_argument("--stages", default="1,2,3", help="which stages to run, e.g. 3 to fine-tune a checkpoint")
     p.add_argument("--init", help="checkpoint to start from (model.pt of an earlier run)")
+    p.add_argument("--freeze-bn", action="store_true",
+                   help="keep BatchNorms in eval mode (running statistics fixed, affine trained): for a checkpoint "
+                        "rebuilt by training/from_onnx.py, whose BatchNorms are the folded identity")
     p.add_argument("--limit-train", type=int, help="first N training frames only")
     p.add_argument("--limit-test", type=int, help="first N test frames only (evaluation)")
     p.add_argument("--cache", action="store_true", help="keep decoded frames in memory (about 200 kB each)")
@@ -122,6 +125,14 @@ class Logger:
         self.f.flush()
         print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rec.items() if k != "time"),
               flush=True)
+
+
+def train_mode(net, freeze_bn: bool) -> None:
+    net.train()
+    if freeze_bn:
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.eval()
 
 
 def save_checkpoint(net, path: str, summary: dict) -> None:
@@ -189,7 +200,7 @@ def run_stage(stage: int, net, ds, a, dev, log, rng, clock, deadline: float | No
     last_ckpt = time.time()
     last = {}
     stopped_early = False
-    net.train()
+    train_mode(net, a.freeze_bn)
     for epoch in range(epoch0, epochs):
         if order is None or epoch != epoch0:
             order, k0 = rng.permutation(len(ds)), 0
@@ -249,7 +260,7 @@ def run_stage(stage: int, net, ds, a, dev, log, rng, clock, deadline: float | No
         if stopped_early:
             break
         save_checkpoint(net, os.path.join(a.out, "last.pt"), {"stage": stage, "epoch": epoch + 1, "step": step})
-        net.train()
+        train_mode(net, a.freeze_bn)
     return {"stage": stage, "epochs": epochs, "batch": bs, "lr": lr0, "optimizer": opt_name, "steps": step,
             "planned_steps": total, "images": seen, "seconds": round(clock() - stage_t0, 1)}
 
