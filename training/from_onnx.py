@@ -69,8 +69,14 @@ def rebuild(path: str) -> mtunet.MTUNet:
                        pose_grid=int(md.get("vpd.pose_grid", "0")))
     if "vpd.anchors_px" in md:
         net.set_anchors(json.loads(md["vpd.anchors_px"]))
+    if "vpd.heading_scale_rad" in md:
+        net.cfg.heading_scale_rad = float(md["vpd.heading_scale_rad"])
     net.eval()
     init = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    # The exporter shares identical tensors: a weight may reach its Conv through an Identity node.
+    for n in model.graph.node:
+        if n.op_type == "Identity" and n.input[0] in init:
+            init.setdefault(n.output[0], init[n.input[0]])
     # Weights still under their module's name (ConvTranspose, Linear, convs without BatchNorm).
     sd = net.state_dict()
     named = {k[len("net."):]: v for k, v in init.items() if k.startswith("net.")}

@@ -131,3 +131,35 @@ def test_resume_continues_a_run(tmp_path):
     assert sorted({e["stage"] for e in events if "step" in e and "loss" in e}) == [1, 2, 3]
     net, ck = export.load_checkpoint(str(run / "model.pt"))
     assert net.cfg.pose_grid == 2 and [s["stage"] for s in ck["summary"]["stages"]] == [1, 2, 3]
+
+
+def test_checkpoint_rebuilt_from_onnx(tmp_path):
+    # A model whose BatchNorms are far from the identity, exported (the export folds them), comes
+    # back from the ONNX file as a checkpoint computing the same outputs; with the lane
+    # calibration recorded in the file, the rebuilt lane head is the uncalibrated one.
+    import from_onnx
+
+    net = mtunet.build("unet1x", 0.0625, seed=3, pose_grid=4).eval()
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+                m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.weight.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+                m.bias.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+    path = str(tmp_path / "m.onnx")
+    export.export(net, path, extra_meta={"vpd.training": json.dumps({"lane_threshold": 0.9})})
+    rebuilt = from_onnx.rebuild(path)
+    assert from_onnx.check(rebuilt, path) < 1e-4
+    x = torch.rand(1, 3, 228, 228)
+    with torch.no_grad():
+        want = net(x)
+        got = rebuilt(x)
+    for k in want:
+        assert torch.allclose(want[k], got[k], atol=1e-4), k
+    out = tmp_path / "model.pt"
+    assert from_onnx.main(["--onnx", path, "--out", str(out)]) == 0
+    ck, _ = export.load_checkpoint(str(out))
+    shift = float((ck.seg_head.bias - rebuilt.seg_head.bias).item())
+    assert abs(shift - np.log(0.9 / 0.1)) < 1e-5
