@@ -880,6 +880,75 @@ fn ground_truth_masks_drive_track_b_hairpin() {
 }
 
 #[test]
+fn closed_loop_with_a_model_that_outputs_nan() {
+    // Every output NaN (a diverged model): the run ends normally, the controllers never see a
+    // NaN (no lines: perception_valid false on every frame, the estimate stays finite), and the
+    // frames are counted in the metadata and on stderr.
+    let model =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../crates/vpd-perception/tests/fixtures/nan.onnx");
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("nan.parquet");
+    let o = ok(vpd()
+        .args([
+            "replay",
+            "--mode",
+            "closed",
+            "--perception",
+            "model",
+            "--distance",
+            "30",
+            "--model",
+        ])
+        .arg(&model)
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap());
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(stderr.contains("non-finite model outputs"), "{stderr}");
+    let m = read_metrics(&out).unwrap();
+    let frames: Vec<_> = m.rows.iter().filter(|r| r.new_frame).collect();
+    assert!(!frames.is_empty());
+    assert_eq!(m.metadata[meta::NON_FINITE_INPUTS], frames.len().to_string());
+    for r in &m.rows {
+        assert!(!r.perception_valid, "{r:?}");
+        assert!(
+            [
+                r.est_offset_m,
+                r.est_heading_rad,
+                r.est_curvature_0,
+                r.steer_cmd,
+                r.applied_steer_cmd.unwrap_or(0.0)
+            ]
+            .iter()
+            .all(|v| v.is_finite()),
+            "{r:?}"
+        );
+    }
+    // A sound model counts none.
+    let sound = dir.path().join("sound.parquet");
+    ok(vpd()
+        .args([
+            "-q",
+            "replay",
+            "--mode",
+            "closed",
+            "--perception",
+            "model",
+            "--distance",
+            "10",
+            "-o",
+        ])
+        .arg(&sound)
+        .output()
+        .unwrap());
+    assert_eq!(
+        read_metrics(&sound).unwrap().metadata[meta::NON_FINITE_INPUTS],
+        "0"
+    );
+}
+
+#[test]
 fn sweep_plans_and_runs_one_cell() {
     // What `python -m vpd_fleet sweep` builds on: --plan lists the cells with their state, --cell
     // runs one of them with the sweep's own naming and resume rules.

@@ -362,6 +362,14 @@ pub fn run(a: Args) -> anyhow::Result<ExitCode> {
                 a.output.display()
             );
         }
+        if st.non_finite_frames > 0 {
+            eprintln!(
+                "warning: {} of {} camera frames had non-finite model outputs; the lane fit and the estimator left them out (perception_valid is false there; the count is in the Parquet metadata {})",
+                st.non_finite_frames,
+                st.camera_frames,
+                vpd_replay::metrics::meta::NON_FINITE_INPUTS
+            );
+        }
         serde_json::to_value(&st)?
     };
     if a.json {

@@ -41,6 +41,9 @@ pub struct Estimate {
     pub curvature_10: f64,
     pub inference_ms: f64,
     pub postprocess_ms: f64,
+    /// The model's outputs for this frame held a non-finite value (the lane fit and the
+    /// estimator leave it out; the run counts such frames).
+    pub non_finite: bool,
 }
 
 /// Perception from camera frames (the model). Oracle perception needs no frame and is built in.
@@ -89,6 +92,7 @@ impl Oracle {
             curvature_10: gt.curvature_10 + self.sigma_curvature * self.rng.normal(),
             inference_ms: 0.0,
             postprocess_ms: 0.0,
+            non_finite: false,
         }
     }
 }
@@ -115,6 +119,10 @@ pub struct ClosedLoopStats {
     pub outcome: Outcome,
     pub frames_rendered: u64,
     pub camera_frames: u64,
+    /// Camera frames whose model outputs held a non-finite value (metadata
+    /// `vpd.non_finite_inputs`): left out by the lane fit and the estimator, so the
+    /// controllers never see them.
+    pub non_finite_frames: u64,
     pub split: TimeSplit,
     /// Simulated seconds per wall-clock second.
     pub real_time_factor: f64,
@@ -239,6 +247,8 @@ pub struct ClosedLoop {
     split: TimeSplit,
     camera_frames: u64,
     rendered: u64,
+    /// Camera frames whose model outputs held a non-finite value.
+    non_finite_frames: u64,
     last_times: StepTimes,
     k: u64,
     next_cam_ns: u64,
@@ -315,6 +325,7 @@ impl ClosedLoop {
             split: TimeSplit::default(),
             camera_frames: 0,
             rendered: 0,
+            non_finite_frames: 0,
             last_times: StepTimes::default(),
             k: 0,
             next_cam_ns: 0,
@@ -369,6 +380,7 @@ impl ClosedLoop {
                 None => self.oracle.estimate(&gt),
             };
             let p_ms = tp.elapsed().as_secs_f64() * 1e3;
+            self.non_finite_frames += new.non_finite as u64;
             if self.model.is_some() {
                 self.split.inference_s += new.inference_ms * 1e-3;
                 self.split.postprocess_s += new.postprocess_ms * 1e-3;
@@ -578,7 +590,12 @@ pub fn run(
         offset_m: last.true_offset_m.unwrap_or(0.0),
     };
     let tm = Instant::now();
-    writer.finish(&outcome_metadata(&outcome))?;
+    let mut meta = outcome_metadata(&outcome);
+    meta.insert(
+        crate::metrics::meta::NON_FINITE_INPUTS.into(),
+        lp.non_finite_frames.to_string(),
+    );
+    writer.finish(&meta)?;
     metrics_s += tm.elapsed().as_secs_f64();
     let mut split = lp.split;
     split.metrics_s += metrics_s;
@@ -594,6 +611,7 @@ pub fn run(
         outcome,
         frames_rendered: lp.rendered,
         camera_frames: lp.camera_frames,
+        non_finite_frames: lp.non_finite_frames,
         split,
         real_time_factor: outcome.t_s / split.total_s.max(1e-9),
         output: out.to_path_buf(),

@@ -108,6 +108,7 @@ impl FramePerception for ModelPerception {
         ego: &EgoMotion,
     ) -> std::result::Result<Estimate, String> {
         let t0 = Instant::now();
+        let mut non_finite = false;
         let (l, pose, inference_ms) = match &mut self.model {
             Some(model) => {
                 vpd_perception::preprocess::rgb_to_planar(&frame.rgb, &mut self.input);
@@ -115,6 +116,13 @@ impl FramePerception for ModelPerception {
                     .run(&self.input, 1, &mut self.out)
                     .map_err(|e| e.to_string())?;
                 let inference_ms = t0.elapsed().as_secs_f64() * 1e3;
+                non_finite = !self.out.lane(0).iter().all(|v| v.is_finite())
+                    || !self
+                        .out
+                        .heading
+                        .iter()
+                        .chain(&self.out.road_type)
+                        .all(|v| v.is_finite());
                 let conv = model.conventions();
                 let l = lanes::process_logits(
                     &self.geom,
@@ -160,6 +168,7 @@ impl FramePerception for ModelPerception {
             curvature_10: p.curvature_10,
             inference_ms,
             postprocess_ms,
+            non_finite,
         })
     }
 
