@@ -113,22 +113,12 @@ impl Camera {
         Camera::new(calib.width, calib.height, k, r, Vector3::new(tr.x, tr.y, tr.z))
     }
 
-    /// The default camera for logs without calibration: 228 x 228, 60 deg horizontal field of
-    /// view, 1.2 m high, pitched 5 deg down, 1.5 m ahead of base_link. Not vpd-sim's camera
-    /// (vpd-model's: 1.3 m, 4 deg, at base_link), which every synthetic log and closed-loop
-    /// record carries in its calibration. Kept because the lane fit's tests and benchmarks were
-    /// set up with it, and with the sim's camera one of them fails (see lanes.rs,
-    /// `a_20_m_curve_through_the_sim_camera`).
+    /// The camera assumed for logs without calibration: vpd-sim's (vpd-model's default: 228 x
+    /// 228, 60 deg horizontal field of view, 1.3 m high at base_link, pitched 4 deg down), the
+    /// camera every shipped model was trained on, so its masks are read through the geometry they
+    /// were learnt in.
     pub fn default_front() -> Camera {
-        let f = 114.0 / (30f64.to_radians()).tan();
-        Camera::new(
-            228,
-            228,
-            [f, f, 113.5, 113.5],
-            Self::optical_rotation(5f64.to_radians()),
-            Vector3::new(1.5, 0.0, 1.2),
-        )
-        .expect("valid default camera")
+        Camera::mounted(&vpd_model::camera::Camera::default()).expect("valid default camera")
     }
 
     /// The same camera for an image resized from width x height to `w` x `h` (pixel centres at
@@ -173,11 +163,12 @@ mod tests {
     #[test]
     fn round_trip_and_geometry() {
         let cam = Camera::default_front();
+        let m = vpd_model::camera::Camera::default();
         // A point straight ahead projects onto the image's centre column.
         let (u, v) = cam.ground_to_image(10.0, 0.0).unwrap();
-        assert!((u - 113.5).abs() < 1e-9, "u {u}");
-        // Depression angle: height 1.2 m at 10 m, 5 deg pitch.
-        let want = 113.5 + cam.fy * ((1.2f64 / 10.0).atan() - 5f64.to_radians()).tan();
+        assert!((u - m.cx).abs() < 1e-9, "u {u}");
+        // Depression angle: the mount's height at 10 m ahead of it, less the pitch.
+        let want = m.cy + cam.fy * ((m.mount_height / (10.0 - m.mount_x)).atan() - m.pitch).tan();
         assert!((v - want).abs() < 1e-6, "v {v} want {want}");
         // Points to the left are left in the image.
         let (ul, _) = cam.ground_to_image(10.0, 2.0).unwrap();
@@ -185,7 +176,7 @@ mod tests {
         let (x, y) = cam.image_to_ground(ul, v).unwrap();
         assert!((x - 10.0).abs() < 1e-9 && (y - 2.0).abs() < 1e-9);
         // Above the horizon nothing is on the road.
-        assert!(cam.image_to_ground(113.5, 10.0).is_none());
+        assert!(cam.image_to_ground(m.cx, 10.0).is_none());
     }
 
     #[test]
