@@ -502,7 +502,6 @@ impl ClosedLoop {
         row.est_curvature_10 = self.est.curvature_10;
         row.speed_mps = gt.speed;
         row.accel_mps2 = self.world.plant.accel;
-        row.target_speed_mps = gc.cruise_speed_mps;
         row.lead_present = gt.lead_present;
         row.lead_gap_m = gt.lead_present.then_some(gt.lead_distance);
         row.lead_speed_mps = gt.lead_present.then_some(gt.lead_speed);

@@ -205,7 +205,7 @@ frame_columns! {
     est_curvature_10: F64, "1/m", false, "Curvature 10 m ahead the controllers were given (VPC's input).";
     speed_mps: F64, "m/s", false, "Ego speed (closed loop: true; open loop: /ego/state).";
     accel_mps2: F64, "m/s^2", false, "Ego longitudinal acceleration.";
-    target_speed_mps: F64, "m/s", false, "Cruise speed the PI controller tracks: the set speed held to the curve-speed limit of the perceived curvature (closed loop).";
+    target_speed_mps: F64, "m/s", false, "Cruise speed the PI controller tracks: the set speed held to the curve-speed limit of the perceived curvature.";
     lead_present: Bool, "", false, "Whether a lead car is in the ego lane ahead (ground truth, else radar).";
     lead_gap_m: OptF64, "m", false, "True bumper-to-bumper gap to the lead car (null without one).";
     lead_speed_mps: OptF64, "m/s", false, "True lead-car speed (null without one).";
@@ -261,6 +261,7 @@ impl FrameRow {
         self.brake_cmd = gc.brake_cmd;
         self.jerk_mps3 = gc.jerk_mps3;
         self.following = gc.following;
+        self.target_speed_mps = gc.cruise_speed_mps;
         self.lat_converged = lc.report.map(|r| r.converged).unwrap_or(true);
         self.lat_solve_time_us = lc.report.map(|r| r.solve_time_us).unwrap_or(0.0);
         self.lon_solve_time_us = gc.report.map(|r| r.solve_time_us).unwrap_or(0.0);

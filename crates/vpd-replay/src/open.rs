@@ -265,7 +265,7 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
         let lat_ok = [lc.steer_cmd, lc.steer_rad, lc.vpc_correction]
             .iter()
             .all(|v| v.is_finite());
-        let lon_ok = [gc.accel_cmd, gc.brake_cmd, gc.jerk_mps3]
+        let lon_ok = [gc.accel_cmd, gc.brake_cmd, gc.jerk_mps3, gc.cruise_speed_mps]
             .iter()
             .all(|v| v.is_finite());
         if !(lat_ok && lon_ok) {
@@ -291,6 +291,7 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             gc = *h;
         } else {
             (gc.accel_cmd, gc.brake_cmd, gc.jerk_mps3) = (0.0, 0.0, 0.0);
+            gc.cruise_speed_mps = target;
         }
         let rec = nearest(&cmds, t).map(|i| &cmds[i].1);
         let mut row = FrameRow {
@@ -311,7 +312,6 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             est_curvature_10: est.3,
             speed_mps: speed,
             accel_mps2: input.accel_mps2,
-            target_speed_mps: target,
             lead_present: gt.map(|g| g.lead_present).unwrap_or(lead.is_some()),
             lead_gap_m: gt.filter(|g| g.lead_present).map(|g| g.lead_distance_m),
             lead_speed_mps: gt.filter(|g| g.lead_present).map(|g| g.lead_speed_mps),
