@@ -152,6 +152,28 @@ pub struct FrameLanes {
     pub fit_ms: f64,
 }
 
+impl FrameLanes {
+    /// Both lines were found and every quantity read from them is finite: the frame's lane, as
+    /// the estimators take it.
+    pub fn has_lane(&self) -> bool {
+        self.valid
+            && self.offset_m.is_finite()
+            && self.heading_lines_rad.is_finite()
+            && self.curvature_0.is_finite()
+            && self.curvature_10.is_finite()
+    }
+
+    /// Ego-lane lines the frame gave: 2 (a lane), 1 (one line alone, `single`) or 0
+    /// (`/perception/lanes`' `lines`).
+    pub fn lines(&self) -> u32 {
+        if self.has_lane() {
+            2
+        } else {
+            u32::from(self.single.is_some())
+        }
+    }
+}
+
 /// The fixed part of the post-processing for one camera: the BEV coordinates of every mask pixel.
 #[derive(Debug, Clone)]
 pub struct LaneGeometry {

@@ -458,11 +458,7 @@ impl Perceiver {
         } else {
             self.last.heading_pose_rad
         };
-        let lanes_ok = lanes.valid
-            && lanes.offset_m.is_finite()
-            && lanes.heading_lines_rad.is_finite()
-            && lanes.curvature_0.is_finite()
-            && lanes.curvature_10.is_finite();
+        let lanes_ok = lanes.has_lane();
         let mut l = *lanes;
         l.valid = lanes_ok;
         let mut out = self.last;
@@ -592,11 +588,7 @@ impl LaneMessages {
         est.estimator = p.estimator.to_string();
         est.road_type_probs = road_type_probs.to_vec();
         est.clusters = lanes.clusters;
-        est.lines = if p.valid {
-            2
-        } else {
-            u32::from(lanes.single.is_some())
-        };
+        est.lines = lanes.lines();
         est.decode_ms = timing.decode_ms;
         est.inference_ms = timing.inference_ms;
         est.postprocess_ms = timing.postprocess_ms;

@@ -335,8 +335,7 @@ impl LaneFitter {
         d.set_item("clusters", f.clusters)?;
         // One line found (a tight bend, a line out of view): that line alone, for an estimator
         // that knows the lane's width; /perception/lanes counts it in `lines`.
-        let lines: u32 = if f.valid { 2 } else { u32::from(f.single.is_some()) };
-        d.set_item("lines", lines)?;
+        d.set_item("lines", f.lines())?;
         match &f.single {
             Some(one) => {
                 let s = pyo3::types::PyDict::new(py);
