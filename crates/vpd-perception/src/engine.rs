@@ -4,7 +4,7 @@
 use crate::detect::{self, DetectParams, Detection};
 use crate::lanes::{self, FrameLanes, LaneGeometry, LaneScratch};
 use crate::preprocess::{self, FrameInfo};
-use crate::runtime::{Model, Outputs, INPUT_SIZE, ROAD_TYPES};
+use crate::runtime::{Model, ModelConventions, Outputs, INPUT_SIZE, ROAD_TYPES};
 use crate::Result;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -232,22 +232,7 @@ impl Engine {
                     let t = Instant::now();
                     let logits = all.lane(k);
                     let rt = &all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES];
-                    let mut non_finite = NonFinite::default();
-                    non_finite.set(NonFinite::LANE_LOGITS, logits.iter().any(|v| !v.is_finite()));
-                    non_finite.set(NonFinite::HEADING, !all.heading[k].is_finite());
-                    non_finite.set(NonFinite::ROAD_TYPE, rt.iter().any(|v| !v.is_finite()));
-                    non_finite.set(NonFinite::DETECTIONS, all.det(k).iter().any(|v| !v.is_finite()));
-                    let mut lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
-                    // NaN logits read as background, so a fit from the rest would be of a part
-                    // of the mask only.
-                    lanes.valid &= !non_finite.contains(NonFinite::LANE_LOGITS);
-                    // NaN, never a finite stand-in: an infinite sigmoid output would clamp to a
-                    // large finite angle, which the perceiver could not tell from a real one.
-                    let heading_rad = if non_finite.contains(NonFinite::HEADING) {
-                        f64::NAN
-                    } else {
-                        conv.heading_rad(all.heading[k])
-                    };
+                    let (lanes, heading_rad, non_finite) = fit_frame(all, k, geom, scratch, &conv);
                     let road_type = conv.road_type_probs(rt);
                     let mut boxes = Vec::new();
                     detect::decode(all.det(k), &conv, &detect, &mut boxes);
@@ -293,6 +278,40 @@ impl Engine {
         }
         Ok(out)
     }
+}
+
+/// Frame `k` of `all` through the lane post-processing and the pose head's decoding, with what
+/// was non-finite in its outputs: `vpd infer` and the closed loop's model perception both read a
+/// frame this way.
+pub fn fit_frame(
+    all: &Outputs,
+    k: usize,
+    geom: &LaneGeometry,
+    scratch: &mut LaneScratch,
+    conv: &ModelConventions,
+) -> (FrameLanes, f64, NonFinite) {
+    let logits = all.lane(k);
+    let mut non_finite = NonFinite::default();
+    non_finite.set(NonFinite::LANE_LOGITS, logits.iter().any(|v| !v.is_finite()));
+    non_finite.set(NonFinite::HEADING, !all.heading[k].is_finite());
+    non_finite.set(
+        NonFinite::ROAD_TYPE,
+        all.road_type[k * ROAD_TYPES..(k + 1) * ROAD_TYPES]
+            .iter()
+            .any(|v| !v.is_finite()),
+    );
+    non_finite.set(NonFinite::DETECTIONS, all.det(k).iter().any(|v| !v.is_finite()));
+    let mut lanes = lanes::process_logits(geom, scratch, logits, conv.lane_threshold);
+    // NaN logits read as background, so a fit from the rest would be of a part of the mask only.
+    lanes.valid &= !non_finite.contains(NonFinite::LANE_LOGITS);
+    // NaN, never a finite stand-in: an infinite sigmoid output would clamp to a large finite
+    // angle, which the perceiver could not tell from a real one.
+    let heading_rad = if non_finite.contains(NonFinite::HEADING) {
+        f64::NAN
+    } else {
+        conv.heading_rad(all.heading[k])
+    };
+    (lanes, heading_rad, non_finite)
 }
 
 fn append(all: &mut Outputs, b: &Outputs) {

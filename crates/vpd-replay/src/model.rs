@@ -116,22 +116,15 @@ impl FramePerception for ModelPerception {
                     .run(&self.input, 1, &mut self.out)
                     .map_err(|e| e.to_string())?;
                 let inference_ms = t0.elapsed().as_secs_f64() * 1e3;
-                non_finite = !self.out.lane(0).iter().all(|v| v.is_finite())
-                    || !self
-                        .out
-                        .heading
-                        .iter()
-                        .chain(&self.out.road_type)
-                        .all(|v| v.is_finite());
-                let conv = model.conventions();
-                let l = lanes::process_logits(
+                let (l, pose, nf) = vpd_perception::engine::fit_frame(
+                    &self.out,
+                    0,
                     &self.geom,
                     &mut self.scratch,
-                    self.out.lane(0),
-                    conv.lane_threshold,
+                    model.conventions(),
                 );
-                let h = self.out.heading.first().copied().unwrap_or(0.5);
-                (l, conv.heading_rad(h), inference_ms)
+                non_finite = nf.any();
+                (l, pose, inference_ms)
             }
             // No pose head: the estimator goes by the lines alone.
             None => (
