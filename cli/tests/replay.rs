@@ -927,21 +927,14 @@ fn closed_loop_with_a_model_that_outputs_nan() {
     }
     // A sound model counts none.
     let sound = dir.path().join("sound.parquet");
-    ok(vpd()
-        .args([
-            "-q",
-            "replay",
-            "--mode",
-            "closed",
-            "--perception",
-            "model",
-            "--distance",
-            "10",
-            "-o",
-        ])
-        .arg(&sound)
-        .output()
-        .unwrap());
+    defaults_run(
+        &sound,
+        "vpc-cilqr",
+        "track-a",
+        "76",
+        "10",
+        &["--perception", "model"],
+    );
     assert_eq!(
         read_metrics(&sound).unwrap().metadata[meta::NON_FINITE_INPUTS],
         "0"

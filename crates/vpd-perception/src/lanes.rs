@@ -761,12 +761,9 @@ mod tests {
     use super::*;
     use crate::render::{render_mask, Road};
 
+    /// The road's true mask through `default_front`, vpd-sim's camera.
     fn run(road: &Road) -> FrameLanes {
-        run_with(&Camera::default_front(), road)
-    }
-
-    fn run_with(camera: &Camera, road: &Road) -> FrameLanes {
-        let geom = LaneGeometry::new(camera, LaneParams::default());
+        let geom = LaneGeometry::new(&Camera::default_front(), LaneParams::default());
         let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
         render_mask(&geom.camera, road, &mut mask);
         let mut s = LaneScratch::new(&geom.params);
@@ -784,11 +781,7 @@ mod tests {
             curvature: 0.05,
             ..Default::default()
         };
-        let cam = Camera::mounted(&vpd_model::camera::Camera::default()).unwrap();
-        let geom = LaneGeometry::new(&cam, LaneParams::default());
-        let mut mask = vec![0u8; INPUT_SIZE * INPUT_SIZE];
-        render_mask(&geom.camera, &road, &mut mask);
-        let f = process_mask(&geom, &mut LaneScratch::new(&geom.params), &mask);
+        let f = run(&road);
         assert!(f.valid && f.offset_m.abs() < 0.05, "{f:?}");
     }
 
@@ -798,7 +791,6 @@ mod tests {
         // are out of view), bends to 14 m radius with the car off centre: two lines with the
         // offset, heading and curvature of the road, or in the tightest, the outer line alone.
         // Seeded by straight-line intercepts, 5 of these 27 gave no lane at all.
-        let cam = Camera::mounted(&vpd_model::camera::Camera::default()).unwrap();
         for k in [0.0, 0.02, -0.02, 0.033, -0.033, 0.05, -0.05, 0.06, 0.07] {
             for off in [-0.4, 0.0, 0.4] {
                 let road = Road {
@@ -806,7 +798,7 @@ mod tests {
                     curvature: k,
                     ..Default::default()
                 };
-                let f = run_with(&cam, &road);
+                let f = run(&road);
                 let (o, h, k0) = match f.single {
                     Some(one) if k > 0.05 => {
                         assert_eq!(one.side, LineSide::Right, "the outer line {road:?} {f:?}");
