@@ -32,6 +32,7 @@ from onnx import numpy_helper
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import export as export_mod  # noqa: E402
 import mtunet  # noqa: E402
+import train  # noqa: E402
 
 
 def meta(model: onnx.ModelProto) -> dict:
@@ -143,9 +144,7 @@ def main(argv=None) -> int:
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     summary = {"from_onnx": os.path.basename(a.onnx), "sha256": export_mod.sha256(a.onnx), "max_output_diff": err,
                "lane_calibration_undone": thr}
-    # train.py's checkpoint format (export.load_checkpoint reads it).
-    torch.save({"config": net.cfg.to_dict(), "state_dict": net.state_dict(), "summary": summary}, a.out + ".tmp")
-    os.replace(a.out + ".tmp", a.out)
+    train.save_checkpoint(net, a.out, summary)
     return 0
 
 
