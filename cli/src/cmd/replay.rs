@@ -70,6 +70,10 @@ pub struct ClosedArgs {
     /// default, 0.9 of TORCS's grip, never acts on Tracks A and B at the paper's speeds.
     #[arg(long, value_name = "A", default_value_t = vpd_control::params::CurveSpeedParams::default().max_lateral_accel_mps2)]
     pub curve_accel: f64,
+    /// Oracle perception: how far ahead the curve-speed limit sees the road's curvature, m (the
+    /// default is the lane fit's range; 0: only at the car and 10 m ahead).
+    #[arg(long, value_name = "M", default_value_t = vpd_perception::lanes::LaneParams::default().x_max_m)]
+    pub oracle_view: f64,
     /// Hold the steering at 0 (checks lane-departure detection).
     #[arg(long, hide = true)]
     pub disable_steering: bool,
@@ -129,6 +133,7 @@ impl ClosedArgs {
             tyre_mu: Some(self.tyre_mu),
             vpc_sign: self.vpc_sign,
             curve_accel_mps2: self.curve_accel,
+            oracle_view_m: self.oracle_view,
             timing: self.timing,
             ..Default::default()
         }

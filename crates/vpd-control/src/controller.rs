@@ -33,6 +33,9 @@ pub struct ControlInput {
     /// Road curvature at the car and 10 m ahead, 1/m, positive for a left turn.
     pub curvature_0: f64,
     pub curvature_10: f64,
+    /// The sharpest curvature the perception saw within its view ahead, 1/m, for the
+    /// curve-speed limit only (0 or NaN: none beyond the two above).
+    pub curvature_ahead: f64,
     /// Ego speed, m/s, and acceleration, m/s².
     pub speed_mps: f64,
     pub accel_mps2: f64,

@@ -334,10 +334,12 @@ impl CruiseLogic {
     }
 
     /// The cruise speed this tick: the target, held to the curve-speed limit of the perceived
-    /// curvature (at the car and at the look-ahead, whichever is sharper).
+    /// curvature (at the car, at the look-ahead and within the view ahead, whichever is sharpest).
     pub fn cruise_speed(&self, input: &ControlInput) -> f64 {
-        self.curve_speed
-            .cruise_speed(input.target_speed_mps, input.curvature_0, input.curvature_10)
+        self.curve_speed.cruise_speed(
+            input.target_speed_mps,
+            [input.curvature_0, input.curvature_10, input.curvature_ahead],
+        )
     }
 
     /// The lead to follow: within range and slower than the cruise speed (our reading of "a slower

@@ -238,10 +238,14 @@ impl CurveSpeedParams {
         }
     }
 
-    /// The cruise speed `target_mps` held to the limit of the sharper of the curvatures at the
-    /// car and at the look-ahead.
-    pub fn cruise_speed(&self, target_mps: f64, curvature_0: f64, curvature_10: f64) -> f64 {
-        target_mps.min(self.limit_mps(curvature_0.abs().max(curvature_10.abs())))
+    /// The cruise speed `target_mps` held to the limit of the sharpest of `curvatures` (at the
+    /// car, at the look-ahead, within the view ahead); non-finite ones are left out.
+    pub fn cruise_speed(&self, target_mps: f64, curvatures: [f64; 3]) -> f64 {
+        let k = curvatures
+            .iter()
+            .filter(|k| k.is_finite())
+            .fold(0.0f64, |m, k| m.max(k.abs()));
+        target_mps.min(self.limit_mps(k))
     }
 }
 
@@ -565,12 +569,14 @@ mod tests {
         assert_eq!(c.limit_mps(0.0), f64::INFINITY);
         assert_eq!(c.limit_mps(f64::NAN), f64::INFINITY);
         // The sharper of the two curvatures counts; a gentle curve leaves the cruise speed alone.
-        assert_eq!(c.cruise_speed(21.1, 0.001, -0.05), c.limit_mps(0.05));
-        assert_eq!(c.cruise_speed(21.1, 0.01, 0.0), 21.1);
+        assert_eq!(c.cruise_speed(21.1, [0.001, -0.05, 0.0]), c.limit_mps(0.05));
+        assert_eq!(c.cruise_speed(21.1, [0.01, 0.0, f64::NAN]), 21.1);
+        // A sharp curve within the view ahead counts as much as one at the car.
+        assert_eq!(c.cruise_speed(21.1, [0.0, 0.0, 0.08]), c.limit_mps(0.08));
         let off = CurveSpeedParams {
             max_lateral_accel_mps2: 0.0,
         };
-        assert_eq!(off.cruise_speed(21.1, 0.5, 0.5), 21.1);
+        assert_eq!(off.cruise_speed(21.1, [0.5, 0.5, 0.5]), 21.1);
         let mut p = ControlParams::default();
         p.curve_speed.max_lateral_accel_mps2 = -1.0;
         assert!(p

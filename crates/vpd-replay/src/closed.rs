@@ -39,6 +39,9 @@ pub struct Estimate {
     pub offset_m: f64,
     pub curvature_0: f64,
     pub curvature_10: f64,
+    /// The sharpest curvature within the view ahead, for the curve-speed limit (NaN: none
+    /// beyond the two above; see `ControlInput::curvature_ahead`).
+    pub curvature_ahead: f64,
     pub inference_ms: f64,
     pub postprocess_ms: f64,
     /// The model's outputs for this frame held a non-finite value (the lane fit and the
@@ -70,6 +73,7 @@ pub struct Oracle {
     sigma_heading: f64,
     sigma_offset: f64,
     sigma_curvature: f64,
+    view_m: f64,
 }
 
 impl Oracle {
@@ -80,16 +84,24 @@ impl Oracle {
             sigma_heading: cfg.noise_heading_rad,
             sigma_offset: cfg.noise_offset_m,
             sigma_curvature: cfg.noise_curvature,
+            view_m: cfg.oracle_view_m,
         }
     }
 
-    pub fn estimate(&mut self, gt: &vpd_sim::GroundTruthState) -> Estimate {
+    /// Ground truth with noise; the curvature ahead is the track's sharpest within `view_m`
+    /// (noise-free: one more draw would shift every later frame's noise).
+    pub fn estimate(&mut self, gt: &vpd_sim::GroundTruthState, track: &Track) -> Estimate {
         Estimate {
             valid: true,
             heading_rad: gt.heading + self.sigma_heading * self.rng.normal(),
             offset_m: gt.offset + self.sigma_offset * self.rng.normal(),
             curvature_0: gt.curvature_0 + self.sigma_curvature * self.rng.normal(),
             curvature_10: gt.curvature_10 + self.sigma_curvature * self.rng.normal(),
+            curvature_ahead: if self.view_m > 0.0 {
+                track.sharpest_curvature(gt.s, self.view_m)
+            } else {
+                f64::NAN
+            },
             inference_ms: 0.0,
             postprocess_ms: 0.0,
             non_finite: false,
@@ -191,6 +203,12 @@ fn check(cfg: &RunConfig) -> Result<()> {
         return Err(Error::Config(format!(
             "--curve-accel: expected a lateral acceleration >= 0 m/s^2 (0: off), got {}",
             cfg.curve_accel_mps2
+        )));
+    }
+    if !(cfg.oracle_view_m.is_finite() && cfg.oracle_view_m >= 0.0) {
+        return Err(Error::Config(format!(
+            "--oracle-view: expected a distance >= 0 m (0: no view beyond 10 m), got {}",
+            cfg.oracle_view_m
         )));
     }
     if cfg.laps == 0 {
@@ -377,7 +395,7 @@ impl ClosedLoop {
                             self.camera_frames, row.t_s
                         ))
                     })?,
-                None => self.oracle.estimate(&gt),
+                None => self.oracle.estimate(&gt, &self.world.track),
             };
             let p_ms = tp.elapsed().as_secs_f64() * 1e3;
             self.non_finite_frames += new.non_finite as u64;
@@ -452,6 +470,7 @@ impl ClosedLoop {
             heading_rate_radps,
             curvature_0: self.est.curvature_0,
             curvature_10: self.est.curvature_10,
+            curvature_ahead: self.est.curvature_ahead,
             speed_mps: gt.speed,
             accel_mps2: self.world.plant.accel,
             target_speed_mps: self.target,

@@ -159,6 +159,8 @@ impl FramePerception for ModelPerception {
             offset_m: p.offset_m,
             curvature_0: p.curvature_0,
             curvature_10: p.curvature_10,
+            // The lane fit's one quadratic over its range: its curvature at 10 m says it all.
+            curvature_ahead: f64::NAN,
             inference_ms,
             postprocess_ms,
             non_finite,

@@ -238,8 +238,9 @@ impl Track {
         }
     }
 
-    /// Parses a track spec: `track-a`, `track-b`, `torcs:PATH` or `random:SEED` (random tracks of
-    /// 3000 m with max curvature 0.04 1/m; use [`Track::random`] for other values).
+    /// Parses a track spec: `track-a`, `track-b`, `torcs:PATH` or `random:SEED[:MAX_CURVATURE]`
+    /// (random tracks of 3000 m with max curvature 0.04 1/m unless the spec names another; use
+    /// [`Track::random`] for other lengths).
     pub fn parse(spec: &str) -> Result<Self> {
         Self::parse_with(spec, 3000.0, 0.04)
     }
@@ -249,13 +250,29 @@ impl Track {
         if let Some(path) = spec.strip_prefix("torcs:") {
             let segs = torcs::parse_file(std::path::Path::new(path))?;
             Self::from_segments(spec, segs)
-        } else if let Some(seed) = spec.strip_prefix("random:") {
+        } else if let Some(rest) = spec.strip_prefix("random:") {
+            // random:SEED or random:SEED:MAX_CURVATURE (tighter random tracks for tuning what
+            // the evaluation tracks' corners ask, without touching those tracks).
+            let (seed, kappa) = match rest.split_once(':') {
+                Some((seed, k)) => (seed, Some(k)),
+                None => (rest, None),
+            };
             let seed: u64 = seed.parse().map_err(|_| {
                 Error::Track(format!(
-                    "track '{spec}': expected random:SEED with an integer seed"
+                    "track '{spec}': expected random:SEED[:MAX_CURVATURE] with an integer seed"
                 ))
             })?;
-            Self::random(seed, random_length, random_max_curvature)
+            let kappa = match kappa {
+                Some(k) => k.parse::<f64>().map_err(|_| {
+                    Error::Track(format!(
+                        "track '{spec}': expected random:SEED:MAX_CURVATURE with a number of 1/m after the seed, got '{k}'"
+                    ))
+                })?,
+                None => random_max_curvature,
+            };
+            let mut t = Self::random(seed, random_length, kappa)?;
+            t.name = spec.to_string();
+            Ok(t)
         } else {
             Self::builtin(spec).map_err(|_| {
                 Error::Track(format!(
@@ -402,6 +419,16 @@ impl Track {
     pub fn curvature(&self, s: f64) -> f64 {
         let (p, d) = self.sample_at(s);
         p.k + p.dk * d
+    }
+
+    /// The curvature of largest magnitude, signed, on the centreline from `s` to `s + ahead_m`
+    /// (sampled every half metre and at both ends): the sharpest part of the road in a view that
+    /// reaches `ahead_m` ahead.
+    pub fn sharpest_curvature(&self, s: f64, ahead_m: f64) -> f64 {
+        let n = (ahead_m.max(0.0) / 0.5).ceil() as usize;
+        (0..=n)
+            .map(|i| self.curvature(s + (i as f64 * 0.5).min(ahead_m.max(0.0))))
+            .fold(0.0, |best: f64, k| if k.abs() > best.abs() { k } else { best })
     }
 
     /// Heading of the centreline at `s`, rad (unwrapped along the track).
@@ -809,6 +836,16 @@ mod tests {
     fn bad_specs_are_errors() {
         assert!(Track::parse("track-z").is_err());
         assert!(Track::parse("random:x").is_err());
+        assert!(Track::parse("random:3:x").is_err());
+        assert!(Track::parse("random:3:0.5").is_err());
+        // The curvature after the seed: the same track as Track::random with that bound.
+        let t = Track::parse("random:3:0.08").unwrap();
+        assert_eq!(t.name(), "random:3:0.08");
+        assert_eq!(t.segments(), Track::random(3, 3000.0, 0.08).unwrap().segments());
+        assert_eq!(
+            Track::parse("random:3").unwrap().segments(),
+            Track::random(3, 3000.0, 0.04).unwrap().segments()
+        );
         assert!(Track::random(1, 100.0, 0.04).is_err());
         assert!(Track::from_segments("t", vec![Segment::straight(-1.0)]).is_err());
     }
