@@ -728,6 +728,33 @@ mod tests {
             }
             assert!(t0.elapsed() < Duration::from_secs(3), "never refused: {seen:?}");
         }
+        // Every refused client reads its 503, even though the refusal closes without reading
+        // the request (the reset that the unread request causes comes after the reply).
+        for i in 0..20 {
+            let r = raw(
+                addr,
+                format!("GET /api/stats HTTP/1.1\r\nHost: {addr}\r\n\r\n").as_bytes(),
+            );
+            assert!(r.starts_with("HTTP/1.1 503"), "probe {i} read {r:?}");
+        }
+        // ... also one still sending its body when the refusal closes: the body resets the
+        // connection, and the 503 sent before the reset is still read.
+        for i in 0..5 {
+            let mut s = TcpStream::connect(addr).unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+            let _ = write!(
+                s,
+                "POST /api/images/1/boxes HTTP/1.1\r\nHost: {addr}\r\nContent-Length: 40000\r\n\r\n"
+            );
+            for _ in 0..10 {
+                std::thread::sleep(Duration::from_millis(10));
+                let _ = s.write_all(&[b' '; 4000]);
+            }
+            let mut out = Vec::new();
+            let _ = s.read_to_end(&mut out);
+            let r = String::from_utf8_lossy(&out);
+            assert!(r.starts_with("HTTP/1.1 503"), "slow probe {i} read {r:?}");
+        }
         drop(idle);
         let t0 = std::time::Instant::now();
         loop {
