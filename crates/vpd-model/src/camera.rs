@@ -9,16 +9,61 @@
 //! in base_link, for a pitch `theta` (positive looking down), has the columns
 //! x_c = (0, -1, 0), y_c = (-sin theta, 0, -cos theta), z_c = (cos theta, 0, -sin theta).
 
-/// The front camera: a pinhole mounted at `mount_x` ahead of base_link, `mount_height` above the
-/// road, pitched `pitch` down. What vpd-sim renders with and writes as calibration and /tf.
+/// A pinhole's intrinsics: the image size they belong to, focal lengths and principal point in
+/// pixels (K of foxglove.CameraCalibration). Every camera of vpd has these: the sim's mounted one
+/// below and the lane post-processing's, posed from a log's /tf.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct Camera {
+pub struct Intrinsics {
     pub width: u32,
     pub height: u32,
     pub fx: f64,
     pub fy: f64,
     pub cx: f64,
     pub cy: f64,
+}
+
+impl Intrinsics {
+    /// Square pixels with a horizontal field of view of `hfov_deg`, the principal point at the
+    /// image's centre.
+    pub fn with_hfov(width: u32, height: u32, hfov_deg: f64) -> Self {
+        let f = 0.5 * width as f64 / (0.5 * hfov_deg.to_radians()).tan();
+        Intrinsics {
+            width,
+            height,
+            fx: f,
+            fy: f,
+            cx: 0.5 * (width as f64 - 1.0),
+            cy: 0.5 * (height as f64 - 1.0),
+        }
+    }
+
+    /// The same pinhole for the image resized to `w` x `h` (pixel centres at integer
+    /// coordinates, as ROS and OpenCV).
+    pub fn scaled(&self, w: u32, h: u32) -> Self {
+        let sx = w as f64 / self.width as f64;
+        let sy = h as f64 / self.height as f64;
+        Intrinsics {
+            width: w,
+            height: h,
+            fx: self.fx * sx,
+            fy: self.fy * sy,
+            cx: (self.cx + 0.5) * sx - 0.5,
+            cy: (self.cy + 0.5) * sy - 0.5,
+        }
+    }
+
+    /// K row-major (3x3).
+    pub fn k(&self) -> [f64; 9] {
+        [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+    }
+}
+
+/// The front camera: a pinhole mounted at `mount_x` ahead of base_link, `mount_height` above the
+/// road, pitched `pitch` down. What vpd-sim renders with and writes as calibration and /tf.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Camera {
+    #[serde(flatten)]
+    pub intrinsics: Intrinsics,
     /// Mounting: metres forward of base_link, height above the ground, pitch down (rad).
     pub mount_x: f64,
     pub mount_height: f64,
@@ -38,14 +83,8 @@ impl Camera {
     /// The default camera (60 degree horizontal field of view, 1.3 m high, pitched 4 degrees
     /// down) at another resolution: the field of view is kept.
     pub fn with_size(width: u32, height: u32) -> Self {
-        let f = 0.5 * width as f64 / (0.5 * DEFAULT_HFOV_DEG.to_radians()).tan();
         Camera {
-            width,
-            height,
-            fx: f,
-            fy: f,
-            cx: 0.5 * (width as f64 - 1.0),
-            cy: 0.5 * (height as f64 - 1.0),
+            intrinsics: Intrinsics::with_hfov(width, height, DEFAULT_HFOV_DEG),
             mount_x: 0.0,
             mount_height: 1.3,
             pitch: 4f64.to_radians(),
@@ -54,15 +93,16 @@ impl Camera {
 
     /// Row (K coordinates) of the horizon.
     pub fn horizon_v(&self) -> f64 {
-        self.cy - self.fy * self.pitch.tan()
+        self.intrinsics.cy - self.intrinsics.fy * self.pitch.tan()
     }
 
     /// Where the ray through pixel (u, v) meets the ground, in base_link (x forward, y left), or
     /// None above the horizon.
     #[inline]
     pub fn ground_point(&self, u: f64, v: f64) -> Option<(f64, f64)> {
-        let a = (u - self.cx) / self.fx;
-        let b = (v - self.cy) / self.fy;
+        let k = &self.intrinsics;
+        let a = (u - k.cx) / k.fx;
+        let b = (v - k.cy) / k.fy;
         let (s, c) = self.pitch.sin_cos();
         let den = b * c + s;
         if den <= 1e-9 {
@@ -82,12 +122,13 @@ impl Camera {
         let xc = -y;
         let yc = -s * xr - c * zr;
         let zc = c * xr - s * zr;
-        (self.cx + self.fx * xc / zc, self.cy + self.fy * yc / zc, zc)
+        let k = &self.intrinsics;
+        (k.cx + k.fx * xc / zc, k.cy + k.fy * yc / zc, zc)
     }
 
     /// K row-major (3x3).
     pub fn k(&self) -> [f64; 9] {
-        [self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0]
+        self.intrinsics.k()
     }
 
     /// The optical frame's axes in base_link (rows of R, p_base = R p_cam + mount): the

@@ -6,17 +6,13 @@
 //! BEV coordinates: x forward and y to the left, metres, from the camera's ground point (the point
 //! of the road plane under the camera), as vpd.LanePolynomial.
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use vpd_model::camera::Intrinsics;
 use vpd_msgs::foxglove::{CameraCalibration, FrameTransform};
 
+/// vpd-model's pinhole in any pose on the car, with its road-plane homography.
 #[derive(Debug, Clone)]
 pub struct Camera {
-    /// Image size the intrinsics belong to.
-    pub width: u32,
-    pub height: u32,
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
+    pub intrinsics: Intrinsics,
     /// Camera (optical frame) orientation in base_link: p_base = r * p_cam + t.
     pub r: Matrix3<f64>,
     /// Camera position in base_link, metres (z = height above the road).
@@ -29,14 +25,8 @@ pub struct Camera {
 impl Camera {
     /// From intrinsics and the camera's pose on the car. Fails when the camera does not see the road
     /// plane (the homography is singular).
-    pub fn new(
-        width: u32,
-        height: u32,
-        k: [f64; 4],
-        r: Matrix3<f64>,
-        t: Vector3<f64>,
-    ) -> Result<Camera, String> {
-        let [fx, fy, cx, cy] = k;
+    pub fn new(intrinsics: Intrinsics, r: Matrix3<f64>, t: Vector3<f64>) -> Result<Camera, String> {
+        let Intrinsics { fx, fy, cx, cy, .. } = intrinsics;
         if !(fx > 0.0 && fy > 0.0) {
             return Err(format!("focal lengths fx={fx}, fy={fy}: expected positive"));
         }
@@ -59,12 +49,7 @@ impl Camera {
             .try_inverse()
             .ok_or_else(|| "camera does not see the road plane".to_string())?;
         Ok(Camera {
-            width,
-            height,
-            fx,
-            fy,
-            cx,
-            cy,
+            intrinsics,
             r,
             t,
             ground_to_image,
@@ -82,9 +67,7 @@ impl Camera {
     /// A camera mounted as vpd-model describes it (the one vpd-sim renders with and writes).
     pub fn mounted(c: &vpd_model::camera::Camera) -> Result<Camera, String> {
         Camera::new(
-            c.width,
-            c.height,
-            [c.fx, c.fy, c.cx, c.cy],
+            c.intrinsics,
             Self::optical_rotation(c.pitch),
             Vector3::new(c.mount_x, 0.0, c.mount_height),
         )
@@ -105,12 +88,19 @@ impl Camera {
                 calib.k.len()
             ));
         }
-        let k = [calib.k[0], calib.k[4], calib.k[2], calib.k[5]];
+        let k = Intrinsics {
+            width: calib.width,
+            height: calib.height,
+            fx: calib.k[0],
+            fy: calib.k[4],
+            cx: calib.k[2],
+            cy: calib.k[5],
+        };
         let tr = tf.translation.unwrap_or_default();
         let q = tf.rotation.ok_or("transform has no rotation")?;
         let uq = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q.w, q.x, q.y, q.z));
         let r = uq.to_rotation_matrix().into_inner();
-        Camera::new(calib.width, calib.height, k, r, Vector3::new(tr.x, tr.y, tr.z))
+        Camera::new(k, r, Vector3::new(tr.x, tr.y, tr.z))
     }
 
     /// The camera assumed for logs without calibration: vpd-sim's (vpd-model's default: 228 x
@@ -124,18 +114,10 @@ impl Camera {
     /// The same camera for an image resized from width x height to `w` x `h` (pixel centres at
     /// integer coordinates, as ROS/OpenCV).
     pub fn scaled(&self, w: u32, h: u32) -> Camera {
-        if w == self.width && h == self.height {
+        if w == self.intrinsics.width && h == self.intrinsics.height {
             return self.clone();
         }
-        let sx = w as f64 / self.width as f64;
-        let sy = h as f64 / self.height as f64;
-        let k = [
-            self.fx * sx,
-            self.fy * sy,
-            (self.cx + 0.5) * sx - 0.5,
-            (self.cy + 0.5) * sy - 0.5,
-        ];
-        Camera::new(w, h, k, self.r, self.t).expect("scaling keeps a valid camera")
+        Camera::new(self.intrinsics.scaled(w, h), self.r, self.t).expect("scaling keeps a valid camera")
     }
 
     /// Pixel of a BEV road point; None when the point is behind the camera.
@@ -166,9 +148,10 @@ mod tests {
         let m = vpd_model::camera::Camera::default();
         // A point straight ahead projects onto the image's centre column.
         let (u, v) = cam.ground_to_image(10.0, 0.0).unwrap();
-        assert!((u - m.cx).abs() < 1e-9, "u {u}");
+        assert!((u - m.intrinsics.cx).abs() < 1e-9, "u {u}");
         // Depression angle: the mount's height at 10 m ahead of it, less the pitch.
-        let want = m.cy + cam.fy * ((m.mount_height / (10.0 - m.mount_x)).atan() - m.pitch).tan();
+        let want = m.intrinsics.cy
+            + cam.intrinsics.fy * ((m.mount_height / (10.0 - m.mount_x)).atan() - m.pitch).tan();
         assert!((v - want).abs() < 1e-6, "v {v} want {want}");
         // Points to the left are left in the image.
         let (ul, _) = cam.ground_to_image(10.0, 2.0).unwrap();
@@ -176,7 +159,7 @@ mod tests {
         let (x, y) = cam.image_to_ground(ul, v).unwrap();
         assert!((x - 10.0).abs() < 1e-9 && (y - 2.0).abs() < 1e-9);
         // Above the horizon nothing is on the road.
-        assert!(cam.image_to_ground(m.cx, 10.0).is_none());
+        assert!(cam.image_to_ground(m.intrinsics.cx, 10.0).is_none());
     }
 
     #[test]
@@ -205,9 +188,14 @@ mod tests {
         };
         let a = Camera::from_msgs(&calib, &tf).unwrap();
         let b = Camera::new(
-            228,
-            228,
-            [200.0, 200.0, 113.5, 113.5],
+            Intrinsics {
+                width: 228,
+                height: 228,
+                fx: 200.0,
+                fy: 200.0,
+                cx: 113.5,
+                cy: 113.5,
+            },
             r,
             Vector3::new(1.0, 0.0, 1.3),
         )

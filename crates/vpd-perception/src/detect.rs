@@ -108,7 +108,7 @@ pub fn associate(
     targets: &[RadarTarget],
     p: &DetectParams,
 ) -> Vec<Option<usize>> {
-    let az = |u: f64| ((camera.cx - u) / camera.fx).atan();
+    let az = |u: f64| ((camera.intrinsics.cx - u) / camera.intrinsics.fx).atan();
     let mut used = vec![false; targets.len()];
     boxes
         .iter()

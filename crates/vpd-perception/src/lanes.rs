@@ -210,7 +210,7 @@ impl LaneGeometry {
             bev,
             car_x,
             car_y,
-            camera_source_size: (camera.width, camera.height),
+            camera_source_size: (camera.intrinsics.width, camera.intrinsics.height),
         }
     }
 

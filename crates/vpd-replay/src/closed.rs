@@ -17,7 +17,7 @@
 //! with `--latency measured`, whose delays are this machine's compute times).
 
 use crate::latency::{ms_to_ns, DelayQueue, LatencyModel, LatencyProfile, StepTimes};
-use crate::metrics::MetricsWriter;
+use crate::metrics::{MetricsWriter, TruthAt};
 use crate::{outcome_metadata, run_metadata, EndReason, Error, FrameRow, Outcome, Result, RunConfig};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -317,7 +317,7 @@ impl ClosedLoop {
         let cap = (cfg.control_hz as usize).max(16);
         let render_needed = model.is_some() || record.is_some() || cfg.render;
         let frame = if render_needed {
-            Frame::new(world.camera.width, world.camera.height)
+            Frame::new(world.camera.intrinsics.width, world.camera.intrinsics.height)
         } else {
             Frame::default()
         };
@@ -511,21 +511,14 @@ impl ClosedLoop {
         // The row: what this tick saw and did.
         row.camera_frame = self.camera_frames.saturating_sub(1);
         row.perception_valid = self.est.valid;
-        row.true_heading_rad = Some(gt.heading);
-        row.true_offset_m = Some(gt.offset);
-        row.true_curvature_0 = Some(gt.curvature_0);
-        row.true_curvature_10 = Some(gt.curvature_10);
-        row.est_heading_rad = self.est.heading_rad;
-        row.est_offset_m = self.est.offset_m;
-        row.est_curvature_0 = self.est.curvature_0;
-        row.est_curvature_10 = self.est.curvature_10;
-        row.speed_mps = gt.speed;
-        row.accel_mps2 = self.world.plant.accel;
-        row.lead_present = gt.lead_present;
-        row.lead_gap_m = gt.lead_present.then_some(gt.lead_distance);
-        row.lead_speed_mps = gt.lead_present.then_some(gt.lead_speed);
-        row.radar_gap_m = self.lead.map(|l| l.gap_m);
-        row.radar_lead_speed_mps = self.lead.map(|l| l.speed_mps);
+        let truth = TruthAt {
+            heading_rad: gt.heading,
+            offset_m: gt.offset,
+            curvature_0: gt.curvature_0,
+            curvature_10: gt.curvature_10,
+            lead: gt.lead_present.then_some((gt.lead_distance, gt.lead_speed)),
+        };
+        row.set_inputs(&input, Some(&truth));
         row.set_commands(&lc, &gc);
         row.applied_steer_cmd = Some(self.act.steer_cmd);
         row.applied_accel_cmd = Some(self.act.accel_cmd);
@@ -534,7 +527,6 @@ impl ClosedLoop {
         row.control_time_us = control_us;
         row.lat_latency_ms = lat_ms;
         row.lon_latency_ms = lon_ms;
-        row.departed = gt.offset.abs() > vpd_sim::world::DEPARTURE_OFFSET;
         row.collided = self.world.collided();
 
         if let Some(r) = self.record.as_mut() {

@@ -246,7 +246,41 @@ frame_columns! {
     collided: Bool, "", false, "Collision with the lead car at this tick (gap <= 0); the run ends on the first.";
 }
 
+/// The ground truth of a tick, as both loops know it (closed loop: the world; open loop: the log's
+/// /ground_truth/state).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TruthAt {
+    pub heading_rad: f64,
+    pub offset_m: f64,
+    pub curvature_0: f64,
+    pub curvature_10: f64,
+    /// The lead car in the ego lane: (bumper-to-bumper gap m, speed m/s); None without one.
+    pub lead: Option<(f64, f64)>,
+}
+
 impl FrameRow {
+    /// What the controllers were given (the estimate, the ego's motion, the radar's lead) and
+    /// the ground truth beside it, the same in both loops. Without ground truth (a log that has
+    /// none) `lead_present` says whether the radar saw a lead, and no departure is known.
+    pub fn set_inputs(&mut self, input: &vpd_control::ControlInput, truth: Option<&TruthAt>) {
+        self.est_heading_rad = input.heading_rad;
+        self.est_offset_m = input.offset_m;
+        self.est_curvature_0 = input.curvature_0;
+        self.est_curvature_10 = input.curvature_10;
+        self.speed_mps = input.speed_mps;
+        self.accel_mps2 = input.accel_mps2;
+        self.radar_gap_m = input.lead.map(|l| l.gap_m);
+        self.radar_lead_speed_mps = input.lead.map(|l| l.speed_mps);
+        self.true_heading_rad = truth.map(|t| t.heading_rad);
+        self.true_offset_m = truth.map(|t| t.offset_m);
+        self.true_curvature_0 = truth.map(|t| t.curvature_0);
+        self.true_curvature_10 = truth.map(|t| t.curvature_10);
+        self.lead_present = truth.map_or(input.lead.is_some(), |t| t.lead.is_some());
+        self.lead_gap_m = truth.and_then(|t| t.lead).map(|l| l.0);
+        self.lead_speed_mps = truth.and_then(|t| t.lead).map(|l| l.1);
+        self.departed = truth.is_some_and(|t| t.offset_m.abs() > vpd_sim::world::DEPARTURE_OFFSET);
+    }
+
     /// The controllers' part of the row, the same in both loops: what they commanded this tick
     /// and how their solves went.
     pub fn set_commands(

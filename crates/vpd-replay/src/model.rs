@@ -63,10 +63,10 @@ impl ModelPerception {
         estimator: LaneEstimator,
         kalman: &KalmanSettings,
     ) -> Result<Self> {
-        if camera.width as usize != INPUT_SIZE || camera.height as usize != INPUT_SIZE {
+        if camera.intrinsics.width as usize != INPUT_SIZE || camera.intrinsics.height as usize != INPUT_SIZE {
             return Err(Error::Config(format!(
                 "frame perception renders {INPUT_SIZE}x{INPUT_SIZE} frames; the camera is {}x{}",
-                camera.width, camera.height
+                camera.intrinsics.width, camera.intrinsics.height
             )));
         }
         // Through the messages the recording writes (not Camera::mounted), so that `vpd infer` on

@@ -6,7 +6,7 @@
 //! latest /ego/state and /radar/front at or before it, and their commands are compared with the
 //! /control/command recorded nearest in time, where the log has one. Every solve is timed.
 
-use crate::metrics::MetricsWriter;
+use crate::metrics::{MetricsWriter, TruthAt};
 use crate::{outcome_metadata, run_metadata, EndReason, Error, FrameRow, Outcome, Result, RunConfig};
 use std::path::Path;
 use std::time::Instant;
@@ -302,21 +302,6 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             camera_frame: k as u64,
             new_frame: true,
             perception_valid: valid,
-            true_heading_rad: gt.map(|g| g.heading_rad),
-            true_offset_m: gt.map(|g| g.offset_m),
-            true_curvature_0: gt.map(|g| g.curvature_0),
-            true_curvature_10: gt.map(|g| g.curvature_10),
-            est_heading_rad: est.0,
-            est_offset_m: est.1,
-            est_curvature_0: est.2,
-            est_curvature_10: est.3,
-            speed_mps: speed,
-            accel_mps2: input.accel_mps2,
-            lead_present: gt.map(|g| g.lead_present).unwrap_or(lead.is_some()),
-            lead_gap_m: gt.filter(|g| g.lead_present).map(|g| g.lead_distance_m),
-            lead_speed_mps: gt.filter(|g| g.lead_present).map(|g| g.lead_speed_mps),
-            radar_gap_m: lead.map(|l| l.gap_m),
-            radar_lead_speed_mps: lead.map(|l| l.speed_mps),
             control_time_us: control_us,
             inference_ms: p_ms.0,
             postprocess_ms: p_ms.1,
@@ -326,11 +311,16 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
             rec_brake_cmd: rec.map(|c| c.brake_cmd),
             steer_diff: rec.map(|c| lc.steer_cmd - c.steer_cmd),
             accel_diff: rec.map(|c| gc.accel_cmd - c.accel_cmd),
-            departed: gt
-                .map(|g| g.offset_m.abs() > vpd_sim::world::DEPARTURE_OFFSET)
-                .unwrap_or(false),
             ..Default::default()
         };
+        let truth = gt.map(|g| TruthAt {
+            heading_rad: g.heading_rad,
+            offset_m: g.offset_m,
+            curvature_0: g.curvature_0,
+            curvature_10: g.curvature_10,
+            lead: g.lead_present.then_some((g.lead_distance_m, g.lead_speed_mps)),
+        });
+        row.set_inputs(&input, truth.as_ref());
         row.set_commands(&lc, &gc);
         if let Some(d) = row.steer_diff {
             diff_sum += d.abs();

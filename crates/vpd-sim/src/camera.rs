@@ -22,8 +22,8 @@ impl CameraMsgs for Camera {
         vpd_log::ingest::camera_calibration(
             t_ns,
             CAMERA_FRAME,
-            self.width,
-            self.height,
+            self.intrinsics.width,
+            self.intrinsics.height,
             self.k(),
             &[0.0; 5],
             "plumb_bob",

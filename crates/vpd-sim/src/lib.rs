@@ -25,7 +25,7 @@
 //! use vpd_sim::{ActuatorCommand, Frame, Track, World, WorldConfig};
 //! let track = Arc::new(Track::builtin("track-a")?);
 //! let mut world = World::new(track, &WorldConfig { start_speed: 20.0, ..Default::default() });
-//! let mut frame = Frame::new(world.camera.width, world.camera.height);
+//! let mut frame = Frame::new(world.camera.intrinsics.width, world.camera.intrinsics.height);
 //! let mut rng = vpd_sim::rng::Rng::new(1);
 //! for i in 0..40u64 {
 //!     world.render(&mut frame); // RGB in frame.rgb, ego-lane mask in frame.mask

@@ -329,8 +329,8 @@ impl Renderer {
     /// Renders `scene` into `frame` (RGB, lane mask and the lead-car box).
     pub fn render(&self, scene: &Scene, frame: &mut Frame) {
         let cam = &self.camera;
-        frame.resize(cam.width, cam.height);
-        let (w, h) = (cam.width as usize, cam.height as usize);
+        frame.resize(cam.intrinsics.width, cam.intrinsics.height);
+        let (w, h) = (cam.intrinsics.width as usize, cam.intrinsics.height as usize);
         let nk = knots(w);
         let (sp, cp) = scene.ego.heading.sin_cos();
         let vh = cam.horizon_v();
@@ -396,7 +396,7 @@ impl Renderer {
             // Fraction of the pixel row below the horizon.
             let ground_frac = ((v as f64 + 0.5 - vh).clamp(0.0, 1.0)) as f32;
             // Sky colour by elevation.
-            let el = (cam.pitch + ((cam.cy - v as f64) / cam.fy).atan()).max(0.0);
+            let el = (cam.pitch + ((cam.intrinsics.cy - v as f64) / cam.intrinsics.fy).atan()).max(0.0);
             let tsky = ((el / 0.6).min(1.0)) as f32;
             let sky = scale(mixc(st.sky_horizon, st.sky_top, tsky.sqrt()), sun_k.min(1.05));
             if ground_frac <= 0.0 || v < first_row {
@@ -563,15 +563,15 @@ impl Renderer {
     fn treeline(&self, scene: &Scene, frame: &mut Frame) {
         let cam = &self.camera;
         let p = &self.style.tree_phase;
-        for u in 0..cam.width as usize {
-            let a = (u as f64 - cam.cx) / cam.fx;
+        for u in 0..cam.intrinsics.width as usize {
+            let a = (u as f64 - cam.intrinsics.cx) / cam.intrinsics.fx;
             let az = scene.ego.heading - a.atan();
             let e = 0.02
                 + 0.012 * (3.0 * az + p[0]).sin()
                 + 0.008 * (7.0 * az + p[1]).sin()
                 + 0.005 * (19.0 * az + p[2]).sin()
                 + 0.003 * (53.0 * az + p[3]).sin();
-            frame.tree_top[u] = cam.cy - cam.fy * (cam.pitch + e).tan();
+            frame.tree_top[u] = cam.intrinsics.cy - cam.intrinsics.fy * (cam.pitch + e).tan();
             frame.tree_shade[u] = 0.85 + 0.15 * (37.0 * az + p[1]).sin() as f32;
         }
     }
@@ -659,7 +659,7 @@ impl Renderer {
     fn draw_car(&self, scene: &Scene, car: &CarPose, frame: &mut Frame) {
         let cam = &self.camera;
         let st = &self.style;
-        let (w, h) = (cam.width as usize, cam.height as usize);
+        let (w, h) = (cam.intrinsics.width as usize, cam.intrinsics.height as usize);
         // Car pose in base_link.
         let (sp, cp) = scene.ego.heading.sin_cos();
         let dx = car.pose.x - scene.ego.x;

@@ -146,14 +146,14 @@ impl SynthConfig {
                 self.radar_rate_hz
             ));
         }
-        if self.camera.width < 16
-            || self.camera.height < 16
-            || self.camera.width > 4096
-            || self.camera.height > 4096
+        if self.camera.intrinsics.width < 16
+            || self.camera.intrinsics.height < 16
+            || self.camera.intrinsics.width > 4096
+            || self.camera.intrinsics.height > 4096
         {
             return bad(format!(
                 "--size: expected 16..4096 pixels a side, got {}x{}",
-                self.camera.width, self.camera.height
+                self.camera.intrinsics.width, self.camera.intrinsics.height
             ));
         }
         let span_ns = (self.duration_s * 1e9).round() as u64 + CONTROL_NS;
@@ -375,12 +375,12 @@ pub fn total_frames(cfg: &SynthConfig) -> u64 {
 fn serde_json_like(c: &Camera) -> String {
     format!(
         "{{\"width\":{},\"height\":{},\"fx\":{},\"fy\":{},\"cx\":{},\"cy\":{},\"mount_x\":{},\"mount_height\":{},\"pitch\":{}}}",
-        c.width, c.height, c.fx, c.fy, c.cx, c.cy, c.mount_x, c.mount_height, c.pitch
+        c.intrinsics.width, c.intrinsics.height, c.intrinsics.fx, c.intrinsics.fy, c.intrinsics.cx, c.intrinsics.cy, c.mount_x, c.mount_height, c.pitch
     )
 }
 
 fn encode_batch(renderer: &Renderer, cfg: &SynthConfig, snaps: &[Snapshot]) -> Result<Vec<Encoded>> {
-    let (w, h) = (cfg.camera.width, cfg.camera.height);
+    let (w, h) = (cfg.camera.intrinsics.width, cfg.camera.intrinsics.height);
     snaps
         .par_iter()
         .map_init(
@@ -534,7 +534,7 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
             sc
         })
         .collect();
-    let mut frame = Frame::new(camera.width, camera.height);
+    let mut frame = Frame::new(camera.intrinsics.width, camera.intrinsics.height);
     renderer.render(&scenes[0], &mut frame);
     let t0 = std::time::Instant::now();
     let c0 = thread_cpu_ns();
@@ -548,13 +548,13 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
     };
     let t1 = std::time::Instant::now();
     scenes.par_iter().for_each_init(
-        || Frame::new(camera.width, camera.height),
+        || Frame::new(camera.intrinsics.width, camera.intrinsics.height),
         |f, sc| renderer.render(sc, f),
     );
     let par = t1.elapsed().as_secs_f64();
     Ok(RenderBench {
-        width: camera.width,
-        height: camera.height,
+        width: camera.intrinsics.width,
+        height: camera.intrinsics.height,
         frames,
         threads: rayon::current_num_threads(),
         frames_per_s_per_core: frames as f64 / cpu,

@@ -46,7 +46,7 @@ fn lane_mask_back_projects_onto_the_marking_lines() {
         };
         let mut world = World::new(t.clone(), &cfg);
         world.set_camera(vpd_sim::Camera::with_size(size.0, size.1));
-        let mut frame = Frame::new(world.camera.width, world.camera.height);
+        let mut frame = Frame::new(world.camera.intrinsics.width, world.camera.intrinsics.height);
         world.render(&mut frame);
         // The calibration and transform as the log carries them.
         let cal = world.camera.calibration(0);
@@ -169,12 +169,12 @@ fn lead_box_frames_the_lead_car() {
             "gap {gap}: ({u}, {v}) outside {:?}",
             f.lead_box
         );
-        let expect_h = cam.fy * 1.42 / d;
+        let expect_h = cam.intrinsics.fy * 1.42 / d;
         assert!(
             bh > 0.9 * expect_h && bh < 1.4 * expect_h,
             "gap {gap}: height {bh} vs {expect_h}"
         );
-        let expect_w = cam.fx * 1.8 / d;
+        let expect_w = cam.intrinsics.fx * 1.8 / d;
         assert!(
             bw > 0.95 * expect_w && bw < 1.3 * expect_w,
             "gap {gap}: width {bw} vs {expect_w}"
