@@ -13,7 +13,7 @@ secs="${1:-60}"
 shift || true
 targets=("$@")
 [ ${#targets[@]} -gt 0 ] || targets=(mcap_reader cdr label_import ingest_files control_params)
-command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
+command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --version 0.13.2 --locked
 ext="$root/../shared/external"
 
 # Seeds: files from the fixtures, with the picking byte the target reads first where it has one.

@@ -32,5 +32,9 @@ if [ -z "${ORT_DYLIB_PATH:-}" ] && [ -d "$VPD_VENV" ]; then
   [ -n "$ORT_DYLIB_PATH" ] && export ORT_DYLIB_PATH
 fi
 export VPD_BIN="$CARGO_TARGET_DIR/release/vpd"
+# cargo-fuzz, where scripts/setup installed it.
+if [ -d "$VPD_CACHE/tools/bin" ]; then
+  case ":$PATH:" in *":$VPD_CACHE/tools/bin:"*) ;; *) export PATH="$VPD_CACHE/tools/bin:$PATH" ;; esac
+fi
 # A busy second core makes spinning thread pools several times slower.
 export OMP_WAIT_POLICY=PASSIVE
