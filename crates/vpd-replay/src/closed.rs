@@ -217,6 +217,120 @@ fn check(cfg: &RunConfig) -> Result<()> {
     Ok(())
 }
 
+/// What watches a closed-loop run: told of each camera frame, radar scan and finished tick, in
+/// order, by [`ClosedLoop::tick`]. The metrics table ([`MetricsWriter`]) and `--record`'s log
+/// ([`Recorder`]) are observers; the loop itself neither writes nor knows what is written.
+pub trait Observer {
+    /// Whether camera frames must be rendered for this observer even when the perception needs
+    /// none (oracle perception).
+    fn wants_frames(&self) -> bool {
+        false
+    }
+    /// A camera frame and the estimate perceived from it; `lanes` is the frame perception's own
+    /// `/perception/lanes` message when [`Observer::wants_frames`] asked for frames.
+    fn camera_frame(&mut self, _e: &FrameEvent) -> Result<()> {
+        Ok(())
+    }
+    fn radar_scan(&mut self, _t_ns: u64, _scan: &vpd_msgs::vpd::RadarScan) -> Result<()> {
+        Ok(())
+    }
+    /// A control tick, its metrics row complete.
+    fn tick(&mut self, _e: &TickEvent) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// A perceived camera frame (see [`Observer::camera_frame`]).
+pub struct FrameEvent<'a> {
+    pub t_ns: u64,
+    pub world: &'a World,
+    pub frame: &'a Frame,
+    pub estimate: &'a Estimate,
+    pub lanes: Option<vpd_msgs::vpd::LaneEstimate>,
+}
+
+/// A finished control tick (see [`Observer::tick`]).
+pub struct TickEvent<'a> {
+    pub t_ns: u64,
+    pub world: &'a World,
+    pub row: &'a FrameRow,
+    pub lateral: &'a vpd_control::controller::LateralCommand,
+    pub longitudinal: &'a vpd_control::controller::LongitudinalCommand,
+    pub controller: vpd_control::Controller,
+}
+
+impl Observer for MetricsWriter {
+    fn tick(&mut self, e: &TickEvent) -> Result<()> {
+        self.push(e.row)
+    }
+}
+
+impl<O: Observer> Observer for Option<O> {
+    fn wants_frames(&self) -> bool {
+        self.as_ref().is_some_and(|o| o.wants_frames())
+    }
+    fn camera_frame(&mut self, e: &FrameEvent) -> Result<()> {
+        self.as_mut().map_or(Ok(()), |o| o.camera_frame(e))
+    }
+    fn radar_scan(&mut self, t_ns: u64, scan: &vpd_msgs::vpd::RadarScan) -> Result<()> {
+        self.as_mut().map_or(Ok(()), |o| o.radar_scan(t_ns, scan))
+    }
+    fn tick(&mut self, e: &TickEvent) -> Result<()> {
+        self.as_mut().map_or(Ok(()), |o| o.tick(e))
+    }
+}
+
+impl<A: Observer, B: Observer> Observer for (A, B) {
+    fn wants_frames(&self) -> bool {
+        self.0.wants_frames() || self.1.wants_frames()
+    }
+    fn camera_frame(&mut self, e: &FrameEvent) -> Result<()> {
+        self.0.camera_frame(e)?;
+        self.1.camera_frame(e)
+    }
+    fn radar_scan(&mut self, t_ns: u64, scan: &vpd_msgs::vpd::RadarScan) -> Result<()> {
+        self.0.radar_scan(t_ns, scan)?;
+        self.1.radar_scan(t_ns, scan)
+    }
+    fn tick(&mut self, e: &TickEvent) -> Result<()> {
+        self.0.tick(e)?;
+        self.1.tick(e)
+    }
+}
+
+/// An observer and the wall time spent in it, s (the run's time split).
+struct Timed<O> {
+    inner: O,
+    secs: f64,
+}
+
+impl<O: Observer> Timed<O> {
+    fn new(inner: O) -> Self {
+        Timed { inner, secs: 0.0 }
+    }
+    fn timed(&mut self, f: impl FnOnce(&mut O) -> Result<()>) -> Result<()> {
+        let t = Instant::now();
+        let r = f(&mut self.inner);
+        self.secs += t.elapsed().as_secs_f64();
+        r
+    }
+}
+
+impl<O: Observer> Observer for Timed<O> {
+    fn wants_frames(&self) -> bool {
+        self.inner.wants_frames()
+    }
+    fn camera_frame(&mut self, e: &FrameEvent) -> Result<()> {
+        self.timed(|o| o.camera_frame(e))
+    }
+    fn radar_scan(&mut self, t_ns: u64, scan: &vpd_msgs::vpd::RadarScan) -> Result<()> {
+        self.timed(|o| o.radar_scan(t_ns, scan))
+    }
+    fn tick(&mut self, e: &TickEvent) -> Result<()> {
+        self.timed(|o| o.tick(e))
+    }
+}
+
 /// Optional MCAP recording of the run.
 pub struct Recorder {
     pub writer: vpd_log::LogWriter,
@@ -232,6 +346,21 @@ impl Recorder {
     }
 }
 
+impl Observer for Recorder {
+    fn wants_frames(&self) -> bool {
+        true
+    }
+    fn camera_frame(&mut self, e: &FrameEvent) -> Result<()> {
+        record_frame(self, e.world, e.frame, e.estimate, e.lanes.clone(), e.t_ns)
+    }
+    fn radar_scan(&mut self, t_ns: u64, scan: &vpd_msgs::vpd::RadarScan) -> Result<()> {
+        Ok(self.writer.write(vpd_msgs::topics::RADAR_FRONT, t_ns, scan)?)
+    }
+    fn tick(&mut self, e: &TickEvent) -> Result<()> {
+        record_tick(self, e.world, e.lateral, e.longitudinal, e.controller, e.t_ns)
+    }
+}
+
 /// One closed-loop run, a control tick at a time: [`ClosedLoop::tick`] perceives (at camera
 /// frames), controls, builds the tick's metrics row and steps the world; [`run`] drives it to
 /// the end and writes the rows. Everything a tick needs lives here, allocated once.
@@ -239,7 +368,6 @@ pub struct ClosedLoop {
     cfg: RunConfig,
     world: World,
     model: Option<Box<dyn FramePerception>>,
-    record: Option<Recorder>,
     lat: Box<dyn LateralController>,
     lon: Box<dyn LongitudinalController>,
     latency: LatencyModel,
@@ -287,12 +415,8 @@ pub struct Tick {
 
 impl ClosedLoop {
     /// The run's world, controllers and queues, checked: `model` is the frame perception of
-    /// `--perception model`, `record` where `--record` writes.
-    pub fn new(
-        cfg: &RunConfig,
-        model: Option<Box<dyn FramePerception>>,
-        record: Option<Recorder>,
-    ) -> Result<Self> {
+    /// `--perception model`.
+    pub fn new(cfg: &RunConfig, model: Option<Box<dyn FramePerception>>) -> Result<Self> {
         check(cfg)?;
         if matches!(cfg.perception, crate::Perception::Model | crate::Perception::Mask) && model.is_none() {
             return Err(Error::Config(format!(
@@ -315,7 +439,9 @@ impl ClosedLoop {
         let dt_ns = (1e9 / cfg.control_hz).round() as u64;
         // Room for a second of commands in flight: far more than any latency profile asks.
         let cap = (cfg.control_hz as usize).max(16);
-        let render_needed = model.is_some() || record.is_some() || cfg.render;
+        // Observers that want frames (a recording) have them rendered too: the renderer sizes
+        // the frame at its first render.
+        let render_needed = model.is_some() || cfg.render;
         let frame = if render_needed {
             Frame::new(world.camera.intrinsics.width, world.camera.intrinsics.height)
         } else {
@@ -353,18 +479,20 @@ impl ClosedLoop {
             cfg: cfg.clone(),
             world,
             model,
-            record,
             lat,
             lon,
         })
     }
 
-    /// One control tick; the world is stepped unless the run ended here.
-    pub fn tick(&mut self) -> Result<Tick> {
+    /// One control tick, told to `obs` as it happens; the world is stepped unless the run ended
+    /// here.
+    pub fn tick(&mut self, obs: &mut impl Observer) -> Result<Tick> {
         let t_ns = self.k * self.dt_ns;
         let t0 = Instant::now();
         let gt = self.world.ground_truth();
         let travelled = self.world.s() - self.start_s;
+        // Time in the observers between t0 and t1, not the world's.
+        let mut observed_s = 0.0;
         let mut row = FrameRow {
             frame: self.k,
             t_s: t_ns as f64 * 1e-9,
@@ -378,7 +506,7 @@ impl ClosedLoop {
             self.next_cam_ns += self.cam_ns;
             self.camera_frames += 1;
             row.new_frame = true;
-            if self.render_needed {
+            if self.render_needed || obs.wants_frames() {
                 let tr = Instant::now();
                 self.world.render(&mut self.frame);
                 self.rendered += 1;
@@ -416,12 +544,20 @@ impl ClosedLoop {
             self.last_times.vpc_ms = new.postprocess_ms;
             let est_ms = self.latency.delays(&self.last_times, self.cfg.timing).estimate_ms;
             self.est_q.push(t_ns + ms_to_ns(est_ms), new);
-            if let Some(r) = self.record.as_mut() {
-                let trc = Instant::now();
-                let lanes = self.model.as_mut().and_then(|m| m.lane_message(t_ns));
-                record_frame(r, &self.world, &self.frame, &new, lanes, t_ns)?;
-                self.split.record_s += trc.elapsed().as_secs_f64();
-            }
+            let to = Instant::now();
+            let lanes = if obs.wants_frames() {
+                self.model.as_mut().and_then(|m| m.lane_message(t_ns))
+            } else {
+                None
+            };
+            obs.camera_frame(&FrameEvent {
+                t_ns,
+                world: &self.world,
+                frame: &self.frame,
+                estimate: &new,
+                lanes,
+            })?;
+            observed_s += to.elapsed().as_secs_f64();
         }
         // Radar at its own rate; a target unseen for half a second is gone.
         if t_ns >= self.next_radar_ns {
@@ -437,13 +573,13 @@ impl ClosedLoop {
             } else if t_ns.saturating_sub(self.lead_seen_ns) > 500_000_000 {
                 self.lead = None;
             }
-            if let Some(r) = self.record.as_mut() {
-                r.writer.write(vpd_msgs::topics::RADAR_FRONT, t_ns, &scan)?;
-            }
+            let to = Instant::now();
+            obs.radar_scan(t_ns, &scan)?;
+            observed_s += to.elapsed().as_secs_f64();
         }
         let t1 = Instant::now();
         self.split.world_s +=
-            (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3;
+            (t1 - t0).as_secs_f64() - row.render_time_ms * 1e-3 - row.perception_time_ms * 1e-3 - observed_s;
 
         // The estimate that has reached the controllers by now, whether or not its frame showed
         // two lines: the perceiver's estimate of a frame without them is still its best (the
@@ -529,11 +665,14 @@ impl ClosedLoop {
         row.lon_latency_ms = lon_ms;
         row.collided = self.world.collided();
 
-        if let Some(r) = self.record.as_mut() {
-            let trc = Instant::now();
-            record_tick(r, &self.world, &lc, &gc, self.cfg.controller, t_ns)?;
-            self.split.record_s += trc.elapsed().as_secs_f64();
-        }
+        obs.tick(&TickEvent {
+            t_ns,
+            world: &self.world,
+            row: &row,
+            lateral: &lc,
+            longitudinal: &gc,
+            controller: self.cfg.controller,
+        })?;
 
         let end = if row.departed {
             Some(EndReason::Departure)
@@ -576,14 +715,11 @@ pub fn run(
 ) -> Result<ClosedLoopStats> {
     let wall0 = Instant::now();
     let model_sha = model.as_ref().and_then(|m| m.model_sha256());
-    let mut lp = ClosedLoop::new(cfg, model, record)?;
-    let mut writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
-    let mut metrics_s = 0.0;
+    let mut lp = ClosedLoop::new(cfg, model)?;
+    let writer = MetricsWriter::create(out, &run_metadata(cfg, model_sha.as_deref()))?;
+    let mut obs = (Timed::new(writer), record.map(Timed::new));
     let (end, last) = loop {
-        let tick = lp.tick()?;
-        let tm = Instant::now();
-        writer.push(&tick.row)?;
-        metrics_s += tm.elapsed().as_secs_f64();
+        let tick = lp.tick(&mut obs)?;
         if let Some(end) = tick.end {
             break (end, tick.row);
         }
@@ -599,6 +735,8 @@ pub fn run(
         s_m: last.s_m,
         offset_m: last.true_offset_m.unwrap_or(0.0),
     };
+    let (metrics, record) = obs;
+    let (writer, mut metrics_s) = (metrics.inner, metrics.secs);
     let tm = Instant::now();
     let mut meta = outcome_metadata(&outcome);
     meta.insert(
@@ -609,12 +747,12 @@ pub fn run(
     metrics_s += tm.elapsed().as_secs_f64();
     let mut split = lp.split;
     split.metrics_s += metrics_s;
-    if let Some(r) = lp.record.take() {
+    if let Some(r) = record {
         let tr = Instant::now();
-        let mut w = r.writer;
+        let mut w = r.inner.writer;
         w.metadata("vpd.replay", run_metadata(cfg, model_sha.as_deref()))?;
         w.finish()?;
-        split.record_s += tr.elapsed().as_secs_f64();
+        split.record_s += r.secs + tr.elapsed().as_secs_f64();
     }
     split.total_s = wall0.elapsed().as_secs_f64();
     Ok(ClosedLoopStats {
