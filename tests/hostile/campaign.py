@@ -209,11 +209,14 @@ def main():
     ap.add_argument("--timeout", type=float, default=60.0)
     ap.add_argument("--infer-every", type=int, default=25, help="infer runs on every Nth mutation")
     ap.add_argument("--json", type=Path, help="write every finding and the totals here")
+    ap.add_argument("--commands", help="comma-separated subset of: " + ",".join(
+        c for c, _, _ in commands(Path("vpd"), Path("x"), Path("x"))))
     args = ap.parse_args()
     vpd = Path(os.environ.get("VPD_BIN", shutil.which("vpd") or "vpd"))
     if not vpd.exists():
         sys.exit(f"campaign: no vpd binary at {vpd} (source scripts/env.sh and build)")
     as_limit = int(args.mem_limit_gib * GIB)
+    only = set(args.commands.split(",")) if args.commands else None
     rng = random.Random(args.seed)
     scratch = Path(tempfile.mkdtemp(prefix="vpd-campaign-"))
     findings, totals, runs = [], {}, 0
@@ -237,6 +240,8 @@ def main():
                 for i, (label, body) in enumerate(muts):
                     counted[0] += 1
                     for cname, _, _ in commands(vpd, Path("x"), Path("x")):
+                        if only and cname not in only:
+                            continue
                         if cname != "infer" or i % args.infer_every == 0:
                             yield label, body, cname
 
@@ -260,11 +265,13 @@ def main():
                 for label, cname, rc, err, peak, secs, v in bounded_map(ex, one, jobs(), 4 * args.jobs):
                     runs += 1
                     t = totals.setdefault(cname, {"runs": 0, "ok0": 0, "refused": 0, "findings": 0,
-                                                  "max_peak_ratio": 0.0})
+                                                  "max_peak_ratio": 0.0, "max_peak_mib": 0.0})
                     t["runs"] += 1
                     t["ok0" if rc == 0 else "refused"] += 1
-                    if peak and intact[cname]:
-                        t["max_peak_ratio"] = max(t["max_peak_ratio"], peak / intact[cname])
+                    if peak and intact[cname] and peak / intact[cname] > t["max_peak_ratio"]:
+                        t["max_peak_ratio"] = peak / intact[cname]
+                        t["max_ratio_at"] = f"{label}: {peak / 1024:.1f} MiB, intact {intact[cname] / 1024:.1f} MiB"
+                    t["max_peak_mib"] = max(t["max_peak_mib"], peak / 1024)
                     if v:
                         t["findings"] += 1
                         findings.append({"input": label, "command": cname, "verdict": v,
@@ -274,10 +281,11 @@ def main():
                   f"{len(findings)} findings, {time.monotonic() - t_start:.0f} s", flush=True)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-    print(f"\n{'command':<13} {'runs':>6} {'exit 0':>7} {'refused':>8} {'findings':>9} {'peak/intact':>12}")
+    print(f"\n{'command':<13} {'runs':>6} {'exit 0':>7} {'refused':>8} {'findings':>9} {'peak/intact':>12} "
+          f"{'peak MiB':>9}  where the ratio is largest")
     for c, t in totals.items():
         print(f"{c:<13} {t['runs']:>6} {t['ok0']:>7} {t['refused']:>8} {t['findings']:>9} "
-              f"{t['max_peak_ratio']:>11.2f}x")
+              f"{t['max_peak_ratio']:>11.2f}x {t['max_peak_mib']:>9.0f}  {t.get('max_ratio_at', '')}")
     print(f"{runs} runs, {len(findings)} findings, {time.monotonic() - t_start:.0f} s, "
           f"address space limit {args.mem_limit_gib} GiB")
     if args.json:

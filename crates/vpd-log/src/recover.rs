@@ -53,6 +53,9 @@ pub struct RecoverReport {
     pub bytes_unreadable: u64,
     /// Messages read but not written (their channel never appeared).
     pub messages_dropped: u64,
+    /// Messages that waited for their channel until the walk's end (its records lost from the
+    /// data section and the summary unreadable), then written or dropped.
+    pub messages_held: u64,
     /// Whether the input ended with a Footer and the closing magic.
     pub input_had_footer: bool,
     pub losses: Vec<Loss>,
@@ -138,11 +141,83 @@ struct State {
     channels: HashMap<u16, mcap::records::Channel>,
     out_schemas: HashMap<u16, u16>,
     out_channels: HashMap<u16, ChannelId>,
+    /// The summary section's copies, for channels and schemas whose data-section records are
+    /// lost: their messages are then written in place, not held until the end.
+    summary: SummaryDefs,
     pending: Vec<(u64, MessageHeader, Vec<u8>)>,
     pending_bytes: usize,
     /// Channels whose messages went past the pending limit: id -> (count, first offset).
     overflow: BTreeMap<u16, (u64, u64)>,
     r: RecoverReport,
+}
+
+/// Schema and Channel records of the summary section (see `summary_defs`).
+#[derive(Default)]
+struct SummaryDefs {
+    schemas: HashMap<u16, SchemaDef>,
+    channels: HashMap<u16, mcap::records::Channel>,
+}
+
+/// The Schema and Channel records of the summary section of a closed file whose Footer reads:
+/// the copies an indexed writer repeats there. Any record that does not read ends the walk.
+fn summary_defs(data: &[u8]) -> SummaryDefs {
+    let mut d = SummaryDefs::default();
+    let len = data.len();
+    // Footer: opcode, length 20, summary_start, summary_offset_start, summary_crc; then magic.
+    let Some(footer_pos) = len.checked_sub(8 + 29) else {
+        return d;
+    };
+    if footer_pos < 8 || !data.ends_with(mcap::MAGIC) {
+        return d;
+    }
+    let summary_start = match scan::head(data, footer_pos, len - 8) {
+        Head::Record {
+            opcode: op::FOOTER,
+            body,
+        } => {
+            let b = &data[body];
+            match crate::bounds::check_record_body(op::FOOTER, b)
+                .ok()
+                .and_then(|()| mcap::parse_record(op::FOOTER, b).ok())
+            {
+                Some(Record::Footer(f)) => f.summary_start,
+                _ => return d,
+            }
+        }
+        _ => return d,
+    };
+    let Ok(mut pos) = usize::try_from(summary_start) else {
+        return d;
+    };
+    if pos < 8 || pos >= footer_pos {
+        return d;
+    }
+    while pos < footer_pos {
+        let Head::Record { opcode, body } = scan::head(data, pos, footer_pos) else {
+            break;
+        };
+        let b = &data[body.clone()];
+        if matches!(opcode, op::SCHEMA | op::CHANNEL) {
+            let rec = crate::bounds::check_record_body(opcode, b)
+                .ok()
+                .and_then(|()| mcap::parse_record(opcode, b).ok());
+            match rec {
+                Some(Record::Schema { header, data: sd }) => {
+                    d.schemas.entry(header.id).or_insert(SchemaDef {
+                        name: header.name,
+                        encoding: header.encoding,
+                        data: sd.into_owned(),
+                    });
+                }
+                Some(Record::Channel(c)) => {
+                    d.channels.entry(c.id).or_insert(c);
+                }
+                _ => break,
+            }
+        }
+        pos = body.end;
+    }
+    d
 }
 
 impl State {
@@ -197,14 +272,19 @@ impl State {
         if let Some(&c) = self.out_channels.get(&id) {
             return Ok(Some(c));
         }
-        let Some(c) = self.channels.get(&id) else {
+        // The data section's record, else the summary's copy.
+        let Some(c) = self.channels.get(&id).or_else(|| self.summary.channels.get(&id)) else {
             return Ok(None);
         };
         let schema_id = if c.schema_id == 0 {
             0
         } else if let Some(&s) = self.out_schemas.get(&c.schema_id) {
             s
-        } else if let Some(s) = self.schemas.get(&c.schema_id) {
+        } else if let Some(s) = self
+            .schemas
+            .get(&c.schema_id)
+            .or_else(|| self.summary.schemas.get(&c.schema_id))
+        {
             let out = self.w.add_schema(&s.name, &s.encoding, &s.data)?;
             self.out_schemas.insert(c.schema_id, out);
             out
@@ -410,6 +490,7 @@ pub fn recover(
         channels: HashMap::new(),
         out_schemas: HashMap::new(),
         out_channels: HashMap::new(),
+        summary: summary_defs(data),
         pending: Vec::new(),
         pending_bytes: 0,
         overflow: BTreeMap::new(),
@@ -429,6 +510,7 @@ pub fn recover(
             records_skipped: 0,
             bytes_unreadable: 0,
             messages_dropped: 0,
+            messages_held: 0,
             input_had_footer: false,
             losses: Vec::new(),
             warnings: Vec::new(),
@@ -567,6 +649,7 @@ pub fn recover(
     }
     // Messages that waited for their channel.
     let pending = std::mem::take(&mut s.pending);
+    s.r.messages_held = (pending.len() as u64) + s.overflow.values().map(|v| v.0).sum::<u64>();
     let mut dropped: BTreeMap<u16, (u64, u64)> = std::mem::take(&mut s.overflow);
     for (offset, header, d) in pending {
         match s.out_channel(header.channel_id, true)? {

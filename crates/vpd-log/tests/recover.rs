@@ -269,6 +269,44 @@ fn a_damaged_chunk_loses_only_its_own_messages() {
     assert!(diag.errors.is_empty(), "{:?}", diag.errors);
 }
 
+/// A damaged first chunk loses its Schema and Channel records (with any messages it held): the later messages are
+/// written as they are met, with the summary's copies of the channels, not held in memory until
+/// the end (a file without its summary has to hold them).
+#[test]
+fn channels_lost_with_the_first_chunk_come_from_the_summary() {
+    let d = tempfile::tempdir().unwrap();
+    let src = log(d.path(), "z.mcap", true);
+    let bytes = std::fs::read(&src).unwrap();
+    let mut pos = 8;
+    let first_chunk = loop {
+        let len = u64::from_le_bytes(bytes[pos + 1..pos + 9].try_into().unwrap()) as usize;
+        if bytes[pos] == 0x06 {
+            break pos;
+        }
+        pos += 9 + len;
+    };
+    let mut b = bytes.clone();
+    b[first_chunk + 9 + 44 + 10] ^= 0x5a; // inside the compressed records
+    let bad = d.path().join("bad.mcap");
+    std::fs::write(&bad, &b).unwrap();
+    let out = d.path().join("out.mcap");
+    let r = recover(&bad, &out, &WriterOptions::default(), &|_, _| {}).unwrap();
+    assert_eq!(r.chunks_damaged, 1, "{}", r.to_text());
+    assert_eq!(r.channels, 2, "{}", r.to_text());
+    assert!(r.messages > 60, "{}", r.to_text());
+    assert_eq!(r.messages_held, 0, "{}", r.to_text());
+    assert_eq!(messages(&out).len() as u64, r.messages);
+    // Cut before the summary: the channels are nowhere but in the lost chunk, so the messages
+    // wait (and are dropped).
+    let summary_start = {
+        let f = b.len() - 8 - 29;
+        u64::from_le_bytes(b[f + 9..f + 17].try_into().unwrap()) as usize
+    };
+    std::fs::write(&bad, &b[..summary_start]).unwrap();
+    let r = recover(&bad, &out, &WriterOptions::default(), &|_, _| {}).unwrap();
+    assert!(r.messages_held > 60, "{}", r.to_text());
+}
+
 /// Bit flips anywhere: an answer or an error naming the file, never a panic.
 #[test]
 fn recover_survives_bit_flips() {
