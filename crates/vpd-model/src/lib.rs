@@ -3,9 +3,10 @@
 //!   itself. vpd-sim's plant integrates its nonlinear bicycle model with them and vpd-control's
 //!   controllers linearise eq. 19 with the same ones, so the car a controller believes in and the
 //!   car it drives are one unless a user changes one of them (`--params` for the controllers);
-//! - the mounted front camera ([`camera::Camera`]): vpd-sim renders with it and writes it as
-//!   calibration and /tf; vpd-perception shares its optical rotation and can build a lane-fit
-//!   camera from it (`Camera::mounted`).
+//! - the front camera: its pinhole ([`camera::Intrinsics`]) and its two forms, the pitched
+//!   [`camera::Camera`] that vpd-sim renders with and writes as calibration and /tf, and the
+//!   [`camera::RoadCamera`] (any pose, road-plane homography) that vpd-perception's lane fit reads
+//!   masks through, built from a log's messages or from the first (`RoadCamera::mounted`).
 
 pub mod camera;
 

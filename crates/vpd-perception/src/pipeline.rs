@@ -158,7 +158,7 @@ pub fn log_camera(r: &LogReader) -> Result<(Camera, String)> {
             ),
         });
     };
-    let cam = Camera::from_msgs(&calib, &tf).map_err(|m| Error::Input {
+    let cam = crate::camera::from_msgs(&calib, &tf).map_err(|m| Error::Input {
         path: r.path().to_path_buf(),
         message: format!("camera calibration at log_time {t_cal}: {m}"),
     })?;

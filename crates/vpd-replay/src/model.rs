@@ -77,8 +77,8 @@ impl ModelPerception {
             .transforms
             .first()
             .ok_or_else(|| Error::Config("camera has no transform".into()))?;
-        let cam = vpd_perception::camera::Camera::from_msgs(&cal, t)
-            .map_err(|e| Error::Config(format!("camera: {e}")))?;
+        let cam =
+            vpd_perception::camera::from_msgs(&cal, t).map_err(|e| Error::Config(format!("camera: {e}")))?;
         let params = LaneParams::default();
         let base = model
             .as_ref()

@@ -292,7 +292,7 @@ impl LaneFitter {
             }),
             ..Default::default()
         };
-        let cam = vpd_perception::camera::Camera::from_msgs(&calib, &tf)
+        let cam = vpd_perception::camera::from_msgs(&calib, &tf)
             .map_err(|e| PyValueError::new_err(format!("camera: {e}")))?;
         Ok(Self::with_camera(&cam, "given".into()))
     }
