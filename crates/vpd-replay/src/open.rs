@@ -145,13 +145,12 @@ pub fn run(cfg: &RunConfig, out: &Path, mut progress: impl FnMut(f64)) -> Result
     let (mut lat, mut lon) = cfg.controller.pair(&params);
     let metas = reader.metadata()?;
     let model_sha = metas.iter().find_map(|m| m.metadata.get("model_sha256").cloned());
-    // vpd synth records its scenario (`Free`, `CarFollowing`); the report needs it.
+    // vpd synth records its scenario; the report needs it.
     if let Some(sc) = metas.iter().find_map(|m| m.metadata.get("scenario")) {
-        cfg.scenario = if sc.to_ascii_lowercase().replace(['-', '_'], "") == "carfollowing" {
-            vpd_sim::synth::Scenario::CarFollowing
-        } else {
+        cfg.scenario = sc.parse().unwrap_or_else(|e| {
+            tracing::warn!("{log}: metadata: {e}; replayed as free");
             vpd_sim::synth::Scenario::Free
-        };
+        });
     }
     let mut writer = MetricsWriter::create(out, &run_metadata(&cfg, model_sha.as_deref()))?;
     let target = if cfg.speed_kmh > 0.0 {

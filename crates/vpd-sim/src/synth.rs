@@ -47,9 +47,10 @@ impl std::fmt::Display for Scenario {
 impl std::str::FromStr for Scenario {
     type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
+        // Logs of older vpd synth spell them as the Rust variants.
         match s {
-            "free" => Ok(Scenario::Free),
-            "car-following" => Ok(Scenario::CarFollowing),
+            "free" | "Free" => Ok(Scenario::Free),
+            "car-following" | "CarFollowing" => Ok(Scenario::CarFollowing),
             _ => Err(Error::Config(format!(
                 "unknown scenario '{s}' (expected free or car-following)"
             ))),
@@ -562,4 +563,23 @@ pub fn bench_render(camera: Camera, frames: u64) -> Result<RenderBench> {
         frames_per_s: frames as f64 / par,
         with_lead_car: true,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Scenario;
+
+    #[test]
+    fn scenarios_parse_from_their_names_and_older_logs_spelling() {
+        for s in [Scenario::Free, Scenario::CarFollowing] {
+            assert_eq!(s.name().parse::<Scenario>().unwrap(), s);
+        }
+        assert_eq!(
+            "CarFollowing".parse::<Scenario>().unwrap(),
+            Scenario::CarFollowing
+        );
+        assert_eq!("Free".parse::<Scenario>().unwrap(), Scenario::Free);
+        let e = "carfollowing".parse::<Scenario>().unwrap_err().to_string();
+        assert!(e.contains("expected free or car-following"), "{e}");
+    }
 }
