@@ -11,6 +11,8 @@ here="$(cd "$(dirname "$0")" && pwd)"
 root="$(dirname "$here")"
 secs="${1:-60}"
 shift || true
+# libFuzzer reads -max_total_time=0 as "no limit".
+[[ "$secs" =~ ^[0-9]+$ && "$secs" -gt 0 ]] || { echo "fuzz/run.sh: SECONDS must be a whole number > 0, got '$secs'" >&2; exit 2; }
 targets=("$@")
 [ ${#targets[@]} -gt 0 ] || targets=(mcap_reader cdr label_import ingest_files control_params)
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --version 0.13.2 --locked
