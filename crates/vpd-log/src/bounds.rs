@@ -31,6 +31,11 @@ impl Body<'_> {
         self.skip(4, what)?;
         Ok(u32::from_le_bytes(self.b[at..at + 4].try_into().unwrap()) as usize)
     }
+    fn u64(&mut self, what: &str) -> Result<u64, String> {
+        let at = self.pos;
+        self.skip(8, what)?;
+        Ok(u64::from_le_bytes(self.b[at..at + 8].try_into().unwrap()))
+    }
     fn string(&mut self, what: &str) -> Result<(), String> {
         let n = self.u32(what)?;
         self.skip(n, what)
@@ -84,9 +89,14 @@ pub(crate) fn check_record_body(opcode: u8, body: &[u8]) -> Result<(), String> {
             b.string("compression")
         }
         op::ATTACHMENT => {
+            // The mcap crate slices the data and the CRC after it without checking that the CRC's
+            // 4 bytes are there (a body cut inside them panicked `vpd info`, found by fuzzing).
             b.skip(16, "times")?;
             b.string("name")?;
-            b.string("media type")
+            b.string("media type")?;
+            let n = b.u64("data length")?;
+            b.skip(usize::try_from(n).unwrap_or(usize::MAX), "data")?;
+            b.skip(4, "CRC")
         }
         op::ATTACHMENT_INDEX => {
             b.skip(40, "offset, length, times and size")?;

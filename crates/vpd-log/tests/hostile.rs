@@ -87,6 +87,39 @@ fn info_rejects_a_chunk_declaring_a_huge_uncompressed_size() {
 
 /// Every single-bit flip and every truncation of a small compressed vpd log gives `info` an
 /// answer or an error, never a panic or an abort.
+/// Found by the mcap_reader fuzz target: an Attachment whose body ends inside the CRC after its
+/// data (the mcap crate sliced `body[62..61]`). Built here by hand: each field, then a body 3
+/// bytes short of its CRC.
+#[test]
+fn an_attachment_cut_inside_its_crc_is_an_error() {
+    let d = tempfile::tempdir().unwrap();
+    let mut f = mcap::MAGIC.to_vec();
+    let mut h = Vec::new();
+    string(&mut h, "");
+    string(&mut h, "");
+    record(&mut f, 0x01, &h);
+    for cut in 1..=4 {
+        let mut a = Vec::new();
+        a.extend_from_slice(&1u64.to_le_bytes());
+        a.extend_from_slice(&2u64.to_le_bytes());
+        string(&mut a, "myFile");
+        string(&mut a, "application/octet-stream");
+        a.extend_from_slice(&3u64.to_le_bytes());
+        a.extend_from_slice(&[1, 2, 3]);
+        a.extend_from_slice(&[0; 4]);
+        a.truncate(a.len() - cut);
+        let mut file = f.clone();
+        record(&mut file, 0x09, &a);
+        file.extend_from_slice(mcap::MAGIC);
+        let p = write(d.path(), "att.mcap", &file);
+        let e = vpd_log::info::info(&p).unwrap_err().to_string();
+        assert!(e.contains("att.mcap") && e.contains("CRC"), "{e}");
+        // The readers and the doctor answer too.
+        let _ = LogReader::open(&p).and_then(|r| r.messages(&ReadFilter::default()));
+        let _ = vpd_log::doctor::doctor(&p);
+    }
+}
+
 #[test]
 fn info_survives_bit_flips_and_truncations() {
     let dir = tempfile::tempdir().unwrap();
