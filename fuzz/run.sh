@@ -5,6 +5,8 @@
 # in fuzz/artifacts/TARGET/; reproduce with `cargo +nightly fuzz run TARGET ARTIFACT`, and make
 # it a regression test beside the code it broke.
 # Usage: fuzz/run.sh [SECONDS] [TARGET...]     (nightly Rust and cargo-fuzz; installs the latter)
+# VPD_FUZZ_SEED: libFuzzer's seed (0, the default: a new one each run; scripts/test fixes it so
+# that a CI failure reproduces with the same command).
 # Targets: mcap_reader cdr label_import ingest_files control_params
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
@@ -60,5 +62,6 @@ for t in "${targets[@]}"; do
   mkdir -p "corpus/$t"
   echo "== $t: ${secs} s"
   cargo +nightly fuzz run --release "$t" "corpus/$t" "seeds/$t" -- \
-    -max_total_time="$secs" -rss_limit_mb=3072 -timeout=10 -print_final_stats=1 2>&1 | tail -n 25
+    -max_total_time="$secs" -rss_limit_mb=3072 -timeout=10 -seed="${VPD_FUZZ_SEED:-0}" \
+    -print_final_stats=1 2>&1 | tail -n 25
 done
