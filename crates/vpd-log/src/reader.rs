@@ -464,24 +464,11 @@ impl std::fmt::Display for McapOrBounds {
 /// summary_start and the Footer) before the mcap crate parses it. Ok when there is no readable
 /// Footer (the crate reports that itself).
 fn check_summary_section(data: &[u8]) -> std::result::Result<(), String> {
-    const FOOTER: usize = 9 + 20 + 8;
-    if data.len() < 8 + FOOTER || !data.ends_with(mcap::MAGIC) {
-        return Ok(());
+    match crate::scan::summary_section(data) {
+        None => Ok(()),
+        Some(Err(e)) => Err(e),
+        Some(Ok((start, footer))) => crate::bounds::check_records(data, start, footer),
     }
-    let footer = data.len() - FOOTER;
-    if data[footer] != mcap::records::op::FOOTER {
-        return Ok(());
-    }
-    let start = u64::from_le_bytes(data[footer + 9..footer + 17].try_into().unwrap());
-    if start == 0 {
-        return Ok(());
-    }
-    if start < 8 || start > footer as u64 {
-        return Err(format!(
-            "the Footer puts the summary section at offset {start}, outside the file's records (8..{footer})"
-        ));
-    }
-    crate::bounds::check_records(data, start as usize, footer)
 }
 
 /// Why a chunk index cannot be trusted to size a read of a file of `file_len` bytes (None: it

@@ -158,40 +158,13 @@ struct SummaryDefs {
     channels: HashMap<u16, mcap::records::Channel>,
 }
 
-/// The Schema and Channel records of the summary section of a closed file whose Footer reads:
+/// The Schema and Channel records of the summary section of a closed file (`scan::summary_section`):
 /// the copies an indexed writer repeats there. Any record that does not read ends the walk.
 fn summary_defs(data: &[u8]) -> SummaryDefs {
     let mut d = SummaryDefs::default();
-    let len = data.len();
-    // Footer: opcode, length 20, summary_start, summary_offset_start, summary_crc; then magic.
-    let Some(footer_pos) = len.checked_sub(8 + 29) else {
+    let Some(Ok((mut pos, footer_pos))) = scan::summary_section(data) else {
         return d;
     };
-    if footer_pos < 8 || !data.ends_with(mcap::MAGIC) {
-        return d;
-    }
-    let summary_start = match scan::head(data, footer_pos, len - 8) {
-        Head::Record {
-            opcode: op::FOOTER,
-            body,
-        } => {
-            let b = &data[body];
-            match crate::bounds::check_record_body(op::FOOTER, b)
-                .ok()
-                .and_then(|()| mcap::parse_record(op::FOOTER, b).ok())
-            {
-                Some(Record::Footer(f)) => f.summary_start,
-                _ => return d,
-            }
-        }
-        _ => return d,
-    };
-    let Ok(mut pos) = usize::try_from(summary_start) else {
-        return d;
-    };
-    if pos < 8 || pos >= footer_pos {
-        return d;
-    }
     while pos < footer_pos {
         let Head::Record { opcode, body } = scan::head(data, pos, footer_pos) else {
             break;

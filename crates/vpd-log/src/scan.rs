@@ -50,6 +50,30 @@ pub(crate) fn head(data: &[u8], pos: usize, end: usize) -> Head {
 }
 
 /// Whether `opcode` is one the specification defines (0x01..=0x0f) or a private one (0x80..).
+/// Where a closed file's summary section lies, from its Footer (the record before the closing
+/// magic): Some(Ok((summary_start, footer offset))), Some(Err) when the Footer puts it outside the
+/// file's records, None without a Footer there or with no summary section.
+pub(crate) fn summary_section(data: &[u8]) -> Option<Result<(usize, usize), String>> {
+    const FOOTER: usize = 9 + 20 + 8;
+    if data.len() < 8 + FOOTER || !data.ends_with(mcap::MAGIC) {
+        return None;
+    }
+    let footer = data.len() - FOOTER;
+    if data[footer] != op::FOOTER {
+        return None;
+    }
+    let start = u64::from_le_bytes(data[footer + 9..footer + 17].try_into().unwrap());
+    if start == 0 {
+        return None;
+    }
+    if start < 8 || start > footer as u64 {
+        return Some(Err(format!(
+            "the Footer puts the summary section at offset {start}, outside the file's records (8..{footer})"
+        )));
+    }
+    Some(Ok((start as usize, footer)))
+}
+
 pub(crate) fn known_opcode(opcode: u8) -> bool {
     (op::HEADER..=op::DATA_END).contains(&opcode) || opcode >= 0x80
 }

@@ -351,7 +351,7 @@ impl Observer for Recorder {
         true
     }
     fn camera_frame(&mut self, e: &FrameEvent) -> Result<()> {
-        record_frame(self, e.world, e.frame, e.estimate, e.lanes.clone(), e.t_ns)
+        record_frame(self, e.world, e.frame, e.estimate, e.lanes.as_ref(), e.t_ns)
     }
     fn radar_scan(&mut self, t_ns: u64, scan: &vpd_msgs::vpd::RadarScan) -> Result<()> {
         Ok(self.writer.write(vpd_msgs::topics::RADAR_FRONT, t_ns, scan)?)
@@ -773,7 +773,7 @@ fn record_frame(
     world: &World,
     frame: &Frame,
     est: &Estimate,
-    lanes: Option<vpd_msgs::vpd::LaneEstimate>,
+    lanes: Option<&vpd_msgs::vpd::LaneEstimate>,
     t_ns: u64,
 ) -> Result<()> {
     use vpd_msgs::topics;
@@ -802,23 +802,30 @@ fn record_frame(
     r.writer.write(topics::GROUND_TRUTH_LANE_MASK, t_ns, &mask)?;
     r.writer.write(topics::GROUND_TRUTH_BOXES, t_ns, &boxes)?;
     r.writer.write(topics::GROUND_TRUTH_STATE, t_ns, &gt)?;
-    let lanes = lanes.unwrap_or_else(|| vpd_msgs::vpd::LaneEstimate {
-        timestamp: ts,
-        valid: est.valid,
-        heading_rad: est.heading_rad,
-        heading_lines_rad: est.heading_rad,
-        offset_m: est.offset_m,
-        curvature_0: est.curvature_0,
-        curvature_10: est.curvature_10,
-        offset_raw_m: est.offset_m,
-        curvature_0_raw: est.curvature_0,
-        curvature_10_raw: est.curvature_10,
-        inference_ms: est.inference_ms,
-        postprocess_ms: est.postprocess_ms,
-        estimator: "oracle".into(),
-        ..Default::default()
-    });
-    r.writer.write(topics::PERCEPTION_LANES, t_ns, &lanes)?;
+    let oracle_lanes;
+    let lanes = match lanes {
+        Some(l) => l,
+        None => {
+            oracle_lanes = vpd_msgs::vpd::LaneEstimate {
+                timestamp: ts,
+                valid: est.valid,
+                heading_rad: est.heading_rad,
+                heading_lines_rad: est.heading_rad,
+                offset_m: est.offset_m,
+                curvature_0: est.curvature_0,
+                curvature_10: est.curvature_10,
+                offset_raw_m: est.offset_m,
+                curvature_0_raw: est.curvature_0,
+                curvature_10_raw: est.curvature_10,
+                inference_ms: est.inference_ms,
+                postprocess_ms: est.postprocess_ms,
+                estimator: "oracle".into(),
+                ..Default::default()
+            };
+            &oracle_lanes
+        }
+    };
+    r.writer.write(topics::PERCEPTION_LANES, t_ns, lanes)?;
     Ok(())
 }
 
