@@ -133,6 +133,58 @@ def fp32_tail(model, output: str, depth: int) -> list[str]:
     return sorted(keep)
 
 
+def upconvs_as_conv(model, min_channels: int = 0) -> list[str]:
+    """Rewrites each ConvTranspose whose kernel equals its stride (the UNet's 2x2 stride-2
+    up-convolutions) as the same map in two steps: a 1x1 Conv to k*k times the channels, then
+    DepthToSpace (CRD) spreading each k*k group over its k x k output pixels. Exact (the same
+    products and sums), and it lets the quantizer run the up-convolutions as int8 QLinearConv:
+    ORT's CPU provider has no int8 ConvTranspose, so they otherwise stay fp32 (8 % of
+    MTUNet_1x's int8 time). Those with fewer than `min_channels` output channels are left as they
+    are, to stay fp32 with the other narrow layers. Returns the names of the nodes rewritten."""
+    from onnx import helper, numpy_helper
+
+    init = {t.name: t for t in model.graph.initializer}
+    done, nodes = [], []
+    for n in model.graph.node:
+        a = {x.name: helper.get_attribute_value(x) for x in n.attribute}
+        k = list(a.get("kernel_shape", []))
+        ok = (n.op_type == "ConvTranspose" and len(n.input) >= 2 and n.input[1] in init and len(k) == 2
+              and k[0] == k[1] and list(a.get("strides", [1, 1])) == k and a.get("group", 1) == 1
+              and not any(a.get("pads", [])) and not any(a.get("output_padding", []))
+              and all(d == 1 for d in a.get("dilations", [1, 1])) and "output_shape" not in a
+              and a.get("auto_pad", b"NOTSET") in (b"NOTSET", "NOTSET"))
+        if not ok:
+            nodes.append(n)
+            continue
+        w = numpy_helper.to_array(init[n.input[1]])  # [Cin, Cout, k, k]
+        cin, cout, b = w.shape[0], w.shape[1], k[0]
+        if cout < min_channels:
+            nodes.append(n)
+            continue
+        # Output channel co*k*k + i*k + j of the 1x1 conv is pixel (i, j) of channel co (CRD order).
+        w2 = np.ascontiguousarray(w.transpose(1, 2, 3, 0).reshape(cout * b * b, cin, 1, 1))
+        name = n.name or n.output[0]
+        wn, mid = f"{name}/as_conv/weight", f"{n.output[0]}/as_conv"
+        model.graph.initializer.append(numpy_helper.from_array(w2, wn))
+        ins = [n.input[0], wn]
+        if len(n.input) > 2 and n.input[2]:
+            bias = numpy_helper.to_array(init[n.input[2]])
+            model.graph.initializer.append(numpy_helper.from_array(np.repeat(bias, b * b), f"{name}/as_conv/bias"))
+            ins.append(f"{name}/as_conv/bias")
+        nodes.append(helper.make_node("Conv", ins, [mid], name=f"{name}/as_conv", kernel_shape=[1, 1]))
+        nodes.append(helper.make_node("DepthToSpace", [mid], list(n.output), name=f"{name}/as_conv/d2s",
+                                      blocksize=b, mode="CRD"))
+        done.append(name)
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    # Initializers that only the rewritten nodes read are dropped.
+    used = {i for n in model.graph.node for i in n.input}
+    keep = [t for t in model.graph.initializer if t.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(keep)
+    return done
+
+
 def session(path_or_bytes, threads: int = 1):
     import onnxruntime as ort
 
@@ -223,18 +275,25 @@ class _ShapeArithmetic(logging.Filter):
 
 
 def quantize(fp32_path: str, out_tmp: str, images: np.ndarray, fmt: str, exclude: list[str], keep: list[tuple[str, int]],
-             workdir: str, calibrate: str = "minmax", fp32_channels: int = 0, fp32_ops: tuple = ()) -> list[str]:
+             workdir: str, calibrate: str = "minmax", fp32_channels: int = 0, fp32_ops: tuple = (),
+             upconvs: bool = True) -> list[str]:
     """Writes the int8 model to `out_tmp` (no metadata yet); returns the nodes kept in fp32."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    src = fp32_path
+    if upconvs:
+        m = onnx.load(fp32_path)
+        if upconvs_as_conv(m, fp32_channels):
+            src = os.path.join(workdir, "upconvs.onnx")
+            onnx.save(m, src)
     pre = os.path.join(workdir, "pre.onnx")
     try:
-        quant_pre_process(fp32_path, pre)
+        quant_pre_process(src, pre)
     except Exception as e:  # symbolic shape inference gives up on some graphs: ONNX's alone then
         print(f"quantize: pre-processing with symbolic shapes failed ({e}); without", file=sys.stderr)
-        quant_pre_process(fp32_path, pre, skip_symbolic_shape=True)
+        quant_pre_process(src, pre, skip_symbolic_shape=True)
     m = onnx.load(pre)
     excluded = set(narrow_layers(m, fp32_channels))
     excluded.update(n.name for n in m.graph.node if n.op_type in fp32_ops)
@@ -304,6 +363,9 @@ def main(argv=None) -> int:
                         f"[default: {DEFAULT_FP32_CHANNELS}]")
     p.add_argument("--fp32-ops", default=DEFAULT_FP32_OPS, metavar="OP,OP",
                    help=f"operator types kept in fp32 ('' for none) [default: {DEFAULT_FP32_OPS}]")
+    p.add_argument("--upconvs", choices=["conv", "keep"], default="conv",
+                   help="conv: rewrite each kernel-equals-stride ConvTranspose as a 1x1 Conv + DepthToSpace "
+                        "(exact) so that it runs in int8; keep: leave it, and fp32 [default: conv]")
     p.add_argument("--keep-fp32", action="append", default=[], metavar="OUTPUT[:K]",
                    help="keep the last K weighted layers into this output in fp32 (repeatable)")
     p.add_argument("--exclude-nodes", action="append", default=[], metavar="REGEX", help="keep matching nodes in fp32")
@@ -353,7 +415,7 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="vpd-quantize-") as work:
         q = os.path.join(work, "q.onnx")
         kept = quantize(src, q, images, a.format, a.exclude_nodes, keep, work, a.calibrate, a.fp32_channels,
-                        tuple(o for o in a.fp32_ops.split(",") if o))
+                        tuple(o for o in a.fp32_ops.split(",") if o), a.upconvs == "conv")
         model = onnx.load(q)
         report = None
         if check:
@@ -370,6 +432,7 @@ def main(argv=None) -> int:
             "fp32_channels": a.fp32_channels,
             "fp32_ops": a.fp32_ops,
             "fp32_nodes": kept,
+            "upconvs": a.upconvs,
             # The agreement only (deterministic), so the same command writes the same bytes.
             "check": report and {"split": "test" if test else "train (not calibration)",
                                  **{k: v for k, v in report.items() if not k.startswith("ms_") and k != "speedup"}},

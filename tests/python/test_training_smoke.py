@@ -163,3 +163,41 @@ def test_checkpoint_rebuilt_from_onnx(tmp_path):
     ck, _ = export.load_checkpoint(str(out))
     shift = float((ck.seg_head.bias - rebuilt.seg_head.bias).item())
     assert abs(shift - np.log(0.9 / 0.1)) < 1e-5
+
+
+def test_upconvs_rewritten_as_conv_and_depth_to_space_are_exact():
+    """quantize.upconvs_as_conv: a kernel-equals-stride ConvTranspose becomes a 1x1 Conv and a
+    DepthToSpace with the same outputs; other ConvTransposes and narrow ones are left alone."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    import quantize
+
+    rng = np.random.default_rng(3)
+    w_up = rng.standard_normal((8, 16, 2, 2)).astype(np.float32)
+    b_up = rng.standard_normal(16).astype(np.float32)
+    w_k3 = rng.standard_normal((16, 4, 3, 3)).astype(np.float32)
+    w_narrow = rng.standard_normal((4, 2, 2, 2)).astype(np.float32)
+    g = helper.make_graph(
+        [helper.make_node("ConvTranspose", ["x", "w_up", "b_up"], ["up"], name="up", kernel_shape=[2, 2], strides=[2, 2]),
+         helper.make_node("ConvTranspose", ["up", "w_k3"], ["k3"], name="k3", kernel_shape=[3, 3], strides=[2, 2]),
+         helper.make_node("ConvTranspose", ["k3", "w_narrow"], ["y"], name="narrow", kernel_shape=[2, 2], strides=[2, 2])],
+        "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 8, 5, 7])],
+        [helper.make_tensor_value_info("up", TensorProto.FLOAT, ["N", 16, 10, 14]),
+         helper.make_tensor_value_info("y", TensorProto.FLOAT, ["N", 2, 42, 58])],
+        [numpy_helper.from_array(a, n) for a, n in ((w_up, "w_up"), (b_up, "b_up"), (w_k3, "w_k3"), (w_narrow, "w_narrow"))])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
+    before = m.SerializeToString()
+    done = quantize.upconvs_as_conv(m, min_channels=4)
+    assert done == ["up"]
+    ops = [n.op_type for n in m.graph.node]
+    assert ops == ["Conv", "DepthToSpace", "ConvTranspose", "ConvTranspose"], ops
+    assert "w_up" not in {t.name for t in m.graph.initializer}
+    onnx.checker.check_model(m)
+    x = rng.standard_normal((2, 8, 5, 7)).astype(np.float32)
+    ref = ort.InferenceSession(before, providers=["CPUExecutionProvider"]).run(None, {"x": x})
+    new = ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": x})
+    assert ref[0].shape == new[0].shape == (2, 16, 10, 14)
+    for a, b in zip(ref, new):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)

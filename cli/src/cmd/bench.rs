@@ -77,7 +77,9 @@ pub struct PerceptionArgs {
     /// Where the full-size graphs (random weights) are kept [default: ~/.cache/vpd/bench-models].
     #[arg(long)]
     pub models_dir: Option<std::path::PathBuf>,
-    /// Export missing full-size graphs with training/export.py --untrained (PyTorch needed).
+    /// Export missing full-size graphs with training/export.py --untrained, and quantize each to
+    /// its int8 sibling with training/quantize.py, calibrated on frames of a short `vpd synth`
+    /// drive of track-a (the training venv of `scripts/setup --training` needed).
     #[arg(long)]
     pub export: bool,
     /// Seconds per measurement.
@@ -194,10 +196,21 @@ fn perception(a: PerceptionArgs) -> anyhow::Result<ExitCode> {
                 .unwrap_or_else(|| ".".into());
             cache.join("vpd/bench-models")
         });
+        let mut calibration = None;
         for (stem, backbone, paper) in FULL_SIZE {
             let path = dir.join(format!("{stem}.onnx"));
-            if !path.exists() && a.export {
-                export_full_size(backbone, &path)?;
+            if a.export {
+                if !path.exists() {
+                    export_full_size(backbone, &path)?;
+                }
+                let int8 = path.with_extension("int8.onnx");
+                if !int8.exists() {
+                    let data = match &calibration {
+                        Some(c) => c,
+                        None => calibration.insert(CalibrationFrames::make(&dir)?),
+                    };
+                    quantize_full_size(&path, &int8, &data.dir.join("data"))?;
+                }
             }
             models.push((paper.to_string(), path.clone(), Some(paper.to_string())));
             push_int8_sibling(&mut models, paper, &path, Some(paper.to_string()));
@@ -291,10 +304,107 @@ fn push_int8_sibling(
     }
 }
 
-fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()> {
-    let py = std::env::var_os("VPD_VENV")
+/// The Python with PyTorch and onnx: the training venv (`scripts/setup --training`, named by
+/// scripts/env.sh), else the main venv, else `python3`.
+fn training_python() -> std::path::PathBuf {
+    ["VPD_TRAIN_VENV", "VPD_VENV"]
+        .iter()
+        .filter_map(std::env::var_os)
         .map(|v| std::path::PathBuf::from(v).join("bin/python"))
-        .unwrap_or_else(|| "python3".into());
+        .find(|p| p.is_file())
+        .unwrap_or_else(|| "python3".into())
+}
+
+/// Training frames to calibrate the int8 graphs on: a `vpd dataset export` of a 12 s drive of
+/// track-a (and one of random:1 as its test split), in a hidden folder of the models directory that is removed when dropped.
+struct CalibrationFrames {
+    dir: std::path::PathBuf,
+}
+
+impl CalibrationFrames {
+    fn make(models_dir: &std::path::Path) -> anyhow::Result<CalibrationFrames> {
+        let dir = models_dir.join(format!(".calibration-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        let me = CalibrationFrames { dir };
+        let exe = std::env::current_exe()?;
+        // The split of `dataset export` is by track: track-a trains (calibrates), random:1 is
+        // the test split (quantize.py's check, off here).
+        let (train, test) = (me.dir.join("track-a.mcap"), me.dir.join("random-1.mcap"));
+        let os = |v: &[&str]| v.iter().map(std::ffi::OsString::from).collect::<Vec<_>>();
+        let mut steps = Vec::new();
+        for (track, log) in [("track-a", &train), ("random:1", &test)] {
+            let mut args = os(&[
+                "-q",
+                "synth",
+                "--track",
+                track,
+                "--duration",
+                "12",
+                "--seed",
+                "1",
+                "-o",
+            ]);
+            args.push(log.into());
+            steps.push(args);
+        }
+        let mut export = os(&["-q", "dataset", "export"]);
+        export.extend([
+            train.into(),
+            test.into(),
+            "--out".into(),
+            me.dir.join("data").into(),
+        ]);
+        export.extend(os(&["--every", "5", "--test-track", "random:1"]));
+        steps.push(export);
+        eprintln!("making calibration frames in {}", me.dir.display());
+        for args in steps {
+            let st = std::process::Command::new(&exe)
+                .args(&args)
+                .stdout(std::process::Stdio::null())
+                .status()?;
+            anyhow::ensure!(st.success(), "vpd {args:?} failed ({st})");
+        }
+        Ok(me)
+    }
+}
+
+impl Drop for CalibrationFrames {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn quantize_full_size(
+    fp32: &std::path::Path,
+    out: &std::path::Path,
+    data: &std::path::Path,
+) -> anyhow::Result<()> {
+    let script = crate::paths::find("training/quantize.py")
+        .map_err(|e| anyhow::anyhow!("{e}: the int8 graphs are made by the training code"))?;
+    eprintln!("quantizing {} to {}", fp32.display(), out.display());
+    let py = training_python();
+    let st = std::process::Command::new(&py)
+        .arg(&script)
+        .arg("--model")
+        .arg(fp32)
+        .arg("--data")
+        .arg(data)
+        .arg("--out")
+        .arg(out)
+        .args(["--frames", "16", "--check-frames", "0"])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
+    anyhow::ensure!(
+        st.success(),
+        "training/quantize.py --model {} failed ({st}; it needs the training venv: scripts/setup --training)",
+        fp32.display()
+    );
+    Ok(())
+}
+
+fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()> {
+    let py = training_python();
     let script = crate::paths::find("training/export.py")
         .map_err(|e| anyhow::anyhow!("{e}: the full-size graphs are exported by the training code"))?;
     eprintln!(
@@ -305,11 +415,13 @@ fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()>
         .arg(&script)
         .args(["--untrained", "--backbone", backbone, "--width", "1", "--out"])
         .arg(out)
+        // Its report on stdout would corrupt --json.
+        .stdout(std::process::Stdio::null())
         .status()
         .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
     anyhow::ensure!(
         st.success(),
-        "training/export.py --backbone {backbone} failed ({st})"
+        "training/export.py --backbone {backbone} failed ({st}; it needs PyTorch: scripts/setup --training)"
     );
     Ok(())
 }
