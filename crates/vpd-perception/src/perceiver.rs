@@ -133,6 +133,11 @@ pub struct KalmanParams {
     /// frames that showed both (a running mean; in a tight bend the inner line leaves the view for a second
     /// or more, and dead reckoning on a curvature that lags the bend's drifts off).
     pub single_line: bool,
+    /// A frame whose curvature at the car is an outlier (the gate above) on the straight side
+    /// of the filter's gives no offset or line heading either: such a fit has met the wrong
+    /// pixels (in a hairpin, a chord across the bend read as straight lines slanting off), and
+    /// its offset, a metre off but under `gate_min_offset_m`, would otherwise be taken.
+    pub gate_frame_by_curvature: bool,
 }
 
 impl Default for KalmanParams {
@@ -161,6 +166,7 @@ impl Default for KalmanParams {
             gate_min_curvature: 0.0,
             curvature_preview: true,
             single_line: true,
+            gate_frame_by_curvature: true,
         }
     }
 }
@@ -316,6 +322,20 @@ impl LaneKalman {
         self.p = f * self.p * f.transpose() + q;
     }
 
+    /// Whether the measurement `z = gain x state[i] + noise(sigma)` is an outlier: its innovation
+    /// beyond its floor and `gate_sigma` standard deviations.
+    fn is_outlier(&self, i: usize, z: f64, sigma: f64, gain: f64) -> bool {
+        let r = sigma * sigma;
+        let s = gain * gain * self.p[(i, i)] + r;
+        let innov = z - gain * self.x[i];
+        let floor = match i {
+            0 => self.params.gate_min_offset_m,
+            1 => self.params.gate_min_heading_rad,
+            _ => self.params.gate_min_curvature,
+        };
+        innov.abs() > floor && innov * innov > self.params.gate_sigma.powi(2) * s
+    }
+
     /// Scalar update with the measurement `z = gain x state[i] + noise(sigma)`; `slot` counts the
     /// rejections of that measurement. Returns whether it was used.
     fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
@@ -325,12 +345,7 @@ impl LaneKalman {
         let r = sigma * sigma;
         let s = gain * gain * self.p[(i, i)] + r;
         let innov = z - gain * self.x[i];
-        let floor = match i {
-            0 => self.params.gate_min_offset_m,
-            1 => self.params.gate_min_heading_rad,
-            _ => self.params.gate_min_curvature,
-        };
-        if innov.abs() > floor && innov * innov > self.params.gate_sigma.powi(2) * s {
+        if self.is_outlier(i, z, sigma, gain) {
             self.rejected[slot] += 1;
             if self.rejected[slot] < self.params.reset_after {
                 return false;
@@ -377,8 +392,17 @@ impl LaneKalman {
         }
         self.update(1, 1, heading_pose, p.r_heading_pose, p.gain_heading_pose);
         if f.valid {
-            self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
-            self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
+            // Tested before any of the frame's updates, against the state they would change.
+            // Only a fit that reads the road straighter than the filter: that is how a fit
+            // fails (a chord, the ridge), while a fit that bends more than the filter is most
+            // often an arc the filter has not yet seen, whose offset and heading are right.
+            let wrong_fit = p.gate_frame_by_curvature
+                && f.curvature_0.abs() < self.x[2].abs()
+                && self.is_outlier(2, f.curvature_0, p.r_curvature, 1.0);
+            if !wrong_fit {
+                self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
+                self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
+            }
             self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
             if p.curvature_preview && f.curvature_10.is_finite() {
                 // Bounded: a car standing still adds previews that it never reaches.
@@ -752,6 +776,45 @@ mod tests {
         // was worse on the held-out logs (heading MAE 0.0065 against 0.0046 at 3 frames, set B).
         assert!(with < 0.3, "heading error with one line: {with}");
         assert!(without > 0.5, "without it the heading drifts: {without}");
+    }
+
+    /// In a 20 m arc the fit reads a chord for half a second: lines straighter than the arc,
+    /// slanting off, the offset 0.9 m short. With the frame gated by its curvature the filter
+    /// holds the offset on the ego motion; without, it takes the short offsets (each under
+    /// `gate_min_offset_m`).
+    #[test]
+    fn a_fit_that_reads_an_arc_straight_gives_no_offset() {
+        let run = |gate_frame_by_curvature: bool| {
+            let params = KalmanParams {
+                gate_frame_by_curvature,
+                ..Default::default()
+            };
+            let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, params);
+            let (v, dt, kappa) = (16.0, 1.0 / 30.0, -0.05);
+            let ego = EgoMotion {
+                speed_mps: v,
+                yaw_rate_rps: v * kappa,
+                lateral_speed_mps: 0.0,
+            };
+            let mut worst: f64 = 0.0;
+            for i in 0..90 {
+                let chord = (60..75).contains(&i);
+                let f = if chord {
+                    frame(-0.9, 0.3, 0.002)
+                } else {
+                    frame(0.0, 0.0, kappa)
+                };
+                let k = kal.update((i as f64 * dt * 1e9) as u64, &f, 0.0, Some(&ego));
+                if i >= 60 {
+                    worst = worst.max(k.offset_m.abs());
+                }
+            }
+            worst
+        };
+        let (with, without) = (run(true), run(false));
+        // Measured: 0 m with the gate, 0.71 m without.
+        assert!(with < 0.1, "offset error with the frame gate: {with}");
+        assert!(without > 0.5, "without it the chord's offset is taken: {without}");
     }
 
     #[test]
