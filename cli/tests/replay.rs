@@ -844,8 +844,8 @@ fn the_defaults_drive_with_the_shipped_model() {
 #[test]
 fn the_shipped_model_drives_track_b_hairpin() {
     // Track B's 20 m hairpin (2740-2760 m) at 60 km/h with the shipped model and every default:
-    // the lap that the Kalman filter's frame gate (a fit that reads the bend straighter than
-    // the filter gives no offset) brought home. Narrowly: the car runs 1.66 m wide there.
+    // the lap that the lane-width gate (a two-line fit narrower or wider than the lane is not
+    // a lane: in the hairpin, a chord across the bend) brought home.
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("model-hairpin.parquet");
     let o = defaults_run(
@@ -864,8 +864,8 @@ fn the_shipped_model_drives_track_b_hairpin() {
         .filter(|r| (2730.0..2790.0).contains(&r.s_m))
         .map(|r| r.true_offset_m.unwrap().abs())
         .fold(0.0, f64::max);
-    // Measured: 1.66 m (before the gate the car left at 2759 m).
-    assert!(widest < 1.9, "largest offset in the hairpin: {widest} m");
+    // Measured: 1.13 m (without the gate the car leaves at 2759 m).
+    assert!(widest < 1.5, "largest offset in the hairpin: {widest} m");
 }
 
 #[test]
@@ -899,8 +899,8 @@ fn ground_truth_masks_drive_track_b_hairpin() {
         .collect();
     let mean = err.iter().sum::<f64>() / err.len() as f64;
     let max = err.iter().fold(0.0, |a: f64, &b| a.max(b));
-    // Measured: 0.11 m mean, 0.29 m largest (the shipped model's: 0.35 m and 1.38 m since the
-    // frame gate; 0.45 m and 2.1 m, leaving, before it).
+    // Measured: 0.11 m mean, 0.29 m largest (the shipped model's: 0.45 m and 2.1 m, leaving,
+    // before the lane-width gate).
     assert!(
         mean < 0.2 && max < 0.5,
         "estimate error in the hairpin: mean {mean} m, largest {max} m"

@@ -51,6 +51,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 heading_lines_rad: l.heading_lines_rad,
                 curvature_0: l.curvature_0_raw,
                 curvature_10: l.curvature_10_raw,
+                lane_width_m: l.lane_width_m,
                 ..Default::default()
             };
             let m = EgoMotion::from(e);

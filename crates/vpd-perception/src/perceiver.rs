@@ -133,11 +133,12 @@ pub struct KalmanParams {
     /// frames that showed both (a running mean; in a tight bend the inner line leaves the view for a second
     /// or more, and dead reckoning on a curvature that lags the bend's drifts off).
     pub single_line: bool,
-    /// A frame whose curvature at the car is an outlier (the gate above) on the straight side
-    /// of the filter's gives no offset or line heading either: such a fit has met the wrong
-    /// pixels (in a hairpin, a chord across the bend read as straight lines slanting off), and
-    /// its offset, a metre off but under `gate_min_offset_m`, would otherwise be taken.
-    pub gate_frame_by_curvature: bool,
+    /// A frame with both lines whose lane width is further than this from the running mean of
+    /// earlier frames' is not a lane (the lines met the wrong pixels: in a hairpin, a chord
+    /// across the bend); the filter only predicts through it, m (0: off). The roads' lanes keep
+    /// their width, and on a Track B lap with the shipped model 25 of 4957 two-line frames are
+    /// more than 0.3 m off it, all in the two tightest bends.
+    pub gate_lane_width_m: f64,
 }
 
 impl Default for KalmanParams {
@@ -166,7 +167,7 @@ impl Default for KalmanParams {
             gate_min_curvature: 0.0,
             curvature_preview: true,
             single_line: true,
-            gate_frame_by_curvature: true,
+            gate_lane_width_m: 0.5,
         }
     }
 }
@@ -322,20 +323,6 @@ impl LaneKalman {
         self.p = f * self.p * f.transpose() + q;
     }
 
-    /// Whether the measurement `z = gain x state[i] + noise(sigma)` is an outlier: its innovation
-    /// beyond its floor and `gate_sigma` standard deviations.
-    fn is_outlier(&self, i: usize, z: f64, sigma: f64, gain: f64) -> bool {
-        let r = sigma * sigma;
-        let s = gain * gain * self.p[(i, i)] + r;
-        let innov = z - gain * self.x[i];
-        let floor = match i {
-            0 => self.params.gate_min_offset_m,
-            1 => self.params.gate_min_heading_rad,
-            _ => self.params.gate_min_curvature,
-        };
-        innov.abs() > floor && innov * innov > self.params.gate_sigma.powi(2) * s
-    }
-
     /// Scalar update with the measurement `z = gain x state[i] + noise(sigma)`; `slot` counts the
     /// rejections of that measurement. Returns whether it was used.
     fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
@@ -345,7 +332,12 @@ impl LaneKalman {
         let r = sigma * sigma;
         let s = gain * gain * self.p[(i, i)] + r;
         let innov = z - gain * self.x[i];
-        if self.is_outlier(i, z, sigma, gain) {
+        let floor = match i {
+            0 => self.params.gate_min_offset_m,
+            1 => self.params.gate_min_heading_rad,
+            _ => self.params.gate_min_curvature,
+        };
+        if innov.abs() > floor && innov * innov > self.params.gate_sigma.powi(2) * s {
             self.rejected[slot] += 1;
             if self.rejected[slot] < self.params.reset_after {
                 return false;
@@ -392,17 +384,8 @@ impl LaneKalman {
         }
         self.update(1, 1, heading_pose, p.r_heading_pose, p.gain_heading_pose);
         if f.valid {
-            // Tested before any of the frame's updates, against the state they would change.
-            // Only a fit that reads the road straighter than the filter: that is how a fit
-            // fails (a chord, the ridge), while a fit that bends more than the filter is most
-            // often an arc the filter has not yet seen, whose offset and heading are right.
-            let wrong_fit = p.gate_frame_by_curvature
-                && f.curvature_0.abs() < self.x[2].abs()
-                && self.is_outlier(2, f.curvature_0, p.r_curvature, 1.0);
-            if !wrong_fit {
-                self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
-                self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
-            }
+            self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
+            self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
             self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
             if p.curvature_preview && f.curvature_10.is_finite() {
                 // Bounded: a car standing still adds previews that it never reaches.
@@ -445,9 +428,16 @@ pub struct Perceiver {
     kalman: LaneKalman,
     last: Perceived,
     have_geometry: bool,
-    /// Running mean of the lane width of frames with both lines, m (for single-line frames).
+    /// Running mean of the lane width of frames with both lines, m (for single-line frames and
+    /// the width gate).
     lane_width_m: Option<f64>,
+    /// Two-line frames in a row that the width gate refused.
+    width_refused: u32,
 }
+
+/// After this many two-line frames in a row (a second at 30 Hz) refused by the width gate, the
+/// lane's width is taken to have changed and the running mean restarts from the frame's.
+const WIDTH_RESTART_FRAMES: u32 = 30;
 
 impl Perceiver {
     /// `average`: frames of the paper's average (LaneParams::average, 8).
@@ -459,6 +449,7 @@ impl Perceiver {
             last: Perceived::default(),
             have_geometry: false,
             lane_width_m: None,
+            width_refused: 0,
         }
     }
 
@@ -498,16 +489,37 @@ impl Perceiver {
         out.estimator = LaneEstimator::Paper;
         out.heading_rad = pose;
         out.offset_m = out.offset_avg_m;
-        if lanes_ok && (2.0..=6.0).contains(&lanes.lane_width_m) {
-            // A running mean: one frame's width is off by tenths where a line is misread.
-            let w = lanes.lane_width_m;
-            self.lane_width_m = Some(self.lane_width_m.map_or(w, |m| m + 0.05 * (w - m)));
+        let gate_w = self.kalman.params.gate_lane_width_m;
+        let mut wrong_width = lanes_ok
+            && gate_w > 0.0
+            && self
+                .lane_width_m
+                .is_some_and(|m| (lanes.lane_width_m - m).abs() > gate_w);
+        if wrong_width {
+            self.width_refused += 1;
+            if self.width_refused >= WIDTH_RESTART_FRAMES {
+                self.lane_width_m = None;
+                wrong_width = false;
+            }
+        }
+        if lanes_ok && !wrong_width {
+            self.width_refused = 0;
+            if (2.0..=6.0).contains(&lanes.lane_width_m) {
+                // A running mean: one frame's width is off by tenths where a line is misread.
+                let w = lanes.lane_width_m;
+                self.lane_width_m = Some(self.lane_width_m.map_or(w, |m| m + 0.05 * (w - m)));
+            }
         }
         if self.estimator == LaneEstimator::Kalman {
             if let Some(ego) = ego {
                 let one = self.single_line_frame(lanes);
-                self.kalman
-                    .step(t_ns, ego, one.as_ref().unwrap_or(&l), heading_pose_rad);
+                let not_a_lane = FrameLanes { valid: false, ..l };
+                let f = match (&one, wrong_width) {
+                    (Some(one), _) => one,
+                    (None, true) => &not_a_lane,
+                    (None, false) => &l,
+                };
+                self.kalman.step(t_ns, ego, f, heading_pose_rad);
                 if self.kalman.started() {
                     // The filter's curvature at the car too: with the preview it follows a change
                     // of curvature that the 8-frame average lags, and it is not frozen while the
@@ -778,15 +790,15 @@ mod tests {
         assert!(without > 0.5, "without it the heading drifts: {without}");
     }
 
-    /// In a 20 m arc the fit reads a chord for half a second: lines straighter than the arc,
-    /// slanting off, the offset 0.9 m short. With the frame gated by its curvature the filter
-    /// holds the offset on the ego motion; without, it takes the short offsets (each under
+    /// In a 20 m arc the fit reads a chord for half a second: lines slanting off, 2.5 m apart
+    /// in a 4 m lane, the offset 0.9 m short. With the lane-width gate the filter predicts
+    /// through those frames on the ego motion; without, it takes the short offsets (each under
     /// `gate_min_offset_m`).
     #[test]
-    fn a_fit_that_reads_an_arc_straight_gives_no_offset() {
-        let run = |gate_frame_by_curvature: bool| {
+    fn a_fit_narrower_than_the_lane_gives_no_offset() {
+        let run = |gate_lane_width_m: f64| {
             let params = KalmanParams {
-                gate_frame_by_curvature,
+                gate_lane_width_m,
                 ..Default::default()
             };
             let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, params);
@@ -800,9 +812,15 @@ mod tests {
             for i in 0..90 {
                 let chord = (60..75).contains(&i);
                 let f = if chord {
-                    frame(-0.9, 0.3, 0.002)
+                    FrameLanes {
+                        lane_width_m: 2.5,
+                        ..frame(-0.9, 0.3, 0.002)
+                    }
                 } else {
-                    frame(0.0, 0.0, kappa)
+                    FrameLanes {
+                        lane_width_m: 4.0,
+                        ..frame(0.0, 0.0, kappa)
+                    }
                 };
                 let k = kal.update((i as f64 * dt * 1e9) as u64, &f, 0.0, Some(&ego));
                 if i >= 60 {
@@ -811,9 +829,9 @@ mod tests {
             }
             worst
         };
-        let (with, without) = (run(true), run(false));
+        let (with, without) = (run(0.5), run(0.0));
         // Measured: 0 m with the gate, 0.71 m without.
-        assert!(with < 0.1, "offset error with the frame gate: {with}");
+        assert!(with < 0.1, "offset error with the width gate: {with}");
         assert!(without > 0.5, "without it the chord's offset is taken: {without}");
     }
 
