@@ -21,18 +21,13 @@ from collections import defaultdict
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from quantize import session  # noqa: E402  (the session options of `vpd infer`, one home)
+
 
 def profile(path: str, runs: int, threads: int) -> dict:
-    import onnxruntime as ort
-
     with tempfile.TemporaryDirectory(prefix="vpd-profile-") as work:
-        so = ort.SessionOptions()
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
-        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        so.enable_profiling = True
-        so.profile_file_prefix = os.path.join(work, "p")
-        s = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+        s = session(path, threads, profile_prefix=os.path.join(work, "p"))
         x = np.random.default_rng(0).random((1, 3, 228, 228), dtype=np.float32)
         for _ in range(2):
             s.run(None, {"image": x})

@@ -185,13 +185,18 @@ def upconvs_as_conv(model, min_channels: int = 0) -> list[str]:
     return done
 
 
-def session(path_or_bytes, threads: int = 1):
+def session(path_or_bytes, threads: int = 1, profile_prefix: str | None = None):
+    """An onnxruntime CPU session as `vpd infer` opens one (spinning off); with `profile_prefix`,
+    ORT's profiler writes its trace there (training/profile_ops.py)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if profile_prefix is not None:
+        so.enable_profiling = True
+        so.profile_file_prefix = profile_prefix
     return ort.InferenceSession(path_or_bytes, so, providers=["CPUExecutionProvider"])
 
 

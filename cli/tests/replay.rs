@@ -841,27 +841,36 @@ fn the_defaults_drive_with_the_shipped_model() {
     }
 }
 
-#[test]
-fn the_shipped_model_drives_track_b_hairpin() {
-    // Track B's 20 m hairpin (2740-2760 m) at 60 km/h with the shipped model and every default:
-    // the lap that the lane-width gate (a two-line fit narrower or wider than the lane is not
-    // a lane: in the hairpin, a chord across the bend) brought home.
+/// Track B's 20 m hairpin (2740-2760 m) and its approach and exit, m along the track.
+const TRACK_B_HAIRPIN: std::ops::Range<f64> = 2730.0..2790.0;
+
+/// VPC-CILQR with every default but `perception` through Track B's hairpin at 60 km/h (2850 m
+/// of the lap): the run must not leave the lane; its metrics.
+fn track_b_hairpin_run(perception: &str) -> vpd_replay::metrics::MetricsFile {
     let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("model-hairpin.parquet");
+    let out = dir.path().join(format!("{perception}-hairpin.parquet"));
     let o = defaults_run(
         &out,
         "vpc-cilqr",
         "track-b",
         "60",
         "2850",
-        &["--perception", "model"],
+        &["--perception", perception],
     );
-    assert_eq!(o.end, EndReason::DistanceLimit, "{o:?}");
-    let m = read_metrics(&out).unwrap();
+    assert_eq!(o.end, EndReason::DistanceLimit, "{perception}: {o:?}");
+    read_metrics(&out).unwrap()
+}
+
+#[test]
+fn the_shipped_model_drives_track_b_hairpin() {
+    // The shipped model and every default: the lap that the lane-width gate (a two-line fit
+    // narrower or wider than the lane is not a lane: in the hairpin, a chord across the bend)
+    // brought home.
+    let m = track_b_hairpin_run("model");
     let widest = m
         .rows
         .iter()
-        .filter(|r| (2730.0..2790.0).contains(&r.s_m))
+        .filter(|r| TRACK_B_HAIRPIN.contains(&r.s_m))
         .map(|r| r.true_offset_m.unwrap().abs())
         .fold(0.0, f64::max);
     // Measured: 1.13 m (without the gate the car leaves at 2759 m).
@@ -871,26 +880,14 @@ fn the_shipped_model_drives_track_b_hairpin() {
 #[test]
 fn ground_truth_masks_drive_track_b_hairpin() {
     // `--perception mask`: the rendered frames' true lane masks through the same lane fit and
-    // Kalman estimator as the model's. Through Track B's 20 m hairpin (2740-2760 m) at 60 km/h,
-    // where the shipped model's masks lose the lane, a perfect segmentation keeps it: what is left
-    // of that failure is the model's.
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("mask.parquet");
-    let o = defaults_run(
-        &out,
-        "vpc-cilqr",
-        "track-b",
-        "60",
-        "2850",
-        &["--perception", "mask"],
-    );
-    assert_eq!(o.end, EndReason::DistanceLimit, "{o:?}");
-    let m = read_metrics(&out).unwrap();
+    // Kalman estimator as the model's. Through the hairpin, where the shipped model's masks lose
+    // the lane, a perfect segmentation keeps it: what is left of that failure is the model's.
+    let m = track_b_hairpin_run("mask");
     assert_eq!(m.metadata[meta::MODEL_SHA256], "", "no model in a mask run");
     let hairpin: Vec<_> = m
         .rows
         .iter()
-        .filter(|r| r.new_frame && (2730.0..2790.0).contains(&r.s_m))
+        .filter(|r| r.new_frame && TRACK_B_HAIRPIN.contains(&r.s_m))
         .collect();
     assert!(hairpin.len() > 50);
     let err: Vec<f64> = hairpin

@@ -374,56 +374,67 @@ impl Drop for CalibrationFrames {
     }
 }
 
+/// Runs `training/SCRIPT` with `args` in the training Python, its report on stdout dropped (it
+/// would corrupt --json); `needs` says what a failure is likely missing.
+fn run_training_script(script: &str, args: &[&std::ffi::OsStr], needs: &str) -> anyhow::Result<()> {
+    let rel = format!("training/{script}");
+    let path = crate::paths::find(&rel)
+        .map_err(|e| anyhow::anyhow!("{e}: the full-size graphs are made by the training code"))?;
+    let py = training_python();
+    let st = std::process::Command::new(&py)
+        .arg(&path)
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
+    anyhow::ensure!(st.success(), "{rel} {args:?} failed ({st}; it needs {needs})");
+    Ok(())
+}
+
 fn quantize_full_size(
     fp32: &std::path::Path,
     out: &std::path::Path,
     data: &std::path::Path,
 ) -> anyhow::Result<()> {
-    let script = crate::paths::find("training/quantize.py")
-        .map_err(|e| anyhow::anyhow!("{e}: the int8 graphs are made by the training code"))?;
     eprintln!("quantizing {} to {}", fp32.display(), out.display());
-    let py = training_python();
-    let st = std::process::Command::new(&py)
-        .arg(&script)
-        .arg("--model")
-        .arg(fp32)
-        .arg("--data")
-        .arg(data)
-        .arg("--out")
-        .arg(out)
-        .args(["--frames", "16", "--check-frames", "0"])
-        .stdout(std::process::Stdio::null())
-        .status()
-        .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
-    anyhow::ensure!(
-        st.success(),
-        "training/quantize.py --model {} failed ({st}; it needs the training venv: scripts/setup --training)",
-        fp32.display()
-    );
-    Ok(())
+    let os = std::ffi::OsStr::new;
+    run_training_script(
+        "quantize.py",
+        &[
+            os("--model"),
+            fp32.as_os_str(),
+            os("--data"),
+            data.as_os_str(),
+            os("--out"),
+            out.as_os_str(),
+            os("--frames"),
+            os("16"),
+            os("--check-frames"),
+            os("0"),
+        ],
+        "the training venv: scripts/setup --training",
+    )
 }
 
 fn export_full_size(backbone: &str, out: &std::path::Path) -> anyhow::Result<()> {
-    let py = training_python();
-    let script = crate::paths::find("training/export.py")
-        .map_err(|e| anyhow::anyhow!("{e}: the full-size graphs are exported by the training code"))?;
     eprintln!(
         "exporting {backbone} (width 1, random weights) to {}",
         out.display()
     );
-    let st = std::process::Command::new(&py)
-        .arg(&script)
-        .args(["--untrained", "--backbone", backbone, "--width", "1", "--out"])
-        .arg(out)
-        // Its report on stdout would corrupt --json.
-        .stdout(std::process::Stdio::null())
-        .status()
-        .map_err(|e| anyhow::anyhow!("running {}: {e}", py.display()))?;
-    anyhow::ensure!(
-        st.success(),
-        "training/export.py --backbone {backbone} failed ({st}; it needs PyTorch: scripts/setup --training)"
-    );
-    Ok(())
+    let os = std::ffi::OsStr::new;
+    run_training_script(
+        "export.py",
+        &[
+            os("--untrained"),
+            os("--backbone"),
+            os(backbone),
+            os("--width"),
+            os("1"),
+            os("--out"),
+            out.as_os_str(),
+        ],
+        "PyTorch: scripts/setup --training",
+    )
 }
 
 fn control(a: ControlArgs) -> anyhow::Result<ExitCode> {

@@ -512,14 +512,11 @@ impl Perceiver {
         }
         if self.estimator == LaneEstimator::Kalman {
             if let Some(ego) = ego {
+                // A frame the width gate refused has two lines, so no single-line stand-in.
+                l.valid = lanes_ok && !wrong_width;
                 let one = self.single_line_frame(lanes);
-                let not_a_lane = FrameLanes { valid: false, ..l };
-                let f = match (&one, wrong_width) {
-                    (Some(one), _) => one,
-                    (None, true) => &not_a_lane,
-                    (None, false) => &l,
-                };
-                self.kalman.step(t_ns, ego, f, heading_pose_rad);
+                self.kalman
+                    .step(t_ns, ego, one.as_ref().unwrap_or(&l), heading_pose_rad);
                 if self.kalman.started() {
                     // The filter's curvature at the car too: with the preview it follows a change
                     // of curvature that the 8-frame average lags, and it is not frozen while the
