@@ -11,12 +11,16 @@
 use crate::camera::Camera;
 use crate::rng::{mix, Rng};
 use crate::track::{Pose2, Track};
+use rayon::prelude::*;
 use std::sync::Arc;
 
 /// Horizontal knot spacing, pixels.
 pub const KNOT_STEP: usize = 8;
 /// Ground beyond this distance (m) is drawn as haze.
 const FAR: f64 = 400.0;
+/// Rows a rayon task shades (228-row frames: about 28 tasks, enough to balance two cores, few
+/// enough that scheduling costs nothing next to a row's 228 pixels).
+const ROWS_PER_TASK: usize = 8;
 /// Lane-mask lines are labelled to this distance (m).
 pub const MASK_RANGE: f64 = 80.0;
 /// Half-width of a labelled line in the mask: the painted half-width plus this margin (m).
@@ -389,9 +393,9 @@ impl Renderer {
 
         self.treeline(scene, frame);
         let tree_min = frame.tree_top.iter().copied().fold(f64::INFINITY, f64::min);
-        for v in 0..h {
-            let row = &mut frame.rgb[v * w * 3..(v + 1) * w * 3];
-            let mrow = &mut frame.mask[v * w..(v + 1) * w];
+        // Rows shade independently once the knot grid is laid: in parallel, a few rows a task.
+        let (grid, tree_top, tree_shade) = (&frame.grid, &frame.tree_top, &frame.tree_shade);
+        let shade_row = |v: usize, row: &mut [u8], mrow: &mut [u8]| {
             mrow.fill(0);
             // Fraction of the pixel row below the horizon.
             let ground_frac = ((v as f64 + 0.5 - vh).clamp(0.0, 1.0)) as f32;
@@ -406,32 +410,32 @@ impl Renderer {
                     for p in row.chunks_exact_mut(3) {
                         p.copy_from_slice(&px);
                     }
-                    continue;
+                    return;
                 }
                 for u in 0..w {
-                    let c = self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, 0.0);
+                    let c = self.sky_pixel(tree_top[u], tree_shade[u], v, vh, sky, 0.0);
                     row[3 * u] = to_u8(c[0]);
                     row[3 * u + 1] = to_u8(c[1]);
                     row[3 * u + 2] = to_u8(c[2]);
                 }
-                continue;
+                return;
             }
             let g0 = v * nk;
             let up = if v > first_row { v - 1 } else { v };
             let dn = if v + 1 < h { v + 1 } else { v };
             let rows_apart = (dn - up).max(1) as f64;
-            let xrow = frame.grid[g0].x;
+            let xrow = grid[g0].x;
             let haze = (1.0 - (-xrow / 350.0).exp()) as f32;
             for k in 0..nk - 1 {
                 let ua = knot_u(k, w);
                 let ub = knot_u(k + 1, w);
-                let a = frame.grid[g0 + k];
-                let b = frame.grid[g0 + k + 1];
+                let a = grid[g0 + k];
+                let b = grid[g0 + k + 1];
                 let span = (ub - ua) as f64;
                 let dsu = (b.s - a.s) / span;
                 let dnu = (b.n - a.n) / span;
-                let au = frame.grid[up * nk + k];
-                let ad = frame.grid[dn * nk + k];
+                let au = grid[up * nk + k];
+                let ad = grid[dn * nk + k];
                 let (dsv, dnv) = if au.x > 0.0 && ad.x > 0.0 {
                     ((ad.s - au.s) / rows_apart, (ad.n - au.n) / rows_apart)
                 } else {
@@ -458,8 +462,7 @@ impl Renderer {
                     let s = a.s + dsu * f;
                     let n = a.n + dnu * f;
                     if a.x <= 0.0 || b.x <= 0.0 || a.n.abs() > 900.0 || b.n.abs() > 900.0 {
-                        let c =
-                            self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
+                        let c = self.sky_pixel(tree_top[u], tree_shade[u], v, vh, sky, ground_frac);
                         let c = mixc(c, st.haze, ground_frac);
                         row[3 * u] = to_u8(c[0]);
                         row[3 * u + 1] = to_u8(c[1]);
@@ -538,8 +541,7 @@ impl Renderer {
                         c = mixc(c, st.haze, haze);
                     }
                     if ground_frac < 1.0 {
-                        let skyc =
-                            self.sky_pixel(frame.tree_top[u], frame.tree_shade[u], v, vh, sky, ground_frac);
+                        let skyc = self.sky_pixel(tree_top[u], tree_shade[u], v, vh, sky, ground_frac);
                         c = mixc(skyc, c, ground_frac);
                     }
                     row[3 * u] = to_u8(c[0]);
@@ -552,7 +554,14 @@ impl Renderer {
                     }
                 }
             }
-        }
+        };
+        frame
+            .rgb
+            .par_chunks_mut(w * 3)
+            .zip(frame.mask.par_chunks_mut(w))
+            .enumerate()
+            .with_min_len(ROWS_PER_TASK)
+            .for_each(|(v, (row, mrow))| shade_row(v, row, mrow));
         frame.lead_box = None;
         if let Some(car) = scene.lead {
             self.draw_car(scene, &car, frame);
