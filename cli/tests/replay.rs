@@ -760,7 +760,7 @@ fn the_curve_speed_limit_brakes_for_a_corner_beyond_grip() {
     let o = defaults_run(&off, "vpc-cilqr", &track, "76", "0", &["--curve-accel", "0"]);
     assert_eq!(o.end, EndReason::Departure, "{o:?}");
     assert!(o.s_m > 200.0 && o.s_m < 270.0, "left in the first hairpin: {o:?}");
-    // ... the default limit slows the car to about sqrt(17 * 22) = 19.3 m/s there and the lap ends.
+    // ... the default limit slows the car to about sqrt(14 * 22) = 17.5 m/s there and the lap ends.
     let on = dir.path().join("on.parquet");
     let o = defaults_run(&on, "vpc-cilqr", &track, "76", "0", &[]);
     assert_eq!(o.end, EndReason::Finish, "{o:?}");
@@ -780,6 +780,41 @@ fn the_curve_speed_limit_brakes_for_a_corner_beyond_grip() {
         .rows
         .iter()
         .any(|r| (r.target_speed_mps - 76.0 / 3.6).abs() < 1e-9));
+    // The car brakes into the hairpin (no lead to brake for) ...
+    assert!(m.rows.iter().any(|r| r.brake_cmd > 0.5));
+    // ... and with the curve brake off it only coasts down.
+    let coast = dir.path().join("coast.parquet");
+    defaults_run(&coast, "vpc-cilqr", &track, "76", "0", &["--curve-brake", "0"]);
+    let c = read_metrics(&coast).unwrap();
+    assert!(c.rows.iter().all(|r| r.brake_cmd == 0.0));
+}
+
+/// A random track whose corners are plain arcs (as TORCS builds them), at 76 km/h with oracle
+/// perception and every default: the car slows for the corners and finishes. It left before the
+/// curve brake, and with the curve-speed limit at 17 m/s^2.
+#[test]
+fn plain_arc_corners_are_driven_with_the_defaults() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("arcs.parquet");
+    let o = defaults_run(&out, "vpc-cilqr", "random:2:0.08:arcs", "76", "0", &[]);
+    assert_eq!(o.end, EndReason::Finish, "{o:?}");
+    let m = read_metrics(&out).unwrap();
+    let worst = m
+        .rows
+        .iter()
+        .map(|r| r.true_offset_m.unwrap().abs())
+        .fold(0.0, f64::max);
+    assert!(worst < 1.5, "largest offset {worst} m");
+    let left = dir.path().join("left.parquet");
+    let o = defaults_run(
+        &left,
+        "vpc-cilqr",
+        "random:2:0.08:arcs",
+        "76",
+        "0",
+        &["--curve-accel", "17", "--curve-brake", "0"],
+    );
+    assert_eq!(o.end, EndReason::Departure, "{o:?}");
 }
 
 #[test]

@@ -46,7 +46,7 @@ pub struct ReplayBenchArgs {
         value_parser = crate::cmd::replay::controller_names()
     )]
     pub controllers: Vec<vpd_control::Controller>,
-    /// Track of the runs: track-a, track-b, torcs:PATH or random:SEED.
+    /// Track of the runs: track-a, track-b, torcs:PATH or random:SEED[:MAX_CURVATURE[:arcs]].
     #[arg(long, default_value = "track-a")]
     pub track: String,
     /// Cruise speed, km/h.

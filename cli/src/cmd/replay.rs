@@ -67,9 +67,15 @@ pub struct ClosedArgs {
     pub vpc_sign: vpd_control::params::VpcSign,
     /// Curve-speed limit: in a perceived curve of curvature kappa the cruise speed is held to
     /// sqrt(A / |kappa|), A in m/s^2 (0: off, one speed throughout as in the paper's laps). The
-    /// default, 0.9 of TORCS's grip, never acts on Tracks A and B at the paper's speeds.
+    /// default is 0.75 of TORCS's grip (above it the tyres saturate); it slows Track A's
+    /// curviest part at 76 and 80 km/h a little, never Track B at 50 and 60 km/h.
     #[arg(long, value_name = "A", default_value_t = vpd_control::params::CurveSpeedParams::default().max_lateral_accel_mps2)]
     pub curve_accel: f64,
+    /// Curve brake: BrakeCmd per m/s of speed above a curve's limit (full brake, about 8 m/s^2,
+    /// at 2 m/s over by default; 0: coast down to the limit, as before 2026-12-22). Acts only
+    /// above a perceived curve's limit (--curve-accel), never for a lead or on a straight.
+    #[arg(long, value_name = "GAIN", default_value_t = vpd_control::params::CurveSpeedParams::default().brake_per_mps)]
+    pub curve_brake: f64,
     /// Oracle perception: how far ahead the curve-speed limit sees the road's curvature, m (the
     /// default is the lane fit's range; 0: only at the car and 10 m ahead).
     #[arg(long, value_name = "M", default_value_t = vpd_perception::lanes::LaneParams::default().x_max_m)]
@@ -133,6 +139,7 @@ impl ClosedArgs {
             tyre_mu: Some(self.tyre_mu),
             vpc_sign: self.vpc_sign,
             curve_accel_mps2: self.curve_accel,
+            curve_brake_per_mps: self.curve_brake,
             oracle_view_m: self.oracle_view,
             timing: self.timing,
             ..Default::default()
@@ -167,7 +174,7 @@ pub struct Args {
     /// lead car by the longitudinal SQP, the others by the longitudinal CILQR.
     #[arg(long, default_value = "vpc-cilqr", value_parser = controller_names())]
     pub controller: vpd_control::Controller,
-    /// Track (closed loop): track-a, track-b, torcs:PATH or random:SEED.
+    /// Track (closed loop): track-a, track-b, torcs:PATH or random:SEED[:MAX_CURVATURE[:arcs]] (arcs: corners without transitions, as TORCS builds them)
     #[arg(long, default_value = "track-a")]
     pub track: String,
     /// Cruise speed, km/h (open loop: default the log's first ego speed; closed loop: 76).

@@ -13,7 +13,7 @@ use vpd_sim::{Camera, Track};
 /// same command gives the same bytes on any day) and advance with the simulated time.
 #[derive(ClapArgs)]
 pub struct Args {
-    /// track-a, track-b, torcs:PATH (a TORCS track XML) or random:SEED.
+    /// track-a, track-b, torcs:PATH (a TORCS track XML) or random:SEED[:MAX_CURVATURE[:arcs]].
     #[arg(long, default_value = "track-a")]
     pub track: String,
     /// Length of a random track, m.

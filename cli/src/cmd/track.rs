@@ -20,7 +20,7 @@ pub enum TrackCommand {
 
 #[derive(ClapArgs)]
 pub struct ShowArgs {
-    /// track-a, track-b, torcs:PATH (a TORCS track XML) or random:SEED.
+    /// track-a, track-b, torcs:PATH (a TORCS track XML) or random:SEED[:MAX_CURVATURE[:arcs]].
     pub track: String,
     /// Length of a random track, m.
     #[arg(long, default_value_t = 3000.0)]

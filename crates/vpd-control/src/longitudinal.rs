@@ -336,10 +336,13 @@ impl CruiseLogic {
     /// The cruise speed this tick: the target, held to the curve-speed limit of the perceived
     /// curvature (at the car, at the look-ahead and within the view ahead, whichever is sharpest).
     pub fn cruise_speed(&self, input: &ControlInput) -> f64 {
-        self.curve_speed.cruise_speed(
-            input.target_speed_mps,
-            [input.curvature_0, input.curvature_10, input.curvature_ahead],
-        )
+        self.curve_speed
+            .cruise_speed(input.target_speed_mps, self.curvatures(input))
+    }
+
+    /// The perceived curvatures the curve-speed limit reads.
+    fn curvatures(&self, input: &ControlInput) -> [f64; 3] {
+        [input.curvature_0, input.curvature_10, input.curvature_ahead]
     }
 
     /// The lead to follow: within range and slower than the cruise speed (our reading of "a slower
@@ -387,7 +390,9 @@ impl CruiseLogic {
             None => (0.0, None),
         };
         accel += jerk; // eq. 28
-        let brake = self.brake(input.lead);
+        let brake = self
+            .brake(input.lead)
+            .max(self.curve_speed.brake(input.speed_mps, self.curvatures(input)));
         if brake > 0.0 {
             accel = accel.min(0.0);
         }

@@ -203,26 +203,40 @@ impl Default for PiParams {
 }
 
 /// The curve-speed limit: the cruise speed is lowered to what a perceived curve allows,
-/// v <= sqrt(a_max / |kappa|), with kappa the larger of the estimate's curvatures at the car and at
-/// the 10 m look-ahead. Not in the paper: its laps hold one cruise speed on Tracks A and B, whose
-/// curves this limit never touches at the paper's speeds (Track A's curviest part at 80 km/h
-/// asks 16.4 m/s^2, Track B's hairpin at 60 km/h 13.9). Other TORCS road tracks have 12-20 m corners that no tyre holds at 76 km/h
-/// (22-37 m/s^2 against TORCS's mu g = 18.8), where a driver, or TORCS's own robots, brakes.
+/// v <= sqrt(a_max / |kappa|), with kappa the sharpest of the estimate's curvatures (at the car,
+/// at the 10 m look-ahead and within the view ahead), and the car brakes down to it. Not in the
+/// paper: its laps hold one cruise speed on Tracks A and B. Other TORCS road tracks have 12-20 m
+/// corners that no tyre holds at 76 km/h (22-37 m/s^2 against TORCS's mu g = 18.8), where a
+/// driver, or TORCS's own robots, brakes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CurveSpeedParams {
     /// Lateral acceleration the cruise speed is held to in curves, m/s^2; 0 turns the limit off.
-    /// Default 17: 0.9 of TORCS car1-trb1's grip on asphalt (mu 1.92 times g = 18.8), a tenth of
-    /// the tyres' force left for the steering's corrections. Chosen so that the limit stays off on
-    /// Tracks A and B at the paper's speeds (Track A at 80 km/h asks at most 16.4 m/s^2), not on
-    /// any other track.
+    /// Default 14: 0.75 of TORCS car1-trb1's grip on asphalt (mu 1.92 times g = 18.8). The
+    /// controllers plan with linear tyres; the plant's saturate (F = F_max tanh(C alpha / F_max)),
+    /// and at 0.75 of the grip their slope is still 0.44 of the linear one, at 0.9 only 0.19, so
+    /// above about 0.75 the steering's corrections buy little. Chosen on the tuning tracks
+    /// random:1-8:0.05-0.1 (with and without :arcs) at 76 km/h with oracle perception: 32 of 32
+    /// laps finish at 14, 30 at 15, 25 at 17. Until 2026-12-22 it was 17, chosen to stay off on
+    /// Tracks A and B at the paper's speeds; 14 acts on Track A's curviest part at 76 and 80 km/h
+    /// (down to 69-70 km/h there; Track A at 80 km/h asks 16.4 m/s^2 at one speed), and lowers its
+    /// largest offset at 80 km/h from 1.69 to 0.64 m.
     pub max_lateral_accel_mps2: f64,
+    /// BrakeCmd per m/s of speed above a curve's limit (0: coast down to it, as before). The
+    /// paper's AccelCmd only throttles (TORCS's accel pedal is 0-1) and its BrakeCmd only answers
+    /// a lead, so without this the car slows for a corner by drag alone, about 1-2.5 m/s^2: on
+    /// plain-arc corners (random:SEED:K:arcs, TORCS's own) it arrived 2-3 m/s over the limit and
+    /// left. Default 0.5: full brake (10 kN, about 8 m/s^2 on car1-trb1) at 2 m/s over, fading
+    /// to nothing at the limit, a time constant of about 0.25 s. Our plant has no friction
+    /// circle (braking takes no lateral grip), so braking into the corner costs no grip there.
+    pub brake_per_mps: f64,
 }
 
 impl Default for CurveSpeedParams {
     fn default() -> Self {
         Self {
-            max_lateral_accel_mps2: 17.0,
+            max_lateral_accel_mps2: 14.0,
+            brake_per_mps: 0.5,
         }
     }
 }
@@ -241,11 +255,32 @@ impl CurveSpeedParams {
     /// The cruise speed `target_mps` held to the limit of the sharpest of `curvatures` (at the
     /// car, at the look-ahead, within the view ahead); non-finite ones are left out.
     pub fn cruise_speed(&self, target_mps: f64, curvatures: [f64; 3]) -> f64 {
-        let k = curvatures
+        target_mps.min(self.limit_mps(Self::sharpest(curvatures)))
+    }
+
+    /// The largest |curvature| of the finite ones, 0 if none.
+    fn sharpest(curvatures: [f64; 3]) -> f64 {
+        curvatures
             .iter()
             .filter(|k| k.is_finite())
-            .fold(0.0f64, |m, k| m.max(k.abs()));
-        target_mps.min(self.limit_mps(k))
+            .fold(0.0f64, |m, k| m.max(k.abs()))
+    }
+
+    /// BrakeCmd for a curve: proportional to the speed above the limit of the sharpest of
+    /// `curvatures`; 0 below it and on a straight (the brake is for curves: a speed over a
+    /// target set by hand is left to the PI).
+    pub fn brake(&self, speed_mps: f64, curvatures: [f64; 3]) -> f64 {
+        let limit = self.limit_mps(Self::sharpest(curvatures));
+        if limit.is_finite() && self.brake_per_mps > 0.0 {
+            let b = self.brake_per_mps * (speed_mps - limit);
+            if b.is_finite() {
+                b.clamp(0.0, 1.0)
+            } else {
+                0.0
+            }
+        } else {
+            0.0
+        }
     }
 }
 
@@ -535,6 +570,7 @@ impl ControlParams {
             "curve_speed.max_lateral_accel_mps2",
             self.curve_speed.max_lateral_accel_mps2,
         );
+        p.non_negative("curve_speed.brake_per_mps", self.curve_speed.brake_per_mps);
         let f = &self.follow;
         p.non_negative("follow.follow_range_m", f.follow_range_m);
         p.below(
@@ -563,8 +599,8 @@ mod tests {
     #[test]
     fn the_curve_speed_limit_holds_the_lateral_acceleration() {
         let c = CurveSpeedParams::default();
-        // A 20 m corner at 17 m/s^2: sqrt(340) = 18.4 m/s, whichever side it turns.
-        assert!((c.limit_mps(0.05) - 340f64.sqrt()).abs() < 1e-12);
+        // A 20 m corner at 14 m/s^2: sqrt(280) = 16.7 m/s, whichever side it turns.
+        assert!((c.limit_mps(0.05) - 280f64.sqrt()).abs() < 1e-12);
         assert_eq!(c.limit_mps(-0.05), c.limit_mps(0.05));
         assert_eq!(c.limit_mps(0.0), f64::INFINITY);
         assert_eq!(c.limit_mps(f64::NAN), f64::INFINITY);
@@ -575,8 +611,23 @@ mod tests {
         assert_eq!(c.cruise_speed(21.1, [0.0, 0.0, 0.08]), c.limit_mps(0.08));
         let off = CurveSpeedParams {
             max_lateral_accel_mps2: 0.0,
+            ..c
         };
         assert_eq!(off.cruise_speed(21.1, [0.5, 0.5, 0.5]), 21.1);
+        // The curve brake: 0.5 per m/s over the curve's limit, full at 2 m/s over, none at or
+        // under it, none when no curve holds the speed down, none when turned off.
+        let lim = c.limit_mps(0.08);
+        let bend = [0.0, 0.08, f64::NAN];
+        assert!((c.brake(lim + 1.0, bend) - 0.5).abs() < 1e-12);
+        assert_eq!(c.brake(lim + 3.0, bend), 1.0);
+        assert_eq!(c.brake(lim - 1.0, bend), 0.0);
+        assert_eq!(c.brake(40.0, [0.0, 0.0, f64::NAN]), 0.0);
+        assert_eq!(c.brake(f64::NAN, bend), 0.0);
+        let coast = CurveSpeedParams {
+            brake_per_mps: 0.0,
+            ..c
+        };
+        assert_eq!(coast.brake(lim + 3.0, bend), 0.0);
         let mut p = ControlParams::default();
         p.curve_speed.max_lateral_accel_mps2 = -1.0;
         assert!(p

@@ -144,6 +144,10 @@ pub struct FrameLanes {
     pub offset_m: f64,
     pub curvature_0: f64,
     pub curvature_10: f64,
+    /// Curvature at the far end both lines reach (at most LaneParams::x_max_m), 1/m; 0 when they
+    /// end within 10 m of the car. Where a corner shows first: for the curve-speed limit, not
+    /// filtered (the fit's least-constrained point).
+    pub curvature_far: f64,
     /// Heading of the car relative to the lane lines, rad, positive counter-clockwise.
     pub heading_lines_rad: f64,
     pub lane_width_m: f64,
@@ -496,6 +500,11 @@ fn two_lines(geom: &LaneGeometry, s: &mut LaneScratch, l: usize, r: usize, out: 
     // The centreline's curvature is the mean of the inner and outer line's (to second order).
     out.curvature_0 = 0.5 * (kl + kr);
     out.curvature_10 = 0.5 * (kl10 + kr10);
+    let x_far = fit.x_max[0].min(fit.x_max[1]).min(p.x_max_m);
+    out.curvature_far = match (fit.eval(1, x_far), fit.eval(2, x_far)) {
+        (Some((_, _, a)), Some((_, _, b))) if x_far > xc + 10.0 => 0.5 * (a + b),
+        _ => 0.0,
+    };
     true
 }
 

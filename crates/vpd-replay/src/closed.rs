@@ -205,6 +205,12 @@ fn check(cfg: &RunConfig) -> Result<()> {
             cfg.curve_accel_mps2
         )));
     }
+    if !(cfg.curve_brake_per_mps.is_finite() && cfg.curve_brake_per_mps >= 0.0) {
+        return Err(Error::Config(format!(
+            "--curve-brake: expected a brake command per m/s >= 0 (0: coast), got {}",
+            cfg.curve_brake_per_mps
+        )));
+    }
     if !(cfg.oracle_view_m.is_finite() && cfg.oracle_view_m >= 0.0) {
         return Err(Error::Config(format!(
             "--oracle-view: expected a distance >= 0 m (0: no view beyond 10 m), got {}",
@@ -435,6 +441,7 @@ impl ClosedLoop {
         let mut params = ControlParams::default();
         params.vpc.sign = cfg.vpc_sign;
         params.curve_speed.max_lateral_accel_mps2 = cfg.curve_accel_mps2;
+        params.curve_speed.brake_per_mps = cfg.curve_brake_per_mps;
         let (lat, lon) = cfg.controller.pair(&params);
         let dt_ns = (1e9 / cfg.control_hz).round() as u64;
         // Room for a second of commands in flight: far more than any latency profile asks.

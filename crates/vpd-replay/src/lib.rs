@@ -156,6 +156,9 @@ pub struct RunConfig {
     /// Lateral acceleration the cruise speed is held to in perceived curves, m/s^2 (0: off; see
     /// vpd_control::params::CurveSpeedParams).
     pub curve_accel_mps2: f64,
+    /// BrakeCmd per m/s above a curve's limit (0: coast down to it; see
+    /// vpd_control::params::CurveSpeedParams::brake_per_mps).
+    pub curve_brake_per_mps: f64,
     /// How far ahead oracle perception sees the road's curvature for the curve-speed limit, m.
     /// Default: the lane fit's range (LaneParams::x_max_m, 25 m), what the camera shows a lane
     /// fit of; 0: only the curvatures at the car and at 10 m (before 2026-12-21).
@@ -203,6 +206,7 @@ impl Default for RunConfig {
             tyre_mu: Some(vpd_sim::plant::TORCS_ASPHALT_MU),
             vpc_sign: Default::default(),
             curve_accel_mps2: vpd_control::params::CurveSpeedParams::default().max_lateral_accel_mps2,
+            curve_brake_per_mps: vpd_control::params::CurveSpeedParams::default().brake_per_mps,
             oracle_view_m: vpd_perception::lanes::LaneParams::default().x_max_m,
             render: false,
         }

@@ -159,8 +159,9 @@ impl FramePerception for ModelPerception {
             offset_m: p.offset_m,
             curvature_0: p.curvature_0,
             curvature_10: p.curvature_10,
-            // The lane fit's one quadratic over its range: its curvature at 10 m says it all.
-            curvature_ahead: f64::NAN,
+            // This frame's own lines at their far end (a corner shows there first), for the
+            // curve-speed limit; none from a frame without a lane.
+            curvature_ahead: if p.valid { l.curvature_far } else { f64::NAN },
             inference_ms,
             postprocess_ms,
             non_finite,

@@ -238,9 +238,10 @@ impl Track {
         }
     }
 
-    /// Parses a track spec: `track-a`, `track-b`, `torcs:PATH` or `random:SEED[:MAX_CURVATURE]`
-    /// (random tracks of 3000 m with max curvature 0.04 1/m unless the spec names another; use
-    /// [`Track::random`] for other lengths).
+    /// Parses a track spec: `track-a`, `track-b`, `torcs:PATH` or
+    /// `random:SEED[:MAX_CURVATURE[:arcs]]` (random tracks of 3000 m with max curvature 0.04 1/m
+    /// unless the spec names another, their corners eased in by clothoids unless `:arcs` asks for
+    /// plain arcs; use [`Track::random`] for other lengths).
     pub fn parse(spec: &str) -> Result<Self> {
         Self::parse_with(spec, 3000.0, 0.04)
     }
@@ -251,11 +252,21 @@ impl Track {
             let segs = torcs::parse_file(std::path::Path::new(path))?;
             Self::from_segments(spec, segs)
         } else if let Some(rest) = spec.strip_prefix("random:") {
-            // random:SEED or random:SEED:MAX_CURVATURE (tighter random tracks for tuning what
-            // the evaluation tracks' corners ask, without touching those tracks).
-            let (seed, kappa) = match rest.split_once(':') {
-                Some((seed, k)) => (seed, Some(k)),
-                None => (rest, None),
+            // random:SEED, random:SEED:MAX_CURVATURE (tighter random tracks for tuning what
+            // the evaluation tracks' corners ask, without touching those tracks) or
+            // random:SEED:MAX_CURVATURE:arcs (corners that start and end without a transition,
+            // as TORCS's XML builds every corner: a straight runs straight into an arc).
+            let mut parts = rest.splitn(3, ':');
+            let seed = parts.next().unwrap_or_default();
+            let kappa = parts.next();
+            let corners = match parts.next() {
+                None => RandomCorners::Eased,
+                Some("arcs") => RandomCorners::Arcs,
+                Some(other) => {
+                    return Err(Error::Track(format!(
+                        "track '{spec}': expected random:SEED:MAX_CURVATURE:arcs, got '{other}' after the curvature"
+                    )))
+                }
             };
             let seed: u64 = seed.parse().map_err(|_| {
                 Error::Track(format!(
@@ -270,7 +281,7 @@ impl Track {
                 })?,
                 None => random_max_curvature,
             };
-            let mut t = Self::random(seed, random_length, kappa)?;
+            let mut t = Self::random_with(seed, random_length, kappa, corners)?;
             t.name = spec.to_string();
             Ok(t)
         } else {
@@ -286,6 +297,12 @@ impl Track {
     /// within `max_curvature`. Closure is exact by construction: a half that turns by pi is
     /// followed by the same half rotated by pi.
     pub fn random(seed: u64, length: f64, max_curvature: f64) -> Result<Self> {
+        Self::random_with(seed, length, max_curvature, RandomCorners::Eased)
+    }
+
+    /// [`Track::random`] with the corners' shape chosen. `Arcs` draws its straights and corners
+    /// as `Eased` does and leaves the clothoids out.
+    pub fn random_with(seed: u64, length: f64, max_curvature: f64, corners: RandomCorners) -> Result<Self> {
         let name = format!("random:{seed}");
         if !(length >= 400.0 && length.is_finite()) {
             return Err(Error::Track(format!(
@@ -309,6 +326,10 @@ impl Track {
                 let k = sign * max_curvature * rng.uniform(0.25, 1.0);
                 let lc = rng.uniform(15.0, 40.0);
                 let la = rng.uniform(10.0, 1.6 / k.abs()).min(0.15 * half);
+                let lc = match corners {
+                    RandomCorners::Eased => lc,
+                    RandomCorners::Arcs => 0.0,
+                };
                 segs.push(Segment::straight(st));
                 segs.extend(curve(k, lc, la));
                 used += st + 2.0 * lc + la;
@@ -317,7 +338,10 @@ impl Track {
             let rem = PI - turn;
             // Close the half's turning with one more curve within the curvature bound.
             let k = rem.signum() * (0.5 * max_curvature);
-            let lc = 20.0;
+            let lc = match corners {
+                RandomCorners::Eased => 20.0,
+                RandomCorners::Arcs => 0.0,
+            };
             let la = rem.abs() / k.abs() - lc;
             let (fill, flen) = if la > 0.0 {
                 (curve(k, lc, la), 2.0 * lc + la)
@@ -577,12 +601,29 @@ pub fn wrap(a: f64) -> f64 {
 }
 
 /// Clothoid in, arc, clothoid out.
+/// A corner: an arc of curvature `k` and length `la`, eased in and out by clothoids of `lc`
+/// metres (none when `lc` is 0).
 fn curve(k: f64, lc: f64, la: f64) -> Vec<Segment> {
-    vec![
-        Segment::clothoid(lc, 0.0, k),
-        Segment::arc(la, k),
-        Segment::clothoid(lc, k, 0.0),
-    ]
+    if lc > 0.0 {
+        vec![
+            Segment::clothoid(lc, 0.0, k),
+            Segment::arc(la, k),
+            Segment::clothoid(lc, k, 0.0),
+        ]
+    } else {
+        vec![Segment::arc(la, k)]
+    }
+}
+
+/// How a random track's corners begin and end.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RandomCorners {
+    /// Clothoids of 15-40 m ease the curvature in and out (as Tracks A and B do).
+    #[default]
+    Eased,
+    /// Plain arcs: the curvature steps at the corner's ends, as on TORCS's own tracks, whose XML
+    /// knows only straights and arcs.
+    Arcs,
 }
 
 /// A closed track from a half that turns by pi: the half twice. The second copy starts where the
@@ -838,6 +879,19 @@ mod tests {
         assert!(Track::parse("random:x").is_err());
         assert!(Track::parse("random:3:x").is_err());
         assert!(Track::parse("random:3:0.5").is_err());
+        assert!(Track::parse("random:3:0.08:clothoids").is_err());
+        // :arcs: corners without transitions, within the bound, and a closed track.
+        let arcs = Track::parse("random:3:0.08:arcs").unwrap();
+        assert_eq!(arcs.name(), "random:3:0.08:arcs");
+        assert!(arcs.segments().iter().all(|s| s.k0 == s.k1));
+        assert!(arcs.segments().iter().any(|s| s.k0.abs() > 0.06));
+        assert!(arcs.max_curvature() <= 0.08 + 1e-12);
+        assert!(arcs.is_closed());
+        assert!(Track::parse("random:3:0.08")
+            .unwrap()
+            .segments()
+            .iter()
+            .any(|s| s.k0 != s.k1));
         // The curvature after the seed: the same track as Track::random with that bound.
         let t = Track::parse("random:3:0.08").unwrap();
         assert_eq!(t.name(), "random:3:0.08");
