@@ -1,7 +1,10 @@
 //! Checks of the length fields inside MCAP record bodies that the mcap crate trusts: its string
 //! parser allocates the u32 length it reads before finding the body too short, so a hand-edited
 //! string length made `parse_record` allocate 4 GiB. Every string (and string map) of a record is
-//! checked against what remains of the record's body before the record is parsed.
+//! checked against what remains of the record's body before the record is parsed, and so is every
+//! array or map of fixed-size entries: the crate reads whole entries while it is inside the byte
+//! length, so a length that is not a whole number of entries made it read on past the array, take
+//! the next field from the wrong bytes and allocate 4 GiB there (found by fuzzing).
 
 use mcap::records::op;
 
@@ -38,6 +41,17 @@ impl Body<'_> {
     }
     fn string(&mut self, what: &str) -> Result<(), String> {
         let n = self.u32(what)?;
+        self.skip(n, what)
+    }
+    /// A byte-length-prefixed array (or integer map) of `entry`-byte entries.
+    fn entries(&mut self, entry: usize, what: &str) -> Result<(), String> {
+        let n = self.u32(what)?;
+        if n % entry != 0 {
+            return Err(format!(
+                "{what}: {n} bytes at byte {} of the record body is not a whole number of {entry}-byte entries",
+                self.pos - 4
+            ));
+        }
         self.skip(n, what)
     }
     fn string_map(&mut self, what: &str) -> Result<(), String> {
@@ -83,10 +97,20 @@ pub(crate) fn check_record_body(opcode: u8, body: &[u8]) -> Result<(), String> {
         }
         op::CHUNK_INDEX => {
             b.skip(32, "times, offset and length")?;
-            let n = b.u32("message index offsets")?;
-            b.skip(n, "message index offsets")?;
+            // (channel id u16, offset u64) entries.
+            b.entries(10, "message index offsets")?;
             b.skip(8, "message index length")?;
             b.string("compression")
+        }
+        op::MESSAGE_INDEX => {
+            b.skip(2, "channel id")?;
+            // (log time u64, offset u64) entries.
+            b.entries(16, "message index entries")
+        }
+        op::STATISTICS => {
+            b.skip(42, "counts and times")?;
+            // (channel id u16, count u64) entries.
+            b.entries(10, "channel message counts")
         }
         op::ATTACHMENT => {
             // The mcap crate slices the data and the CRC after it without checking that the CRC's
@@ -166,5 +190,42 @@ mod tests {
         m.push(b'k');
         m.extend(100u32.to_le_bytes());
         assert!(check_record_body(op::METADATA, &m).is_err());
+    }
+
+    /// The fuzz find of 2026-12-22 (fuzz/artifacts/mcap_reader/oom-b448ef14...): a chunk index
+    /// whose message index offsets claim 11 bytes. The crate read a second 10-byte entry past
+    /// them and took 0xffffffff for the compression string's length.
+    #[test]
+    fn an_array_that_is_not_whole_entries_is_refused() {
+        let mut ci = vec![0u8; 32];
+        ci.extend(11u32.to_le_bytes());
+        ci.extend([0u8; 11]);
+        ci.extend([0u8; 8]);
+        ci.extend(0u32.to_le_bytes());
+        ci.extend([0xffu8; 13]);
+        let e = check_record_body(op::CHUNK_INDEX, &ci).unwrap_err();
+        assert!(
+            e.contains("message index offsets") && e.contains("10-byte"),
+            "{e}"
+        );
+        // Ten bytes are one entry: fine.
+        let mut ok = vec![0u8; 32];
+        ok.extend(10u32.to_le_bytes());
+        ok.extend([0u8; 10]);
+        ok.extend([0u8; 8]);
+        ok.extend(0u32.to_le_bytes());
+        ok.extend([0u8; 16]);
+        check_record_body(op::CHUNK_INDEX, &ok).unwrap();
+        let mut mi = 1u16.to_le_bytes().to_vec();
+        mi.extend(17u32.to_le_bytes());
+        mi.extend([0u8; 17]);
+        assert!(check_record_body(op::MESSAGE_INDEX, &mi).is_err());
+        let mut st = vec![0u8; 42];
+        st.extend(3u32.to_le_bytes());
+        st.extend([0u8; 3]);
+        assert!(check_record_body(op::STATISTICS, &st).is_err());
+        let mut st = vec![0u8; 42];
+        st.extend(0u32.to_le_bytes());
+        check_record_body(op::STATISTICS, &st).unwrap();
     }
 }

@@ -793,3 +793,22 @@ fn ingest_parsers_survive_truncations_and_edits() {
     }
     assert!(ok > 0 && err > 0, "{ok} written, {err} refused");
 }
+
+/// The fuzz find of 2026-12-22: a chunk index whose message index offsets claim 11 bytes, not a
+/// whole number of 10-byte entries. The mcap crate read on past them and allocated the 4 GiB that
+/// the next bytes read as the compression string's length (libFuzzer: out-of-memory). Now `vpd
+/// info` names the field and the reader refuses the summary, before any of it is parsed.
+#[test]
+fn a_chunk_index_array_of_broken_entries_is_an_error() {
+    let p =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/hostile/chunk_index_11_byte_offsets.mcap");
+    let e = vpd_log::info::info(&p).expect_err("info").to_string();
+    assert!(
+        e.contains("message index offsets") && e.contains("10-byte"),
+        "{e}"
+    );
+    assert!(e.contains("chunk_index_11_byte_offsets.mcap"), "{e}");
+    if let Ok(r) = LogReader::open(&p) {
+        let _ = r.for_each(&ReadFilter::default(), |_| Ok(()));
+    }
+}
