@@ -197,25 +197,24 @@ mod tests {
     /// them and took 0xffffffff for the compression string's length.
     #[test]
     fn an_array_that_is_not_whole_entries_is_refused() {
-        let mut ci = vec![0u8; 32];
-        ci.extend(11u32.to_le_bytes());
-        ci.extend([0u8; 11]);
-        ci.extend([0u8; 8]);
-        ci.extend(0u32.to_le_bytes());
-        ci.extend([0xffu8; 13]);
-        let e = check_record_body(op::CHUNK_INDEX, &ci).unwrap_err();
+        // A chunk index body: times, offset and length, the offsets map of `map` bytes, the
+        // message index length, an empty compression string, then `tail`.
+        let chunk_index = |map: u32, tail: &[u8]| {
+            let mut b = vec![0u8; 32];
+            b.extend(map.to_le_bytes());
+            b.extend(vec![0u8; map as usize]);
+            b.extend([0u8; 8]);
+            b.extend(0u32.to_le_bytes());
+            b.extend(tail);
+            b
+        };
+        let e = check_record_body(op::CHUNK_INDEX, &chunk_index(11, &[0xff; 13])).unwrap_err();
         assert!(
             e.contains("message index offsets") && e.contains("10-byte"),
             "{e}"
         );
         // Ten bytes are one entry: fine.
-        let mut ok = vec![0u8; 32];
-        ok.extend(10u32.to_le_bytes());
-        ok.extend([0u8; 10]);
-        ok.extend([0u8; 8]);
-        ok.extend(0u32.to_le_bytes());
-        ok.extend([0u8; 16]);
-        check_record_body(op::CHUNK_INDEX, &ok).unwrap();
+        check_record_body(op::CHUNK_INDEX, &chunk_index(10, &[0; 16])).unwrap();
         let mut mi = 1u16.to_le_bytes().to_vec();
         mi.extend(17u32.to_le_bytes());
         mi.extend([0u8; 17]);

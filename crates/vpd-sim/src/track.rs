@@ -324,12 +324,8 @@ impl Track {
                 let st = rng.uniform(15.0, 0.12 * half);
                 let sign = if rng.uniform(0.0, 1.0) < 0.62 { 1.0 } else { -1.0 };
                 let k = sign * max_curvature * rng.uniform(0.25, 1.0);
-                let lc = rng.uniform(15.0, 40.0);
+                let lc = corners.transition(rng.uniform(15.0, 40.0));
                 let la = rng.uniform(10.0, 1.6 / k.abs()).min(0.15 * half);
-                let lc = match corners {
-                    RandomCorners::Eased => lc,
-                    RandomCorners::Arcs => 0.0,
-                };
                 segs.push(Segment::straight(st));
                 segs.extend(curve(k, lc, la));
                 used += st + 2.0 * lc + la;
@@ -338,10 +334,7 @@ impl Track {
             let rem = PI - turn;
             // Close the half's turning with one more curve within the curvature bound.
             let k = rem.signum() * (0.5 * max_curvature);
-            let lc = match corners {
-                RandomCorners::Eased => 20.0,
-                RandomCorners::Arcs => 0.0,
-            };
+            let lc = corners.transition(20.0);
             let la = rem.abs() / k.abs() - lc;
             let (fill, flen) = if la > 0.0 {
                 (curve(k, lc, la), 2.0 * lc + la)
@@ -600,7 +593,6 @@ pub fn wrap(a: f64) -> f64 {
     a
 }
 
-/// Clothoid in, arc, clothoid out.
 /// A corner: an arc of curvature `k` and length `la`, eased in and out by clothoids of `lc`
 /// metres (none when `lc` is 0).
 fn curve(k: f64, lc: f64, la: f64) -> Vec<Segment> {
@@ -624,6 +616,17 @@ pub enum RandomCorners {
     /// Plain arcs: the curvature steps at the corner's ends, as on TORCS's own tracks, whose XML
     /// knows only straights and arcs.
     Arcs,
+}
+
+impl RandomCorners {
+    /// The length of a corner's transition curves, given the drawn `eased` length: that length,
+    /// or none for plain arcs.
+    fn transition(self, eased: f64) -> f64 {
+        match self {
+            RandomCorners::Eased => eased,
+            RandomCorners::Arcs => 0.0,
+        }
+    }
 }
 
 /// A closed track from a half that turns by pi: the half twice. The second copy starts where the
