@@ -1,7 +1,7 @@
 //! End-to-end tests of `vpd replay`, `vpd sweep` and `vpd report` on the binary.
 use std::path::Path;
 use std::process::{Command, Output};
-use vpd_replay::metrics::{meta, read_metrics, COLUMNS};
+use vpd_replay::metrics::{meta, read_metrics, MetricsFile, COLUMNS};
 use vpd_replay::{EndReason, Outcome};
 
 fn vpd() -> Command {
@@ -675,6 +675,14 @@ fn closed_loop_with_the_shipped_model() {
 }
 
 /// A closed-loop run with every setting at its default but the track, speed, distance and `extra`.
+/// The largest true offset of a run, m.
+fn largest_offset(m: &MetricsFile) -> f64 {
+    m.rows
+        .iter()
+        .map(|r| r.true_offset_m.unwrap().abs())
+        .fold(0.0, f64::max)
+}
+
 fn defaults_run(
     out: &Path,
     controller: &str,
@@ -719,11 +727,7 @@ fn the_defaults_drive_each_built_in_track() {
         assert_eq!(o.end, EndReason::DistanceLimit, "{controller} {track}: {o:?}");
         let m = read_metrics(&out).unwrap();
         let mae = m.rows.iter().map(|r| r.true_offset_m.unwrap().abs()).sum::<f64>() / m.rows.len() as f64;
-        let max = m
-            .rows
-            .iter()
-            .map(|r| r.true_offset_m.unwrap().abs())
-            .fold(0.0, f64::max);
+        let max = largest_offset(&m);
         assert!(
             mae < 0.15 && max < 1.2,
             "{controller} {track}: offset MAE {mae}, max {max}"
@@ -799,11 +803,7 @@ fn plain_arc_corners_are_driven_with_the_defaults() {
     let o = defaults_run(&out, "vpc-cilqr", "random:2:0.08:arcs", "76", "0", &[]);
     assert_eq!(o.end, EndReason::Finish, "{o:?}");
     let m = read_metrics(&out).unwrap();
-    let worst = m
-        .rows
-        .iter()
-        .map(|r| r.true_offset_m.unwrap().abs())
-        .fold(0.0, f64::max);
+    let worst = largest_offset(&m);
     assert!(worst < 1.5, "largest offset {worst} m");
     let left = dir.path().join("left.parquet");
     let o = defaults_run(
@@ -815,6 +815,40 @@ fn plain_arc_corners_are_driven_with_the_defaults() {
         &["--curve-accel", "17", "--curve-brake", "0"],
     );
     assert_eq!(o.end, EndReason::Departure, "{o:?}");
+}
+
+/// The same kind of track at 60 km/h with the lane fit in the loop (`--perception mask`: the
+/// rendered frames' true masks): the camera shows nothing of the first metres ahead of the car,
+/// so a few metres before each corner only its arc is in view. Read back at the car, the fit
+/// put the car in the arc already (heading off by 0.2 rad) and the car left at the first corner
+/// (75 m); read where the lines are seen (the Kalman estimator's default) it drives on.
+#[test]
+fn the_lane_fit_drives_into_plain_arc_corners() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("near.parquet");
+    let o = defaults_run(
+        &out,
+        "vpc-cilqr",
+        "random:4:0.08:arcs",
+        "60",
+        "600",
+        &["--perception", "mask"],
+    );
+    assert_eq!(o.end, EndReason::DistanceLimit, "{o:?}");
+    let m = read_metrics(&out).unwrap();
+    let worst = largest_offset(&m);
+    assert!(worst < 1.0, "largest offset {worst} m");
+    let at_car = dir.path().join("at-car.parquet");
+    let o = defaults_run(
+        &at_car,
+        "vpc-cilqr",
+        "random:4:0.08:arcs",
+        "60",
+        "600",
+        &["--perception", "mask", "--kalman", "near=false"],
+    );
+    assert_eq!(o.end, EndReason::Departure, "{o:?}");
+    assert!(o.s_m < 150.0, "{o:?}");
 }
 
 #[test]

@@ -130,6 +130,10 @@ def test_lanes_fit_gives_what_vpd_infer_recorded(vpd_py, inferred):
         assert got["heading_lines_rad"] == est["heading_lines_rad"]
         assert got["curvature_0"] == est["curvature_0_raw"]
         assert got["curvature_10"] == est["curvature_10_raw"]
+        assert got["near"]["d_m"] == est["near_m"] and est["near_m"] > 0
+        assert got["near"]["offset_m"] == est["offset_near_m"]
+        assert got["near"]["heading_rad"] == est["heading_near_rad"]
+        assert got["near"]["curvature"] == est["curvature_near"]
         assert got["lane_width_m"] == est["lane_width_m"]
     assert valid >= 30, f"{valid} of 40 frames with both lines"
 

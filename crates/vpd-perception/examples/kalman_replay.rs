@@ -8,7 +8,7 @@
 use std::collections::HashMap;
 use vpd_log::{LogReader, ReadFilter};
 use vpd_msgs::vpd::{EgoState, GroundTruth, LaneEstimate};
-use vpd_perception::lanes::FrameLanes;
+use vpd_perception::lanes::{FrameLanes, LaneNear};
 use vpd_perception::perceiver::{EgoMotion, KalmanParams, KalmanSettings, LaneEstimator, Perceiver};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
@@ -52,6 +52,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 curvature_0: l.curvature_0_raw,
                 curvature_10: l.curvature_10_raw,
                 lane_width_m: l.lane_width_m,
+                near: LaneNear {
+                    d_m: l.near_m,
+                    offset_m: l.offset_near_m,
+                    heading_rad: l.heading_near_rad,
+                    curvature: l.curvature_near,
+                },
                 ..Default::default()
             };
             let m = EgoMotion::from(e);

@@ -5,7 +5,9 @@
 //! published offset and curvatures are the average of the last 8 frames. Not in the paper: a frame
 //! that shows only one of the two lines (the inner line of a tight bend leaves the camera's view)
 //! yields that line alone (`SingleLine`), which the Kalman estimator reads with the lane width of
-//! earlier frames.
+//! earlier frames; and each frame also gives the lane where the lines are seen nearest
+//! (`LaneNear`), before its extrapolation back to the car, which the Kalman estimator corrects
+//! with.
 use crate::camera::Camera;
 use crate::dbscan::{Dbscan, DbscanParams, NOISE};
 use crate::runtime::INPUT_SIZE;
@@ -105,6 +107,12 @@ pub struct SingleLine {
     pub slope: f64,
     pub curvature_0: f64,
     pub curvature_10: f64,
+    /// Where the line is seen nearest, m ahead of the car, and its lateral position (from the
+    /// car's forward axis), slope and curvature there (see LaneNear).
+    pub near_m: f64,
+    pub near_y_m: f64,
+    pub near_slope: f64,
+    pub near_curvature: f64,
 }
 
 impl SingleLine {
@@ -113,21 +121,60 @@ impl SingleLine {
     /// centreline is concentric with the line, half a width to its inside (left line) or
     /// outside: curvature kappa / (1 +- kappa w / 2).
     pub fn centreline(&self, width_m: f64) -> (f64, f64, f64, f64) {
-        let h = 0.5 * width_m;
-        let sign = match self.side {
+        let (o, h, k0) = self.centre_at(width_m, self.y_m, self.slope, self.curvature_0);
+        (o, h, k0, self.centre_curvature(width_m, self.curvature_10))
+    }
+
+    /// The centreline where the line is seen nearest (LaneNear, from this line and the width).
+    pub fn centreline_near(&self, width_m: f64) -> LaneNear {
+        let (offset_m, heading_rad, curvature) =
+            self.centre_at(width_m, self.near_y_m, self.near_slope, self.near_curvature);
+        LaneNear {
+            d_m: self.near_m,
+            offset_m,
+            heading_rad,
+            curvature,
+        }
+    }
+
+    fn sign(&self) -> f64 {
+        match self.side {
             LineSide::Left => 1.0,
             LineSide::Right => -1.0,
-        };
-        // Half a width along the normal moves y by h / cos(theta).
-        let y_c = self.y_m - sign * h * (1.0 + self.slope * self.slope).sqrt();
-        let shift = |k: f64| k / (1.0 + sign * k * h);
-        (
-            -y_c,
-            -self.slope.atan(),
-            shift(self.curvature_0),
-            shift(self.curvature_10),
-        )
+        }
     }
+
+    fn centre_curvature(&self, width_m: f64, k: f64) -> f64 {
+        k / (1.0 + self.sign() * k * 0.5 * width_m)
+    }
+
+    /// (offset, heading, curvature) of the centreline from the line's y, slope and curvature.
+    fn centre_at(&self, width_m: f64, y: f64, slope: f64, k: f64) -> (f64, f64, f64) {
+        // Half a width along the normal moves y by h / cos(theta).
+        let y_c = y - self.sign() * 0.5 * width_m * (1.0 + slope * slope).sqrt();
+        (-y_c, -slope.atan(), self.centre_curvature(width_m, k))
+    }
+}
+
+/// The lane where the camera sees it nearest, `d_m` ahead of the car's reference point, as
+/// measured there: before the fit is extrapolated back to the car. The camera shows nothing of
+/// the first metres ahead of the car, and every extrapolation back assumes the road's shape
+/// continues there: a few metres before a corner, where the road under the car is straight and
+/// only the arc is in view, the arc extrapolated back reads the heading wrong by the arc's
+/// curvature times the distance (0.23 rad 4 m before a 17 m arc). An estimator that knows the
+/// curvature under the car (`LaneKalman`) reads the state at the car from this instead.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct LaneNear {
+    /// Distance ahead of the car's reference point, m (0: not read; the state at the car only).
+    pub d_m: f64,
+    /// Lateral position of the car's forward axis from the lane centre there, m, positive left:
+    /// e + psi d - kappa d^2 / 2 for a car at offset e and heading psi on a road of curvature
+    /// kappa.
+    pub offset_m: f64,
+    /// Heading of the car relative to the lane there, rad: psi - kappa d.
+    pub heading_rad: f64,
+    /// The lane's curvature there, 1/m.
+    pub curvature: f64,
 }
 
 /// The result of one frame, before averaging.
@@ -148,9 +195,13 @@ pub struct FrameLanes {
     /// end within 10 m of the car. Where a corner shows first: for the curve-speed limit, not
     /// filtered (the fit's least-constrained point).
     pub curvature_far: f64,
+    /// How far ahead of the car that is, m.
+    pub far_m: f64,
     /// Heading of the car relative to the lane lines, rad, positive counter-clockwise.
     pub heading_lines_rad: f64,
     pub lane_width_m: f64,
+    /// The same read where the lines are seen nearest (see LaneNear).
+    pub near: LaneNear,
     /// Stage timings, milliseconds.
     pub cluster_ms: f64,
     pub fit_ms: f64,
@@ -500,7 +551,18 @@ fn two_lines(geom: &LaneGeometry, s: &mut LaneScratch, l: usize, r: usize, out: 
     // The centreline's curvature is the mean of the inner and outer line's (to second order).
     out.curvature_0 = 0.5 * (kl + kr);
     out.curvature_10 = 0.5 * (kl10 + kr10);
+    // Where the lines are seen nearest: either line, the shape being shared.
+    let x_near = near.x_min[0].min(near.x_min[1]).max(xc);
+    if let (Some((yl, dl, kl)), Some((yr, dr, kr))) = (near.eval(1, x_near), near.eval(2, x_near)) {
+        out.near = LaneNear {
+            d_m: x_near - xc,
+            offset_m: yc - 0.5 * (yl + yr),
+            heading_rad: -(0.5 * (dl + dr)).atan(),
+            curvature: 0.5 * (kl + kr),
+        };
+    }
     let x_far = fit.x_max[0].min(fit.x_max[1]).min(p.x_max_m);
+    out.far_m = x_far - xc;
     out.curvature_far = match (fit.eval(1, x_far), fit.eval(2, x_far)) {
         (Some((_, _, a)), Some((_, _, b))) if x_far > xc + 10.0 => 0.5 * (a + b),
         _ => 0.0,
@@ -531,6 +593,8 @@ fn single_line(geom: &LaneGeometry, s: &mut LaneScratch, seed: usize, side: u8) 
     let (xc, yc) = (geom.car_x, geom.car_y);
     let (y, slope, curvature_0) = near.eval(side, xc)?;
     let (_, _, curvature_10) = fit.eval(side, xc + 10.0)?;
+    let x_near = near.x_min[i].max(xc);
+    let (near_y, near_slope, near_curvature) = near.eval(side, x_near)?;
     Some(SingleLine {
         side: if side == 1 {
             LineSide::Left
@@ -542,6 +606,10 @@ fn single_line(geom: &LaneGeometry, s: &mut LaneScratch, seed: usize, side: u8) 
         slope,
         curvature_0,
         curvature_10,
+        near_m: x_near - xc,
+        near_y_m: near_y - yc,
+        near_slope,
+        near_curvature,
     })
 }
 

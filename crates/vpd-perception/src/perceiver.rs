@@ -139,6 +139,9 @@ pub struct KalmanParams {
     /// their width, and on a Track B lap with the shipped model 25 of 4957 two-line frames are
     /// more than 0.3 m off it, all in the two tightest bends.
     pub gate_lane_width_m: f64,
+    /// Correct with the lines where they are seen nearest (FrameLanes::near), through the
+    /// filter's curvature under the car, instead of their fit extrapolated back to the car.
+    pub near: bool,
 }
 
 impl Default for KalmanParams {
@@ -168,6 +171,7 @@ impl Default for KalmanParams {
             curvature_preview: true,
             single_line: true,
             gate_lane_width_m: 0.5,
+            near: true,
         }
     }
 }
@@ -232,6 +236,10 @@ pub struct LaneKalman {
     s_m: f64,
     /// (distance at which it applies, curvature) of the previews not yet reached, in order.
     preview: std::collections::VecDeque<(f64, f64)>,
+    /// The same for the curvatures where the lines are seen nearest (LaneNear).
+    preview_near: std::collections::VecDeque<(f64, f64)>,
+    /// The same for the curvatures at the far end of the lines (FrameLanes::curvature_far).
+    far: std::collections::VecDeque<(f64, f64)>,
 }
 
 /// How far ahead a frame's second curvature is, m (FrameLanes::curvature_10).
@@ -247,6 +255,8 @@ impl LaneKalman {
             rejected: [0; 4],
             s_m: 0.0,
             preview: std::collections::VecDeque::with_capacity(64),
+            preview_near: std::collections::VecDeque::with_capacity(64),
+            far: std::collections::VecDeque::with_capacity(64),
         }
     }
 
@@ -287,6 +297,8 @@ impl LaneKalman {
         self.t_ns = Some(t_ns);
         self.rejected = [0; 4];
         self.preview.clear();
+        self.preview_near.clear();
+        self.far.clear();
     }
 
     /// Moves the state to `t_ns` with the ego's motion.
@@ -326,12 +338,21 @@ impl LaneKalman {
     /// Scalar update with the measurement `z = gain x state[i] + noise(sigma)`; `slot` counts the
     /// rejections of that measurement. Returns whether it was used.
     fn update(&mut self, i: usize, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
+        let mut h = Vector3::zeros();
+        h[i] = 1.0;
+        self.update_h(i, h, slot, z, sigma, gain)
+    }
+
+    /// Scalar update with `z = gain x h.state + noise(sigma)`, where `h[i]` is 1: the measurement
+    /// is of component `i` (its gate floor, its restart), seen through the others.
+    fn update_h(&mut self, i: usize, h: Vector3<f64>, slot: usize, z: f64, sigma: f64, gain: f64) -> bool {
         let Some(gain) = usable_gain(gain).filter(|_| z.is_finite()) else {
             return false;
         };
         let r = sigma * sigma;
-        let s = gain * gain * self.p[(i, i)] + r;
-        let innov = z - gain * self.x[i];
+        let ph = self.p * h;
+        let s = gain * gain * h.dot(&ph) + r;
+        let innov = z - gain * h.dot(&self.x);
         let floor = match i {
             0 => self.params.gate_min_offset_m,
             1 => self.params.gate_min_heading_rad,
@@ -345,7 +366,7 @@ impl LaneKalman {
             // The measurement has disagreed for too long to be an outlier (a lane change, a
             // filter that diverged): restart this component from it.
             self.rejected[slot] = 0;
-            self.x[i] = z / gain;
+            self.x[i] = z / gain - (h.dot(&self.x) - self.x[i]);
             for j in 0..3 {
                 self.p[(i, j)] = 0.0;
                 self.p[(j, i)] = 0.0;
@@ -354,14 +375,25 @@ impl LaneKalman {
             return true;
         }
         self.rejected[slot] = 0;
-        let k = self.p.column(i) * (gain / s);
+        let k = ph * (gain / s);
         self.x += k * innov;
         // Joseph form would keep P symmetric under round-off; with three states and scalar
         // updates the plain form, symmetrised, is enough.
-        let kp = k * (self.p.row(i) * gain);
+        let kp = k * (ph.transpose() * gain);
         self.p -= kp;
         self.p = 0.5 * (self.p + self.p.transpose());
         true
+    }
+
+    /// The sharpest curvature that recent frames saw at the far end of the lines, of the points
+    /// the car has not yet reached (NaN: none). A corner shows first at the far end of the view,
+    /// in a frame or two, and the model's far pixels come and go: remembered until the car gets
+    /// there, the corner holds the curve-speed limit as the oracle's view ahead does.
+    pub fn sharpest_ahead(&self) -> f64 {
+        self.far.iter().map(|q| q.1).fold(
+            f64::NAN,
+            |a, k| if a.is_nan() || k.abs() > a.abs() { k } else { a },
+        )
     }
 
     /// One frame: predict to `t_ns`, then correct with what the frame measured.
@@ -374,28 +406,76 @@ impl LaneKalman {
         }
         self.predict(t_ns, ego);
         let p = self.params;
-        // The preview that the car has now reached (the latest of those passed).
-        let mut reached = None;
-        while self.preview.front().is_some_and(|q| q.0 <= self.s_m) {
-            reached = self.preview.pop_front().map(|q| q.1);
+        if let Some(k) = take_reached(&mut self.preview, self.s_m) {
+            self.update(2, 3, k, p.r_curvature, 1.0);
         }
-        if let Some(k) = reached {
+        take_reached(&mut self.far, self.s_m);
+        if let Some(k) = take_reached(&mut self.preview_near, self.s_m) {
             self.update(2, 3, k, p.r_curvature, 1.0);
         }
         self.update(1, 1, heading_pose, p.r_heading_pose, p.gain_heading_pose);
         if f.valid {
-            self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
-            self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
-            self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
-            if p.curvature_preview && f.curvature_10.is_finite() {
-                // Bounded: a car standing still adds previews that it never reaches.
-                if self.preview.len() == self.preview.capacity() {
-                    self.preview.pop_front();
+            let n = f.near;
+            if p.near && n.d_m > 0.0 {
+                // The lines where they are seen, d metres ahead, through the road under the car
+                // (LaneNear), the filter's curvature taken to hold over those metres: where an arc
+                // starts within them the heading is off by its curvature times the metres into
+                // it, much less than the fit extrapolated back is off by. Their curvature there
+                // applies once the car has driven there. (Integrating, instead, the curvatures
+                // that earlier frames read over those metres was worse in the loop: single-frame
+                // readings are noisy.)
+                let d = n.d_m;
+                let h_offset = Vector3::new(1.0, d, -0.5 * d * d);
+                let h_heading = Vector3::new(0.0, 1.0, -d);
+                self.update_h(0, h_offset, 0, n.offset_m, p.r_offset, p.gain_offset);
+                self.update_h(
+                    1,
+                    h_heading,
+                    2,
+                    n.heading_rad,
+                    p.r_heading_lines,
+                    p.gain_heading_lines,
+                );
+                if n.curvature.is_finite() {
+                    // Kept in order of position: a newer reading supersedes those it reaches past.
+                    let at = self.s_m + d;
+                    while self.preview_near.back().is_some_and(|q| q.0 >= at) {
+                        self.preview_near.pop_back();
+                    }
+                    push_bounded(&mut self.preview_near, (at, n.curvature));
                 }
-                self.preview.push_back((self.s_m + PREVIEW_M, f.curvature_10));
+            } else {
+                self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
+                self.update(1, 2, f.heading_lines_rad, p.r_heading_lines, p.gain_heading_lines);
+                self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
+            }
+            if f.far_m > 0.0 && f.curvature_far.is_finite() && f.curvature_far != 0.0 {
+                push_bounded(&mut self.far, (self.s_m + f.far_m, f.curvature_far));
+            }
+            if p.curvature_preview && f.curvature_10.is_finite() {
+                push_bounded(&mut self.preview, (self.s_m + PREVIEW_M, f.curvature_10));
             }
         }
     }
+}
+
+/// Appends a (distance, curvature) reading to a queue of readings ahead, dropping the oldest when
+/// full: bounded, as a car standing still adds readings that it never reaches.
+fn push_bounded(q: &mut std::collections::VecDeque<(f64, f64)>, reading: (f64, f64)) {
+    if q.len() == q.capacity() {
+        q.pop_front();
+    }
+    q.push_back(reading);
+}
+
+/// Drops the readings at the front of the queue that the car, at `s_m`, has reached, and returns
+/// the latest of them.
+fn take_reached(q: &mut std::collections::VecDeque<(f64, f64)>, s_m: f64) -> Option<f64> {
+    let mut reached = None;
+    while q.front().is_some_and(|r| r.0 <= s_m) {
+        reached = q.pop_front().map(|r| r.1);
+    }
+    reached
 }
 
 /// What the perceiver gives for one frame.
@@ -415,6 +495,9 @@ pub struct Perceived {
     /// filter's once it runs).
     pub curvature_0: f64,
     pub curvature_10: f64,
+    /// The sharpest curvature seen ahead and not yet reached, 1/m (`LaneKalman::sharpest_ahead`;
+    /// NaN without the Kalman estimator or before it sees one).
+    pub curvature_ahead: f64,
     /// The estimator that produced heading_rad and offset_m (Kalman falls back to the paper's
     /// until it has ego motion and a first frame with two lines).
     pub estimator: LaneEstimator,
@@ -487,6 +570,7 @@ impl Perceiver {
         }
         let ego = ego.filter(|e| e.is_finite());
         out.estimator = LaneEstimator::Paper;
+        out.curvature_ahead = f64::NAN;
         out.heading_rad = pose;
         out.offset_m = out.offset_avg_m;
         let gate_w = self.kalman.params.gate_lane_width_m;
@@ -525,6 +609,7 @@ impl Perceiver {
                     out.offset_m = e;
                     out.heading_rad = psi;
                     out.curvature_0 = kappa;
+                    out.curvature_ahead = self.kalman.sharpest_ahead();
                     out.estimator = LaneEstimator::Kalman;
                 }
             }
@@ -551,6 +636,7 @@ impl Perceiver {
             curvature_0,
             curvature_10,
             lane_width_m: width,
+            near: one.centreline_near(width),
             ..*lanes
         };
         [offset_m, heading_lines_rad, curvature_0, curvature_10]
@@ -605,6 +691,10 @@ impl LaneMessages {
                 offset_raw_m: lanes.offset_m,
                 curvature_0_raw: lanes.curvature_0,
                 curvature_10_raw: lanes.curvature_10,
+                near_m: lanes.near.d_m,
+                offset_near_m: lanes.near.offset_m,
+                heading_near_rad: lanes.near.heading_rad,
+                curvature_near: lanes.near.curvature,
                 ..Default::default()
             }
         } else {
@@ -635,6 +725,7 @@ impl LaneMessages {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::lanes::LaneNear;
 
     fn frame(offset: f64, heading: f64, curvature: f64) -> FrameLanes {
         FrameLanes {
@@ -735,6 +826,77 @@ mod tests {
         assert!(without > 0.5, "without it the filter's curvature lags: {without}");
     }
 
+    /// A car holding 0.3 m left of the centre of a 33 m left arc, 0.02 rad off its direction; the
+    /// lines seen from 3.5 m ahead. Read there through the filter's curvature, the state at the
+    /// car comes out right, although the frames' own values at the car are wrong (0 and 0):
+    /// the measurement model's d and d^2 terms carry the offset and heading back to the car.
+    #[test]
+    fn the_state_at_the_car_is_read_through_the_curvature_from_where_the_lines_are_seen() {
+        let (e, psi, kappa, d, v, dt) = (0.3, 0.02, 0.03, 3.5, 14.0, 1.0 / 30.0);
+        let run = |near: bool| {
+            let params = KalmanParams {
+                near,
+                ..Default::default()
+            };
+            let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, params);
+            let ego = EgoMotion {
+                speed_mps: v,
+                yaw_rate_rps: v * kappa,
+                // e' = v psi + v_y = 0: the car keeps its offset.
+                lateral_speed_mps: -v * psi,
+            };
+            let mut f = frame(0.0, 0.0, kappa);
+            f.near = LaneNear {
+                d_m: d,
+                offset_m: e + psi * d - 0.5 * kappa * d * d,
+                heading_rad: psi - kappa * d,
+                curvature: kappa,
+            };
+            let mut out = Perceived::default();
+            for i in 0..90 {
+                out = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
+            }
+            (out.offset_m, out.heading_rad, out.curvature_0)
+        };
+        let (o, h, k) = run(true);
+        assert!(
+            (o - e).abs() < 0.02 && (h - psi).abs() < 0.003 && (k - kappa).abs() < 1e-3,
+            "{o} {h} {k}"
+        );
+        // Reading the frames' values at the car instead gives about those.
+        let (o, h, _) = run(false);
+        assert!((o - e).abs() > 0.2 && (h - psi).abs() > 0.01, "{o} {h}");
+    }
+
+    /// A corner read at the far end of the lines in one frame only (the model's far pixels come
+    /// and go) is kept for the curve-speed limit until the car reaches it, and then dropped.
+    #[test]
+    fn a_corner_seen_once_ahead_is_remembered_until_the_car_gets_there() {
+        let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, KalmanParams::default());
+        let (v, dt) = (15.0, 0.05);
+        let ego = EgoMotion {
+            speed_mps: v,
+            yaw_rate_rps: 0.0,
+            lateral_speed_mps: 0.0,
+        };
+        let mut ahead = Vec::new();
+        for i in 0..40 {
+            let mut f = frame(0.0, 0.0, 0.0);
+            if i == 2 {
+                (f.far_m, f.curvature_far) = (20.0, 0.07);
+            } else if i > 2 {
+                (f.far_m, f.curvature_far) = (20.0, 0.01);
+            }
+            let p = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
+            ahead.push(p.curvature_ahead);
+        }
+        assert!(ahead[1].is_nan(), "nothing seen yet: {ahead:?}");
+        // Seen in frame 2 (the filter started in frame 0, so the car is at 1.5 m) at 21.5 m: held
+        // through frame 29 (21.75 m driven), and the gentler curvatures seen since after it.
+        assert!(ahead[2..=28].iter().all(|&k| k == 0.07), "{ahead:?}");
+        assert!(ahead[30..].iter().all(|&k| k == 0.01), "{ahead:?}");
+    }
+
     /// A straight into a 20 m arc whose start the fit did not preview (curvature 10 m ahead read
     /// as 0), the inner line out of view in the arc: the outer line alone keeps the estimate.
     #[test]
@@ -771,6 +933,10 @@ mod tests {
                         slope: 0.0,
                         curvature_0: k_line,
                         curvature_10: k_line,
+                        near_m: 0.0,
+                        near_y_m: 2.0,
+                        near_slope: 0.0,
+                        near_curvature: k_line,
                     });
                 }
                 let k = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));

@@ -159,9 +159,14 @@ impl FramePerception for ModelPerception {
             offset_m: p.offset_m,
             curvature_0: p.curvature_0,
             curvature_10: p.curvature_10,
-            // This frame's own lines at their far end (a corner shows there first), for the
-            // curve-speed limit; none from a frame without a lane.
-            curvature_ahead: if p.valid { l.curvature_far } else { f64::NAN },
+            // For the curve-speed limit: the sharpest corner seen ahead of the car (a corner
+            // shows first at the lines' far end) and not yet reached; without the Kalman
+            // estimator, this frame's lines at their far end (none from a frame without a lane).
+            curvature_ahead: match (p.curvature_ahead, p.valid) {
+                (k, _) if k.is_finite() => k,
+                (_, true) => l.curvature_far,
+                _ => f64::NAN,
+            },
             inference_ms,
             postprocess_ms,
             non_finite,

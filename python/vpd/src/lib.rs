@@ -312,8 +312,10 @@ impl LaneFitter {
     /// Returns a dict: valid, left and right (c0, c1, c2 of y = c0 + c1 x + c2 x^2 in the bird's-eye
     /// view, x forward and y left in m from the camera's ground point; points, x_min_m,
     /// x_max_m), offset_m (from the lane centre, left positive), heading_lines_rad, curvature_0,
-    /// curvature_10 (1/m, at the car and 10 m ahead), lane_width_m, clusters, lines (2, or 1 when
-    /// only one line was found, then `single`: its side, line, y_m, slope and curvatures).
+    /// curvature_10 (1/m, at the car and 10 m ahead), lane_width_m, near (the lane where the lines
+    /// are seen nearest: d_m ahead of the car, offset_m, heading_rad, curvature), clusters, lines
+    /// (2, or 1 when only one line was found, then `single`: its side, line, y_m, slope and
+    /// curvatures).
     fn fit<'py>(&mut self, py: Python<'py>, mask: &[u8]) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
         if mask.len() != MASK_SIDE * MASK_SIDE {
             return Err(PyValueError::new_err(format!(
@@ -332,6 +334,12 @@ impl LaneFitter {
         d.set_item("curvature_0", f.curvature_0)?;
         d.set_item("curvature_10", f.curvature_10)?;
         d.set_item("lane_width_m", f.lane_width_m)?;
+        let near = pyo3::types::PyDict::new(py);
+        near.set_item("d_m", f.near.d_m)?;
+        near.set_item("offset_m", f.near.offset_m)?;
+        near.set_item("heading_rad", f.near.heading_rad)?;
+        near.set_item("curvature", f.near.curvature)?;
+        d.set_item("near", near)?;
         d.set_item("clusters", f.clusters)?;
         // One line found (a tight bend, a line out of view): that line alone, for an estimator
         // that knows the lane's width; /perception/lanes counts it in `lines`.

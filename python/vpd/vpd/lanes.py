@@ -74,12 +74,14 @@ class Fitter:
         ``c2`` of y = c0 + c1 x + c2 x^2 in the bird's-eye view, x forward and y left in m from the
         camera's ground point; ``points``, ``x_min_m``, ``x_max_m``), ``offset_m`` (from the lane
         centre, left positive), ``heading_lines_rad``, ``curvature_0`` and ``curvature_10`` (1/m,
-        at the car and 10 m ahead), ``lane_width_m``, ``clusters``, ``lines`` (2 when valid, 1 when
-        only one line was found: then ``single`` holds its ``side``, ``line``, ``y_m`` (lateral
-        position from the car, left positive), ``slope`` and ``curvature_0``/``curvature_10``; else
-        None): what /perception/lanes records of the frame (its ``offset_raw_m``,
-        ``heading_lines_rad``, ``left``, ``right``, ``curvature_0_raw``, ``curvature_10_raw``,
-        ``lane_width_m``, ``lines``)."""
+        at the car and 10 m ahead), ``lane_width_m``, ``near`` (the lane where the lines are seen
+        nearest: ``d_m`` ahead of the car, ``offset_m``, ``heading_rad``, ``curvature``; recorded
+        as ``near_m``, ``offset_near_m``, ``heading_near_rad``, ``curvature_near``), ``clusters``,
+        ``lines`` (2 when valid, 1 when only one line was found: then ``single`` holds its
+        ``side``, ``line``, ``y_m`` (lateral position from the car, left positive), ``slope`` and
+        ``curvature_0``/``curvature_10``; else None): what /perception/lanes records of the frame
+        (its ``offset_raw_m``, ``heading_lines_rad``, ``left``, ``right``, ``curvature_0_raw``,
+        ``curvature_10_raw``, ``lane_width_m``, ``lines`` and the near fields)."""
         import numpy as np
 
         m = np.asarray(mask)
