@@ -238,7 +238,8 @@ pub struct LaneKalman {
     preview: std::collections::VecDeque<(f64, f64)>,
     /// The same for the curvatures where the lines are seen nearest (LaneNear).
     preview_near: std::collections::VecDeque<(f64, f64)>,
-    /// The same for the curvatures at the far end of the lines (FrameLanes::curvature_far).
+    /// The same for the curvatures at the far end of the lines (FrameLanes::curvature_far), in
+    /// order of position; none supersedes another (sharpest_ahead).
     far: std::collections::VecDeque<(f64, f64)>,
 }
 
@@ -450,7 +451,7 @@ impl LaneKalman {
                 self.update(2, 3, f.curvature_0, p.r_curvature, 1.0);
             }
             if f.far_m > 0.0 && f.curvature_far.is_finite() && f.curvature_far != 0.0 {
-                push_bounded(&mut self.far, (self.s_m + f.far_m, f.curvature_far));
+                insert_bounded(&mut self.far, (self.s_m + f.far_m, f.curvature_far));
             }
             if p.curvature_preview && f.curvature_10.is_finite() {
                 push_bounded(&mut self.preview, (self.s_m + PREVIEW_M, f.curvature_10));
@@ -466,6 +467,17 @@ fn push_bounded(q: &mut std::collections::VecDeque<(f64, f64)>, reading: (f64, f
         q.pop_front();
     }
     q.push_back(reading);
+}
+
+/// Inserts a reading in order of position (the lines' far end comes nearer and goes further
+/// from frame to frame, and an earlier, further reading still tells of its point), dropping the
+/// nearest when full.
+fn insert_bounded(q: &mut std::collections::VecDeque<(f64, f64)>, reading: (f64, f64)) {
+    if q.len() == q.capacity() {
+        q.pop_front();
+    }
+    let at = q.partition_point(|r| r.0 <= reading.0);
+    q.insert(at, reading);
 }
 
 /// Drops the readings at the front of the queue that the car, at `s_m`, has reached, and returns
@@ -895,6 +907,36 @@ mod tests {
         // through frame 29 (21.75 m driven), and the gentler curvatures seen since after it.
         assert!(ahead[2..=28].iter().all(|&k| k == 0.07), "{ahead:?}");
         assert!(ahead[30..].iter().all(|&k| k == 0.01), "{ahead:?}");
+    }
+
+    /// The lines' far end comes nearer in a bend: a corner read close ahead after a gentler one
+    /// read further ahead is let go once the car passes it, not held until the car reaches the
+    /// further point (the queue is kept in order of position).
+    #[test]
+    fn a_nearer_corner_read_later_is_let_go_where_the_car_passes_it() {
+        let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, KalmanParams::default());
+        let (v, dt) = (15.0, 0.05);
+        let ego = EgoMotion {
+            speed_mps: v,
+            yaw_rate_rps: 0.0,
+            lateral_speed_mps: 0.0,
+        };
+        let mut ahead = Vec::new();
+        for i in 0..40 {
+            let mut f = frame(0.0, 0.0, 0.0);
+            if i == 2 {
+                (f.far_m, f.curvature_far) = (20.0, 0.05);
+            } else if i == 3 {
+                (f.far_m, f.curvature_far) = (5.0, 0.09);
+            }
+            let p = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
+            ahead.push(p.curvature_ahead);
+        }
+        // The car is at 0.75 m a frame after frame 0: the 0.09 read in frame 3 applies at 7.25 m
+        // (frame 9.7), the 0.05 of frame 2 at 21.5 m (frame 28.7).
+        assert!(ahead[3..=9].iter().all(|&k| k == 0.09), "{ahead:?}");
+        assert!(ahead[10..=28].iter().all(|&k| k == 0.05), "{ahead:?}");
+        assert!(ahead[29..].iter().all(|k| k.is_nan()), "{ahead:?}");
     }
 
     /// A straight into a 20 m arc whose start the fit did not preview (curvature 10 m ahead read
