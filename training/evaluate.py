@@ -154,12 +154,11 @@ class Metrics:
 
 
 def load_session(path: str, threads: int = 1):
-    import onnxruntime as ort
+    # vpd infer's session options (spinning off: a busy second core makes spinning threads
+    # several times slower), in their one home.
+    from quantize import session
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+    return session(path, threads)
 
 
 def evaluate(model_path: str, data: str, split: str = "test", limit: int | None = None, batch: int = 8,
