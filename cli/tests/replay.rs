@@ -674,7 +674,6 @@ fn closed_loop_with_the_shipped_model() {
     );
 }
 
-/// A closed-loop run with every setting at its default but the track, speed, distance and `extra`.
 /// The largest true offset of a run, m.
 fn largest_offset(m: &MetricsFile) -> f64 {
     m.rows
@@ -683,6 +682,7 @@ fn largest_offset(m: &MetricsFile) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// A closed-loop run with every setting at its default but the track, speed, distance and `extra`.
 fn defaults_run(
     out: &Path,
     controller: &str,

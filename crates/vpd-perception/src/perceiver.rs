@@ -443,7 +443,7 @@ impl LaneKalman {
                     while self.preview_near.back().is_some_and(|q| q.0 >= at) {
                         self.preview_near.pop_back();
                     }
-                    push_bounded(&mut self.preview_near, (at, n.curvature));
+                    insert_bounded(&mut self.preview_near, (at, n.curvature));
                 }
             } else {
                 self.update(0, 0, f.offset_m, p.r_offset, p.gain_offset);
@@ -454,24 +454,16 @@ impl LaneKalman {
                 insert_bounded(&mut self.far, (self.s_m + f.far_m, f.curvature_far));
             }
             if p.curvature_preview && f.curvature_10.is_finite() {
-                push_bounded(&mut self.preview, (self.s_m + PREVIEW_M, f.curvature_10));
+                insert_bounded(&mut self.preview, (self.s_m + PREVIEW_M, f.curvature_10));
             }
         }
     }
 }
 
-/// Appends a (distance, curvature) reading to a queue of readings ahead, dropping the oldest when
-/// full: bounded, as a car standing still adds readings that it never reaches.
-fn push_bounded(q: &mut std::collections::VecDeque<(f64, f64)>, reading: (f64, f64)) {
-    if q.len() == q.capacity() {
-        q.pop_front();
-    }
-    q.push_back(reading);
-}
-
-/// Inserts a reading in order of position (the lines' far end comes nearer and goes further
-/// from frame to frame, and an earlier, further reading still tells of its point), dropping the
-/// nearest when full.
+/// Inserts a (distance, curvature) reading into a queue of readings ahead, in order of position
+/// (the lines' far end comes nearer and goes further from frame to frame, and an earlier, further
+/// reading still tells of its point; a reading further than all is appended), dropping the
+/// nearest when full: bounded, as a car standing still adds readings that it never reaches.
 fn insert_bounded(q: &mut std::collections::VecDeque<(f64, f64)>, reading: (f64, f64)) {
     if q.len() == q.capacity() {
         q.pop_front();
@@ -880,10 +872,9 @@ mod tests {
         assert!((o - e).abs() > 0.2 && (h - psi).abs() > 0.01, "{o} {h}");
     }
 
-    /// A corner read at the far end of the lines in one frame only (the model's far pixels come
-    /// and go) is kept for the curve-speed limit until the car reaches it, and then dropped.
-    #[test]
-    fn a_corner_seen_once_ahead_is_remembered_until_the_car_gets_there() {
+    /// 40 frames of a straight at 15 m/s, 20 Hz, frame i reading (far_m, curvature_far) =
+    /// `far(i)` (None: no far reading): the curve-speed limit's `curvature_ahead` of each.
+    fn curvature_ahead_run(far: impl Fn(usize) -> Option<(f64, f64)>) -> Vec<f64> {
         let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, KalmanParams::default());
         let (v, dt) = (15.0, 0.05);
         let ego = EgoMotion {
@@ -891,17 +882,27 @@ mod tests {
             yaw_rate_rps: 0.0,
             lateral_speed_mps: 0.0,
         };
-        let mut ahead = Vec::new();
-        for i in 0..40 {
-            let mut f = frame(0.0, 0.0, 0.0);
-            if i == 2 {
-                (f.far_m, f.curvature_far) = (20.0, 0.07);
-            } else if i > 2 {
-                (f.far_m, f.curvature_far) = (20.0, 0.01);
-            }
-            let p = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
-            ahead.push(p.curvature_ahead);
-        }
+        (0..40)
+            .map(|i| {
+                let mut f = frame(0.0, 0.0, 0.0);
+                if let Some(r) = far(i) {
+                    (f.far_m, f.curvature_far) = r;
+                }
+                let t = (i as f64 * dt * 1e9) as u64;
+                kal.update(t, &f, f64::NAN, Some(&ego)).curvature_ahead
+            })
+            .collect()
+    }
+
+    /// A corner read at the far end of the lines in one frame only (the model's far pixels come
+    /// and go) is kept for the curve-speed limit until the car reaches it, and then dropped.
+    #[test]
+    fn a_corner_seen_once_ahead_is_remembered_until_the_car_gets_there() {
+        let ahead = curvature_ahead_run(|i| match i {
+            2 => Some((20.0, 0.07)),
+            3.. => Some((20.0, 0.01)),
+            _ => None,
+        });
         assert!(ahead[1].is_nan(), "nothing seen yet: {ahead:?}");
         // Seen in frame 2 (the filter started in frame 0, so the car is at 1.5 m) at 21.5 m: held
         // through frame 29 (21.75 m driven), and the gentler curvatures seen since after it.
@@ -914,24 +915,11 @@ mod tests {
     /// further point (the queue is kept in order of position).
     #[test]
     fn a_nearer_corner_read_later_is_let_go_where_the_car_passes_it() {
-        let mut kal = Perceiver::new(LaneEstimator::Kalman, 8, KalmanParams::default());
-        let (v, dt) = (15.0, 0.05);
-        let ego = EgoMotion {
-            speed_mps: v,
-            yaw_rate_rps: 0.0,
-            lateral_speed_mps: 0.0,
-        };
-        let mut ahead = Vec::new();
-        for i in 0..40 {
-            let mut f = frame(0.0, 0.0, 0.0);
-            if i == 2 {
-                (f.far_m, f.curvature_far) = (20.0, 0.05);
-            } else if i == 3 {
-                (f.far_m, f.curvature_far) = (5.0, 0.09);
-            }
-            let p = kal.update((i as f64 * dt * 1e9) as u64, &f, f64::NAN, Some(&ego));
-            ahead.push(p.curvature_ahead);
-        }
+        let ahead = curvature_ahead_run(|i| match i {
+            2 => Some((20.0, 0.05)),
+            3 => Some((5.0, 0.09)),
+            _ => None,
+        });
         // The car is at 0.75 m a frame after frame 0: the 0.09 read in frame 3 applies at 7.25 m
         // (frame 9.7), the 0.05 of frame 2 at 21.5 m (frame 28.7).
         assert!(ahead[3..=9].iter().all(|&k| k == 0.09), "{ahead:?}");
