@@ -86,7 +86,7 @@ impl LogReader {
         if mmap.len() < 8 || &mmap[..8] != mcap::MAGIC {
             return Err(Error::invalid(&path, "not an MCAP file (bad magic at offset 0)"));
         }
-        let summary = match check_summary_section(&mmap)
+        let summary = match check_summary_section(&path, &mmap)
             .map_err(McapOrBounds::Bounds)
             .and_then(|()| Summary::read(&mmap).map_err(McapOrBounds::Mcap))
         {
@@ -461,13 +461,18 @@ impl std::fmt::Display for McapOrBounds {
 }
 
 /// Checks the record lengths and strings of the summary section (between the Footer's
-/// summary_start and the Footer) before the mcap crate parses it. Ok when there is no readable
-/// Footer (the crate reports that itself).
-fn check_summary_section(data: &[u8]) -> std::result::Result<(), String> {
+/// summary_start and the Footer) before the mcap crate parses it, inside any Chunk there too: the
+/// crate's summary reader opens chunks and parses their records (a Channel in a chunk that
+/// summary_start pointed at, a string of it claiming 3.5 GB, made it allocate that; found by
+/// fuzzing). Ok when there is no readable Footer (the crate reports that itself).
+fn check_summary_section(path: &Path, data: &[u8]) -> std::result::Result<(), String> {
     match crate::scan::summary_section(data) {
         None => Ok(()),
         Some(Err(e)) => Err(e),
-        Some(Ok((start, footer))) => crate::bounds::check_records(data, start, footer),
+        Some(Ok((start, footer))) => {
+            crate::bounds::check_records(data, start, footer)?;
+            crate::info::check_chunks(path, data, start, footer).map_err(|e| e.to_string())
+        }
     }
 }
 
@@ -559,4 +564,35 @@ fn to_static(c: &Arc<Channel<'_>>) -> Arc<Channel<'static>> {
         message_encoding: c.message_encoding.clone(),
         metadata: c.metadata.clone(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The fuzz find of 2026-12-24 (libFuzzer: malloc(3525022465)): the Footer's summary_start
+    /// points at the data section's Chunk, whose Channel claims a 3.5 GB message encoding. The
+    /// record walk alone passes it (chunk contents unopened); the summary check now refuses it,
+    /// naming the chunk and the field, before the mcap crate's summary reader opens the chunk and
+    /// reserves the string.
+    #[test]
+    fn a_chunk_in_the_summary_section_is_checked_inside() {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/hostile/summary_chunk_channel_3_5gb_string.mcap");
+        let data = std::fs::read(&p).unwrap();
+        let (start, footer) = crate::scan::summary_section(&data).unwrap().unwrap();
+        crate::bounds::check_records(&data, start, footer).unwrap();
+        let e = check_summary_section(&p, &data).unwrap_err();
+        assert!(
+            e.contains("inside the Chunk record") && e.contains("message encoding: 3525022465 bytes"),
+            "{e}"
+        );
+        // The file itself: read linearly, the same chunk is an error naming the file.
+        let r = LogReader::open(&p).unwrap();
+        let e = r
+            .for_each(&ReadFilter::default(), |_| Ok(()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("summary_chunk_channel_3_5gb_string.mcap"), "{e}");
+    }
 }
