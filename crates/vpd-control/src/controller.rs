@@ -46,6 +46,14 @@ pub struct ControlInput {
     pub dt_s: f64,
 }
 
+impl ControlInput {
+    /// The perceived curvatures the curve-speed limit reads: at the car, at the look-ahead and
+    /// the sharpest within the view ahead.
+    pub fn perceived_curvatures(&self) -> [f64; 3] {
+        [self.curvature_0, self.curvature_10, self.curvature_ahead]
+    }
+}
+
 /// A lateral controller's command.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct LateralCommand {

@@ -337,12 +337,7 @@ impl CruiseLogic {
     /// curvature (at the car, at the look-ahead and within the view ahead, whichever is sharpest).
     pub fn cruise_speed(&self, input: &ControlInput) -> f64 {
         self.curve_speed
-            .cruise_speed(input.target_speed_mps, self.curvatures(input))
-    }
-
-    /// The perceived curvatures the curve-speed limit reads.
-    fn curvatures(&self, input: &ControlInput) -> [f64; 3] {
-        [input.curvature_0, input.curvature_10, input.curvature_ahead]
+            .cruise_speed(input.target_speed_mps, input.perceived_curvatures())
     }
 
     /// The lead to follow: within range and slower than the cruise speed (our reading of "a slower
@@ -390,9 +385,10 @@ impl CruiseLogic {
             None => (0.0, None),
         };
         accel += jerk; // eq. 28
-        let brake = self
-            .brake(input.lead)
-            .max(self.curve_speed.brake(input.speed_mps, self.curvatures(input)));
+        let brake = self.brake(input.lead).max(
+            self.curve_speed
+                .brake(input.speed_mps, input.perceived_curvatures()),
+        );
         if brake > 0.0 {
             accel = accel.min(0.0);
         }
