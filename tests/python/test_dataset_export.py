@@ -69,3 +69,32 @@ def test_refuses_a_single_track(exported, tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 1 and "at least two tracks" in p.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_merge_keeps_one_folder_whole_and_the_hard_frames_of_another(tmp_path):
+    base = dataset.write_fake_dataset(str(tmp_path / "base"), frames_per_track=4, tracks=("a", "b"))
+    # Headings 0.02 * (k - 1): k = 5..7 are beyond 0.07 rad.
+    laps = dataset.write_fake_dataset(str(tmp_path / "laps"), frames_per_track=8, tracks=("c", "d"), seed=1)
+    out = tmp_path / "merged"
+    cmd = [sys.executable, os.path.join(ROOT, "training", "merge_datasets.py"), "--out", str(out),
+           "--keep", base, "--hard", laps, "--heading", "0.07", "--offset", "1", "--easy-every", "5"]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    tr, te = dataset.VpdDataset(str(out), "train"), dataset.VpdDataset(str(out), "test")
+    # base: 4 train + 4 test; laps: per track 3 hard and the 5th of the 5 others, all train.
+    assert (len(tr), len(te)) == (4 + 2 * 4, 4)
+    assert te.tracks == ["b"] and tr.tracks == ["a", "c", "d"]
+    laps_frames = [f for f in tr.frames if f["track"] in ("c", "d")]
+    assert sum(abs(f["heading_rad"]) > 0.07 for f in laps_frames) == 6
+    ids = [f["id"] for f in tr.frames + te.frames]
+    assert sorted(ids) == list(range(len(ids)))
+    s = tr.get(len(tr) - 1)  # an image of the second source, through its link
+    assert s.image.shape == (228, 228, 3) and s.mask.any()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    assert p.returncode != 0 and "exists" in p.stderr
+    # A source without a manifest: named, and nothing left behind.
+    bad = [sys.executable, os.path.join(ROOT, "training", "merge_datasets.py"), "--out", str(tmp_path / "m2"),
+           "--keep", base, "--hard", str(tmp_path)]
+    p = subprocess.run(bad, capture_output=True, text=True)
+    assert p.returncode != 0 and f"{tmp_path}/manifest.json" in p.stderr
+    assert not (tmp_path / "m2").exists() and not (tmp_path / "m2.part").exists()
