@@ -120,7 +120,8 @@ def export(net: mtunet.MTUNet, out_path: str, extra_meta: dict | None = None, ch
 
 
 def check_onnx(net: mtunet.MTUNet, path: str, batch: int = 2, tol: float = 1e-4) -> dict:
-    """Run onnxruntime and PyTorch on the same random batch; raise if any output differs by > tol."""
+    """Run onnxruntime and PyTorch on the same random batch; raise if any output differs by more than
+    tol times its largest magnitude (at least 1)."""
     import onnxruntime as ort
 
     so = ort.SessionOptions()
@@ -143,8 +144,12 @@ def check_onnx(net: mtunet.MTUNet, path: str, batch: int = 2, tol: float = 1e-4)
             raise AssertionError(f"{path}: output {name} has shape {g.shape}, expected {expect_shapes[name]}")
         d = float(np.max(np.abs(r.numpy() - g)))
         report[name] = d
-        if not d <= tol:
-            raise AssertionError(f"{path}: output {name} differs from PyTorch by {d:.3g} > {tol}")
+        # Relative to the output's size past 1: float32 sums of different order differ in
+        # proportion (raw detection logits reach tens on random inputs).
+        scale = max(1.0, float(np.max(np.abs(r.numpy()))))
+        if not d <= tol * scale:
+            raise AssertionError(
+                f"{path}: output {name} differs from PyTorch by {d:.3g} > {tol} x {scale:.3g} (its largest magnitude)")
     meta = sess.get_modelmeta().custom_metadata_map
     if json.loads(meta["vpd.anchors_px"]) is None:
         raise AssertionError("anchors missing from metadata")

@@ -201,3 +201,18 @@ def test_upconvs_rewritten_as_conv_and_depth_to_space_are_exact():
     assert ref[0].shape == new[0].shape == (2, 16, 10, 14)
     for a, b in zip(ref, new):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-4)
+
+
+def test_export_check_is_relative_to_the_output_size(tmp_path):
+    # A trained model's raw detection logits reach hundreds on random inputs; float32 sums of
+    # another order then differ by more than 1e-4 absolute. The check scales with the output.
+    net = mtunet.build("unet1x", 0.0625, seed=0)
+    with torch.no_grad():
+        for p in net.det.parameters():
+            p.mul_(30.0)
+    path = str(tmp_path / "big.onnx")
+    report = export.export(net, path, {"vpd.trained": "false"})
+    with torch.no_grad():
+        x = torch.rand(2, 3, 228, 228, generator=torch.Generator().manual_seed(2))
+        big = float(mtunet.ContractModel(net.eval())(x)[3].abs().max())
+    assert big > 100 and report["detections"] <= 1e-4 * big
