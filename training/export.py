@@ -122,12 +122,9 @@ def export(net: mtunet.MTUNet, out_path: str, extra_meta: dict | None = None, ch
 def check_onnx(net: mtunet.MTUNet, path: str, batch: int = 2, tol: float = 1e-4) -> dict:
     """Run onnxruntime and PyTorch on the same random batch; raise if any output differs by more than
     tol times its largest magnitude (at least 1)."""
-    import onnxruntime as ort
+    from quantize import session
 
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    so.inter_op_num_threads = 1
-    sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+    sess = session(path, 1)
     x = torch.rand(batch, 3, mtunet.INPUT_SIZE, mtunet.INPUT_SIZE, generator=torch.Generator().manual_seed(2))
     with torch.no_grad():
         ref = mtunet.ContractModel(net.eval())(x)
@@ -142,11 +139,12 @@ def check_onnx(net: mtunet.MTUNet, path: str, batch: int = 2, tol: float = 1e-4)
     for name, r, g in zip(mtunet.OUTPUT_NAMES, ref, got):
         if tuple(g.shape) != expect_shapes[name]:
             raise AssertionError(f"{path}: output {name} has shape {g.shape}, expected {expect_shapes[name]}")
-        d = float(np.max(np.abs(r.numpy() - g)))
+        r = r.numpy()
+        d = float(np.max(np.abs(r - g)))
         report[name] = d
         # Relative to the output's size past 1: float32 sums of different order differ in
-        # proportion (raw detection logits reach tens on random inputs).
-        scale = max(1.0, float(np.max(np.abs(r.numpy()))))
+        # proportion (raw detection logits reach hundreds on random inputs).
+        scale = max(1.0, float(np.max(np.abs(r))))
         if not d <= tol * scale:
             raise AssertionError(
                 f"{path}: output {name} differs from PyTorch by {d:.3g} > {tol} x {scale:.3g} (its largest magnitude)")

@@ -24,7 +24,6 @@ import sys
 
 import numpy as np
 import onnx
-import onnxruntime as ort
 import torch
 import torch.nn as nn
 from onnx import numpy_helper
@@ -33,6 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import export as export_mod  # noqa: E402
 import mtunet  # noqa: E402
 import train  # noqa: E402
+from quantize import session  # noqa: E402
 
 
 def meta(model: onnx.ModelProto) -> dict:
@@ -111,9 +111,7 @@ def rebuild(path: str) -> mtunet.MTUNet:
 
 def check(net: mtunet.MTUNet, path: str, seed: int = 0) -> float:
     """Largest difference of any output between the checkpoint and ONNX Runtime on two images."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    sess = ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
+    sess = session(path, 1)
     rng = np.random.default_rng(seed)
     x = np.concatenate([rng.random((1, 3, 228, 228)), np.full((1, 3, 228, 228), 0.5)]).astype(np.float32)
     want = sess.run(None, {sess.get_inputs()[0].name: x})

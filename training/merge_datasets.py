@@ -75,6 +75,7 @@ def merge(a: argparse.Namespace, sources: list[tuple[str, bool]], tmp: str) -> d
         link = f"src{k}"
         os.symlink(os.path.relpath(os.path.abspath(src), os.path.abspath(a.out)), os.path.join(tmp, link))
         kept = easy = 0
+        first_frame = len(frames)
         for f in m["frames"]:
             if hard:
                 if is_hard(f, a.heading, a.offset):
@@ -88,13 +89,13 @@ def merge(a: argparse.Namespace, sources: list[tuple[str, bool]], tmp: str) -> d
                      lane_mask=f"{link}/{f['lane_mask']}")
             frames.append(f)
         counts.append({"source": src, "hard": hard, "hard_frames": kept if hard else None,
-                       "frames": sum(1 for f in frames if f["image"].startswith(link + "/"))})
+                       "frames": len(frames) - first_frame})
     splits = {}
     for s in ("train", "test"):
         fs = [f for f in frames if f["split"] == s]
         splits[s] = {"tracks": sorted({f["track"] for f in fs}), "frames": len(fs),
                      "boxes": sum(len(f["boxes"]) for f in fs)}
-    manifest = dict(first, splits=splits, frames=frames, logs=sum(1 for _ in sources), every=None,
+    manifest = dict(first, splits=splits, frames=frames, logs=len(sources), every=None,
                     merged={"sources": counts, "heading": a.heading, "offset": a.offset, "easy_every": a.easy_every})
     with open(os.path.join(tmp, "manifest.json"), "w") as f:
         json.dump(manifest, f)
